@@ -3,7 +3,7 @@
 The repository keeps the language-neutral contract at its top level (``schemas/``); an editable
 install reads it there. A wheel has no repository around it, so ``build_py`` copies the schemas
 to ``rfm_server/schemas/`` and the example frame networks to ``rfm_server/data/``, the fallback
-locations that ``rfm_server.codec.schema_dir`` and ``rfm_server.__main__`` look in.
+locations that ``rfm_server.protocol.codec.schema_dir`` and ``rfm_server.__main__`` look in.
 """
 
 from pathlib import Path

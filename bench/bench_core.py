@@ -37,7 +37,7 @@ import time
 import numpy as np
 
 from rfm_server import FixedMotion, FrameTree, SampledMotion, UniformMotion
-from rfm_server.rotations import quat_to_matrix
+from rfm_server.frames.rotations import quat_to_matrix
 
 
 # ---------------------------------------------------------------------- trees
@@ -226,7 +226,7 @@ def bench_batch(n_states, repeat):
 def bench_edges(repeat, calls=2000):
     """One state through 1-2 links of each motion model, at a new time at each call (nothing
     cached but the path): ``up`` follows the link's definition, ``down`` inverts it."""
-    from rfm_server.motion import KeplerMotion
+    from rfm_server.frames.motion import KeplerMotion
 
     tree = FrameTree("sun", "km", "s")
     tree.add("earth", "sun", KeplerMotion(1.32712440018e11, 1.496e8, 0.0167, 0.1, 0.2, 0.3, 0.4))

@@ -29,8 +29,8 @@ import numpy as np
 
 sys.path.insert(0, os.path.dirname(os.path.dirname(os.path.abspath(__file__))))
 
-from rfm_server import integrators as I  # noqa: E402
-from rfm_server import intermediate as IM  # noqa: E402
+from rfm_server.precision import integrators as I  # noqa: E402
+from rfm_server.precision import levels as IM  # noqa: E402
 
 HERE = os.path.dirname(os.path.abspath(__file__))
 C_SRC = os.path.join(HERE, "rk5_twobody.c")

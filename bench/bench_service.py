@@ -79,7 +79,7 @@ def run_echo(port: int) -> int:
     def on_codec_query(q):
         # the Python floor: the RFM codec's work on a transform request and reply (decode +
         # validate the request, encode a reply of the same shape), no tree, no service
-        from rfm_server import codec
+        from rfm_server.protocol import codec
 
         with q:
             m = codec.decode(q.payload.to_bytes(), "transform_request")
@@ -131,7 +131,7 @@ def bench_round_trip(rfm, bare, rounds: int, per_round: int, states: np.ndarray,
     also a third baseline: the bare get/reply with the RFM codec's Python work on both sides
     (client encodes the request and decodes + validates the reply, the echo peer decodes +
     validates the request and encodes the reply)."""
-    from rfm_server import codec
+    from rfm_server.protocol import codec
 
     target, source = "bench_b", "bench_a"
     req = codec.encode({"v": 1, "target": target, "source": source, "t": 1.0, "states": states})
@@ -190,7 +190,7 @@ def bench_listener(rfm, n: int) -> dict:
 def bench_updates(endpoint: str, rfm, publishers: int, count: int) -> dict:
     import zenoh
 
-    from rfm_server import codec
+    from rfm_server.protocol import codec
 
     procs = [subprocess.Popen([sys.executable, __file__, "--publisher", endpoint, f"p{i}", str(count)],
                               stdin=subprocess.PIPE, stdout=subprocess.PIPE, env=env(), text=True)
@@ -258,7 +258,7 @@ def main() -> int:
     import zenoh
 
     from clients import connect
-    from rfm_server.motion import FixedMotion, UniformMotion
+    from rfm_server.frames.motion import FixedMotion, UniformMotion
 
     rport, eport = free_port(), free_port()
     server = subprocess.Popen([sys.executable, "-m", "rfm_server", "--listen", f"tcp/127.0.0.1:{rport}"],

@@ -3,7 +3,7 @@
  * Build: gcc -O2 -fno-fast-math -ffp-contract=off -o rk5 rk5_twobody.c -lm
  * Usage: rk5 LANES STEPS DT A(36 floats) B(6) -- prints checksum and lane-steps/s
  * Coefficients are passed on the command line so they are the exact float32 values of
- * rfm_server.integrators.tableau(np.float32).
+ * rfm_server.precision.integrators.tableau(np.float32).
  */
 #include <math.h>
 #include <stdio.h>

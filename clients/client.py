@@ -7,8 +7,8 @@
 ...         tf.transform("sun", "probe", 0.0, [[0.0, 0.0, 0.0]])
 
 Argument order is always ``(target, source)``: states given in ``source`` come back in ``target``.
-Errors are the core's exception types (:mod:`rfm_server.errors`), rebuilt from the wire code;
-no answer before the deadline is :class:`~rfm_server.errors.ServerUnavailableError`.
+Errors are the core's exception types (:mod:`rfm_server.frames.errors`), rebuilt from the wire code;
+no answer before the deadline is :class:`~rfm_server.frames.errors.ServerUnavailableError`.
 
 A client holds a liveliness token ``<prefix>/alive/<client_id>``: when it dies, the server marks
 the frames it owns stale. When the server restarts (a new ``<prefix>/server/<id>`` token), the
@@ -33,10 +33,11 @@ from typing import Any, Iterable
 import numpy as np
 import zenoh
 
-from rfm_server import codec, errors
-from rfm_server.motion import Motion
-from rfm_server.transforms import StateTransform
-from rfm_server.tree import FrameTree
+from rfm_server.protocol import codec
+from rfm_server.frames import errors
+from rfm_server.frames.motion import Motion
+from rfm_server.frames.transforms import StateTransform
+from rfm_server.frames.tree import FrameTree
 
 __all__ = ["connect", "RfmClient", "TreeListener", "TransformResult", "DEFAULT_ENDPOINT"]
 
@@ -673,7 +674,7 @@ class TreeListener:
                 tree.add_from_dict(ev["frame"])
             elif kind == "redefined":
                 fd = ev["frame"]
-                from rfm_server.motion import motion_from_dict
+                from rfm_server.frames.motion import motion_from_dict
 
                 tree.redefine(name, motion=motion_from_dict(fd["motion"]), parent=fd["parent"],
                               length_unit=fd.get("length_unit"), time_unit=fd.get("time_unit"))
@@ -685,7 +686,7 @@ class TreeListener:
                     tree.add_samples(name, s["t"], s["position"], s.get("velocity"), s.get("orientation"),
                                      s.get("angular_velocity"))
                 else:
-                    from rfm_server.motion import motion_from_dict
+                    from rfm_server.frames.motion import motion_from_dict
 
                     tree.update_motion(name, motion_from_dict(ev["motion"]))
             elif kind == "removed":

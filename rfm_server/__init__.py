@@ -5,7 +5,7 @@ Conventions are stated once in ``docs/design.md``: ``transform(target, source, t
 coordinates given in ``source`` into ``target``.
 """
 
-from .errors import (
+from rfm_server.frames.errors import (
     CycleError,
     DuplicateFrameError,
     ExtrapolationError,
@@ -22,7 +22,7 @@ from .errors import (
     StaleFrameError,
     UnknownFrameError,
 )
-from .motion import (
+from rfm_server.frames.motion import (
     ComposedMotion,
     FixedMotion,
     FrameState,
@@ -32,8 +32,8 @@ from .motion import (
     UniformMotion,
     motion_from_dict,
 )
-from .transforms import StateTransform
-from .tree import Frame, FrameTree, validate_frame_name
+from rfm_server.frames.transforms import StateTransform
+from rfm_server.frames.tree import Frame, FrameTree, validate_frame_name
 
 __all__ = [
     "ComposedMotion",

@@ -10,7 +10,8 @@ import sys
 import threading
 from pathlib import Path
 
-from rfm_server import codec, errors
+from rfm_server.protocol import codec
+from rfm_server.frames import errors
 
 __all__ = ["main", "build_parser", "default_frames_file"]
 

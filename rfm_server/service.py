@@ -1,4 +1,4 @@
-"""The RFM daemon: one zenoh session serving one :class:`~rfm_server.tree.FrameTree`.
+"""The RFM daemon: one zenoh session serving one :class:`~rfm_server.frames.tree.FrameTree`.
 
 Key expressions (``P`` is the configurable prefix, default ``rfm``):
 
@@ -42,9 +42,10 @@ from typing import Any, Callable
 import numpy as np
 import zenoh
 
-from rfm_server import codec, errors
-from rfm_server.motion import motion_from_dict
-from rfm_server.tree import FrameTree
+from rfm_server.protocol import codec
+from rfm_server.frames import errors
+from rfm_server.frames.motion import motion_from_dict
+from rfm_server.frames.tree import FrameTree
 
 __all__ = ["ServiceConfig", "RfmService", "make_zenoh_config", "load_frames_file", "JsonFormatter", "log"]
 
@@ -253,9 +254,9 @@ class RfmService:
         self.loaded_from = "argument"
         self.tree = tree if tree is not None else self._load_tree()
         #: the intermediate-frame manager's handler ``fn(service, msg) -> reply dict``, set by
-        #: :func:`rfm_server.intermediate_frames.install` (the paper's IFM, commanded by the RFM)
+        #: :func:`rfm_server.protocol.intermediate.install` (the paper's IFM, commanded by the RFM)
         self.intermediate_handler: Callable[["RfmService", dict[str, Any]], dict[str, Any]]
-        from rfm_server.intermediate_frames import install as _install_intermediate
+        from rfm_server.protocol.intermediate import install as _install_intermediate
 
         self.intermediate_manager = _install_intermediate(self)
 

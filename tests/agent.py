@@ -14,7 +14,7 @@ import sys
 import numpy as np
 
 from clients import connect
-from rfm_server import errors
+from rfm_server.frames import errors
 
 
 def main() -> int:

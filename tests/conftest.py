@@ -72,7 +72,7 @@ class ServerProcess:
         """Query ``<prefix>/status`` until it answers (deadline ``timeout_s``)."""
         import zenoh
 
-        from rfm_server import codec
+        from rfm_server.protocol import codec
 
         from _wait import poll_until
 

@@ -7,7 +7,7 @@ import math
 import numpy as np
 import pytest
 
-from clients.aircraft import (
+from rfm_server.dynamics.aircraft import (
     OMEGA_EARTH_RAD_S,
     WGS84_A_M,
     ecef_to_geodetic,
@@ -19,7 +19,7 @@ from clients.aircraft import (
     trim_level_flight,
 )
 from rfm_server.dynamics import frame_kinematics
-from rfm_server.errors import UnknownFrameError
+from rfm_server.frames.errors import UnknownFrameError
 
 FLIGHT = dict(lat_deg=45.0, lon_deg=10.0, altitude_m=1500.0, airspeed_m_s=60.0, heading_deg=90.0, duration_s=30.0, dt_s=0.05)
 

@@ -6,8 +6,8 @@ import numpy as np
 import pytest
 
 from clients import RfmClient, TreeListener, connect
-from rfm_server import errors
-from rfm_server.motion import FixedMotion, UniformMotion
+from rfm_server.frames import errors
+from rfm_server.frames.motion import FixedMotion, UniformMotion
 from rfm_server.service import load_frames_file
 from tests.conftest import REPO
 

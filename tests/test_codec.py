@@ -10,7 +10,8 @@ from hypothesis import example, given, settings
 from hypothesis import strategies as st
 from jsonschema import Draft202012Validator
 
-from rfm_server import codec, errors
+from rfm_server.protocol import codec
+from rfm_server.frames import errors
 
 
 @pytest.mark.parametrize("dtype", ["<f8", "<f4"])
@@ -90,15 +91,15 @@ def test_empty_payload_is_a_bare_request():
 
 def test_errors_round_trip_every_code():
     for code, cls in errors.CODES.items():
-        exc = cls(f"message {code}")
-        exc.field = "x.y"
+        exc = cls(f"message {code}", field="x.y")
         wire = codec.error_to_wire(exc)
         codec.schemas().check("error_reply", wire)
         back = codec.error_from_wire(codec.encode(wire))
         assert type(back) is cls and back.message == exc.message and back.field == "x.y"
-    assert isinstance(codec.error_from_wire(b"Timeout"), errors.FrameError)
+    # zenoh's own timeout payload is a transport failure, not a statement about the frames
+    assert type(codec.error_from_wire(b"Timeout")) is errors.RequestTimeoutError
     internal = codec.error_to_wire(RuntimeError("boom"))
-    assert internal["code"] == errors.FrameError.code and "boom" in internal["message"]
+    assert internal["code"] == errors.InternalError.code and "boom" in internal["message"]
 
 
 # ------------------------------------------------------ compiled schemas == jsonschema

@@ -5,8 +5,8 @@ from __future__ import annotations
 import numpy as np
 import pytest
 
-from rfm_server.motion import KeplerMotion
-from rfm_server.transforms import StateTransform, Translation
+from rfm_server.frames.motion import KeplerMotion
+from rfm_server.frames.transforms import StateTransform, Translation
 
 
 @pytest.mark.parametrize("order", [1, 2, 3])

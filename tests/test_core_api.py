@@ -8,7 +8,7 @@ import sys
 import pytest
 
 import rfm_server
-from rfm_server import errors
+from rfm_server.frames import errors
 
 INTENDED_PUBLIC_SURFACE = {
     # errors
@@ -43,7 +43,7 @@ INTENDED_PUBLIC_SURFACE = {
     "validate_frame_name",
 }
 
-CORE_MODULES = ["errors", "units", "rotations", "transforms", "motion", "tree", "kepler"]
+CORE_MODULES = ["frames.errors", "frames.units", "frames.rotations", "frames.transforms", "frames.motion", "frames.tree", "frames.kepler", "frames.names", "frames.checks"]
 
 
 def test_all_is_exactly_the_intended_public_surface():
@@ -78,7 +78,7 @@ def test_importing_the_core_imports_no_zenoh():
         "t = FrameTree('w'); t.add('a', 'w', FixedMotion([1.0, 0, 0])); t.transform('a', 'w', 0.0)\n"
         "bad = sorted(m for m in sys.modules if m == 'zenoh' or m.startswith('zenoh.'))\n"
         "assert not bad, bad\n"
-        "print('ok', 'rfm_server.tree' in sys.modules)\n"
+        "print('ok', 'rfm_server.frames.tree' in sys.modules)\n"
     )
     out = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, timeout=60)
     assert out.returncode == 0, out.stderr
@@ -103,6 +103,7 @@ def test_error_codes_are_stable_and_round_trip():
         "StaleFrameError": 14,
         "ServerUnavailableError": 15,
         "InternalError": 16,
+        "RequestTimeoutError": 17,
     }
     assert {cls.__name__: code for code, cls in errors.CODES.items()} == expected
     for code, cls in errors.CODES.items():
@@ -110,6 +111,7 @@ def test_error_codes_are_stable_and_round_trip():
         assert isinstance(exc, errors.FrameError)
         d = exc.to_dict()
         assert d == {"code": code, "name": cls.__name__, "message": "some message"}
+        assert cls("m", field="a.b").to_dict()["field"] == "a.b"
         back = errors.from_code(d["code"], d["message"])
         assert type(back) is cls and str(back) == "some message"
     unknown = errors.from_code(999, "future")

@@ -19,7 +19,7 @@ from rfm_server import (
     UniformMotion,
     motion_from_dict,
 )
-from rfm_server.rotations import quat_to_matrix, rotvec_to_quat
+from rfm_server.frames.rotations import quat_to_matrix, rotvec_to_quat
 
 
 def _cubic(t):

@@ -38,7 +38,7 @@ from rfm_server import (
     StateTransform,
     UniformMotion,
 )
-from rfm_server.units import LENGTH_UNITS_M, MU_SUN_M3_PER_S2, TIME_UNITS_S
+from rfm_server.frames.units import LENGTH_UNITS_M, MU_SUN_M3_PER_S2, TIME_UNITS_S
 
 REL = 1e-12
 LENGTH_UNITS = ("m", "km", "AU")

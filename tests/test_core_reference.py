@@ -34,7 +34,7 @@ from scipy.integrate import solve_ivp
 from scipy.spatial.transform import Rotation, Slerp
 
 from rfm_server import FixedMotion, FrameTree, KeplerMotion, SampledMotion, UniformMotion
-from rfm_server.rotations import (
+from rfm_server.frames.rotations import (
     matrix_to_quat,
     quat_multiply,
     quat_to_matrix,
@@ -42,7 +42,7 @@ from rfm_server.rotations import (
     rotvec_to_quat,
     slerp,
 )
-from rfm_server.units import AU_M, MU_SUN_M3_PER_S2, TU_S
+from rfm_server.frames.units import AU_M, MU_SUN_M3_PER_S2, TU_S
 
 EPS = np.finfo(float).eps
 

@@ -7,7 +7,7 @@ import numpy as np
 import pytest
 
 from rfm_server import InvalidDefinitionError, StateTransform
-from rfm_server.rotations import quat_to_matrix, skew
+from rfm_server.frames.rotations import quat_to_matrix, skew
 
 
 def _random_edge(rng, order, sx=1.0, sv=1.0, sa=1.0):
@@ -124,7 +124,7 @@ def test_skew_matches_cross():
 
 def test_large_batches_are_applied_in_blocks_with_the_same_result():
     """Batches above the block size (16,384 rows) go through blocked GEMMs: same values."""
-    from rfm_server import transforms
+    from rfm_server.frames import transforms
 
     rng = np.random.default_rng(8)
     T, _ = _random_edge(rng, 2, 1e-3, 1e-3, 1e-3)

@@ -29,8 +29,8 @@ from rfm_server import (
     UnknownFrameError,
     validate_frame_name,
 )
-from rfm_server.errors import InvalidMessageError
-from rfm_server.units import LENGTH_UNITS_M, TIME_UNITS_S
+from rfm_server.frames.errors import InvalidMessageError
+from rfm_server.frames.units import LENGTH_UNITS_M, TIME_UNITS_S
 
 TIMES = (0.0, 0.75, 3.5, 9.0)
 

@@ -15,7 +15,8 @@ import jsonschema
 import numpy as np
 import pytest
 
-from rfm_server import codec, kepler
+from rfm_server.protocol import codec
+from rfm_server.frames import kepler
 from rfm_server.dynamics import (
     NavKinematics,
     RigidBody6DOF,
@@ -28,17 +29,17 @@ from rfm_server.dynamics import (
     point_mass_gravity,
     translational_acceleration_body,
 )
-from rfm_server.errors import (
+from rfm_server.frames.errors import (
     ExtrapolationError,
     FutureExtrapolationError,
     InvalidMessageError,
     NotConnectedError,
     UnknownFrameError,
 )
-from rfm_server.motion import FixedMotion, KeplerMotion, SampledMotion, UniformMotion
-from rfm_server.rotations import matrix_to_quat, quat_multiply, quat_to_matrix, quat_to_rotvec, rotvec_to_quat
-from rfm_server.tree import FrameTree
-from rfm_server.units import AU_M, MU_EARTH_M3_PER_S2, MU_SUN_M3_PER_S2
+from rfm_server.frames.motion import FixedMotion, KeplerMotion, SampledMotion, UniformMotion
+from rfm_server.frames.rotations import matrix_to_quat, quat_multiply, quat_to_matrix, quat_to_rotvec, rotvec_to_quat
+from rfm_server.frames.tree import FrameTree
+from rfm_server.frames.units import AU_M, MU_EARTH_M3_PER_S2, MU_SUN_M3_PER_S2
 
 OMEGA_EARTH_RAD_S = 7.2921159e-5  # IERS nominal mean angular velocity of the Earth
 MM = 1e-3
@@ -567,21 +568,21 @@ def test_dynamics_surface_resolves_and_imports_no_zenoh():
     import sys
     from pathlib import Path
 
-    import clients.aircraft
+    import rfm_server.dynamics.aircraft
     import rfm_server.dynamics as dyn
 
     for name in dyn.__all__:
         assert hasattr(dyn, name), name
     code = "import sys, rfm_server.dynamics; assert 'zenoh' not in sys.modules"
     assert subprocess.run([sys.executable, "-c", code], capture_output=True).returncode == 0
-    tree = ast.parse(Path(clients.aircraft.__file__).read_text())
+    tree = ast.parse(Path(rfm_server.dynamics.aircraft.__file__).read_text())
     imported = {a.name for n in ast.walk(tree) if isinstance(n, ast.Import) for a in n.names}
     imported |= {n.module for n in ast.walk(tree) if isinstance(n, ast.ImportFrom) and n.module}
     assert not {m for m in imported if m and (m.startswith("zenoh") or m.startswith("clients"))}
 
 
 def test_model_definitions_are_validated_at_the_edge():
-    from rfm_server.errors import InvalidDefinitionError
+    from rfm_server.frames.errors import InvalidDefinitionError
 
     tree = earth_tree()
     for kwargs in (

@@ -22,13 +22,13 @@ import numpy as np
 import pytest
 
 from _wait import poll_until
-from rfm_server import codec
+from rfm_server.protocol import codec
 
 REPO = Path(__file__).resolve().parent.parent
 
 
 class ClientProc:
-    """``python -m clients.cli <args>`` as a child process; output in a log file."""
+    """``python -m clients.programs.cli <args>`` as a child process; output in a log file."""
 
     def __init__(self, name: str, args: list[str], log_dir: Path) -> None:
         env = dict(os.environ)
@@ -38,7 +38,7 @@ class ClientProc:
         self.name = name
         self.log_path = log_dir / f"{name}.log"
         self._log = open(self.log_path, "wb")
-        self.proc = subprocess.Popen([sys.executable, "-m", "clients.cli", *args], stdout=self._log,
+        self.proc = subprocess.Popen([sys.executable, "-m", "clients.programs.cli", *args], stdout=self._log,
                                      stderr=subprocess.STDOUT, env=env, cwd=str(REPO))
 
     def text(self) -> str:
@@ -147,7 +147,7 @@ VEHICLES = {
 
 def test_distributed_simulation_end_to_end(server_factory, session_factory, procs, tmp_path):
     from clients.client import connect
-    from clients.monitor import truth_state
+    from clients.programs.monitor import truth_state
 
     srv = server_factory("--snapshot", str(tmp_path / "snap.msgpack"))
     ep = ["--endpoint", srv.endpoint]
@@ -227,7 +227,7 @@ def test_rfm_demo_command(tmp_path):
     env["PYTHONPATH"] = str(REPO) + (os.pathsep + env["PYTHONPATH"] if env.get("PYTHONPATH") else "")
     env["CI"] = "1"
     rec, res = tmp_path / "demo.rrd", tmp_path / "results"
-    out = subprocess.run([sys.executable, "-m", "clients.cli", "demo", "--duration", "10", "--recording", str(rec),
+    out = subprocess.run([sys.executable, "-m", "clients.programs.cli", "demo", "--duration", "10", "--recording", str(rec),
                           "--results", str(res), "--quiet"], env=env, cwd=str(REPO), capture_output=True,
                          text=True, timeout=180)
     assert out.returncode == 0, out.stdout[-3000:] + out.stderr[-3000:]

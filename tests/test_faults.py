@@ -9,7 +9,8 @@ import msgpack
 import numpy as np
 import pytest
 
-from rfm_server import codec, errors
+from rfm_server.protocol import codec
+from rfm_server.frames import errors
 from _wait import poll_until
 from tests.test_service import query
 

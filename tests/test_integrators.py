@@ -1,4 +1,4 @@
-"""Tests of rfm_server.integrators: exact weights, order, numba == numpy, no FMA."""
+"""Tests of rfm_server.precision.integrators: exact weights, order, numba == numpy, no FMA."""
 
 from fractions import Fraction
 
@@ -6,9 +6,9 @@ import numpy as np
 import numba
 import pytest
 
-from rfm_server import integrators as I
-from rfm_server import intermediate as IM
-from rfm_server import kepler
+from rfm_server.precision import integrators as I
+from rfm_server.precision import levels as IM
+from rfm_server.frames import kepler
 
 MU = 1.0
 

@@ -1,10 +1,10 @@
-"""Tests of the numeric part of intermediate frames (rfm_server.intermediate)."""
+"""Tests of the numeric part of intermediate frames (rfm_server.precision.levels)."""
 
 import numpy as np
 import pytest
 
-from rfm_server import intermediate as IM
-from rfm_server import roundoff as R
+from rfm_server.precision import levels as IM
+from rfm_server.precision import roundoff as R
 
 
 def test_single_bit_jump_exact_and_sign():

@@ -5,17 +5,14 @@ from __future__ import annotations
 import numpy as np
 import pytest
 
-from rfm_server import codec, kepler
-from rfm_server.errors import InvalidDefinitionError, NotOwnerError, UnknownFrameError
-from rfm_server.intermediate_frames import (
-    IntermediateFrameManager,
-    IntermediateMotion,
-    auto_levels,
-    handle_intermediate_request,
-)
-from rfm_server.motion import FixedMotion, motion_from_dict
-from rfm_server.tree import FrameTree
-from rfm_server.units import TU_S
+from rfm_server.protocol import codec
+from rfm_server.frames import kepler
+from rfm_server.frames.errors import InvalidDefinitionError, NotOwnerError, UnknownFrameError
+from rfm_server.protocol.intermediate import IntermediateFrameManager, handle_intermediate_request
+from rfm_server.precision.levels import auto_levels
+from rfm_server.frames.motion import FixedMotion, IntermediateMotion, motion_from_dict
+from rfm_server.frames.tree import FrameTree
+from rfm_server.frames.units import TU_S
 
 
 def _tree() -> FrameTree:
@@ -62,8 +59,8 @@ def test_history_window_and_round_trip_through_schema():
 def test_integrator_state_in_the_if_transforms_to_the_nav_state():
     """The vehicle's IF-relative float32 state, transformed by the tree, equals the integrator's
     own float64 read-out at every reported time (jumps reported once per chunk)."""
-    from rfm_server import integrators
-    from rfm_server.intermediate import select_levels_for_orbit
+    from rfm_server.precision import integrators
+    from rfm_server.precision.levels import select_levels_for_orbit
 
     a, e, dt = 40.0, 0.2583, 2.0**-7
     r0, v0 = kepler.elements_to_state(a, e, 0.0, 0.0, 0.0, 0.7, 1.0)

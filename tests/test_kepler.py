@@ -1,10 +1,10 @@
-"""Tests of rfm_server.kepler: round trips, conservation, period closure, outside check."""
+"""Tests of rfm_server.frames.kepler: round trips, conservation, period closure, outside check."""
 
 import numpy as np
 import pytest
 from scipy.integrate import solve_ivp
 
-from rfm_server import kepler
+from rfm_server.frames import kepler
 
 MU = 1.0  # DU^3/TU^2, canonical units
 

@@ -1,7 +1,7 @@
 """Issue 6 over the network: the ``kinematics`` queryable, and the aircraft vehicle flown with it.
 
 Every server is a separate process on a free loopback port (``tests/conftest.py``); the aircraft
-vehicle is a separate process too (``python -m clients.cli vehicle --preset aircraft``). Nothing
+vehicle is a separate process too (``python -m clients.programs.cli vehicle --preset aircraft``). Nothing
 sleeps to wait for the network: replies are waited for by the client, states by an event with a
 deadline.
 """
@@ -17,11 +17,12 @@ from typing import Any
 import numpy as np
 import pytest
 
-from clients.aircraft import simulate
-from clients.monitor import AircraftTruth, Monitor
-from rfm_server import codec, errors
+from rfm_server.dynamics.aircraft import simulate
+from clients.programs.monitor import AircraftTruth, Monitor
+from rfm_server.protocol import codec
+from rfm_server.frames import errors
 from rfm_server.dynamics import frame_kinematics
-from rfm_server.motion import SampledMotion
+from rfm_server.frames.motion import SampledMotion
 from rfm_server.service import load_frames_file
 from tests.conftest import REPO, child_env
 
@@ -122,7 +123,7 @@ def _fly(server: Any, rfm: Any, tmp_path: Path, name: str, extra: list[str], tim
     rfm.status()  # a round trip after the subscription: the server has it before the vehicle starts
     log = tmp_path / f"{name}.log"
     with open(log, "wb") as fh:
-        proc = subprocess.Popen([sys.executable, "-m", "clients.cli", "vehicle", "--name", name, "--preset",
+        proc = subprocess.Popen([sys.executable, "-m", "clients.programs.cli", "vehicle", "--name", name, "--preset",
                                  "aircraft", "--endpoint", server.endpoint, "--time-scale", "0",
                                  "--steps-per-publish", "10", *extra],
                                 stdout=fh, stderr=subprocess.STDOUT, env=child_env(), cwd=str(REPO))
@@ -146,7 +147,7 @@ FLIGHT_ARGS = ["--lat", "45", "--lon", "7", "--altitude", "1000", "--airspeed", 
 
 def test_aircraft_vehicle_defines_its_earth_frames_and_matches_simulate_in_eci(server_factory, client_factory,
                                                                                tmp_path):
-    """An empty tree: the vehicle defines ``eci`` and ``ecef`` as clients.aircraft.earth_frames
+    """An empty tree: the vehicle defines ``eci`` and ``ecef`` as rfm_server.dynamics.aircraft.earth_frames
     does, so the server's ECI is the in-process ECI and the states can be compared there.
 
     Tolerances: 1e-9 m in NED, 1e-8 m in ECI (about 10 ulp of the 6.4e6 m ECI position).
@@ -189,7 +190,7 @@ def test_aircraft_vehicle_defines_its_earth_frames_and_matches_simulate_in_eci(s
 def test_aircraft_vehicle_on_the_servers_earth_frames_and_its_monitor_truth(server, client_factory, tmp_path):
     """The default network: the vehicle flies under the server's ``earth_fixed`` with ``earth``
     as inertial frame (ecliptic axes, km: other rotation matrices and units than
-    clients.aircraft's ``eci``/``ecef``, the same physics). Its NED states match simulate's, and
+    rfm_server.dynamics.aircraft's ``eci``/``ecef``, the same physics). Its NED states match simulate's, and
     the monitor's in-process truth for it (AircraftTruth) sees the same tiny difference."""
     rfm = client_factory(server)
     duration, dt = 6.0, 0.05
@@ -223,7 +224,7 @@ def test_aircraft_vehicle_on_the_servers_earth_frames_and_its_monitor_truth(serv
 
 
 def test_monitor_aircraft_truth_is_simulate():
-    """AircraftTruth (the monitor's truth) steps the same model as clients.aircraft.simulate:
+    """AircraftTruth (the monitor's truth) steps the same model as rfm_server.dynamics.aircraft.simulate:
     the same numbers, bit for bit, at every step but the last (simulate ends its run on an exact
     t_end, a last step of t_end - t instead of dt)."""
     ref = simulate(**FLIGHT, duration_s=2.0, dt_s=0.05)

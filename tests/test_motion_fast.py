@@ -1,9 +1,9 @@
 """The scalar fast paths of the motion models agree with the vectorised reference arithmetic.
 
-``KeplerMotion`` evaluates its orbit with :func:`rfm_server.kepler.elements_to_state_scalar`
+``KeplerMotion`` evaluates its orbit with :func:`rfm_server.frames.kepler.elements_to_state_scalar`
 (``math`` floats) and builds its transform and inverse directly; ``UniformMotion`` builds its
 transform and inverse as linear combinations of precomputed matrices. The references below are
-the previous implementations: the vectorised :mod:`rfm_server.kepler` functions, then
+the previous implementations: the vectorised :mod:`rfm_server.frames.kepler` functions, then
 :meth:`StateTransform.from_kinematics` and :meth:`StateTransform.inverse`. Agreement is asked
 within 1e-15 relative to the size of each block (state vectors: their norms), except the
 uniform model's inverse: the reference inverts ``sx R`` as ``R^T / s2`` with ``s2`` read off the
@@ -18,10 +18,10 @@ import math
 import numpy as np
 import pytest
 
-from rfm_server import kepler
-from rfm_server.motion import KeplerMotion, UniformMotion
-from rfm_server.rotations import skew
-from rfm_server.transforms import StateTransform
+from rfm_server.frames import kepler
+from rfm_server.frames.motion import KeplerMotion, UniformMotion
+from rfm_server.frames.rotations import skew
+from rfm_server.frames.transforms import StateTransform
 
 REL = 1e-15
 EPS = np.finfo(np.float64).eps  # 2.2e-16

@@ -1,11 +1,11 @@
-"""Tests of rfm_server.roundoff against hand-computed cases (paper's 8-bit examples)."""
+"""Tests of rfm_server.precision.roundoff against hand-computed cases (paper's 8-bit examples)."""
 
 from fractions import Fraction
 
 import numpy as np
 import pytest
 
-from rfm_server import roundoff as R
+from rfm_server.precision import roundoff as R
 
 
 def test_paper_example_115_to_112():

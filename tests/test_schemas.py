@@ -12,8 +12,8 @@ import numpy as np
 import pytest
 from jsonschema import Draft202012Validator
 
-from rfm_server import codec
-from rfm_server.motion import FixedMotion
+from rfm_server.protocol import codec
+from rfm_server.frames.motion import FixedMotion
 from tests.conftest import REPO, TESTS
 
 SCHEMAS = codec.schemas()
@@ -35,8 +35,8 @@ def test_schema_is_valid_2020_12_and_versioned(name):
 
 
 def test_schema_names_match_core_name_rule():
-    from rfm_server.errors import InvalidNameError
-    from rfm_server.tree import validate_frame_name
+    from rfm_server.frames.errors import InvalidNameError
+    from rfm_server.frames.tree import validate_frame_name
 
     for n in ["a", "a/b", "Earth_1.x+=~:-", "a*", "a b", "/a", "a/", "a//b", "$x", "#", "?", "@a", "é", "x" * 200, "x" * 201]:
         try:

@@ -198,11 +198,11 @@ def _mask(img: np.ndarray, colour: tuple[int, int, int]) -> np.ndarray:
 def test_web_viewer_screenshot_shows_trajectories(children: Children, tmp_path: Path) -> None:
     from PIL import Image
 
-    from clients.display import _COLORS
+    from clients.programs.display import _COLORS
 
     t_start = time.monotonic()
     rrd = tmp_path / "demo.rrd"
-    demo, demo_log = children.start("demo", [sys.executable, "-m", "clients.cli", "demo", "--duration", "6",
+    demo, demo_log = children.start("demo", [sys.executable, "-m", "clients.programs.cli", "demo", "--duration", "6",
                                              "--rate", "10", "--quiet", "--recording", str(rrd),
                                              "--results", str(tmp_path / "demo")])
     try:

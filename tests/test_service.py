@@ -9,7 +9,8 @@ import threading
 import numpy as np
 import pytest
 
-from rfm_server import codec, errors
+from rfm_server.protocol import codec
+from rfm_server.frames import errors
 from rfm_server.service import load_frames_file
 from tests.conftest import REPO
 

@@ -6,7 +6,7 @@ import os
 import numpy as np
 import pytest
 
-from clients import study
+from clients.programs import study
 
 
 @pytest.fixture(scope="module")

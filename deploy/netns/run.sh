@@ -262,7 +262,7 @@ for h in "${HOSTS[@]}"; do { echo "== $(ns "$h")"; ip -n "$(ns "$h")" -br addr; 
 # vehicles: the demo's list (clients/demo.py), spread over the vehicle hosts in turn
 mapfile -t VLINES < <("$PY" - "$VEHICLES" <<'EOF'
 import sys
-from clients.demo import VEHICLES
+from clients.programs.demo import VEHICLES
 want = [v for v in sys.argv[1].split(",") if v]
 known = {n for n, _ in VEHICLES}
 bad = [v for v in want if v not in known]
@@ -285,9 +285,9 @@ start server core "$PY" -m rfm_server --zenoh-config "$REPO/deploy/zenoh/router.
   --snapshot "$RESULTS/server-snapshot.msgpack"
 wait_log server '"event": "ready"' 40
 
-start monitor view "$PY" -m clients.cli monitor "${CLIENT[@]}" --exit-when-done "$N_VEH" \
+start monitor view "$PY" -m clients.programs.cli monitor "${CLIENT[@]}" --exit-when-done "$N_VEH" \
   --summary "$RESULTS/monitor.json" --table-every 0
-start display view "$PY" -m clients.cli display "${CLIENT[@]}" --exit-when-done "$N_VEH" \
+start display view "$PY" -m clients.programs.cli display "${CLIENT[@]}" --exit-when-done "$N_VEH" \
   --save "$RESULTS/recording.rrd" --view helio=sun:AU --view earth=earth:km:50000 --summary "$RESULTS/display.json"
 wait_log monitor "[monitor] ready" 60
 wait_log display "[display] ready" 60
@@ -298,7 +298,7 @@ for line in "${VLINES[@]}"; do
   read -r -a va <<<"$line"
   name="${va[0]}"
   host="veh$((k % VEH_HOSTS + 1))"
-  start "$name" "$host" "$PY" -m clients.cli vehicle --name "$name" "${CLIENT[@]}" "${va[@]:1}" \
+  start "$name" "$host" "$PY" -m clients.programs.cli vehicle --name "$name" "${CLIENT[@]}" "${va[@]:1}" \
     --wall-duration "$WALL" --rate "$RATE"
   VNAMES+=("$name")
   k=$((k + 1))
@@ -339,7 +339,7 @@ for h in "${HOSTS[@]}"; do addrs+="$h=$(addr "$h") "; done
 "$PY" - "$RESULTS" "$ID" "$CORE_EP" "$codes" "$hosts" "$addrs" "$((SECONDS - T0))" "$INTERRUPTED" <<'EOF'
 import json, sys
 from pathlib import Path
-from clients.demo import _final_table
+from clients.programs.demo import _final_table
 res, rid, ep, codes, hosts, addrs, wall, interrupted = sys.argv[1:]
 res = Path(res)
 kv = lambda s: dict(x.split("=", 1) for x in s.split())

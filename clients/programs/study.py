@@ -19,7 +19,7 @@ Errors at the end of each run
                    initial state as stored in float32, over the time actually integrated
                    (n_steps * dt, dt exactly representable in float32)
 
-Run ``python -m clients.study --help`` (or ``rfm study --help``).
+Run ``python -m clients.programs.study --help`` (or ``rfm study --help``).
 """
 
 from __future__ import annotations
@@ -36,10 +36,10 @@ from dataclasses import asdict, dataclass, field
 
 import numpy as np
 
-from rfm_server import integrators as I
-from rfm_server import intermediate as IM
-from rfm_server import kepler
-from rfm_server import roundoff as R
+from rfm_server.precision import integrators as I
+from rfm_server.precision import levels as IM
+from rfm_server.frames import kepler
+from rfm_server.precision import roundoff as R
 
 __all__ = ["StudyConfig", "run_study", "main", "SETTINGS"]
 

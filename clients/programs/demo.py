@@ -167,9 +167,9 @@ def main(argv: list[str] | None = None) -> int:
         if not procs["server"].wait_for('"event": "ready"', 30):
             raise RuntimeError(f"the server did not start:\n{procs['server'].text()[-2000:]}")
         common = ["--endpoint", endpoint]
-        procs["monitor"] = Proc("monitor", [py, "-m", "clients.cli", "monitor", *common, "--exit-when-done", str(n_veh),
+        procs["monitor"] = Proc("monitor", [py, "-m", "clients.programs.cli", "monitor", *common, "--exit-when-done", str(n_veh),
                                             "--summary", str(summary_path), "--table-every", "2"], logs, env)
-        disp = [py, "-m", "clients.cli", "display", *common, "--exit-when-done", str(n_veh), "--save", args.recording,
+        disp = [py, "-m", "clients.programs.cli", "display", *common, "--exit-when-done", str(n_veh), "--save", args.recording,
                 "--view", "helio=sun:AU", "--view", "earth=earth:km:50000",
                 "--summary", str(results / "display.json")]
         if any(n == "aircraft" for n, _ in chosen):
@@ -188,7 +188,7 @@ def main(argv: list[str] | None = None) -> int:
                     print(line, flush=True)
         wall = max(args.duration - 3.0, 2.0)
         for name, extra in chosen:
-            procs[name] = Proc(name, [py, "-m", "clients.cli", "vehicle", "--name", name, *common, *extra,
+            procs[name] = Proc(name, [py, "-m", "clients.programs.cli", "vehicle", "--name", name, *common, *extra,
                                       "--wall-duration", f"{wall:g}", "--rate", str(args.rate)], logs, env)
         print(f"[demo] {n_veh} vehicles started: {', '.join(n for n, _ in chosen)}; running {args.duration:g} s "
               f"(Ctrl-C stops early)", flush=True)

@@ -9,11 +9,11 @@ import sys
 import threading
 from typing import Callable
 
-from rfm_server import errors
+from rfm_server.frames import errors
 
 __all__ = ["run_program", "EXIT_USAGE", "EXIT_NO_SERVER"]
 
-#: a refused request or a bad argument (a :class:`~rfm_server.errors.FrameError`)
+#: a refused request or a bad argument (a :class:`~rfm_server.frames.errors.FrameError`)
 EXIT_USAGE = 2
 #: no RFM server answered before the deadline
 EXIT_NO_SERVER = 3

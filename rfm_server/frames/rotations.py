@@ -10,7 +10,7 @@ import math
 
 import numpy as np
 
-from .errors import InvalidDefinitionError
+from rfm_server.frames.errors import InvalidDefinitionError
 
 __all__ = [
     "QUAT_NORM_TOLERANCE",

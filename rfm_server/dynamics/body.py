@@ -36,8 +36,8 @@ the inertial side in ``i``'s. A :class:`RigidBody6DOF` has its own units (``leng
 ``time_unit``, default m and s); its state, forces (mass * length / time^2), moments and inertia
 are in them whatever frames it flies in.
 
->>> from rfm_server.motion import UniformMotion
->>> from rfm_server.tree import FrameTree
+>>> from rfm_server.frames.motion import UniformMotion
+>>> from rfm_server.frames.tree import FrameTree
 >>> tree = FrameTree("eci")
 >>> _ = tree.add("ecef", "eci", UniformMotion(angular_velocity=[0.0, 0.0, 7.2921159e-5]))
 >>> kin = frame_kinematics(tree, "ecef", "eci", 0.0)
@@ -56,11 +56,11 @@ from typing import Any, Callable
 
 import numpy as np
 
-from .errors import InvalidDefinitionError, InvalidMessageError
-from .motion import FrameState
-from .rotations import as_unit_quaternion, matrix_to_quat, quat_multiply, quat_to_matrix
-from .transforms import StateTransform
-from .units import length_unit_m, time_unit_s
+from rfm_server.frames.errors import InvalidDefinitionError, InvalidMessageError
+from rfm_server.frames.motion import FrameState
+from rfm_server.frames.rotations import as_unit_quaternion, matrix_to_quat, quat_multiply, quat_to_matrix
+from rfm_server.frames.transforms import StateTransform
+from rfm_server.frames.units import length_unit_m, time_unit_s
 
 __all__ = [
     "NavKinematics",
@@ -210,11 +210,11 @@ def frame_kinematics(tree: Any, nav: str, inertial: str, t: float) -> NavKinemat
     Read off the tree's analytic order-3 transform ``T_nav2inertial`` (its blocks hold
     ``R``, ``Rdot = [omega]x R`` and ``Rddot = ([alpha]x + [omega]x^2) R``, its offset
     the position, velocity and acceleration of ``nav``'s origin), so the derivatives are those
-    of the frames' motion models. ``tree`` is a :class:`~rfm_server.tree.FrameTree` or anything
+    of the frames' motion models. ``tree`` is a :class:`~rfm_server.frames.tree.FrameTree` or anything
     with the same ``transform(target, source, t, order)`` method.
 
-    Raises the tree's errors unchanged: :class:`~rfm_server.errors.UnknownFrameError`,
-    :class:`~rfm_server.errors.NotConnectedError`, :class:`~rfm_server.errors.ExtrapolationError`.
+    Raises the tree's errors unchanged: :class:`~rfm_server.frames.errors.UnknownFrameError`,
+    :class:`~rfm_server.frames.errors.NotConnectedError`, :class:`~rfm_server.frames.errors.ExtrapolationError`.
     """
     T = tree.transform(inertial, nav, t, order=3)
     return NavKinematics.from_transform(T, nav, inertial, t)
@@ -386,7 +386,7 @@ def point_mass_gravity(mu: float, centre: str) -> ForceModel:
     """Force model of a point mass at the origin of frame ``centre``.
 
     ``mu``: gravitational parameter in the model's units (length^3 / time^2), e.g.
-    :data:`rfm_server.units.MU_EARTH_M3_PER_S2` for a model in metres and seconds.
+    :data:`rfm_server.frames.units.MU_EARTH_M3_PER_S2` for a model in metres and seconds.
     """
     mu = float(mu)
 
@@ -587,7 +587,7 @@ class RigidBody6DOF:
         """Advance by ``dt`` (tree time unit) with one classical RK4 step.
 
         Atomic: if the tree refuses a stage (for example an
-        :class:`~rfm_server.errors.ExtrapolationError` beyond a sampled frame's window) the
+        :class:`~rfm_server.frames.errors.ExtrapolationError` beyond a sampled frame's window) the
         error propagates and the state is left at the start of the step.
         """
         t, y, h = self.t, self._y, float(dt)
@@ -662,11 +662,11 @@ def handle_kinematics_request(tree: Any, request: dict[str, Any]) -> dict[str, A
     acceleration of ``nav`` relative to ``inertial``, and ``rotation_nav2inertial``, expressed in
     ``nav``'s axes and units (default) or ``inertial``'s.
 
-    Raises :class:`~rfm_server.errors.InvalidMessageError` for a malformed request, and the
+    Raises :class:`~rfm_server.frames.errors.InvalidMessageError` for a malformed request, and the
     tree's errors (unknown frame, not connected, extrapolation) unchanged, for the service to
     send as an error reply.
     """
-    from . import codec
+    from rfm_server.protocol import codec
 
     codec.validate(request, "kinematics_request")
     t = request["t"]

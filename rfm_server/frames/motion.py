@@ -21,13 +21,17 @@ from __future__ import annotations
 
 import bisect
 import math
+import threading
 from typing import Any, Sequence
 
 import numpy as np
 
-from . import kepler
-from .errors import FutureExtrapolationError, InvalidDefinitionError, PastExtrapolationError
-from .rotations import (
+from rfm_server.frames import kepler
+from rfm_server.frames.checks import finite as _finite
+from rfm_server.frames.checks import single_bit_levels as _single_bit_levels
+from rfm_server.frames.checks import vec3 as _vec3
+from rfm_server.frames.errors import FutureExtrapolationError, InvalidDefinitionError, PastExtrapolationError
+from rfm_server.frames.rotations import (
     as_unit_quaternion,
     quat_multiply,
     quat_to_matrix,
@@ -36,7 +40,7 @@ from .rotations import (
     slerp,
     vee,
 )
-from .transforms import StateTransform, Translation
+from rfm_server.frames.transforms import StateTransform, Translation
 
 __all__ = [
     "FrameState",
@@ -46,30 +50,13 @@ __all__ = [
     "SampledMotion",
     "KeplerMotion",
     "ComposedMotion",
+    "IntermediateMotion",
+    "DEFAULT_MAX_SEGMENTS",
     "motion_from_dict",
 ]
 
 _ZERO3 = np.zeros(3)
 _ZERO3.setflags(write=False)
-
-
-def _vec3(value, what: str) -> np.ndarray:
-    arr = np.asarray(value, dtype=np.float64)
-    if arr.shape != (3,):
-        raise InvalidDefinitionError(f"{what} must have 3 components, got shape {arr.shape}")
-    if not np.all(np.isfinite(arr)):
-        raise InvalidDefinitionError(f"{what} has non-finite components: {arr.tolist()}")
-    return arr
-
-
-def _finite(value, what: str) -> float:
-    try:
-        x = float(value)
-    except (TypeError, ValueError):
-        raise InvalidDefinitionError(f"{what} must be a number, got {value!r}") from None
-    if not math.isfinite(x):
-        raise InvalidDefinitionError(f"{what} must be finite, got {x!r}")
-    return x
 
 
 class FrameState:
@@ -607,11 +594,165 @@ class ComposedMotion(Motion):
         return {"kind": "composed", "to_tree": self.to_tree, "edges": [e.to_dict() for e in self.edges]}
 
 
+# ---------------------------------------------------------------------- intermediate frames
+#: segments of history an intermediate frame keeps by default (older ones are dropped, oldest first)
+DEFAULT_MAX_SEGMENTS = 4096
+
+_EYE3 = np.eye(3)
+_EYE3.setflags(write=False)
+
+
+class IntermediateMotion(Motion):
+    """Motion of an intermediate frame: analytic position, piecewise between jumps.
+
+    Parameters
+    ----------
+    t_start : sequence of float, length K
+        Start time of each segment (parent time unit), strictly increasing.
+    epoch : sequence of (3,)
+        Per element, the anchor time of the segment's analytic position.
+    position, velocity : sequences of (3,)
+        Anchor position (parent length unit) and velocity (parent length / time unit).
+    critical_position, critical_velocity : (3,), optional
+        The frame's critical levels (powers of two), kept for round-off bounds.
+    jumps_position, jumps_velocity : (3,) of int, optional
+        Jump counters k_P,j and k_V,j as last reported.
+    max_segments : int or None
+        History kept (None: unbounded).
+    """
+
+    kind = "intermediate"
+    is_static = False
+
+    def __init__(
+        self,
+        t_start: Sequence[float],
+        epoch: Sequence[Any],
+        position: Sequence[Any],
+        velocity: Sequence[Any],
+        critical_position: Any = None,
+        critical_velocity: Any = None,
+        jumps_position: Any = None,
+        jumps_velocity: Any = None,
+        max_segments: int | None = DEFAULT_MAX_SEGMENTS,
+        dtype: str = "float32",
+    ):
+        ts = list(t_start)
+        if not ts:
+            raise InvalidDefinitionError("intermediate.t_start needs at least one segment")
+        if not (len(ts) == len(epoch) == len(position) == len(velocity)):
+            raise InvalidDefinitionError(
+                f"intermediate: t_start, epoch, position, velocity must have the same length, got "
+                f"{len(ts)}, {len(epoch)}, {len(position)}, {len(velocity)}"
+            )
+        if max_segments is not None and (int(max_segments) != max_segments or max_segments < 1):
+            raise InvalidDefinitionError(f"intermediate.max_segments must be an integer >= 1, got {max_segments!r}")
+        if dtype not in ("float32", "float64"):
+            raise InvalidDefinitionError(f"intermediate.dtype must be 'float32' or 'float64', got {dtype!r}")
+        self.max_segments = None if max_segments is None else int(max_segments)
+        self.dtype = dtype
+        self.critical_position = _single_bit_levels(critical_position, "intermediate.critical_position")
+        self.critical_velocity = _single_bit_levels(critical_velocity, "intermediate.critical_velocity")
+        self.jumps_position = np.zeros(3, dtype=np.int64) if jumps_position is None else np.asarray(jumps_position, dtype=np.int64)
+        self.jumps_velocity = np.zeros(3, dtype=np.int64) if jumps_velocity is None else np.asarray(jumps_velocity, dtype=np.int64)
+        self._lock = threading.Lock()
+        # one list of immutable tuples: an append is atomic, readers never see a half segment
+        self._segs: list[tuple[float, np.ndarray, np.ndarray, np.ndarray]] = []
+        for k in range(len(ts)):
+            self.append(ts[k], epoch[k], position[k], velocity[k])
+
+    @classmethod
+    def start(cls, t: float, position: Any, velocity: Any, **kw: Any) -> "IntermediateMotion":
+        """A frame with one segment anchored at ``t``: ``P(t') = position + velocity (t' - t)``."""
+        return cls([float(t)], [[float(t)] * 3], [position], [velocity], **kw)
+
+    # ------------------------------------------------------------------ history
+    def append(self, t_start: float, epoch: Any, position: Any, velocity: Any) -> bool:
+        """Add a segment in force from ``t_start``. Returns False (nothing added) when it is the
+        same motion as the last segment; refuses a start time before the last one."""
+        t = float(t_start)
+        if not math.isfinite(t):
+            raise InvalidDefinitionError(f"intermediate segment start time must be finite, got {t!r}")
+        e = _vec3(np.broadcast_to(np.asarray(epoch, dtype=np.float64), (3,)), "intermediate.epoch")
+        p = _vec3(position, "intermediate.position")
+        v = _vec3(velocity, "intermediate.velocity")
+        for a in (e, p, v):
+            a.setflags(write=False)
+        with self._lock:
+            if self._segs:
+                last = self._segs[-1]
+                if np.array_equal(last[1], e) and np.array_equal(last[2], p) and np.array_equal(last[3], v):
+                    return False
+                if t < last[0]:
+                    raise InvalidDefinitionError(
+                        f"intermediate frame jump at t={t!r} is before the last one at t={last[0]!r}; "
+                        "jumps must be reported in time order"
+                    )
+                if t == last[0]:  # a correction at the same instant replaces the segment
+                    segs = self._segs[:-1] + [(t, e, p, v)]
+                    self._segs = segs
+                    return True
+            segs = self._segs + [(t, e, p, v)]
+            if self.max_segments is not None and len(segs) > self.max_segments:
+                segs = segs[len(segs) - self.max_segments:]
+            self._segs = segs  # replaced whole: readers hold the old list or the new one
+        return True
+
+    def __len__(self) -> int:
+        return len(self._segs)
+
+    @property
+    def last(self) -> tuple[float, np.ndarray, np.ndarray, np.ndarray]:
+        """The newest segment ``(t_start, epoch, position, velocity)``."""
+        return self._segs[-1]
+
+    @property
+    def window(self) -> tuple[float, float]:
+        segs = self._segs
+        return (segs[0][0], segs[-1][0])
+
+    def segment_at(self, t: float) -> tuple[float, np.ndarray, np.ndarray, np.ndarray]:
+        """The segment in force at ``t`` (the first one before the history)."""
+        segs = self._segs
+        k = bisect.bisect_right(segs, t, key=lambda s: s[0]) - 1
+        return segs[k if k >= 0 else 0]
+
+    # ------------------------------------------------------------------ evaluation
+    def position_velocity(self, t: float) -> tuple[np.ndarray, np.ndarray]:
+        """Frame position and velocity relative to the navigation frame at ``t`` (float64)."""
+        _, e, p, v = self.segment_at(t)
+        return p + v * (t - e), v
+
+    def state(self, t: float) -> FrameState:
+        p, v = self.position_velocity(t)
+        return FrameState(_EYE3, p, v, _ZERO3, _ZERO3, _ZERO3)
+
+    def to_dict(self, last: int | None = None) -> dict[str, Any]:
+        """The motion map; ``last`` keeps only the newest ``last`` segments (a published window)."""
+        segs = self._segs if last is None else self._segs[-last:]
+        return {
+            "kind": "intermediate",
+            "t_start": [s[0] for s in segs],
+            "epoch": [s[1].tolist() for s in segs],
+            "position": [s[2].tolist() for s in segs],
+            "velocity": [s[3].tolist() for s in segs],
+            "critical_position": None if self.critical_position is None else self.critical_position.tolist(),
+            "critical_velocity": None if self.critical_velocity is None else self.critical_velocity.tolist(),
+            "jumps_position": self.jumps_position.tolist(),
+            "jumps_velocity": self.jumps_velocity.tolist(),
+            "max_segments": self.max_segments,
+            "dtype": self.dtype,
+        }
+
+
+
+
 _KINDS = {
     "fixed": FixedMotion,
     "uniform": UniformMotion,
     "sampled": SampledMotion,
     "kepler": KeplerMotion,
+    "intermediate": IntermediateMotion,
 }
 
 
@@ -623,8 +764,6 @@ def motion_from_dict(d: dict[str, Any]) -> Motion:
     kind = d.get("kind")
     if kind == "composed":
         return ComposedMotion([_Edge.from_dict(e) for e in d["edges"]], d["to_tree"])
-    if kind == "intermediate" and kind not in _KINDS:  # registered by rfm_server.intermediate_frames
-        from . import intermediate_frames  # noqa: F401
     cls = _KINDS.get(kind)  # type: ignore[arg-type]
     if cls is None:
         raise InvalidDefinitionError(

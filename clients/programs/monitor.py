@@ -4,14 +4,14 @@ Subscribes to every vehicle's state (``<prefix>/state/*``), knowing no vehicle o
 advance. Each state is expressed in the vehicle's own frame; the monitor asks the RFM to
 transform it into the frame where the vehicle's truth is known (the frame named by the
 ``initial`` block the vehicle publishes with every state), propagates the truth there
-analytically (float64 Kepler, :func:`rfm_server.kepler.propagate`, from that initial state), and
+analytically (float64 Kepler, :func:`rfm_server.frames.kepler.propagate`, from that initial state), and
 publishes the difference on ``<prefix>/error/<vehicle>`` (``schemas/vehicle_error.json``) with
-the estimated round-off bound (:mod:`rfm_server.roundoff`: eqs. 26-30 for intermediate frames,
+the estimated round-off bound (:mod:`rfm_server.precision.roundoff`: eqs. 26-30 for intermediate frames,
 eq. 11 summed over steps without).
 
 A vehicle whose state carries a ``model`` block is not a two-body orbit. For ``kind:
 "aircraft"`` (``rfm vehicle --preset aircraft``, issue 6) the truth is
-:mod:`clients.aircraft`'s model run in-process in float64 (:class:`AircraftTruth`: the frames
+:mod:`rfm_server.dynamics.aircraft`'s model run in-process in float64 (:class:`AircraftTruth`: the frames
 of ``earth_frames`` and the trimmed aircraft of ``make_aircraft``, stepped with the vehicle's
 dt, as ``simulate`` runs them), in the vehicle's NED navigation frame; the error is then what
 the network adds (the kinematics and transforms asked of the server) plus the vehicle frames'
@@ -39,9 +39,12 @@ from typing import Any, Callable
 
 import numpy as np
 
-from clients._program import run_program
-from rfm_server import codec, errors, kepler, roundoff
-from rfm_server.units import length_unit_m, time_unit_s
+from clients.programs._run import run_program
+from rfm_server.protocol import codec
+from rfm_server.frames import errors
+from rfm_server.frames import kepler
+from rfm_server.precision import roundoff
+from rfm_server.frames.units import length_unit_m, time_unit_s
 
 __all__ = ["main", "build_parser", "StateFeed", "VehicleTrack", "truth_state", "roundoff_bounds", "AircraftTruth"]
 
@@ -122,8 +125,8 @@ def truth_state(initial: dict[str, Any], t_tree: float, tree_time_unit: str) -> 
 
 class AircraftTruth:
     """Float64 in-process truth of an aircraft vehicle (a state's ``model`` block, kind
-    ``aircraft``): :func:`clients.aircraft.earth_frames` + :func:`~clients.aircraft.make_aircraft`
-    stepped with the vehicle's ``dt`` (what :func:`clients.aircraft.simulate` runs), state
+    ``aircraft``): :func:`rfm_server.dynamics.aircraft.earth_frames` + :func:`~rfm_server.dynamics.aircraft.make_aircraft`
+    stepped with the vehicle's ``dt`` (what :func:`rfm_server.dynamics.aircraft.simulate` runs), state
     relative to its NED frame, m and m/s. :meth:`at` steps forward on demand (a step asked twice
     is not recomputed; an earlier step restarts from the beginning)."""
 
@@ -132,7 +135,7 @@ class AircraftTruth:
         self._start()
 
     def _start(self) -> None:
-        from clients.aircraft import earth_frames, make_aircraft
+        from rfm_server.dynamics.aircraft import earth_frames, make_aircraft
 
         m = self.model
         tree = earth_frames(m["lat_deg"], m["lon_deg"])

@@ -8,7 +8,7 @@ frame, integrates its float32 state relative to it, and reports the frame's moti
 integration chunk in which it jumped, so every other process can transform to and from it.
 
 It integrates two-body motion around the navigation frame's origin with the fixed-step
-Cash-Karp RK5 of :mod:`rfm_server.integrators` (float32 by default), and publishes its state in
+Cash-Karp RK5 of :mod:`rfm_server.precision.integrators` (float32 by default), and publishes its state in
 its own frame, stamped with simulation time (tree time unit), on ``<prefix>/state/<name>``
 (``schemas/vehicle_state.json``); every message carries its initial state (the monitor's
 truth).
@@ -17,11 +17,11 @@ Presets: ``helio`` (the paper's orbit: a = 40 DU, e = 0.2583 around the Sun, DU/
 and ``earth`` (a low Earth orbit in an Earth-centred equatorial frame on the Kepler-moving
 Earth, km/s).
 
-Preset ``aircraft`` (issue 6) flies :mod:`clients.aircraft`'s trimmed aircraft over the rotating
+Preset ``aircraft`` (issue 6) flies :mod:`rfm_server.dynamics.aircraft`'s trimmed aircraft over the rotating
 Earth instead: its navigation frame ``<name>/nav`` is a north-east-down frame fixed to the
 WGS 84 ellipsoid at ``--lat``/``--lon`` under the Earth-fixed frame ``--parent`` (default the
 server's ``earth_fixed``), its inertial frame is ``--inertial`` (default the server's
-Earth-centred ``earth``); either is defined through the server (like ``clients.aircraft``'s
+Earth-centred ``earth``); either is defined through the server (like ``rfm_server.dynamics.aircraft``'s
 ``eci`` / ``ecef``) when the tree lacks it. The frame-aware 6-DOF model
 (:class:`~rfm_server.dynamics.RigidBody6DOF`, float64, RK4) takes everything it needs from the
 RFM **by query** (:class:`RemoteTree`): the navigation frame's kinematics relative to the
@@ -47,11 +47,12 @@ from typing import Any
 
 import numpy as np
 
-from clients._program import run_program
-from rfm_server import errors, kepler
-from rfm_server.motion import FixedMotion, SampledMotion, UniformMotion
-from rfm_server.rotations import matrix_to_quat
-from rfm_server.units import MU_EARTH_M3_PER_S2, length_unit_m, time_unit_s
+from clients.programs._run import run_program
+from rfm_server.frames import errors
+from rfm_server.frames import kepler
+from rfm_server.frames.motion import FixedMotion, SampledMotion, UniformMotion
+from rfm_server.frames.rotations import matrix_to_quat
+from rfm_server.frames.units import MU_EARTH_M3_PER_S2, length_unit_m, time_unit_s
 
 __all__ = ["main", "build_parser", "PRESETS", "Vehicle", "AircraftVehicle", "RemoteTree"]
 
@@ -67,7 +68,7 @@ PRESETS: dict[str, dict[str, Any]] = {
     "earth": dict(parent="earth", length_unit="km", time_unit="s", mu=398600.4418, a=7000.0, e=0.001,
                   i=51.6, raan=30.0, argp=0.0, M=0.0, dt=0.125,
                   duration=2 * math.pi * math.sqrt(7000.0**3 / 398600.4418), tilt=_OBLIQUITY / _DEG),
-    # an aircraft over the rotating Earth (clients.aircraft): NED nav frame, m and s, float64 RK4
+    # an aircraft over the rotating Earth (rfm_server.dynamics.aircraft): NED nav frame, m and s, float64 RK4
     "aircraft": dict(kind="aircraft", parent="earth_fixed", inertial="earth", length_unit="m", time_unit="s",
                      dt=0.05, duration=120.0, lat=45.0, lon=7.0, altitude=1000.0, airspeed=60.0, heading=0.0),
 }
@@ -147,7 +148,7 @@ class Vehicle:
     """The simulator state and its conversation with the RFM (one per process)."""
 
     def __init__(self, args: argparse.Namespace, client: Any, log: Any = print):
-        from rfm_server import integrators
+        from rfm_server.precision import integrators
 
         self.integrators = integrators
         self.args = args
@@ -216,7 +217,7 @@ class Vehicle:
         v0 = np.asarray(v0, dtype=np.float64).reshape(1, 3)
         integ = self.integrators
         if self.use_if:
-            from rfm_server.intermediate import select_levels_for_orbit
+            from rfm_server.precision.levels import select_levels_for_orbit
 
             cp, cv = select_levels_for_orbit(pre["a"], pre["e"], self.mu, self.dt, dim=3, dtype=self.dtype)
             self.cp, self.cv = np.asarray(cp, dtype=np.float64), np.asarray(cv, dtype=np.float64)
@@ -313,7 +314,7 @@ class Vehicle:
         return msg
 
     def publish(self, done: bool = False) -> None:
-        from rfm_server import codec
+        from rfm_server.protocol import codec
 
         if self.use_if:
             try:
@@ -408,7 +409,7 @@ def _network_body_class() -> Any:
 
 
 class AircraftVehicle:
-    """The ``aircraft`` preset: :mod:`clients.aircraft`'s trimmed aircraft flown over the network.
+    """The ``aircraft`` preset: :mod:`rfm_server.dynamics.aircraft`'s trimmed aircraft flown over the network.
 
     Same interface as :class:`Vehicle` for :func:`run` (``setup``, ``advance``, ``publish``,
     ``finished``, ``n``, ``close``).
@@ -455,9 +456,9 @@ class AircraftVehicle:
     # ---------------------------------------------------------------- set-up
     def _define_earth(self) -> None:
         """Use the server's Earth-centred inertial and Earth-fixed frames, or define them (as
-        :func:`clients.aircraft.earth_frames` does: inertial fixed at the root's origin, Earth-fixed
+        :func:`rfm_server.dynamics.aircraft.earth_frames` does: inertial fixed at the root's origin, Earth-fixed
         turning about its z axis at OMEGA_EARTH_RAD_S, both in m and s)."""
-        from clients.aircraft import OMEGA_EARTH_RAD_S
+        from rfm_server.dynamics.aircraft import OMEGA_EARTH_RAD_S
 
         names = self.client.list_frames()
         meta = {"defined_by": f"vehicle {self.name}"}
@@ -485,18 +486,18 @@ class AircraftVehicle:
     def setup(self) -> None:
         import zenoh
 
-        from clients.aircraft import earth_frames, make_aircraft
+        from rfm_server.dynamics.aircraft import earth_frames, make_aircraft
 
         pre = self.p
         self._cleanup()
         self._define_earth()
-        # the NED frame: exactly clients.aircraft.earth_frames' definition, in the parent's length unit
+        # the NED frame: exactly rfm_server.dynamics.aircraft.earth_frames' definition, in the parent's length unit
         ned = earth_frames(pre["lat"], pre["lon"]).frame("ned").motion
         scale = 1.0 / length_unit_m(self.remote.frame(self.parent).length_unit)
         self.client.define(self.nav, self.parent, FixedMotion(ned.position * scale, ned.orientation), "m", "s",
                            metadata={"vehicle": self.name, "role": "navigation", "axes": "north-east-down",
                                      "lat_deg": pre["lat"], "lon_deg": pre["lon"]})
-        # the trimmed aircraft of clients.aircraft.make_aircraft, its kinematics asked of the server
+        # the trimmed aircraft of rfm_server.dynamics.aircraft.make_aircraft, its kinematics asked of the server
         proto = make_aircraft(self.remote, pre["airspeed"], pre["altitude"], pre["heading"], pre["lat"],
                               nav=self.nav, inertial=self.inertial, ned=self.nav, ecef=self.parent,
                               t0_s=self.t0_tree)
@@ -538,7 +539,7 @@ class AircraftVehicle:
         }
 
     def publish(self, done: bool = False) -> None:
-        from rfm_server import codec
+        from rfm_server.protocol import codec
 
         if self._n > self._body_n:
             s = self.model.state

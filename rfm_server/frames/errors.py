@@ -21,7 +21,12 @@ client side as the same exception class by :func:`from_code`.
     ├── LimitExceededError (13)          a request beyond a configured size limit
     ├── StaleFrameError (14)             a frame whose owner is gone (server policy: refuse)
     ├── ServerUnavailableError (15)      no RFM server answered before the deadline
+    │   └── RequestTimeoutError (17)         a reply that did not come in time, or was not a reply
     └── InternalError (16)               a bug: the server could not answer
+
+Every error carries ``message`` and, where one field of a message or argument was wrong,
+``field`` (a dotted path such as ``"frame.motion.position"``), given to the constructor and
+carried on the wire.
 """
 
 from __future__ import annotations
@@ -44,8 +49,10 @@ __all__ = [
     "LimitExceededError",
     "StaleFrameError",
     "ServerUnavailableError",
+    "RequestTimeoutError",
     "InternalError",
     "from_code",
+    "as_frame_error",
     "CODES",
 ]
 
@@ -55,16 +62,21 @@ class FrameError(Exception):
 
     code = 1
 
-    def __init__(self, message: str):
+    def __init__(self, message: str, field: str | None = None):
         super().__init__(message)
         self.message = message
+        #: the message field or argument that was wrong (dotted path), or None
+        self.field = field
 
     @property
     def name(self) -> str:
         return type(self).__name__
 
     def to_dict(self) -> dict[str, Any]:
-        return {"code": self.code, "name": self.name, "message": self.message}
+        out: dict[str, Any] = {"code": self.code, "name": self.name, "message": self.message}
+        if self.field is not None:
+            out["field"] = self.field
+        return out
 
 
 class UnknownFrameError(FrameError, KeyError):
@@ -126,6 +138,10 @@ class ServerUnavailableError(FrameError):
     code = 15
 
 
+class RequestTimeoutError(ServerUnavailableError):
+    code = 17
+
+
 class InternalError(FrameError):
     code = 16
 
@@ -148,12 +164,13 @@ CODES: dict[int, type[FrameError]] = {
         LimitExceededError,
         StaleFrameError,
         ServerUnavailableError,
+        RequestTimeoutError,
         InternalError,
     )
 }
 
 
-def from_code(code: int, message: str) -> FrameError:
+def from_code(code: int, message: str, field: str | None = None) -> FrameError:
     """Rebuild the exception of a wire error ``{"code", "message"}``.
 
     An unknown code (a newer server) becomes a plain :class:`FrameError` whose message keeps
@@ -161,5 +178,14 @@ def from_code(code: int, message: str) -> FrameError:
     """
     cls = CODES.get(int(code))
     if cls is None:
-        return FrameError(f"[code {code}] {message}")
-    return cls(message)
+        return FrameError(f"[code {code}] {message}", field)
+    return cls(message, field)
+
+
+def as_frame_error(exc: BaseException, context: str) -> FrameError:
+    """``exc`` itself if it is a :class:`FrameError`, else the one form every internal failure
+    takes: an :class:`InternalError` naming ``context`` (what was being done), the exception's
+    type and its text."""
+    if isinstance(exc, FrameError):
+        return exc
+    return InternalError(f"{context}: {type(exc).__name__}: {exc}")

@@ -17,7 +17,7 @@ from __future__ import annotations
 
 import numpy as np
 
-from .errors import InvalidDefinitionError
+from rfm_server.frames.errors import InvalidDefinitionError
 
 __all__ = ["StateTransform", "Translation"]
 

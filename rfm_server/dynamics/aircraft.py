@@ -1,6 +1,6 @@
 """An aircraft-like vehicle flying over a rotating Earth, on the RFM's frame-aware 6-DOF model.
 
-Frames (added to a :class:`~rfm_server.tree.FrameTree` by :func:`earth_frames`)::
+Frames (added to a :class:`~rfm_server.frames.tree.FrameTree` by :func:`earth_frames`)::
 
     eci   Earth-centred inertial (the inertial frame), m, s
     ecef  Earth-centred Earth-fixed: uniform rotation at 7.2921159e-5 rad/s about eci's z
@@ -35,10 +35,10 @@ from typing import Any, Callable
 import numpy as np
 
 from rfm_server.dynamics import ForceContext, RigidBody6DOF
-from rfm_server.motion import FixedMotion, UniformMotion
-from rfm_server.rotations import matrix_to_quat
-from rfm_server.tree import FrameTree
-from rfm_server.units import MU_EARTH_M3_PER_S2
+from rfm_server.frames.motion import FixedMotion, UniformMotion
+from rfm_server.frames.rotations import matrix_to_quat
+from rfm_server.frames.tree import FrameTree
+from rfm_server.frames.units import MU_EARTH_M3_PER_S2
 
 __all__ = [
     "OMEGA_EARTH_RAD_S",

@@ -26,6 +26,8 @@ from fractions import Fraction
 
 import numpy as np
 
+from rfm_server.frames.checks import is_single_bit
+
 __all__ = [
     "MANTISSA_BITS",
     "EPS_M",
@@ -88,11 +90,6 @@ def per_step_term(critical_level, N=24):
     return lsb_bound(critical_level, N)
 
 
-def _is_single_bit(x) -> np.ndarray:
-    m, _ = np.frexp(np.abs(np.asarray(x, dtype=np.float64)))
-    return m == 0.5
-
-
 def update_term(frame_value, critical_level=None, N=24):
     """Eq. 27: max round-off per update (jump) of the frame parameter ``frame_value``.
 
@@ -105,7 +102,7 @@ def update_term(frame_value, critical_level=None, N=24):
     if critical_level is None:
         return lsb
     cr = np.asarray(critical_level, dtype=np.float64)
-    exact = _is_single_bit(cr) & (cr >= lsb)
+    exact = is_single_bit(cr) & (cr >= lsb)
     return np.where(exact, 0.0, lsb)
 
 

@@ -14,7 +14,7 @@ a motion update. The transform is composed along the path (paper eq. 12)::
 
     T_source2target = inverse(T_target2shared) @ T_source2shared
 
->>> from rfm_server.motion import FixedMotion
+>>> from rfm_server.frames.motion import FixedMotion
 >>> tree = FrameTree("world")
 >>> _ = tree.add("a", "world", FixedMotion([1.0, 0.0, 0.0]))
 >>> _ = tree.add("b", "world", FixedMotion([0.0, 2.0, 0.0]))
@@ -34,7 +34,7 @@ from typing import Any, Iterable, Iterator
 
 import numpy as np
 
-from .errors import (
+from rfm_server.frames.errors import (
     CycleError,
     DuplicateFrameError,
     InvalidDefinitionError,
@@ -43,36 +43,15 @@ from .errors import (
     NotConnectedError,
     UnknownFrameError,
 )
-from .motion import ComposedMotion, FixedMotion, Motion, SampledMotion, _Edge, motion_from_dict
-from .rotations import matrix_to_quat
-from .transforms import StateTransform
-from .units import length_unit_m, time_unit_s
+from rfm_server.frames.names import MAX_NAME_LENGTH, validate_frame_name
+from rfm_server.frames.motion import ComposedMotion, FixedMotion, Motion, SampledMotion, _Edge, motion_from_dict
+from rfm_server.frames.rotations import matrix_to_quat
+from rfm_server.frames.transforms import StateTransform
+from rfm_server.frames.units import length_unit_m, time_unit_s
 
 __all__ = ["Frame", "FrameTree", "validate_frame_name", "MAX_NAME_LENGTH"]
 
-MAX_NAME_LENGTH = 200
-_CHUNK = r"[A-Za-z0-9_.+=~:\-]+"
-_NAME_RE = re.compile(rf"^{_CHUNK}(?:/{_CHUNK})*$")
 _PATH_CACHE_LIMIT = 200_000
-
-
-def validate_frame_name(name: Any) -> str:
-    """Return ``name`` if it is usable as a zenoh key expression (one or more chunks), else
-    raise :class:`InvalidNameError` saying which rule it breaks."""
-    if not isinstance(name, str):
-        raise InvalidNameError(f"frame name must be a string, got {type(name).__name__}")
-    if not name:
-        raise InvalidNameError("frame name is empty")
-    if len(name) > MAX_NAME_LENGTH:
-        raise InvalidNameError(f"frame name is {len(name)} characters long, the limit is {MAX_NAME_LENGTH}")
-    if _NAME_RE.fullmatch(name) is None:  # not match: '$' would accept a trailing newline
-        bad = sorted({c for c in name if c in "*$?#@ \t\r\n"} | ({"/"} if "//" in name or name[0] == "/" or name[-1] == "/" else set()))
-        detail = f"characters {''.join(bad)!r} are not allowed" if bad else "only letters, digits and _ . + = ~ : - are allowed"
-        raise InvalidNameError(
-            f"frame name {name!r} is not a safe zenoh key: {detail}; "
-            "use chunks of letters, digits and _ . + = ~ : - separated by single '/'"
-        )
-    return name
 
 
 class Frame:

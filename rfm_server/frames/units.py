@@ -12,7 +12,7 @@ from __future__ import annotations
 
 import math
 
-from .errors import InvalidDefinitionError
+from rfm_server.frames.errors import InvalidDefinitionError
 
 __all__ = [
     "AU_M",

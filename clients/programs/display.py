@@ -39,9 +39,9 @@ from typing import Any
 
 import numpy as np
 
-from clients._program import run_program
-from rfm_server import errors
-from rfm_server.units import length_unit_m
+from clients.programs._run import run_program
+from rfm_server.frames import errors
+from rfm_server.frames.units import length_unit_m
 
 __all__ = ["main", "build_parser", "View", "parse_view", "entity_name", "blueprint"]
 
@@ -322,7 +322,7 @@ def run(args: argparse.Namespace, stop: threading.Event) -> int:
     import rerun as rr
 
     from clients.client import connect
-    from clients.monitor import StateFeed
+    from clients.programs.monitor import StateFeed
 
     if not (args.save or args.connect or args.serve):
         print("rfm display: choose --save FILE, --connect URL or --serve (data is never silently dropped)",

@@ -6,13 +6,13 @@ as a map ``{"dtype": "<f8", "shape": [N, 6], "data": <bin>}`` (raw bytes, C orde
 Decoding is done at the edge, in this order, each step refusing with a structured error that
 names the offending field:
 
-1. msgpack unpack with size limits (malformed bytes -> :class:`~rfm_server.errors.InvalidMessageError`);
+1. msgpack unpack with size limits (malformed bytes -> :class:`~rfm_server.frames.errors.InvalidMessageError`);
 2. validation against the message's JSON Schema (draft 2020-12). The schemas are the single source
    of truth; they are compiled here into plain Python closures (``jsonschema`` takes about 200 us
    for a transform request, the compiled form about 5 us). The compiler knows a fixed subset of
    keywords and refuses any other at load time, and the tests check it agrees with ``jsonschema``;
 3. conversion of array maps to numpy arrays (dtype whitelist, byte count = product(shape) *
-   itemsize, batch size limit -> :class:`~rfm_server.errors.LimitExceededError`);
+   itemsize, batch size limit -> :class:`~rfm_server.frames.errors.LimitExceededError`);
 4. refusal of NaN and infinities anywhere in the message.
 
 >>> import numpy as np
@@ -37,7 +37,8 @@ from urllib.parse import urljoin
 import msgpack
 import numpy as np
 
-from rfm_server import errors
+from rfm_server.frames import errors
+from rfm_server.frames.names import is_frame_name as _is_frame_name
 
 __all__ = [
     "PROTOCOL_VERSION",
@@ -106,62 +107,45 @@ DEFAULT_LIMITS = Limits()
 
 
 def _invalid(message: str, field: str | None = None) -> errors.FrameError:
-    exc = errors.InvalidMessageError(message)
-    exc.field = field  # type: ignore[attr-defined]
-    return exc
+    return errors.InvalidMessageError(message, field)
 
 
 def _limit(message: str, field: str | None = None) -> errors.FrameError:
-    exc = errors.LimitExceededError(message)
-    exc.field = field  # type: ignore[attr-defined]
-    return exc
+    return errors.LimitExceededError(message, field)
 
 
-def error_to_wire(exc: BaseException) -> dict[str, Any]:
-    """The ``error_reply`` message for an exception (a non-:class:`FrameError` becomes code 1)."""
-    if isinstance(exc, errors.FrameError):
-        d = dict(exc.to_dict())
-        out: dict[str, Any] = {
-            "v": PROTOCOL_VERSION,
-            "code": int(d["code"]),
-            "name": str(d["name"]),
-            "message": str(d["message"]),
-        }
-        field = getattr(exc, "field", None)
-        if field is not None:
-            out["field"] = str(field)
-        return out
-    base = errors.FrameError
-    return {
-        "v": PROTOCOL_VERSION,
-        "code": int(getattr(base, "code", 1)),
-        "name": type(exc).__name__,
-        "message": f"internal error: {exc}",
-    }
+def error_to_wire(exc: BaseException, context: str = "request") -> dict[str, Any]:
+    """The ``error_reply`` message for an exception; anything that is not a
+    :class:`~rfm_server.frames.errors.FrameError` is reported as an
+    :class:`~rfm_server.frames.errors.InternalError` (:func:`~rfm_server.frames.errors.as_frame_error`)."""
+    err = errors.as_frame_error(exc, context)
+    out: dict[str, Any] = {"v": PROTOCOL_VERSION, "code": int(err.code), "name": err.name, "message": str(err.message)}
+    if err.field is not None:
+        out["field"] = str(err.field)
+    return out
 
 
 def error_from_wire(payload: bytes | dict[str, Any]) -> errors.FrameError:
     """The core exception for an ``error_reply`` payload (bytes or decoded map).
 
     A payload that is not a well-formed error reply (e.g. zenoh's own ``b"Timeout"``) becomes a
-    :class:`~rfm_server.errors.NotConnectedError` naming what was received.
+    :class:`~rfm_server.frames.errors.RequestTimeoutError` naming what was received: it says
+    nothing about the frames, only that no answer came.
     """
     if isinstance(payload, (bytes, bytearray, memoryview)):
         raw = bytes(payload)
         try:
             d = msgpack.unpackb(raw, raw=False)
-        except Exception:  # noqa: BLE001 -- any undecodable bytes: a transport-level error
-            return errors.NotConnectedError(
+        except (msgpack.UnpackException, ValueError):  # undecodable bytes: a transport-level error
+            return errors.RequestTimeoutError(
                 f"the service did not answer: {raw[:200].decode('utf-8', 'replace')!r}"
             )
     else:
         d = payload
     if not isinstance(d, dict) or not isinstance(d.get("code"), int):
-        return errors.NotConnectedError(f"malformed error reply: {d!r:.200}")
-    exc = errors.from_code(d["code"], str(d.get("message", "")))
-    if d.get("field") is not None:
-        exc.field = d["field"]  # type: ignore[attr-defined]
-    return exc
+        return errors.RequestTimeoutError(f"no error reply, but: {d!r:.200}")
+    field = d.get("field")
+    return errors.from_code(d["code"], str(d.get("message", "")), None if field is None else str(field))
 
 
 # --------------------------------------------------------------------------------------------
@@ -544,7 +528,7 @@ class SchemaSet:
         if "minLength" in s or "maxLength" in s or "pattern" in s:
             lo = s.get("minLength", 0)
             hi = s.get("maxLength")
-            rx = re.compile(s["pattern"]) if "pattern" in s else None
+            rx = _ecma_pattern(s["pattern"]) if "pattern" in s else None
 
             # strings that passed, remembered (frame names recur in every request): a set lookup
             # instead of the regex; bounded, so arbitrary input cannot grow it without limit
@@ -555,7 +539,7 @@ class SchemaSet:
                     return None
                 if len(x) < lo or (hi is not None and len(x) > hi):
                     return ([], f"length {len(x)} outside [{lo}, {hi}]")
-                if rx is not None and rx.search(x) is None:
+                if rx is not None and rx.search(x) is None:  # ECMA semantics: see _ecma_pattern
                     return ([], f"{x!r:.80} is not an allowed name (pattern {rx.pattern})")
                 if len(passed) < 4096:
                     passed.add(x)
@@ -703,7 +687,7 @@ def _best(errs: list[Any]) -> Any:
 _FAST_SCHEMA_PARTS = (("transform_request", None), ("transform_reply", None),
                       ("common", "version"), ("common", "frame_name"), ("common", "time"),
                       ("common", "ndarray"))
-_FAST_FINGERPRINT = "ad8bbcf37f0a0ec2ee15c004f8791a0494b3835b0db74a7ce8baa7ac4fc989c6"
+_FAST_FINGERPRINT = "fe8563009b25937898a1ebd5acea745cfa98fb1b1aa6569966d34e4808b40e18"
 
 
 def _strip_annotations(x: Any) -> Any:
@@ -713,6 +697,26 @@ def _strip_annotations(x: Any) -> Any:
     if isinstance(x, list):
         return [_strip_annotations(v) for v in x]
     return x
+
+
+def _ecma_pattern(pattern: str) -> re.Pattern[str]:
+    """A JSON Schema (ECMA-262) pattern as a Python regex searched the same way: an unescaped
+    ``$`` outside a character class is the end of the string (``\\Z``), not "before a trailing
+    newline" as in Python."""
+    out, i, in_class = [], 0, False
+    while i < len(pattern):
+        ch = pattern[i]
+        if ch == "\\":
+            out.append(pattern[i:i + 2])
+            i += 2
+            continue
+        if ch == "[":
+            in_class = True
+        elif ch == "]":
+            in_class = False
+        out.append(r"\Z" if ch == "$" and not in_class else ch)
+        i += 1
+    return re.compile("".join(out))
 
 
 def _fast_fingerprint(by_name: dict[str, dict[str, Any]]) -> str:
@@ -726,27 +730,11 @@ def _fast_fingerprint(by_name: dict[str, dict[str, Any]]) -> str:
     return hashlib.sha256(blob.encode()).hexdigest()
 
 
-_FRAME_NAME_RX = re.compile(r"^[A-Za-z0-9_.+=~:\-]+(/[A-Za-z0-9_.+=~:\-]+)*$")
-_NAMES_OK: set[str] = set()  # frame names that passed (bounded, like the compiled check's)
-
-
-def _is_frame_name(x: Any) -> bool:
-    if type(x) is not str:
-        return False
-    if x in _NAMES_OK:
-        return True
-    if not 1 <= len(x) <= 200 or _FRAME_NAME_RX.search(x) is None:
-        return False
-    if len(_NAMES_OK) < 4096:
-        _NAMES_OK.add(x)
-    return True
-
-
 def _is_names(x: Any) -> bool:
     if type(x) is not list:
         return False
     for n in x:
-        if not (type(n) is str and n in _NAMES_OK) and not _is_frame_name(n):
+        if not _is_frame_name(n):
             return False
     return True
 
@@ -787,8 +775,8 @@ def _valid_transform_header(m: Any, required: frozenset[str], allowed: frozenset
         return False
     v, t, a, b = m["v"], m["t"], m["target"], m["source"]
     return ((type(v) is int or type(v) is float) and v == 1 and (type(t) is float or type(t) is int)
-            and ((type(a) is str and a in _NAMES_OK) or _is_frame_name(a))
-            and ((type(b) is str and b in _NAMES_OK) or _is_frame_name(b)))
+            and _is_frame_name(a)
+            and _is_frame_name(b))
 
 
 def _valid_transform_request(m: Any) -> bool:
@@ -904,11 +892,11 @@ def schema_dir() -> Path:
     env = os.environ.get("RFM_SCHEMA_DIR")
     if env:
         return Path(env)
-    here = Path(__file__).resolve().parent
-    for cand in (here.parent / "schemas", here / "schemas"):
+    package = Path(__file__).resolve().parent.parent  # rfm_server/
+    for cand in (package.parent / "schemas", package / "schemas"):
         if (cand / "common.json").is_file():
             return cand
-    raise FileNotFoundError(f"no schemas/ folder beside {here} (set RFM_SCHEMA_DIR)")
+    raise FileNotFoundError(f"no schemas/ folder beside {package} (set RFM_SCHEMA_DIR)")
 
 
 _SCHEMAS: SchemaSet | None = None

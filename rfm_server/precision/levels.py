@@ -30,10 +30,12 @@ of the tree wraps; the array functions are used by the integrator kernels and te
 from __future__ import annotations
 
 from dataclasses import dataclass, field
+from typing import Any
 
 import numpy as np
 
-from .roundoff import lsb_bound, machine_eps
+from rfm_server.frames.checks import is_single_bit
+from rfm_server.precision.roundoff import lsb_bound, machine_eps
 
 __all__ = [
     "pow2_above",
@@ -43,6 +45,7 @@ __all__ = [
     "split_exact",
     "jump",
     "IntermediateFrameState",
+    "auto_levels",
 ]
 
 
@@ -52,12 +55,6 @@ def pow2_above(x):
     m, e = np.frexp(x)  # x = m 2**e, 0.5 <= m < 1, so 2**(e-1) <= x < 2**e
     out = np.ldexp(np.ones_like(x), e)
     return np.where(x > 0, out, np.ldexp(1.0, -1074))
-
-
-def is_single_bit(x) -> np.ndarray:
-    """True where ``x`` is +- a power of two (a single bit in the mantissa)."""
-    m, _ = np.frexp(np.abs(np.asarray(x, dtype=np.float64)))
-    return m == 0.5
 
 
 def select_level(increment, frame_value, dtype=np.float32, max_roundoff_per_step=None):
@@ -279,3 +276,31 @@ class IntermediateFrameState:
             u, self.v_if, self.k_vel, _ = jump(u, self.v_if, self.crit_vel, self.k_vel)
         x, self.p_anchor, self.k_pos, _ = jump(x, self.p_anchor, self.crit_pos, self.k_pos)
         return x, u
+
+
+def auto_levels(
+    position: Any,
+    velocity: Any,
+    acceleration: float,
+    dt: float,
+    dtype: str = "float32",
+    max_position: float | None = None,
+    max_speed: float | None = None,
+) -> tuple[np.ndarray, np.ndarray]:
+    """Critical levels for a vehicle from its state, acceleration bound and step (eqs. 24-25).
+
+    Velocity level: above ``|a| dt`` and the velocity frame parameter's LSB (``max_speed``,
+    default twice the current speed); position level: above ``2 Cr_V dt`` (the IF-relative
+    velocity stays below twice its level) and the LSB of the position frame parameter
+    (``max_position``, default twice the current distance). Uses
+    :func:`rfm_server.precision.levels.select_level`.
+    """
+    r = float(np.linalg.norm(np.asarray(position, dtype=np.float64)))
+    s = float(np.linalg.norm(np.asarray(velocity, dtype=np.float64)))
+    rmax = 2.0 * r if max_position is None else float(max_position)
+    smax = 2.0 * s if max_speed is None else float(max_speed)
+    ones = np.ones(3)
+    dt_np = np.float32 if dtype == "float32" else np.float64
+    cv = select_level(abs(float(acceleration)) * float(dt) * ones, smax * ones, dt_np)
+    cp = select_level(2.0 * cv * float(dt), rmax * ones, dt_np)
+    return np.asarray(cp, dtype=np.float64), np.asarray(cv, dtype=np.float64)

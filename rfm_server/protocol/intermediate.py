@@ -1,7 +1,7 @@
 """Intermediate frames in the tree: the motion model, the manager, and the request handler.
 
 The numerics (critical levels, exact splits and jumps, eqs. 22-25) live in
-:mod:`rfm_server.intermediate`; this module is the tree side (paper, "Managing Round Off Error"):
+:mod:`rfm_server.precision.levels`; this module is the tree side (paper, "Managing Round Off Error"):
 
 - :class:`IntermediateMotion`: the motion of an intermediate frame (IF) relative to its
   navigation frame. Same orientation as the navigation frame; position analytic in time between
@@ -15,7 +15,7 @@ The numerics (critical levels, exact splits and jumps, eqs. 22-25) live in
   Before the first segment and after the last one the segment's analytic motion is used (an IF
   never raises an extrapolation error: its motion is defined for all times).
 - :class:`IntermediateFrameManager`: creates (naming ``<vehicle>/if<k>``), registers in a
-  :class:`~rfm_server.tree.FrameTree`, moves (jumps) and destroys intermediate frames. Only the
+  :class:`~rfm_server.frames.tree.FrameTree`, moves (jumps) and destroys intermediate frames. Only the
   owner (the client that asked for the frame) may move or release it.
 - :func:`handle_intermediate_request`: the pure handler of one ``intermediate_request`` message
   (``schemas/intermediate_request.json``) returning an ``intermediate_reply`` map;
@@ -31,253 +31,28 @@ with the IF parameters in force at that time: the IF is exact at every published
 
 from __future__ import annotations
 
-import bisect
-import math
 import threading
-from typing import Any, Sequence
+from typing import Any
 
 import numpy as np
 
-from .errors import InvalidDefinitionError, InvalidMessageError, NotOwnerError
-from .motion import FrameState, Motion, _KINDS
-from .tree import FrameTree, validate_frame_name
-from .units import time_unit_s
-
-try:  # the pure numerics (numerics engineer); a local fallback keeps this module usable alone
-    from . import intermediate as _num
-except ImportError:  # pragma: no cover - only while intermediate.py is absent
-    _num = None  # type: ignore[assignment]
+from rfm_server.frames.checks import single_bit_levels
+from rfm_server.frames.errors import InvalidDefinitionError, InvalidMessageError, NotOwnerError
+from rfm_server.frames.motion import DEFAULT_MAX_SEGMENTS, IntermediateMotion
+from rfm_server.frames.names import validate_frame_name
+from rfm_server.frames.tree import FrameTree
+from rfm_server.frames.units import time_unit_s
+from rfm_server.precision.levels import auto_levels
 
 __all__ = [
-    "IntermediateMotion",
     "IntermediateFrameManager",
     "handle_intermediate_request",
     "install",
-    "register_motion_kind",
-    "DEFAULT_MAX_SEGMENTS",
     "PUBLISHED_SEGMENTS",
 ]
 
-#: segments of history kept per frame by default (older ones are dropped, oldest first).
-DEFAULT_MAX_SEGMENTS = 4096
 #: segments carried by a published ``updated`` event (mirrors hold this recent window).
 PUBLISHED_SEGMENTS = 64
-
-_EYE3 = np.eye(3)
-_EYE3.setflags(write=False)
-_ZERO3 = np.zeros(3)
-_ZERO3.setflags(write=False)
-
-
-def _vec(value: Any, what: str) -> np.ndarray:
-    arr = np.asarray(value, dtype=np.float64)
-    if arr.shape != (3,):
-        raise InvalidDefinitionError(f"{what} must have 3 components, got shape {arr.shape}")
-    if not np.all(np.isfinite(arr)):
-        raise InvalidDefinitionError(f"{what} has non-finite components: {arr.tolist()}")
-    return arr
-
-
-def _level(value: Any, what: str) -> np.ndarray | None:
-    if value is None:
-        return None
-    arr = _vec(value, what)
-    m, _ = np.frexp(arr)
-    if not np.all((arr > 0) & (m == 0.5)):
-        raise InvalidDefinitionError(f"{what} must be positive single-bit powers of two, got {arr.tolist()}")
-    return arr
-
-
-class IntermediateMotion(Motion):
-    """Motion of an intermediate frame: analytic position, piecewise between jumps.
-
-    Parameters
-    ----------
-    t_start : sequence of float, length K
-        Start time of each segment (parent time unit), strictly increasing.
-    epoch : sequence of (3,)
-        Per element, the anchor time of the segment's analytic position.
-    position, velocity : sequences of (3,)
-        Anchor position (parent length unit) and velocity (parent length / time unit).
-    critical_position, critical_velocity : (3,), optional
-        The frame's critical levels (powers of two), kept for round-off bounds.
-    jumps_position, jumps_velocity : (3,) of int, optional
-        Jump counters k_P,j and k_V,j as last reported.
-    max_segments : int or None
-        History kept (None: unbounded).
-    """
-
-    kind = "intermediate"
-    is_static = False
-
-    def __init__(
-        self,
-        t_start: Sequence[float],
-        epoch: Sequence[Any],
-        position: Sequence[Any],
-        velocity: Sequence[Any],
-        critical_position: Any = None,
-        critical_velocity: Any = None,
-        jumps_position: Any = None,
-        jumps_velocity: Any = None,
-        max_segments: int | None = DEFAULT_MAX_SEGMENTS,
-        dtype: str = "float32",
-    ):
-        ts = list(t_start)
-        if not ts:
-            raise InvalidDefinitionError("intermediate.t_start needs at least one segment")
-        if not (len(ts) == len(epoch) == len(position) == len(velocity)):
-            raise InvalidDefinitionError(
-                f"intermediate: t_start, epoch, position, velocity must have the same length, got "
-                f"{len(ts)}, {len(epoch)}, {len(position)}, {len(velocity)}"
-            )
-        if max_segments is not None and (int(max_segments) != max_segments or max_segments < 1):
-            raise InvalidDefinitionError(f"intermediate.max_segments must be an integer >= 1, got {max_segments!r}")
-        if dtype not in ("float32", "float64"):
-            raise InvalidDefinitionError(f"intermediate.dtype must be 'float32' or 'float64', got {dtype!r}")
-        self.max_segments = None if max_segments is None else int(max_segments)
-        self.dtype = dtype
-        self.critical_position = _level(critical_position, "intermediate.critical_position")
-        self.critical_velocity = _level(critical_velocity, "intermediate.critical_velocity")
-        self.jumps_position = np.zeros(3, dtype=np.int64) if jumps_position is None else np.asarray(jumps_position, dtype=np.int64)
-        self.jumps_velocity = np.zeros(3, dtype=np.int64) if jumps_velocity is None else np.asarray(jumps_velocity, dtype=np.int64)
-        self._lock = threading.Lock()
-        # one list of immutable tuples: an append is atomic, readers never see a half segment
-        self._segs: list[tuple[float, np.ndarray, np.ndarray, np.ndarray]] = []
-        for k in range(len(ts)):
-            self.append(ts[k], epoch[k], position[k], velocity[k])
-
-    @classmethod
-    def start(cls, t: float, position: Any, velocity: Any, **kw: Any) -> "IntermediateMotion":
-        """A frame with one segment anchored at ``t``: ``P(t') = position + velocity (t' - t)``."""
-        return cls([float(t)], [[float(t)] * 3], [position], [velocity], **kw)
-
-    # ------------------------------------------------------------------ history
-    def append(self, t_start: float, epoch: Any, position: Any, velocity: Any) -> bool:
-        """Add a segment in force from ``t_start``. Returns False (nothing added) when it is the
-        same motion as the last segment; refuses a start time before the last one."""
-        t = float(t_start)
-        if not math.isfinite(t):
-            raise InvalidDefinitionError(f"intermediate segment start time must be finite, got {t!r}")
-        e = _vec(np.broadcast_to(np.asarray(epoch, dtype=np.float64), (3,)), "intermediate.epoch")
-        p = _vec(position, "intermediate.position")
-        v = _vec(velocity, "intermediate.velocity")
-        for a in (e, p, v):
-            a.setflags(write=False)
-        with self._lock:
-            if self._segs:
-                last = self._segs[-1]
-                if np.array_equal(last[1], e) and np.array_equal(last[2], p) and np.array_equal(last[3], v):
-                    return False
-                if t < last[0]:
-                    raise InvalidDefinitionError(
-                        f"intermediate frame jump at t={t!r} is before the last one at t={last[0]!r}; "
-                        "jumps must be reported in time order"
-                    )
-                if t == last[0]:  # a correction at the same instant replaces the segment
-                    segs = self._segs[:-1] + [(t, e, p, v)]
-                    self._segs = segs
-                    return True
-            segs = self._segs + [(t, e, p, v)]
-            if self.max_segments is not None and len(segs) > self.max_segments:
-                segs = segs[len(segs) - self.max_segments:]
-            self._segs = segs  # replaced whole: readers hold the old list or the new one
-        return True
-
-    def __len__(self) -> int:
-        return len(self._segs)
-
-    @property
-    def last(self) -> tuple[float, np.ndarray, np.ndarray, np.ndarray]:
-        """The newest segment ``(t_start, epoch, position, velocity)``."""
-        return self._segs[-1]
-
-    @property
-    def window(self) -> tuple[float, float]:
-        segs = self._segs
-        return (segs[0][0], segs[-1][0])
-
-    def segment_at(self, t: float) -> tuple[float, np.ndarray, np.ndarray, np.ndarray]:
-        """The segment in force at ``t`` (the first one before the history)."""
-        segs = self._segs
-        k = bisect.bisect_right(segs, t, key=lambda s: s[0]) - 1
-        return segs[k if k >= 0 else 0]
-
-    # ------------------------------------------------------------------ evaluation
-    def position_velocity(self, t: float) -> tuple[np.ndarray, np.ndarray]:
-        """Frame position and velocity relative to the navigation frame at ``t`` (float64)."""
-        _, e, p, v = self.segment_at(t)
-        return p + v * (t - e), v
-
-    def state(self, t: float) -> FrameState:
-        p, v = self.position_velocity(t)
-        return FrameState(_EYE3, p, v, _ZERO3, _ZERO3, _ZERO3)
-
-    def to_dict(self, last: int | None = None) -> dict[str, Any]:
-        """The motion map; ``last`` keeps only the newest ``last`` segments (a published window)."""
-        segs = self._segs if last is None else self._segs[-last:]
-        return {
-            "kind": "intermediate",
-            "t_start": [s[0] for s in segs],
-            "epoch": [s[1].tolist() for s in segs],
-            "position": [s[2].tolist() for s in segs],
-            "velocity": [s[3].tolist() for s in segs],
-            "critical_position": None if self.critical_position is None else self.critical_position.tolist(),
-            "critical_velocity": None if self.critical_velocity is None else self.critical_velocity.tolist(),
-            "jumps_position": self.jumps_position.tolist(),
-            "jumps_velocity": self.jumps_velocity.tolist(),
-            "max_segments": self.max_segments,
-            "dtype": self.dtype,
-        }
-
-
-def register_motion_kind() -> None:
-    """Make ``motion_from_dict`` know the kind ``"intermediate"`` (idempotent)."""
-    _KINDS.setdefault("intermediate", IntermediateMotion)
-
-
-register_motion_kind()
-
-
-# ---------------------------------------------------------------------- critical levels
-def _pow2_above(x: np.ndarray) -> np.ndarray:
-    if _num is not None:
-        return _num.pow2_above(x)
-    _, e = np.frexp(np.abs(x))  # pragma: no cover
-    return np.where(x > 0, np.ldexp(1.0, e), np.ldexp(1.0, -1074))  # pragma: no cover
-
-
-def auto_levels(
-    position: Any,
-    velocity: Any,
-    acceleration: float,
-    dt: float,
-    dtype: str = "float32",
-    max_position: float | None = None,
-    max_speed: float | None = None,
-) -> tuple[np.ndarray, np.ndarray]:
-    """Critical levels for a vehicle from its state, acceleration bound and step (eqs. 24-25).
-
-    Velocity level: above ``|a| dt`` and the velocity frame parameter's LSB (``max_speed``,
-    default twice the current speed); position level: above ``2 Cr_V dt`` (the IF-relative
-    velocity stays below twice its level) and the LSB of the position frame parameter
-    (``max_position``, default twice the current distance). Uses
-    :func:`rfm_server.intermediate.select_level`.
-    """
-    r = float(np.linalg.norm(np.asarray(position, dtype=np.float64)))
-    s = float(np.linalg.norm(np.asarray(velocity, dtype=np.float64)))
-    rmax = 2.0 * r if max_position is None else float(max_position)
-    smax = 2.0 * s if max_speed is None else float(max_speed)
-    ones = np.ones(3)
-    dt_np = np.float32 if dtype == "float32" else np.float64
-    if _num is None:  # pragma: no cover
-        eps = 2.0**-23 if dtype == "float32" else 2.0**-52
-        cv = _pow2_above(np.maximum(abs(acceleration) * dt, smax * eps) * ones)
-        cp = _pow2_above(np.maximum(2.0 * cv * dt, rmax * eps) * ones)
-        return cp, cv
-    cv = _num.select_level(abs(float(acceleration)) * float(dt) * ones, smax * ones, dt_np)
-    cp = _num.select_level(2.0 * cv * float(dt), rmax * ones, dt_np)
-    return np.asarray(cp, dtype=np.float64), np.asarray(cv, dtype=np.float64)
 
 
 # ---------------------------------------------------------------------- manager
@@ -349,8 +124,8 @@ class IntermediateFrameManager:
         with self._lock:
             validate_frame_name(vehicle)
             self.tree.frame(parent)
-            cp = _level(critical_position, "critical_position")
-            cv = _level(critical_velocity, "critical_velocity")
+            cp = single_bit_levels(critical_position, "critical_position")
+            cv = single_bit_levels(critical_velocity, "critical_velocity")
             if cp is None or cv is None:
                 if acceleration is None or dt is None:
                     raise InvalidDefinitionError(
@@ -419,9 +194,7 @@ class IntermediateFrameManager:
 # ---------------------------------------------------------------------- request handler
 def _need(request: dict[str, Any], key: str, op: str) -> Any:
     if request.get(key) is None:
-        exc = InvalidMessageError(f"intermediate op {op!r} needs field {key!r}")
-        exc.field = key  # type: ignore[attr-defined]
-        raise exc
+        raise InvalidMessageError(f"intermediate op {op!r} needs field {key!r}", key)
     return request[key]
 
 

@@ -209,7 +209,7 @@ def make_lanes(r0, v0, dtype=np.float32, crit_pos=None, crit_vel=None) -> Lanes:
     z = np.zeros((L, D), dtype=dtype)
     zi = np.zeros((L, D), dtype=np.int64)
     if crit_pos is not None:
-        from .intermediate import split_exact
+        from rfm_server.precision.levels import split_exact
 
         p_if, x = split_exact(r0, np.asarray(crit_pos, dtype=dtype))
         v_if, u = split_exact(v0, np.asarray(crit_vel, dtype=dtype))

@@ -15,11 +15,11 @@ import sys
 
 _COMMANDS = {
     "server": ("rfm_server.__main__", "the RFM daemon"),
-    "demo": ("clients.demo", "server, vehicles, monitor and display together"),
-    "vehicle": ("clients.vehicle", "one vehicle simulator"),
-    "monitor": ("clients.monitor", "the error monitor"),
-    "display": ("clients.display", "the rerun display"),
-    "study": ("clients.study", "the paper's round-off study"),
+    "demo": ("clients.programs.demo", "server, vehicles, monitor and display together"),
+    "vehicle": ("clients.programs.vehicle", "one vehicle simulator"),
+    "monitor": ("clients.programs.monitor", "the error monitor"),
+    "display": ("clients.programs.display", "the rerun display"),
+    "study": ("clients.programs.study", "the paper's round-off study"),
 }
 
 
