@@ -33,6 +33,7 @@ from typing import Any, Iterable
 import numpy as np
 import zenoh
 
+from rfm_server.netconfig import DEFAULT_ENDPOINT, make_zenoh_config
 from rfm_server.protocol import codec
 from rfm_server.frames import errors
 from rfm_server.frames.motion import Motion
@@ -41,7 +42,6 @@ from rfm_server.frames.tree import FrameTree
 
 __all__ = ["connect", "RfmClient", "TreeListener", "TransformResult", "DEFAULT_ENDPOINT"]
 
-DEFAULT_ENDPOINT = "tcp/127.0.0.1:7447"
 _LOG = logging.getLogger("rfm.client")
 #: most samples kept per owned sampled frame for re-announcement after a server restart.
 REANNOUNCE_MAX_SAMPLES = 10_000
@@ -74,22 +74,9 @@ def _motion_dict(motion: Motion | dict[str, Any]) -> dict[str, Any]:
 
 def _zenoh_config(endpoint: str | Iterable[str] | None, mode: str | None, zenoh_config: str | None) -> zenoh.Config:
     """From ``zenoh_config`` if given (then only explicit ``endpoint``/``mode`` override it);
-    else mode ``client`` to ``DEFAULT_ENDPOINT``, multicast scouting off."""
-    if zenoh_config:
-        conf = zenoh.Config.from_file(zenoh_config)
-    else:
-        conf = zenoh.Config()
-        conf.insert_json5("scouting/multicast/enabled", "false")
-        mode = mode or "client"
-        endpoint = DEFAULT_ENDPOINT if endpoint is None else endpoint
-        if mode != "client":
-            conf.insert_json5("listen/endpoints", json.dumps(["tcp/127.0.0.1:0"]))
-    if mode:
-        conf.insert_json5("mode", json.dumps(mode))
-    if endpoint is not None:
-        eps = [endpoint] if isinstance(endpoint, str) else list(endpoint)
-        conf.insert_json5("connect/endpoints", json.dumps(eps))
-    return conf
+    else mode ``client`` to ``DEFAULT_ENDPOINT`` (a peer listens on an ephemeral loopback port)."""
+    return make_zenoh_config(mode, None, endpoint, zenoh_config, default_mode="client",
+                             default_listen=["tcp/127.0.0.1:0"], default_connect=[DEFAULT_ENDPOINT])
 
 
 def connect(
@@ -499,7 +486,7 @@ class RfmClient:
         Errors are the core's (unknown frame, not connected, extrapolation, stale with
         ``--stale-policy refuse``).
         """
-        from rfm_server.dynamics import kinematics_from_reply
+        from rfm_server.protocol.kinematics import kinematics_from_reply
 
         msg: dict[str, Any] = {"v": 1, "nav": nav, "inertial": inertial, "t": float(t)}
         if expressed_in != "nav":

@@ -42,12 +42,13 @@ from typing import Any, Callable
 import numpy as np
 import zenoh
 
+from rfm_server.netconfig import DEFAULT_ENDPOINT, make_zenoh_config
 from rfm_server.protocol import codec
 from rfm_server.frames import errors
 from rfm_server.frames.motion import motion_from_dict
 from rfm_server.frames.tree import FrameTree
 
-__all__ = ["ServiceConfig", "RfmService", "make_zenoh_config", "load_frames_file", "JsonFormatter", "log"]
+__all__ = ["ServiceConfig", "RfmService", "load_frames_file", "JsonFormatter", "log"]
 
 SERVICE_VERSION = "0.1.0"
 _LOG = logging.getLogger("rfm.server")
@@ -105,35 +106,7 @@ class ServiceConfig:
     time_unit: str = "s"
 
 
-DEFAULT_LISTEN = ["tcp/127.0.0.1:7447"]
-
-
-def make_zenoh_config(
-    mode: str | None = None,
-    listen: list[str] | None = None,
-    connect: list[str] | None = None,
-    config_file: str | None = None,
-    default_listen: list[str] | None = None,
-) -> zenoh.Config:
-    """A zenoh config: from ``config_file`` if given, then the explicit options on top.
-
-    Without a file, multicast scouting is off and, for a peer or router with no ``listen``,
-    ``default_listen`` is used (the embedded default: ``tcp/127.0.0.1:7447``).
-    """
-    if config_file:
-        conf = zenoh.Config.from_file(config_file)
-    else:
-        conf = zenoh.Config()
-        conf.insert_json5("scouting/multicast/enabled", "false")
-        if listen is None and default_listen is not None and (mode or "peer") != "client":
-            listen = default_listen
-    if mode:
-        conf.insert_json5("mode", json.dumps(mode))
-    if listen is not None:
-        conf.insert_json5("listen/endpoints", json.dumps(list(listen)))
-    if connect is not None:
-        conf.insert_json5("connect/endpoints", json.dumps(list(connect)))
-    return conf
+DEFAULT_LISTEN = [DEFAULT_ENDPOINT]
 
 
 _DEG = math.pi / 180.0
@@ -282,9 +255,8 @@ class RfmService:
         return FrameTree(self.cfg.root, self.cfg.length_unit, self.cfg.time_unit)
 
     def open(self) -> "RfmService":
-        conf = make_zenoh_config(
-            self.cfg.mode, self.cfg.listen, self.cfg.connect, self.cfg.zenoh_config, DEFAULT_LISTEN
-        )
+        conf = make_zenoh_config(self.cfg.mode, self.cfg.listen, self.cfg.connect, self.cfg.zenoh_config,
+                                 default_listen=DEFAULT_LISTEN)
         self.session = zenoh.open(conf)
         s = self.session
         p = self.prefix
@@ -593,7 +565,7 @@ class RfmService:
         """Kinematics of ``nav`` relative to ``inertial`` (``handle_kinematics_request``); the
         reply schema has no stale list, so stale frames on the path are answered unless the
         server refuses them (``--stale-policy refuse``)."""
-        from rfm_server.dynamics import handle_kinematics_request
+        from rfm_server.protocol.kinematics import handle_kinematics_request
 
         with self.lock:
             self._stale_on(self.tree.path_frames(msg["inertial"], msg["nav"]))

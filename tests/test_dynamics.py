@@ -24,11 +24,10 @@ from rfm_server.dynamics import (
     body_apparent_acceleration,
     combine_forces,
     frame_kinematics,
-    handle_kinematics_request,
-    kinematics_from_reply,
     point_mass_gravity,
     translational_acceleration_body,
 )
+from rfm_server.protocol.kinematics import handle_kinematics_request, kinematics_from_reply
 from rfm_server.frames.errors import (
     ExtrapolationError,
     FutureExtrapolationError,
@@ -542,8 +541,9 @@ def test_kinematics_reply_carries_the_nav_units():
     ],
 )
 def test_malformed_kinematics_requests_are_refused(bad):
+    """Refused at the edge, by the codec, before any handler sees them."""
     with pytest.raises(InvalidMessageError):
-        handle_kinematics_request(wild_tree(), bad)
+        codec.decode(codec.encode(bad), "kinematics_request")
 
 
 def test_kinematics_request_for_unknown_frame_raises_the_tree_error():
