@@ -639,3 +639,75 @@ def test_reparented_sampled_frame_keeps_taking_samples():
     np.testing.assert_allclose(tree.transform_states("w", "s", 2.0, [0.0, 0.0, 0.0]), [13.0, 0.0, 0.0], atol=1e-12)
     with pytest.raises(FutureExtrapolationError):
         tree.transform_states("w", "s", 2.5, [0.0, 0.0, 0.0])
+
+
+@pytest.mark.parametrize("pair", [("w", "a"), ("a", "w"), ("d", "c"), ("c", "c")], ids=["link", "inverted-link", "path", "same"])
+@pytest.mark.parametrize("order", [1, 2, 3])
+def test_cached_static_transforms_cannot_be_edited_through_what_transform_returns(pair, order):
+    """A static transform is cached and handed to every caller: editing the returned arrays in
+    place raises, and the next lookup gives the same numbers."""
+    tree = _static_chain_tree()
+    target, source = pair
+    T = tree.transform(target, source, 0.0, order)
+    matrix, offset = T.matrix.copy(), T.offset.copy()
+    with pytest.raises(ValueError, match="read-only"):
+        T.matrix[0, 0] = 5.0
+    with pytest.raises(ValueError, match="read-only"):
+        T.offset[:] = 0.0
+    with pytest.raises(ValueError, match="read-only"):
+        T.truncated(1).offset[0] += 1.0
+    again = tree.transform(target, source, 0.0, order)
+    np.testing.assert_array_equal(again.matrix, matrix)
+    np.testing.assert_array_equal(again.offset, offset)
+    # what is built from a cached transform is the caller's own
+    U = T @ T.inverse()
+    U.offset[:] = 0.0
+    np.testing.assert_array_equal(tree.transform(target, source, 0.0, order).offset, offset)
+
+
+def test_sampled_frame_reparented_many_times_keeps_taking_samples():
+    """Re-parented four times (to a moving frame, to a frame in other units, back to its own
+    definition frame, elsewhere again) and re-rooted, with samples added after each step: it is
+    where the same samples put a frame that never moved, and the new samples are used."""
+
+    def tree_with_sampled():
+        tree = FrameTree("w")
+        tree.add("a", "w", UniformMotion([10.0, 0, 0], [0.5, 0, 0], angular_velocity=[0, 0, 0.2]))
+        tree.add("b", "w", UniformMotion([0, 5.0, 0], [0, -0.25, 0.1], [math.cos(0.3), 0, math.sin(0.3), 0]))
+        tree.add("k", "b", UniformMotion([0, 0, 2.0], angular_velocity=[0.1, 0, 0]), "km", "min")
+        tree.add("s", "a", SampledMotion([0.0, 1.0], [[1.0, 0, 0], [2.0, 0, 0]], [[1.0, 0, 0], [1.0, 0, 0]]))
+        return tree
+
+    tree, reference = tree_with_sampled(), tree_with_sampled()
+    rng = np.random.default_rng(7)
+    x = np.array([0.1, -0.2, 0.3, 0.01, 0.02, -0.03])
+    steps = [
+        lambda t: t.reparent("s", "b"),
+        lambda t: t.reparent("s", "k"),
+        lambda t: t.reparent("s", "a"),
+        lambda t: t.set_global("k"),
+        lambda t: t.reparent("s", "w"),
+        lambda t: t.reparent("s", "k"),
+    ]
+    t_last = 1.0
+    for step in steps:
+        step(tree)
+        t_new = t_last + 1.0
+        p_new, v_new = rng.normal(size=3), rng.normal(size=3)
+        for tr in (tree, reference):
+            tr.add_samples("s", [t_new], [p_new], [v_new])
+        for t in np.linspace(0.0, t_new, 9):
+            np.testing.assert_allclose(
+                tree.transform_states("w", "s", t, x), reference.transform_states("w", "s", t, x),
+                rtol=1e-11, atol=1e-11, err_msg=f"t={t}, parent {tree.frame('s').parent}",
+            )
+        # the new sample is used: at its time the frame is at the sampled offset from a
+        np.testing.assert_allclose(
+            tree.transform_states("a", "s", t_new, [0.0, 0, 0, 0, 0, 0]), np.concatenate([p_new, v_new]), atol=1e-11
+        )
+        with pytest.raises(FutureExtrapolationError):
+            tree.transform_states("w", "s", t_new + 0.5, [0.0, 0, 0])
+        t_last = t_new
+    # back at its definition frame the owner's motion itself is restored, not wrapped
+    tree.reparent("s", "a")
+    assert tree.frame("s").motion.kind == "sampled" and len(tree.frame("s").motion) == len(steps) + 2

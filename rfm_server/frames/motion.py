@@ -549,6 +549,15 @@ class _Edge:
             return self.motion.inverse_transform(t_tree * self.tfac, order, self.sx, self.sv, self.sa)
         return self.motion.transform(t_tree * self.tfac, order, self.sx, self.sv, self.sa)
 
+    def same_link(self, other: "_Edge", ignore_direction: bool = False) -> bool:
+        """True if ``other`` is this very motion object with the same unit factors (and the
+        same direction unless ``ignore_direction``)."""
+        return (
+            self.motion is other.motion
+            and (self.tfac, self.sx, self.sv, self.sa) == (other.tfac, other.sx, other.sv, other.sa)
+            and (ignore_direction or self.inverted is other.inverted)
+        )
+
     def to_dict(self) -> dict[str, Any]:
         return {
             "motion": self.motion.to_dict(),

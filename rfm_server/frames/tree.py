@@ -118,14 +118,21 @@ class Frame:
                 T = e.edge(0.0, order)
                 if inverted:
                     T = T.inverse()
-                cache[key] = T
+                cache[key] = _frozen(T)
             return T
         if inverted:
             return e.motion.inverse_transform(t * e._tfac, order, e._sx, e._sv, e._sa)  # type: ignore[union-attr]
         return e.motion.transform(t * e._tfac, order, e._sx, e._sv, e._sa)  # type: ignore[union-attr]
 
     def captured_edge(self) -> _Edge:
+        """This frame's definition as a chain edge: ``T_self2parent`` at tree time."""
         return _Edge(self.motion, self._tfac, self._sx, self._sv, self._sa, False)  # type: ignore[arg-type]
+
+    def captured_step(self, down: bool) -> _Edge:
+        """The link of :meth:`_step` as a chain edge (``down``: towards this frame)."""
+        e = self._up_edge
+        assert e is not None
+        return _Edge(e.motion, e._tfac, e._sx, e._sv, e._sa, self._up_inverted is not down)  # type: ignore[arg-type]
 
     def __repr__(self) -> str:
         return f"Frame({self.name!r}, parent={self.parent!r}, motion={getattr(self.motion, 'kind', None)!r})"
@@ -348,23 +355,26 @@ class FrameTree:
                 return
             self._check_parent(f, new_parent)
             src_steps, tgt_steps, _ = self._steps(new_parent, f.parent)  # type: ignore[arg-type]
-            chain = [f.captured_edge()]
-            for fr in src_steps:
-                e = fr._up_edge
-                chain.append(_Edge(e.motion, e._tfac, e._sx, e._sv, e._sa, fr._up_inverted))  # type: ignore[union-attr]
-            for fr in reversed(tgt_steps):
-                e = fr._up_edge
-                chain.append(_Edge(e.motion, e._tfac, e._sx, e._sv, e._sa, not fr._up_inverted))  # type: ignore[union-attr]
+            # a frame re-parented before contributes its captured edges, not itself: the chain
+            # stays flat, so its first edge is still the motion its owner defined
+            chain = list(f.motion.edges) if isinstance(f.motion, ComposedMotion) else [f.captured_edge()]
+            chain += [fr.captured_step(False) for fr in src_steps]
+            chain += [fr.captured_step(True) for fr in reversed(tgt_steps)]
+            chain = _cancel_inverse_pairs(chain)
             self._frames[f.parent].children.discard(name)  # type: ignore[index]
             self._frames[new_parent].children.add(name)
             f.parent = new_parent
             self._set_scales(f)
-            composed = ComposedMotion(chain, 1.0 / f._tfac)
-            if composed.is_static:
-                T = composed.transform(0.0, 1, 1.0, 1.0, 1.0)
-                motion: Motion = FixedMotion(T.offset[0:3], matrix_to_quat(T.rotation))
+            motion: Motion
+            if len(chain) == 1 and chain[0].same_link(_Edge(chain[0].motion, f._tfac, f._sx, f._sv, f._sa, False)):
+                motion = chain[0].motion  # back where it was defined: the owner's motion itself
             else:
-                motion = composed
+                composed = ComposedMotion(chain, 1.0 / f._tfac)
+                if composed.is_static:
+                    T = composed.transform(0.0, 1, 1.0, 1.0, 1.0)
+                    motion = FixedMotion(T.offset[0:3], matrix_to_quat(T.rotation))
+                else:
+                    motion = composed
             f.motion = motion
             f._static = {} if motion.is_static else None
             self._topology_changed()
@@ -539,10 +549,10 @@ class FrameTree:
         if all(f._up_edge._static is not None for f in up_a) and all(  # type: ignore[union-attr]
             f._up_edge._static is not None for f in up_b  # type: ignore[union-attr]
         ):
-            # shared by every later caller, like the cached static links: treat as immutable
+            # shared by every later caller, like the cached static links: read-only arrays
             with self._lock:
                 if version == self._static_version and len(self._static_paths) < _PATH_CACHE_LIMIT:
-                    self._static_paths[(target, source, order)] = T
+                    self._static_paths[(target, source, order)] = _frozen(T)
         return T
 
     def transform_states(self, target: str, source: str, t: float, states, keep_dtype: bool = False) -> np.ndarray:
@@ -610,6 +620,27 @@ class FrameTree:
         if g and g != tree.global_frame:
             tree.set_global(g)
         return tree
+
+
+def _cancel_inverse_pairs(chain: list[_Edge]) -> list[_Edge]:
+    """``chain`` without the neighbouring pairs of one link and its inverse (a re-parenting
+    back and forth), which compose to the identity."""
+    out: list[_Edge] = []
+    for e in chain:
+        if out and out[-1].inverted is not e.inverted and out[-1].same_link(e, ignore_direction=True):
+            out.pop()
+        else:
+            out.append(e)
+    return out
+
+
+def _frozen(T: StateTransform) -> StateTransform:
+    """``T`` with read-only arrays: a cached transform is handed to every later caller, so an
+    edit in place (``T.offset[:] = 0``) raises instead of corrupting the cache. Costs nothing
+    per lookup (done once, when the transform enters the cache)."""
+    T.matrix.setflags(write=False)
+    T.offset.setflags(write=False)
+    return T
 
 
 def _chain(steps: tuple[Frame, ...], t: float, order: int) -> StateTransform | None:
