@@ -132,3 +132,37 @@ def test_coriolis_deflects_the_flight_to_the_right_in_the_north_and_left_in_the_
     free = OMEGA_EARTH_RAD_S * 60.0 * math.sin(math.radians(abs(lat_deg))) * 30.0**2
     assert 0.2 * free < side * drift_east < 1.2 * free
     assert out.position_ned_m[-1, 0] == pytest.approx(60.0 * 30.0, rel=2e-3)
+
+
+class _ListOnlyClient:
+    """The one request AircraftVehicle makes before set-up: the tree's time unit."""
+
+    def __init__(self, time_unit):
+        self.time_unit = time_unit
+
+    def request(self, kind, body):
+        assert kind == "list"
+        return {"time_unit": self.time_unit}
+
+
+@pytest.mark.parametrize("tree_time_unit", ["s", "min"])
+def test_aircraft_vehicle_steps_on_t0_plus_n_dt_in_tree_time(tree_time_unit):
+    """The vehicle's model time is t0 + n dt from its step count, in the tree's time unit,
+    at a J2000-scale start (t += h drifted by 1e-4 s over 2000 steps there)."""
+    from types import SimpleNamespace
+
+    from clients.programs.vehicle import AircraftVehicle
+    from rfm_server.dynamics import RigidBody6DOF
+    from rfm_server.frames.tree import FrameTree
+
+    t0 = 7.0e8 if tree_time_unit == "s" else 7.0e8 / 60.0
+    args = SimpleNamespace(name="plane", preset="aircraft", t0=t0, dt=0.05, duration=100.0)
+    veh = AircraftVehicle(args, _ListOnlyClient(tree_time_unit), log=lambda *a: None)
+    veh.dt_tree = veh.dt * veh.k_tree  # what setup() computes, without a server
+    veh.model = RigidBody6DOF(FrameTree("E", "m", tree_time_unit), "E", "E", 1.0, [1, 1, 1],
+                              velocity=[1000.0, 0, 0], t0=t0)
+    veh.advance(veh.n_total)
+    assert veh.n == veh.n_total == 2000
+    assert veh.model.t == veh.t_tree(2000) == t0 + 2000 * veh.dt_tree
+    assert veh.t_nav(2000) == pytest.approx(7.0e8 + 100.0, abs=1e-6)  # seconds
+    assert veh.model.state.position[0] == pytest.approx(100000.0, abs=1e-6)

@@ -601,3 +601,143 @@ def test_model_definitions_are_validated_at_the_edge():
     assert body.nav == "ecef"
     tr = body.run(0.35, 0.1)  # last step shortened: ends exactly at t0 + duration
     assert body.t == pytest.approx(0.35, abs=1e-15) and len(tr) == 5 and tr.t[-1] == body.t
+
+
+# ---------------------------------------------------------------------------- time line, faults, units
+J2000_SCALE_T0_S = 7.0e8  # seconds since J2000 in 2022: ulp 1.2e-7 s
+
+
+def test_run_keeps_time_as_start_plus_step_count_times_step():
+    """At a J2000-scale start, t0 + k dt from the step count: no drift between the recorded
+    and the integrated time (t += h drifted 9.5e-5 s over 2000 steps: 0.095 m at 1 km/s)."""
+    body = RigidBody6DOF(FrameTree("E"), "E", "E", 1.0, [1, 1, 1], velocity=[1000.0, 0, 0], t0=J2000_SCALE_T0_S)
+    tr = body.run(100.0, 0.05)
+    assert body.t == J2000_SCALE_T0_S + 100.0
+    assert np.array_equal(tr.t, J2000_SCALE_T0_S + np.arange(2001) * 0.05)
+    assert body.state.position[0] == pytest.approx(100000.0, abs=UM)
+
+
+def test_steps_of_one_size_count_and_a_new_size_counts_from_the_current_time():
+    body = RigidBody6DOF(FrameTree("E"), "E", "E", 1.0, [1, 1, 1], velocity=[1000.0, 0, 0], t0=J2000_SCALE_T0_S)
+    for _ in range(30):
+        body.step(0.1)
+    assert body.t == J2000_SCALE_T0_S + 30 * 0.1
+    t_switch = body.t
+    for _ in range(7):
+        body.step(0.25)
+    assert body.t == t_switch + 7 * 0.25
+    assert body.state.position[0] == pytest.approx(1000.0 * (3.0 + 1.75), abs=UM)
+
+
+def test_run_with_a_shortened_last_step_ends_at_t0_plus_duration():
+    body = RigidBody6DOF(FrameTree("E"), "E", "E", 1.0, [1, 1, 1], velocity=[1000.0, 0, 0], t0=J2000_SCALE_T0_S)
+    tr = body.run(1.03, 0.1)
+    assert len(tr) == 12 and tr.t[-1] == body.t == J2000_SCALE_T0_S + 1.03
+    assert np.array_equal(tr.t[:-1], J2000_SCALE_T0_S + np.arange(11) * 0.1)
+    assert body.state.position[0] == pytest.approx(1030.0, abs=UM)
+
+
+@pytest.mark.parametrize("bad", [float("nan"), float("inf"), -float("inf")])
+def test_switch_frames_at_a_non_finite_time_is_refused(bad):
+    from rfm_server.frames.errors import InvalidDefinitionError
+
+    body = RigidBody6DOF(earth_tree(), "ecef", "eci", 1.0, [1, 1, 1], position=[1.0, 0, 0])
+    with pytest.raises(InvalidDefinitionError, match=str(bad)) as info:
+        body.switch_frames(nav="eci", t=bad)
+    assert info.value.field == "t" and body.nav == "ecef"
+
+
+@pytest.mark.parametrize("field,args", [
+    ("duration", (float("nan"), 0.05)),
+    ("duration", (float("inf"), 0.05)),
+    ("duration", (-1.0, 0.05)),
+    ("dt", (1.0, float("nan"))),
+    ("dt", (1.0, 0.0)),
+    ("record_every", (1.0, 0.1, 0)),
+])
+def test_run_refuses_bad_durations_and_steps_naming_the_field(field, args):
+    from rfm_server.frames.errors import InvalidDefinitionError
+
+    body = RigidBody6DOF(earth_tree(), "ecef", "eci", 1.0, [1, 1, 1], position=[1.0, 0, 0])
+    with pytest.raises(InvalidDefinitionError, match=field) as info:
+        body.run(*args)
+    assert info.value.field == field and body.t == 0.0
+
+
+@pytest.mark.parametrize("which,bad", [("force", float("nan")), ("force", float("inf")), ("moment", float("nan"))])
+def test_a_force_model_returning_non_finite_values_is_refused_and_the_state_kept(which, bad):
+    from rfm_server.frames.errors import InvalidDefinitionError
+
+    calls = {"n": 0}
+
+    def forces(ctx):
+        calls["n"] += 1
+        v = np.array([0.0, bad, 0.0]) if calls["n"] > 4 else np.zeros(3)  # fine for one step
+        return (v, np.zeros(3)) if which == "force" else (np.zeros(3), v)
+
+    body = RigidBody6DOF(earth_tree(), "ecef", "eci", 1.0, [1, 1, 1], forces, position=[1.0, 0, 0])
+    body.step(0.1)
+    t_ok, y_ok = body.t, body.state.vector()
+    with pytest.raises(InvalidDefinitionError, match=f"forces.{which}.*{bad}") as info:
+        body.step(0.1)
+    assert info.value.field == f"forces.{which}"
+    assert body.t == t_ok and np.array_equal(body.state.vector(), y_ok)
+
+
+def _assert_nav_inertial_relations(kin):
+    """The relations NavKinematics' docstring states between its two sides."""
+    R, L, T = kin.R_nav2inertial, kin.length_ratio, kin.time_ratio
+    np.testing.assert_allclose(kin.position_inertial, R @ kin.position_nav * L, rtol=1e-12, atol=1e-12)
+    np.testing.assert_allclose(kin.velocity_inertial, R @ kin.velocity_nav * L * T, rtol=1e-12, atol=1e-12)
+    np.testing.assert_allclose(kin.acceleration_inertial, R @ kin.acceleration_nav * L * T**2, rtol=1e-12, atol=1e-14)
+    np.testing.assert_allclose(kin.angular_velocity_inertial, R @ kin.angular_velocity_nav * T, rtol=1e-12, atol=1e-16)
+    np.testing.assert_allclose(kin.angular_acceleration_inertial, R @ kin.angular_acceleration_nav * T**2,
+                               rtol=1e-12, atol=1e-18)
+
+
+def _km_min_tree():
+    tree = FrameTree("i", "m", "s")
+    tree.add("n", "i", UniformMotion(position=[1000.0, 20, 0], velocity=[10.0, 0, 3], orientation=q_mat([1, 2, 3], 0.7),
+                                     angular_velocity=[0, 0.002, 0.01]), "km", "min")
+    tree.add("w", "n", UniformMotion(velocity=[0.5, 0, 0], angular_velocity=[0.3, 0, 0]))  # alpha_wi != 0
+    return tree
+
+
+def test_kinematics_sides_are_in_the_units_the_docstring_states():
+    """Local tree: nav side in km and min, inertial side in m and s; scaled: nav side in the new
+    units; a server reply: both sides in the reply frame's units, ratios 1."""
+    tree = _km_min_tree()
+    kin = frame_kinematics(tree, "w", "i", 2.0)
+    assert (kin.length_ratio, kin.time_ratio) == (pytest.approx(1000.0), pytest.approx(1.0 / 60.0))
+    T_m_s = tree.transform("i", "w", 2.0, order=3)
+    np.testing.assert_allclose(kin.position_inertial, T_m_s.offset[0:3], rtol=1e-12)  # metres
+    _assert_nav_inertial_relations(kin)
+    in_m_s = kin.scaled(1000.0, 60.0)  # km -> m, min -> s
+    np.testing.assert_allclose(in_m_s.position_nav * 1e-3, kin.position_nav, rtol=1e-12)
+    assert in_m_s.length_ratio == pytest.approx(1.0) and in_m_s.time_ratio == pytest.approx(1.0)
+    _assert_nav_inertial_relations(in_m_s)
+    for where, frame in (("nav", "w"), ("inertial", "i")):
+        reply = handle_kinematics_request(tree, {"v": 1, "nav": "w", "inertial": "i", "t": 2.0, "expressed_in": where})
+        got = kinematics_from_reply(reply)
+        assert (reply["length_unit"], reply["time_unit"]) == (tree.frame(frame).length_unit, tree.frame(frame).time_unit)
+        assert (got.length_ratio, got.time_ratio) == (1.0, 1.0)
+        _assert_nav_inertial_relations(got)
+        side = kin.position_nav if where == "nav" else kin.position_inertial
+        np.testing.assert_allclose(getattr(got, "position_" + where), side, rtol=1e-12)
+
+
+def test_extrapolation_errors_name_the_sampled_frame_and_the_unit_of_its_times():
+    """Sample times are in the definition frame's time unit (here minutes) while the tree's is
+    the second: the message says which frame, which unit, and the tree time asked."""
+    tree = FrameTree("i", "m", "s")
+    tree.add("p", "i", FixedMotion([0.0, 0, 0]), time_unit="min")
+    ts = np.arange(0.0, 5.5, 0.5)  # minutes
+    tree.add("s", "p", SampledMotion(ts, np.stack([ts, 0 * ts, 0 * ts], 1), np.tile([1.0, 0, 0], (len(ts), 1))))
+    body = RigidBody6DOF(tree, "s", "i", 1.0, [1, 1, 1], position=[0, 1, 0])
+    body.run(300.0, 30.0)  # seconds: to the last sample at 5 min
+    with pytest.raises(FutureExtrapolationError) as info:
+        body.step(30.0)
+    msg = str(info.value)
+    assert "sampled frame 's'" in msg and "'p'" in msg and "min" in msg, msg
+    assert "5.25 min" in msg and "tree time 315.0 s" in msg, msg
+    assert body.t == 300.0

@@ -505,7 +505,7 @@ class AircraftVehicle:
         self.model = _network_body_class()(
             self.remote, self.nav, self.inertial, proto.mass, proto.inertia, proto.forces, position=s.position,
             velocity=s.velocity, q_body2nav=s.q_body2nav, omega_body=s.omega_body, t0=self.t0_tree)
-        self.dt_tree = self.dt / self.k_tree
+        self.dt_tree = self.dt * self.k_tree
         self.initial = {"t": self.t0_tree, "frame": self.nav, "position": s.position.tolist(),
                         "velocity": s.velocity.tolist(), "mu": MU_EARTH_M3_PER_S2, "length_unit": "m", "time_unit": "s"}
         self.model_block = {"kind": "aircraft", "lat_deg": float(pre["lat"]), "lon_deg": float(pre["lon"]),
@@ -522,16 +522,26 @@ class AircraftVehicle:
             reliability=zenoh.Reliability.RELIABLE)
 
     # ---------------------------------------------------------------- stepping
+    def t_tree(self, n: int) -> float:
+        """Tree time of step ``n``: ``t0 + n dt`` from the integer step count."""
+        return self.t0_tree + n * self.dt_tree
+
     def advance(self, n_target: int) -> None:
+        """Step the model to step ``min(n_target, n_total)``; each step is atomic (a refused
+        query leaves the state at the step's start) and the model's time stays ``t_tree(n)``."""
         while self._n < min(n_target, self.n_total):
-            self.model.step(self.dt_tree)  # atomic: a refused query leaves the state at the step's start
+            self.model.step(self.dt_tree)
             self._n += 1
+            if self.model.t != self.t_tree(self._n):
+                raise errors.InternalError(
+                    f"model time {self.model.t!r} {self.tree_time_unit} at step {self._n} is not "
+                    f"t0 + n dt = {self.t_tree(self._n)!r} {self.tree_time_unit}")
 
     def state_message(self, done: bool = False) -> dict[str, Any]:
         s = self.model.state
         return {
             "v": 1, "vehicle": self.name, "client_id": self.client.client_id, "seq": self.seq,
-            "t": float(self.model.t), "t_frame": self.t_nav(self._n), "step": self._n, "dt": self.dt,
+            "t": self.t_tree(self._n), "t_frame": self.t_nav(self._n), "step": self._n, "dt": self.dt,
             "frame": self.nav, "position": s.position.tolist(), "velocity": s.velocity.tolist(),
             "length_unit": "m", "time_unit": "s", "dtype": "float64", "setting": "plain", "done": bool(done),
             "wall_time": time.time(), "initial": self.initial, "frames": [self.nav, self.body],
@@ -544,7 +554,7 @@ class AircraftVehicle:
         if self._n > self._body_n:
             s = self.model.state
             try:
-                self.client.update(self.body, [self.model.t / self.k_tree], [s.position], [s.velocity],
+                self.client.update(self.body, [self.t_nav(self._n)], [s.position], [s.velocity],
                                    [s.q_body2nav])
             except errors.FrameError as exc:
                 self.log(f"[{self.name}] body update failed: {exc}")

@@ -7,7 +7,7 @@ from typing import Any
 
 import numpy as np
 
-from rfm_server.dynamics.body import NavKinematics, frame_kinematics
+from rfm_server.dynamics.kinematics import NavKinematics, frame_kinematics
 
 __all__ = ["handle_kinematics_request", "kinematics_from_reply"]
 

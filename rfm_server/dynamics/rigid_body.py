@@ -1,51 +1,13 @@
-"""Frame-aware dynamics: the RFM supplies the motion of the navigation frame (paper eqs. 13-21).
+"""The frame-aware 6-DOF rigid body: eqs. 13-21 integrated relative to any navigation frame.
 
-A dynamic model integrates a vehicle's state relative to a **navigation frame** ``n`` that may
-rotate and accelerate relative to an **inertial frame** ``i``. The RFM gives, from the frames'
-motion models (analytic where the model is analytic, the Hermite/slerp interpolant's own
-derivatives for sampled frames, never finite differences), the kinematics of ``n`` relative to
-``i`` (:func:`frame_kinematics`), and the model only computes its forces and moments. The
-equations below are the standard rigid-body equations in a rotating, accelerating frame; the
-paper's eqs. 13-21 are these equations with its notation (``docs/design.md``, "Frame-aware dynamics").
+:class:`RigidBody6DOF` integrates the equations of :mod:`rfm_server.dynamics.kinematics` with
+fixed-step RK4 in whatever frames it is given and can :meth:`~RigidBody6DOF.switch_frames`
+mid-run: its state is transformed through the tree and its equations do not change.
 
-Translation (eqs. 13, 15, 16). For a body at ``r`` with velocity ``v`` (both relative to ``n``,
-derivatives taken in ``n``, ``n`` axes)::
-
-    dv/dt|_n = F_n / m - a_app                                          (13, nav axes)
-    a_app    = a_ni + alpha_ni x r + omega_ni x (omega_ni x r) + 2 omega_ni x v      (15)
-               frame    Euler          centripetal                 Coriolis
-
-and in body axes (eq. 13 as printed) ``dv_b/dt|_b = F_b/m - R_n2b a_app - omega_bn x v_b``, the
-last term being eq. 16.
-
-Rotation (eqs. 14, 17-21). ``omega_bn`` is the body's angular velocity relative to ``n`` in body
-axes, ``omega_bi = omega_bn + R_n2b omega_ni`` (eqs. 19-21), ``H = I omega_bi`` (eq. 18), and
-Euler's equation ``I domega_bi/dt = M - omega_bi x H`` gives (eq. 14)::
-
-    domega_bn/dt|_b = I^-1 (M - omega_bi x H) - R_n2b alpha_ni + omega_bn x (R_n2b omega_ni)
-
-Attitude ``q_body2nav`` (scalar first, Hamilton, active, ``x_nav = R(q) x_body``):
-``dq/dt = 1/2 q ⊗ [0, omega_bn]``.
-
-:class:`RigidBody6DOF` integrates these with fixed-step RK4 in whatever frames it is given and
-can :meth:`~RigidBody6DOF.switch_frames` mid-run: its state is transformed through the tree and
-its equations do not change.
-
-Units. :func:`frame_kinematics` reports the navigation side in ``n``'s units (length, time) and
-the inertial side in ``i``'s. A :class:`RigidBody6DOF` has its own units (``length_unit``,
-``time_unit``, default m and s); its state, forces (mass * length / time^2), moments and inertia
-are in them whatever frames it flies in.
-
->>> from rfm_server.frames.motion import UniformMotion
->>> from rfm_server.frames.tree import FrameTree
->>> tree = FrameTree("eci")
->>> _ = tree.add("ecef", "eci", UniformMotion(angular_velocity=[0.0, 0.0, 7.2921159e-5]))
->>> kin = frame_kinematics(tree, "ecef", "eci", 0.0)
->>> kin.angular_velocity_nav.tolist()
-[0.0, 0.0, 7.2921159e-05]
->>> app = apparent_acceleration(kin, [6378137.0, 0.0, 0.0], [0.0, 0.0, 0.0])
->>> round(float(app.centripetal[0]), 6)  # -omega^2 R, m/s^2; subtracted: the outward centrifugal
--0.033916
+Units. A :class:`RigidBody6DOF` has its own units (``length_unit``, ``time_unit``, default m and
+s); its state, forces (mass * length / time^2), moments and inertia are in them whatever frames
+it flies in. Its time is tree time (tree time unit), kept as ``t_start + k * h`` from an integer
+step count ``k`` and never accumulated step by step.
 """
 
 from __future__ import annotations
@@ -56,20 +18,20 @@ from typing import Any, Callable
 
 import numpy as np
 
-from rfm_server.frames.errors import InvalidDefinitionError, InvalidMessageError
+from rfm_server.dynamics.kinematics import (
+    NavKinematics,
+    angular_acceleration_body,
+    apparent_acceleration,
+    frame_kinematics,
+    tree_transform,
+)
+from rfm_server.frames.checks import finite, vec3
+from rfm_server.frames.errors import InvalidDefinitionError
 from rfm_server.frames.motion import FrameState
 from rfm_server.frames.rotations import as_unit_quaternion, matrix_to_quat, quat_multiply, quat_to_matrix
-from rfm_server.frames.transforms import StateTransform
 from rfm_server.frames.units import length_unit_m, time_unit_s
 
 __all__ = [
-    "NavKinematics",
-    "ApparentAcceleration",
-    "frame_kinematics",
-    "apparent_acceleration",
-    "body_apparent_acceleration",
-    "translational_acceleration_body",
-    "angular_acceleration_body",
     "RigidBodyState",
     "ForceContext",
     "Trajectory",
@@ -83,217 +45,6 @@ _ZERO3 = np.zeros(3)
 _ZERO3.setflags(write=False)
 
 
-def _cross(a: np.ndarray, b: np.ndarray) -> np.ndarray:
-    """Cross product of two 3-vectors (faster than ``np.cross`` for one pair)."""
-    return np.array(
-        [a[1] * b[2] - a[2] * b[1], a[2] * b[0] - a[0] * b[2], a[0] * b[1] - a[1] * b[0]]
-    )
-
-
-def _vec3(x: Any, what: str) -> np.ndarray:
-    arr = np.asarray(x, dtype=np.float64)
-    if arr.shape != (3,):
-        raise InvalidDefinitionError(f"{what} must have 3 components, got shape {arr.shape}")
-    if not np.all(np.isfinite(arr)):
-        raise InvalidDefinitionError(f"{what} has non-finite components: {arr.tolist()}")
-    return arr
-
-
-# ============================================================================ kinematics
-@dataclass(frozen=True)
-class NavKinematics:
-    """Kinematics of a navigation frame ``n`` relative to an inertial frame ``i`` at time ``t``.
-
-    Every derivative is taken in ``i`` (for the angular acceleration it does not matter:
-    ``d omega/dt`` is the same seen from ``i`` or from ``n``). Fields ending in ``_nav`` are
-    expressed in ``n``'s axes and ``n``'s units (length, time); fields ending in ``_inertial``
-    in ``i``'s axes and units. Each vector has shape (3,).
-
-    Attributes
-    ----------
-    nav, inertial : str
-    t : float
-        Tree time (tree time unit).
-    R_nav2inertial : ndarray, shape (3, 3)
-        Rotates ``n`` axes into ``i`` axes.
-    position_nav, velocity_nav, acceleration_nav :
-        ``n``'s origin relative to ``i``'s: ``P_n^i``, its first and second derivative in ``i``
-        (``acceleration_nav`` is the frame-acceleration term of eq. 15).
-    angular_velocity_nav, angular_acceleration_nav :
-        ``omega_ni`` (rad per ``n`` time unit) and ``alpha_ni`` (rad per ``n`` time unit^2).
-    length_ratio : float
-        ``n``'s length unit in ``i``'s length units.
-    time_ratio : float
-        ``i``'s time unit in ``n``'s time units.
-    """
-
-    nav: str
-    inertial: str
-    t: float
-    R_nav2inertial: np.ndarray
-    position_nav: np.ndarray
-    velocity_nav: np.ndarray
-    acceleration_nav: np.ndarray
-    angular_velocity_nav: np.ndarray
-    angular_acceleration_nav: np.ndarray
-    position_inertial: np.ndarray
-    velocity_inertial: np.ndarray
-    acceleration_inertial: np.ndarray
-    angular_velocity_inertial: np.ndarray
-    angular_acceleration_inertial: np.ndarray
-    length_ratio: float = 1.0
-    time_ratio: float = 1.0
-
-    @classmethod
-    def from_transform(cls, T_nav2inertial: StateTransform, nav: str = "", inertial: str = "", t: float = 0.0) -> "NavKinematics":
-        """Read the kinematics off an order-3 ``T_nav2inertial`` (the tree's analytic transform)."""
-        if T_nav2inertial.order != 3:
-            raise ValueError(f"frame kinematics need an order-3 transform, got order {T_nav2inertial.order}")
-        s = FrameState.from_transform(T_nav2inertial)
-        M = T_nav2inertial.matrix
-        sx = T_nav2inertial.scale  # nav length unit in inertial length units
-        sv = float(np.sqrt(np.einsum("ij,ij->", M[3:6, 3:6], M[3:6, 3:6]) / 3.0))
-        k = sv / sx  # inertial time unit in nav time units: T_i / T_n
-        sa = sv * k
-        Rt = s.R.T
-        return cls(
-            nav=nav,
-            inertial=inertial,
-            t=float(t),
-            R_nav2inertial=s.R,
-            position_nav=Rt @ s.p / sx,
-            velocity_nav=Rt @ s.v / sv,
-            acceleration_nav=Rt @ s.a / sa,
-            angular_velocity_nav=Rt @ s.omega / k,
-            angular_acceleration_nav=Rt @ s.alpha / (k * k),
-            position_inertial=s.p,
-            velocity_inertial=s.v,
-            acceleration_inertial=s.a,
-            angular_velocity_inertial=s.omega,
-            angular_acceleration_inertial=s.alpha,
-            length_ratio=sx,
-            time_ratio=k,
-        )
-
-    def scaled(self, length_factor: float, time_factor: float) -> "NavKinematics":
-        """The same kinematics with the ``_nav`` fields in other units.
-
-        ``length_factor``: new length units per ``n`` length unit; ``time_factor``: new time
-        units per ``n`` time unit. The ``_inertial`` fields are unchanged.
-        """
-        lf, tf = float(length_factor), float(time_factor)
-        return NavKinematics(
-            self.nav,
-            self.inertial,
-            self.t,
-            self.R_nav2inertial,
-            self.position_nav * lf,
-            self.velocity_nav * (lf / tf),
-            self.acceleration_nav * (lf / (tf * tf)),
-            self.angular_velocity_nav / tf,
-            self.angular_acceleration_nav / (tf * tf),
-            self.position_inertial,
-            self.velocity_inertial,
-            self.acceleration_inertial,
-            self.angular_velocity_inertial,
-            self.angular_acceleration_inertial,
-            self.length_ratio / lf,
-            self.time_ratio * tf,
-        )
-
-
-def frame_kinematics(tree: Any, nav: str, inertial: str, t: float) -> NavKinematics:
-    """Kinematics of navigation frame ``nav`` relative to ``inertial`` at tree time ``t``.
-
-    Read off the tree's analytic order-3 transform ``T_nav2inertial`` (its blocks hold
-    ``R``, ``Rdot = [omega]x R`` and ``Rddot = ([alpha]x + [omega]x^2) R``, its offset
-    the position, velocity and acceleration of ``nav``'s origin), so the derivatives are those
-    of the frames' motion models. ``tree`` is a :class:`~rfm_server.frames.tree.FrameTree` or anything
-    with the same ``transform(target, source, t, order)`` method.
-
-    Raises the tree's errors unchanged: :class:`~rfm_server.frames.errors.UnknownFrameError`,
-    :class:`~rfm_server.frames.errors.NotConnectedError`, :class:`~rfm_server.frames.errors.ExtrapolationError`.
-    """
-    T = tree.transform(inertial, nav, t, order=3)
-    return NavKinematics.from_transform(T, nav, inertial, t)
-
-
-# ============================================================================ apparent accelerations
-@dataclass(frozen=True)
-class ApparentAcceleration:
-    """The terms of eq. 15 at one point, ``n`` axes and the units of the kinematics given.
-
-    ``total = frame + euler + centripetal + coriolis``; a body's acceleration seen in ``n`` is
-    ``F/m - total``.
-    """
-
-    frame: np.ndarray
-    euler: np.ndarray
-    centripetal: np.ndarray
-    coriolis: np.ndarray
-    total: np.ndarray
-
-
-def apparent_acceleration(kin: NavKinematics, r_nav, v_nav) -> ApparentAcceleration:
-    """Eq. 15: apparent acceleration of a point at ``r_nav`` moving at ``v_nav`` relative to ``n``.
-
-    ``r_nav``, ``v_nav``: shape (3,), ``n`` axes, in the units of ``kin``'s ``_nav`` fields.
-    ``frame = a_ni``, ``euler = alpha x r``, ``centripetal = omega x (omega x r)``,
-    ``coriolis = 2 omega x v``.
-    """
-    r = np.asarray(r_nav, dtype=np.float64)
-    v = np.asarray(v_nav, dtype=np.float64)
-    w = kin.angular_velocity_nav
-    frame = kin.acceleration_nav
-    euler = _cross(kin.angular_acceleration_nav, r)
-    centripetal = _cross(w, _cross(w, r))
-    coriolis = 2.0 * _cross(w, v)
-    return ApparentAcceleration(frame, euler, centripetal, coriolis, frame + euler + centripetal + coriolis)
-
-
-def body_apparent_acceleration(omega_bn_body, v_body) -> np.ndarray:
-    """Eq. 16: ``omega_bn x v_b``, the transport term of a velocity differentiated in body axes."""
-    return _cross(np.asarray(omega_bn_body, dtype=np.float64), np.asarray(v_body, dtype=np.float64))
-
-
-def translational_acceleration_body(
-    force_body, mass: float, R_nav2body, apparent_nav: ApparentAcceleration | np.ndarray, omega_bn_body, v_body
-) -> np.ndarray:
-    """Eq. 13 in body axes: ``dv_b/dt|_b = F_b/m - R_n2b a_app - omega_bn x v_b``.
-
-    ``v_body`` is the velocity relative to ``n`` expressed in body axes.
-    """
-    a_app = apparent_nav.total if isinstance(apparent_nav, ApparentAcceleration) else np.asarray(apparent_nav)
-    return (
-        np.asarray(force_body, dtype=np.float64) / mass
-        - np.asarray(R_nav2body) @ a_app
-        - body_apparent_acceleration(omega_bn_body, v_body)
-    )
-
-
-def angular_acceleration_body(
-    inertia: np.ndarray,
-    inertia_inv: np.ndarray,
-    moment_body,
-    omega_bn_body,
-    R_nav2body: np.ndarray,
-    kin: NavKinematics,
-) -> tuple[np.ndarray, np.ndarray]:
-    """Eqs. 14, 18-21: ``d omega_bn / dt`` in body axes, and ``omega_bi`` (body axes).
-
-    ``inertia`` (3, 3) about the centre of mass in body axes, ``inertia_inv`` its inverse,
-    ``moment_body`` (3,) about the centre of mass; the units those of ``kin``.
-    """
-    w_bn = np.asarray(omega_bn_body, dtype=np.float64)
-    w_ni_b = R_nav2body @ kin.angular_velocity_nav  # eq. 20
-    w_bi = w_bn + w_ni_b  # eq. 19
-    H = inertia @ w_bi  # eq. 18
-    dw_bi = inertia_inv @ (np.asarray(moment_body, dtype=np.float64) - _cross(w_bi, H))
-    dw_bn = dw_bi - R_nav2body @ kin.angular_acceleration_nav + _cross(w_bn, w_ni_b)
-    return dw_bn, w_bi
-
-
-# ============================================================================ 6-DOF model
 @dataclass
 class RigidBodyState:
     """State of a rigid body relative to a navigation frame, in the model's units.
@@ -496,19 +247,22 @@ class RigidBody6DOF:
         self._length_m = length_unit_m(length_unit)
         self._time_s = time_unit_s(time_unit)
         self.length_unit, self.time_unit = length_unit, time_unit
-        self.t = float(t0)
+        # tree time t = _t_start + _k * _h: an integer step count, never t += h
+        self._t_start = finite(t0, "t0")
+        self._k = 0
+        self._h = 0.0
         self._y = np.concatenate(
             [
-                _vec3(position, "position"),
-                _vec3(velocity, "velocity"),
+                vec3(position, "position"),
+                vec3(velocity, "velocity"),
                 as_unit_quaternion(q_body2nav, "q_body2nav"),
-                _vec3(omega_body, "omega_body"),
+                vec3(omega_body, "omega_body"),
             ]
         )
         self.nav = nav
         self.inertial = inertial
         # validate at the edge: both frames known and linked, at the initial time
-        self.kinematics(self.t)
+        self.kinematics(self._t_start)
         self.stages = 0  # number of derivative evaluations (each asks the tree once for n's kinematics)
 
     # ------------------------------------------------------------------ units
@@ -522,6 +276,11 @@ class RigidBody6DOF:
         return time_unit_s(self.tree.time_unit) / self._time_s
 
     # ------------------------------------------------------------------ state
+    @property
+    def t(self) -> float:
+        """Current tree time (tree time unit): the start time plus the step count times the step."""
+        return self._t_start + self._k * self._h
+
     @property
     def state(self) -> RigidBodyState:
         y = self._y
@@ -537,7 +296,7 @@ class RigidBody6DOF:
     def _express(self, frame: str, t: float, r, v, R_b2n) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
         """Position, velocity (model units), ``R_body2frame`` of the body in ``frame``, and the
         angular velocity of nav relative to ``frame`` (``frame`` axes, rad per model time unit)."""
-        T = self.tree.transform(frame, self.nav, t, order=2)
+        T = tree_transform(self.tree, frame, self.nav, t, 2)
         lf_n, tf_n = self._factors(self.nav)
         lf_f, tf_f = self._factors(frame)
         x = T.apply(np.concatenate([r / lf_n, v * (tf_n / lf_n)]))
@@ -570,7 +329,9 @@ class RigidBody6DOF:
         kin = self.kinematics(t)
         app = apparent_acceleration(kin, r, v)  # eq. 15
         F, M = self.forces(ForceContext(t, self, r, v, R_b2n, w, kin))
-        dv = R_b2n @ (np.asarray(F, dtype=np.float64) / self.mass) - app.total  # eq. 13, nav axes
+        F = _force_output(F, "forces.force", t)
+        M = _force_output(M, "forces.moment", t)
+        dv = R_b2n @ (F / self.mass) - app.total  # eq. 13, nav axes
         dw, _ = angular_acceleration_body(self.inertia, self.inertia_inv, M, w, R_b2n.T, kin)  # eq. 14
         dq = 0.5 * quat_multiply(q, np.array([0.0, w[0], w[1], w[2]]))
         out = np.empty(13)
@@ -584,21 +345,39 @@ class RigidBody6DOF:
     def step(self, dt: float) -> None:
         """Advance by ``dt`` (tree time unit) with one classical RK4 step.
 
+        Successive steps of the same ``dt`` keep the time as ``t_start + k dt`` (integer ``k``);
+        a step of another size starts a new count from the current time.
+
         Atomic: if the tree refuses a stage (for example an
-        :class:`~rfm_server.frames.errors.ExtrapolationError` beyond a sampled frame's window) the
-        error propagates and the state is left at the start of the step.
+        :class:`~rfm_server.frames.errors.ExtrapolationError` beyond a sampled frame's window) or
+        the force model returns a non-finite value, the error propagates and the state is left
+        at the start of the step.
+
+        Raises
+        ------
+        InvalidDefinitionError
+            ``dt`` not finite and > 0 (field ``dt``), or a non-finite force or moment.
         """
-        t, y, h = self.t, self._y, float(dt)
+        h = _positive(dt, "dt")
+        if h != self._h:
+            self._t_start, self._k, self._h = self.t, 0, h
+        self._rk4(self.t, h, self._t_start + (self._k + 1) * h)
+        self._k += 1
+
+    def _rk4(self, t: float, h: float, t_next: float) -> None:
+        """One RK4 step of size ``h`` from tree time ``t``; the last stage is at ``t_next``
+        (``t + h`` as the caller's time line has it). Sets the state, not the time."""
+        y = self._y
         f = self.derivative
+        t_mid = t + 0.5 * h
         k1 = f(t, y)
-        k2 = f(t + 0.5 * h, y + (0.5 * h) * k1)
-        k3 = f(t + 0.5 * h, y + (0.5 * h) * k2)
-        k4 = f(t + h, y + h * k3)
+        k2 = f(t_mid, y + (0.5 * h) * k1)
+        k3 = f(t_mid, y + (0.5 * h) * k2)
+        k4 = f(t_next, y + h * k3)
         y_new = y + (h / 6.0) * (k1 + 2.0 * k2 + 2.0 * k3 + k4)
         q = y_new[6:10]
         y_new[6:10] = q / math.sqrt(float(np.dot(q, q)))
         self._y = y_new
-        self.t = t + h
 
     def run(
         self,
@@ -609,17 +388,51 @@ class RigidBody6DOF:
     ) -> Trajectory:
         """Integrate for ``duration`` (tree time unit) in fixed steps of ``dt``.
 
-        The last step is shortened to end exactly at ``t0 + duration``. Records the initial
-        state and every ``record_every``-th step (and the last). ``on_step(body)`` is called after
-        every step (it may call :meth:`switch_frames`).
+        Step ``k`` ends at ``t0 + k dt`` (``t0`` the time at the call, ``k`` an integer); the
+        last step is shortened to ``duration - (n - 1) dt`` and ends exactly at
+        ``t0 + duration``. Records the initial state and every ``record_every``-th step (and the
+        last). ``on_step(body)`` is called after every step (it may call :meth:`switch_frames`).
+
+        Parameters
+        ----------
+        duration : float
+            Finite, >= 0, tree time unit.
+        dt : float
+            Finite, > 0, tree time unit.
+        record_every : int
+            >= 1.
+
+        Returns
+        -------
+        Trajectory
+
+        Raises
+        ------
+        InvalidDefinitionError
+            A non-finite or out-of-range ``duration``, ``dt`` or ``record_every`` (its field
+            named); the errors of :meth:`step`.
         """
-        if not (dt > 0.0 and math.isfinite(dt)):
-            raise InvalidDefinitionError(f"dt must be finite and > 0, got {dt!r}")
-        n_steps = max(0, int(math.ceil(duration / dt - 1e-9)))
-        t_end = self.t + duration
-        rows: list[tuple[float, np.ndarray, str]] = [(self.t, self._y.copy(), self.nav)]
+        dt = _positive(dt, "dt")
+        duration = finite(duration, "duration")
+        if duration < 0.0:
+            raise InvalidDefinitionError(f"duration must be >= 0, got {duration!r}", field="duration")
+        if isinstance(record_every, bool) or int(record_every) != record_every or record_every < 1:
+            raise InvalidDefinitionError(f"record_every must be an integer >= 1, got {record_every!r}",
+                                         field="record_every")
+        n_steps = int(math.ceil(duration / dt - 1e-9)) if duration > 0.0 else 0
+        h_last = duration - (n_steps - 1) * dt
+        t0 = self.t
+        t_end = t0 + duration
+        if n_steps and abs(h_last - dt) <= 1e-9 * dt:
+            h_last = dt  # the duration is a whole number of steps
+        rows: list[tuple[float, np.ndarray, str]] = [(t0, self._y.copy(), self.nav)]
         for k in range(1, n_steps + 1):
-            self.step(dt if k < n_steps else t_end - self.t)
+            if k < n_steps or h_last == dt:
+                self.step(dt)
+            else:
+                t = self.t
+                self._rk4(t, h_last, t_end)
+                self._t_start, self._k, self._h = t_end, 0, h_last
             if on_step is not None:
                 on_step(self)
             if k % record_every == 0 or k == n_steps:
@@ -635,10 +448,20 @@ class RigidBody6DOF:
 
         The state is transformed through the tree (position, velocity, attitude, angular
         velocity relative to the new navigation frame); the equations of motion do not change.
-        ``t``, when given, must be the model's current time.
+        ``t``, when given, must be the model's current time (tree time unit).
+
+        Raises
+        ------
+        InvalidDefinitionError
+            ``t`` not finite or not the current time (field ``t``).
+        UnknownFrameError, NotConnectedError, ExtrapolationError
+            From the tree, for the new pair; the body is then left untouched.
         """
-        if t is not None and abs(float(t) - self.t) > 1e-9 * max(1.0, abs(self.t)):
-            raise InvalidDefinitionError(f"switch_frames at t={t!r} but the body is at t={self.t!r}")
+        if t is not None:
+            t_req = finite(t, "t")
+            if abs(t_req - self.t) > 1e-9 * max(1.0, abs(self.t)):
+                raise InvalidDefinitionError(f"switch_frames at t={t_req!r} but the body is at t={self.t!r}",
+                                             field="t")
         new_nav = self.nav if nav is None else nav
         new_inertial = self.inertial if inertial is None else inertial
         # check the new pair first, so that a refusal leaves the body untouched
@@ -648,3 +471,21 @@ class RigidBody6DOF:
             self._y = np.concatenate([s.position, s.velocity, s.q_body2nav, s.omega_body])
             self.nav = new_nav
         self.inertial = new_inertial
+
+
+def _positive(value: Any, what: str) -> float:
+    """``value`` as a finite float > 0, or :class:`InvalidDefinitionError` naming ``what``."""
+    x = finite(value, what)
+    if x <= 0.0:
+        raise InvalidDefinitionError(f"{what} must be > 0, got {x!r}", field=what)
+    return x
+
+
+def _force_output(value: Any, what: str, t: float) -> np.ndarray:
+    """A force model's force or moment as a finite float64 (3,) array; refuses NaN and inf
+    naming the quantity, the value and the tree time."""
+    arr = np.asarray(value, dtype=np.float64)
+    if arr.shape != (3,) or not np.all(np.isfinite(arr)):
+        raise InvalidDefinitionError(
+            f"the force model returned {what} = {arr.tolist()} at t={t!r}: need 3 finite components", field=what)
+    return arr
