@@ -19,8 +19,8 @@ The numerics (critical levels, exact splits and jumps, eqs. 22-25) live in
   owner (the client that asked for the frame) may move or release it.
 - :func:`handle_intermediate_request`: the pure handler of one ``intermediate_request`` message
   (``schemas/intermediate_request.json``) returning an ``intermediate_reply`` map;
-  :func:`install` plugs it into a running :class:`rfm_server.service.RfmService` (publication of
-  the frame events, snapshot).
+  :class:`rfm_server.protocol.handlers.FrameService` calls it and adds the frame events and the
+  snapshot.
 
 Times are in the **navigation frame's time unit** (the IF's parent) inside the motion model,
 as for every motion model; the wire carries tree times, converted by the handler.
@@ -47,7 +47,7 @@ from rfm_server.precision.levels import auto_levels
 __all__ = [
     "IntermediateFrameManager",
     "handle_intermediate_request",
-    "install",
+    "frame_dict",
     "PUBLISHED_SEGMENTS",
 ]
 
@@ -89,7 +89,8 @@ class IntermediateFrameManager:
             raise InvalidDefinitionError(f"frame {name!r} is not an intermediate frame (its motion is {getattr(m, 'kind', None)!r})")
         return m
 
-    def _free_name(self, vehicle: str) -> str:
+    def free_name(self, vehicle: str) -> str:
+        """The first name ``<vehicle>/if<k>`` not taken in the tree."""
         k = 0
         while True:
             name = self.name_format.format(vehicle=vehicle, k=k)
@@ -150,7 +151,7 @@ class IntermediateFrameManager:
                     f.stale = False
                 return name
             if name is None:
-                name = self._free_name(vehicle)
+                name = self.free_name(vehicle)
             self.tree.add(name, parent, motion, owner=owner, metadata={"intermediate_of": vehicle})
             return name
 
@@ -264,11 +265,13 @@ def handle_intermediate_request(tree: FrameTree, manager: IntermediateFrameManag
     reply["segments"] = len(m)
     reply["topology_version"] = tree.topology_version
     if op == "create":
-        reply["frame"] = _frame_dict(tree, name)
+        reply["frame"] = frame_dict(tree, name)
     return reply
 
 
-def _frame_dict(tree: FrameTree, name: str, last: int | None = None) -> dict[str, Any]:
+def frame_dict(tree: FrameTree, name: str, last: int | None = None) -> dict[str, Any]:
+    """The ``frame`` map of ``name`` as events and replies carry it: its definition, ``stale``
+    and ``depth``; an intermediate frame's motion cut to its newest ``last`` segments."""
     d = tree.frame_to_dict(name)
     f = tree.frame(name)
     if last is not None and isinstance(f.motion, IntermediateMotion):
@@ -276,42 +279,3 @@ def _frame_dict(tree: FrameTree, name: str, last: int | None = None) -> dict[str
     d["stale"] = f.stale
     d["depth"] = f.depth
     return d
-
-
-# ---------------------------------------------------------------------- service adapter
-def install(service: Any, max_segments: int | None = DEFAULT_MAX_SEGMENTS) -> IntermediateFrameManager:
-    """Serve ``<prefix>/intermediate`` on an :class:`~rfm_server.service.RfmService`.
-
-    Sets ``service.intermediate_handler``; under the service lock it answers the request,
-    persists creations and releases before replying (like definitions), marks the snapshot dirty
-    after jumps, and publishes ``defined`` / ``updated`` (motion = the newest
-    :data:`PUBLISHED_SEGMENTS` segments) / ``removed`` frame events.
-    """
-    manager = IntermediateFrameManager(service.tree, max_segments=max_segments)
-
-    def handler(svc: Any, msg: dict[str, Any]) -> dict[str, Any]:
-        with svc.lock:
-            if manager.tree is not svc.tree:  # the service swapped its tree (reload)
-                manager.tree = svc.tree
-            tree = svc.tree
-            reply = handle_intermediate_request(tree, manager, msg, msg.get("client_id"))
-            op, name = reply["op"], reply["name"]
-            if op == "create":
-                svc._persist()
-                svc._publish("defined", name, frame=_frame_dict(tree, name, PUBLISHED_SEGMENTS), stale=False,
-                             global_frame=tree.global_frame)
-            elif op == "jump":
-                if reply.get("changed"):
-                    m = manager.motion(name)
-                    svc._dirty = True
-                    svc._publish("updated", name, motion=m.to_dict(last=PUBLISHED_SEGMENTS),
-                                 stale=tree.frame(name).stale)
-            else:
-                svc._persist()
-                for n in reversed(reply.get("removed", [name])):
-                    svc._publish("removed", n, frame=None, stale=False, global_frame=tree.global_frame)
-            reply.pop("removed", None)
-            return reply
-
-    service.intermediate_handler = handler
-    return manager

@@ -1,0 +1,789 @@
+"""The protocol's rules, pure: one request in, one reply plus the frame events to publish out.
+
+:class:`FrameService` holds everything the RFM server decides with: the
+:class:`~rfm_server.frames.tree.FrameTree`, the
+:class:`~rfm_server.protocol.intermediate.IntermediateFrameManager`, the server id, the event
+sequence counter, the set of live clients, the stale policy, the limits, a clock and a snapshot
+store. It imports no network code, opens no file and starts no thread; the daemon
+(:mod:`rfm_server.service`) is a zenoh adapter around it, and the tests drive it in-process with
+a fake clock and a memory store.
+
+Every handler returns a :class:`Result`: the reply map (or the ``error_reply`` map when the
+request is refused), the ``frame_definition`` events to publish on ``P/frames/<name>`` (``seq``
+already assigned, in order), whether the snapshot was written before the reply, and the log
+records the daemon writes. A :class:`~rfm_server.frames.errors.FrameError` raised by a rule is
+the refusal; any other exception is mapped once by
+:func:`~rfm_server.frames.errors.as_frame_error` to an ``InternalError``.
+
+Event order. ``seq`` is assigned under :attr:`FrameService.lock`; a caller that publishes the
+events of a request of a kind in :data:`EVENT_KINDS` (and of updates and liveliness changes)
+holds that lock across the call and the publication, so publication order is ``seq`` order.
+Read-only kinds return no events and may be called without it.
+
+Persistence. A change of the tree's definitions (define, upsert, redefine, remove, intermediate
+create and release) is one transaction: the frames it touches are captured as they were, the
+change is applied, the snapshot is written through the store, and on ``OSError`` the captured
+frames are restored and the request is refused with an ``InternalError`` naming the snapshot.
+Motion updates and jumps only mark the state :attr:`~FrameService.dirty`; the daemon writes
+those snapshots in the background.
+"""
+
+from __future__ import annotations
+
+import logging
+import threading
+import time
+import traceback
+from collections import deque
+from dataclasses import dataclass, field
+from typing import Any, Callable, Iterable, Protocol
+
+import numpy as np
+
+from rfm_server.frames import errors
+from rfm_server.frames.motion import motion_from_dict
+from rfm_server.frames.tree import FrameTree
+from rfm_server.protocol import codec
+from rfm_server.protocol.intermediate import (
+    PUBLISHED_SEGMENTS,
+    IntermediateFrameManager,
+    frame_dict,
+    handle_intermediate_request,
+)
+from rfm_server.protocol.kinematics import handle_kinematics_request
+
+__all__ = [
+    "FrameService",
+    "Result",
+    "RequestStats",
+    "SnapshotStore",
+    "MemoryStore",
+    "REQUEST_KINDS",
+    "EVENT_KINDS",
+    "SERVICE_VERSION",
+    "STALE_POLICIES",
+    "tree_from_snapshot",
+]
+
+SERVICE_VERSION = "0.1.0"
+
+#: the queryable request kinds, each decoded with the schema ``<kind>_request``
+REQUEST_KINDS = ("define", "transform", "path", "list", "status", "intermediate", "kinematics")
+#: the request kinds whose handlers may return frame events
+EVENT_KINDS = frozenset({"define", "intermediate"})
+STALE_POLICIES = ("answer", "refuse")
+
+
+class SnapshotStore(Protocol):
+    """Where the snapshot goes: ``save(data)`` writes the whole map or raises ``OSError``.
+
+    ``where`` (optional) names the place for messages and the status reply, e.g. a path.
+    """
+
+    def save(self, data: dict[str, Any]) -> None: ...
+
+
+class MemoryStore:
+    """A snapshot store in memory: ``saved`` holds every map saved, the last one last."""
+
+    where = "<memory>"
+
+    def __init__(self) -> None:
+        self.saved: list[dict[str, Any]] = []
+
+    @property
+    def last(self) -> dict[str, Any] | None:
+        """The newest snapshot saved, or None."""
+        return self.saved[-1] if self.saved else None
+
+    def save(self, data: dict[str, Any]) -> None:
+        """Keep ``data`` (a snapshot map)."""
+        self.saved.append(data)
+
+
+@dataclass
+class Result:
+    """What one handler decided.
+
+    Attributes
+    ----------
+    reply : dict or None
+        The reply map; the ``error_reply`` map when ``error`` is set; None for an accepted
+        update or liveliness change (no reply channel).
+    events : list of dict
+        ``frame_definition`` maps to publish, each on ``P/frames/<event["name"]>``, in order.
+    error : FrameError or None
+        The refusal, if the request was refused.
+    request : dict or None
+        The decoded request (None if it did not decode), for the log.
+    persisted : bool
+        The snapshot was written before this reply.
+    dirty : bool
+        The tree changed without a snapshot being written (motion updates, jumps).
+    refused_to : str or None
+        For a refused update: the client to send the ``error_reply`` to (``P/refused/<id>``).
+    replies : list of (str, dict)
+        For the late-joiners' frames query: ``(frame name, frame_definition)`` per match.
+    log : list of (int, str, dict)
+        ``(level, event, fields)`` records for the daemon's log.
+    """
+
+    reply: dict[str, Any] | None = None
+    events: list[dict[str, Any]] = field(default_factory=list)
+    error: errors.FrameError | None = None
+    request: dict[str, Any] | None = None
+    persisted: bool = False
+    dirty: bool = False
+    refused_to: str | None = None
+    replies: list[tuple[str, dict[str, Any]]] = field(default_factory=list)
+    log: list[tuple[int, str, dict[str, Any]]] = field(default_factory=list)
+
+    @property
+    def ok(self) -> bool:
+        """True if the request was accepted."""
+        return self.error is None
+
+
+class RequestStats:
+    """Counters and latencies of the requests served (``status_reply``'s figures).
+
+    Parameters
+    ----------
+    window : int
+        Latencies kept per request kind (the newest ones).
+    """
+
+    def __init__(self, window: int = 4096) -> None:
+        self.requests: dict[str, int] = {}
+        self.errors: dict[str, int] = {}
+        self.latency: dict[str, deque[float]] = {}
+        self.updates_applied = 0
+        self.window = window
+        self.lock = threading.Lock()
+
+    def served(self, kind: str, dt_us: float) -> None:
+        """Count one request of ``kind`` answered in ``dt_us`` microseconds."""
+        with self.lock:
+            self.requests[kind] = self.requests.get(kind, 0) + 1
+            q = self.latency.get(kind)
+            if q is None:
+                q = self.latency[kind] = deque(maxlen=self.window)
+            q.append(dt_us)
+
+    def error(self, name: str) -> None:
+        """Count one refusal with the error class ``name``."""
+        with self.lock:
+            self.errors[name] = self.errors.get(name, 0) + 1
+
+    def counts(self) -> tuple[dict[str, int], dict[str, int]]:
+        """Copies of (requests served by kind, errors by class name)."""
+        with self.lock:
+            return dict(self.requests), dict(self.errors)
+
+    def percentiles(self) -> dict[str, dict[str, float]]:
+        """p50, p90, p99, max and count of the kept latencies (microseconds), by kind."""
+        with self.lock:
+            items = [(k, np.asarray(v)) for k, v in self.latency.items() if v]
+        out = {}
+        for k, a in items:
+            p50, p90, p99 = np.percentile(a, [50, 90, 99])
+            out[k] = {"p50": float(p50), "p90": float(p90), "p99": float(p99), "max": float(a.max()),
+                      "n": float(a.size)}
+        return out
+
+
+def tree_from_snapshot(data: dict[str, Any]) -> FrameTree:
+    """The tree of a snapshot map (as written by :meth:`FrameService.snapshot_data`), stale
+    flags included.
+
+    Raises
+    ------
+    FrameError
+        A snapshot whose frames cannot be rebuilt (unknown parents, invalid motions).
+    """
+    try:
+        root, frames = data["root"], data["frames"]
+    except (KeyError, TypeError):
+        raise errors.InvalidMessageError("the snapshot has no 'root' and 'frames'", "<snapshot>") from None
+    tree = FrameTree.from_dicts(root, frames)
+    for d in frames:
+        if d.get("stale"):
+            tree.set_stale(d["name"], True)
+    return tree
+
+
+def _same_definition(tree: FrameTree, name: str, fd: dict[str, Any]) -> bool:
+    """True if the ``frame`` map ``fd`` describes frame ``name`` exactly as it is defined."""
+    f = tree.frame(name)
+    if f.parent != fd.get("parent"):
+        return False
+    par = tree.frame(f.parent) if f.parent is not None else None
+    lu = fd.get("length_unit") or (par.length_unit if par else f.length_unit)
+    tu = fd.get("time_unit") or (par.time_unit if par else f.time_unit)
+    if (lu, tu) != (f.length_unit, f.time_unit):
+        return False
+    if (fd.get("metadata") or {}) != f.metadata:
+        return False
+    try:
+        return f.motion == motion_from_dict(fd["motion"])
+    except errors.FrameError:
+        return False
+
+
+class FrameService:
+    """The RFM server's state and rules, without the network.
+
+    Parameters
+    ----------
+    tree : FrameTree
+        The authoritative tree (this object owns it from now on).
+    server_id : str
+        This server instance's id (carried by every event).
+    prefix : str
+        The key-expression prefix (only for messages naming keys, e.g. ``P/update/<name>``).
+    stale_policy : {"answer", "refuse"}
+        Queries through stale frames: answered and flagged, or refused with ``StaleFrameError``.
+    limits : codec.Limits
+        Message size limits applied when decoding.
+    clock : callable
+        Wall-clock seconds (``time.time`` by default); tests pass a fake one.
+    store : SnapshotStore or None
+        Where snapshots go; None: nothing is persisted (``persisted`` is false in replies).
+
+    Raises
+    ------
+    InvalidMessageError
+        An unknown stale policy (field ``stale_policy``).
+    """
+
+    def __init__(self, tree: FrameTree, server_id: str, *, prefix: str = "rfm", stale_policy: str = "answer",
+                 limits: codec.Limits | None = None, clock: Callable[[], float] = time.time,
+                 store: SnapshotStore | None = None) -> None:
+        if stale_policy not in STALE_POLICIES:
+            raise errors.InvalidMessageError(
+                f"stale_policy must be 'answer' or 'refuse', got {stale_policy!r}", "stale_policy")
+        self.tree = tree
+        self.server_id = server_id
+        self.prefix = prefix.rstrip("/")
+        self.stale_policy = stale_policy
+        self.limits = limits if limits is not None else codec.Limits()
+        self.clock = clock
+        self.store = store
+        self.intermediate = IntermediateFrameManager(tree)
+        self.stats = RequestStats()
+        self.started_s = clock()
+        #: held across a handler call and the publication of its events (seq order)
+        self.lock = threading.RLock()
+        self.alive: set[str] = set()
+        self.seq = 0
+        #: the tree changed since the last snapshot
+        self.dirty = False
+        self._handlers: dict[str, Callable[[dict[str, Any]], Result]] = {
+            "define": self.define, "transform": self.transform, "path": self.path, "list": self.list,
+            "status": self.status, "intermediate": self.intermediate_request, "kinematics": self.kinematics,
+        }
+
+    # ------------------------------------------------------------------ entry points
+    def request(self, kind: str, payload: bytes | None) -> Result:
+        """Decode ``payload`` as a ``<kind>_request`` and answer it (:meth:`handle`).
+
+        Parameters
+        ----------
+        kind : str
+            One of :data:`REQUEST_KINDS`.
+        payload : bytes or None
+            The query's msgpack payload; empty or None is a bare ``{"v": 1}``.
+
+        Returns
+        -------
+        Result
+            The reply, or the ``error_reply`` of an undecodable or invalid request.
+        """
+        try:
+            msg = codec.decode(payload, f"{kind}_request", self.limits)
+        except Exception as exc:  # noqa: BLE001 -- every failure becomes the one error reply
+            return self._refused(kind, exc, None)
+        return self.handle(kind, msg)
+
+    def handle(self, kind: str, msg: dict[str, Any]) -> Result:
+        """Answer one decoded, schema-validated request of ``kind``.
+
+        Returns
+        -------
+        Result
+            The reply and events; a refusal is a result with ``error`` and the ``error_reply``
+            map (never an exception).
+        """
+        try:
+            fn = self._handlers[kind]
+        except KeyError:
+            return self._refused(kind, errors.InvalidMessageError(
+                f"unknown request kind {kind!r}; known: {', '.join(REQUEST_KINDS)}", "<kind>"), msg)
+        try:
+            result = fn(msg)
+        except Exception as exc:  # noqa: BLE001 -- every failure becomes the one error reply
+            return self._refused(kind, exc, msg)
+        result.request = msg
+        return result
+
+    def _refused(self, kind: str, exc: BaseException, msg: dict[str, Any] | None) -> Result:
+        err = errors.as_frame_error(exc, kind)
+        self.stats.error(err.name)
+        out = Result(codec.error_to_wire(err), error=err, request=msg)
+        if not isinstance(exc, errors.FrameError):
+            out.log.append((logging.ERROR, "internal_error", {
+                "request": kind, "error": str(exc), "type": type(exc).__name__,
+                "traceback": "".join(traceback.format_exception(exc))}))
+        return out
+
+    # ------------------------------------------------------------------ events and frames
+    def _event(self, event: str, name: str, **extra: Any) -> dict[str, Any]:
+        """One ``frame_definition`` event with the next ``seq`` (caller holds the lock)."""
+        self.seq += 1
+        msg: dict[str, Any] = {"v": 1, "event": event, "name": name, "seq": self.seq, "server_id": self.server_id,
+                               "topology_version": self.tree.topology_version}
+        msg.update(extra)
+        return msg
+
+    def frame_dict(self, name: str) -> dict[str, Any]:
+        """The ``frame`` map of ``name`` with its ``stale`` flag and ``depth``."""
+        return frame_dict(self.tree, name)
+
+    def _stale_on(self, frames: list[Any]) -> list[str]:
+        stale = [f.name for f in frames if f.stale]
+        if stale and self.stale_policy == "refuse":
+            owners = sorted({str(self.tree.frame(n).owner) for n in stale})
+            raise errors.StaleFrameError(
+                f"frames {stale} on the path are stale (owner(s) {owners} gone); "
+                "this server refuses stale frames (--stale-policy refuse)")
+        return stale
+
+    def _owned(self, name: str, cid: str | None, what: str) -> Any:
+        f = self.tree.frame(name)
+        if f.owner != cid:
+            raise errors.NotOwnerError(
+                f"client {cid!r} cannot {what} frame {name!r}: it is owned by "
+                f"{'the server configuration' if f.owner is None else repr(f.owner)}", "client_id")
+        return f
+
+    # ------------------------------------------------------------------ persistence
+    @property
+    def snapshot_where(self) -> str | None:
+        """The store's name for messages (its path for a file store), or None without a store."""
+        if self.store is None:
+            return None
+        return str(getattr(self.store, "where", None) or type(self.store).__name__)
+
+    def snapshot_data(self) -> dict[str, Any]:
+        """The snapshot map: root, every frame (with its stale flag), server id, time saved."""
+        frames = []
+        for d in self.tree.to_dicts():
+            d["stale"] = self.tree.frame(d["name"]).stale
+            frames.append(d)
+        return {"v": 1, "kind": "rfm-snapshot", "server_id": self.server_id, "saved_at": self.clock(),
+                "root": self.tree.root_dict(), "frames": frames}
+
+    def persist(self) -> bool:
+        """Write the snapshot now (no-op without a store); returns whether one was written.
+
+        Raises
+        ------
+        OSError
+            The store could not write it (the state stays dirty).
+        """
+        with self.lock:
+            if self.store is None:
+                return False
+            self.store.save(self.snapshot_data())
+            self.dirty = False
+            return True
+
+    def persist_if_dirty(self) -> bool:
+        """Write the snapshot if the tree changed since the last one (the daemon's periodic
+        call); returns whether one was written. Raises ``OSError`` like :meth:`persist`."""
+        with self.lock:
+            if not self.dirty:
+                return False
+            return self.persist()
+
+    def _capture(self, names: Iterable[str]) -> dict[str, list[dict[str, Any]] | None]:
+        """The frames at and below each of ``names`` as they are (None: no such frame)."""
+        out: dict[str, list[dict[str, Any]] | None] = {}
+        for n in names:
+            if n not in self.tree:
+                out[n] = None
+                continue
+            dicts = []
+            for m in self.tree.subtree(n):
+                d = self.tree.frame_to_dict(m)
+                d["stale"] = self.tree.frame(m).stale
+                dicts.append(d)
+            out[n] = dicts
+        return out
+
+    def _restore(self, before: dict[str, list[dict[str, Any]] | None]) -> None:
+        """Put the captured frames back as they were."""
+        for n, dicts in before.items():
+            if n in self.tree:
+                self.tree.remove(n, recursive=True)
+            for d in dicts or ():
+                self.tree.add_from_dict(d)
+                self.tree.set_stale(d["name"], d["stale"])
+
+    def _transaction(self, op: str, name: str, touched: list[str], apply: Callable[[], Any]) -> Any:
+        """Apply a change of the definitions and persist it; undo it if persisting fails.
+
+        Returns
+        -------
+        Any
+            What ``apply`` returned.
+
+        Raises
+        ------
+        InternalError
+            The snapshot could not be written; the frames ``touched`` are as before the change.
+        """
+        before = self._capture(touched) if self.store is not None else {}
+        out = apply()
+        try:
+            self.persist()
+        except OSError as exc:
+            self._restore(before)
+            raise errors.InternalError(
+                f"could not write the snapshot {self.snapshot_where!r} ({exc}); the {op} of {name!r} was undone"
+            ) from None
+        return out
+
+    # ------------------------------------------------------------------ requests
+    def define(self, msg: dict[str, Any]) -> Result:
+        """``define_request``: define, upsert, redefine or remove a frame owned by ``client_id``.
+
+        Raises
+        ------
+        DuplicateFrameError
+            ``define`` of a name already taken by another definition.
+        NotOwnerError
+            A change of a frame the client does not own (field ``client_id``).
+        InvalidDefinitionError, InvalidMessageError
+            A definition without parent or motion, a redefine naming neither.
+        InternalError
+            The snapshot could not be written (the change was undone).
+        """
+        op, cid = msg["op"], msg["client_id"]
+        with self.lock:
+            tree = self.tree
+            if op in ("define", "upsert"):
+                fd = msg["frame"]
+                name = fd["name"]
+                if fd.get("parent") is None:
+                    raise errors.InvalidDefinitionError(
+                        f"frame {name!r} needs a definition frame (parent); only the root has none", "frame.parent")
+                if fd.get("motion") is None:
+                    raise errors.InvalidDefinitionError(f"frame {name!r} needs a motion", "frame.motion")
+                if name in tree:
+                    f = tree.frame(name)
+                    if f.owner == cid and _same_definition(tree, name, fd):
+                        return self._same_again(op, name)
+                    if op == "define":
+                        raise errors.DuplicateFrameError(
+                            f"frame {name!r} already exists (parent {f.parent!r}, owner {f.owner!r}); "
+                            "its owner may redefine it with op 'redefine' or 'upsert'", "frame.name")
+                    self._owned(name, cid, "replace")
+                    event = "redefined"
+
+                    def apply() -> None:
+                        tree.redefine(name, motion=motion_from_dict(fd["motion"]), parent=fd["parent"],
+                                      length_unit=fd.get("length_unit"), time_unit=fd.get("time_unit"))
+                        f.metadata = dict(fd.get("metadata") or {})
+                        f.stale = False
+                else:
+                    event = "defined"
+
+                    def apply() -> None:
+                        tree.add(name, fd["parent"], motion_from_dict(fd["motion"]), fd.get("length_unit"),
+                                 fd.get("time_unit"), owner=cid, metadata=fd.get("metadata"))
+            elif op == "redefine":
+                name = msg["name"]
+                self._owned(name, cid, "redefine")
+                if "motion" not in msg and "parent" not in msg:
+                    raise errors.InvalidMessageError(
+                        f"redefine of {name!r} names neither a motion nor a parent", "motion")
+                event = "redefined"
+
+                def apply() -> None:
+                    if "motion" in msg:
+                        tree.redefine(name, motion=motion_from_dict(msg["motion"]), parent=msg.get("parent"))
+                    else:
+                        tree.reparent(name, msg["parent"])
+            else:  # remove (the schema's enum refuses any other op)
+                name = msg["name"]
+                self._owned(name, cid, "remove")
+                event = "removed"
+
+                def apply() -> None:
+                    tree.remove(name)
+            self._transaction(op, name, [name], apply)
+            frame = None if event == "removed" else self.frame_dict(name)
+            ev = self._event(event, name, frame=frame, stale=False, global_frame=tree.global_frame)
+            reply = {"v": 1, "ok": True, "op": op, "name": name, "topology_version": tree.topology_version,
+                     "frame": frame, "persisted": self.store is not None}
+            out = Result(reply, [ev], persisted=self.store is not None)
+            if event != "removed" and cid not in self.alive:
+                out.log.append((logging.WARNING, "no_liveliness_token", {
+                    "client_id": cid, "name": name,
+                    "message": f"client {cid!r} holds no token {self.prefix}/alive/{cid}: its frames cannot be "
+                               "flagged stale if it dies"}))
+            out.log.append((logging.INFO, event, {"client_id": cid, "name": name, "op": op}))
+            return out
+
+    def _same_again(self, op: str, name: str) -> Result:
+        """The owner defined a frame exactly as it is: accepted, and fresh again if stale."""
+        events = []
+        if self.tree.frame(name).stale:
+            self.tree.set_stale(name, False)
+            self.dirty = True
+            events.append(self._event("fresh", name, stale=False, frame=self.frame_dict(name)))
+        reply = {"v": 1, "ok": True, "op": op, "name": name, "topology_version": self.tree.topology_version,
+                 "frame": self.frame_dict(name), "persisted": self.store is not None}
+        return Result(reply, events, dirty=bool(events))
+
+    def transform(self, msg: dict[str, Any]) -> Result:
+        """``transform_request``: ``T_source2target`` at ``t`` (tree time), applied to ``states``
+        (shape ``(n, 3|6|9)`` or ``(3|6|9,)``) or returned as a matrix and offset.
+
+        Raises
+        ------
+        InvalidMessageError
+            States of another width (field ``states``), an order too low for them (``order``).
+        StaleFrameError
+            A stale frame on the path under the ``refuse`` policy.
+        """
+        target, source, t = msg["target"], msg["source"], float(msg["t"])
+        states = msg.get("states")
+        order = msg.get("order")
+        if states is not None:
+            width = states.shape[-1]
+            if width not in (3, 6, 9):
+                raise errors.InvalidMessageError(
+                    f"states must have 3, 6 or 9 columns, got shape {list(states.shape)}", "states")
+            need = width // 3
+            if order is None:
+                order = need
+            elif order < need:
+                raise errors.InvalidMessageError(
+                    f"states of width {width} need order {need}, the request asks order {order}", "order")
+        elif order is None:
+            order = 2
+        with self.lock:
+            frames = self.tree.path_frames(target, source)
+            stale = self._stale_on(frames)
+            T = self.tree.transform(target, source, t, order)
+            topo = self.tree.topology_version
+        out: dict[str, Any] = {"v": 1, "target": target, "source": source, "t": t,
+                               "path": [f.name for f in frames], "stale": stale, "topology_version": topo}
+        if states is not None:
+            out["states"] = T.apply(states, keep_dtype=bool(msg.get("keep_dtype", False)))
+        if states is None or msg.get("want_matrix"):
+            out["matrix"] = T.matrix
+            out["offset"] = T.offset
+        return Result(out)
+
+    def path(self, msg: dict[str, Any]) -> Result:
+        """``path_request``: the frames from ``source`` to ``target`` and the stale ones among them."""
+        with self.lock:
+            frames = self.tree.path_frames(msg["target"], msg["source"])
+            stale = [f.name for f in frames if f.stale]
+            topo = self.tree.topology_version
+        return Result({"v": 1, "target": msg["target"], "source": msg["source"], "path": [f.name for f in frames],
+                       "stale": stale, "topology_version": topo})
+
+    def list(self, msg: dict[str, Any]) -> Result:
+        """``list_request``: the names (and definitions unless ``names_only``) of the tree or of
+        the subtree at ``root``."""
+        with self.lock:
+            root = msg.get("root")
+            names = self.tree.subtree(root) if root else self.tree.frames()
+            rd = self.tree.root_dict()
+            out: dict[str, Any] = {
+                "v": 1, "global_frame": self.tree.global_frame, "length_unit": rd["length_unit"],
+                "time_unit": rd["time_unit"], "topology_version": self.tree.topology_version,
+                "server_id": self.server_id, "seq": self.seq, "names": names,
+                "stale": [n for n in names if self.tree.frame(n).stale],
+            }
+            if not msg.get("names_only"):
+                out["frames"] = [self.frame_dict(n) for n in names]
+        return Result(out)
+
+    def status(self, msg: dict[str, Any]) -> Result:
+        """``status_request``: counters, stale frames, live clients, policy and limits."""
+        with self.lock:
+            stale = [n for n in self.tree.frames() if self.tree.frame(n).stale]
+            out = {
+                "v": 1, "server_id": self.server_id, "version": SERVICE_VERSION,
+                "uptime_s": max(0.0, self.clock() - self.started_s), "global_frame": self.tree.global_frame,
+                "frame_count": len(self.tree), "stale_frames": stale, "clients_alive": sorted(self.alive),
+                "topology_version": self.tree.topology_version,
+                "updates_applied": self.stats.updates_applied, "stale_policy": self.stale_policy,
+                "snapshot": self.snapshot_where,
+                "limits": {"max_batch": self.limits.max_batch, "max_message_bytes": self.limits.max_message_bytes},
+            }
+        out["requests_served"], out["errors"] = self.stats.counts()
+        out["latency_us"] = self.stats.percentiles()
+        return Result(out)
+
+    def intermediate_request(self, msg: dict[str, Any]) -> Result:
+        """``intermediate_request``: create, jump or release an intermediate frame through the
+        :class:`~rfm_server.protocol.intermediate.IntermediateFrameManager`.
+
+        Creations and releases are persisted before the reply (undone if that fails); jumps
+        mark the state dirty. Events: ``defined`` (motion = the newest
+        :data:`~rfm_server.protocol.intermediate.PUBLISHED_SEGMENTS` segments), ``updated`` for
+        a jump that changed the motion, ``removed`` per frame released (children first).
+        """
+        op, cid = msg["op"], msg.get("client_id")
+        with self.lock:
+            tree = self.tree
+            if op == "jump":
+                reply = handle_intermediate_request(tree, self.intermediate, msg, cid)
+                events = []
+                if reply.get("changed"):
+                    name = reply["name"]
+                    self.dirty = True
+                    events.append(self._event("updated", name,
+                                              motion=self.intermediate.motion(name).to_dict(last=PUBLISHED_SEGMENTS),
+                                              stale=tree.frame(name).stale))
+                return Result(reply, events, dirty=bool(events))
+            if op == "create" and msg.get("name") is None and isinstance(msg.get("vehicle"), str):
+                msg = {**msg, "name": self.intermediate.free_name(msg["vehicle"])}
+            name = str(msg.get("name"))
+            reply = self._transaction(op, name, [name] if msg.get("name") is not None else [],
+                                      lambda: handle_intermediate_request(tree, self.intermediate, msg, cid))
+            name = reply["name"]
+            if op == "create":
+                events = [self._event("defined", name, frame=frame_dict(tree, name, PUBLISHED_SEGMENTS),
+                                      stale=False, global_frame=tree.global_frame)]
+            else:
+                events = [self._event("removed", n, frame=None, stale=False, global_frame=tree.global_frame)
+                          for n in reversed(reply.pop("removed", [name]))]
+            return Result(reply, events, persisted=self.store is not None)
+
+    def kinematics(self, msg: dict[str, Any]) -> Result:
+        """``kinematics_request``: the motion of ``nav`` relative to ``inertial``
+        (:func:`~rfm_server.protocol.kinematics.handle_kinematics_request`). The reply has no
+        stale list: stale frames on the path are answered unless the policy refuses them."""
+        with self.lock:
+            self._stale_on(self.tree.path_frames(msg["inertial"], msg["nav"]))
+            return Result(handle_kinematics_request(self.tree, msg))
+
+    # ------------------------------------------------------------------ owners' updates
+    def update(self, key: str, payload: bytes | None) -> Result:
+        """A ``frame_update`` published by an owner on ``key`` (``P/update/<name>``): new
+        samples or a new motion for its frame, published again as an ``updated`` event.
+
+        Returns
+        -------
+        Result
+            ``reply`` None when applied. Refused (not decodable, key and name disagree, not the
+            owner, not applicable): ``error`` and the ``error_reply`` map, to be sent to
+            ``P/refused/<refused_to>`` when the update named its client.
+        """
+        msg: dict[str, Any] | None = None
+        try:
+            msg = codec.decode(payload, "frame_update", self.limits)
+            return self._apply_update(key, msg)
+        except Exception as exc:  # noqa: BLE001 -- every failure becomes the one error reply
+            out = self._refused("update", exc, msg)
+            out.refused_to = msg.get("client_id") if msg else None
+            return out
+
+    def _apply_update(self, key: str, msg: dict[str, Any]) -> Result:
+        name = msg["name"]
+        expected = f"{self.prefix}/update/{name}"
+        if key != expected:
+            raise errors.InvalidMessageError(
+                f"update for frame {name!r} published on {key!r}; expected {expected}", "name")
+        with self.lock:
+            self._owned(name, msg["client_id"], "update")
+            if "samples" in msg:
+                s = msg["samples"]
+                self.tree.add_samples(name, s["t"], s["position"], s.get("velocity"), s.get("orientation"),
+                                      s.get("angular_velocity"))
+                ev = self._event("updated", name, samples=s, stale=self.tree.frame(name).stale)
+            else:
+                self.tree.update_motion(name, motion_from_dict(msg["motion"]))
+                ev = self._event("updated", name, motion=msg["motion"], stale=self.tree.frame(name).stale)
+            self.dirty = True
+            self.stats.updates_applied += 1
+        return Result(None, [ev], request=msg, dirty=True)
+
+    # ------------------------------------------------------------------ liveliness
+    def start(self, alive: Iterable[str]) -> None:
+        """At startup: the clients whose tokens are up; frames of every other owner are stale
+        (no events: nobody has subscribed yet)."""
+        with self.lock:
+            self.alive.update(alive)
+            for name in self.tree.frames():
+                f = self.tree.frame(name)
+                if f.owner is not None and f.owner not in self.alive:
+                    f.stale = True
+
+    def client_up(self, cid: str, announce: bool = True) -> Result:
+        """Client ``cid``'s liveliness token appeared: its stale frames are fresh again
+        (``fresh`` events if ``announce``)."""
+        with self.lock:
+            self.alive.add(cid)
+            fresh = [n for n in self.tree.frames() if self.tree.frame(n).owner == cid and self.tree.frame(n).stale]
+            events = []
+            for n in fresh:
+                self.tree.set_stale(n, False)
+                if announce:
+                    events.append(self._event("fresh", n, stale=False, frame=self.frame_dict(n)))
+            if fresh:
+                self.dirty = True
+        return Result(None, events, dirty=bool(fresh),
+                      log=[(logging.INFO, "client_up", {"client_id": cid, "frames_fresh": fresh})])
+
+    def client_down(self, cid: str) -> Result:
+        """Client ``cid``'s token disappeared: every frame it owns is stale (``stale`` events)."""
+        with self.lock:
+            self.alive.discard(cid)
+            owned = [n for n in self.tree.frames() if self.tree.frame(n).owner == cid]
+            events = []
+            for n in owned:
+                self.tree.set_stale(n, True)
+                events.append(self._event("stale", n, stale=True, frame=self.frame_dict(n)))
+            if owned:
+                self.dirty = True
+        return Result(None, events, dirty=bool(owned),
+                      log=[(logging.WARNING, "client_down", {"client_id": cid, "frames_stale": owned})])
+
+    # ------------------------------------------------------------------ late joiners
+    def frames_query(self, selector: str, matches: Callable[[str], bool]) -> Result:
+        """The late joiners' query on ``P/frames/<selector>``: one ``snapshot`` event per frame.
+
+        Parameters
+        ----------
+        selector : str
+            The key expression after ``P/frames/`` (a frame name or a pattern such as ``**``).
+        matches : callable
+            ``matches(name)``: the query's key expression intersects ``P/frames/<name>``.
+
+        Returns
+        -------
+        Result
+            ``replies``: ``(name, frame_definition)`` per matching frame; refused with
+            ``UnknownFrameError`` if ``selector`` is a plain name that matches no frame.
+        """
+        out = Result()
+        with self.lock:
+            for name in self.tree.frames():
+                if matches(name):
+                    out.replies.append((name, {
+                        "v": 1, "event": "snapshot", "name": name, "seq": self.seq, "server_id": self.server_id,
+                        "topology_version": self.tree.topology_version, "frame": self.frame_dict(name),
+                        "stale": self.tree.frame(name).stale, "global_frame": self.tree.global_frame}))
+            n_known = len(self.tree)
+        if not out.replies and "*" not in selector and "$" not in selector:
+            return self._refused("frames", errors.UnknownFrameError(
+                f"unknown frame {selector!r} ({n_known} frames known)"), None)
+        return out

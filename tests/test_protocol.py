@@ -1,0 +1,558 @@
+"""The protocol's rules in-process: :class:`rfm_server.protocol.handlers.FrameService` with a
+fake clock and memory or failing snapshot stores; no network, no files, no threads."""
+
+from __future__ import annotations
+
+import subprocess
+import sys
+
+import numpy as np
+import pytest
+
+from rfm_server.frames import errors
+from rfm_server.frames.motion import FixedMotion
+from rfm_server.frames.tree import FrameTree
+from rfm_server.protocol import codec
+from rfm_server.protocol.handlers import FrameService, MemoryStore, Result, tree_from_snapshot
+
+from tests.conftest import REPO, child_env
+
+
+class FakeClock:
+    """Wall-clock seconds that move only when told."""
+
+    def __init__(self, t_s: float = 1_000_000.0) -> None:
+        self.t_s = t_s
+
+    def __call__(self) -> float:
+        return self.t_s
+
+
+class FailingStore:
+    """A snapshot store whose disk is full while ``failing`` is set."""
+
+    where = "/full/disk/tree.snap"
+
+    def __init__(self) -> None:
+        self.failing = True
+        self.saved: list[dict] = []
+
+    def save(self, data: dict) -> None:
+        if self.failing:
+            raise OSError(28, "No space left on device")
+        self.saved.append(data)
+
+
+def small_tree() -> FrameTree:
+    """ssb -> sun -> earth (km) -> moon, sun -> mars; earth -> earth_fixed (server's frames)."""
+    tree = FrameTree("ssb", "AU", "s")
+    tree.add("sun", "ssb", FixedMotion([0.001, 0.0, 0.0]))
+    tree.add("earth", "sun", FixedMotion([1.0, 0.0, 0.0]), "km", "s")
+    tree.add("moon", "earth", FixedMotion([384400.0, 0.0, 0.0]))
+    tree.add("earth_fixed", "earth", FixedMotion([0.0, 0.0, 0.0], [np.cos(0.2), 0.0, 0.0, np.sin(0.2)]))
+    tree.add("mars", "sun", FixedMotion([1.5, 0.0, 0.0]))
+    return tree
+
+
+def make(store=None, **kw) -> FrameService:
+    return FrameService(small_tree(), "srv-1", clock=kw.pop("clock", FakeClock()), store=store, **kw)
+
+
+def call(svc: FrameService, kind: str, msg) -> Result:
+    """A request as the daemon hands it over: encoded bytes, decoded and validated first."""
+    return svc.request(kind, msg if isinstance(msg, (bytes, bytearray)) else codec.encode(msg))
+
+
+def define(svc: FrameService, cid: str, name: str, parent: str = "earth", position=(7000.0, 0.0, 0.0),
+           op: str = "define", **frame) -> Result:
+    fd = {"name": name, "parent": parent, "motion": {"kind": "fixed", "position": list(position)}, **frame}
+    return call(svc, "define", {"v": 1, "op": op, "client_id": cid, "frame": fd})
+
+
+def refused(result: Result, exc: type[errors.FrameError], field: str | None = None) -> dict:
+    """The result is a refusal of class ``exc`` (and ``field``); returns its error_reply."""
+    assert not result.ok, result.reply
+    assert type(result.error) is exc, (result.error, result.reply)
+    codec.schemas().check("error_reply", result.reply)
+    assert result.reply["code"] == exc.code and result.reply["name"] == exc.__name__
+    if field is not None:
+        assert result.reply["field"] == field, result.reply
+    assert not result.events
+    return result.reply
+
+
+def position_in(svc: FrameService, target: str, source: str) -> list[float]:
+    return svc.tree.transform_states(target, source, 0.0, np.zeros(3)).tolist()
+
+
+# ------------------------------------------------------------------------------ the layer
+
+
+def test_protocol_imports_no_zenoh():
+    code = ("import sys, rfm_server.protocol.handlers, rfm_server.protocol.intermediate, "
+            "rfm_server.protocol.kinematics, rfm_server.protocol.codec; "
+            "print(sorted(m for m in sys.modules if m == 'zenoh' or m.startswith('zenoh.')))")
+    out = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, timeout=60,
+                         env=child_env(), cwd=str(REPO))
+    assert out.returncode == 0, out.stderr
+    assert out.stdout.strip() == "[]"
+
+
+def test_unknown_stale_policy_is_refused_with_its_field():
+    with pytest.raises(errors.InvalidMessageError) as ei:
+        make(stale_policy="ignore")
+    assert ei.value.field == "stale_policy"
+
+
+# ------------------------------------------------------------------------------ define
+
+
+def test_define_new_frame_persists_then_publishes():
+    store = MemoryStore()
+    svc = make(store)
+    svc.alive.add("alice")
+    r = define(svc, "alice", "probe")
+    assert r.ok and r.persisted
+    codec.schemas().check("define_reply", r.reply)
+    assert r.reply["frame"]["owner"] == "alice" and r.reply["frame"]["length_unit"] == "km"
+    assert r.reply["persisted"] is True
+    [ev] = r.events
+    codec.schemas().check("frame_definition", codec.to_wire(ev))
+    assert (ev["event"], ev["name"], ev["seq"], ev["server_id"]) == ("defined", "probe", 1, "srv-1")
+    assert "probe" in [d["name"] for d in store.last["frames"]]
+    assert store.last["saved_at"] == 1_000_000.0
+    assert not [rec for rec in r.log if rec[1] == "no_liveliness_token"]
+
+
+def test_define_without_a_token_is_accepted_with_a_warning():
+    svc = make()
+    r = define(svc, "ghost", "probe")
+    assert r.ok and r.reply["persisted"] is False and not r.persisted
+    assert [rec[2]["client_id"] for rec in r.log if rec[1] == "no_liveliness_token"] == ["ghost"]
+
+
+def test_same_definition_again_is_idempotent():
+    store = MemoryStore()
+    svc = make(store)
+    define(svc, "alice", "probe")
+    writes, seq, topo = len(store.saved), svc.seq, svc.tree.topology_version
+    r = define(svc, "alice", "probe")
+    assert r.ok and r.events == [] and r.reply["frame"]["owner"] == "alice"
+    assert (len(store.saved), svc.seq, svc.tree.topology_version) == (writes, seq, topo)
+    # ... and makes a stale frame fresh again
+    svc.client_down("alice")
+    r = define(svc, "alice", "probe", op="upsert")
+    assert r.ok and [e["event"] for e in r.events] == ["fresh"] and not svc.tree.frame("probe").stale
+
+
+def test_duplicate_define_is_refused():
+    svc = make()
+    define(svc, "alice", "probe")
+    msg = refused(define(svc, "bob", "probe"), errors.DuplicateFrameError, "frame.name")
+    assert "alice" in msg["message"] and "upsert" in msg["message"]
+    # a different definition by the owner itself needs redefine or upsert
+    refused(define(svc, "alice", "probe", position=(1.0, 2.0, 3.0)), errors.DuplicateFrameError, "frame.name")
+    refused(define(svc, "alice", "moon"), errors.DuplicateFrameError)
+
+
+def test_upsert_defines_replaces_and_checks_the_owner():
+    svc = make()
+    r = define(svc, "alice", "probe", op="upsert")
+    assert r.ok and r.events[0]["event"] == "defined"
+    r = define(svc, "alice", "probe", parent="moon", position=(1.0, 0.0, 0.0), op="upsert", metadata={"k": 1})
+    assert r.ok and r.events[0]["event"] == "redefined"
+    assert r.reply["frame"]["parent"] == "moon" and r.reply["frame"]["metadata"] == {"k": 1}
+    assert position_in(svc, "moon", "probe") == [1.0, 0.0, 0.0]
+    msg = refused(define(svc, "bob", "probe", op="upsert"), errors.NotOwnerError, "client_id")
+    assert "'bob'" in msg["message"] and "'alice'" in msg["message"]
+    msg = refused(define(svc, "bob", "earth", op="upsert"), errors.NotOwnerError, "client_id")
+    assert "server configuration" in msg["message"]
+
+
+def test_redefine_motion_and_parent():
+    svc = make()
+    define(svc, "alice", "probe")
+    r = call(svc, "define", {"v": 1, "op": "redefine", "client_id": "alice", "name": "probe",
+                             "motion": {"kind": "fixed", "position": [8000.0, 0.0, 0.0]}})
+    assert r.ok and r.events[0]["event"] == "redefined" and r.events[0]["frame"]["parent"] == "earth"
+    assert position_in(svc, "earth", "probe") == [8000.0, 0.0, 0.0]
+    before = position_in(svc, "sun", "probe")
+    r = call(svc, "define", {"v": 1, "op": "redefine", "client_id": "alice", "name": "probe", "parent": "moon"})
+    assert r.ok and r.reply["frame"]["parent"] == "moon"
+    np.testing.assert_allclose(position_in(svc, "sun", "probe"), before, rtol=1e-15)  # kept in space
+    refused(call(svc, "define", {"v": 1, "op": "redefine", "client_id": "alice", "name": "probe"}),
+            errors.InvalidMessageError, "motion")
+    refused(call(svc, "define", {"v": 1, "op": "redefine", "client_id": "bob", "name": "probe",
+                                 "motion": {"kind": "fixed"}}), errors.NotOwnerError, "client_id")
+    refused(call(svc, "define", {"v": 1, "op": "redefine", "client_id": "c", "name": "earth", "parent": "moon",
+                                 "motion": {"kind": "fixed"}}), errors.NotOwnerError, "client_id")
+
+
+def test_cycle_and_unknown_parent_are_refused():
+    svc = make()
+    define(svc, "c", "a")
+    define(svc, "c", "b", parent="a")
+    refused(call(svc, "define", {"v": 1, "op": "redefine", "client_id": "c", "name": "a", "parent": "b",
+                                 "motion": {"kind": "fixed"}}), errors.CycleError)
+    msg = refused(define(svc, "c", "x", parent="atlantis"), errors.UnknownFrameError)
+    assert "atlantis" in msg["message"]
+    assert svc.tree.frame("a").parent == "earth"
+
+
+def test_remove_and_its_refusals():
+    svc = make()
+    define(svc, "alice", "probe")
+    define(svc, "alice", "mast", parent="probe")
+    refused(call(svc, "define", {"v": 1, "op": "remove", "client_id": "bob", "name": "mast"}),
+            errors.NotOwnerError, "client_id")
+    refused(call(svc, "define", {"v": 1, "op": "remove", "client_id": "alice", "name": "earth"}), errors.NotOwnerError)
+    msg = refused(call(svc, "define", {"v": 1, "op": "remove", "client_id": "alice", "name": "probe"}),
+                  errors.InvalidDefinitionError)
+    assert "mast" in msg["message"]
+    r = call(svc, "define", {"v": 1, "op": "remove", "client_id": "alice", "name": "mast"})
+    assert r.ok and r.reply["frame"] is None
+    assert [(e["event"], e["frame"]) for e in r.events] == [("removed", None)]
+    refused(call(svc, "path", {"v": 1, "target": "sun", "source": "mast"}), errors.UnknownFrameError)
+
+
+def test_events_carry_increasing_seq():
+    svc = make()
+    seqs = []
+    for i in range(4):
+        seqs += [e["seq"] for e in define(svc, "c", f"f{i}").events]
+    seqs += [e["seq"] for e in svc.client_down("c").events]
+    seqs += [e["seq"] for e in svc.client_up("c").events]
+    assert seqs == list(range(1, 13))
+    assert call(svc, "list", {"v": 1, "names_only": True}).reply["seq"] == 12
+
+
+# ------------------------------------------------------------------------------ persistence failure
+
+
+def _tree_state(svc: FrameService) -> list[dict]:
+    return [dict(d, stale=svc.tree.frame(d["name"]).stale) for d in svc.tree.to_dicts()]
+
+
+@pytest.mark.parametrize("change", ["define", "upsert", "redefine-motion", "redefine-parent", "remove"])
+def test_persist_failure_undoes_the_change_and_names_the_snapshot(change):
+    store = FailingStore()
+    svc = make(store)
+    store.failing = False
+    define(svc, "alice", "probe")
+    define(svc, "bob", "child", parent="probe")  # another owner's frame below alice's
+    svc.client_down("bob")  # stale flags must come back too
+    before, seq = _tree_state(svc), svc.seq
+    store.failing = True
+    msg = {
+        "define": {"v": 1, "op": "define", "client_id": "alice",
+                   "frame": {"name": "new", "parent": "earth", "motion": {"kind": "fixed"}}},
+        "upsert": {"v": 1, "op": "upsert", "client_id": "alice",
+                   "frame": {"name": "probe", "parent": "moon", "motion": {"kind": "fixed"}, "metadata": {"a": 1}}},
+        "redefine-motion": {"v": 1, "op": "redefine", "client_id": "alice", "name": "probe",
+                            "motion": {"kind": "fixed", "position": [1.0, 2.0, 3.0]}},
+        "redefine-parent": {"v": 1, "op": "redefine", "client_id": "alice", "name": "probe", "parent": "mars"},
+        "remove": {"v": 1, "op": "remove", "client_id": "bob", "name": "child"},
+    }[change]
+    r = call(svc, "define", msg)
+    err = refused(r, errors.InternalError)
+    assert "/full/disk/tree.snap" in err["message"] and "undone" in err["message"]
+    assert _tree_state(svc) == before and svc.seq == seq
+    assert position_in(svc, "earth", "child") == [14000.0, 0.0, 0.0]
+    # the disk is back: the same request is accepted and written
+    store.failing = False
+    assert call(svc, "define", msg).ok and store.saved
+
+
+# ------------------------------------------------------------------------------ transform, path, list, status
+
+
+def test_transform_states_matrix_and_refusals():
+    svc = make()
+    r = call(svc, "transform", {"v": 1, "target": "earth", "source": "moon", "t": 0.0, "states": np.ones((4, 3))})
+    assert r.ok and r.reply["path"] == ["moon", "earth"] and r.reply["stale"] == []
+    np.testing.assert_array_equal(r.reply["states"], np.ones((4, 3)) + [384400.0, 0.0, 0.0])
+    assert "matrix" not in r.reply
+    r = call(svc, "transform", {"v": 1, "target": "sun", "source": "moon", "t": 10.0})
+    assert r.ok and r.reply["matrix"].shape == (6, 6)  # order 2 by default
+    refused(call(svc, "transform", {"v": 1, "target": "sun", "source": "moon", "t": 0.0, "states": np.ones((2, 5))}),
+            errors.InvalidMessageError, "states")
+    refused(call(svc, "transform", {"v": 1, "target": "sun", "source": "moon", "t": 0.0, "states": np.ones((2, 6)),
+                                    "order": 1}), errors.InvalidMessageError, "order")
+
+
+def test_path_and_list():
+    svc = make()
+    r = call(svc, "path", {"v": 1, "target": "moon", "source": "mars"})
+    assert r.reply["path"] == ["mars", "sun", "earth", "moon"]
+    r = call(svc, "list", {"v": 1, "root": "earth", "names_only": True})
+    assert r.reply["names"] == ["earth", "earth_fixed", "moon"] and "frames" not in r.reply
+    r = call(svc, "list", {"v": 1})
+    codec.schemas().check("list_reply", codec.to_wire(r.reply))
+    assert r.reply["frames"][0]["parent"] is None and r.reply["server_id"] == "srv-1"
+    refused(call(svc, "list", {"v": 1, "root": "ghost"}), errors.UnknownFrameError)
+
+
+def test_status_counts_and_fake_clock():
+    clock = FakeClock()
+    svc = make(MemoryStore(), clock=clock)
+    call(svc, "transform", {"v": 1, "target": "sun", "source": "nowhere", "t": 0.0})
+    call(svc, "transform", b"\xc1")
+    clock.t_s += 42.5
+    svc.stats.served("transform", 12.0)
+    r = call(svc, "status", b"")  # a bare query is a status request
+    codec.schemas().check("status_reply", r.reply)
+    st = r.reply
+    assert st["uptime_s"] == 42.5 and st["snapshot"] == "<memory>" and st["frame_count"] == 6
+    assert st["errors"] == {"UnknownFrameError": 1, "InvalidMessageError": 1}
+    assert st["requests_served"] == {"transform": 1} and st["latency_us"]["transform"]["p50"] == 12.0
+
+
+BAD = [
+    # (kind, message, error class, field or None, text the message must contain)
+    ("transform", b"\x93\x01", errors.InvalidMessageError, "<payload>", "msgpack"),
+    ("transform", {"v": 1, "target": "sun", "t": 0.0}, errors.InvalidMessageError, "<message>", "'source'"),
+    ("transform", {"v": 1, "target": "sun", "source": 5, "t": 0.0}, errors.InvalidMessageError, "source", "string"),
+    ("transform", {"v": 1, "target": "sun", "source": "moon", "t": float("nan")}, errors.InvalidMessageError, "t", "nan"),
+    ("transform", {"v": 1, "target": "sun", "source": "moon", "t": 0.0, "states": np.array([[0.0, np.inf, 0.0]])},
+     errors.InvalidMessageError, "states", "non-finite"),
+    ("transform", {"v": 1, "target": "sun", "source": "vulcan", "t": 0.0}, errors.UnknownFrameError, None, "vulcan"),
+    ("transform", {"v": 1, "target": "sun/*", "source": "moon", "t": 0.0}, errors.InvalidMessageError, "target", "sun/*"),
+    ("transform", {"v": 1, "target": "sun", "source": "moon", "t": 0.0, "states": np.zeros((1001, 3))},
+     errors.LimitExceededError, "states", "1000"),
+    ("define", {"v": 1, "op": "redefine", "client_id": "c", "name": "earth", "parent": "moon",
+                "motion": {"kind": "fixed"}}, errors.NotOwnerError, "client_id", "earth"),
+    ("define", {"v": 1, "op": "define", "client_id": "c", "frame": {
+        "name": "q", "parent": "earth", "motion": {"kind": "fixed", "orientation": [0, 0, 0, 0]}}},
+     errors.InvalidDefinitionError, None, "orientation"),
+    ("define", {"v": 1, "op": "define", "client_id": "c", "frame": {
+        "name": "bad*name", "parent": "earth", "motion": {"kind": "fixed"}}}, errors.InvalidMessageError, "frame.name", ""),
+    ("define", {"v": 1, "op": "explode", "client_id": "c", "name": "earth"}, errors.InvalidMessageError, "op", ""),
+    ("status", codec.encode([1, 2, 3]), errors.InvalidMessageError, None, ""),
+    ("intermediate", {"v": 1, "op": "fly"}, errors.InvalidMessageError, None, ""),
+    ("intermediate", {"v": 1, "op": "create", "client_id": "v1", "parent": "sun",
+                      "position": [1.0, 0.0, float("nan")], "t": 0.0}, errors.InvalidMessageError, None, ""),
+    ("intermediate", {"v": 1, "op": "release", "client_id": "v1", "name": "ghost"}, errors.UnknownFrameError, None, "ghost"),
+    ("kinematics", {"v": 1, "nav": "ghost", "inertial": "sun", "t": 0.0}, errors.UnknownFrameError, None, "ghost"),
+]
+
+
+@pytest.mark.parametrize("kind, msg, exc, field, text", BAD)
+def test_bad_requests_get_code_field_and_message(kind, msg, exc, field, text):
+    svc = make(limits=codec.Limits(max_batch=1000))
+    before = _tree_state(svc)
+    err = refused(call(svc, kind, msg), exc, field)
+    assert err["message"] and text.lower() in err["message"].lower(), err["message"]
+    assert _tree_state(svc) == before and svc.stats.counts()[1] == {exc.__name__: 1}
+
+
+def test_an_internal_failure_is_mapped_once(monkeypatch):
+    svc = make()
+
+    def broken(target, source):
+        raise ZeroDivisionError("division by zero")
+
+    monkeypatch.setattr(svc.tree, "path_frames", broken)
+    err = refused(call(svc, "path", {"v": 1, "target": "sun", "source": "moon"}), errors.InternalError)
+    assert err["message"] == "path: ZeroDivisionError: division by zero"
+    assert [rec[1] for rec in call(svc, "path", {"v": 1, "target": "sun", "source": "moon"}).log] == ["internal_error"]
+    refused(svc.handle("teleport", {"v": 1}), errors.InvalidMessageError, "<kind>")
+
+
+# ------------------------------------------------------------------------------ liveliness and stale policy
+
+
+def test_owner_down_makes_its_frames_stale_and_up_fresh():
+    svc = make()
+    svc.client_up("alice")
+    define(svc, "alice", "rover")
+    define(svc, "alice", "mast", parent="rover")
+    define(svc, "bob", "buoy")
+    r = svc.client_down("alice")
+    assert r.dirty and [(e["event"], e["name"], e["stale"]) for e in r.events] == [
+        ("stale", "rover", True), ("stale", "mast", True)]
+    for e in r.events:
+        codec.schemas().check("frame_definition", codec.to_wire(e))
+    t = call(svc, "transform", {"v": 1, "target": "sun", "source": "mast", "t": 0.0})
+    assert t.ok and t.reply["stale"] == ["mast", "rover"]  # policy 'answer': flagged
+    st = call(svc, "status", {"v": 1}).reply
+    assert st["stale_frames"] == ["rover", "mast"] and "alice" not in st["clients_alive"]
+    r = svc.client_up("alice")
+    assert [(e["event"], e["name"]) for e in r.events] == [("fresh", "rover"), ("fresh", "mast")]
+    assert svc.client_up("alice").events == []  # nothing stale: nothing to announce
+    assert call(svc, "status", {"v": 1}).reply["clients_alive"] == ["alice"]
+
+
+def test_start_marks_frames_of_absent_owners_stale_without_events():
+    tree = small_tree()
+    tree.add("rover", "earth", FixedMotion(), owner="alice")
+    tree.add("buoy", "earth", FixedMotion(), owner="bob")
+    svc = FrameService(tree, "srv-2", clock=FakeClock())
+    svc.start(["bob"])
+    assert svc.tree.frame("rover").stale and not svc.tree.frame("buoy").stale and svc.seq == 0
+    assert not svc.tree.frame("earth").stale  # the configuration's frames are never stale
+    assert [e["name"] for e in svc.client_up("alice", announce=False).events] == []
+    assert not svc.tree.frame("rover").stale
+
+
+def test_stale_policy_refuse():
+    svc = make(stale_policy="refuse")
+    define(svc, "owner1", "buoy")
+    assert call(svc, "transform", {"v": 1, "target": "sun", "source": "buoy", "t": 0.0}).ok
+    svc.client_down("owner1")
+    msg = refused(call(svc, "transform", {"v": 1, "target": "sun", "source": "buoy", "t": 0.0}), errors.StaleFrameError)
+    assert "owner1" in msg["message"] and "refuse" in msg["message"]
+    refused(call(svc, "kinematics", {"v": 1, "nav": "buoy", "inertial": "sun", "t": 0.0}), errors.StaleFrameError)
+    r = call(svc, "path", {"v": 1, "target": "sun", "source": "buoy"})  # the path is still told, flagged
+    assert r.ok and r.reply["stale"] == ["buoy"]
+    assert call(svc, "transform", {"v": 1, "target": "sun", "source": "moon", "t": 0.0}).ok
+
+
+def test_kinematics_answers_from_the_tree():
+    svc = make()
+    r = call(svc, "kinematics", {"v": 1, "nav": "moon", "inertial": "earth", "t": 0.0})
+    assert r.ok and r.events == []
+    codec.schemas().check("kinematics_reply", r.reply)
+    assert r.reply["position"] == [-384400.0, 0.0, 0.0] or r.reply["position"] == [384400.0, 0.0, 0.0]
+
+
+# ------------------------------------------------------------------------------ owners' updates
+
+
+def _sampled(svc: FrameService, cid: str = "veh") -> None:
+    r = call(svc, "define", {"v": 1, "op": "define", "client_id": cid, "frame": {
+        "name": "track", "parent": "moon", "motion": {"kind": "sampled", "t": [0.0, 1.0],
+                                                      "position": [[0.0, 0, 0], [1.0, 0, 0]]}}})
+    assert r.ok, r.reply
+
+
+def test_updates_from_the_owner_are_applied_and_published():
+    svc = make(MemoryStore())
+    _sampled(svc)
+    writes = len(svc.store.saved)
+    r = svc.update("rfm/update/track", codec.encode({"v": 1, "name": "track", "client_id": "veh", "samples": {
+        "t": [2.0, 3.0], "position": [[2.0, 0, 0], [3.0, 0, 0]]}}))
+    assert r.ok and r.reply is None and r.dirty and svc.dirty
+    [ev] = r.events
+    assert ev["event"] == "updated" and list(ev["samples"]["t"]) == [2.0, 3.0]
+    codec.schemas().check("frame_definition", codec.to_wire(ev))
+    assert svc.tree.frame("track").motion.window == (0.0, 3.0)
+    r = svc.update("rfm/update/track", codec.encode({"v": 1, "name": "track", "client_id": "veh", "motion": {
+        "kind": "sampled", "t": [5.0], "position": [[5.0, 0, 0]]}}))
+    assert r.ok and r.events[0]["motion"]["t"] == [5.0]
+    assert len(svc.store.saved) == writes  # updates are written later, in the background
+    assert svc.persist_if_dirty() and not svc.dirty and not svc.persist_if_dirty()
+    assert call(svc, "status", {"v": 1}).reply["updates_applied"] == 2
+
+
+def test_refused_updates_go_back_to_their_sender(monkeypatch):
+    svc = make()
+    _sampled(svc)
+    samples = {"t": [2.0], "position": [[2.0, 0, 0]]}
+    r = svc.update("rfm/update/moon", codec.encode({"v": 1, "name": "track", "client_id": "veh", "samples": samples}))
+    assert refused(r, errors.InvalidMessageError, "name")["message"].endswith("expected rfm/update/track")
+    assert r.refused_to == "veh"
+    r = svc.update("rfm/update/track", codec.encode({"v": 1, "name": "track", "client_id": "intruder",
+                                                     "samples": samples}))
+    refused(r, errors.NotOwnerError, "client_id")
+    assert r.refused_to == "intruder"
+    r = svc.update("rfm/update/track", b"\xc1")
+    refused(r, errors.InvalidMessageError, "<payload>")
+    assert r.refused_to is None  # nobody to tell; the daemon logs it
+    r = svc.update("rfm/update/track", codec.encode({"v": 1, "name": "track", "client_id": "veh",
+                                                     "samples": {"t": [0.5], "position": [[9.0, 0, 0]]}}))
+    refused(r, errors.InvalidDefinitionError)  # a sample before the last one
+    assert r.refused_to == "veh"
+
+    def broken(*a, **kw):
+        raise RuntimeError("disk on fire")
+
+    monkeypatch.setattr(svc.tree, "add_samples", broken)
+    r = svc.update("rfm/update/track", codec.encode({"v": 1, "name": "track", "client_id": "veh", "samples": samples}))
+    assert refused(r, errors.InternalError)["message"] == "update: RuntimeError: disk on fire"
+    assert r.refused_to == "veh"
+    assert svc.tree.frame("track").motion.window == (0.0, 1.0)
+
+
+# ------------------------------------------------------------------------------ intermediate frames
+
+
+def _create(svc: FrameService, cid: str = "v1", **kw) -> Result:
+    req = {"v": 1, "op": "create", "client_id": cid, "parent": "earth", "vehicle": "veh", "t": 0.0,
+           "position": [7000.0, 0.0, 0.0], "velocity": [0.0, 7.5, 0.0], "critical_position": [1024.0] * 3,
+           "critical_velocity": [1.0] * 3, **kw}
+    return call(svc, "intermediate", req)
+
+
+def test_intermediate_create_jump_release():
+    store = MemoryStore()
+    svc = make(store)
+    r = _create(svc)
+    assert r.ok and r.persisted
+    codec.schemas().check("intermediate_reply", codec.to_wire(r.reply))
+    name = r.reply["name"]
+    assert name == "veh/if0" and r.reply["frame"]["owner"] == "v1"
+    assert [(e["event"], e["name"]) for e in r.events] == [("defined", name)]
+    assert name in [d["name"] for d in store.last["frames"]]
+    assert _create(svc).reply["name"] == "veh/if1"
+    jump = {"v": 1, "op": "jump", "client_id": "v1", "name": name, "t": 10.0, "epoch": [10.0] * 3,
+            "position": [7000.0, 75.0, 0.0], "velocity": [0.0, 7.5, 0.0]}
+    writes = len(store.saved)
+    r = call(svc, "intermediate", jump)
+    assert r.ok and r.reply["changed"] and r.dirty and len(store.saved) == writes
+    [ev] = r.events
+    assert ev["event"] == "updated" and ev["motion"]["kind"] == "intermediate"
+    r = call(svc, "intermediate", {**jump, "t": 11.0})  # the same motion: nothing to publish
+    assert r.ok and not r.reply["changed"] and r.events == []
+    refused(call(svc, "intermediate", {**jump, "client_id": "v2"}), errors.NotOwnerError)
+    refused(call(svc, "intermediate", {"v": 1, "op": "release", "client_id": "v2", "name": name}), errors.NotOwnerError)
+    define(svc, "v1", "sensor", parent=name)
+    r = call(svc, "intermediate", {"v": 1, "op": "release", "client_id": "v1", "name": name})
+    assert r.ok and "removed" not in r.reply and r.reply["frame"] is None
+    assert [(e["event"], e["name"]) for e in r.events] == [("removed", "sensor"), ("removed", name)]
+    assert name not in svc.tree and name not in [d["name"] for d in store.last["frames"]]
+    refused(call(svc, "intermediate", {"v": 1, "op": "jump", "client_id": "v1", "name": "sun", "t": 0.0,
+                                       "position": [0.0] * 3, "velocity": [0.0] * 3}), errors.NotOwnerError)
+
+
+def test_intermediate_persist_failure_is_undone():
+    store = FailingStore()
+    svc = make(store)
+    before = _tree_state(svc)
+    err = refused(_create(svc), errors.InternalError)
+    assert store.where in err["message"] and _tree_state(svc) == before and svc.seq == 0
+    store.failing = False
+    name = _create(svc).reply["name"]
+    before = _tree_state(svc)
+    store.failing = True
+    refused(call(svc, "intermediate", {"v": 1, "op": "release", "client_id": "v1", "name": name}), errors.InternalError)
+    assert _tree_state(svc) == before
+
+
+# ------------------------------------------------------------------------------ late joiners and snapshots
+
+
+def test_frames_query_for_late_joiners():
+    svc = make()
+    define(svc, "c", "probe")
+    r = svc.frames_query("**", lambda name: True)
+    assert r.ok and [n for n, _ in r.replies] == svc.tree.frames()
+    for _, msg in r.replies:
+        assert msg["event"] == "snapshot" and msg["seq"] == svc.seq
+        codec.schemas().check("frame_definition", codec.to_wire(msg))
+    r = svc.frames_query("moon", lambda name: name == "moon")
+    assert [m["frame"]["parent"] for _, m in r.replies] == ["earth"]
+    assert "atlantis" in refused(svc.frames_query("atlantis", lambda name: False), errors.UnknownFrameError)["message"]
+    assert svc.frames_query("atl*", lambda name: False).ok  # a pattern may match nothing
+
+
+def test_snapshot_round_trip_keeps_owners_and_stale_flags():
+    store = MemoryStore()
+    svc = make(store)
+    define(svc, "alice", "probe")
+    svc.client_down("alice")
+    svc.persist()
+    data = codec.unpack(codec.encode(store.last))
+    tree = tree_from_snapshot(data)
+    assert tree.to_dicts() == svc.tree.to_dicts() and tree.frame("probe").stale
+    with pytest.raises(errors.InvalidMessageError):
+        tree_from_snapshot({"kind": "something else"})
