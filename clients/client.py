@@ -6,9 +6,13 @@
 ...     with rfm.listener() as tf:                                   # local mirror, in-process lookups
 ...         tf.transform("sun", "probe", 0.0, [[0.0, 0.0, 0.0]])
 
-Argument order is always ``(target, source)``: states given in ``source`` come back in ``target``.
-Errors are the core's exception types (:mod:`rfm_server.frames.errors`), rebuilt from the wire code;
-no answer before the deadline is :class:`~rfm_server.frames.errors.ServerUnavailableError`.
+:class:`RfmClient` and its local mirror (:class:`~clients.mirror.TreeListener`) both implement
+:class:`~clients.lookup.FrameLookup`: ``lookup(target, source, t, order)`` and
+``transform(target, source, t, states)``. Argument order is always ``(target, source)``: states
+given in ``source`` come back in ``target``. Errors are the core's exception types
+(:mod:`rfm_server.frames.errors`), rebuilt from the wire code; no server answering is
+:class:`~rfm_server.frames.errors.ServerUnavailableError`, a server that does not answer in time
+:class:`~rfm_server.frames.errors.RequestTimeoutError`.
 
 A client holds a liveliness token ``<prefix>/alive/<client_id>``: when it dies, the server marks
 the frames it owns stale. When the server restarts (a new ``<prefix>/server/<id>`` token), the
@@ -27,40 +31,27 @@ import threading
 import time
 import uuid
 from collections import deque
-from dataclasses import dataclass
 from typing import Any, Iterable
 
 import numpy as np
 import zenoh
 
-from rfm_server.netconfig import DEFAULT_ENDPOINT, make_zenoh_config
-from rfm_server.protocol import codec
+from clients.lookup import FrameLookup, TransformResult, check_order, states_order
+from clients.mirror import TreeListener
 from rfm_server.frames import errors
 from rfm_server.frames.motion import Motion
 from rfm_server.frames.transforms import StateTransform
-from rfm_server.frames.tree import FrameTree
+from rfm_server.netconfig import DEFAULT_ENDPOINT, make_zenoh_config
+from rfm_server.protocol import codec
 
-__all__ = ["connect", "RfmClient", "TreeListener", "TransformResult", "DEFAULT_ENDPOINT"]
+__all__ = ["connect", "RfmClient", "DEFAULT_ENDPOINT"]
 
 _LOG = logging.getLogger("rfm.client")
 #: most samples kept per owned sampled frame for re-announcement after a server restart.
 REANNOUNCE_MAX_SAMPLES = 10_000
-_F64 = np.dtype(np.float64)
 #: how long re-announcement keeps retrying frames whose parent is not (yet) known to the server.
 REANNOUNCE_PATIENCE_S = 10.0
 _SAMPLE_DEFAULTS = {"velocity": [0.0, 0.0, 0.0], "orientation": [1.0, 0.0, 0.0, 0.0], "angular_velocity": [0.0, 0.0, 0.0]}
-
-
-@dataclass
-class TransformResult:
-    """A transform answer: ``states`` (None when none were sent), ``transform`` (None unless
-    asked or no states were sent), the ``path`` used and the ``stale`` frames on it."""
-
-    states: np.ndarray | None
-    transform: StateTransform | None
-    path: list[str]
-    stale: list[str]
-    topology_version: int | None = None
 
 
 def _client_id() -> str:
@@ -123,8 +114,8 @@ def connect(
     return client
 
 
-class RfmClient:
-    """A connection to the RFM server (see :func:`connect`)."""
+class RfmClient(FrameLookup):
+    """A connection to the RFM server (see :func:`connect`); its lookups are server round trips."""
 
     def __init__(
         self,
@@ -150,8 +141,10 @@ class RfmClient:
         self._listeners: list[TreeListener] = []
         self._closed = False
         self.server_id: str | None = None
+        self._server_seen = threading.Event()
         self.reannounced = threading.Event()
         self.refusals: list[errors.FrameError] = []
+        self._refused = threading.Condition()
         self._decls: list[Any] = []
         self._token = session.liveliness().declare_token(f"{self.prefix}/alive/{self.client_id}")
         self._decls.append(
@@ -190,41 +183,60 @@ class RfmClient:
     # ------------------------------------------------------------------ plumbing
     def request(self, kind: str, msg: dict[str, Any], timeout_s: float | None = None) -> dict[str, Any]:
         """Send one query to ``<prefix>/<kind>``; the validated reply, or the error raised."""
-        payload = codec.encode(msg)
         names = self._request_names.get(kind)
         if names is None:  # the key expression and reply schema of each kind, built once
             names = self._request_names[kind] = (f"{self.prefix}/{kind}", f"{kind}_reply")
-        replies = self.session.get(names[0], payload=payload,
-                                   timeout=self.timeout_s if timeout_s is None else timeout_s)
-        for reply in replies:
-            ok = reply.ok
-            if ok is not None:
-                return codec.decode(ok.payload.to_bytes(), names[1])
-            raise codec.error_from_wire(reply.err.payload.to_bytes())
+        return self._query(names[0], names[1], codec.encode(msg), timeout_s)
+
+    def _query(self, key: str, schema: str, payload: bytes | None, timeout_s: float | None) -> dict[str, Any]:
+        """One get on ``key``: its first reply decoded with ``schema``, or the error it carries.
+
+        No reply at all is ``ServerUnavailableError``; a reply that is not an RFM error (zenoh's
+        own timeout) is ``RequestTimeoutError``; a session that cannot send is
+        ``ServerUnavailableError`` too. None of them is a statement about the frames.
+        """
+        try:
+            replies = self.session.get(key, payload=payload, timeout=self.timeout_s if timeout_s is None else timeout_s)
+            for reply in replies:
+                ok = reply.ok
+                if ok is not None:
+                    return codec.decode(ok.payload.to_bytes(), schema)
+                raise codec.error_from_wire(reply.err.payload.to_bytes())
+        except zenoh.ZError as exc:
+            raise errors.ServerUnavailableError(f"cannot query {key}: {exc}") from None
         raise errors.ServerUnavailableError(
-            f"no RFM server answered {self.prefix}/{kind} (is rfm-server running with prefix {self.prefix!r}?)")
+            f"no RFM server answered {key} (is rfm-server running with prefix {self.prefix!r}?)")
 
     def wait_for_server(self, timeout_s: float = 10.0) -> dict[str, Any]:
-        """Block until the server answers a status query (or raise ServerUnavailableError)."""
+        """Block until the server's liveliness token is seen, then return its status.
+
+        The token (``<prefix>/server/<id>``) is declared once the server serves every request,
+        so no query is sent before. Raises ``ServerUnavailableError`` at the deadline.
+        """
         deadline = time.monotonic() + timeout_s
-        while True:
-            try:
-                return self.status(timeout_s=min(1.0, max(deadline - time.monotonic(), 0.05)))
-            except errors.ServerUnavailableError:
-                if time.monotonic() >= deadline:
-                    raise
-                time.sleep(0.05)
+        if not self._server_seen.wait(timeout_s):
+            raise errors.ServerUnavailableError(
+                f"no RFM server with prefix {self.prefix!r} appeared within {timeout_s:g} s")
+        return self.status(timeout_s=max(deadline - time.monotonic(), 1.0))
 
     def _on_refused(self, sample: zenoh.Sample) -> None:
         exc = codec.error_from_wire(sample.payload.to_bytes())
-        self.refusals.append(exc)
+        with self._refused:
+            self.refusals.append(exc)
+            self._refused.notify_all()
         _LOG.warning("update refused by the server: %s", exc)
+
+    def wait_refusals(self, count: int = 1, timeout_s: float = 5.0) -> bool:
+        """Wait until :attr:`refusals` holds at least ``count`` refusals; False at the deadline."""
+        with self._refused:
+            return self._refused.wait_for(lambda: len(self.refusals) >= count, timeout_s)
 
     def _on_server(self, sample: zenoh.Sample) -> None:
         if sample.kind != zenoh.SampleKind.PUT:
             return
         sid = str(sample.key_expr).rsplit("/", 1)[-1]
         previous, self.server_id = self.server_id, sid
+        self._server_seen.set()
         if previous is not None and previous != sid:
             # a restarted server: re-announce owned frames (in a thread: no queries in a callback)
             threading.Thread(target=self._reannounce, name="rfm-reannounce", daemon=True).start()
@@ -401,45 +413,27 @@ class RfmClient:
                 self._owned[name]["motion"] = md
 
     # ------------------------------------------------------------------ queries
-    def lookup(
-        self,
-        target: str,
-        source: str,
-        t: float,
-        states: Any = None,
-        keep_dtype: bool = False,
-        want_transform: bool = False,
-        order: int | None = None,
-    ) -> TransformResult:
-        """Transform ``states`` given in ``source`` into ``target`` at time ``t`` (server side)."""
-        msg: dict[str, Any] = {"v": 1, "target": target, "source": source, "t": float(t)}
-        if states is not None:
-            x = states if type(states) is np.ndarray else np.asarray(states)
-            if x.dtype is not _F64 and x.dtype != np.float32:
-                x = x.astype(np.float64, copy=False)
-            msg["states"] = x
-            if keep_dtype:
-                msg["keep_dtype"] = True
-        if want_transform:
-            msg["want_matrix"] = True
-        if order is not None:
-            msg["order"] = order
-        r = self.request("transform", msg)
-        T = StateTransform(r["matrix"], r["offset"]) if "matrix" in r else None
-        return TransformResult(r.get("states"), T, r["path"], r["stale"], r.get("topology_version"))
+    def lookup(self, target: str, source: str, t: float, order: int = 2) -> TransformResult:
+        """``T_source2target`` at time ``t``, computed by the server (one round trip).
 
-    def transform(self, target: str, source: str, t: float, states: Any = None, keep_dtype: bool = False) -> Any:
-        """States in ``target`` (same shape as given); with no states, the StateTransform."""
-        if states is None:
-            return self.lookup(target, source, t).transform
-        # lookup() without building its TransformResult: the same request, the same reply
-        x = states if type(states) is np.ndarray else np.asarray(states)
-        if x.dtype is not _F64 and x.dtype != np.float32:
-            x = x.astype(np.float64, copy=False)
+        See :meth:`clients.lookup.FrameLookup.lookup`: the same arguments, result and errors as
+        the local mirror's, plus ``ServerUnavailableError`` / ``RequestTimeoutError``.
+        """
+        msg = {"v": 1, "target": target, "source": source, "t": float(t), "order": check_order(order)}
+        r = self.request("transform", msg)
+        return TransformResult(StateTransform(r["matrix"], r["offset"]), r["path"], r["stale"],
+                               r.get("topology_version"))
+
+    def transform(self, target: str, source: str, t: float, states: Any, *, keep_dtype: bool = False) -> np.ndarray:
+        """``states`` given in ``source`` expressed in ``target`` at ``t``, by the server.
+
+        See :meth:`clients.lookup.FrameLookup.transform`; the answer has the shape of ``states``.
+        """
+        x, _ = states_order(states)
         msg: dict[str, Any] = {"v": 1, "target": target, "source": source, "t": float(t), "states": x}
         if keep_dtype:
             msg["keep_dtype"] = True
-        return self.request("transform", msg).get("states")
+        return self.request("transform", msg)["states"]
 
     def path(self, target: str, source: str) -> list[str]:
         """Frame names from ``source`` to ``target`` through their shared node."""
@@ -463,11 +457,7 @@ class RfmClient:
         """The definition of one frame (from ``<prefix>/frames/<name>``)."""
         # the name becomes a key expression: refuse wildcards here, as the server would
         codec.schemas().check("path_request", {"v": 1, "target": name, "source": name})
-        for reply in self.session.get(f"{self.prefix}/frames/{name}", timeout=self.timeout_s):
-            if reply.ok is not None:
-                return codec.decode(reply.ok.payload.to_bytes(), "frame_definition")["frame"]
-            raise codec.error_from_wire(reply.err.payload.to_bytes())
-        raise errors.ServerUnavailableError(f"no RFM server answered {self.prefix}/frames/{name}")
+        return self._query(f"{self.prefix}/frames/{name}", "frame_definition", None, None)["frame"]
 
     def status(self, timeout_s: float | None = None) -> dict[str, Any]:
         """Server status: frame count, clients alive, requests served, errors, latencies (us)."""
@@ -498,254 +488,13 @@ class RfmClient:
         full = {"v": 1, "client_id": self.client_id, **msg}
         return self.request("intermediate", full)
 
-    def listener(self) -> "TreeListener":
-        """A local mirror of the tree kept current by subscription (see :class:`TreeListener`)."""
+    def listener(self) -> TreeListener:
+        """A local mirror of the tree kept current by subscription
+        (:class:`~clients.mirror.TreeListener`, closed with this client)."""
         lst = TreeListener(self)
         self._listeners.append(lst)
         return lst
 
-
-class TreeListener:
-    """A local copy of the server's tree that answers transforms in-process (like a tf2 listener).
-
-    One ``list`` query takes the whole tree, then ``<prefix>/frames/**`` events keep it current
-    (events carry a server-wide sequence number: a gap or a new server id triggers a resync).
-    When the server is gone it keeps answering from the mirror; when a server (re)appears it
-    resynchronises. :attr:`synced` is set while the mirror follows a live server.
-    """
-
-    def __init__(self, client: RfmClient, sync_timeout_s: float | None = None) -> None:
-        self.client = client
-        self.prefix = client.prefix
-        self.tree: FrameTree | None = None
-        self.server_id: str | None = None
-        self.last_seq = 0
-        self.synced = threading.Event()
-        self.resyncs = 0
-        self._lock = threading.RLock()
-        self._pending: list[dict[str, Any]] = []
-        self._syncing = False
-        self._closed = False
-        self._resync_lock = threading.Lock()
-        self._wake = threading.Event()
-        s = client.session
-        self._decls = [
-            s.declare_subscriber(f"{self.prefix}/frames/**", self._on_event),
-            s.liveliness().declare_subscriber(f"{self.prefix}/server/*", self._on_server, history=False),
-        ]
-        self._worker = threading.Thread(target=self._run, name="rfm-listener", daemon=True)
-        try:
-            self.resync()
-        except errors.FrameError:
-            self.close()
-            raise
-        self._worker.start()
-
-    # ------------------------------------------------------------------ lifecycle
-    def close(self) -> None:
-        if self._closed:
-            return
-        self._closed = True
-        self._wake.set()
-        for d in self._decls:
-            try:
-                d.undeclare()
-            except zenoh.ZError:
-                pass
-        if self._worker.is_alive():
-            self._worker.join(timeout=5)
-        if self in self.client._listeners:
-            self.client._listeners.remove(self)
-
-    def __enter__(self) -> "TreeListener":
-        return self
-
-    def __exit__(self, *exc: Any) -> None:
-        self.close()
-
-    # ------------------------------------------------------------------ synchronisation
-    def resync(self) -> None:
-        """Take the whole tree from the server and replay the events that came meanwhile."""
-        with self._resync_lock:
-            with self._lock:
-                self._syncing = True
-                self._pending = []
-            try:
-                listing = self.client.request("list", {"v": 1})
-            except errors.FrameError:
-                with self._lock:
-                    self._syncing = False
-                    self._pending = []
-                raise
-            frames = listing["frames"]
-            root = frames[0]
-            tree = FrameTree.from_dicts(
-                {"name": root["name"], "length_unit": root["length_unit"], "time_unit": root["time_unit"],
-                 "global_frame": listing["global_frame"]},
-                frames[1:],
-            )
-            for d in frames:
-                if d.get("stale"):
-                    tree.set_stale(d["name"], True)
-            with self._lock:
-                self.tree = tree
-                self.server_id = listing.get("server_id")
-                self.last_seq = listing.get("seq", 0)
-                pending, self._pending, self._syncing = self._pending, [], False
-                self.resyncs += 1
-                for ev in pending:
-                    self._apply(ev)
-                self.synced.set()
-
-    def _run(self) -> None:
-        while not self._closed:
-            self._wake.wait()
-            self._wake.clear()
-            if self._closed:
-                return
-            for attempt in range(100):
-                if self._closed:
-                    return
-                try:
-                    self.resync()
-                    break
-                except errors.FrameError:
-                    time.sleep(0.1)
-                except zenoh.ZError:  # the session is closing under us
-                    return
-
-    def _request_resync(self) -> None:
-        self.synced.clear()
-        self._wake.set()
-
-    def _on_server(self, sample: zenoh.Sample) -> None:
-        if sample.kind == zenoh.SampleKind.PUT:
-            sid = str(sample.key_expr).rsplit("/", 1)[-1]
-            if sid != self.server_id:
-                self._request_resync()
-        else:
-            self.synced.clear()
-
-    def _on_event(self, sample: zenoh.Sample) -> None:
-        try:
-            ev = codec.decode(sample.payload.to_bytes(), "frame_definition")
-        except errors.FrameError as exc:
-            _LOG.warning("ignored a malformed frame event on %s: %s", sample.key_expr, exc)
-            return
-        if ev["event"] == "snapshot":
-            return
-        with self._lock:
-            if self._syncing:
-                self._pending.append(ev)
-                return
-            self._apply(ev)
-
-    def _apply(self, ev: dict[str, Any]) -> None:
-        """Apply one event to the mirror (lock held); anything odd -> resync."""
-        if ev["server_id"] != self.server_id:
-            self._request_resync()
-            return
-        seq = ev["seq"]
-        if seq <= self.last_seq:
-            return
-        if seq != self.last_seq + 1:
-            self._request_resync()
-            return
-        self.last_seq = seq
-        tree = self.tree
-        assert tree is not None
-        name = ev["name"]
-        kind = ev["event"]
-        try:
-            if kind == "defined":
-                tree.add_from_dict(ev["frame"])
-            elif kind == "redefined":
-                fd = ev["frame"]
-                from rfm_server.frames.motion import motion_from_dict
-
-                tree.redefine(name, motion=motion_from_dict(fd["motion"]), parent=fd["parent"],
-                              length_unit=fd.get("length_unit"), time_unit=fd.get("time_unit"))
-                tree.frame(name).metadata = dict(fd.get("metadata") or {})
-                tree.set_stale(name, bool(fd.get("stale", False)))
-            elif kind == "updated":
-                if "samples" in ev:
-                    s = ev["samples"]
-                    tree.add_samples(name, s["t"], s["position"], s.get("velocity"), s.get("orientation"),
-                                     s.get("angular_velocity"))
-                else:
-                    from rfm_server.frames.motion import motion_from_dict
-
-                    tree.update_motion(name, motion_from_dict(ev["motion"]))
-            elif kind == "removed":
-                tree.remove(name)
-            elif kind in ("stale", "fresh"):
-                tree.set_stale(name, kind == "stale")
-        except errors.FrameError as exc:
-            _LOG.warning("mirror out of step at event %s (%s %r): %s; resynchronising", seq, kind, name, exc)
-            self._request_resync()
-
-    def wait_synced(self, timeout_s: float = 10.0) -> bool:
-        return self.synced.wait(timeout_s)
-
-    def wait_for(self, predicate: Any, timeout_s: float = 5.0) -> bool:
-        """Wait until ``predicate(tree)`` is true on the mirror (polls every millisecond)."""
-        deadline = time.monotonic() + timeout_s
-        while time.monotonic() < deadline:
-            with self._lock:
-                if self.tree is not None and predicate(self.tree):
-                    return True
-            time.sleep(0.001)
-        return False
-
-    # ------------------------------------------------------------------ lookups (in-process)
-    def transform(self, target: str, source: str, t: float, states: Any = None, keep_dtype: bool = False) -> Any:
-        """Like :meth:`RfmClient.transform`, answered from the mirror."""
-        with self._lock:
-            tree = self.tree
-            assert tree is not None
-            if states is None:
-                return tree.transform(target, source, t)
-            return tree.transform_states(target, source, t, states, keep_dtype=keep_dtype)
-
-    def lookup_transform(self, target: str, source: str, t: float, order: int = 2) -> StateTransform:
-        with self._lock:
-            return self.tree.transform(target, source, t, order)  # type: ignore[union-attr]
-
-    def lookup(self, target: str, source: str, t: float, states: Any = None) -> TransformResult:
-        with self._lock:
-            tree = self.tree
-            assert tree is not None
-            frames = tree.path_frames(target, source)
-            x = None
-            T = tree.transform(target, source, t)
-            if states is not None:
-                x = np.asarray(states)
-                T = tree.transform(target, source, t, order=max(x.shape[-1] // 3, 1))
-                x = T.apply(x)
-            return TransformResult(x, T, [f.name for f in frames], [f.name for f in frames if f.stale],
-                                   tree.topology_version)
-
-    def path(self, target: str, source: str) -> list[str]:
-        with self._lock:
-            return self.tree.path(target, source)  # type: ignore[union-attr]
-
-    def kinematics(self, nav: str, inertial: str, t: float) -> Any:
-        """Like :meth:`RfmClient.kinematics`, computed from the mirror
-        (:func:`~rfm_server.dynamics.frame_kinematics` on the local tree: both sides in their
-        own frame's units)."""
-        from rfm_server.dynamics import frame_kinematics
-
-        with self._lock:
-            return frame_kinematics(self.tree, nav, inertial, t)
-
-    def frames(self) -> list[str]:
-        with self._lock:
-            return self.tree.frames()  # type: ignore[union-attr]
-
-    def is_stale(self, name: str) -> bool:
-        with self._lock:
-            return bool(self.tree.frame(name).stale)  # type: ignore[union-attr]
-
-    def __contains__(self, name: object) -> bool:
-        with self._lock:
-            return self.tree is not None and name in self.tree
+    def _forget_listener(self, lst: TreeListener) -> None:
+        if lst in self._listeners:
+            self._listeners.remove(lst)

@@ -1,11 +1,17 @@
-"""The client library against a server process; several client processes at once."""
+"""The client library against a server process; several client processes at once.
+
+Tests share one server per module (``shared_server``) and define frames under names of their
+own; the ones that need a server of their own say so with ``server``.
+"""
 
 from __future__ import annotations
+
+import inspect
 
 import numpy as np
 import pytest
 
-from clients import RfmClient, TreeListener, connect
+from clients import FrameLookup, MirrorFirst, RfmClient, TransformResult, TreeListener, connect
 from rfm_server.frames import errors
 from rfm_server.frames.motion import FixedMotion, UniformMotion
 from rfm_server.service import load_frames_file
@@ -14,16 +20,17 @@ from tests.conftest import REPO
 SOLAR = REPO / "deploy" / "frames" / "solar_system.toml"
 
 
-def test_define_transform_and_errors(server, client_factory):
+def test_define_transform_and_errors(shared_server, client_factory):
+    server = shared_server
     c = client_factory(server, client_id="alice")
     fd = c.define("probe", "earth", FixedMotion([7000.0, 0.0, 0.0]))
     assert fd["owner"] == "alice" and c.owned == ["probe"]
     out = c.transform("earth", "probe", 0.0, [[0.0, 0.0, 0.0], [1.0, 0.0, 0.0]])
     np.testing.assert_allclose(out, [[7000.0, 0.0, 0.0], [7001.0, 0.0, 0.0]])
-    T = c.transform("earth", "probe", 0.0)
-    assert T.matrix.shape == (6, 6)
-    r = c.lookup("moon", "probe", 5.0, np.zeros((3, 6)))
-    assert r.path == ["probe", "earth", "moon"] and r.stale == [] and r.states.shape == (3, 6)
+    T = c.lookup("earth", "probe", 0.0).transform
+    assert T.matrix.shape == (6, 6) and c.lookup("earth", "probe", 0.0, order=3).transform.matrix.shape == (9, 9)
+    r = c.lookup("moon", "probe", 5.0)
+    assert r.path == ["probe", "earth", "moon"] and r.stale == [] and c.transform("moon", "probe", 5.0, np.zeros((3, 6))).shape == (3, 6)
     assert c.path("moon", "probe") == ["probe", "earth", "moon"]
     assert "probe" in c.list_frames() and c.list_frames("earth")[0] == "earth"
     assert c.frame("probe")["parent"] == "earth"
@@ -48,7 +55,87 @@ def test_no_server_is_server_unavailable(port):
         connect(f"tcp/127.0.0.1:{port}", wait_s=0.3)
 
 
-def test_listener_mirrors_and_follows_updates(server, client_factory):
+def test_server_gone_is_server_unavailable_not_not_connected(server_factory, client_factory):
+    """Lookups after the server has gone: a transport failure, never 'no path between frames'."""
+    srv = server_factory()
+    c = client_factory(srv, client_id="orphan", timeout_s=1.0)
+    with c.listener() as tf:
+        srv.kill()
+        for call in (lambda: c.lookup("sun", "moon", 0.0), lambda: c.transform("sun", "moon", 0.0, [0.0, 0.0, 0.0]),
+                     lambda: c.path("sun", "moon"), lambda: c.frame("moon")):
+            with pytest.raises(errors.ServerUnavailableError) as exc_info:
+                call()
+            assert not isinstance(exc_info.value, errors.NotConnectedError)
+        # the mirror keeps answering
+        assert tf.lookup("sun", "moon", 0.0).path == ["moon", "earth", "sun"]
+
+
+def test_one_lookup_interface(shared_server, client_factory):
+    """The server client and the mirror: the same signatures, result types, values and errors."""
+    c = client_factory(shared_server, client_id="iface")
+    c.define("iface-a", "earth", UniformMotion(velocity=[0.0, 1.0, 0.0], position=[7000.0, 0.0, 0.0]))
+    c.define("iface-b", "moon", FixedMotion([0.0, 0.0, 10.0]))
+    c.define("iface-s", "sun", {"kind": "sampled", "t": [0.0, 1.0], "position": [[1.0, 0, 0], [1.1, 0, 0]]})
+    with c.listener() as tf:
+        assert tf.wait_for(lambda t: "iface-s" in t, 5.0)
+        fallback = MirrorFirst(tf, c)
+        for impl in (c, tf, fallback):
+            assert isinstance(impl, FrameLookup)
+            for name in ("lookup", "transform"):
+                assert inspect.signature(getattr(impl, name)) == inspect.signature(getattr(FrameLookup, name).__get__(impl))
+        x = np.array([[1.0, 2.0, 3.0, 0.1, 0.2, 0.3], [0.0, 0.0, 0.0, 0.0, 0.0, 0.0]])
+        answers = {}
+        for impl in (c, tf, fallback):
+            r = impl.lookup("iface-b", "iface-a", 100.0, 3)
+            assert isinstance(r, TransformResult) and r.transform.matrix.shape == (9, 9)
+            assert r.path == ["iface-a", "earth", "moon", "iface-b"] and r.stale == []
+            y = impl.transform("iface-b", "iface-a", 100.0, x)
+            assert isinstance(y, np.ndarray) and y.shape == x.shape
+            y32 = impl.transform("iface-b", "iface-a", 100.0, x.astype(np.float32), keep_dtype=True)
+            assert y32.dtype == np.float32
+            answers[impl] = (r, y)
+        (rc, yc), (rm, ym) = answers[c], answers[tf]
+        np.testing.assert_allclose(rm.transform.matrix, rc.transform.matrix, rtol=1e-14, atol=1e-12)
+        np.testing.assert_allclose(ym, yc, rtol=1e-14, atol=1e-9)
+        # same errors, same fields
+        cases = [
+            (lambda f: f.lookup("iface-b", "nowhere", 0.0), errors.UnknownFrameError),
+            (lambda f: f.transform("nowhere", "iface-a", 0.0, [0.0, 0.0, 0.0]), errors.UnknownFrameError),
+            (lambda f: f.transform("sun", "iface-s", 1e9, [0.0, 0.0, 0.0]), errors.FutureExtrapolationError),
+            (lambda f: f.transform("sun", "iface-s", -1e9, [0.0, 0.0, 0.0]), errors.PastExtrapolationError),
+            (lambda f: f.transform("sun", "iface-a", 0.0, [0.0, 0.0]), errors.InvalidMessageError),
+            (lambda f: f.lookup("sun", "iface-a", 0.0, 4), errors.InvalidMessageError),
+        ]
+        for call, kind in cases:
+            got = []
+            for impl in (c, tf, fallback):
+                with pytest.raises(kind) as exc_info:
+                    call(impl)
+                got.append((type(exc_info.value), exc_info.value.field))
+            assert len(set(got)) == 1, got
+
+
+def test_returned_transforms_are_the_callers_own(shared_server, client_factory):
+    """Mutating a returned transform or state array changes no later answer."""
+    c = client_factory(shared_server, client_id="mutator")
+    c.define("mut-a", "earth", FixedMotion([1.0, 2.0, 3.0]))
+    with c.listener() as tf:
+        assert tf.wait_for(lambda t: "mut-a" in t, 5.0)
+        for impl in (c, tf):
+            first = impl.lookup("earth", "mut-a", 0.0).transform
+            want = first.offset.copy()
+            for arr in (first.matrix, first.offset):
+                if arr.flags.writeable:
+                    arr[...] = 0.0
+            np.testing.assert_array_equal(impl.lookup("earth", "mut-a", 0.0).transform.offset, want)
+            y = impl.transform("earth", "mut-a", 0.0, [0.0, 0.0, 0.0])
+            if y.flags.writeable:
+                y[...] = 7.0
+            np.testing.assert_array_equal(impl.transform("earth", "mut-a", 0.0, [0.0, 0.0, 0.0]), [1.0, 2.0, 3.0])
+
+
+def test_listener_mirrors_and_follows_updates(shared_server, client_factory):
+    server = shared_server
     owner = client_factory(server, client_id="owner")
     reader = client_factory(server, client_id="reader")
     owner.define("craft", "sun", {"kind": "sampled", "t": [0.0, 1.0], "position": [[1.0, 0, 0], [1.1, 0, 0]],
@@ -72,21 +159,20 @@ def test_listener_mirrors_and_follows_updates(server, client_factory):
             reader.transform("sun", "craft", 100 * 86400.0, [0.0, 0.0, 0.0])
 
 
-def test_update_by_non_owner_is_refused(server, client_factory):
-    owner = client_factory(server, client_id="owner")
-    thief = client_factory(server, client_id="thief")
-    owner.define("craft", "sun", {"kind": "sampled", "t": [0.0], "position": [[1.0, 0, 0]]})
-    before = owner.frame("craft")["motion"]["t"]
-    thief.update("craft", [5.0], [[9.0, 9.0, 9.0]])
-    deadline = __import__("time").monotonic() + 5
-    while not thief.refusals and __import__("time").monotonic() < deadline:
-        __import__("time").sleep(0.01)
+def test_update_by_non_owner_is_refused(shared_server, client_factory):
+    owner = client_factory(shared_server, client_id="owner2")
+    thief = client_factory(shared_server, client_id="thief")
+    owner.define("loot", "sun", {"kind": "sampled", "t": [0.0], "position": [[1.0, 0, 0]]})
+    before = owner.frame("loot")["motion"]["t"]
+    thief.update("loot", [5.0], [[9.0, 9.0, 9.0]])
+    assert thief.wait_refusals(1, 5.0)
     assert isinstance(thief.refusals[0], errors.NotOwnerError)
-    assert owner.frame("craft")["motion"]["t"] == before
+    assert owner.frame("loot")["motion"]["t"] == before
 
 
-def test_clients_in_own_subtrees_transform_into_each_other(server, agent_factory):
+def test_clients_in_own_subtrees_transform_into_each_other(shared_server, agent_factory):
     """Three client processes, each with its own subtree, each asking about another's frames."""
+    server = shared_server
     tree = load_frames_file(SOLAR)
     agents = [agent_factory(server, f"agent{i}") for i in range(3)]
     parents = ["earth", "mars", "moon"]
@@ -110,7 +196,8 @@ def test_clients_in_own_subtrees_transform_into_each_other(server, agent_factory
         assert a.close() == 0
 
 
-def test_connect_with_zenoh_config_file(server, tmp_path):
+def test_connect_with_zenoh_config_file(shared_server, tmp_path):
+    server = shared_server
     conf = tmp_path / "client.json5"
     conf.write_text('{ mode: "client", connect: { endpoints: ["%s"] }, scouting: { multicast: { enabled: false } } }'
                     % server.endpoint)
@@ -118,7 +205,8 @@ def test_connect_with_zenoh_config_file(server, tmp_path):
         assert "from-file" in c.status()["clients_alive"]
 
 
-def test_connect_as_peer(server):
+def test_connect_as_peer(shared_server):
+    server = shared_server
     with connect(server.endpoint, mode="peer", client_id="a-peer") as c:
         assert c.path("sun", "moon") == ["moon", "earth", "sun"]
 
@@ -126,17 +214,22 @@ def test_connect_as_peer(server):
 def test_public_surface():
     import clients
     import clients.client
+    import clients.lookup
+    import clients.mirror
 
-    assert set(clients.client.__all__) == {"connect", "RfmClient", "TreeListener", "TransformResult", "DEFAULT_ENDPOINT"}
-    assert set(clients.client.__all__) <= set(clients.__all__)
-    assert RfmClient is clients.RfmClient
+    assert set(clients.__all__) == {"connect", "RfmClient", "TreeListener", "FrameLookup", "MirrorFirst",
+                                    "TransformResult", "DEFAULT_ENDPOINT"}
+    for mod in (clients.client, clients.lookup, clients.mirror):
+        assert set(mod.__all__) <= {n for n, v in vars(mod).items() if getattr(v, "__module__", mod.__name__) == mod.__name__}
+    assert RfmClient is clients.RfmClient and TreeListener is clients.mirror.TreeListener
 
 
-def test_listener_stays_equal_to_server_under_random_changes(server, client_factory):
+def test_listener_stays_equal_to_server_under_random_changes(shared_server, client_factory):
     """Seeded random defines / redefines / reparents / removes / updates by two owners; the
     mirror must end equal to the server's tree and answer the same transforms."""
     import random
 
+    server = shared_server
     rng = random.Random(7)
     owners = [client_factory(server, client_id=f"own{i}") for i in range(2)]
     reader = client_factory(server, client_id="mirror")

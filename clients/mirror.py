@@ -1,0 +1,283 @@
+"""The local mirror of the server's tree: :class:`TreeListener` (like a tf2 listener).
+
+It answers :class:`~clients.lookup.FrameLookup` in-process, with the same arguments, results and
+errors as the server client, so callers switch between the two without edits.
+"""
+
+from __future__ import annotations
+
+import logging
+import threading
+from typing import TYPE_CHECKING, Any, Callable
+
+import numpy as np
+import zenoh
+
+from clients.lookup import FrameLookup, TransformResult, check_order, owned_transform, states_order
+from rfm_server.frames import errors
+from rfm_server.frames.motion import motion_from_dict
+from rfm_server.frames.tree import FrameTree
+from rfm_server.protocol import codec
+
+if TYPE_CHECKING:
+    from clients.client import RfmClient
+
+__all__ = ["TreeListener"]
+
+_LOG = logging.getLogger("rfm.client")
+#: pause between attempts to resynchronise while no server answers
+RESYNC_RETRY_S = 0.1
+
+
+class TreeListener(FrameLookup):
+    """A local copy of the server's tree kept current by subscription.
+
+    One ``list`` query takes the whole tree, then ``<prefix>/frames/**`` events keep it current
+    (events carry a server-wide sequence number: a gap or a new server id triggers a resync).
+    When the server is gone it keeps answering from the mirror; when a server (re)appears it
+    resynchronises. :attr:`synced` is set while the mirror follows a live server. Every change
+    of the mirror notifies a condition variable, so :meth:`wait_for` returns the moment its
+    predicate holds.
+
+    Parameters
+    ----------
+    client : RfmClient
+        The connection whose session and queries the mirror uses (usually made by
+        :meth:`RfmClient.listener`).
+    """
+
+    def __init__(self, client: "RfmClient") -> None:
+        self.client = client
+        self.prefix = client.prefix
+        self.tree: FrameTree | None = None
+        self.server_id: str | None = None
+        self.last_seq = 0
+        self.synced = threading.Event()
+        self.resyncs = 0
+        self._lock = threading.RLock()
+        self._changed = threading.Condition(self._lock)
+        self._pending: list[dict[str, Any]] = []
+        self._syncing = False
+        self._closed = False
+        self._stop = threading.Event()
+        self._resync_lock = threading.Lock()
+        self._wake = threading.Event()
+        s = client.session
+        self._decls = [
+            s.declare_subscriber(f"{self.prefix}/frames/**", self._on_event),
+            s.liveliness().declare_subscriber(f"{self.prefix}/server/*", self._on_server, history=False),
+        ]
+        self._worker = threading.Thread(target=self._run, name="rfm-listener", daemon=True)
+        try:
+            self.resync()
+        except errors.FrameError:
+            self.close()
+            raise
+        self._worker.start()
+
+    # ------------------------------------------------------------------ lifecycle
+    def close(self) -> None:
+        """Undeclare the subscriptions and end the resync worker (idempotent)."""
+        if self._closed:
+            return
+        self._closed = True
+        self._stop.set()
+        self._wake.set()
+        for d in self._decls:
+            try:
+                d.undeclare()
+            except zenoh.ZError:
+                pass
+        if self._worker.is_alive():
+            self._worker.join(timeout=5)
+        with self._changed:
+            self._changed.notify_all()
+        self.client._forget_listener(self)
+
+    def __enter__(self) -> "TreeListener":
+        return self
+
+    def __exit__(self, *exc: Any) -> None:
+        self.close()
+
+    # ------------------------------------------------------------------ synchronisation
+    def resync(self) -> None:
+        """Take the whole tree from the server and replay the events that came meanwhile."""
+        with self._resync_lock:
+            with self._lock:
+                self._syncing = True
+                self._pending = []
+            try:
+                listing = self.client.request("list", {"v": 1})
+            except errors.FrameError:
+                with self._lock:
+                    self._syncing = False
+                    self._pending = []
+                raise
+            frames = listing["frames"]
+            root = frames[0]
+            tree = FrameTree.from_dicts(
+                {"name": root["name"], "length_unit": root["length_unit"], "time_unit": root["time_unit"],
+                 "global_frame": listing["global_frame"]},
+                frames[1:],
+            )
+            for d in frames:
+                if d.get("stale"):
+                    tree.set_stale(d["name"], True)
+            with self._changed:
+                self.tree = tree
+                self.server_id = listing.get("server_id")
+                self.last_seq = listing.get("seq", 0)
+                pending, self._pending, self._syncing = self._pending, [], False
+                self.resyncs += 1
+                for ev in pending:
+                    self._apply(ev)
+                self.synced.set()
+                self._changed.notify_all()
+
+    def _run(self) -> None:
+        while not self._closed:
+            self._wake.wait()
+            self._wake.clear()
+            while not self._closed:
+                try:
+                    self.resync()
+                    break
+                except errors.FrameError:  # no server yet: try again (close() interrupts)
+                    self._stop.wait(RESYNC_RETRY_S)
+                except zenoh.ZError:  # the session is closing under us
+                    return
+
+    def _request_resync(self) -> None:
+        self.synced.clear()
+        self._wake.set()
+
+    def _on_server(self, sample: zenoh.Sample) -> None:
+        if sample.kind == zenoh.SampleKind.PUT:
+            sid = str(sample.key_expr).rsplit("/", 1)[-1]
+            if sid != self.server_id:
+                self._request_resync()
+        else:
+            self.synced.clear()
+
+    def _on_event(self, sample: zenoh.Sample) -> None:
+        try:
+            ev = codec.decode(sample.payload.to_bytes(), "frame_definition")
+        except errors.FrameError as exc:
+            _LOG.warning("ignored a malformed frame event on %s: %s", sample.key_expr, exc)
+            return
+        if ev["event"] == "snapshot":
+            return
+        with self._changed:
+            if self._syncing:
+                self._pending.append(ev)
+                return
+            self._apply(ev)
+            self._changed.notify_all()
+
+    def _apply(self, ev: dict[str, Any]) -> None:
+        """Apply one event to the mirror (lock held); anything odd -> resync."""
+        if ev["server_id"] != self.server_id:
+            self._request_resync()
+            return
+        seq = ev["seq"]
+        if seq <= self.last_seq:
+            return
+        if seq != self.last_seq + 1:
+            self._request_resync()
+            return
+        self.last_seq = seq
+        tree = self.tree
+        assert tree is not None
+        name = ev["name"]
+        kind = ev["event"]
+        try:
+            if kind == "defined":
+                tree.add_from_dict(ev["frame"])
+            elif kind == "redefined":
+                fd = ev["frame"]
+                tree.redefine(name, motion=motion_from_dict(fd["motion"]), parent=fd["parent"],
+                              length_unit=fd.get("length_unit"), time_unit=fd.get("time_unit"))
+                tree.frame(name).metadata = dict(fd.get("metadata") or {})
+                tree.set_stale(name, bool(fd.get("stale", False)))
+            elif kind == "updated":
+                if "samples" in ev:
+                    s = ev["samples"]
+                    tree.add_samples(name, s["t"], s["position"], s.get("velocity"), s.get("orientation"),
+                                     s.get("angular_velocity"))
+                else:
+                    tree.update_motion(name, motion_from_dict(ev["motion"]))
+            elif kind == "removed":
+                tree.remove(name)
+            elif kind in ("stale", "fresh"):
+                tree.set_stale(name, kind == "stale")
+        except errors.FrameError as exc:
+            _LOG.warning("mirror out of step at event %s (%s %r): %s; resynchronising", seq, kind, name, exc)
+            self._request_resync()
+
+    def wait_synced(self, timeout_s: float = 10.0) -> bool:
+        """Wait until the mirror follows a live server; False at the deadline."""
+        return self.synced.wait(timeout_s)
+
+    def wait_for(self, predicate: Callable[[FrameTree], Any], timeout_s: float = 5.0) -> bool:
+        """Wait until ``predicate(tree)`` is true on the mirror, for at most ``timeout_s`` seconds.
+
+        The predicate runs under the mirror's lock, once now and again after each change of the
+        mirror (an applied event or a resync); it must not block. Returns whether it held.
+        """
+        with self._changed:
+            return self._changed.wait_for(
+                lambda: self._closed or (self.tree is not None and bool(predicate(self.tree))), timeout_s
+            ) and not self._closed
+
+    # ------------------------------------------------------------------ lookups (in-process)
+    def _current(self) -> FrameTree:
+        if self.tree is None:
+            raise errors.ServerUnavailableError("the mirror holds no tree yet (no server answered)")
+        return self.tree
+
+    def lookup(self, target: str, source: str, t: float, order: int = 2) -> TransformResult:
+        """Like :meth:`RfmClient.lookup <clients.client.RfmClient.lookup>`, answered from the
+        mirror (see :meth:`clients.lookup.FrameLookup.lookup`)."""
+        order = check_order(order)
+        with self._lock:
+            tree = self._current()
+            frames = tree.path_frames(target, source)
+            T = tree.transform(target, source, t, order)
+            return TransformResult(owned_transform(T), [f.name for f in frames],
+                                   [f.name for f in frames if f.stale], tree.topology_version)
+
+    def transform(self, target: str, source: str, t: float, states: Any, *, keep_dtype: bool = False) -> np.ndarray:
+        """Like :meth:`RfmClient.transform <clients.client.RfmClient.transform>`, answered from
+        the mirror (see :meth:`clients.lookup.FrameLookup.transform`)."""
+        x, order = states_order(states)
+        with self._lock:
+            return self._current().transform(target, source, t, order).apply(x, keep_dtype=keep_dtype)
+
+    def path(self, target: str, source: str) -> list[str]:
+        """Frame names from ``source`` to ``target`` through their shared node."""
+        with self._lock:
+            return self._current().path(target, source)
+
+    def kinematics(self, nav: str, inertial: str, t: float) -> Any:
+        """Like :meth:`RfmClient.kinematics <clients.client.RfmClient.kinematics>`, computed from
+        the mirror (:func:`~rfm_server.dynamics.frame_kinematics` on the local tree: both sides
+        in their own frame's units)."""
+        from rfm_server.dynamics import frame_kinematics
+
+        with self._lock:
+            return frame_kinematics(self._current(), nav, inertial, t)
+
+    def frames(self) -> list[str]:
+        """Names of the mirrored tree, parents first."""
+        with self._lock:
+            return self._current().frames()
+
+    def is_stale(self, name: str) -> bool:
+        """Whether the mirror holds ``name`` as stale (its owner has gone)."""
+        with self._lock:
+            return bool(self._current().frame(name).stale)
+
+    def __contains__(self, name: object) -> bool:
+        with self._lock:
+            return self.tree is not None and name in self.tree
