@@ -1,72 +1,85 @@
-"""The public surface of the core and its independence from the network (issue 2)."""
+"""The public surface of the core, compared with what the modules hold (``vars``), and its
+independence from the network."""
 
 from __future__ import annotations
 
+import __future__
+import importlib
+import inspect
+import pkgutil
 import subprocess
 import sys
+import types
 
 import pytest
 
 import rfm_server
+import rfm_server.frames
 from rfm_server.frames import errors
-
-INTENDED_PUBLIC_SURFACE = {
-    # errors
-    "FrameError",
-    "UnknownFrameError",
-    "NotConnectedError",
-    "ExtrapolationError",
-    "PastExtrapolationError",
-    "FutureExtrapolationError",
-    "InvalidDefinitionError",
-    "DuplicateFrameError",
-    "CycleError",
-    "InvalidNameError",
-    "NotOwnerError",
-    "InvalidMessageError",
-    "LimitExceededError",
-    "StaleFrameError",
-    "ServerUnavailableError",
-    # motion models
-    "Motion",
-    "FrameState",
-    "FixedMotion",
-    "UniformMotion",
-    "SampledMotion",
-    "KeplerMotion",
-    "ComposedMotion",
-    "motion_from_dict",
-    # transforms and tree
-    "StateTransform",
-    "Frame",
-    "FrameTree",
-    "validate_frame_name",
-}
 
 CORE_MODULES = ["frames.errors", "frames.units", "frames.rotations", "frames.transforms", "frames.motion", "frames.tree", "frames.kepler", "frames.names", "frames.checks"]
 
+#: names a core module re-exports on purpose, from another core module
+REEXPORTS = {"rfm_server.frames.tree": {"validate_frame_name"}}
 
-def test_all_is_exactly_the_intended_public_surface():
-    assert set(rfm_server.__all__) == INTENDED_PUBLIC_SURFACE
+
+def _public(namespace: dict) -> dict:
+    """The public names of a namespace, without modules and ``from __future__`` features."""
+    return {
+        n: v
+        for n, v in namespace.items()
+        if not n.startswith("_") and not isinstance(v, (types.ModuleType, __future__._Feature))
+    }
+
+
+def _origin(value) -> str | None:
+    """The module a class or function was defined in; None for data (a constant)."""
+    if inspect.isclass(value) or inspect.isroutine(value) or callable(value):
+        return getattr(value, "__module__", None) or "?"
+    return None
+
+
+def test_package_all_is_exactly_its_public_names():
+    public = set(_public(vars(rfm_server)))
+    assert set(rfm_server.__all__) == public
     assert len(rfm_server.__all__) == len(set(rfm_server.__all__))
-    for name in rfm_server.__all__:
-        assert getattr(rfm_server, name) is not None
+    assert {"InternalError", "RequestTimeoutError", "IntermediateMotion"} <= public
 
 
 def test_star_import_gives_exactly_all():
     ns: dict = {}
     exec("from rfm_server import *", ns)
-    assert set(ns) - {"__builtins__"} == INTENDED_PUBLIC_SURFACE
+    assert set(ns) - {"__builtins__"} == set(rfm_server.__all__)
 
 
-def test_core_modules_declare_all_that_resolves():
-    import importlib
+def test_every_error_class_and_motion_model_is_exported():
+    assert {cls.__name__ for cls in errors.CODES.values()} <= set(rfm_server.__all__)
+    from rfm_server.frames import motion
 
-    for mod in CORE_MODULES:
-        m = importlib.import_module(f"rfm_server.{mod}")
-        assert hasattr(m, "__all__"), mod
-        for name in m.__all__:
-            assert hasattr(m, name), f"rfm_server.{mod}.__all__ names missing {name!r}"
+    models = {n for n, v in vars(motion).items() if inspect.isclass(v) and issubclass(v, motion.Motion)}
+    assert {n for n in models if not n.startswith("_")} <= set(rfm_server.__all__)
+
+
+def _frame_modules() -> list[str]:
+    return sorted(f"rfm_server.frames.{m.name}" for m in pkgutil.iter_modules(rfm_server.frames.__path__))
+
+
+def test_core_modules_list_every_frame_module():
+    assert sorted(f"rfm_server.{m}" for m in CORE_MODULES) == _frame_modules()
+
+
+@pytest.mark.parametrize("name", _frame_modules())
+def test_frame_module_all_is_exactly_what_it_defines(name):
+    """``__all__`` = the public classes and functions defined in the module plus its public
+    constants (and its deliberate re-exports): a helper imported from another core module must
+    be private (``_name``) or re-exported on purpose."""
+    m = importlib.import_module(name)
+    public = _public(vars(m))
+    defined = {n for n, v in public.items() if _origin(v) in (None, name)}
+    imported_core = {n for n, v in public.items() if (_origin(v) or "").startswith("rfm_server") and _origin(v) != name}
+    assert imported_core == REEXPORTS.get(name, set()), "imported core names should be private (_name)"
+    assert set(m.__all__) == defined | imported_core
+    assert len(m.__all__) == len(set(m.__all__))
 
 
 def test_importing_the_core_imports_no_zenoh():
@@ -124,9 +137,9 @@ def test_error_codes_are_stable_and_round_trip():
 
 
 @pytest.mark.slow
-def test_benchmark_runs_and_meets_the_issue_aims(tmp_path):
+def test_benchmark_runs_and_meets_the_aims(tmp_path):
     """bench/bench_core.py --quick: it runs, compares answers with pytransform3d, and the
-    aims of issue 2 hold with margin (measured 15x and 80-100 M states/s)."""
+    performance aims hold with margin (measured 15x and 80-100 M states/s)."""
     import json
     from pathlib import Path
 

@@ -77,8 +77,9 @@ def test_rotating_frame_state_transform_equals_spice_rav2xf(rv0, omega, t):
     xf = np.array(sp.rav2xf(np.ascontiguousarray(R.T), list(omega)))
     np.testing.assert_allclose(T_inertial2rot.matrix, xf, rtol=0, atol=1e-14)
     np.testing.assert_array_equal(T_inertial2rot.offset, np.zeros(6))
-    # and the other way: xf2rav reads back the rotation and the angular velocity
-    rot, av = sp.xf2rav(np.ascontiguousarray(T_inertial2rot.matrix))
+    # and the other way: xf2rav reads back the rotation and the angular velocity (a copy:
+    # a static transform comes from the tree's cache with read-only arrays, which ctypes refuses)
+    rot, av = sp.xf2rav(T_inertial2rot.matrix.copy())
     np.testing.assert_allclose(rot, R.T, atol=1e-14)
     np.testing.assert_allclose(av, omega, rtol=1e-13, atol=1e-16)
     # the inverse equals SPICE's invstm

@@ -318,15 +318,15 @@ def test_nan_samples_refused_and_nothing_kept():
 
 
 def test_non_finite_query_time_refused():
-    """Regression: a NaN time fell through the window checks of a sampled frame and
-    returned NaN states silently."""
+    """A NaN time must not fall through the window checks of a sampled frame into NaN states."""
     tree = FrameTree("w")
     tree.add("s", "w", SampledMotion([0.0, 1.0, 2.0], [[0, 0, 0], [1, 0, 0], [2, 0, 0]]))
     tree.add("f", "w", FixedMotion([1.0, 0, 0]))
     for t in (NAN, math.inf, -math.inf):
-        with pytest.raises(InvalidMessageError, match="finite"):
+        with pytest.raises(InvalidDefinitionError, match="finite") as info:
             tree.transform_states("s", "w", t, [0.0, 0.0, 0.0])
-        with pytest.raises(InvalidMessageError):
+        assert info.value.field == "t" and not isinstance(info.value, InvalidMessageError)
+        with pytest.raises(InvalidDefinitionError):
             tree.transform("w", "f", t)
 
 

@@ -11,21 +11,27 @@ from typing import Any
 
 import numpy as np
 
-from rfm_server.frames.errors import InvalidDefinitionError
+from rfm_server.frames import errors
 
-__all__ = ["vec3", "finite", "is_single_bit", "single_bit_levels"]
+__all__ = ["float_array", "vec3", "finite", "integer", "is_single_bit", "single_bit_levels"]
+
+
+def float_array(value: Any, what: str, expected: str = "numbers") -> np.ndarray:
+    """``value`` as a float64 array (any shape); refuses what numpy cannot read as numbers
+    (strings, ragged lists, None) naming ``what`` and the ``expected`` form."""
+    try:
+        return np.asarray(value, dtype=np.float64)
+    except (TypeError, ValueError, OverflowError):
+        raise errors.InvalidDefinitionError(f"{what} must be {expected}, got {value!r:.200}", field=what) from None
 
 
 def vec3(value: Any, what: str) -> np.ndarray:
     """``value`` as a finite float64 array of shape (3,)."""
-    try:
-        arr = np.asarray(value, dtype=np.float64)
-    except (TypeError, ValueError):
-        raise InvalidDefinitionError(f"{what} must be 3 numbers, got {value!r}", field=what) from None
+    arr = float_array(value, what, "3 numbers")
     if arr.shape != (3,):
-        raise InvalidDefinitionError(f"{what} must have 3 components, got shape {arr.shape}", field=what)
+        raise errors.InvalidDefinitionError(f"{what} must have 3 components, got shape {arr.shape}", field=what)
     if not np.all(np.isfinite(arr)):
-        raise InvalidDefinitionError(f"{what} has non-finite components: {arr.tolist()}", field=what)
+        raise errors.InvalidDefinitionError(f"{what} has non-finite components: {arr.tolist()}", field=what)
     return arr
 
 
@@ -34,10 +40,21 @@ def finite(value: Any, what: str) -> float:
     try:
         x = float(value)
     except (TypeError, ValueError, OverflowError):
-        raise InvalidDefinitionError(f"{what} must be a number, got {value!r}", field=what) from None
+        raise errors.InvalidDefinitionError(f"{what} must be a number, got {value!r}", field=what) from None
     if not math.isfinite(x):
-        raise InvalidDefinitionError(f"{what} must be finite, got {x!r}", field=what)
+        raise errors.InvalidDefinitionError(f"{what} must be finite, got {x!r}", field=what)
     return x
+
+
+def integer(value: Any, what: str, minimum: int) -> int:
+    """``value`` as a Python int of at least ``minimum``; refuses a fraction, not a rounding."""
+    try:
+        ok = int(value) == value and value >= minimum
+    except (TypeError, ValueError, OverflowError):
+        ok = False
+    if not ok:
+        raise errors.InvalidDefinitionError(f"{what} must be an integer >= {minimum}, got {value!r}", field=what)
+    return int(value)
 
 
 def is_single_bit(x: Any) -> np.ndarray:
@@ -52,6 +69,6 @@ def single_bit_levels(value: Any, what: str) -> np.ndarray | None:
         return None
     arr = vec3(value, what)
     if not np.all((arr > 0) & is_single_bit(arr)):
-        raise InvalidDefinitionError(f"{what} must be positive single-bit powers of two, got {arr.tolist()}",
+        raise errors.InvalidDefinitionError(f"{what} must be positive single-bit powers of two, got {arr.tolist()}",
                                      field=what)
     return arr

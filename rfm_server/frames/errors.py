@@ -12,7 +12,7 @@ client side as the same exception class by :func:`from_code`.
     ├── ExtrapolationError (4)           a time outside a sampled frame's window
     │   ├── PastExtrapolationError (5)       ... before its first sample
     │   └── FutureExtrapolationError (6)     ... after its last sample
-    ├── InvalidDefinitionError (7)       a frame definition that cannot be accepted
+    ├── InvalidDefinitionError (7)       a frame definition or core argument that cannot be accepted
     │   ├── DuplicateFrameError (8)          the name is taken
     │   ├── CycleError (9)                   the parent would be the frame or a descendant
     │   └── InvalidNameError (10)            not usable as a zenoh key chunk
@@ -57,10 +57,25 @@ __all__ = [
 ]
 
 
+CODES: dict[int, type["FrameError"]] = {}
+"""Every error class by its wire code, filled as the classes are defined."""
+
+
 class FrameError(Exception):
-    """Base of every RFM error. ``code`` is stable and travels on the wire."""
+    """Base of every RFM error. ``code`` is stable and travels on the wire.
+
+    A subclass states its code as a class keyword, ``class X(FrameError, code=N)``, which also
+    enters it in :data:`CODES`.
+    """
 
     code = 1
+
+    def __init_subclass__(cls, code: int, **kw: Any):
+        super().__init_subclass__(**kw)
+        if code in CODES:
+            raise TypeError(f"error code {code} of {cls.__name__} is taken by {CODES[code].__name__}")
+        cls.code = code
+        CODES[code] = cls
 
     def __init__(self, message: str, field: str | None = None):
         super().__init__(message)
@@ -79,95 +94,74 @@ class FrameError(Exception):
         return out
 
 
-class UnknownFrameError(FrameError, KeyError):
-    code = 2
+CODES[FrameError.code] = FrameError
+
+
+class UnknownFrameError(FrameError, KeyError, code=2):
+    """A frame name that is not in the tree."""
 
     def __str__(self) -> str:  # KeyError would quote the message
         return self.message
 
 
-class NotConnectedError(FrameError):
-    code = 3
+class NotConnectedError(FrameError, code=3):
+    """Two frames with no path between them."""
 
 
-class ExtrapolationError(FrameError):
-    code = 4
+class ExtrapolationError(FrameError, code=4):
+    """A time outside a sampled frame's window."""
 
 
-class PastExtrapolationError(ExtrapolationError):
-    code = 5
+class PastExtrapolationError(ExtrapolationError, code=5):
+    """A time before a sampled frame's first sample."""
 
 
-class FutureExtrapolationError(ExtrapolationError):
-    code = 6
+class FutureExtrapolationError(ExtrapolationError, code=6):
+    """A time after a sampled frame's last sample."""
 
 
-class InvalidDefinitionError(FrameError, ValueError):
-    code = 7
+class InvalidDefinitionError(FrameError, ValueError, code=7):
+    """A frame definition, or an argument of a core call, that cannot be accepted."""
 
 
-class DuplicateFrameError(InvalidDefinitionError):
-    code = 8
+class DuplicateFrameError(InvalidDefinitionError, code=8):
+    """A new frame whose name is taken."""
 
 
-class CycleError(InvalidDefinitionError):
-    code = 9
+class CycleError(InvalidDefinitionError, code=9):
+    """A definition frame that is the frame itself or one of its descendants."""
 
 
-class InvalidNameError(InvalidDefinitionError):
-    code = 10
+class InvalidNameError(InvalidDefinitionError, code=10):
+    """A frame name that is not usable as a zenoh key chunk."""
 
 
-class NotOwnerError(FrameError):
-    code = 11
+class NotOwnerError(FrameError, code=11):
+    """An update or removal by a client that does not own the frame."""
 
 
-class InvalidMessageError(FrameError, ValueError):
-    code = 12
+class InvalidMessageError(FrameError, ValueError, code=12):
+    """A wire message that does not parse or validate (raised by the wire layer only)."""
 
 
-class LimitExceededError(FrameError):
-    code = 13
+class LimitExceededError(FrameError, code=13):
+    """A request beyond a configured size limit."""
 
 
-class StaleFrameError(FrameError):
-    code = 14
+class StaleFrameError(FrameError, code=14):
+    """A frame whose owner is gone (server policy: refuse)."""
 
 
-class ServerUnavailableError(FrameError):
-    code = 15
+class ServerUnavailableError(FrameError, code=15):
+    """No RFM server answered before the deadline."""
 
 
-class RequestTimeoutError(ServerUnavailableError):
-    code = 17
+class RequestTimeoutError(ServerUnavailableError, code=17):
+    """A reply that did not come in time, or was not a reply."""
 
 
-class InternalError(FrameError):
-    code = 16
-
-
-CODES: dict[int, type[FrameError]] = {
-    cls.code: cls
-    for cls in (
-        FrameError,
-        UnknownFrameError,
-        NotConnectedError,
-        ExtrapolationError,
-        PastExtrapolationError,
-        FutureExtrapolationError,
-        InvalidDefinitionError,
-        DuplicateFrameError,
-        CycleError,
-        InvalidNameError,
-        NotOwnerError,
-        InvalidMessageError,
-        LimitExceededError,
-        StaleFrameError,
-        ServerUnavailableError,
-        RequestTimeoutError,
-        InternalError,
-    )
-}
+class InternalError(FrameError, code=16):
+    """A bug: the server could not answer."""
 
 
 def from_code(code: int, message: str, field: str | None = None) -> FrameError:
@@ -176,7 +170,10 @@ def from_code(code: int, message: str, field: str | None = None) -> FrameError:
     An unknown code (a newer server) becomes a plain :class:`FrameError` whose message keeps
     the code, so nothing is lost.
     """
-    cls = CODES.get(int(code))
+    try:
+        cls = CODES.get(int(code))
+    except (TypeError, ValueError, OverflowError):
+        cls = None
     if cls is None:
         return FrameError(f"[code {code}] {message}", field)
     return cls(message, field)

@@ -6,7 +6,8 @@ unit of the inputs. Everything is float64 and vectorised over leading dimensions
 scalars broadcast against arrays, state vectors have shape ``(..., 3)``.
 
 Only elliptic orbits (``0 <= e < 1``) are supported; parabolic and hyperbolic inputs are
-refused with ``ValueError`` naming the offending value.
+refused with :class:`~rfm_server.frames.errors.InvalidDefinitionError` (a ``ValueError``)
+naming the offending value and, in ``field``, the argument.
 
 Angles are in radians. Orbital elements:
 
@@ -24,6 +25,8 @@ import math
 
 import numpy as np
 
+from rfm_server.frames import errors
+
 __all__ = [
     "solve_kepler",
     "elements_to_state",
@@ -34,6 +37,7 @@ __all__ = [
     "solve_kepler_scalar",
     "perifocal_rotation_scalar",
     "elements_to_state_scalar",
+    "mean_motion_checked",
 ]
 
 _TWO_PI = 2.0 * np.pi
@@ -43,9 +47,7 @@ def _check_e(e: np.ndarray) -> None:
     bad = ~(np.isfinite(e) & (e >= 0.0) & (e < 1.0))
     if np.any(bad):
         val = np.asarray(e)[bad].ravel()[0] if np.ndim(e) else float(e)
-        raise ValueError(
-            f"eccentricity must satisfy 0 <= e < 1 (elliptic orbit), got e = {val!r}"
-        )
+        raise errors.InvalidDefinitionError(f"eccentricity must satisfy 0 <= e < 1 (elliptic orbit), got e = {val!r}", "e")
 
 
 def solve_kepler(M, e):
@@ -66,7 +68,7 @@ def solve_kepler(M, e):
 
     Raises
     ------
-    ValueError
+    InvalidDefinitionError
         If any ``e`` is outside ``[0, 1)`` or NaN, or any ``M`` is not finite.
     """
     M = np.asarray(M, dtype=np.float64)
@@ -74,7 +76,7 @@ def solve_kepler(M, e):
     _check_e(e)
     if not np.all(np.isfinite(M)):
         bad = M[~np.isfinite(M)].ravel()[0] if M.ndim else float(M)
-        raise ValueError(f"mean anomaly must be finite, got M = {bad!r}")
+        raise errors.InvalidDefinitionError(f"mean anomaly must be finite, got M = {bad!r}", "M")
     M, e = np.broadcast_arrays(M, e)
     # reduce M to [-pi, pi) for the iteration, add the revolutions back at the end
     n_rev = np.floor((M + np.pi) / _TWO_PI)
@@ -149,15 +151,7 @@ def elements_to_state_scalar(a: float, e: float, M: float, mu: float, rot: tuple
     orbit, so callers compute it once). Returns ``(x, y, z, vx, vy, vz)``. Same arithmetic as
     the vectorised function; ``tests/test_kepler.py`` compares the two over random elements.
     """
-    E = solve_kepler_scalar(M, e)
-    cE, sE = math.cos(E), math.sin(E)
-    b_fac = math.sqrt((1.0 - e) * (1.0 + e))
-    x = a * (cE - e)
-    y = a * b_fac * sE
-    rn = a * (1.0 - e * cE)
-    vfac = math.sqrt(mu * a) / rn
-    vx = -vfac * sE
-    vy = vfac * b_fac * cE
+    x, y, vx, vy = _perifocal_state(a, e, solve_kepler_scalar(M, e), mu, math)
     r00, r10, r20, r01, r11, r21 = rot
     return (
         r00 * x + r01 * y,
@@ -167,6 +161,65 @@ def elements_to_state_scalar(a: float, e: float, M: float, mu: float, rot: tuple
         r10 * vx + r11 * vy,
         r20 * vx + r21 * vy,
     )
+
+
+def _perifocal_state(a, e, E, mu, xp):
+    """Position ``(x, y)`` and velocity ``(vx, vy)`` in the perifocal plane at eccentric anomaly
+    ``E``, with ``xp`` the math module (floats) or numpy (arrays): one arithmetic for both."""
+    cE, sE = xp.cos(E), xp.sin(E)
+    b_fac = xp.sqrt((1.0 - e) * (1.0 + e))
+    x = a * (cE - e)
+    y = a * b_fac * sE
+    rn = a * (1.0 - e * cE)
+    vfac = xp.sqrt(mu * a) / rn
+    return x, y, -vfac * sE, vfac * b_fac * cE
+
+
+def mean_motion_checked(mu: float, a: float, e: float, field: str = "a") -> float:
+    """Mean motion ``sqrt(mu / a^3)`` (rad per time unit) of an elliptic orbit whose every state
+    is representable in float64, else an error naming the elements.
+
+    Parameters
+    ----------
+    mu : float
+        Gravitational parameter (length^3 / time^2), > 0.
+    a : float
+        Semi-major axis (length), > 0.
+    e : float
+        Eccentricity, in [0, 1).
+    field : str
+        Name of the semi-major axis in the caller's message, carried by the error.
+
+    Returns
+    -------
+    float
+        The mean motion.
+
+    Raises
+    ------
+    InvalidDefinitionError
+        When the mean motion, the cube of the apoapsis or periapsis radius (the acceleration's
+        denominator), the periapsis speed or the periapsis acceleration overflows or underflows
+        to zero (e.g. ``a = 1e200`` or ``a = 1e-110`` with ``mu = 1``).
+    """
+    r_p, r_a = a * (1.0 - e), a * (1.0 + e)
+    try:
+        extremes = (
+            math.sqrt(mu / a**3),
+            (r_a * r_a) ** 1.5,
+            (r_p * r_p) ** 1.5,
+            math.sqrt(mu * a) / r_p,
+            mu / (r_p * r_p),
+        )
+    except (OverflowError, ZeroDivisionError):
+        extremes = (math.inf,)
+    if not all(0.0 < x < math.inf for x in extremes):
+        raise errors.InvalidDefinitionError(
+            f"elements a = {a!r}, e = {e!r} with mu = {mu!r} give an orbit beyond float64 (its mean motion, "
+            "radius cubed, speed or acceleration overflows or is zero); use other units",
+            field,
+        )
+    return extremes[0]
 
 
 def _rotation(i, raan, argp):
@@ -207,16 +260,8 @@ def elements_to_state(a, e, i, raan, argp, M, mu):
     a, e, i, raan, argp, M, mu = (np.asarray(x, dtype=np.float64) for x in (a, e, i, raan, argp, M, mu))
     _check_e(e)
     if np.any(~(a > 0.0)):
-        raise ValueError(f"semi-major axis must be positive for an elliptic orbit, got a = {a!r}")
-    E = solve_kepler(M, e)
-    cE, sE = np.cos(E), np.sin(E)
-    b_fac = np.sqrt((1.0 - e) * (1.0 + e))
-    x = a * (cE - e)
-    y = a * b_fac * sE
-    rn = a * (1.0 - e * cE)
-    vfac = np.sqrt(mu * a) / rn
-    vx = -vfac * sE
-    vy = vfac * b_fac * cE
+        raise errors.InvalidDefinitionError(f"semi-major axis must be positive for an elliptic orbit, got a = {a!r}", "a")
+    x, y, vx, vy = _perifocal_state(a, e, solve_kepler(M, e), mu, np)
     R = _rotation(i, raan, argp)
     shape = np.broadcast(x, R[..., 0, 0]).shape
     r = np.empty(shape + (3,))
@@ -225,6 +270,21 @@ def elements_to_state(a, e, i, raan, argp, M, mu):
         r[..., k] = R[..., k, 0] * x + R[..., k, 1] * y
         v[..., k] = R[..., k, 0] * vx + R[..., k, 1] * vy
     return r, v
+
+
+def _elliptic(r, v, mu, field: str):
+    """``(r, v, |r|, |v|^2, a)`` of states (float64 arrays) on elliptic orbits; refuses the
+    others (specific energy >= 0), naming the velocity argument ``field``."""
+    r = np.asarray(r, dtype=np.float64)
+    v = np.asarray(v, dtype=np.float64)
+    rn = np.linalg.norm(r, axis=-1)
+    v2 = np.sum(v * v, axis=-1)
+    energy = 0.5 * v2 - mu / rn
+    if np.any(~(energy < 0.0)):
+        raise errors.InvalidDefinitionError(
+            f"state is not on an elliptic orbit: specific energy {energy!r} must be < 0", field
+        )
+    return r, v, rn, v2, -mu / (2.0 * energy)
 
 
 def state_to_elements(r, v, mu):
@@ -246,20 +306,11 @@ def state_to_elements(r, v, mu):
 
     Raises
     ------
-    ValueError
+    InvalidDefinitionError
         If the state is not on an elliptic orbit (energy >= 0).
     """
-    r = np.asarray(r, dtype=np.float64)
-    v = np.asarray(v, dtype=np.float64)
     mu = np.asarray(mu, dtype=np.float64)
-    rn = np.linalg.norm(r, axis=-1)
-    v2 = np.sum(v * v, axis=-1)
-    energy = 0.5 * v2 - mu / rn
-    if np.any(~(energy < 0.0)):
-        raise ValueError(
-            f"state is not on an elliptic orbit: specific energy {energy!r} must be < 0"
-        )
-    a = -mu / (2.0 * energy)
+    r, v, rn, v2, a = _elliptic(r, v, mu, "v")
     h = np.cross(r, v)
     hn = np.linalg.norm(h, axis=-1)
     rv = np.sum(r * v, axis=-1)
@@ -322,16 +373,9 @@ def propagate(r0, v0, dt, mu):
     r, v : ndarray, shape (..., 3)
         State after ``dt``.
     """
-    r0 = np.asarray(r0, dtype=np.float64)
-    v0 = np.asarray(v0, dtype=np.float64)
     dt = np.asarray(dt, dtype=np.float64)
     mu = float(mu)
-    r0n = np.linalg.norm(r0, axis=-1)
-    v2 = np.sum(v0 * v0, axis=-1)
-    energy = 0.5 * v2 - mu / r0n
-    if np.any(~(energy < 0.0)):
-        raise ValueError(f"propagate supports elliptic orbits only; specific energy {energy!r} >= 0")
-    a = -mu / (2.0 * energy)
+    r0, v0, r0n, _, a = _elliptic(r0, v0, mu, "v0")
     n = np.sqrt(mu / a**3)
     rv = np.sum(r0 * v0, axis=-1)
     sqmua = np.sqrt(mu * a)

@@ -26,21 +26,21 @@ from typing import Any, Sequence
 
 import numpy as np
 
-from rfm_server.frames import kepler
+from rfm_server.frames import errors, kepler
 from rfm_server.frames.checks import finite as _finite
+from rfm_server.frames.checks import float_array as _float_array
+from rfm_server.frames.checks import integer as _integer
 from rfm_server.frames.checks import single_bit_levels as _single_bit_levels
 from rfm_server.frames.checks import vec3 as _vec3
-from rfm_server.frames.errors import FutureExtrapolationError, InvalidDefinitionError, PastExtrapolationError
-from rfm_server.frames.rotations import (
-    as_unit_quaternion,
-    quat_multiply,
-    quat_to_matrix,
-    rotvec_to_quat,
-    skew,
-    slerp,
-    vee,
-)
-from rfm_server.frames.transforms import StateTransform, Translation
+from rfm_server.frames.rotations import as_unit_quaternion as _as_unit_quaternion
+from rfm_server.frames.rotations import quat_multiply as _quat_multiply
+from rfm_server.frames.rotations import quat_to_matrix as _quat_to_matrix
+from rfm_server.frames.rotations import rotvec_to_quat as _rotvec_to_quat
+from rfm_server.frames.rotations import skew as _skew
+from rfm_server.frames.rotations import slerp as _slerp
+from rfm_server.frames.rotations import vee as _vee
+from rfm_server.frames.transforms import StateTransform as _StateTransform
+from rfm_server.frames.transforms import Translation as _Translation
 
 __all__ = [
     "FrameState",
@@ -76,7 +76,7 @@ class FrameState:
         return f"FrameState(p={self.p.tolist()}, v={self.v.tolist()}, omega={self.omega.tolist()})"
 
     @classmethod
-    def from_transform(cls, T: StateTransform) -> "FrameState":
+    def from_transform(cls, T: _StateTransform) -> "FrameState":
         """Read the kinematics of a child->parent transform back (order 3 gives alpha and a)."""
         sx = T.scale
         R = T.rotation
@@ -84,10 +84,10 @@ class FrameState:
         v = a = omega = alpha = _ZERO3
         if T.order >= 2:
             v = T.offset[3:6].copy()
-            omega = vee(T.matrix[3:6, 0:3] / sx @ R.T)
+            omega = _vee(T.matrix[3:6, 0:3] / sx @ R.T)
         if T.order == 3:
             a = T.offset[6:9].copy()
-            alpha = vee(T.matrix[6:9, 0:3] / sx @ R.T)
+            alpha = _vee(T.matrix[6:9, 0:3] / sx @ R.T)
         return cls(R, p, v, a, omega, alpha)
 
 
@@ -101,12 +101,12 @@ class Motion:
     def state(self, t: float) -> FrameState:  # pragma: no cover - abstract
         raise NotImplementedError
 
-    def transform(self, t: float, order: int, sx: float, sv: float, sa: float) -> StateTransform:
+    def transform(self, t: float, order: int, sx: float, sv: float, sa: float) -> _StateTransform:
         """Child->parent :class:`StateTransform` at ``t`` (parent time unit)."""
         s = self.state(t)
-        return StateTransform.from_kinematics(s.R, s.p, s.v, s.a, s.omega, s.alpha, sx, sv, sa, order)
+        return _StateTransform.from_kinematics(s.R, s.p, s.v, s.a, s.omega, s.alpha, sx, sv, sa, order)
 
-    def inverse_transform(self, t: float, order: int, sx: float, sv: float, sa: float) -> StateTransform:
+    def inverse_transform(self, t: float, order: int, sx: float, sv: float, sa: float) -> _StateTransform:
         """Parent->child :class:`StateTransform` at ``t``: ``transform(...).inverse()``, which
         models with a closed form of the inverse (uniform, Kepler) compute directly."""
         return self.transform(t, order, sx, sv, sa).inverse()
@@ -136,8 +136,8 @@ class FixedMotion(Motion):
 
     def __init__(self, position=(0.0, 0.0, 0.0), orientation=(1.0, 0.0, 0.0, 0.0)):
         self.position = _vec3(position, "fixed.position")
-        self.orientation = as_unit_quaternion(orientation, "fixed.orientation")
-        self._state = FrameState(quat_to_matrix(self.orientation), self.position)
+        self.orientation = _as_unit_quaternion(orientation, "fixed.orientation")
+        self._state = FrameState(_quat_to_matrix(self.orientation), self.position)
 
     def state(self, t: float) -> FrameState:
         return self._state
@@ -167,15 +167,16 @@ class UniformMotion(Motion):
     ):
         self.position = _vec3(position, "uniform.position")
         self.velocity = _vec3(velocity, "uniform.velocity")
-        self.orientation = as_unit_quaternion(orientation, "uniform.orientation")
+        self.orientation = _as_unit_quaternion(orientation, "uniform.orientation")
         self.angular_velocity = _vec3(angular_velocity, "uniform.angular_velocity")
         self.epoch = _finite(epoch, "uniform.epoch")
         if angular_velocity_in not in ("parent", "self"):
-            raise InvalidDefinitionError(
-                f"uniform.angular_velocity_in must be 'parent' or 'self', got {angular_velocity_in!r}"
+            raise errors.InvalidDefinitionError(
+                f"uniform.angular_velocity_in must be 'parent' or 'self', got {angular_velocity_in!r}",
+                "uniform.angular_velocity_in",
             )
         self.angular_velocity_in = angular_velocity_in
-        self._R0 = quat_to_matrix(self.orientation)
+        self._R0 = _quat_to_matrix(self.orientation)
         # the rotation axis is invariant under the rotation, so omega is constant in both axes
         self._omega_parent = (
             self._R0 @ self.angular_velocity if angular_velocity_in == "self" else self.angular_velocity
@@ -184,8 +185,13 @@ class UniformMotion(Motion):
         # Rodrigues: Exp(omega dt) R0 = R0 + sin(w dt) K R0 + 2 sin^2(w dt / 2) K^2 R0, with
         # K = [omega / w]x and w = |omega|; three products precomputed (a few us per call)
         self._rate = float(np.linalg.norm(self._omega_parent))
+        if not math.isfinite(self._rate):
+            raise errors.InvalidDefinitionError(
+                f"uniform.angular_velocity {self.angular_velocity.tolist()} is too large: its squared norm overflows float64",
+                "uniform.angular_velocity",
+            )
         if self._rate > 0.0:
-            K = skew(self._omega_parent / self._rate)
+            K = _skew(self._omega_parent / self._rate)
             self._KR0 = K @ self._R0
             self._K2R0 = K @ self._KR0
         # transform matrices by (order, sx, sv, sa, inverse), see _matrices
@@ -198,7 +204,13 @@ class UniformMotion(Motion):
     def _angle_terms(self, dt: float) -> tuple[float, float]:
         """``(sin(w dt), 1 - cos(w dt))`` of the Rodrigues form (the latter as 2 sin^2(w dt / 2))."""
         angle = self._rate * dt
-        h = math.sin(0.5 * angle)
+        try:
+            h = math.sin(0.5 * angle)
+        except ValueError:  # sin(inf): the time is too far from the epoch for this rate
+            raise errors.InvalidDefinitionError(
+                f"uniform motion: t - epoch = {dt!r} at {self._rate!r} rad per time unit is an angle beyond float64",
+                "t",
+            ) from None
         return math.sin(angle), 2.0 * h * h
 
     def state(self, t: float) -> FrameState:
@@ -224,7 +236,7 @@ class UniformMotion(Motion):
         hit = self._mats.get(key)
         if hit is not None:
             return hit
-        W = skew(self._omega_parent)
+        W = _skew(self._omega_parent)
         terms = [self._R0] + ([self._KR0, self._K2R0] if self._rate > 0.0 else [])
         n = 3 * order
         out = []
@@ -263,16 +275,16 @@ class UniformMotion(Motion):
         m += c1 * A[2]
         return m
 
-    def transform(self, t: float, order: int, sx: float, sv: float, sa: float) -> StateTransform:
+    def transform(self, t: float, order: int, sx: float, sv: float, sa: float) -> _StateTransform:
         dt = t - self.epoch
         o0, o1 = self._offs[3 * order]
-        return StateTransform(self._matrix(dt, order, sx, sv, sa, False), o0 + o1 * dt)
+        return _StateTransform(self._matrix(dt, order, sx, sv, sa, False), o0 + o1 * dt)
 
-    def inverse_transform(self, t: float, order: int, sx: float, sv: float, sa: float) -> StateTransform:
+    def inverse_transform(self, t: float, order: int, sx: float, sv: float, sa: float) -> _StateTransform:
         dt = t - self.epoch
         o0, o1 = self._offs[3 * order]
         B = self._matrix(dt, order, sx, sv, sa, True)
-        return StateTransform(B, -np.dot(B, o0 + o1 * dt))  # np.dot: the same product as @
+        return _StateTransform(B, -np.dot(B, o0 + o1 * dt))  # np.dot: the same product as @
 
     def to_dict(self) -> dict[str, Any]:
         return {
@@ -315,10 +327,10 @@ class SampledMotion(Motion):
     ):
         self.max_extrapolation = _finite(max_extrapolation, "sampled.max_extrapolation")
         if self.max_extrapolation < 0.0:
-            raise InvalidDefinitionError(f"sampled.max_extrapolation must be >= 0, got {self.max_extrapolation}")
-        if max_samples is not None and (int(max_samples) != max_samples or max_samples < 2):
-            raise InvalidDefinitionError(f"sampled.max_samples must be an integer >= 2, got {max_samples!r}")
-        self.max_samples = None if max_samples is None else int(max_samples)
+            raise errors.InvalidDefinitionError(
+                f"sampled.max_extrapolation must be >= 0, got {self.max_extrapolation}", "sampled.max_extrapolation"
+            )
+        self.max_samples = None if max_samples is None else _integer(max_samples, "sampled.max_samples", 2)
         self._t: list[float] = []
         self._p: list[np.ndarray] = []
         self._v: list[np.ndarray] = []
@@ -330,42 +342,45 @@ class SampledMotion(Motion):
     # ------------------------------------------------------------------ samples
     def add_samples(self, t, position, velocity=None, orientation=None, angular_velocity=None) -> int:
         """Append samples (all checked before any is kept). Returns the number of samples held."""
-        ts = np.atleast_1d(np.asarray(t, dtype=np.float64))
+        ts = np.atleast_1d(_float_array(t, "sampled.t", "a list of times"))
         n = ts.shape[0]
         if ts.ndim != 1 or n == 0:
-            raise InvalidDefinitionError(f"sampled.t must be a non-empty 1-D list of times, got shape {ts.shape}")
+            raise errors.InvalidDefinitionError(
+                f"sampled.t must be a non-empty 1-D list of times, got shape {ts.shape}", "sampled.t"
+            )
 
         def rows(value, width, what, default):
             if value is None:
                 return np.tile(default, (n, 1))
-            arr = np.asarray(value, dtype=np.float64)
+            field = f"sampled.{what}"
+            arr = _float_array(value, field, f"{width} numbers per sample")
             if arr.ndim == 1:
                 arr = arr[None, :]
             if arr.shape != (n, width):
-                raise InvalidDefinitionError(f"sampled.{what} must have shape ({n}, {width}), got {arr.shape}")
+                raise errors.InvalidDefinitionError(f"{field} must have shape ({n}, {width}), got {arr.shape}", field)
             if not np.all(np.isfinite(arr)):
-                raise InvalidDefinitionError(f"sampled.{what} has non-finite values")
+                raise errors.InvalidDefinitionError(f"{field} has non-finite values", field)
             return arr
 
         if position is None:
-            raise InvalidDefinitionError("sampled.position is required with sampled.t")
+            raise errors.InvalidDefinitionError("sampled.position is required with sampled.t", "sampled.position")
         if not np.all(np.isfinite(ts)):
-            raise InvalidDefinitionError(f"sampled.t has non-finite times: {ts.tolist()}")
+            raise errors.InvalidDefinitionError(f"sampled.t has non-finite times: {ts.tolist()}", "sampled.t")
         p = rows(position, 3, "position", _ZERO3)
         v = rows(velocity, 3, "velocity", _ZERO3)
         w = rows(angular_velocity, 3, "angular_velocity", _ZERO3)
         q = (
             np.tile([1.0, 0.0, 0.0, 0.0], (n, 1))
             if orientation is None
-            else as_unit_quaternion(rows(orientation, 4, "orientation", None), "sampled.orientation")
+            else _as_unit_quaternion(rows(orientation, 4, "orientation", None), "sampled.orientation")
         )
         last = self._t[-1] if self._t else -math.inf
         prev = np.concatenate([[last], ts[:-1]])
         bad = np.nonzero(ts <= prev)[0]
         if bad.size:
             k = int(bad[0])
-            raise InvalidDefinitionError(
-                f"sample times must increase strictly: sample {k} has t={ts[k]!r} after t={prev[k]!r}"
+            raise errors.InvalidDefinitionError(
+                f"sample times must increase strictly: sample {k} has t={ts[k]!r} after t={prev[k]!r}", "sampled.t"
             )
         self._t.extend(ts.tolist())
         self._p.extend(p)
@@ -392,18 +407,18 @@ class SampledMotion(Motion):
     def state(self, t: float) -> FrameState:
         ts = self._t
         if not ts:
-            raise PastExtrapolationError(f"sampled frame has no samples yet; requested t={t!r}")
+            raise errors.PastExtrapolationError(f"sampled frame has no samples yet; requested t={t!r}")
         t0, t1 = ts[0], ts[-1]
         if t < t0:
             if t0 - t > self.max_extrapolation:
-                raise PastExtrapolationError(
+                raise errors.PastExtrapolationError(
                     f"requested time {t!r} is before the first sample at {t0!r} "
                     f"(window [{t0!r}, {t1!r}], extrapolation allowance {self.max_extrapolation!r})"
                 )
             return self._extrapolate(0, t)
         if t > t1:
             if t - t1 > self.max_extrapolation:
-                raise FutureExtrapolationError(
+                raise errors.FutureExtrapolationError(
                     f"requested time {t!r} is after the latest sample at {t1!r} "
                     f"(window [{t0!r}, {t1!r}], extrapolation allowance {self.max_extrapolation!r})"
                 )
@@ -421,14 +436,14 @@ class SampledMotion(Motion):
         p = (2 * u3 - 3 * u2 + 1) * pa + (u3 - 2 * u2 + u) * va + (-2 * u3 + 3 * u2) * pb + (u3 - u2) * vb
         v = ((6 * u2 - 6 * u) * pa + (3 * u2 - 4 * u + 1) * va + (-6 * u2 + 6 * u) * pb + (3 * u2 - 2 * u) * vb) / h
         a = ((12 * u - 6) * pa + (6 * u - 4) * va + (-12 * u + 6) * pb + (6 * u - 2) * vb) / (h * h)
-        q, rv = slerp(self._q[k], self._q[k + 1], u)
-        return FrameState(quat_to_matrix(q), p, v, a, rv / h, _ZERO3)
+        q, rv = _slerp(self._q[k], self._q[k + 1], u)
+        return FrameState(_quat_to_matrix(q), p, v, a, rv / h, _ZERO3)
 
     def _extrapolate(self, k: int, t: float) -> FrameState:
         dt = t - self._t[k]
         w = self._w[k]
-        q = quat_multiply(rotvec_to_quat(w * dt), self._q[k]) if np.any(w) else self._q[k]
-        return FrameState(quat_to_matrix(q), self._p[k] + self._v[k] * dt, self._v[k], _ZERO3, w, _ZERO3)
+        q = _quat_multiply(_rotvec_to_quat(w * dt), self._q[k]) if np.any(w) else self._q[k]
+        return FrameState(_quat_to_matrix(q), self._p[k] + self._v[k] * dt, self._v[k], _ZERO3, w, _ZERO3)
 
     def to_dict(self) -> dict[str, Any]:
         return {
@@ -463,12 +478,14 @@ class KeplerMotion(Motion):
         self.mean_anomaly = _finite(mean_anomaly, "kepler.mean_anomaly")
         self.epoch = _finite(epoch, "kepler.epoch")
         if self.mu <= 0.0:
-            raise InvalidDefinitionError(f"kepler.mu must be > 0, got {self.mu!r}")
+            raise errors.InvalidDefinitionError(f"kepler.mu must be > 0, got {self.mu!r}", "kepler.mu")
         if self.a <= 0.0:
-            raise InvalidDefinitionError(f"kepler.a must be > 0 (elliptic orbits only), got {self.a!r}")
+            raise errors.InvalidDefinitionError(f"kepler.a must be > 0 (elliptic orbits only), got {self.a!r}", "kepler.a")
         if not 0.0 <= self.e < 1.0:
-            raise InvalidDefinitionError(f"kepler.e must be in [0, 1) (elliptic orbits only), got {self.e!r}")
-        self._n = math.sqrt(self.mu / self.a**3)
+            raise errors.InvalidDefinitionError(
+                f"kepler.e must be in [0, 1) (elliptic orbits only), got {self.e!r}", "kepler.e"
+            )
+        self._n = kepler.mean_motion_checked(self.mu, self.a, self.e, "kepler.a")
         # per-lookup evaluation in math floats (kepler.elements_to_state_scalar: the same
         # arithmetic as the vectorised kepler functions, ~20x cheaper for one state)
         self._rot = kepler.perifocal_rotation_scalar(self.i, self.raan, self.argp)
@@ -476,9 +493,17 @@ class KeplerMotion(Motion):
         # diagonal, by (order, sx, sv, sa), with its inverse; copies are handed out
         self._mats: dict[tuple[int, float, float, float], tuple[np.ndarray, np.ndarray, np.ndarray, type]] = {}
 
-    def _pva(self, t: float) -> tuple[tuple[float, ...], tuple[float, float, float]]:
+    def _rv(self, t: float) -> tuple[float, ...]:
+        """Position and velocity at ``t``: ``(x, y, z, vx, vy, vz)``."""
         M = self.mean_anomaly + self._n * (t - self.epoch)
-        rv = kepler.elements_to_state_scalar(self.a, self.e, M, self.mu, self._rot)
+        if not math.isfinite(M):
+            raise errors.InvalidDefinitionError(
+                f"kepler motion: t = {t!r} is too far from the epoch {self.epoch!r} for a mean anomaly in float64", "t"
+            )
+        return kepler.elements_to_state_scalar(self.a, self.e, M, self.mu, self._rot)
+
+    def _pva(self, t: float) -> tuple[tuple[float, ...], tuple[float, float, float]]:
+        rv = self._rv(t)
         x, y, z = rv[0], rv[1], rv[2]
         k = (x * x + y * y + z * z) ** 1.5
         m = -self.mu
@@ -499,7 +524,7 @@ class KeplerMotion(Motion):
             inv = np.diag(np.repeat(inv_diag, 3))
             # unit factors of 1: both matrices are exactly the identity (1 / (3 / 3) = 1), the
             # transforms pure translations, composed without a matrix product
-            cls = Translation if all(s == 1.0 for s in scales) else StateTransform
+            cls = _Translation if all(s == 1.0 for s in scales) else _StateTransform
             hit = self._mats[key] = (fwd, inv, -np.repeat(inv_diag, 3), cls)
         return hit
 
@@ -508,16 +533,14 @@ class KeplerMotion(Motion):
         if order == 3:
             rv, acc = self._pva(t)
             return rv + acc
-        # the acceleration is not needed: skip it
-        rv = kepler.elements_to_state_scalar(self.a, self.e, self.mean_anomaly + self._n * (t - self.epoch),
-                                             self.mu, self._rot)
+        rv = self._rv(t)  # the acceleration is not needed: skip it
         return rv if order == 2 else rv[0:3]
 
-    def transform(self, t: float, order: int, sx: float, sv: float, sa: float) -> StateTransform:
+    def transform(self, t: float, order: int, sx: float, sv: float, sa: float) -> _StateTransform:
         fwd, _, _, cls = self._matrices(order, sx, sv, sa)
         return cls(fwd.copy(), np.array(self._offset(t, order)))
 
-    def inverse_transform(self, t: float, order: int, sx: float, sv: float, sa: float) -> StateTransform:
+    def inverse_transform(self, t: float, order: int, sx: float, sv: float, sa: float) -> _StateTransform:
         _, inv, neg, cls = self._matrices(order, sx, sv, sa)
         return cls(inv.copy(), neg * self._offset(t, order))
 
@@ -544,7 +567,7 @@ class _Edge:
     def __init__(self, motion: Motion, tfac: float, sx: float, sv: float, sa: float, inverted: bool):
         self.motion, self.tfac, self.sx, self.sv, self.sa, self.inverted = motion, tfac, sx, sv, sa, inverted
 
-    def transform(self, t_tree: float, order: int) -> StateTransform:
+    def transform(self, t_tree: float, order: int) -> _StateTransform:
         if self.inverted:
             return self.motion.inverse_transform(t_tree * self.tfac, order, self.sx, self.sv, self.sa)
         return self.motion.transform(t_tree * self.tfac, order, self.sx, self.sv, self.sa)
@@ -589,7 +612,7 @@ class ComposedMotion(Motion):
         self.to_tree = float(to_tree)
         self.is_static = all(e.motion.is_static for e in self.edges)
 
-    def transform(self, t: float, order: int, sx: float, sv: float, sa: float) -> StateTransform:
+    def transform(self, t: float, order: int, sx: float, sv: float, sa: float) -> _StateTransform:
         t_tree = t * self.to_tree
         T = self.edges[0].transform(t_tree, order)
         for e in self.edges[1:]:
@@ -646,24 +669,32 @@ class IntermediateMotion(Motion):
         max_segments: int | None = DEFAULT_MAX_SEGMENTS,
         dtype: str = "float32",
     ):
-        ts = list(t_start)
+        try:
+            ts = list(t_start)
+            lengths = (len(ts), len(epoch), len(position), len(velocity))
+        except TypeError:
+            raise errors.InvalidDefinitionError(
+                "intermediate: t_start, epoch, position and velocity must be lists, one element per segment",
+                "intermediate.t_start",
+            ) from None
         if not ts:
-            raise InvalidDefinitionError("intermediate.t_start needs at least one segment")
-        if not (len(ts) == len(epoch) == len(position) == len(velocity)):
-            raise InvalidDefinitionError(
-                f"intermediate: t_start, epoch, position, velocity must have the same length, got "
-                f"{len(ts)}, {len(epoch)}, {len(position)}, {len(velocity)}"
+            raise errors.InvalidDefinitionError("intermediate.t_start needs at least one segment", "intermediate.t_start")
+        if len(set(lengths)) != 1:
+            raise errors.InvalidDefinitionError(
+                "intermediate: t_start, epoch, position, velocity must have the same length, got "
+                + ", ".join(map(str, lengths)),
+                "intermediate.t_start",
             )
-        if max_segments is not None and (int(max_segments) != max_segments or max_segments < 1):
-            raise InvalidDefinitionError(f"intermediate.max_segments must be an integer >= 1, got {max_segments!r}")
+        self.max_segments = None if max_segments is None else _integer(max_segments, "intermediate.max_segments", 1)
         if dtype not in ("float32", "float64"):
-            raise InvalidDefinitionError(f"intermediate.dtype must be 'float32' or 'float64', got {dtype!r}")
-        self.max_segments = None if max_segments is None else int(max_segments)
+            raise errors.InvalidDefinitionError(
+                f"intermediate.dtype must be 'float32' or 'float64', got {dtype!r}", "intermediate.dtype"
+            )
         self.dtype = dtype
         self.critical_position = _single_bit_levels(critical_position, "intermediate.critical_position")
         self.critical_velocity = _single_bit_levels(critical_velocity, "intermediate.critical_velocity")
-        self.jumps_position = np.zeros(3, dtype=np.int64) if jumps_position is None else np.asarray(jumps_position, dtype=np.int64)
-        self.jumps_velocity = np.zeros(3, dtype=np.int64) if jumps_velocity is None else np.asarray(jumps_velocity, dtype=np.int64)
+        self.jumps_position = _jump_counters(jumps_position, "intermediate.jumps_position")
+        self.jumps_velocity = _jump_counters(jumps_velocity, "intermediate.jumps_velocity")
         self._lock = threading.Lock()
         # one list of immutable tuples: an append is atomic, readers never see a half segment
         self._segs: list[tuple[float, np.ndarray, np.ndarray, np.ndarray]] = []
@@ -679,10 +710,12 @@ class IntermediateMotion(Motion):
     def append(self, t_start: float, epoch: Any, position: Any, velocity: Any) -> bool:
         """Add a segment in force from ``t_start``. Returns False (nothing added) when it is the
         same motion as the last segment; refuses a start time before the last one."""
-        t = float(t_start)
-        if not math.isfinite(t):
-            raise InvalidDefinitionError(f"intermediate segment start time must be finite, got {t!r}")
-        e = _vec3(np.broadcast_to(np.asarray(epoch, dtype=np.float64), (3,)), "intermediate.epoch")
+        t = _finite(t_start, "intermediate.t_start")
+        try:
+            e3 = np.broadcast_to(_float_array(epoch, "intermediate.epoch"), (3,))
+        except ValueError:  # not broadcastable to (3,)
+            e3 = epoch
+        e = _vec3(e3, "intermediate.epoch")
         p = _vec3(position, "intermediate.position")
         v = _vec3(velocity, "intermediate.velocity")
         for a in (e, p, v):
@@ -693,9 +726,10 @@ class IntermediateMotion(Motion):
                 if np.array_equal(last[1], e) and np.array_equal(last[2], p) and np.array_equal(last[3], v):
                     return False
                 if t < last[0]:
-                    raise InvalidDefinitionError(
+                    raise errors.InvalidDefinitionError(
                         f"intermediate frame jump at t={t!r} is before the last one at t={last[0]!r}; "
-                        "jumps must be reported in time order"
+                        "jumps must be reported in time order",
+                        "intermediate.t_start",
                     )
                 if t == last[0]:  # a correction at the same instant replaces the segment
                     segs = self._segs[:-1] + [(t, e, p, v)]
@@ -756,6 +790,16 @@ class IntermediateMotion(Motion):
 
 
 
+def _jump_counters(value: Any, what: str) -> np.ndarray:
+    """Jump counters, shape (3,) int64 (zeros when not given)."""
+    if value is None:
+        return np.zeros(3, dtype=np.int64)
+    arr = _vec3(value, what)
+    if not np.all(arr == np.round(arr)) or not np.all(np.abs(arr) < 2.0**63):
+        raise errors.InvalidDefinitionError(f"{what} must be 3 integers, got {arr.tolist()}", what)
+    return arr.astype(np.int64)
+
+
 _KINDS = {
     "fixed": FixedMotion,
     "uniform": UniformMotion,
@@ -769,17 +813,25 @@ def motion_from_dict(d: dict[str, Any]) -> Motion:
     """Rebuild a motion model from its :meth:`Motion.to_dict` form; refuses unknown kinds
     and unknown or missing fields with an :class:`InvalidDefinitionError` naming them."""
     if not isinstance(d, dict):
-        raise InvalidDefinitionError(f"motion must be a mapping with a 'kind', got {type(d).__name__}")
+        raise errors.InvalidDefinitionError(f"motion must be a mapping with a 'kind', got {type(d).__name__}", "motion")
     kind = d.get("kind")
     if kind == "composed":
-        return ComposedMotion([_Edge.from_dict(e) for e in d["edges"]], d["to_tree"])
-    cls = _KINDS.get(kind)  # type: ignore[arg-type]
+        try:
+            return ComposedMotion([_Edge.from_dict(e) for e in d["edges"]], d["to_tree"])
+        except (KeyError, TypeError, ValueError) as exc:
+            if isinstance(exc, errors.InvalidDefinitionError):
+                raise
+            raise errors.InvalidDefinitionError(
+                f"bad fields for motion kind 'composed' (needs 'edges' and 'to_tree'): {type(exc).__name__}: {exc}",
+                "motion",
+            ) from None
+    cls = _KINDS.get(kind) if isinstance(kind, str) else None
     if cls is None:
-        raise InvalidDefinitionError(
-            f"unknown motion kind {kind!r}; known: {', '.join(list(_KINDS) + ['composed'])}"
+        raise errors.InvalidDefinitionError(
+            f"unknown motion kind {kind!r}; known: {', '.join(list(_KINDS) + ['composed'])}", "motion.kind"
         )
     params = {k: v for k, v in d.items() if k != "kind"}
     try:
         return cls(**params)
     except TypeError as exc:
-        raise InvalidDefinitionError(f"bad fields for motion kind {kind!r}: {exc}") from None
+        raise errors.InvalidDefinitionError(f"bad fields for motion kind {kind!r}: {exc}", "motion") from None

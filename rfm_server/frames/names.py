@@ -12,7 +12,7 @@ from __future__ import annotations
 import re
 from typing import Any
 
-from rfm_server.frames.errors import InvalidNameError
+from rfm_server.frames import errors
 
 __all__ = ["FRAME_NAME_PATTERN", "MAX_NAME_LENGTH", "is_frame_name", "validate_frame_name"]
 
@@ -47,14 +47,14 @@ def validate_frame_name(name: Any, field: str | None = None) -> str:
     if is_frame_name(name):
         return name
     if not isinstance(name, str):
-        raise InvalidNameError(f"frame name must be a string, got {type(name).__name__}", field)
+        raise errors.InvalidNameError(f"frame name must be a string, got {type(name).__name__}", field)
     if not name:
-        raise InvalidNameError("frame name is empty", field)
+        raise errors.InvalidNameError("frame name is empty", field)
     if len(name) > MAX_NAME_LENGTH:
-        raise InvalidNameError(f"frame name is {len(name)} characters long, the limit is {MAX_NAME_LENGTH}", field)
+        raise errors.InvalidNameError(f"frame name is {len(name)} characters long, the limit is {MAX_NAME_LENGTH}", field)
     bad = sorted({c for c in name if c in "*$?#@ \t\r\n"}
                  | ({"/"} if "//" in name or name[0] == "/" or name[-1] == "/" else set()))
     detail = f"characters {''.join(bad)!r} are not allowed" if bad else "only letters, digits and _ . + = ~ : - are allowed"
-    raise InvalidNameError(
+    raise errors.InvalidNameError(
         f"frame name {name!r} is not a safe zenoh key: {detail}; "
         "use chunks of letters, digits and _ . + = ~ : - separated by single '/'", field)

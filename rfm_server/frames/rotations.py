@@ -10,7 +10,8 @@ import math
 
 import numpy as np
 
-from rfm_server.frames.errors import InvalidDefinitionError
+from rfm_server.frames.checks import float_array as _float_array
+from rfm_server.frames import errors
 
 __all__ = [
     "QUAT_NORM_TOLERANCE",
@@ -36,18 +37,19 @@ def as_unit_quaternion(q, what: str = "orientation") -> np.ndarray:
     A norm within :data:`QUAT_NORM_TOLERANCE` of 1 (float32 sources) is renormalised; anything
     else is refused with the norm found, never silently rescaled.
     """
-    arr = np.asarray(q, dtype=np.float64)
+    arr = _float_array(q, what, "4 numbers [w, x, y, z]")
     if arr.shape[-1:] != (4,):
-        raise InvalidDefinitionError(f"{what} must have 4 components [w, x, y, z], got shape {arr.shape}")
+        raise errors.InvalidDefinitionError(f"{what} must have 4 components [w, x, y, z], got shape {arr.shape}", what)
     if not np.all(np.isfinite(arr)):
-        raise InvalidDefinitionError(f"{what} has non-finite components: {arr.tolist()}")
+        raise errors.InvalidDefinitionError(f"{what} has non-finite components: {arr.tolist()}", what)
     norm = np.linalg.norm(arr, axis=-1)
     bad = np.abs(norm - 1.0) > QUAT_NORM_TOLERANCE
     if np.any(bad):
         worst = float(np.atleast_1d(norm)[np.argmax(np.atleast_1d(np.abs(norm - 1.0)))])
-        raise InvalidDefinitionError(
+        raise errors.InvalidDefinitionError(
             f"{what} is not a unit quaternion: norm {worst!r} (tolerance {QUAT_NORM_TOLERANCE}); "
-            "normalise it before sending"
+            "normalise it before sending",
+            what,
         )
     return arr / norm[..., None]
 

@@ -17,7 +17,7 @@ from __future__ import annotations
 
 import numpy as np
 
-from rfm_server.frames.errors import InvalidDefinitionError
+from rfm_server.frames import errors
 
 __all__ = ["StateTransform", "Translation"]
 
@@ -104,7 +104,9 @@ class StateTransform:
     def __matmul__(self, other: "StateTransform") -> "StateTransform":
         """``self @ other``: apply ``other`` first. Orders must match."""
         if self.order != other.order:
-            raise ValueError(f"cannot compose transforms of order {self.order} and {other.order}")
+            raise errors.InvalidDefinitionError(
+                f"cannot compose transforms of order {self.order} and {other.order}; truncate the higher one"
+            )
         # np.dot: the same BLAS calls as ``@`` for these 2-d x 2-d and 2-d x 1-d products
         # (bit-identical results, tests/test_compose_fast.py), with less dispatch overhead
         m = self.matrix
@@ -148,15 +150,19 @@ class StateTransform:
         The state width selects positions only, position + velocity, or + acceleration;
         it must not exceed ``3 * order``. float64 out unless ``keep_dtype``.
         """
-        x = np.asarray(states)
+        try:
+            x = np.asarray(states)
+        except (TypeError, ValueError):  # a ragged list
+            x = np.empty(0, dtype=object)
         width = x.shape[-1] if x.ndim else 0
-        if x.ndim not in (1, 2) or width not in (3, 6, 9):
-            raise InvalidDefinitionError(
-                f"states must have shape (3|6|9,) or (N, 3|6|9), got {x.shape}"
+        if x.ndim not in (1, 2) or width not in (3, 6, 9) or x.dtype.kind not in "biuf":
+            raise errors.InvalidDefinitionError(
+                f"states must be numbers of shape (3|6|9,) or (N, 3|6|9), got {x.dtype} of shape {x.shape}", "states"
             )
         if width > 3 * self.order:
-            raise InvalidDefinitionError(
-                f"states of width {width} need a transform of order {width // 3}, this one has order {self.order}"
+            raise errors.InvalidDefinitionError(
+                f"states of width {width} need a transform of order {width // 3}, this one has order {self.order}",
+                "states",
             )
         if width == 3 * self.order:
             m, c = self.matrix, self.offset

@@ -34,22 +34,20 @@ from typing import Any, Iterable, Iterator
 
 import numpy as np
 
-from rfm_server.frames.errors import (
-    CycleError,
-    DuplicateFrameError,
-    InvalidDefinitionError,
-    InvalidMessageError,
-    InvalidNameError,
-    NotConnectedError,
-    UnknownFrameError,
-)
-from rfm_server.frames.names import MAX_NAME_LENGTH, validate_frame_name
-from rfm_server.frames.motion import ComposedMotion, FixedMotion, Motion, SampledMotion, _Edge, motion_from_dict
-from rfm_server.frames.rotations import matrix_to_quat
-from rfm_server.frames.transforms import StateTransform
-from rfm_server.frames.units import length_unit_m, time_unit_s
+from rfm_server.frames import errors
+from rfm_server.frames.motion import ComposedMotion as _ComposedMotion
+from rfm_server.frames.motion import FixedMotion as _FixedMotion
+from rfm_server.frames.motion import Motion as _Motion
+from rfm_server.frames.motion import SampledMotion as _SampledMotion
+from rfm_server.frames.motion import _Edge
+from rfm_server.frames.motion import motion_from_dict as _motion_from_dict
+from rfm_server.frames.names import validate_frame_name
+from rfm_server.frames.rotations import matrix_to_quat as _matrix_to_quat
+from rfm_server.frames.transforms import StateTransform as _StateTransform
+from rfm_server.frames.units import length_unit_m as _length_unit_m
+from rfm_server.frames.units import time_unit_s as _time_unit_s
 
-__all__ = ["Frame", "FrameTree", "validate_frame_name", "MAX_NAME_LENGTH"]
+__all__ = ["Frame", "FrameTree", "validate_frame_name"]
 
 _PATH_CACHE_LIMIT = 200_000
 
@@ -85,7 +83,7 @@ class Frame:
     def __init__(self, name, parent, motion, length_unit, time_unit, owner, metadata):
         self.name: str = name
         self.parent: str | None = parent
-        self.motion: Motion | None = motion
+        self.motion: _Motion | None = motion
         self.length_unit: str = length_unit
         self.time_unit: str = time_unit
         self.owner: str | None = owner
@@ -98,13 +96,13 @@ class Frame:
         self._up_inverted = False  # True when the link is traversed against its definition
         self._tfac = 1.0
         self._sx = self._sv = self._sa = 1.0
-        self._static: dict[tuple[int, bool], StateTransform] | None = None
+        self._static: dict[tuple[int, bool], _StateTransform] | None = None
 
-    def edge(self, t: float, order: int) -> StateTransform:
+    def edge(self, t: float, order: int) -> _StateTransform:
         """``T_self2parent`` at tree time ``t``."""
         return self.motion.transform(t * self._tfac, order, self._sx, self._sv, self._sa)  # type: ignore[union-attr]
 
-    def _step(self, t: float, order: int, down: bool = False) -> StateTransform:
+    def _step(self, t: float, order: int, down: bool = False) -> _StateTransform:
         """Transform from this frame to the next one towards the global frame
         (``down``: the other way, from the next one to this frame)."""
         e = self._up_edge
@@ -150,16 +148,16 @@ class FrameTree:
     """
 
     def __init__(self, root: str = "global", length_unit: str = "m", time_unit: str = "s"):
-        validate_frame_name(root)
-        length_unit_m(length_unit)
-        self._time_unit_s = time_unit_s(time_unit)
+        validate_frame_name(root, "root")
+        _length_unit_m(length_unit, "length_unit")
+        self._time_unit_s = _time_unit_s(time_unit, "time_unit")
         self._frames: dict[str, Frame] = {}
         self._lock = threading.RLock()
         self._paths: dict[tuple[str, str], tuple[tuple[Frame, ...], tuple[Frame, ...], str]] = {}
         self.topology_version = 0
         # T_source2target of paths whose every link is static, by (target, source, order):
         # cleared on topology changes and on motion updates of a static frame
-        self._static_paths: dict[tuple[str, str, int], StateTransform] = {}
+        self._static_paths: dict[tuple[str, str, int], _StateTransform] = {}
         self._static_version = 0
         self.path_cache_hits = 0
         self.path_cache_misses = 0
@@ -174,7 +172,7 @@ class FrameTree:
         return self._frames[self.root].time_unit
 
     def __contains__(self, name: object) -> bool:
-        return name in self._frames
+        return self._known(name)
 
     def __len__(self) -> int:
         return len(self._frames)
@@ -182,25 +180,25 @@ class FrameTree:
     def __iter__(self) -> Iterator[str]:
         return iter(list(self._frames))
 
+    def _known(self, name: Any) -> bool:
+        """True if ``name`` is a frame of the tree (False for an unhashable value)."""
+        try:
+            return name in self._frames
+        except TypeError:
+            return False
+
     def frame(self, name: str) -> Frame:
         try:
             return self._frames[name]
         except (KeyError, TypeError):
-            raise UnknownFrameError(self._unknown(name)) from None
+            raise errors.UnknownFrameError(self._unknown(name)) from None
 
     def _unknown(self, name: Any) -> str:
         return f"unknown frame {name!r} ({len(self._frames)} frames known; global frame is {self.global_frame!r})"
 
     def frames(self) -> list[str]:
         """Names in definition order (every parent before its children)."""
-        with self._lock:
-            order: list[str] = []
-            todo = deque([self.root])
-            while todo:
-                n = todo.popleft()
-                order.append(n)
-                todo.extend(sorted(self._frames[n].children))
-            return order
+        return self.subtree(self.root)
 
     def subtree(self, name: str) -> list[str]:
         """``name`` and every frame defined below it, parents first."""
@@ -226,7 +224,7 @@ class FrameTree:
         self,
         name: str,
         parent: str,
-        motion: Motion,
+        motion: _Motion,
         length_unit: str | None = None,
         time_unit: str | None = None,
         owner: str | None = None,
@@ -238,25 +236,26 @@ class FrameTree:
         self-parenting, a motion that is not a :class:`Motion`, and unknown units.
         """
         with self._lock:
-            validate_frame_name(name)
+            validate_frame_name(name, "name")
             if name in self._frames:
-                raise DuplicateFrameError(
+                raise errors.DuplicateFrameError(
                     f"frame {name!r} already exists (defined relative to {self._frames[name].parent!r}); "
-                    "use redefine to change it"
+                    "use redefine to change it",
+                    "name",
                 )
             if name == parent:
-                raise CycleError(f"frame {name!r} cannot be its own definition frame")
-            if parent not in self._frames:
-                raise UnknownFrameError(f"definition frame {parent!r} of new frame {name!r} is unknown")
-            if not isinstance(motion, Motion):
-                raise InvalidDefinitionError(f"motion of frame {name!r} must be a Motion, got {type(motion).__name__}")
+                raise errors.CycleError(f"frame {name!r} cannot be its own definition frame", "parent")
+            if not self._known(parent):
+                raise errors.UnknownFrameError(f"definition frame {parent!r} of new frame {name!r} is unknown", "parent")
+            if not isinstance(motion, _Motion):
+                raise errors.InvalidDefinitionError(f"motion of frame {name!r} must be a Motion, got {type(motion).__name__}", "motion")
             par = self._frames[parent]
             lu = par.length_unit if length_unit is None else length_unit
             tu = par.time_unit if time_unit is None else time_unit
-            length_unit_m(lu)
-            time_unit_s(tu)
+            _length_unit_m(lu, "length_unit")
+            _time_unit_s(tu, "time_unit")
             if metadata is not None and not isinstance(metadata, dict):
-                raise InvalidDefinitionError(f"metadata of frame {name!r} must be a mapping")
+                raise errors.InvalidDefinitionError(f"metadata of frame {name!r} must be a mapping", "metadata")
             f = Frame(name, parent, motion, lu, tu, owner, metadata)
             self._set_scales(f)
             f._static = {} if motion.is_static else None
@@ -268,19 +267,19 @@ class FrameTree:
 
     def _set_scales(self, f: Frame) -> None:
         par = self._frames[f.parent]  # type: ignore[index]
-        sx = length_unit_m(f.length_unit) / length_unit_m(par.length_unit)
-        tratio = time_unit_s(par.time_unit) / time_unit_s(f.time_unit)
+        sx = _length_unit_m(f.length_unit) / _length_unit_m(par.length_unit)
+        tratio = _time_unit_s(par.time_unit) / _time_unit_s(f.time_unit)
         f._sx, f._sv, f._sa = sx, sx * tratio, sx * tratio * tratio
-        f._tfac = self._time_unit_s / time_unit_s(par.time_unit)
+        f._tfac = self._time_unit_s / _time_unit_s(par.time_unit)
         if f._static is not None:  # cached static links were computed with the old factors
             f._static = {}
 
-    def update_motion(self, name: str, motion: Motion) -> None:
+    def update_motion(self, name: str, motion: _Motion) -> None:
         """Replace a frame's motion, same parent: a motion update, the path cache stays."""
         with self._lock:
             f = self._definable(name)
-            if not isinstance(motion, Motion):
-                raise InvalidDefinitionError(f"motion of frame {name!r} must be a Motion, got {type(motion).__name__}")
+            if not isinstance(motion, _Motion):
+                raise errors.InvalidDefinitionError(f"motion of frame {name!r} must be a Motion, got {type(motion).__name__}", "motion")
             self._set_motion(f, motion)
 
     def add_samples(self, name: str, t, position, velocity=None, orientation=None, angular_velocity=None) -> int:
@@ -294,10 +293,10 @@ class FrameTree:
         with self._lock:
             f = self._definable(name)
             m = f.motion
-            if isinstance(m, ComposedMotion) and isinstance(m.edges[0].motion, SampledMotion):
+            if isinstance(m, _ComposedMotion) and isinstance(m.edges[0].motion, _SampledMotion):
                 m = m.edges[0].motion
-            if not isinstance(m, SampledMotion):
-                raise InvalidDefinitionError(
+            if not isinstance(m, _SampledMotion):
+                raise errors.InvalidDefinitionError(
                     f"frame {name!r} has a {f.motion.kind!r} motion; samples need a 'sampled' one"  # type: ignore[union-attr]
                 )
             return m.add_samples(t, position, velocity, orientation, angular_velocity)
@@ -305,7 +304,7 @@ class FrameTree:
     def redefine(
         self,
         name: str,
-        motion: Motion | None = None,
+        motion: _Motion | None = None,
         parent: str | None = None,
         length_unit: str | None = None,
         time_unit: str | None = None,
@@ -315,18 +314,18 @@ class FrameTree:
             f = self._definable(name)
             new_parent = f.parent if parent is None else parent
             if motion is None and new_parent != f.parent:
-                raise InvalidDefinitionError(
+                raise errors.InvalidDefinitionError(
                     f"redefining frame {name!r} relative to {new_parent!r} needs its motion there; "
                     "use reparent to keep its motion in space"
                 )
             if new_parent != f.parent:
                 self._check_parent(f, new_parent)
-            if motion is not None and not isinstance(motion, Motion):
-                raise InvalidDefinitionError(f"motion of frame {name!r} must be a Motion, got {type(motion).__name__}")
+            if motion is not None and not isinstance(motion, _Motion):
+                raise errors.InvalidDefinitionError(f"motion of frame {name!r} must be a Motion, got {type(motion).__name__}", "motion")
             lu = f.length_unit if length_unit is None else length_unit
             tu = f.time_unit if time_unit is None else time_unit
-            length_unit_m(lu)
-            time_unit_s(tu)
+            _length_unit_m(lu, "length_unit")
+            _time_unit_s(tu, "time_unit")
             topology = new_parent != f.parent or lu != f.length_unit or tu != f.time_unit
             if motion is not None:
                 self._set_motion(f, motion)
@@ -357,7 +356,7 @@ class FrameTree:
             src_steps, tgt_steps, _ = self._steps(new_parent, f.parent)  # type: ignore[arg-type]
             # a frame re-parented before contributes its captured edges, not itself: the chain
             # stays flat, so its first edge is still the motion its owner defined
-            chain = list(f.motion.edges) if isinstance(f.motion, ComposedMotion) else [f.captured_edge()]
+            chain = list(f.motion.edges) if isinstance(f.motion, _ComposedMotion) else [f.captured_edge()]
             chain += [fr.captured_step(False) for fr in src_steps]
             chain += [fr.captured_step(True) for fr in reversed(tgt_steps)]
             chain = _cancel_inverse_pairs(chain)
@@ -365,14 +364,14 @@ class FrameTree:
             self._frames[new_parent].children.add(name)
             f.parent = new_parent
             self._set_scales(f)
-            motion: Motion
+            motion: _Motion
             if len(chain) == 1 and chain[0].same_link(_Edge(chain[0].motion, f._tfac, f._sx, f._sv, f._sa, False)):
                 motion = chain[0].motion  # back where it was defined: the owner's motion itself
             else:
-                composed = ComposedMotion(chain, 1.0 / f._tfac)
+                composed = _ComposedMotion(chain, 1.0 / f._tfac)
                 if composed.is_static:
                     T = composed.transform(0.0, 1, 1.0, 1.0, 1.0)
-                    motion = FixedMotion(T.offset[0:3], matrix_to_quat(T.rotation))
+                    motion = _FixedMotion(T.offset[0:3], _matrix_to_quat(T.rotation))
                 else:
                     motion = composed
             f.motion = motion
@@ -389,12 +388,12 @@ class FrameTree:
             f = self._definable(name)
             doomed = self.subtree(name)
             if len(doomed) > 1 and not recursive:
-                raise InvalidDefinitionError(
+                raise errors.InvalidDefinitionError(
                     f"frame {name!r} has {len(doomed) - 1} frames defined below it "
                     f"({', '.join(doomed[1:6])}{'...' if len(doomed) > 6 else ''}); remove them first or pass recursive"
                 )
             if self.global_frame in doomed:
-                raise InvalidDefinitionError(
+                raise errors.InvalidDefinitionError(
                     f"cannot remove frame {name!r}: the global frame {self.global_frame!r} is at or below it; "
                     "choose another global frame first"
                 )
@@ -416,7 +415,7 @@ class FrameTree:
     def set_stale(self, name: str, stale: bool = True) -> None:
         self.frame(name).stale = bool(stale)
 
-    def _set_motion(self, f: Frame, motion: Motion) -> None:
+    def _set_motion(self, f: Frame, motion: _Motion) -> None:
         """A motion update: the paths stay; composed static paths through ``f`` go."""
         if f._static is not None:  # the old motion was static: it may be in a composed path
             self._static_paths.clear()
@@ -427,20 +426,21 @@ class FrameTree:
     def _definable(self, name: str) -> Frame:
         f = self.frame(name)
         if f.parent is None:
-            raise InvalidDefinitionError(f"frame {name!r} is the root of all definitions and has no motion to change")
+            raise errors.InvalidDefinitionError(f"frame {name!r} is the root of all definitions and has no motion to change")
         return f
 
     def _check_parent(self, f: Frame, new_parent: str) -> None:
         if new_parent == f.name:
-            raise CycleError(f"frame {f.name!r} cannot be its own definition frame")
-        if new_parent not in self._frames:
-            raise UnknownFrameError(f"new definition frame {new_parent!r} of frame {f.name!r} is unknown")
+            raise errors.CycleError(f"frame {f.name!r} cannot be its own definition frame", "parent")
+        if not self._known(new_parent):
+            raise errors.UnknownFrameError(f"new definition frame {new_parent!r} of frame {f.name!r} is unknown", "parent")
         p: str | None = new_parent
         while p is not None:
             if p == f.name:
-                raise CycleError(
+                raise errors.CycleError(
                     f"frame {new_parent!r} is defined below {f.name!r}; making it the definition frame of "
-                    f"{f.name!r} would close a cycle"
+                    f"{f.name!r} would close a cycle",
+                    "parent",
                 )
             p = self._frames[p].parent
 
@@ -474,23 +474,26 @@ class FrameTree:
                 todo.append(y)
         if len(seen) != len(self._frames):  # pragma: no cover - guarded by the checks above
             lost = sorted(set(self._frames) - seen)
-            raise NotConnectedError(f"frames not linked to the global frame {self.global_frame!r}: {lost[:10]}")
+            raise errors.NotConnectedError(f"frames not linked to the global frame {self.global_frame!r}: {lost[:10]}")
 
     # ------------------------------------------------------------------ paths
     def _steps(self, target: str, source: str) -> tuple[tuple[Frame, ...], tuple[Frame, ...], str]:
         key = (target, source)
-        hit = self._paths.get(key)
+        try:
+            hit = self._paths.get(key)
+        except TypeError:  # an unhashable name
+            hit = None
         if hit is not None:
             self.path_cache_hits += 1
             return hit
         with self._lock:
             self.path_cache_misses += 1
-            a = self._frames.get(source)
-            b = self._frames.get(target)
-            if a is None:
-                raise UnknownFrameError(self._unknown(source))
-            if b is None:
-                raise UnknownFrameError(self._unknown(target))
+            if not self._known(source):
+                raise errors.UnknownFrameError(self._unknown(source), "source")
+            if not self._known(target):
+                raise errors.UnknownFrameError(self._unknown(target), "target")
+            a = self._frames[source]
+            b = self._frames[target]
             up_a: list[Frame] = []
             up_b: list[Frame] = []
             while a.depth > b.depth:
@@ -501,7 +504,7 @@ class FrameTree:
                 b = b._up  # type: ignore[assignment]
             while a is not b:
                 if a._up is None or b._up is None:
-                    raise NotConnectedError(f"no path between {source!r} and {target!r}")
+                    raise errors.NotConnectedError(f"no path between {source!r} and {target!r}")
                 up_a.append(a)
                 up_b.append(b)
                 a, b = a._up, b._up  # type: ignore[assignment]
@@ -524,17 +527,20 @@ class FrameTree:
         return list(up_a) + [self._frames[shared]] + list(reversed(up_b))
 
     # ------------------------------------------------------------------ transforms
-    def transform(self, target: str, source: str, t: float, order: int = 2) -> StateTransform:
+    def transform(self, target: str, source: str, t: float, order: int = 2) -> _StateTransform:
         """``T_source2target`` at time ``t`` (tree time unit), of kinematic ``order`` 1, 2 or 3."""
-        t = float(t)
+        try:
+            t = float(t)
+            T = self._static_paths.get((target, source, order))
+        except (TypeError, ValueError, OverflowError):
+            raise self._bad_query(target, source, t, order) from None
         if not math.isfinite(t):
-            raise InvalidMessageError(f"query time must be finite, got t={t!r}")
-        T = self._static_paths.get((target, source, order))
+            raise errors.InvalidDefinitionError(f"query time must be finite, got t={t!r}", "t")
         if T is not None:  # every link static: composed once, the path cache counts a hit
             self.path_cache_hits += 1
             return T
         if order not in (1, 2, 3):
-            raise ValueError(f"order must be 1, 2 or 3, got {order!r}")
+            raise errors.InvalidDefinitionError(f"order must be 1, 2 or 3, got {order!r}", "order")
         version = self._static_version
         up_a, up_b, _ = self._steps(target, source)
         T = _chain(up_a, t, order)
@@ -545,7 +551,7 @@ class FrameTree:
             S = f._step(t, order, down=True)
             T = S if T is None else S @ T
         if T is None:
-            T = StateTransform.identity(order)
+            T = _StateTransform.identity(order)
         if all(f._up_edge._static is not None for f in up_a) and all(  # type: ignore[union-attr]
             f._up_edge._static is not None for f in up_b  # type: ignore[union-attr]
         ):
@@ -555,15 +561,27 @@ class FrameTree:
                     self._static_paths[(target, source, order)] = _frozen(T)
         return T
 
+    def _bad_query(self, target: Any, source: Any, t: Any, order: Any) -> Exception:
+        """The error of a query whose time is not a number or whose names or order are unhashable."""
+        if not (_hashable(target) and target in self._frames):
+            return errors.UnknownFrameError(self._unknown(target), "target")
+        if not (_hashable(source) and source in self._frames):
+            return errors.UnknownFrameError(self._unknown(source), "source")
+        if not _hashable(order):
+            return errors.InvalidDefinitionError(f"order must be 1, 2 or 3, got {order!r}", "order")
+        return errors.InvalidDefinitionError(f"query time must be a finite number, got t={t!r:.80}", "t")
+
     def transform_states(self, target: str, source: str, t: float, states, keep_dtype: bool = False) -> np.ndarray:
         """Express ``states`` given in ``source`` in ``target`` at time ``t``.
 
         ``states``: shape (3,), (6,), (9,) or (N, 3|6|9): positions, + velocities, + accelerations.
         """
-        x = np.asarray(states)
-        width = x.shape[-1] if x.ndim else 0
+        try:
+            width = np.shape(states)[-1] if np.ndim(states) else 0
+        except ValueError:  # a ragged list: StateTransform.apply says what is wrong
+            width = 0
         order = width // 3 if width in (3, 6, 9) else 2
-        return self.transform(target, source, t, order).apply(x, keep_dtype=keep_dtype)
+        return self.transform(target, source, t, order).apply(states, keep_dtype=keep_dtype)
 
     def matrix4(self, target: str, source: str, t: float) -> np.ndarray:
         """Homogeneous 4x4 ``T_source2target`` for positions."""
@@ -583,10 +601,15 @@ class FrameTree:
         }
 
     def add_from_dict(self, d: dict[str, Any]) -> Frame:
+        missing = [k for k in ("name", "parent", "motion") if k not in d] if isinstance(d, dict) else ["name"]
+        if missing:
+            raise errors.InvalidDefinitionError(
+                f"a frame definition needs 'name', 'parent' and 'motion'; missing {missing[0]!r}", missing[0]
+            )
         return self.add(
             d["name"],
             d["parent"],
-            motion_from_dict(d["motion"]),
+            _motion_from_dict(d["motion"]),
             d.get("length_unit"),
             d.get("time_unit"),
             d.get("owner"),
@@ -603,13 +626,15 @@ class FrameTree:
 
     @classmethod
     def from_dicts(cls, root: dict[str, Any], frames: Iterable[dict[str, Any]]) -> "FrameTree":
+        if not isinstance(root, dict) or "name" not in root:
+            raise errors.InvalidDefinitionError("the root of a tree needs a 'name'", "root.name")
         tree = cls(root["name"], root.get("length_unit", "m"), root.get("time_unit", "s"))
         pending = list(frames)
         while pending:
             rest = [d for d in pending if d.get("parent") not in tree]
             ready = [d for d in pending if d.get("parent") in tree]
             if not ready:
-                raise NotConnectedError(
+                raise errors.NotConnectedError(
                     "frames whose definition frames are missing: "
                     + ", ".join(f"{d.get('name')!r} (parent {d.get('parent')!r})" for d in rest[:10])
                 )
@@ -634,7 +659,15 @@ def _cancel_inverse_pairs(chain: list[_Edge]) -> list[_Edge]:
     return out
 
 
-def _frozen(T: StateTransform) -> StateTransform:
+def _hashable(x: Any) -> bool:
+    try:
+        hash(x)
+    except TypeError:
+        return False
+    return True
+
+
+def _frozen(T: _StateTransform) -> _StateTransform:
     """``T`` with read-only arrays: a cached transform is handed to every later caller, so an
     edit in place (``T.offset[:] = 0``) raises instead of corrupting the cache. Costs nothing
     per lookup (done once, when the transform enters the cache)."""
@@ -643,7 +676,7 @@ def _frozen(T: StateTransform) -> StateTransform:
     return T
 
 
-def _chain(steps: tuple[Frame, ...], t: float, order: int) -> StateTransform | None:
+def _chain(steps: tuple[Frame, ...], t: float, order: int) -> _StateTransform | None:
     """Compose the up-steps of one side of a path: ``T_first2last``."""
     if not steps:
         return None

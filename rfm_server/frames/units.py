@@ -12,7 +12,7 @@ from __future__ import annotations
 
 import math
 
-from rfm_server.frames.errors import InvalidDefinitionError
+from rfm_server.frames import errors
 
 __all__ = [
     "AU_M",
@@ -52,21 +52,39 @@ TIME_UNITS_S: dict[str, float] = {
 }
 
 
-def length_unit_m(unit: str) -> float:
-    """Metres in one ``unit``; refuses an unknown unit naming the known ones."""
-    try:
-        return LENGTH_UNITS_M[unit]
-    except (KeyError, TypeError):
-        raise InvalidDefinitionError(
-            f"unknown length unit {unit!r}; known: {', '.join(LENGTH_UNITS_M)}"
-        ) from None
+def length_unit_m(unit: str, field: str | None = None) -> float:
+    """Metres in one length unit.
+
+    Parameters
+    ----------
+    unit : str
+        A key of :data:`LENGTH_UNITS_M` (``"m"``, ``"km"``, ``"AU"``, ``"DU"``).
+    field : str, optional
+        The message field or argument the unit came from, carried by the error.
+
+    Returns
+    -------
+    float
+        Metres per ``unit``.
+
+    Raises
+    ------
+    InvalidDefinitionError
+        For an unknown unit (or a value that is not a unit name), naming the known ones.
+    """
+    return _lookup(LENGTH_UNITS_M, unit, "length", field)
 
 
-def time_unit_s(unit: str) -> float:
-    """Seconds in one ``unit``; refuses an unknown unit naming the known ones."""
+def time_unit_s(unit: str, field: str | None = None) -> float:
+    """Seconds in one time unit, a key of :data:`TIME_UNITS_S` (``"s"``, ``"min"``, ``"h"``,
+    ``"day"``, ``"TU"``); ``field`` and the :class:`InvalidDefinitionError` raised for an unknown
+    unit are those of :func:`length_unit_m`.
+    """
+    return _lookup(TIME_UNITS_S, unit, "time", field)
+
+
+def _lookup(table: dict[str, float], unit: str, quantity: str, field: str | None) -> float:
     try:
-        return TIME_UNITS_S[unit]
+        return table[unit]
     except (KeyError, TypeError):
-        raise InvalidDefinitionError(
-            f"unknown time unit {unit!r}; known: {', '.join(TIME_UNITS_S)}"
-        ) from None
+        raise errors.InvalidDefinitionError(f"unknown {quantity} unit {unit!r}; known: {', '.join(table)}", field) from None
