@@ -1,9 +1,10 @@
-"""Benchmark of the float32 Cash-Karp RK5 two-body integrator (issue 4).
+"""Benchmark of the float32 Cash-Karp RK5 two-body integrator.
 
 Reports lane-steps per second, single core, side by side in one run:
 
 * numba kernel vectorised over lanes (``backend="numba"``, the default), plain and with
-  intermediate frames, and the one-lane-at-a-time kernel (``backend="numba_scalar"``);
+  intermediate frames, and the one-lane-at-a-time kernel (``backend="numba_scalar"``),
+  both from ``rfm_server.precision._kernels`` (numba: ``pip install 'rfm[study]'``);
 * numpy path (``backend="numpy"``, vectorised over lanes);
 * a C loop of the same arithmetic (``bench/rk5_twobody.c``), compiled now with
   ``gcc -O2 -fno-fast-math -ffp-contract=off`` if gcc is available: the baseline ratio.

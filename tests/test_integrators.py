@@ -3,7 +3,6 @@
 from fractions import Fraction
 
 import numpy as np
-import numba
 import pytest
 
 from rfm_server.precision import integrators as I
@@ -71,6 +70,7 @@ def test_embedded_estimate_is_fourth_order_local():
 
 @pytest.mark.parametrize("mode", ["plain", "if", "if_kahan", "kahan", "if_lossy"])
 def test_numba_bit_identical_to_numpy(mode):
+    pytest.importorskip("numba")
     r, v = _orbit(70)  # more than one SIMD block of 64 lanes
     P = kepler.period(40.0, MU)
     N = 3000
@@ -99,11 +99,14 @@ def test_numba_bit_identical_to_numpy(mode):
     np.testing.assert_allclose(out["numpy"].trunc, out["numba"].trunc, rtol=1e-12)
 
 
-@pytest.mark.parametrize("name", ["_kernel", "_kernel_vec"])
+@pytest.mark.parametrize("name", ["kernel_scalar", "kernel_vec"])
 def test_kernel_has_no_fma(name):
     # a non-cached compilation of the same function with the same options (cached code
     # cannot be inspected); also float64, whose contraction LLVM would find as easily
-    k = numba.njit(**I.KERNEL_OPTIONS)(getattr(I, name).py_func)
+    numba = pytest.importorskip("numba")
+    from rfm_server.precision import _kernels as K
+
+    k = numba.njit(**K.KERNEL_OPTIONS)(getattr(K, name).py_func)
     r, v = _orbit(2)
     for dtype in (np.float32, np.float64):
         ln = I.make_lanes(r, v, dtype)

@@ -17,7 +17,7 @@ Presets: ``helio`` (the paper's orbit: a = 40 DU, e = 0.2583 around the Sun, DU/
 and ``earth`` (a low Earth orbit in an Earth-centred equatorial frame on the Kepler-moving
 Earth, km/s).
 
-Preset ``aircraft`` (issue 6) flies :mod:`rfm_server.dynamics.aircraft`'s trimmed aircraft over the rotating
+Preset ``aircraft`` flies :mod:`rfm_server.dynamics.aircraft`'s trimmed aircraft over the rotating
 Earth instead: its navigation frame ``<name>/nav`` is a north-east-down frame fixed to the
 WGS 84 ellipsoid at ``--lat``/``--lon`` under the Earth-fixed frame ``--parent`` (default the
 server's ``earth_fixed``), its inertial frame is ``--inertial`` (default the server's
@@ -51,7 +51,7 @@ from clients.programs._run import run_program
 from rfm_server.frames import errors
 from rfm_server.frames import kepler
 from rfm_server.frames.motion import FixedMotion, SampledMotion, UniformMotion
-from rfm_server.frames.rotations import matrix_to_quat
+from rfm_server.frames.rotations import matrix_to_quat, quat_multiply
 from rfm_server.frames.units import MU_EARTH_M3_PER_S2, length_unit_m, time_unit_s
 
 __all__ = ["main", "build_parser", "PRESETS", "Vehicle", "AircraftVehicle", "RemoteTree"]
@@ -59,15 +59,17 @@ __all__ = ["main", "build_parser", "PRESETS", "Vehicle", "AircraftVehicle", "Rem
 _DEG = math.pi / 180.0
 #: obliquity of the ecliptic at J2000 (IAU 1976), rad: equatorial axes of the Earth nav frame
 _OBLIQUITY = 84381.448 / 3600.0 * _DEG
+#: the Earth's GM of rfm_server.frames.units in the earth preset's units, km^3/s^2
+_MU_EARTH_KM3_PER_S2 = MU_EARTH_M3_PER_S2 / length_unit_m("km") ** 3
 
 PRESETS: dict[str, dict[str, Any]] = {
     # the paper's scenario: canonical units, mu_sun = 1, one period = 2 pi 40**1.5 TU
     "helio": dict(parent="sun", length_unit="DU", time_unit="TU", mu=1.0, a=40.0, e=0.2583, i=0.0,
                   raan=0.0, argp=0.0, M=0.0, dt=2.0**-7, duration=2 * math.pi * 40.0**1.5),
     # a low Earth orbit, equatorial axes, km and s (mu_earth in km^3/s^2)
-    "earth": dict(parent="earth", length_unit="km", time_unit="s", mu=398600.4418, a=7000.0, e=0.001,
+    "earth": dict(parent="earth", length_unit="km", time_unit="s", mu=_MU_EARTH_KM3_PER_S2, a=7000.0, e=0.001,
                   i=51.6, raan=30.0, argp=0.0, M=0.0, dt=0.125,
-                  duration=2 * math.pi * math.sqrt(7000.0**3 / 398600.4418), tilt=_OBLIQUITY / _DEG),
+                  duration=2 * math.pi * math.sqrt(7000.0**3 / _MU_EARTH_KM3_PER_S2), tilt=_OBLIQUITY / _DEG),
     # an aircraft over the rotating Earth (rfm_server.dynamics.aircraft): NED nav frame, m and s, float64 RK4
     "aircraft": dict(kind="aircraft", parent="earth_fixed", inertial="earth", length_unit="m", time_unit="s",
                      dt=0.05, duration=120.0, lat=45.0, lon=7.0, altitude=1000.0, airspeed=60.0, heading=0.0),
@@ -125,14 +127,7 @@ def _quat_zx(rot_z_deg: float, tilt_x_deg: float) -> np.ndarray:
     hz, hx = 0.5 * rot_z_deg * _DEG, 0.5 * tilt_x_deg * _DEG
     qz = np.array([math.cos(hz), 0.0, 0.0, math.sin(hz)])
     qx = np.array([math.cos(hx), math.sin(hx), 0.0, 0.0])
-    w1, x1, y1, z1 = qz
-    w2, x2, y2, z2 = qx
-    return np.array([
-        w1 * w2 - x1 * x2 - y1 * y2 - z1 * z2,
-        w1 * x2 + x1 * w2 + y1 * z2 - z1 * y2,
-        w1 * y2 - x1 * z2 + y1 * w2 + z1 * x2,
-        w1 * z2 + x1 * y2 - y1 * x2 + z1 * w2,
-    ])
+    return quat_multiply(qz, qx)
 
 
 def _body_quat(r: np.ndarray, v: np.ndarray) -> np.ndarray:
@@ -142,6 +137,23 @@ def _body_quat(r: np.ndarray, v: np.ndarray) -> np.ndarray:
     z = z / np.linalg.norm(z)
     y = np.cross(z, x)
     return matrix_to_quat(np.column_stack([x, y, z]))
+
+
+def _remove_leftovers(client: Any, name: str, nav: str, log: Any) -> None:
+    """Remove what an earlier run of vehicle ``name`` (same client id) left under its navigation
+    frame ``nav``: its intermediate frames released through the manager, the others removed."""
+    try:
+        names = client.list_frames(root=nav)
+    except errors.UnknownFrameError:
+        return
+    for n in reversed(names):
+        try:
+            if n.startswith(f"{name}/if"):
+                client.intermediate({"op": "release", "name": n})
+            else:
+                client.remove(n)
+        except errors.FrameError as exc:
+            log(f"[{name}] could not remove leftover frame {n!r}: {exc}")
 
 
 class Vehicle:
@@ -189,19 +201,7 @@ class Vehicle:
 
     # ---------------------------------------------------------------- set-up
     def _cleanup(self) -> None:
-        """Remove what an earlier run of this vehicle (same client id) left in the tree."""
-        try:
-            names = self.client.list_frames(root=self.nav)
-        except errors.UnknownFrameError:
-            return
-        for n in reversed(names):
-            try:
-                if n.startswith(f"{self.name}/if"):
-                    self.client.intermediate({"op": "release", "name": n})
-                else:
-                    self.client.remove(n)
-            except errors.FrameError as exc:
-                self.log(f"[{self.name}] could not remove leftover frame {n!r}: {exc}")
+        _remove_leftovers(self.client, self.name, self.nav, self.log)
 
     def setup(self) -> None:
         pre, a = self.p, self.args
@@ -339,7 +339,7 @@ class Vehicle:
             self.publisher = None
 
 
-# ============================================================================ aircraft (issue 6)
+# ============================================================================ aircraft
 class RemoteTree:
     """What :class:`~rfm_server.dynamics.RigidBody6DOF` needs of a tree, every value asked of the
     RFM server by query: ``transform(target, source, t, order)`` (``<prefix>/transform``),
@@ -473,15 +473,7 @@ class AircraftVehicle:
             self.log(f"[{self.name}] defined the Earth-fixed frame {self.parent!r} under {self.inertial!r}")
 
     def _cleanup(self) -> None:
-        try:
-            names = self.client.list_frames(root=self.nav)
-        except errors.UnknownFrameError:
-            return
-        for n in reversed(names):
-            try:
-                self.client.remove(n)
-            except errors.FrameError as exc:
-                self.log(f"[{self.name}] could not remove leftover frame {n!r}: {exc}")
+        _remove_leftovers(self.client, self.name, self.nav, self.log)
 
     def setup(self) -> None:
         import zenoh

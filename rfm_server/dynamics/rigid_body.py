@@ -17,6 +17,7 @@ from dataclasses import dataclass, field
 from typing import Any, Callable
 
 import numpy as np
+from numpy.typing import ArrayLike
 
 from rfm_server.dynamics.kinematics import (
     NavKinematics,
@@ -41,8 +42,9 @@ __all__ = [
     "combine_forces",
 ]
 
+#: the zero vector a force model without a moment returns (read-only, shared)
 _ZERO3 = np.zeros(3)
-_ZERO3.setflags(write=False)
+_ZERO3.flags.writeable = False
 
 
 @dataclass
@@ -217,12 +219,12 @@ class RigidBody6DOF:
         nav: str,
         inertial: str,
         mass: float,
-        inertia,
+        inertia: ArrayLike,
         forces: ForceModel | None = None,
-        position=(0.0, 0.0, 0.0),
-        velocity=(0.0, 0.0, 0.0),
-        q_body2nav=(1.0, 0.0, 0.0, 0.0),
-        omega_body=(0.0, 0.0, 0.0),
+        position: ArrayLike = (0.0, 0.0, 0.0),
+        velocity: ArrayLike = (0.0, 0.0, 0.0),
+        q_body2nav: ArrayLike = (1.0, 0.0, 0.0, 0.0),
+        omega_body: ArrayLike = (0.0, 0.0, 0.0),
         t0: float = 0.0,
         length_unit: str = "m",
         time_unit: str = "s",

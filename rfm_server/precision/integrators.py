@@ -2,7 +2,7 @@
 
 A *lane* is one independent simulation run (one spacecraft). The integrator advances many
 lanes at once, either with plain numpy (steps outer, lanes vectorised) or with a compiled
-numba kernel (lanes outer, steps inner). Both perform exactly the same IEEE operations in
+numba kernel (``_kernels``). Both perform exactly the same IEEE operations in
 the same order, so their float32 results are bit-identical (tested).
 
 State of a lane (arrays of shape ``(L, D)``, ``D`` = 2 or 3, dtype float32 or float64):
@@ -39,11 +39,10 @@ Precision choices (all in the state dtype unless said):
 * Compensated (Kahan) summation of the state update: ``y = inc - c; t = s + y;
   c = (t - s) - y; s = t``.
 
-No fused multiply-add: the numba kernel is compiled with ``fastmath=False``, which emits no
-LLVM fast-math flags (in particular no ``contract``); LLVM's default ``-fp-contract`` for
-numba's target machine does not fuse separate ``fmul``/``fadd`` instructions. This is checked
-by a test that looks for FMA instructions in the kernel's assembly and by bit-identity with
-the numpy path (numpy ufuncs round every operation separately).
+Backends. The compiled kernels (:mod:`rfm_server.precision._kernels`) need numba, an optional
+dependency (``pip install 'rfm[study]'``); they are imported only when a numba backend is
+used. The default ``backend="auto"`` takes them when numba is installed and the numpy path
+otherwise: both give the same bits, so the choice changes the speed only.
 """
 
 from __future__ import annotations
@@ -51,7 +50,6 @@ from __future__ import annotations
 from dataclasses import dataclass
 from fractions import Fraction
 
-import numba
 import numpy as np
 
 __all__ = [
@@ -62,7 +60,34 @@ __all__ = [
     "integrate",
     "nav_state",
     "rk5_step_f64",
+    "BACKENDS",
+    "INSTALL_HINT",
+    "numba_available",
 ]
+
+#: the values of ``integrate(backend=...)``
+BACKENDS = ("auto", "numba", "numba_scalar", "numpy")
+#: the command that installs the optional compiled kernels (and the study's figures)
+INSTALL_HINT = "pip install 'rfm[study]'  (in a checkout: .venv/bin/pip install -e '.[study]')"
+
+
+def numba_available() -> bool:
+    """True when numba can be imported (the compiled backends can run)."""
+    try:
+        import numba  # noqa: F401
+    except ImportError:
+        return False
+    return True
+
+
+def _compiled_kernels():
+    """The module of compiled kernels, or ImportError naming the command that installs numba."""
+    try:
+        from rfm_server.precision import _kernels
+    except ImportError as exc:
+        raise ImportError(f"the compiled integrator backends need numba ({exc}); install it with "
+                          f"{INSTALL_HINT}, or use backend='numpy' (same results, slower)") from exc
+    return _kernels
 
 # --------------------------------------------------------------------------------------
 # Cash-Karp tableau (Numerical Recipes, 2nd ed., sec. 16.2), exact rationals
@@ -349,154 +374,8 @@ def _integrate_numpy(s: Lanes, dt, n_steps, mu, kahan, use_if, crit_pos, crit_ve
     s.n += n_steps
 
 
-# --------------------------------------------------------------------------------------
-# numba kernel: lanes outer, steps inner; identical operation order
-
-
-# compile options of the kernel: no fast-math flags at all (hence no 'contract', no FMA),
-# numpy error model (no zero-division checks), no bounds checks
-KERNEL_OPTIONS = dict(fastmath=False, error_model="numpy", boundscheck=False)
-
-
-@numba.njit(cache=True, **KERNEL_OPTIONS)
-def _kernel(x, u, p_if, v_if, n_anchor, k_pos, k_vel, comp_x, comp_u, trunc,
-            n0, n_steps, dt, dts_a, mu_a, A, B, C, E, crit_pos, crit_vel,
-            kahan, use_if, track_trunc, exact_reanchor):
-    L, D = x.shape
-    dts = dts_a[0]
-    mu = mu_a[0]
-    cast = np.empty(1, dtype=x.dtype)  # scratch for rounding float64 -> state dtype
-    kx = np.empty((6, D), dtype=x.dtype)
-    ku = np.empty((6, D), dtype=x.dtype)
-    xs = np.empty(D, dtype=x.dtype)
-    us = np.empty(D, dtype=x.dtype)
-    r = np.empty(D, dtype=x.dtype)
-    xl = np.empty(D, dtype=x.dtype)
-    ul = np.empty(D, dtype=x.dtype)
-    nb = 0
-    bidx = np.empty(6, dtype=np.int64)
-    for j in range(6):
-        if B[j] != 0:
-            bidx[nb] = j
-            nb += 1
-    ne = 0
-    eidx = np.empty(6, dtype=np.int64)
-    for j in range(6):
-        if E[j] != 0:
-            eidx[ne] = j
-            ne += 1
-    for lane in range(L):
-        for d in range(D):
-            xl[d] = x[lane, d]
-            ul[d] = u[lane, d]
-        for n in range(n0, n0 + n_steps):
-            for i in range(6):
-                for d in range(D):
-                    if i == 0:
-                        xs[d] = xl[d]
-                        us[d] = ul[d]
-                    else:
-                        accx = A[i, 0] * kx[0, d]
-                        accu = A[i, 0] * ku[0, d]
-                        for j in range(1, i):
-                            accx = accx + A[i, j] * kx[j, d]
-                            accu = accu + A[i, j] * ku[j, d]
-                        xs[d] = xl[d] + dts * accx
-                        us[d] = ul[d] + dts * accu
-                    if use_if:
-                        cast[0] = (np.float64(n - n_anchor[lane, d]) + np.float64(C[i])) * dt
-                        r[d] = (p_if[lane, d] + v_if[lane, d] * cast[0]) + xs[d]
-                    else:
-                        r[d] = xs[d]
-                r2 = r[0] * r[0]
-                for d in range(1, D):
-                    r2 = r2 + r[d] * r[d]
-                rn = np.sqrt(r2)
-                g = -((mu / r2) / rn)
-                for d in range(D):
-                    kx[i, d] = us[d]
-                    ku[i, d] = g * r[d]
-            et_x = 0.0
-            et_u = 0.0
-            for d in range(D):
-                j0 = bidx[0]
-                incx = B[j0] * kx[j0, d]
-                incu = B[j0] * ku[j0, d]
-                for jj in range(1, nb):
-                    j = bidx[jj]
-                    incx = incx + B[j] * kx[j, d]
-                    incu = incu + B[j] * ku[j, d]
-                incx = dts * incx
-                incu = dts * incu
-                if track_trunc:
-                    j0 = eidx[0]
-                    ex = E[j0] * kx[j0, d]
-                    eu = E[j0] * ku[j0, d]
-                    for jj in range(1, ne):
-                        j = eidx[jj]
-                        ex = ex + E[j] * kx[j, d]
-                        eu = eu + E[j] * ku[j, d]
-                    ex64 = np.float64(dts * ex)
-                    eu64 = np.float64(dts * eu)
-                    et_x += ex64 * ex64
-                    et_u += eu64 * eu64
-                if kahan:
-                    y = incx - comp_x[lane, d]
-                    t = xl[d] + y
-                    comp_x[lane, d] = (t - xl[d]) - y
-                    xl[d] = t
-                    y = incu - comp_u[lane, d]
-                    t = ul[d] + y
-                    comp_u[lane, d] = (t - ul[d]) - y
-                    ul[d] = t
-                else:
-                    xl[d] = xl[d] + incx
-                    ul[d] = ul[d] + incu
-            if track_trunc:
-                trunc[lane, 0] += np.sqrt(et_x)
-                trunc[lane, 1] += np.sqrt(et_u)
-            if use_if:
-                for d in range(D):
-                    cv = crit_vel[d]
-                    cp = crit_pos[d]
-                    if ul[d] >= cv or ul[d] <= -cv:
-                        tau64 = np.float64(n + 1 - n_anchor[lane, d]) * dt
-                        pa = p_if[lane, d]
-                        va = v_if[lane, d]
-                        if exact_reanchor:
-                            S = np.float64(pa) + np.float64(va) * tau64
-                            cp64 = np.float64(cp)
-                            cast[0] = np.floor(S / cp64 + 0.5) * cp64
-                            pnew = cast[0]
-                            cast[0] = S - np.float64(pnew)
-                            xl[d] = xl[d] + cast[0]
-                        else:
-                            cast[0] = tau64
-                            pnew = pa + va * cast[0]
-                        p_if[lane, d] = pnew
-                        n_anchor[lane, d] = n + 1
-                        if ul[d] >= cv:
-                            v_if[lane, d] = va + cv
-                            ul[d] = ul[d] - cv
-                        else:
-                            v_if[lane, d] = va - cv
-                            ul[d] = ul[d] + cv
-                        k_vel[lane, d] += 1
-                    if xl[d] >= cp:
-                        p_if[lane, d] = p_if[lane, d] + cp
-                        xl[d] = xl[d] - cp
-                        k_pos[lane, d] += 1
-                    elif xl[d] <= -cp:
-                        p_if[lane, d] = p_if[lane, d] - cp
-                        xl[d] = xl[d] + cp
-                        k_pos[lane, d] += 1
-        for d in range(D):
-            x[lane, d] = xl[d]
-            u[lane, d] = ul[d]
-
-
 def integrate(lanes: Lanes, dt: float, n_steps: int, mu: float, *, kahan: bool = False,
-              crit_pos=None, crit_vel=None, backend: str = "numba",
+              crit_pos=None, crit_vel=None, backend: str = "auto",
               track_trunc: bool = True, exact_reanchor: bool = True) -> Lanes:
     """Advance all lanes by ``n_steps`` fixed RK5 steps of ``dt`` (in place; returns lanes).
 
@@ -516,9 +395,10 @@ def integrate(lanes: Lanes, dt: float, n_steps: int, mu: float, *, kahan: bool =
     crit_pos, crit_vel : array_like (D,), optional
         Critical levels of the intermediate frame (powers of two, state dtype). Given =>
         intermediate frames are used (the lanes must have been made with the same levels).
-    backend : {"numba", "numba_scalar", "numpy"}
-        Compiled kernel vectorised over lanes (SIMD, default), compiled scalar kernel (one
-        lane at a time), or plain numpy; all three give bit-identical results.
+    backend : {"auto", "numba", "numba_scalar", "numpy"}
+        Compiled kernel vectorised over lanes (SIMD), compiled scalar kernel (one lane at a
+        time), or plain numpy; all three give bit-identical results. ``"auto"`` (default):
+        the vectorised kernel when numba is installed, else numpy.
     track_trunc : bool
         Accumulate the embedded (4th-order) error estimate ``|dt sum e_i k_i|`` per step in
         ``lanes.trunc`` (float64), the truncation estimate.
@@ -535,20 +415,23 @@ def integrate(lanes: Lanes, dt: float, n_steps: int, mu: float, *, kahan: bool =
     D = lanes.x.shape[1]
     cp = np.asarray(crit_pos if use_if else np.zeros(D), dtype=lanes.dtype).reshape(D)
     cv = np.asarray(crit_vel if use_if else np.zeros(D), dtype=lanes.dtype).reshape(D)
+    if backend not in BACKENDS:
+        raise ValueError(f"backend must be one of {', '.join(map(repr, BACKENDS))}, got {backend!r}")
+    if backend == "auto":
+        backend = "numba" if numba_available() else "numpy"
     if backend == "numpy":
         _integrate_numpy(lanes, float(dt), int(n_steps), mu, kahan, use_if, cp, cv,
                          track_trunc, exact_reanchor)
         return lanes
-    kernels = {"numba": _kernel_vec, "numba_scalar": _kernel}
-    if backend not in kernels:
-        raise ValueError(f"backend must be 'numba', 'numba_scalar' or 'numpy', got {backend!r}")
+    K = _compiled_kernels()
+    kernel = K.kernel_vec if backend == "numba" else K.kernel_scalar
     T = _tab(lanes.dtype)
-    kernels[backend](lanes.x, lanes.u, lanes.p_if, lanes.v_if, lanes.n_anchor, lanes.k_pos,
-            lanes.k_vel, lanes.comp_x, lanes.comp_u, lanes.trunc,
-            int(lanes.n), int(n_steps), float(dt),
-            np.array([dt], dtype=lanes.dtype), np.array([mu], dtype=lanes.dtype),
-            T["a"], T["b"], T["c"], T["e"], cp, cv,
-            bool(kahan), bool(use_if), bool(track_trunc), bool(exact_reanchor))
+    kernel(lanes.x, lanes.u, lanes.p_if, lanes.v_if, lanes.n_anchor, lanes.k_pos,
+           lanes.k_vel, lanes.comp_x, lanes.comp_u, lanes.trunc,
+           int(lanes.n), int(n_steps), float(dt),
+           np.array([dt], dtype=lanes.dtype), np.array([mu], dtype=lanes.dtype),
+           T["a"], T["b"], T["c"], T["e"], cp, cv,
+           bool(kahan), bool(use_if), bool(track_trunc), bool(exact_reanchor))
     lanes.n += int(n_steps)
     return lanes
 
@@ -568,201 +451,3 @@ def rk5_step_f64(f, t, y, dt):
     y_new = y + dt * sum(B[j] * k[j] for j in range(6))
     err = dt * sum(E[j] * k[j] for j in range(6))
     return y_new, err
-
-
-# --------------------------------------------------------------------------------------
-# numba kernel, SIMD over lanes: steps outer, lanes inner in blocks (structure-of-arrays),
-# so that LLVM vectorises each elementwise lane loop (sqrt and division included: both are
-# correctly rounded IEEE operations in their packed forms too). Same operations, same order
-# per lane as the other two paths, hence bit-identical.
-
-_BLOCK = 64
-
-
-@numba.njit(cache=True, **KERNEL_OPTIONS)
-def _kernel_vec(x, u, p_if, v_if, n_anchor, k_pos, k_vel, comp_x, comp_u, trunc,
-                n0, n_steps, dt, dts_a, mu_a, A, B, C, E, crit_pos, crit_vel,
-                kahan, use_if, track_trunc, exact_reanchor):
-    L, D = x.shape
-    dts = dts_a[0]
-    mu = mu_a[0]
-    ft = x.dtype
-    nb = 0
-    bidx = np.empty(6, dtype=np.int64)
-    for j in range(6):
-        if B[j] != 0:
-            bidx[nb] = j
-            nb += 1
-    ne = 0
-    eidx = np.empty(6, dtype=np.int64)
-    for j in range(6):
-        if E[j] != 0:
-            eidx[ne] = j
-            ne += 1
-    Bk = _BLOCK
-    xb = np.empty((D, Bk), dtype=ft)
-    ub = np.empty((D, Bk), dtype=ft)
-    cxb = np.empty((D, Bk), dtype=ft)
-    cub = np.empty((D, Bk), dtype=ft)
-    pb = np.empty((D, Bk), dtype=ft)
-    vb = np.empty((D, Bk), dtype=ft)
-    nab = np.empty((D, Bk), dtype=np.int64)
-    kx = np.empty((6, D, Bk), dtype=ft)
-    ku = np.empty((6, D, Bk), dtype=ft)
-    rr = np.empty((D, Bk), dtype=ft)
-    tau = np.empty(Bk, dtype=ft)
-    r2 = np.empty(Bk, dtype=ft)
-    g = np.empty(Bk, dtype=ft)
-    incx = np.empty(Bk, dtype=ft)
-    incu = np.empty(Bk, dtype=ft)
-    etx = np.empty(Bk, dtype=np.float64)
-    etu = np.empty(Bk, dtype=np.float64)
-    cast = np.empty(1, dtype=ft)
-    for l0 in range(0, L, Bk):
-        nl = min(Bk, L - l0)
-        for d in range(D):
-            for l in range(nl):
-                xb[d, l] = x[l0 + l, d]
-                ub[d, l] = u[l0 + l, d]
-                cxb[d, l] = comp_x[l0 + l, d]
-                cub[d, l] = comp_u[l0 + l, d]
-                pb[d, l] = p_if[l0 + l, d]
-                vb[d, l] = v_if[l0 + l, d]
-                nab[d, l] = n_anchor[l0 + l, d]
-        for n in range(n0, n0 + n_steps):
-            for i in range(6):
-                for d in range(D):
-                    if i == 0:
-                        for l in range(nl):
-                            rr[d, l] = xb[d, l]
-                            kx[0, d, l] = ub[d, l]
-                    else:
-                        a0 = A[i, 0]
-                        for l in range(nl):
-                            incx[l] = a0 * kx[0, d, l]
-                            incu[l] = a0 * ku[0, d, l]
-                        for j in range(1, i):
-                            aj = A[i, j]
-                            for l in range(nl):
-                                incx[l] = incx[l] + aj * kx[j, d, l]
-                                incu[l] = incu[l] + aj * ku[j, d, l]
-                        for l in range(nl):
-                            rr[d, l] = xb[d, l] + dts * incx[l]
-                            kx[i, d, l] = ub[d, l] + dts * incu[l]
-                    if use_if:
-                        ci = np.float64(C[i])
-                        for l in range(nl):
-                            tau[l] = (np.float64(n - nab[d, l]) + ci) * dt
-                        for l in range(nl):
-                            rr[d, l] = (pb[d, l] + vb[d, l] * tau[l]) + rr[d, l]
-                for l in range(nl):
-                    r2[l] = rr[0, l] * rr[0, l]
-                for d in range(1, D):
-                    for l in range(nl):
-                        r2[l] = r2[l] + rr[d, l] * rr[d, l]
-                for l in range(nl):
-                    g[l] = -((mu / r2[l]) / np.sqrt(r2[l]))
-                for d in range(D):
-                    for l in range(nl):
-                        ku[i, d, l] = g[l] * rr[d, l]
-            if track_trunc:
-                for l in range(nl):
-                    etx[l] = 0.0
-                    etu[l] = 0.0
-            for d in range(D):
-                j0 = bidx[0]
-                b0 = B[j0]
-                for l in range(nl):
-                    incx[l] = b0 * kx[j0, d, l]
-                    incu[l] = b0 * ku[j0, d, l]
-                for jj in range(1, nb):
-                    j = bidx[jj]
-                    bj = B[j]
-                    for l in range(nl):
-                        incx[l] = incx[l] + bj * kx[j, d, l]
-                        incu[l] = incu[l] + bj * ku[j, d, l]
-                for l in range(nl):
-                    incx[l] = dts * incx[l]
-                    incu[l] = dts * incu[l]
-                if track_trunc:
-                    j0 = eidx[0]
-                    e0 = E[j0]
-                    for l in range(nl):
-                        rr[d, l] = e0 * kx[j0, d, l]
-                        tau[l] = e0 * ku[j0, d, l]
-                    for jj in range(1, ne):
-                        j = eidx[jj]
-                        ej = E[j]
-                        for l in range(nl):
-                            rr[d, l] = rr[d, l] + ej * kx[j, d, l]
-                            tau[l] = tau[l] + ej * ku[j, d, l]
-                    for l in range(nl):
-                        ex64 = np.float64(dts * rr[d, l])
-                        eu64 = np.float64(dts * tau[l])
-                        etx[l] += ex64 * ex64
-                        etu[l] += eu64 * eu64
-                if kahan:
-                    for l in range(nl):
-                        y = incx[l] - cxb[d, l]
-                        t = xb[d, l] + y
-                        cxb[d, l] = (t - xb[d, l]) - y
-                        xb[d, l] = t
-                        y = incu[l] - cub[d, l]
-                        t = ub[d, l] + y
-                        cub[d, l] = (t - ub[d, l]) - y
-                        ub[d, l] = t
-                else:
-                    for l in range(nl):
-                        xb[d, l] = xb[d, l] + incx[l]
-                        ub[d, l] = ub[d, l] + incu[l]
-            if track_trunc:
-                for l in range(nl):
-                    trunc[l0 + l, 0] += np.sqrt(etx[l])
-                    trunc[l0 + l, 1] += np.sqrt(etu[l])
-            if use_if:
-                for d in range(D):
-                    cv = crit_vel[d]
-                    cp = crit_pos[d]
-                    for l in range(nl):
-                        ul = ub[d, l]
-                        if ul >= cv or ul <= -cv:
-                            tau64 = np.float64(n + 1 - nab[d, l]) * dt
-                            pa = pb[d, l]
-                            va = vb[d, l]
-                            if exact_reanchor:
-                                S = np.float64(pa) + np.float64(va) * tau64
-                                cp64 = np.float64(cp)
-                                cast[0] = np.floor(S / cp64 + 0.5) * cp64
-                                pnew = cast[0]
-                                cast[0] = S - np.float64(pnew)
-                                xb[d, l] = xb[d, l] + cast[0]
-                            else:
-                                cast[0] = tau64
-                                pnew = pa + va * cast[0]
-                            pb[d, l] = pnew
-                            nab[d, l] = n + 1
-                            if ul >= cv:
-                                vb[d, l] = va + cv
-                                ub[d, l] = ul - cv
-                            else:
-                                vb[d, l] = va - cv
-                                ub[d, l] = ul + cv
-                            k_vel[l0 + l, d] += 1
-                        xl = xb[d, l]
-                        if xl >= cp:
-                            pb[d, l] = pb[d, l] + cp
-                            xb[d, l] = xl - cp
-                            k_pos[l0 + l, d] += 1
-                        elif xl <= -cp:
-                            pb[d, l] = pb[d, l] - cp
-                            xb[d, l] = xl + cp
-                            k_pos[l0 + l, d] += 1
-        for d in range(D):
-            for l in range(nl):
-                x[l0 + l, d] = xb[d, l]
-                u[l0 + l, d] = ub[d, l]
-                comp_x[l0 + l, d] = cxb[d, l]
-                comp_u[l0 + l, d] = cub[d, l]
-                p_if[l0 + l, d] = pb[d, l]
-                v_if[l0 + l, d] = vb[d, l]
-                n_anchor[l0 + l, d] = nab[d, l]

@@ -1,0 +1,335 @@
+"""Compiled (numba) kernels of :func:`rfm_server.precision.integrators.integrate`.
+
+Private: imported only when a numba backend is asked for, so that numba is needed by the
+study and not by the server or the vehicle (whose numpy path gives the same bits).
+
+Two kernels with the operations of the numpy path in the same order per lane, hence
+bit-identical to it:
+
+* :func:`kernel_vec`: steps outer, lanes inner in blocks of ``BLOCK`` (structure of arrays),
+  so that LLVM vectorises each elementwise lane loop (sqrt and division included: both are
+  correctly rounded IEEE operations in their packed forms too);
+* :func:`kernel_scalar`: lanes outer, steps inner, one lane at a time.
+
+The per-element pieces both kernels share (the indices of the non-zero weights, the jumps of
+an intermediate frame, the compensated update) are small functions inlined into them.
+
+No fused multiply-add: every function is compiled with ``fastmath=False``, which emits no LLVM
+fast-math flags (in particular no ``contract``); LLVM's default ``-fp-contract`` for numba's
+target machine does not fuse separate ``fmul``/``fadd`` instructions (checked by a test that
+looks for FMA instructions in the kernels' assembly).
+"""
+
+from __future__ import annotations
+
+import numba
+import numpy as np
+
+__all__ = ["KERNEL_OPTIONS", "BLOCK", "kernel_vec", "kernel_scalar"]
+
+#: compile options: no fast-math flags at all (hence no 'contract', no FMA), numpy error model
+#: (no zero-division checks), no bounds checks
+KERNEL_OPTIONS = dict(fastmath=False, error_model="numpy", boundscheck=False)
+
+#: lanes per block of the vectorised kernel
+BLOCK = 64
+
+_inline = numba.njit(cache=True, inline="always", **KERNEL_OPTIONS)
+
+
+@_inline
+def _nonzero(w):
+    """Indices of the non-zero entries of ``w`` (first ``n`` of the array) and ``n``."""
+    idx = np.empty(w.shape[0], dtype=np.int64)
+    n = 0
+    for j in range(w.shape[0]):
+        if w[j] != 0:
+            idx[n] = j
+            n += 1
+    return idx, n
+
+
+@_inline
+def _kahan(s, c, inc):
+    """Compensated sum ``s + inc`` with compensation ``c``: returns the new ``(s, c)``."""
+    y = inc - c
+    t = s + y
+    return t, (t - s) - y
+
+
+@_inline
+def _velocity_jump(pa, va, ul, xl, cv, cp, tau64, exact_reanchor, cast):
+    """Velocity jump of one element (``|ul| >= cv``) and the re-anchoring of the frame's
+    analytic position at the jump time (``tau64`` since the anchor, float64).
+
+    Returns the new ``(p_if, v_if, u, x)``. ``cast`` is a one-element scratch array of the
+    state dtype, the rounding of a float64 value to it.
+    """
+    if exact_reanchor:
+        S = np.float64(pa) + np.float64(va) * tau64
+        cp64 = np.float64(cp)
+        cast[0] = np.floor(S / cp64 + 0.5) * cp64
+        pnew = cast[0]
+        cast[0] = S - np.float64(pnew)
+        xl = xl + cast[0]
+    else:
+        cast[0] = tau64
+        pnew = pa + va * cast[0]
+    if ul >= cv:
+        return pnew, va + cv, ul - cv, xl
+    return pnew, va - cv, ul + cv, xl
+
+
+@_inline
+def _position_jump(pa, xl, cp):
+    """Position jump of one element: returns the new ``(p_if, x, jumps)``, ``jumps`` 0 or 1."""
+    if xl >= cp:
+        return pa + cp, xl - cp, 1
+    if xl <= -cp:
+        return pa - cp, xl + cp, 1
+    return pa, xl, 0
+
+
+@numba.njit(cache=True, **KERNEL_OPTIONS)
+def kernel_scalar(x, u, p_if, v_if, n_anchor, k_pos, k_vel, comp_x, comp_u, trunc, n0, n_steps,
+                  dt, dts_a, mu_a, A, B, C, E, crit_pos, crit_vel, kahan, use_if, track_trunc,
+                  exact_reanchor):
+    """One lane at a time (same arguments as :func:`kernel_vec`)."""
+    L, D = x.shape
+    cast = np.empty(1, dtype=x.dtype)  # scratch for rounding float64 -> state dtype
+    dts, mu = dts_a[0], mu_a[0]
+    kx = np.empty((6, D), dtype=x.dtype)
+    ku = np.empty((6, D), dtype=x.dtype)
+    xs = np.empty(D, dtype=x.dtype)
+    us = np.empty(D, dtype=x.dtype)
+    r = np.empty(D, dtype=x.dtype)
+    xl = np.empty(D, dtype=x.dtype)
+    ul = np.empty(D, dtype=x.dtype)
+    bidx, nb = _nonzero(B)
+    eidx, ne = _nonzero(E)
+    for lane in range(L):
+        for d in range(D):
+            xl[d] = x[lane, d]
+            ul[d] = u[lane, d]
+        for n in range(n0, n0 + n_steps):
+            for i in range(6):
+                for d in range(D):
+                    if i == 0:
+                        xs[d] = xl[d]
+                        us[d] = ul[d]
+                    else:
+                        accx = A[i, 0] * kx[0, d]
+                        accu = A[i, 0] * ku[0, d]
+                        for j in range(1, i):
+                            accx = accx + A[i, j] * kx[j, d]
+                            accu = accu + A[i, j] * ku[j, d]
+                        xs[d] = xl[d] + dts * accx
+                        us[d] = ul[d] + dts * accu
+                    if use_if:
+                        cast[0] = (np.float64(n - n_anchor[lane, d]) + np.float64(C[i])) * dt
+                        r[d] = (p_if[lane, d] + v_if[lane, d] * cast[0]) + xs[d]
+                    else:
+                        r[d] = xs[d]
+                r2 = r[0] * r[0]
+                for d in range(1, D):
+                    r2 = r2 + r[d] * r[d]
+                g = -((mu / r2) / np.sqrt(r2))
+                for d in range(D):
+                    kx[i, d] = us[d]
+                    ku[i, d] = g * r[d]
+            et_x = 0.0
+            et_u = 0.0
+            for d in range(D):
+                incx = B[bidx[0]] * kx[bidx[0], d]
+                incu = B[bidx[0]] * ku[bidx[0], d]
+                for jj in range(1, nb):
+                    incx = incx + B[bidx[jj]] * kx[bidx[jj], d]
+                    incu = incu + B[bidx[jj]] * ku[bidx[jj], d]
+                incx = dts * incx
+                incu = dts * incu
+                if track_trunc:
+                    ex = E[eidx[0]] * kx[eidx[0], d]
+                    eu = E[eidx[0]] * ku[eidx[0], d]
+                    for jj in range(1, ne):
+                        ex = ex + E[eidx[jj]] * kx[eidx[jj], d]
+                        eu = eu + E[eidx[jj]] * ku[eidx[jj], d]
+                    ex64 = np.float64(dts * ex)
+                    eu64 = np.float64(dts * eu)
+                    et_x += ex64 * ex64
+                    et_u += eu64 * eu64
+                if kahan:
+                    xl[d], comp_x[lane, d] = _kahan(xl[d], comp_x[lane, d], incx)
+                    ul[d], comp_u[lane, d] = _kahan(ul[d], comp_u[lane, d], incu)
+                else:
+                    xl[d] = xl[d] + incx
+                    ul[d] = ul[d] + incu
+            if track_trunc:
+                trunc[lane, 0] += np.sqrt(et_x)
+                trunc[lane, 1] += np.sqrt(et_u)
+            if use_if:
+                for d in range(D):
+                    cv = crit_vel[d]
+                    cp = crit_pos[d]
+                    if ul[d] >= cv or ul[d] <= -cv:
+                        tau64 = np.float64(n + 1 - n_anchor[lane, d]) * dt
+                        p_if[lane, d], v_if[lane, d], ul[d], xl[d] = _velocity_jump(
+                            p_if[lane, d], v_if[lane, d], ul[d], xl[d], cv, cp, tau64, exact_reanchor, cast)
+                        n_anchor[lane, d] = n + 1
+                        k_vel[lane, d] += 1
+                    p_if[lane, d], xl[d], jumped = _position_jump(p_if[lane, d], xl[d], cp)
+                    k_pos[lane, d] += jumped
+        for d in range(D):
+            x[lane, d] = xl[d]
+            u[lane, d] = ul[d]
+
+
+@numba.njit(cache=True, **KERNEL_OPTIONS)
+def kernel_vec(x, u, p_if, v_if, n_anchor, k_pos, k_vel, comp_x, comp_u, trunc,
+               n0, n_steps, dt, dts_a, mu_a, A, B, C, E, crit_pos, crit_vel,
+               kahan, use_if, track_trunc, exact_reanchor):
+    """Advance lanes ``(L, D)`` by ``n_steps`` from step ``n0`` in place, blocks of ``BLOCK``
+    lanes: the arguments are those :func:`~rfm_server.precision.integrators.integrate` passes
+    (state arrays, step ``dt`` in float64 and in the state dtype, ``mu``, the tableau, the
+    critical levels and the flags)."""
+    L, D = x.shape
+    dts = dts_a[0]
+    mu = mu_a[0]
+    ft = x.dtype
+    bidx, nb = _nonzero(B)
+    eidx, ne = _nonzero(E)
+    Bk = BLOCK
+    xb = np.empty((D, Bk), dtype=ft)
+    ub = np.empty((D, Bk), dtype=ft)
+    cxb = np.empty((D, Bk), dtype=ft)
+    cub = np.empty((D, Bk), dtype=ft)
+    pb = np.empty((D, Bk), dtype=ft)
+    vb = np.empty((D, Bk), dtype=ft)
+    nab = np.empty((D, Bk), dtype=np.int64)
+    kx = np.empty((6, D, Bk), dtype=ft)
+    ku = np.empty((6, D, Bk), dtype=ft)
+    rr = np.empty((D, Bk), dtype=ft)
+    tau = np.empty(Bk, dtype=ft)
+    r2 = np.empty(Bk, dtype=ft)
+    g = np.empty(Bk, dtype=ft)
+    incx = np.empty(Bk, dtype=ft)
+    incu = np.empty(Bk, dtype=ft)
+    etx = np.empty(Bk, dtype=np.float64)
+    etu = np.empty(Bk, dtype=np.float64)
+    cast = np.empty(1, dtype=ft)
+    for l0 in range(0, L, Bk):
+        nl = min(Bk, L - l0)
+        for d in range(D):
+            for l in range(nl):
+                xb[d, l] = x[l0 + l, d]
+                ub[d, l] = u[l0 + l, d]
+                cxb[d, l] = comp_x[l0 + l, d]
+                cub[d, l] = comp_u[l0 + l, d]
+                pb[d, l] = p_if[l0 + l, d]
+                vb[d, l] = v_if[l0 + l, d]
+                nab[d, l] = n_anchor[l0 + l, d]
+        for n in range(n0, n0 + n_steps):
+            for i in range(6):
+                for d in range(D):
+                    if i == 0:
+                        for l in range(nl):
+                            rr[d, l] = xb[d, l]
+                            kx[0, d, l] = ub[d, l]
+                    else:
+                        a0 = A[i, 0]
+                        for l in range(nl):
+                            incx[l] = a0 * kx[0, d, l]
+                            incu[l] = a0 * ku[0, d, l]
+                        for j in range(1, i):
+                            aj = A[i, j]
+                            for l in range(nl):
+                                incx[l] = incx[l] + aj * kx[j, d, l]
+                                incu[l] = incu[l] + aj * ku[j, d, l]
+                        for l in range(nl):
+                            rr[d, l] = xb[d, l] + dts * incx[l]
+                            kx[i, d, l] = ub[d, l] + dts * incu[l]
+                    if use_if:
+                        ci = np.float64(C[i])
+                        for l in range(nl):
+                            tau[l] = (np.float64(n - nab[d, l]) + ci) * dt
+                        for l in range(nl):
+                            rr[d, l] = (pb[d, l] + vb[d, l] * tau[l]) + rr[d, l]
+                for l in range(nl):
+                    r2[l] = rr[0, l] * rr[0, l]
+                for d in range(1, D):
+                    for l in range(nl):
+                        r2[l] = r2[l] + rr[d, l] * rr[d, l]
+                for l in range(nl):
+                    g[l] = -((mu / r2[l]) / np.sqrt(r2[l]))
+                for d in range(D):
+                    for l in range(nl):
+                        ku[i, d, l] = g[l] * rr[d, l]
+            if track_trunc:
+                for l in range(nl):
+                    etx[l] = 0.0
+                    etu[l] = 0.0
+            for d in range(D):
+                j = bidx[0]
+                bj = B[j]
+                for l in range(nl):
+                    incx[l] = bj * kx[j, d, l]
+                    incu[l] = bj * ku[j, d, l]
+                for jj in range(1, nb):
+                    j = bidx[jj]
+                    bj = B[j]
+                    for l in range(nl):
+                        incx[l] = incx[l] + bj * kx[j, d, l]
+                        incu[l] = incu[l] + bj * ku[j, d, l]
+                for l in range(nl):
+                    incx[l] = dts * incx[l]
+                    incu[l] = dts * incu[l]
+                if track_trunc:
+                    j = eidx[0]
+                    ej = E[j]
+                    for l in range(nl):
+                        rr[d, l] = ej * kx[j, d, l]
+                        tau[l] = ej * ku[j, d, l]
+                    for jj in range(1, ne):
+                        j = eidx[jj]
+                        ej = E[j]
+                        for l in range(nl):
+                            rr[d, l] = rr[d, l] + ej * kx[j, d, l]
+                            tau[l] = tau[l] + ej * ku[j, d, l]
+                    for l in range(nl):
+                        ex64 = np.float64(dts * rr[d, l])
+                        eu64 = np.float64(dts * tau[l])
+                        etx[l] += ex64 * ex64
+                        etu[l] += eu64 * eu64
+                if kahan:
+                    for l in range(nl):
+                        xb[d, l], cxb[d, l] = _kahan(xb[d, l], cxb[d, l], incx[l])
+                        ub[d, l], cub[d, l] = _kahan(ub[d, l], cub[d, l], incu[l])
+                else:
+                    for l in range(nl):
+                        xb[d, l] = xb[d, l] + incx[l]
+                        ub[d, l] = ub[d, l] + incu[l]
+            if track_trunc:
+                for l in range(nl):
+                    trunc[l0 + l, 0] += np.sqrt(etx[l])
+                    trunc[l0 + l, 1] += np.sqrt(etu[l])
+            if use_if:
+                for d in range(D):
+                    cv = crit_vel[d]
+                    cp = crit_pos[d]
+                    for l in range(nl):
+                        if ub[d, l] >= cv or ub[d, l] <= -cv:
+                            tau64 = np.float64(n + 1 - nab[d, l]) * dt
+                            pb[d, l], vb[d, l], ub[d, l], xb[d, l] = _velocity_jump(
+                                pb[d, l], vb[d, l], ub[d, l], xb[d, l], cv, cp, tau64, exact_reanchor, cast)
+                            nab[d, l] = n + 1
+                            k_vel[l0 + l, d] += 1
+                        pb[d, l], xb[d, l], jumped = _position_jump(pb[d, l], xb[d, l], cp)
+                        k_pos[l0 + l, d] += jumped
+        for d in range(D):
+            for l in range(nl):
+                x[l0 + l, d] = xb[d, l]
+                u[l0 + l, d] = ub[d, l]
+                comp_x[l0 + l, d] = cxb[d, l]
+                comp_u[l0 + l, d] = cub[d, l]
+                p_if[l0 + l, d] = pb[d, l]
+                v_if[l0 + l, d] = vb[d, l]
+                n_anchor[l0 + l, d] = nab[d, l]
