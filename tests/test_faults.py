@@ -28,7 +28,7 @@ def test_owner_sigkill_marks_frames_stale_within_1s(server, agent_factory, clien
         dt = time.monotonic() - t_kill
         assert dt < 1.0, dt
         # policy 'answer': still answered, flagged stale
-        r = watcher.lookup("sun", "mast", 0.0, [[0.0, 0.0, 0.0]])
+        r = watcher.lookup("sun", "mast", 0.0, order=1)
         assert r.stale == ["mast", "rover"]
         assert set(watcher.status()["stale_frames"]) == {"rover", "mast"}
         assert "doomed" not in watcher.status()["clients_alive"]

@@ -1,20 +1,33 @@
-"""The RFM daemon as a separate process, spoken to with real zenoh sessions on 127.0.0.1."""
+"""The zenoh adapter: the RFM daemon as a separate process, spoken to with real sessions on
+127.0.0.1. The protocol's rules themselves are tested in-process in ``test_protocol.py``; these
+tests cover what only the adapter does: keys, replies and error replies, event publication,
+the late joiners' queryable, liveliness, the refusal channel, the snapshot file, signals,
+startup failures and zenoh configurations.
+
+Most tests share one module-scoped server and use frame names of their own.
+"""
 
 from __future__ import annotations
 
+import json
 import os
 import signal
+import subprocess
+import sys
 import threading
+from typing import Any, Iterator
 
 import numpy as np
 import pytest
 
-from rfm_server.protocol import codec
 from rfm_server.frames import errors
+from rfm_server.protocol import codec
 from rfm_server.service import load_frames_file
-from tests.conftest import REPO
+from clients.processes import ServerProcess, start_server
+from tests.conftest import REPO, child_env, free_port
 
 SOLAR = REPO / "deploy" / "frames" / "solar_system.toml"
+MAX_BATCH = 1000
 
 
 def query(session, key, msg, timeout=5.0):
@@ -40,160 +53,181 @@ def query_retry(session, key, msg, timeout=10.0):
     return poll_until(attempt, timeout, f"a reply on {key}", 0.05)[0]
 
 
-def test_status_reports_counts(server, session_factory):
-    s = session_factory(server.port)
-    ok, st = query(s, "rfm/status", {"v": 1})
+class Events:
+    """Frame events received on a subscription; ``wait(pred)`` returns the first that matches."""
+
+    def __init__(self, session: Any, key: str) -> None:
+        self.items: list[dict[str, Any]] = []
+        self._cond = threading.Condition()
+        self._sub = session.declare_subscriber(key, self._on)
+
+    def _on(self, sample: Any) -> None:
+        with self._cond:
+            self.items.append(codec.unpack(sample.payload.to_bytes()))
+            self._cond.notify_all()
+
+    def wait(self, pred: Any, timeout_s: float = 5.0) -> dict[str, Any]:
+        with self._cond:
+            ev = self._cond.wait_for(lambda: next((e for e in self.items if pred(e)), None), timeout_s)
+            got = [(e.get("event"), e.get("name")) for e in self.items]
+        assert ev is not None, f"no matching event in {timeout_s} s; got {got}"
+        return ev
+
+    def close(self) -> None:
+        self._sub.undeclare()
+
+
+@pytest.fixture(scope="module")
+def adapter_server(tmp_path_factory: pytest.TempPathFactory) -> Iterator[ServerProcess]:
+    """One server with the example network for this module's tests (``--max-batch 1000``);
+    each test uses frame names of its own and never stops it."""
+    srv = start_server("--max-batch", str(MAX_BATCH), log_path=tmp_path_factory.mktemp("adapter") / "server.log")
+    try:
+        yield srv
+    finally:
+        srv.kill()
+
+
+@pytest.fixture
+def s(adapter_server: ServerProcess, session_factory: Any) -> Any:
+    """A client session to the module's server."""
+    return session_factory(adapter_server.port)
+
+
+def test_status_counts_before_the_reply_leaves(s):
+    ok, st0 = query(s, "rfm/status", {"v": 1})
     assert ok
-    codec.schemas().check("status_reply", st)
-    assert st["frame_count"] == len(load_frames_file(SOLAR))
-    ok, _ = query(s, "rfm/transform", {"v": 1, "target": "sun", "source": "earth", "t": 0.0})
-    ok, _ = query(s, "rfm/transform", {"v": 1, "target": "sun", "source": "nowhere", "t": 0.0})
-    assert not ok
+    codec.schemas().check("status_reply", st0)
+    assert st0["frame_count"] >= len(load_frames_file(SOLAR))
+    assert query(s, "rfm/transform", {"v": 1, "target": "sun", "source": "earth", "t": 0.0})[0]
+    assert not query(s, "rfm/transform", {"v": 1, "target": "sun", "source": "nowhere", "t": 0.0})[0]
     ok, st = query(s, "rfm/status", b"")  # a bare query is a status request too
-    assert st["requests_served"]["transform"] == 2
-    assert st["errors"]["UnknownFrameError"] == 1
+    served = st0["requests_served"].get("transform", 0)
+    assert st["requests_served"]["transform"] == served + 2
+    assert st["errors"]["UnknownFrameError"] == st0["errors"].get("UnknownFrameError", 0) + 1
     assert st["latency_us"]["transform"]["p50"] > 0
 
 
-def test_transform_matches_local_tree(server, session_factory):
+def test_transform_arrays_over_the_wire(s):
     tree = load_frames_file(SOLAR)
-    s = session_factory(server.port)
     rng = np.random.default_rng(3)
     names = tree.frames()
-    for _ in range(20):
-        target, source = rng.choice(names, 2)
+    for _ in range(5):
+        target, source = (str(x) for x in rng.choice(names, 2))
         t = float(rng.uniform(-3e8, 3e8))
         states = rng.normal(size=(5, 6))
-        ok, r = query(s, "rfm/transform", {"v": 1, "target": str(target), "source": str(source), "t": t,
-                                             "states": states})
+        ok, r = query(s, "rfm/transform", {"v": 1, "target": target, "source": source, "t": t, "states": states})
         assert ok, r
-        got = codec.array_from_wire(r["states"])
-        want = tree.transform_states(str(target), str(source), t, states)
-        np.testing.assert_allclose(got, want, rtol=1e-12, atol=1e-9 * np.abs(want).max())
-        assert r["path"] == tree.path(str(target), str(source))
-
-
-def test_transform_positions_matrix_and_float32(server, session_factory):
-    s = session_factory(server.port)
-    ok, r = query(s, "rfm/transform", {"v": 1, "target": "sun", "source": "moon", "t": 10.0})
-    assert ok and codec.array_from_wire(r["matrix"]).shape == (6, 6)
-    pos = np.ones((4, 3), dtype=np.float32)
-    ok, r = query(s, "rfm/transform", {"v": 1, "target": "earth", "source": "moon", "t": 10.0, "states": pos,
-                                         "keep_dtype": True, "want_matrix": True})
+        want = tree.transform_states(target, source, t, states)
+        np.testing.assert_allclose(codec.array_from_wire(r["states"]), want, rtol=1e-12,
+                                   atol=1e-9 * np.abs(want).max())
+        assert r["path"] == tree.path(target, source)
+    ok, r = query(s, "rfm/transform", {"v": 1, "target": "earth", "source": "moon", "t": 10.0,
+                                       "states": np.ones((4, 3), dtype=np.float32), "keep_dtype": True,
+                                       "want_matrix": True})
     assert ok
     out = codec.array_from_wire(r["states"])
     assert out.dtype == np.float32 and out.shape == (4, 3)
     assert codec.array_from_wire(r["matrix"]).shape == (3, 3)
-    ok, r = query(s, "rfm/transform", {"v": 1, "target": "earth", "source": "moon", "t": 10.0,
-                                         "states": np.ones((2, 5))})
-    assert not ok and r["code"] == errors.InvalidMessageError.code and r["field"] == "states"
 
 
-def test_define_redefine_remove_and_ownership(server, session_factory):
-    s = session_factory(server.port)
-    events = []
-    got = threading.Event()
-
-    def on(sample):
-        events.append(codec.decode(sample.payload.to_bytes(), "frame_definition"))
-        got.set()
-
-    sub = s.declare_subscriber("rfm/frames/**", on)
-    fd = {"name": "probe", "parent": "earth", "motion": {"kind": "fixed", "position": [7000.0, 0.0, 0.0]}}
-    ok, r = query(s, "rfm/define", {"v": 1, "op": "define", "client_id": "alice", "frame": fd})
-    assert ok and r["frame"]["owner"] == "alice" and r["frame"]["length_unit"] == "km"
-    codec.schemas().check("define_reply", r)
-    # idempotent re-definition by the owner; a duplicate by another client
-    assert query(s, "rfm/define", {"v": 1, "op": "define", "client_id": "alice", "frame": fd})[0]
-    ok, r = query(s, "rfm/define", {"v": 1, "op": "define", "client_id": "bob", "frame": fd})
-    assert not ok and r["code"] == errors.DuplicateFrameError.code
-    ok, r = query(s, "rfm/define", {"v": 1, "op": "remove", "client_id": "bob", "name": "probe"})
-    assert not ok and r["code"] == errors.NotOwnerError.code and "alice" in r["message"]
-    ok, r = query(s, "rfm/define", {"v": 1, "op": "remove", "client_id": "alice", "name": "earth"})
-    assert not ok and r["code"] == errors.NotOwnerError.code
-    ok, r = query(s, "rfm/define", {"v": 1, "op": "redefine", "client_id": "alice", "name": "probe",
-                                     "motion": {"kind": "fixed", "position": [8000.0, 0.0, 0.0]}})
-    assert ok
-    ok, r = query(s, "rfm/transform", {"v": 1, "target": "earth", "source": "probe", "t": 0.0, "states": np.zeros(3)})
-    assert codec.array_from_wire(r["states"]).tolist() == [8000.0, 0.0, 0.0]
-    ok, r = query(s, "rfm/define", {"v": 1, "op": "redefine", "client_id": "alice", "name": "probe", "parent": "moon"})
-    assert ok and r["frame"]["parent"] == "moon"
-    ok, r = query(s, "rfm/define", {"v": 1, "op": "remove", "client_id": "alice", "name": "probe"})
-    assert ok
-    ok, r = query(s, "rfm/path", {"v": 1, "target": "sun", "source": "probe"})
-    assert not ok and r["code"] == errors.UnknownFrameError.code
-    assert got.wait(5)
-    sub.undeclare()
-    kinds = [e["event"] for e in events]
-    assert kinds[0] == "defined" and "redefined" in kinds and kinds[-1] == "removed"
-    seqs = [e["seq"] for e in events]
-    assert seqs == sorted(seqs) and len(set(seqs)) == len(seqs)
+@pytest.mark.parametrize("key, msg, exc, field", [
+    ("rfm/transform", b"\x93\x01", errors.InvalidMessageError, "<payload>"),
+    ("rfm/transform", {"v": 1, "target": "sun", "source": "moon", "t": 0.0, "states": np.zeros((MAX_BATCH + 1, 3))},
+     errors.LimitExceededError, "states"),
+    ("rfm/intermediate", {"v": 1, "op": "fly"}, errors.InvalidMessageError, None),
+    ("rfm/kinematics", {"v": 1, "nav": "ghost", "inertial": "sun", "t": 0.0}, errors.UnknownFrameError, None),
+])
+def test_refusals_are_error_replies(s, key, msg, exc, field):
+    ok, r = query(s, key, msg)
+    assert not ok
+    codec.schemas().check("error_reply", r)
+    assert r["code"] == exc.code and r["name"] == exc.__name__ and r["message"]
+    if field is not None:
+        assert r["field"] == field
 
 
-def test_cycle_and_unknown_parent_refused(server, session_factory):
-    s = session_factory(server.port)
-    for name, parent in (("a", "b"), ("b", "a")):
-        query(s, "rfm/define", {"v": 1, "op": "define", "client_id": "c", "frame": {
-            "name": name, "parent": parent if name == "b" else "earth", "motion": {"kind": "fixed"}}})
-    ok, r = query(s, "rfm/define", {"v": 1, "op": "redefine", "client_id": "c", "name": "a", "parent": "b",
-                                     "motion": {"kind": "fixed"}})
-    assert not ok and r["code"] == errors.CycleError.code
-    ok, r = query(s, "rfm/define", {"v": 1, "op": "define", "client_id": "c", "frame": {
-        "name": "x", "parent": "atlantis", "motion": {"kind": "fixed"}}})
-    assert not ok and r["code"] == errors.UnknownFrameError.code
+def test_definitions_are_published_in_seq_order(s):
+    events = Events(s, "rfm/frames/probe_pub")
+    try:
+        fd = {"name": "probe_pub", "parent": "earth", "motion": {"kind": "fixed", "position": [7000.0, 0.0, 0.0]}}
+        ok, r = query(s, "rfm/define", {"v": 1, "op": "define", "client_id": "alice", "frame": fd})
+        assert ok and r["frame"]["owner"] == "alice"
+        codec.schemas().check("define_reply", r)
+        ok, r = query(s, "rfm/define", {"v": 1, "op": "define", "client_id": "bob", "frame": fd})
+        assert not ok and r["code"] == errors.DuplicateFrameError.code
+        ok, _ = query(s, "rfm/define", {"v": 1, "op": "redefine", "client_id": "alice", "name": "probe_pub",
+                                        "parent": "moon"})
+        assert ok
+        ok, _ = query(s, "rfm/define", {"v": 1, "op": "remove", "client_id": "alice", "name": "probe_pub"})
+        assert ok
+        events.wait(lambda e: e["event"] == "removed")
+        for e in events.items:
+            codec.schemas().check("frame_definition", e)
+        assert [e["event"] for e in events.items] == ["defined", "redefined", "removed"]
+        seqs = [e["seq"] for e in events.items]
+        assert seqs == sorted(seqs) and len(set(seqs)) == 3
+    finally:
+        events.close()
 
 
-def test_path_list_frames_and_late_joiner(server, session_factory):
-    s = session_factory(server.port)
-    ok, r = query(s, "rfm/path", {"v": 1, "target": "moon", "source": "mars"})
-    assert ok and r["path"] == ["mars", "sun", "earth", "moon"]
-    ok, r = query(s, "rfm/list", {"v": 1, "root": "earth", "names_only": True})
-    assert ok and r["names"] == ["earth", "earth_fixed", "moon"] and "frames" not in r
-    ok, r = query(s, "rfm/list", {"v": 1})
-    codec.schemas().check("list_reply", r)
-    assert r["frames"][0]["parent"] is None
+def test_late_joiners_query_the_frames(s):
+    ok, r = query(s, "rfm/list", {"v": 1, "names_only": True})
     replies = list(s.get("rfm/frames/**", timeout=5))
     names = {codec.unpack(x.ok.payload.to_bytes())["name"] for x in replies if x.ok is not None}
     assert names == set(r["names"])
-    one = [x for x in s.get("rfm/frames/moon", timeout=5)]
-    assert len(one) == 1 and codec.unpack(one[0].ok.payload.to_bytes())["frame"]["parent"] == "earth"
-    err = [x for x in s.get("rfm/frames/atlantis", timeout=5)]
+    one = list(s.get("rfm/frames/moon", timeout=5))
+    assert len(one) == 1
+    msg = codec.unpack(one[0].ok.payload.to_bytes())
+    assert str(one[0].ok.key_expr) == "rfm/frames/moon" and msg["frame"]["parent"] == "earth"
+    codec.schemas().check("frame_definition", msg)
+    err = list(s.get("rfm/frames/atlantis", timeout=5))
     assert err[0].err is not None
     assert codec.unpack(err[0].err.payload.to_bytes())["code"] == errors.UnknownFrameError.code
 
 
-def test_intermediate_requests_are_validated(server, session_factory):
-    """The intermediate-frame handler (issue 5) sits behind the same validation and error path."""
-    s = session_factory(server.port)
-    ok, r = query(s, "rfm/intermediate", {"v": 1, "op": "fly"})
-    assert not ok and r["code"] == errors.InvalidMessageError.code
-    ok, r = query(s, "rfm/intermediate", {"v": 1, "op": "create", "client_id": "v1", "parent": "sun",
-                                           "position": [1.0, 0.0, float("nan")], "t": 0.0})
-    assert not ok and r["code"] == errors.InvalidMessageError.code
-    ok, r = query(s, "rfm/intermediate", {"v": 1, "op": "release", "client_id": "v1", "name": "ghost"})
-    assert not ok and r["code"] != errors.InternalError.code and r["message"]
+def test_liveliness_marks_stale_then_fresh(s):
+    events = Events(s, "rfm/frames/buoy_live")
+    try:
+        tok = s.liveliness().declare_token("rfm/alive/owner_live")
+        ok, _ = query(s, "rfm/define", {"v": 1, "op": "define", "client_id": "owner_live", "frame": {
+            "name": "buoy_live", "parent": "earth", "motion": {"kind": "fixed", "position": [1.0, 2.0, 3.0]}}})
+        assert ok
+        tok.undeclare()
+        events.wait(lambda e: e["event"] == "stale")
+        ok, r = query(s, "rfm/transform", {"v": 1, "target": "sun", "source": "buoy_live", "t": 0.0})
+        assert ok and r["stale"] == ["buoy_live"]  # default policy: answered, flagged
+        tok = s.liveliness().declare_token("rfm/alive/owner_live")
+        events.wait(lambda e: e["event"] == "fresh")
+        tok.undeclare()
+    finally:
+        events.close()
 
 
-def test_stale_policy_refuse(server_factory, session_factory):
-    srv = server_factory("--stale-policy", "refuse")
-    s = session_factory(srv.port)
-    tok = s.liveliness().declare_token("rfm/alive/owner1")
-    query(s, "rfm/status", {"v": 1})
-    ok, _ = query(s, "rfm/define", {"v": 1, "op": "define", "client_id": "owner1", "frame": {
-        "name": "buoy", "parent": "earth", "motion": {"kind": "fixed", "position": [1.0, 2.0, 3.0]}}})
+def test_updates_are_published_and_refusals_reach_their_sender(s):
+    ok, _ = query(s, "rfm/define", {"v": 1, "op": "define", "client_id": "upd", "frame": {
+        "name": "track_upd", "parent": "moon", "motion": {"kind": "sampled", "t": [0.0], "position": [[0.0, 0, 0]]}}})
     assert ok
-    assert query(s, "rfm/transform", {"v": 1, "target": "sun", "source": "buoy", "t": 0.0})[0]
-    stale = threading.Event()
-    sub = s.declare_subscriber("rfm/frames/buoy",
-                               lambda smp: stale.set() if codec.unpack(smp.payload.to_bytes())["event"] == "stale" else None)
-    tok.undeclare()
-    assert stale.wait(2.0)
-    ok, r = query(s, "rfm/transform", {"v": 1, "target": "sun", "source": "buoy", "t": 0.0})
-    assert not ok and r["code"] == errors.StaleFrameError.code and "owner1" in r["message"]
-    sub.undeclare()
+    events = Events(s, "rfm/frames/track_upd")
+    refusals = Events(s, "rfm/refused/intruder")
+    try:
+        s.put("rfm/update/track_upd", codec.encode({"v": 1, "name": "track_upd", "client_id": "upd",
+                                                    "samples": {"t": [1.0], "position": [[1.0, 0, 0]]}}))
+        ev = events.wait(lambda e: e["event"] == "updated")
+        assert list(ev["samples"]["t"]) == [1.0]
+        s.put("rfm/update/track_upd", codec.encode({"v": 1, "name": "track_upd", "client_id": "intruder",
+                                                    "samples": {"t": [2.0], "position": [[2.0, 0, 0]]}}))
+        err = refusals.wait(lambda e: True)
+        codec.schemas().check("error_reply", err)
+        assert err["code"] == errors.NotOwnerError.code and "intruder" in err["message"]
+    finally:
+        events.close()
+        refusals.close()
 
 
-def test_snapshot_written_before_ack_and_reloaded(server_factory, session_factory, tmp_path):
+def test_snapshot_signals_and_refusal_log(server_factory, session_factory, tmp_path):
+    """The snapshot is on disk at ack time and reloaded; SIGINT exits 0 after logging every
+    refusal as a JSON line."""
     snap = tmp_path / "tree.snap"
     srv = server_factory("--snapshot", str(snap))
     s = session_factory(srv.port)
@@ -203,23 +237,21 @@ def test_snapshot_written_before_ack_and_reloaded(server_factory, session_factor
     data = codec.unpack(snap.read_bytes())  # on disk at ack time
     assert "pad" in [d["name"] for d in data["frames"]]
     assert not [p for p in os.listdir(tmp_path) if ".tmp-" in p]
+    ok, r = query(s, "rfm/define", {"v": 1, "op": "define", "client_id": "c", "frame": {
+        "name": "bad*name", "parent": "earth", "motion": {"kind": "fixed"}}})
+    assert not ok and r["field"] == "frame.name"
+    ok, st = query(s, "rfm/status", {"v": 1})
+    assert st["snapshot"] == str(snap)
     assert srv.terminate(signal.SIGINT) == 0
+    log = srv.log_events()
+    refused = [e for e in log if e["event"] == "refused"]
+    assert refused and refused[0]["code"] == errors.InvalidMessageError.code
+    assert refused[0]["field"] == "frame.name" and refused[0]["request"] == "define"
+    assert any(e["event"] == "closed" for e in log)
     srv2 = server_factory("--snapshot", str(snap), "--frames", "none", port=srv.port)
     ok, r = query_retry(s, "rfm/path", {"v": 1, "target": "sun", "source": "pad"})
     assert ok and r["path"] == ["pad", "earth_fixed", "earth", "sun"]
     assert srv2.terminate() == 0
-
-
-def test_sigterm_exits_zero_and_logs_refusals(server, session_factory):
-    s = session_factory(server.port)
-    ok, r = query(s, "rfm/define", {"v": 1, "op": "define", "client_id": "c", "frame": {
-        "name": "bad*name", "parent": "earth", "motion": {"kind": "fixed"}}})
-    assert not ok and r["field"] == "frame.name"
-    assert server.terminate(signal.SIGTERM) == 0
-    refused = [e for e in server.log_events() if e["event"] == "refused"]
-    assert refused and refused[0]["code"] == errors.InvalidMessageError.code
-    assert refused[0]["field"] == "frame.name" and refused[0]["request"] == "define"
-    assert any(e["event"] == "closed" for e in server.log_events())
 
 
 @pytest.mark.parametrize("name", ["peer", "router", "client", "router-secure", "client-secure", "server-usrpwd-acl"])
@@ -229,29 +261,18 @@ def test_deploy_configs_load(name):
     zenoh.Config.from_file(str(REPO / "deploy" / "zenoh" / f"{name}.json5"))  # a mistyped key raises
 
 
-def test_server_with_zenoh_config_file(server_factory, session_factory):
-    srv = server_factory("--zenoh-config", str(REPO / "deploy" / "zenoh" / "peer.json5"))  # --listen overrides
-    s = session_factory(srv.port)
-    ok, st = query(s, "rfm/status", {"v": 1})
-    assert ok and st["frame_count"] > 1
-    assert srv.terminate(signal.SIGINT) == 0
-
-
-def test_custom_prefix_and_empty_tree(server_factory, session_factory):
-    srv = server_factory("--frames", "none", "--root", "world", "--length-unit", "m", prefix="lab/rfm")
+def test_zenoh_config_file_custom_prefix_and_empty_tree(server_factory, session_factory):
+    srv = server_factory("--zenoh-config", str(REPO / "deploy" / "zenoh" / "peer.json5"),  # --listen overrides
+                         "--frames", "none", "--root", "world", "--length-unit", "m", prefix="lab/rfm")
     s = session_factory(srv.port)
     ok, r = query(s, "lab/rfm/list", {"v": 1, "names_only": True})
     assert ok and r["names"] == ["world"] and r["length_unit"] == "m"
     assert list(s.get("rfm/status", timeout=1)) == []
+    assert srv.terminate(signal.SIGINT) == 0
 
 
 @pytest.mark.parametrize("what", ["frames", "snapshot"])
 def test_bad_startup_files_exit_2_with_a_log_line(tmp_path, what):
-    import subprocess
-    import sys
-
-    from tests.conftest import child_env, free_port
-
     bad = tmp_path / "bad"
     if what == "frames":
         bad.write_text('[[frames]]\nname = "x*"\nparent = "ssb"\nmotion = { kind = "fixed" }\n')
@@ -262,49 +283,14 @@ def test_bad_startup_files_exit_2_with_a_log_line(tmp_path, what):
     out = subprocess.run([sys.executable, "-m", "rfm_server", "--listen", f"tcp/127.0.0.1:{free_port()}", *args],
                          capture_output=True, timeout=60, env=child_env(), cwd=str(REPO))
     assert out.returncode == 2
-    events = [__import__("json").loads(x) for x in out.stderr.decode().splitlines() if x.startswith("{")]
+    events = [json.loads(x) for x in out.stderr.decode().splitlines() if x.startswith("{")]
     assert events[-1]["event"] == "startup_failed" and events[-1]["error"]
     if what == "snapshot":
         assert bad.read_bytes() == b"\xc1 not a snapshot"  # never overwritten
 
 
-BAD = [
-    # (key, message, code, field or None, text the message must contain)
-    ("rfm/transform", b"\x93\x01", errors.InvalidMessageError, "<payload>", "msgpack"),
-    ("rfm/transform", {"v": 1, "target": "sun", "t": 0.0}, errors.InvalidMessageError, "<message>", "'source'"),
-    ("rfm/transform", {"v": 1, "target": "sun", "source": 5, "t": 0.0}, errors.InvalidMessageError, "source", "string"),
-    ("rfm/transform", {"v": 1, "target": "sun", "source": "moon", "t": float("nan")}, errors.InvalidMessageError, "t", "nan"),
-    ("rfm/transform", {"v": 1, "target": "sun", "source": "moon", "t": 0.0, "states": np.array([[0.0, np.inf, 0.0]])},
-     errors.InvalidMessageError, "states", "non-finite"),
-    ("rfm/transform", {"v": 1, "target": "sun", "source": "vulcan", "t": 0.0}, errors.UnknownFrameError, None, "vulcan"),
-    ("rfm/transform", {"v": 1, "target": "sun/*", "source": "moon", "t": 0.0}, errors.InvalidMessageError, "target", "sun/*"),
-    ("rfm/transform", {"v": 1, "target": "sun", "source": "moon", "t": 0.0, "states": np.zeros((1001, 3))},
-     errors.LimitExceededError, "states", "1000"),
-    ("rfm/define", {"v": 1, "op": "redefine", "client_id": "c", "name": "earth", "parent": "moon", "motion": {"kind": "fixed"}},
-     errors.NotOwnerError, None, "earth"),
-    ("rfm/define", {"v": 1, "op": "define", "client_id": "c", "frame": {"name": "q", "parent": "earth",
-                                                                         "motion": {"kind": "fixed", "orientation": [0, 0, 0, 0]}}},
-     errors.InvalidDefinitionError, None, "orientation"),
-]
-
-
-@pytest.mark.parametrize("key, msg, exc, field, text", BAD)
-def test_bad_requests_get_code_field_and_message(server_factory, session_factory, key, msg, exc, field, text):
-    srv = server_factory("--max-batch", "1000")
-    s = session_factory(srv.port)
-    ok, r = query(s, key, msg)
-    assert not ok
-    codec.schemas().check("error_reply", r)
-    assert r["code"] == exc.code and r["name"] == exc.__name__
-    if field is not None:
-        assert r["field"] == field
-    assert text.lower() in r["message"].lower(), r["message"]
-
-
 def test_usrpwd_and_access_control(server_factory, tmp_path):
     """deploy/zenoh/server-usrpwd-acl.json5: wrong password refused; a reader cannot define."""
-    import json
-
     import zenoh
 
     creds = tmp_path / "credentials.txt"
