@@ -279,7 +279,7 @@ class FrameService:
         #: the tree changed since the last snapshot
         self.dirty = False
         self._handlers: dict[str, Callable[[dict[str, Any]], Result]] = {
-            "define": self.define, "transform": self.transform, "path": self.path, "list": self.list,
+            "define": self.define, "transform": self.transform, "path": self.path, "list": self.list_frames,
             "status": self.status, "intermediate": self.intermediate_request, "kinematics": self.kinematics,
         }
 
@@ -597,7 +597,7 @@ class FrameService:
         return Result({"v": 1, "target": msg["target"], "source": msg["source"], "path": [f.name for f in frames],
                        "stale": stale, "topology_version": topo})
 
-    def list(self, msg: dict[str, Any]) -> Result:
+    def list_frames(self, msg: dict[str, Any]) -> Result:
         """``list_request``: the names (and definitions unless ``names_only``) of the tree or of
         the subtree at ``root``."""
         with self.lock:
