@@ -356,6 +356,7 @@ def test_an_internal_failure_is_mapped_once(monkeypatch):
     assert err["message"] == "path: ZeroDivisionError: division by zero"
     assert [rec[1] for rec in call(svc, "path", {"v": 1, "target": "sun", "source": "moon"}).log] == ["internal_error"]
     refused(svc.handle("teleport", {"v": 1}), errors.InvalidMessageError, "<kind>")
+    refused(svc.request("teleport", b""), errors.InvalidMessageError, "<kind>")
 
 
 # ------------------------------------------------------------------------------ liveliness and stale policy

@@ -254,6 +254,30 @@ def test_snapshot_signals_and_refusal_log(server_factory, session_factory, tmp_p
     assert srv2.terminate() == 0
 
 
+def test_file_store_writes_atomically(tmp_path):
+    from rfm_server.store import FileStore
+
+    path = tmp_path / "tree.snap"
+    store = FileStore(path)
+    assert store.where == str(path) and not store.exists()
+    snap = {"v": 1, "kind": "rfm-snapshot", "server_id": "x", "saved_at": 0.0,
+            "root": {"name": "ssb", "length_unit": "AU", "time_unit": "s", "global_frame": "ssb"},
+            "frames": [{"name": "sun", "parent": "ssb", "motion": {"kind": "fixed"}, "length_unit": "AU",
+                        "time_unit": "s", "owner": "c", "metadata": {}, "stale": True}]}
+    store.save(snap)
+    tree, data = store.load()
+    assert data == snap and tree.frame("sun").stale and tree.frame("sun").owner == "c"
+    busy = tmp_path / "busy.snap"  # the rename fails (a non-empty folder is in the way)
+    busy.mkdir()
+    (busy / "keep").write_text("x")
+    with pytest.raises(OSError):
+        FileStore(busy).save(snap)
+    assert (busy / "keep").read_text() == "x"
+    with pytest.raises(OSError):
+        FileStore(tmp_path / "missing" / "tree.snap").save(snap)
+    assert sorted(os.listdir(tmp_path)) == ["busy.snap", "tree.snap"]  # no temporary file left
+
+
 @pytest.mark.parametrize("name", ["peer", "router", "client", "router-secure", "client-secure", "server-usrpwd-acl"])
 def test_deploy_configs_load(name):
     import zenoh

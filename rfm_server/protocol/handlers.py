@@ -299,6 +299,8 @@ class FrameService:
         Result
             The reply, or the ``error_reply`` of an undecodable or invalid request.
         """
+        if kind not in self._handlers:
+            return self._unknown_kind(kind, None)
         try:
             msg = codec.decode(payload, f"{kind}_request", self.limits)
         except Exception as exc:  # noqa: BLE001 -- every failure becomes the one error reply
@@ -314,17 +316,19 @@ class FrameService:
             The reply and events; a refusal is a result with ``error`` and the ``error_reply``
             map (never an exception).
         """
-        try:
-            fn = self._handlers[kind]
-        except KeyError:
-            return self._refused(kind, errors.InvalidMessageError(
-                f"unknown request kind {kind!r}; known: {', '.join(REQUEST_KINDS)}", "<kind>"), msg)
+        fn = self._handlers.get(kind)
+        if fn is None:
+            return self._unknown_kind(kind, msg)
         try:
             result = fn(msg)
         except Exception as exc:  # noqa: BLE001 -- every failure becomes the one error reply
             return self._refused(kind, exc, msg)
         result.request = msg
         return result
+
+    def _unknown_kind(self, kind: str, msg: dict[str, Any] | None) -> Result:
+        return self._refused(kind, errors.InvalidMessageError(
+            f"unknown request kind {kind!r}; known: {', '.join(REQUEST_KINDS)}", "<kind>"), msg)
 
     def _refused(self, kind: str, exc: BaseException, msg: dict[str, Any] | None) -> Result:
         err = errors.as_frame_error(exc, kind)
