@@ -1,4 +1,4 @@
-"""Benchmarks of the RFM service (issue 3), each side by side with its baseline in the same run.
+"""Benchmarks of the RFM service, each side by side with its baseline in the same run.
 
     python bench/bench_service.py [--quick] [--json out.json]
 
@@ -19,9 +19,8 @@ import argparse
 import json
 import os
 import platform
-import socket
-import subprocess
 import sys
+import tempfile
 import threading
 import time
 from pathlib import Path
@@ -33,17 +32,7 @@ if str(REPO) not in sys.path:
     sys.path.insert(0, str(REPO))
 
 
-def free_port() -> int:
-    with socket.socket() as s:
-        s.bind(("127.0.0.1", 0))
-        return s.getsockname()[1]
-
-
-def env() -> dict[str, str]:
-    e = dict(os.environ)
-    e["PYTHONPATH"] = str(REPO) + (os.pathsep + e["PYTHONPATH"] if e.get("PYTHONPATH") else "")
-    e["RFM_LOG_LEVEL"] = "WARNING"
-    return e
+from clients.processes import Child, free_port, start_server  # noqa: E402 (after the sys.path entry)
 
 
 def zconf(port: int, mode: str = "client", listen: bool = False):
@@ -187,17 +176,16 @@ def bench_listener(rfm, n: int) -> dict:
     return out
 
 
-def bench_updates(endpoint: str, rfm, publishers: int, count: int) -> dict:
+def bench_updates(endpoint: str, rfm, publishers: int, count: int, logs: Path) -> dict:
     import zenoh
 
     from rfm_server.protocol import codec
 
-    procs = [subprocess.Popen([sys.executable, __file__, "--publisher", endpoint, f"p{i}", str(count)],
-                              stdin=subprocess.PIPE, stdout=subprocess.PIPE, env=env(), text=True)
-             for i in range(publishers)]
+    procs = [Child(f"publisher-{i}", [sys.executable, __file__, "--publisher", endpoint, f"p{i}", str(count)],
+                   logs / f"publisher-{i}.log", stdin=True, split_stderr=True) for i in range(publishers)]
     try:
         for p in procs:
-            assert p.stdout.readline().strip() == "ready"
+            assert p.read_line(60).strip() == "ready"
         got: dict[str, list[float]] = {f"pub_p{i}": [] for i in range(publishers)}
         done = threading.Event()
         total = publishers * count
@@ -219,9 +207,8 @@ def bench_updates(endpoint: str, rfm, publishers: int, count: int) -> dict:
         before = rfm.status()["updates_applied"]
         t0 = time.perf_counter()
         for p in procs:
-            p.stdin.write("go\n")
-            p.stdin.flush()
-        sent = [json.loads(p.stdout.readline()) for p in procs]
+            p.send("go")
+        sent = [json.loads(p.read_line(120)) for p in procs]
         done.wait(120)
         sub.undeclare()
         elapsed = (counter[1] or time.perf_counter()) - t0
@@ -229,8 +216,7 @@ def bench_updates(endpoint: str, rfm, publishers: int, count: int) -> dict:
         lost = {k: count - len(v) for k, v in got.items()}
         in_order = all(v == sorted(v) and len(set(v)) == len(v) for v in got.values())
         for p in procs:
-            p.stdin.write("bye\n")
-            p.stdin.flush()
+            p.send("bye")
         return {"publishers": publishers, "per_publisher": count, "received": counter[0], "applied": applied,
                 "lost": lost, "in_order": in_order, "seconds": elapsed, "rate_per_s": counter[0] / elapsed,
                 "publisher_seconds": [s["seconds"] for s in sent]}
@@ -238,9 +224,9 @@ def bench_updates(endpoint: str, rfm, publishers: int, count: int) -> dict:
         for p in procs:
             try:
                 p.wait(20)
-            except subprocess.TimeoutExpired:
-                p.kill()
-                p.wait()
+            except TimeoutError:
+                pass
+            p.stop()
 
 
 def main() -> int:
@@ -260,16 +246,16 @@ def main() -> int:
     from clients import connect
     from rfm_server.frames.motion import FixedMotion, UniformMotion
 
-    rport, eport = free_port(), free_port()
-    server = subprocess.Popen([sys.executable, "-m", "rfm_server", "--listen", f"tcp/127.0.0.1:{rport}"],
-                              env=env(), stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL)
-    echo = subprocess.Popen([sys.executable, __file__, "--echo", str(eport)], env=env(), stdin=subprocess.PIPE,
-                            stdout=subprocess.PIPE, text=True)
+    logs = Path(tempfile.mkdtemp(prefix="rfm-bench-"))
+    eport = free_port()
+    server = start_server(log_path=logs / "server.log")
+    echo = Child("echo", [sys.executable, __file__, "--echo", str(eport)], logs / "echo.log", stdin=True,
+                 split_stderr=True)
     results: dict = {"machine": {"python": platform.python_version(), "cpus": os.cpu_count(),
                                  "load_average_at_start": os.getloadavg()}}
     try:
-        assert echo.stdout.readline().strip() == "ready"
-        endpoint = f"tcp/127.0.0.1:{rport}"
+        assert echo.read_line(60).strip() == "ready"
+        endpoint = server.endpoint
         with connect(endpoint, client_id="bench", wait_s=20) as rfm, zenoh.open(zconf(eport)) as bare:
             rfm.define("bench_a", "earth", FixedMotion([7000.0, 0.0, 0.0]))
             rfm.define("bench_b", "bench_a", FixedMotion([1.0, 2.0, 3.0], [0.9238795325112867, 0.0, 0.0, 0.3826834323650898]))
@@ -285,14 +271,13 @@ def main() -> int:
                                                       np.random.default_rng(0).normal(size=(10_000, 6)),
                                                       "10,000 states (10000, 6) float64")
             results["listener"] = bench_listener(rfm, 2000 if q else 20000)
-            results["updates"] = bench_updates(endpoint, rfm, 3, 2000 if q else 10000)
+            results["updates"] = bench_updates(endpoint, rfm, 3, 2000 if q else 10000, logs)
             st = rfm.status()
             results["server_latency_us"] = st["latency_us"].get("transform")
     finally:
-        echo.stdin.close()
-        echo.wait(10)
-        server.terminate()
-        results["server_exit_code"] = server.wait(15)
+        echo.close_stdin()
+        echo.stop(timeout_s=10)
+        results["server_exit_code"] = server.stop(timeout_s=15)
     results["machine"]["load_average_at_end"] = os.getloadavg()
     print(json.dumps(results, indent=2))
     if args.json:

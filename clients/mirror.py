@@ -273,6 +273,12 @@ class TreeListener(FrameLookup):
         with self._lock:
             return self._current().frames()
 
+    def definition(self, name: str) -> dict[str, Any]:
+        """The mirrored definition of ``name`` (``name``, ``parent``, ``motion``, units,
+        ``metadata``...), as the server lists it; ``UnknownFrameError`` if the mirror lacks it."""
+        with self._lock:
+            return self._current().frame_to_dict(name)
+
     def is_stale(self, name: str) -> bool:
         """Whether the mirror holds ``name`` as stale (its owner has gone)."""
         with self._lock:

@@ -25,7 +25,7 @@ import time
 from pathlib import Path
 from typing import IO, Any, Callable
 
-__all__ = ["free_port", "child_env", "Child", "ServerProcess", "start_server", "REPO"]
+__all__ = ["free_port", "child_env", "log_event", "Child", "ServerProcess", "start_server", "REPO"]
 
 #: the repository's root (the folder holding ``clients`` and ``rfm_server``)
 REPO = Path(__file__).resolve().parent.parent
@@ -154,6 +154,14 @@ class Child:
         self.proc.stdin.write(line.encode() + b"\n")
         self.proc.stdin.flush()
 
+    def close_stdin(self) -> None:
+        """Close the child's stdin (end of input for a child reading it)."""
+        if self.proc.stdin is not None and not self.proc.stdin.closed:
+            try:
+                self.proc.stdin.close()
+            except (BrokenPipeError, OSError):
+                pass
+
     # ------------------------------------------------------------------ lifetime
     @property
     def alive(self) -> bool:
@@ -206,11 +214,7 @@ class Child:
 
     def _close_files(self) -> None:
         self._reader.join(5)
-        if self.proc.stdin is not None:
-            try:
-                self.proc.stdin.close()
-            except (BrokenPipeError, OSError):
-                pass
+        self.close_stdin()
         if self.proc.stdout is not None and not self._reader.is_alive():
             self.proc.stdout.close()
         self._log.close()
@@ -222,7 +226,7 @@ class Child:
         self.stop()
 
 
-def _log_event(line: str) -> str | None:
+def log_event(line: str) -> str | None:
     """The ``event`` of a structured (JSON) log line, or None."""
     if not line.startswith("{"):
         return None
@@ -248,7 +252,7 @@ class ServerProcess(Child):
     def wait_ready(self, timeout_s: float = 20.0) -> dict[str, Any]:
         """The server's ``ready`` log event (JSON), waiting up to ``timeout_s`` seconds: it is
         logged once every queryable is declared and the server's liveliness token is up."""
-        return json.loads(self.wait_line(lambda line: _log_event(line) == "ready", timeout_s))
+        return json.loads(self.wait_line(lambda line: log_event(line) == "ready", timeout_s))
 
     def log_text(self) -> str:
         return self.text()
@@ -257,7 +261,7 @@ class ServerProcess(Child):
         """The structured (JSON) log lines so far."""
         out = []
         for line in list(self.lines):
-            if _log_event(line) is not None:
+            if log_event(line) is not None:
                 out.append(json.loads(line))
         return out
 

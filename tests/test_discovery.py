@@ -7,7 +7,7 @@ from __future__ import annotations
 import json
 import uuid
 
-from test_e2e import Tap, procs, read_rrd  # noqa: F401 (procs is a fixture)
+from test_e2e import Tap, read_rrd
 
 
 def test_monitor_and_display_discover_unknown_vehicle(server_factory, session_factory, procs, tmp_path, client_factory):
@@ -24,12 +24,12 @@ def test_monitor_and_display_discover_unknown_vehicle(server_factory, session_fa
     assert not any(name in a for a in mon_args + disp_args)
     mon = procs("monitor", *mon_args)
     disp = procs("display", *disp_args)
-    mon.wait_for("[monitor] ready", 60)
-    disp.wait_for("[display] ready", 60)
+    mon.wait_line("[monitor] ready", 60)
+    disp.wait_line("[display] ready", 60)
     # a vehicle under a planet the clients were never told about, in an intermediate frame
     veh = procs("veh", "vehicle", "--name", name, *ep, "--preset", "helio", "--parent", "mars", "--a", "0.05",
                 "--e", "0.1", "--mu", "3.2e-7", "--duration", "200", "--dt", "0.0078125", "--frames", "intermediate",
-                "--wall-duration", "3", "--rate", "15", "--quiet")
+                "--wall-duration", "2", "--rate", "15", "--quiet")
     assert veh.wait(60) == 0, veh.text()
     assert mon.wait(60) == 0, mon.text()
     assert disp.wait(90) == 0, disp.text()
@@ -39,7 +39,6 @@ def test_monitor_and_display_discover_unknown_vehicle(server_factory, session_fa
     assert s["errors_computed"] == n_states and s["unresolved"] == 0
     assert s["state_frame"] == f"{name}/if0" and s["truth_frame"] == f"{name}/nav"
     assert s["path"] == [f"{name}/if0", f"{name}/nav"]
-    assert f"discovered vehicle {name!r}" in mon.text()
     d = json.loads((tmp_path / "disp.json").read_text())["vehicles"][name]
     assert d["states"] == n_states and d["logged"]["helio"] == n_states
     assert set(d["frames"]) == {f"{name}/nav", f"{name}/body", f"{name}/if0"}

@@ -1,97 +1,37 @@
 """End to end: server, vehicles, monitor and display as separate processes over loopback.
 
-One short scenario (about 15 s wall): two heliocentric vehicles on the paper's orbit, one plain
+One short scenario (about 8 s wall): two heliocentric vehicles on the paper's orbit, one plain
 float32 and one in an intermediate frame, in differently rotated navigation frames, and one
 Earth-orbiting vehicle in an intermediate frame under the Kepler-moving Earth. The test
 listens to the same zenoh traffic (states and errors) and checks the monitor's errors, the
-display's recording, and every exit code.
+display's recording, and every exit code. Processes come from the ``procs`` fixture
+(``tests/conftest.py``, :class:`clients.processes.Child`).
 """
 
 from __future__ import annotations
 
 import json
-import os
 import signal
-import subprocess
 import sys
 import threading
 from pathlib import Path
-from typing import Any
+from typing import Any, Callable
 
 import numpy as np
 import pytest
 
-from _wait import poll_until
+from clients.processes import REPO, Child
 from rfm_server.protocol import codec
-
-REPO = Path(__file__).resolve().parent.parent
-
-
-class ClientProc:
-    """``python -m clients.programs.cli <args>`` as a child process; output in a log file."""
-
-    def __init__(self, name: str, args: list[str], log_dir: Path) -> None:
-        env = dict(os.environ)
-        env["PYTHONPATH"] = str(REPO) + (os.pathsep + env["PYTHONPATH"] if env.get("PYTHONPATH") else "")
-        env["PYTHONUNBUFFERED"] = "1"
-        env["CI"] = "1"
-        self.name = name
-        self.log_path = log_dir / f"{name}.log"
-        self._log = open(self.log_path, "wb")
-        self.proc = subprocess.Popen([sys.executable, "-m", "clients.programs.cli", *args], stdout=self._log,
-                                     stderr=subprocess.STDOUT, env=env, cwd=str(REPO))
-
-    def text(self) -> str:
-        return self.log_path.read_text(errors="replace") if self.log_path.exists() else ""
-
-    def wait_for(self, needle: str, timeout_s: float = 30.0) -> None:
-        try:
-            poll_until(lambda: needle in self.text() or self.proc.poll() is not None, timeout_s, repr(needle))
-        except AssertionError:
-            pass
-        if needle not in self.text():
-            raise AssertionError(f"{self.name}: {needle!r} not seen (rc={self.proc.poll()}); log:\n{self.text()[-3000:]}")
-
-    def wait(self, timeout_s: float) -> int:
-        try:
-            return self.proc.wait(timeout_s)
-        except subprocess.TimeoutExpired:
-            raise AssertionError(f"{self.name} still running after {timeout_s} s; log:\n{self.text()[-3000:]}")
-
-    def stop(self) -> int:
-        if self.proc.poll() is None:
-            self.proc.send_signal(signal.SIGINT)
-            try:
-                self.proc.wait(20)
-            except subprocess.TimeoutExpired:
-                self.proc.kill()
-                self.proc.wait(5)
-        self._log.close()
-        return self.proc.returncode
-
-
-@pytest.fixture
-def procs(tmp_path: Path):
-    """``start(name, *args)`` -> a :class:`ClientProc`; every one ended at teardown."""
-    started: list[ClientProc] = []
-
-    def start(name: str, *args: str) -> ClientProc:
-        p = ClientProc(name, list(args), tmp_path)
-        started.append(p)
-        return p
-
-    yield start
-    for p in reversed(started):
-        p.stop()
 
 
 class Tap:
-    """The test's own subscriber to states and errors (to compare with what others did)."""
+    """The test's own subscriber to states and errors (to compare with what others did);
+    :meth:`wait` wakes on every message."""
 
     def __init__(self, session: Any, prefix: str = "rfm") -> None:
         self.states: dict[str, list[dict[str, Any]]] = {}
         self.errors: dict[str, list[dict[str, Any]]] = {}
-        self.lock = threading.Lock()
+        self.lock = threading.Condition()
         self.subs = [session.declare_subscriber(f"{prefix}/state/*", self._state),
                      session.declare_subscriber(f"{prefix}/error/*", self._error)]
 
@@ -99,11 +39,19 @@ class Tap:
         m = codec.decode(s.payload.to_bytes(), "vehicle_state")
         with self.lock:
             self.states.setdefault(m["vehicle"], []).append(m)
+            self.lock.notify_all()
 
     def _error(self, s: Any) -> None:
         m = codec.decode(s.payload.to_bytes(), "vehicle_error")
         with self.lock:
             self.errors.setdefault(m["vehicle"], []).append(m)
+            self.lock.notify_all()
+
+    def wait(self, predicate: Callable[["Tap"], Any], timeout_s: float, what: str) -> None:
+        """Return once ``predicate(tap)`` holds (checked on every message received)."""
+        with self.lock:
+            if not self.lock.wait_for(lambda: predicate(self), timeout_s):
+                raise AssertionError(f"timed out after {timeout_s} s waiting for {what}")
 
     def close(self) -> None:
         for s in self.subs:
@@ -157,9 +105,9 @@ def test_distributed_simulation_end_to_end(server_factory, session_factory, proc
                 "--table-every", "0")
     disp = procs("display", "display", *ep, "--exit-when-done", "3", "--save", str(rrd), "--view", "helio=sun:AU",
                  "--view", "earth=earth:km:50000", "--summary", str(tmp_path / "disp.json"))
-    mon.wait_for("[monitor] ready", 60)
-    disp.wait_for("[display] ready", 60)
-    vehicles = {n: procs(n, "vehicle", "--name", n, *ep, *a, "--wall-duration", "8", "--rate", "15", "--quiet")
+    mon.wait_line("[monitor] ready", 60)
+    disp.wait_line("[display] ready", 60)
+    vehicles = {n: procs(n, "vehicle", "--name", n, *ep, *a, "--wall-duration", "4", "--rate", "15", "--quiet")
                 for n, a in VEHICLES.items()}
     for n, v in vehicles.items():
         assert v.wait(90) == 0, v.text()
@@ -223,14 +171,14 @@ def test_distributed_simulation_end_to_end(server_factory, session_factory, proc
 @pytest.mark.slow
 def test_rfm_demo_command(tmp_path):
     """The README's first command, shortened: every process exits 0, recording and summary left."""
-    env = dict(os.environ)
-    env["PYTHONPATH"] = str(REPO) + (os.pathsep + env["PYTHONPATH"] if env.get("PYTHONPATH") else "")
-    env["CI"] = "1"
     rec, res = tmp_path / "demo.rrd", tmp_path / "results"
-    out = subprocess.run([sys.executable, "-m", "clients.programs.cli", "demo", "--duration", "10", "--recording", str(rec),
-                          "--results", str(res), "--quiet"], env=env, cwd=str(REPO), capture_output=True,
-                         text=True, timeout=180)
-    assert out.returncode == 0, out.stdout[-3000:] + out.stderr[-3000:]
+    demo = Child("demo", [sys.executable, "-m", "clients.programs.cli", "demo", "--duration", "10", "--recording",
+                          str(rec), "--results", str(res), "--quiet"], tmp_path / "demo.log")
+    try:
+        rc = demo.wait(180)
+    finally:
+        demo.stop(signal.SIGINT, 30)
+    assert rc == 0, demo.tail()
     summary = json.loads((res / "summary.json").read_text())
     assert set(summary["exit_codes"].values()) == {0} and len(summary["exit_codes"]) == 7
     v = summary["vehicles"]

@@ -47,10 +47,12 @@ def test_schema_names_match_core_name_rule():
         assert SCHEMAS.is_valid("path_request", {"v": 1, "target": n, "source": "a"}) == core_ok, n
 
 
-def test_what_the_code_sends_validates(server, client_factory, session_factory, monkeypatch):
+def test_what_the_code_sends_validates(shared_server, client_factory, session_factory, monkeypatch):
     """Capture every message the client library encodes, every reply and every event."""
     import clients.client as client_mod
+    from _wait import Collector
 
+    server = shared_server
     sent = []
     real_encode = codec.encode
 
@@ -58,7 +60,7 @@ def test_what_the_code_sends_validates(server, client_factory, session_factory, 
         sent.append(msg)
         return real_encode(msg)
 
-    events = []
+    events = Collector()
     s = session_factory(server.port)
     sub = s.declare_subscriber("rfm/frames/**", lambda smp: events.append(msgpack.unpackb(smp.payload.to_bytes())))
     replies = []
@@ -76,8 +78,9 @@ def test_what_the_code_sends_validates(server, client_factory, session_factory, 
     c.update("track", [1.0, 2.0], [[1.0, 0.0, 0.0], [2.0, 0.0, 0.0]])
     c.update_motion("probe", FixedMotion([7001.0, 0.0, 0.0]))
     c.transform("sun", "probe", 0.0, np.zeros((3, 6)))
-    c.lookup("sun", "probe", 0.0, np.zeros((2, 3), dtype=np.float32), keep_dtype=True, want_transform=True)
-    c.transform("sun", "probe", 0.0)
+    c.transform("sun", "probe", 0.0, np.zeros((2, 3), dtype=np.float32), keep_dtype=True)
+    c.lookup("sun", "probe", 0.0)
+    c.lookup("sun", "probe", 0.0, order=1)
     c.path("moon", "probe")
     c.list_frames()
     c.frames("earth")
@@ -88,10 +91,10 @@ def test_what_the_code_sends_validates(server, client_factory, session_factory, 
         tf.wait_synced()
     c.remove("track")
     # the removal's event travels on its own: wait for it before closing the subscriber
-    from _wait import poll_until
-
-    poll_until(lambda: any(e.get("event") == "removed" for e in list(events)), 10, "the 'removed' event")
+    events.wait_for(lambda evs: any(e.get("event") == "removed" and e.get("name") == "track" for e in evs), 10,
+                    "the 'removed' event")
     sub.undeclare()
+    events = events.snapshot()
     for m in sent:
         if "samples" in m or ("motion" in m and "client_id" in m and "op" not in m):
             reference_check("frame_update", m)
@@ -116,7 +119,8 @@ def test_what_the_code_sends_validates(server, client_factory, session_factory, 
     assert {e["event"] for e in events} >= {"defined", "updated", "redefined", "removed"}
 
 
-def test_standalone_client_needs_only_zenoh_msgpack_and_schemas(server):
+def test_standalone_client_needs_only_zenoh_msgpack_and_schemas(shared_server):
+    server = shared_server
     env = {k: v for k, v in os.environ.items() if k != "PYTHONPATH"}
     out = subprocess.run([sys.executable, "-I", str(TESTS / "standalone_client.py"), server.endpoint, str(REPO / "schemas")],
                          capture_output=True, timeout=60, env=env, cwd="/")

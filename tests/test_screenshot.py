@@ -24,8 +24,6 @@ import io
 import json
 import os
 import signal
-import socket
-import subprocess
 import sys
 import time
 from pathlib import Path
@@ -35,6 +33,7 @@ import numpy as np
 import pytest
 
 from _wait import poll_until
+from clients.processes import Child, child_env, free_port
 
 REPO = Path(__file__).resolve().parent.parent
 CHROMIUM = "/usr/bin/chromium"
@@ -50,61 +49,25 @@ pytestmark = [
 ]
 
 
-def _free_port() -> int:
-    with socket.socket(socket.AF_INET, socket.SOCK_STREAM) as s:
-        s.bind(("127.0.0.1", 0))
-        return s.getsockname()[1]
-
-
-def _end_group(p: subprocess.Popen[Any]) -> None:
-    """SIGTERM, then SIGKILL, to the child's whole process group (each child is a session leader)."""
-    for sig, wait in ((signal.SIGTERM, 10.0), (signal.SIGKILL, 5.0)):
-        try:
-            os.killpg(p.pid, sig)
-        except ProcessLookupError:
-            break
-        try:
-            p.wait(wait)
-            break
-        except subprocess.TimeoutExpired:
-            continue
-    try:  # a wrapper (the rerun entry point, the chromium launcher script) may leave its children
-        os.killpg(p.pid, signal.SIGKILL)
-    except ProcessLookupError:
-        pass
-    try:
-        p.wait(5)
-    except subprocess.TimeoutExpired:
-        pass
-
-
 class Children:
+    """The test's child processes (:class:`clients.processes.Child`, each in its own process
+    group), with rerun's and Chromium's files kept in the test's folder; all ended at close."""
+
     def __init__(self, tmp: Path) -> None:
         self.tmp = tmp
-        self.procs: list[subprocess.Popen[Any]] = []
-        self.files: list[Any] = []
-        env = dict(os.environ)
-        env["PYTHONPATH"] = str(REPO) + (os.pathsep + env["PYTHONPATH"] if env.get("PYTHONPATH") else "")
-        env["PYTHONUNBUFFERED"] = "1"
-        env["CI"] = "1"  # rerun: no analytics
-        for var in ("XDG_CONFIG_HOME", "XDG_CACHE_HOME", "XDG_DATA_HOME", "XDG_STATE_HOME"):
-            env[var] = str(tmp / "xdg" / var.lower())  # rerun's and chromium's files stay in tmp
-        self.env = env
+        self.procs: list[Child] = []
+        # rerun's and chromium's files stay in tmp
+        self.env = child_env(**{var: str(tmp / "xdg" / var.lower()) for var in
+                                ("XDG_CONFIG_HOME", "XDG_CACHE_HOME", "XDG_DATA_HOME", "XDG_STATE_HOME")})
 
-    def start(self, name: str, cmd: list[str], **kw: Any) -> tuple[subprocess.Popen[Any], Path]:
-        log = self.tmp / f"{name}.log"
-        fh = open(log, "wb")
-        self.files.append(fh)
-        p = subprocess.Popen(cmd, stdout=fh, stderr=subprocess.STDOUT, env=self.env, cwd=str(REPO),
-                             start_new_session=True, **kw)
+    def start(self, name: str, cmd: list[str], **kw: Any) -> Child:
+        p = Child(name, cmd, self.tmp / f"{name}.log", env=self.env, **kw)
         self.procs.append(p)
-        return p, log
+        return p
 
     def close(self) -> None:
         for p in reversed(self.procs):
-            _end_group(p)
-        for fh in self.files:
-            fh.close()
+            p.stop(signal.SIGTERM, 10.0)
 
 
 @pytest.fixture
@@ -149,7 +112,7 @@ class DevTools:
         self.rd.close()
 
 
-def _start_chromium(children: Children) -> tuple[subprocess.Popen[Any], DevTools]:
+def _start_chromium(children: Children) -> tuple[Child, DevTools]:
     to_chrome_r, to_chrome_w = os.pipe()
     from_chrome_r, from_chrome_w = os.pipe()
 
@@ -166,7 +129,7 @@ def _start_chromium(children: Children) -> tuple[subprocess.Popen[Any], DevTools
            "--enable-unsafe-swiftshader", "--use-angle=swiftshader",
            f"--user-data-dir={children.tmp / 'chromium-profile'}", f"--window-size={WIDTH},{HEIGHT}",
            "--remote-debugging-pipe", "about:blank"]
-    p, _ = children.start("chromium", cmd, preexec_fn=fds_3_4, close_fds=False)
+    p = children.start("chromium", cmd, preexec_fn=fds_3_4, close_fds=False)
     os.close(to_chrome_r)
     os.close(from_chrome_w)
     return p, DevTools(to_chrome_w, from_chrome_r)
@@ -202,30 +165,21 @@ def test_web_viewer_screenshot_shows_trajectories(children: Children, tmp_path: 
 
     t_start = time.monotonic()
     rrd = tmp_path / "demo.rrd"
-    demo, demo_log = children.start("demo", [sys.executable, "-m", "clients.programs.cli", "demo", "--duration", "6",
-                                             "--rate", "10", "--quiet", "--recording", str(rrd),
-                                             "--results", str(tmp_path / "demo")])
-    try:
-        rc = demo.wait(90)
-    except subprocess.TimeoutExpired:
-        pytest.fail(f"rfm demo still running after 90 s:\n{demo_log.read_text()[-3000:]}")
-    assert rc == 0, demo_log.read_text()[-3000:]
+    demo = children.start("demo", [sys.executable, "-m", "clients.programs.cli", "demo", "--duration", "6",
+                                   "--rate", "10", "--quiet", "--recording", str(rrd),
+                                   "--results", str(tmp_path / "demo")])
+    assert demo.wait(90) == 0, demo.tail()
     colours = _trajectory_colours(rrd)
     assert set(colours) == {"helio-plain", "helio-if", "earth-sat", "earth-plain"}, colours
     assert len({c for _, c in colours.values()}) == 4, colours
     unused = [c for c in _COLORS if c not in {c for _, c in colours.values()}]
 
-    grpc_port, web_port = _free_port(), _free_port()
+    grpc_port, web_port = free_port(), free_port()
     rerun_bin = Path(sys.executable).with_name("rerun")
-    viewer, viewer_log = children.start("rerun", [str(rerun_bin if rerun_bin.exists() else "rerun"), "--serve-web",
-                                                  "--bind", "127.0.0.1", "--port", str(grpc_port),
-                                                  "--web-viewer-port", str(web_port), "--hide-welcome-screen",
-                                                  str(rrd)])
-    def hosting() -> bool:
-        assert viewer.poll() is None, viewer_log.read_text()[-3000:]
-        return "Hosting a web-viewer" in viewer_log.read_text(errors="replace")
-
-    poll_until(hosting, 30, "the rerun web viewer to start", 0.1)
+    viewer = children.start("rerun", [str(rerun_bin if rerun_bin.exists() else "rerun"), "--serve-web",
+                                      "--bind", "127.0.0.1", "--port", str(grpc_port),
+                                      "--web-viewer-port", str(web_port), "--hide-welcome-screen", str(rrd)])
+    viewer.wait_line("Hosting a web-viewer", 30)
     url = (f"http://127.0.0.1:{web_port}/?url=rerun%2Bhttp%3A%2F%2F127.0.0.1%3A{grpc_port}%2Fproxy"
            f"&renderer=webgl")
 
@@ -236,8 +190,9 @@ def test_web_viewer_screenshot_shows_trajectories(children: Children, tmp_path: 
         cdp.call("Emulation.setDeviceMetricsOverride",
                  {"width": WIDTH, "height": HEIGHT, "deviceScaleFactor": 1, "mobile": False}, sid)
         cdp.call("Page.navigate", {"url": url}, sid)
-        # poll: the wasm viewer loads, then ingests the recording over a few (software-rendered)
-        # frames; done when every trajectory is drawn and the counts stop growing
+        # polled, since no event says the rendering has settled: the wasm viewer loads, then
+        # ingests the recording over a few (software-rendered) frames; done when every trajectory
+        # is drawn and the counts stop growing
         png, img, prev, history = b"", None, None, []
 
         def drawn_and_settled() -> bool:
@@ -263,7 +218,7 @@ def test_web_viewer_screenshot_shows_trajectories(children: Children, tmp_path: 
             pass
     finally:
         cdp.close()
-        _end_group(chrome)
+        chrome.stop(signal.SIGTERM, 10.0)
     out_dir = Path(os.environ.get("RFM_SCREENSHOT_DIR", REPO / "results" / "screenshot"))
     out_dir.mkdir(parents=True, exist_ok=True)
     (out_dir / "viewer.png").write_bytes(png)

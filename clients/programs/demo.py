@@ -16,32 +16,32 @@ Starts, on the embedded local default (zenoh over 127.0.0.1, a free port unless 
    ============  ======  ==============  ====================================================
 
 Opt-in (``--vehicles ...,aircraft`` or ``--with-aircraft``): ``aircraft``, ``rfm vehicle --preset
-aircraft`` (issue 6): a trimmed aircraft over the rotating Earth at 45 N 7 E, integrated in its
+aircraft``: a trimmed aircraft over the rotating Earth at 45 N 7 E, integrated in its
 NED frame under the server's ``earth_fixed`` on kinematics queried from the server; shown in an
 extra Earth-fixed view (``ground=earth_fixed:km:6500``: the LEO vehicles, at 7000 km, are left
-out of it), its monitor truth the same model in-process. Not in the default set, so the
-default demo (and its tests) is unchanged.
+out of it), its monitor truth the same model in-process. Not in the default set.
 
-It prints the monitor's live table while running, stops after ``--duration`` wall seconds (or
-Ctrl-C), ends every process (SIGINT, then SIGTERM/SIGKILL past a deadline), checks exit codes,
-and leaves the recording and ``results/demo/summary.json`` (the monitor's error summary plus the
-processes' exit codes).
+Every process is a :class:`~clients.processes.Child` (own process group, output in
+``results/demo/logs/<name>.log``, readiness a line waited for with a deadline). It prints the
+monitor's live table while running, stops after ``--duration`` wall seconds (or Ctrl-C), ends
+every process (SIGINT, then SIGTERM/SIGKILL past a deadline), checks exit codes, and leaves the
+recording and ``results/demo/summary.json`` (the monitor's error summary plus the processes'
+exit codes); :func:`final_table` formats that summary.
 """
 
 from __future__ import annotations
 
 import argparse
 import json
-import os
 import signal
-import socket
-import subprocess
 import sys
 import time
 from pathlib import Path
 from typing import Any
 
-__all__ = ["main", "build_parser", "VEHICLES", "Proc"]
+from clients.processes import Child, child_env, free_port, log_event
+
+__all__ = ["main", "build_parser", "final_table", "VEHICLES", "OPTIONAL_VEHICLES"]
 
 VEHICLES: list[tuple[str, list[str]]] = [
     ("helio-plain", ["--preset", "helio", "--frames", "plain", "--nav-rotation", "20", "--nav-tilt", "10"]),
@@ -57,57 +57,6 @@ OPTIONAL_VEHICLES: list[tuple[str, list[str]]] = [
 ]
 #: the display's view of the aircraft: Earth-fixed, km, only what is within 6500 km of the centre
 AIRCRAFT_VIEW = "ground=earth_fixed:km:6500"
-
-
-def free_port() -> int:
-    with socket.socket(socket.AF_INET, socket.SOCK_STREAM) as s:
-        s.bind(("127.0.0.1", 0))
-        return s.getsockname()[1]
-
-
-class Proc:
-    """One child process with its output in a log file."""
-
-    def __init__(self, name: str, cmd: list[str], log_dir: Path, env: dict[str, str]):
-        self.name = name
-        self.cmd = cmd
-        self.log_path = log_dir / f"{name}.log"
-        self._log = open(self.log_path, "wb")
-        self.p = subprocess.Popen(cmd, stdout=self._log, stderr=subprocess.STDOUT, env=env,
-                                  start_new_session=True)
-
-    def text(self) -> str:
-        try:
-            return self.log_path.read_text(errors="replace")
-        except OSError:
-            return ""
-
-    def wait_for(self, needle: str, timeout_s: float) -> bool:
-        deadline = time.monotonic() + timeout_s
-        while time.monotonic() < deadline:
-            if needle in self.text():
-                return True
-            if self.p.poll() is not None:
-                return needle in self.text()
-            time.sleep(0.05)
-        return False
-
-    def stop(self, timeout_s: float = 20.0) -> int:
-        """SIGINT, then SIGTERM, then SIGKILL; returns the exit code."""
-        for sig, wait in ((signal.SIGINT, timeout_s), (signal.SIGTERM, 5.0), (signal.SIGKILL, 5.0)):
-            if self.p.poll() is not None:
-                break
-            try:
-                self.p.send_signal(sig)
-            except ProcessLookupError:
-                break
-            try:
-                self.p.wait(wait)
-            except subprocess.TimeoutExpired:
-                continue
-        rc = self.p.wait()
-        self._log.close()
-        return rc
 
 
 def build_parser() -> argparse.ArgumentParser:
@@ -135,11 +84,7 @@ def main(argv: list[str] | None = None) -> int:
     Path(args.recording).parent.mkdir(parents=True, exist_ok=True)
     port = args.port or free_port()
     endpoint = f"tcp/127.0.0.1:{port}"
-    env = dict(os.environ)
-    env.setdefault("CI", "1")
-    env["PYTHONUNBUFFERED"] = "1"
-    repo = str(Path(__file__).resolve().parent.parent)
-    env["PYTHONPATH"] = repo + (os.pathsep + env["PYTHONPATH"] if env.get("PYTHONPATH") else "")
+    env = child_env()
     py = sys.executable
     wanted = args.vehicles.split(",") + (["aircraft"] if args.with_aircraft else [])
     chosen = [v for v in VEHICLES + OPTIONAL_VEHICLES if v[0] in wanted]
@@ -148,7 +93,14 @@ def main(argv: list[str] | None = None) -> int:
     snapshot = results / "server-snapshot.msgpack"
     if snapshot.exists():
         snapshot.unlink()
-    procs: dict[str, Proc] = {}
+    procs: dict[str, Child] = {}
+
+    def start(name: str, cmd: list[str]) -> Child:
+        log = logs / f"{name}.log"
+        log.unlink(missing_ok=True)
+        procs[name] = Child(name, cmd, log, env=env)
+        return procs[name]
+
     codes: dict[str, int] = {}
     interrupted = False
 
@@ -162,13 +114,11 @@ def main(argv: list[str] | None = None) -> int:
     ok = True
     try:
         print(f"[demo] server on {endpoint} (logs in {logs})", flush=True)
-        procs["server"] = Proc("server", [py, "-m", "rfm_server", "--listen", endpoint, "--snapshot", str(snapshot)],
-                               logs, env)
-        if not procs["server"].wait_for('"event": "ready"', 30):
-            raise RuntimeError(f"the server did not start:\n{procs['server'].text()[-2000:]}")
+        start("server", [py, "-m", "rfm_server", "--listen", endpoint, "--snapshot", str(snapshot)])
+        _wait_line(procs["server"], lambda line: log_event(line) == "ready", 30, "the server did not start")
         common = ["--endpoint", endpoint]
-        procs["monitor"] = Proc("monitor", [py, "-m", "clients.programs.cli", "monitor", *common, "--exit-when-done", str(n_veh),
-                                            "--summary", str(summary_path), "--table-every", "2"], logs, env)
+        start("monitor", [py, "-m", "clients.programs.cli", "monitor", *common, "--exit-when-done", str(n_veh),
+                          "--summary", str(summary_path), "--table-every", "2"])
         disp = [py, "-m", "clients.programs.cli", "display", *common, "--exit-when-done", str(n_veh), "--save", args.recording,
                 "--view", "helio=sun:AU", "--view", "earth=earth:km:50000",
                 "--summary", str(results / "display.json")]
@@ -178,55 +128,62 @@ def main(argv: list[str] | None = None) -> int:
             disp += ["--serve"]
         if args.connect:
             disp += ["--connect", args.connect]
-        procs["display"] = Proc("display", disp, logs, env)
+        start("display", disp)
         for name in ("monitor", "display"):
-            if not procs[name].wait_for("ready", 60):
-                raise RuntimeError(f"the {name} did not start:\n{procs[name].text()[-2000:]}")
+            _wait_line(procs[name], f"[{name}] ready", 60, f"the {name} did not start")
         if args.serve:
             for line in procs["display"].text().splitlines():
                 if "web viewer" in line:
                     print(line, flush=True)
         wall = max(args.duration - 3.0, 2.0)
         for name, extra in chosen:
-            procs[name] = Proc(name, [py, "-m", "clients.programs.cli", "vehicle", "--name", name, *common, *extra,
-                                      "--wall-duration", f"{wall:g}", "--rate", str(args.rate)], logs, env)
+            start(name, [py, "-m", "clients.programs.cli", "vehicle", "--name", name, *common, *extra,
+                         "--wall-duration", f"{wall:g}", "--rate", str(args.rate)])
         print(f"[demo] {n_veh} vehicles started: {', '.join(n for n, _ in chosen)}; running {args.duration:g} s "
               f"(Ctrl-C stops early)", flush=True)
         deadline = time.monotonic() + args.duration + 60.0
         next_print = time.monotonic() + 3.0
-        while time.monotonic() < deadline and not interrupted:
-            if all(procs[n].p.poll() is not None for n, _ in chosen):
-                break
-            if not args.quiet and time.monotonic() >= next_print:
-                table = _last_table(procs["monitor"].text())
-                el = time.monotonic() - t_begin
-                print(f"[demo] t = {el:4.1f} s\n{table}" if table else f"[demo] t = {el:4.1f} s", flush=True)
-                next_print = time.monotonic() + 3.0
-            time.sleep(0.1)
+        for name, _ in chosen:  # the live table every 3 s while the vehicles run
+            while not interrupted and procs[name].alive and time.monotonic() < deadline:
+                try:
+                    procs[name].wait(max(min(next_print, deadline) - time.monotonic(), 0.0))
+                except TimeoutError:
+                    pass
+                if not args.quiet and time.monotonic() >= next_print:
+                    table = _last_table(procs["monitor"].text())
+                    el = time.monotonic() - t_begin
+                    print(f"[demo] t = {el:4.1f} s\n{table}" if table else f"[demo] t = {el:4.1f} s", flush=True)
+                    next_print = time.monotonic() + 3.0
         if interrupted:
             print("[demo] interrupted: stopping the vehicles", flush=True)
         for name, _ in chosen:
-            codes[name] = procs[name].stop(20)
+            codes[name] = procs[name].stop(signal.SIGINT, 20)
         for name in ("monitor", "display"):
             p = procs[name]
             if name == "display" and args.serve and not interrupted:
-                if p.wait_for("viewer still serving", 60):
+                try:
+                    p.wait_line("viewer still serving", 60)
                     print("[demo] run finished; the web viewer is still serving (URL above): Ctrl-C to end",
                           flush=True)
-                    while not interrupted and p.p.poll() is None:
-                        time.sleep(0.2)
+                    while not interrupted and p.alive:
+                        try:
+                            p.wait(0.5)  # wakes for Ctrl-C, handled by on_sigint
+                        except TimeoutError:
+                            pass
+                except TimeoutError:
+                    pass
             try:
-                p.p.wait(40)
-            except subprocess.TimeoutExpired:
+                p.wait(40)
+            except TimeoutError:
                 pass
-            codes[name] = p.stop(30)
+            codes[name] = p.stop(signal.SIGINT, 30)
     except RuntimeError as exc:
         print(f"[demo] {exc}", file=sys.stderr, flush=True)
         ok = False
     finally:
         for name, p in reversed(list(procs.items())):
             if name not in codes:
-                codes[name] = p.stop(20)
+                codes[name] = p.stop(signal.SIGINT, 20)
     bad = {n: c for n, c in codes.items() if c != 0}
     out: dict[str, Any] = {}
     if summary_path.exists():
@@ -236,7 +193,7 @@ def main(argv: list[str] | None = None) -> int:
     out["recording"] = args.recording
     out["wall_s"] = time.monotonic() - t_begin
     summary_path.write_text(json.dumps(out, indent=2))
-    print(_final_table(out), flush=True)
+    print(final_table(out), flush=True)
     print(f"[demo] recording: {args.recording}   summary: {summary_path}   logs: {logs}", flush=True)
     if bad:
         print(f"[demo] processes that did not exit 0: {bad} (see their logs)", file=sys.stderr, flush=True)
@@ -256,7 +213,21 @@ def _last_table(text: str) -> str:
     return ""
 
 
-def _final_table(out: dict[str, Any]) -> str:
+def _wait_line(p: Child, match: Any, timeout_s: float, what: str) -> None:
+    try:
+        p.wait_line(match, timeout_s)
+    except TimeoutError as exc:
+        raise RuntimeError(f"{what}: {exc}") from None
+
+
+def final_table(out: dict[str, Any]) -> str:
+    """The end-of-run table of a demo summary (``results/demo/summary.json``, or any dict with
+    the monitor's ``vehicles`` summaries): per vehicle its setting, states received, final and
+    largest position errors (vehicle length unit), final relative error and round-off bound.
+
+    >>> print(final_table({"vehicles": {}}))
+    vehicle      setting      states    final pos err  max pos err       rel round-off bound
+    """
     rows = [f"{'vehicle':<12} {'setting':<12} {'states':>6} {'final pos err':>16} {'max pos err':>12} "
             f"{'rel':>9} {'round-off bound':>15}"]
     for n, v in out.get("vehicles", {}).items():

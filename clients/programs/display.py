@@ -1,8 +1,8 @@
 """``rfm display``: the rerun display of the RFM network.
 
 Subscribes to every vehicle's state and error (``<prefix>/state/*``, ``<prefix>/error/*``),
-knowing no vehicle or frame name in advance, asks the RFM for transforms into its display
-frame(s), and logs to rerun on the ``sim_time`` timeline (duration, seconds of tree time):
+knowing no vehicle or frame name in advance, transforms them into its display frame(s) with
+the local mirror of the RFM tree (a server round trip only for what the mirror lacks), and logs to rerun on the ``sim_time`` timeline (duration, seconds of tree time):
 
 - ``<view>/vehicles/<v>/position``    Points3D, one row per state received
 - ``<view>/vehicles/<v>/trajectory``  LineStrips3D, the trajectory so far
@@ -28,7 +28,6 @@ from __future__ import annotations
 import argparse
 import json
 import os
-import queue
 import signal
 import subprocess
 import sys
@@ -39,11 +38,12 @@ from typing import Any
 
 import numpy as np
 
+from clients.feed import StateFeed, StateFrames
 from clients.programs._run import run_program
 from rfm_server.frames import errors
 from rfm_server.frames.units import length_unit_m
 
-__all__ = ["main", "build_parser", "View", "parse_view", "entity_name", "blueprint"]
+__all__ = ["main", "build_parser", "Display", "View", "parse_view", "entity_name", "blueprint"]
 
 _COLORS = [(230, 90, 60), (60, 160, 230), (120, 200, 80), (220, 180, 40), (190, 90, 210), (80, 210, 200)]
 _STALE = (128, 128, 128)
@@ -104,43 +104,40 @@ class Track:
 
 
 class Display:
-    MAX_STRIP = 5000
+    """Logs vehicle states to rerun (worker side; the feed fills its queue).
 
-    def __init__(self, client: Any, rr: Any, views: list[View], frames_every: int = 5, stale_after_s: float = 2.0):
+    ``mirror`` is the local mirror of the tree (:class:`~clients.mirror.TreeListener`) and
+    ``client`` the server client it follows: transforms come from the mirror, with a server
+    round trip only for what it lacks (:class:`~clients.feed.StateFrames`).
+    """
+
+    MAX_STRIP = 5000
+    #: longest wait for a view's frame to appear in the tree (e.g. ``--centre`` on a vehicle still starting)
+    VIEW_FRAME_WAIT_S = 30.0
+
+    def __init__(self, client: Any, mirror: Any, rr: Any, views: list[View], frames_every: int = 5,
+                 stale_after_s: float = 2.0):
         self.client = client
+        self.mirror = mirror
+        self.frames = StateFrames(mirror, client)
         self.rr = rr
         self.views = views
         self.frames_every = frames_every
         self.stale_after_s = stale_after_s
         self.tracks: dict[str, Track] = {}
-        self.listing = client.frames()
-        self.defs = {f["name"]: f for f in self.listing["frames"]}
         self.unresolved = 0
         self.logged_states = 0
-        self.bodies = [n for n, f in self.defs.items() if (f.get("metadata") or {}).get("body") and f.get("parent")]
+        defs = [mirror.definition(n) for n in mirror.frames()]
+        self.bodies = [d["name"] for d in defs if (d.get("metadata") or {}).get("body") and d.get("parent")]
         for v in views:
-            fd = self.defs.get(v.frame)
-            deadline = time.monotonic() + 30.0
-            while fd is None and time.monotonic() < deadline:  # e.g. --centre on a vehicle still starting
-                time.sleep(0.5)
-                fd = self._frame_def(v.frame)
-            if fd is None:
-                raise errors.UnknownFrameError(f"display frame {v.frame!r} is not on the server (waited 30 s)")
-            own = fd["length_unit"]
+            if not mirror.wait_for(lambda tree: v.frame in tree, self.VIEW_FRAME_WAIT_S):
+                raise errors.UnknownFrameError(
+                    f"display frame {v.frame!r} is not on the server (waited {self.VIEW_FRAME_WAIT_S:g} s)")
+            own = mirror.definition(v.frame)["length_unit"]
             v.unit = v.unit or own
             v.scale = length_unit_m(own) / length_unit_m(v.unit)
             v.axis_length = (v.range or 1.0) * 0.05 if v.range else 1.0
             rr.log(f"{v.name}", rr.ViewCoordinates.RIGHT_HAND_Z_UP, static=True)
-
-    def _frame_def(self, name: str) -> dict[str, Any] | None:
-        fd = self.defs.get(name)
-        if fd is None:
-            try:
-                fd = self.client.frame(name)
-                self.defs[name] = fd
-            except errors.FrameError:
-                return None
-        return fd
 
     def handle(self, kind: str, msg: dict[str, Any]) -> None:
         if kind == "state":
@@ -183,15 +180,16 @@ class Display:
         x = np.asarray(msg["position"] + msg["velocity"], dtype=np.float64)
         rr.set_time("sim_time", duration=t)
         rr.set_time("state_seq", sequence=int(msg["seq"]))
+        frames = self.frames.for_state(msg)
         for v in self.views:
             try:
-                res = self.client.lookup(v.frame, msg["frame"], t, x, want_transform=True)
+                T = frames.lookup(v.frame, msg["frame"], t, 2).transform
             except errors.FrameError as exc:
                 self.unresolved += 1
                 if self.unresolved <= 3:
                     print(f"[display] {name}: no transform {msg['frame']!r} -> {v.frame!r}: {exc}", flush=True)
                 continue
-            p = np.asarray(res.states[:3]) * v.scale
+            p = T.apply(x)[:3] * v.scale
             if v.range is not None and float(np.linalg.norm(p)) > v.range:
                 continue
             base = f"{v.name}/vehicles/{name}"
@@ -205,20 +203,17 @@ class Display:
             if len(strip) >= 2:
                 rr.log(f"{base}/trajectory", rr.LineStrips3D([strip], colors=[color]))
             tr.logged[v.name] = tr.logged.get(v.name, 0) + 1
-            if res.transform is not None:
-                self._log_frame(v, msg["frame"], res.transform)
+            self._log_frame(v, msg["frame"], T)
             if tr.states % self.frames_every == 1:
                 for f in tr.frames:
                     if f == msg["frame"]:
                         continue
                     try:
-                        T = self.client.lookup(v.frame, f, t).transform
+                        self._log_frame(v, f, frames.lookup(v.frame, f, t).transform)
                     except errors.FrameError:
                         continue
-                    if T is not None:
-                        self._log_frame(v, f, T)
                 if v.name == self.views[0].name and tr.name == sorted(self.tracks)[0]:
-                    self._log_bodies(v, t)
+                    self._log_bodies(frames, v, t)
         self.logged_states += 1
 
     def _log_frame(self, v: View, frame: str, T: Any) -> None:
@@ -229,11 +224,11 @@ class Display:
                rr.Transform3D(translation=np.asarray(T.offset[0:3]) * v.scale, mat3x3=R / s),
                rr.TransformAxes3D(axis_length=v.axis_length))
 
-    def _log_bodies(self, v: View, t: float) -> None:
+    def _log_bodies(self, frames: Any, v: View, t: float) -> None:
         rr = self.rr
         for b in self.bodies:
             try:
-                p = np.asarray(self.client.lookup(v.frame, b, t, np.zeros(3)).states) * v.scale
+                p = frames.transform(v.frame, b, t, np.zeros(3)) * v.scale
             except errors.FrameError:
                 continue
             if v.range is not None and float(np.linalg.norm(p)) > v.range:
@@ -260,7 +255,8 @@ class Display:
     def summary(self) -> dict[str, Any]:
         return {"vehicles": {n: {"states": t.states, "logged": t.logged, "status": t.status, "frames": t.frames}
                              for n, t in sorted(self.tracks.items())},
-                "logged_states": self.logged_states, "unresolved": self.unresolved}
+                "logged_states": self.logged_states, "unresolved": self.unresolved,
+                "server_lookups": self.frames.fallbacks}
 
 
 def build_parser() -> argparse.ArgumentParser:
@@ -322,7 +318,6 @@ def run(args: argparse.Namespace, stop: threading.Event) -> int:
     import rerun as rr
 
     from clients.client import connect
-    from clients.programs.monitor import StateFeed
 
     if not (args.save or args.connect or args.serve):
         print("rfm display: choose --save FILE, --connect URL or --serve (data is never silently dropped)",
@@ -347,24 +342,17 @@ def run(args: argparse.Namespace, stop: threading.Event) -> int:
     rr.set_sinks(*sinks)
     try:
         with connect(args.endpoint, prefix=args.prefix, client_id=f"display-{os.getpid()}",
-                     zenoh_config=args.zenoh_config, wait_s=20.0) as client:
+                     zenoh_config=args.zenoh_config, wait_s=20.0) as client, client.listener() as mirror:
             feed = StateFeed(client.session, args.prefix, errors_too=True)
-            disp = Display(client, rr, views, args.frames_every, args.stale_after)
+            disp = Display(client, mirror, rr, views, args.frames_every, args.stale_after)
             rr.send_blueprint(blueprint(views))
             print(f"[display] ready: views {', '.join(f'{v.name}={v.frame} ({v.unit})' for v in views)}", flush=True)
-            t0 = time.monotonic()
+
+            def all_done() -> bool:
+                return args.exit_when_done is not None and sum(t.done for t in disp.tracks.values()) >= args.exit_when_done
+
             try:
-                while not stop.is_set():
-                    try:
-                        kind, msg = feed.queue.get(timeout=0.1)
-                        disp.handle(kind, msg)
-                    except queue.Empty:
-                        pass
-                    disp.check_stale()
-                    if args.duration is not None and time.monotonic() - t0 >= args.duration:
-                        break
-                    if args.exit_when_done is not None and sum(t.done for t in disp.tracks.values()) >= args.exit_when_done:
-                        break
+                feed.pump(disp.handle, stop, tick=disp.check_stale, until=all_done, duration_s=args.duration)
                 feed.close()
                 feed.drain(disp.handle, args.drain_timeout)
             finally:

@@ -30,7 +30,6 @@ import argparse
 import json
 import math
 import os
-import queue
 import sys
 import threading
 import time
@@ -39,6 +38,7 @@ from typing import Any, Callable
 
 import numpy as np
 
+from clients.feed import StateFeed, StateFrames
 from clients.programs._run import run_program
 from rfm_server.protocol import codec
 from rfm_server.frames import errors
@@ -46,72 +46,7 @@ from rfm_server.frames import kepler
 from rfm_server.precision import roundoff
 from rfm_server.frames.units import length_unit_m, time_unit_s
 
-__all__ = ["main", "build_parser", "StateFeed", "VehicleTrack", "truth_state", "roundoff_bounds", "AircraftTruth"]
-
-
-# ---------------------------------------------------------------------- shared with the display
-class StateFeed:
-    """Vehicle states and liveliness from zenoh, queued for a worker thread (no query is ever
-    made inside a zenoh callback). Knows no vehicle in advance."""
-
-    def __init__(self, session: Any, prefix: str = "rfm", errors_too: bool = False, maxsize: int = 0):
-        import zenoh
-
-        self.prefix = prefix
-        self.queue: "queue.Queue[tuple[str, dict[str, Any]]]" = queue.Queue(maxsize)
-        self.received = 0
-        self.malformed = 0
-        self.gone_clients: set[str] = set()
-        self._zenoh = zenoh
-        self._decls = [session.declare_subscriber(f"{prefix}/state/*", self._on_state)]
-        if errors_too:
-            self._decls.append(session.declare_subscriber(f"{prefix}/error/*", self._on_error))
-        self._decls.append(session.liveliness().declare_subscriber(f"{prefix}/alive/*", self._on_alive, history=True))
-
-    def _on_state(self, sample: Any) -> None:
-        try:
-            msg = codec.decode(sample.payload.to_bytes(), "vehicle_state")
-        except errors.FrameError:
-            self.malformed += 1
-            return
-        self.received += 1
-        self.queue.put(("state", msg))
-
-    def _on_error(self, sample: Any) -> None:
-        try:
-            msg = codec.decode(sample.payload.to_bytes(), "vehicle_error")
-        except errors.FrameError:
-            self.malformed += 1
-            return
-        self.queue.put(("error", msg))
-
-    def _on_alive(self, sample: Any) -> None:
-        cid = str(sample.key_expr)[len(self.prefix) + len("/alive/"):]
-        if sample.kind == self._zenoh.SampleKind.DELETE:
-            self.gone_clients.add(cid)
-            self.queue.put(("gone", {"client_id": cid}))
-        else:
-            self.gone_clients.discard(cid)
-            self.queue.put(("alive", {"client_id": cid}))
-
-    def close(self) -> None:
-        for d in self._decls:
-            try:
-                d.undeclare()
-            except self._zenoh.ZError:
-                pass
-        self._decls.clear()
-
-    def drain(self, handle: Callable[[str, dict[str, Any]], None], timeout_s: float) -> None:
-        """After :meth:`close`: hand what is still queued to ``handle(kind, msg)``, for at most
-        ``timeout_s`` seconds (nothing received is dropped unless the deadline passes)."""
-        deadline = time.monotonic() + timeout_s
-        while time.monotonic() < deadline:
-            try:
-                kind, msg = self.queue.get_nowait()
-            except queue.Empty:
-                return
-            handle(kind, msg)
+__all__ = ["main", "build_parser", "Monitor", "VehicleTrack", "truth_state", "roundoff_bounds", "AircraftTruth"]
 
 
 def truth_state(initial: dict[str, Any], t_tree: float, tree_time_unit: str) -> tuple[np.ndarray, np.ndarray]:
@@ -239,12 +174,17 @@ class VehicleTrack:
 
 
 class Monitor:
-    """Turns vehicle states into errors (worker side; the feed fills its queue)."""
+    """Turns vehicle states into errors (worker side; the feed fills its queue).
+
+    Transforms are answered by ``frames`` (the local mirror, with a server round trip only for
+    what it lacks); without ``frames``, by the server client for every state.
+    """
 
     def __init__(self, client: Any, feed: StateFeed, stale_after_s: float = 2.0, publish: bool = True,
-                 on_error: Callable[[dict[str, Any]], None] | None = None):
+                 on_error: Callable[[dict[str, Any]], None] | None = None, frames: StateFrames | None = None):
         self.client = client
         self.feed = feed
+        self.frames = frames
         self.stale_after_s = stale_after_s
         self.tracks: dict[str, VehicleTrack] = {}
         self.tree_time_unit = client.request("list", {"v": 1, "names_only": True})["time_unit"]
@@ -352,14 +292,15 @@ class Monitor:
             tr.lsb_vel_sum += roundoff.lsb_bound(x[3:], N)
             tr.lsb_samples += 1
         try:
-            res = self.client.lookup(tr.truth_frame, msg["frame"], msg["t"], x)
+            lookup = self.client if self.frames is None else self.frames.for_state(msg)
+            res = lookup.lookup(tr.truth_frame, msg["frame"], msg["t"], x.size // 3)
         except errors.FrameError as exc:
             tr.unresolved += 1
             if tr.unresolved <= 3 or tr.unresolved % 100 == 0:
                 print(f"[monitor] {name}: cannot transform {msg['frame']!r} -> {tr.truth_frame!r} at t={msg['t']!r}: "
                       f"{type(exc).__name__}: {exc}", flush=True)
             return
-        got = np.asarray(res.states, dtype=np.float64)
+        got = res.transform.apply(x)
         if tr.model_truth is not None:
             r_true, v_true = tr.model_truth.at(int(msg.get("step", 0)))
         else:
@@ -397,7 +338,8 @@ class Monitor:
     def summary(self) -> dict[str, Any]:
         return {"vehicles": {n: tr.summary() for n, tr in sorted(self.tracks.items())},
                 "states_received": self.feed.received, "malformed": self.feed.malformed,
-                "errors_published": self.errors_published}
+                "errors_published": self.errors_published,
+                "server_lookups": None if self.frames is None else self.frames.fallbacks}
 
     def close(self) -> None:
         for p in self._pubs.values():
@@ -424,28 +366,24 @@ def run(args: argparse.Namespace, stop: threading.Event) -> int:
     from clients.client import connect
 
     with connect(args.endpoint, prefix=args.prefix, client_id=f"monitor-{os.getpid()}",
-                 zenoh_config=args.zenoh_config, wait_s=20.0) as client:
+                 zenoh_config=args.zenoh_config, wait_s=20.0) as client, client.listener() as mirror:
         feed = StateFeed(client.session, args.prefix)
-        mon = Monitor(client, feed, args.stale_after)
+        mon = Monitor(client, feed, args.stale_after, frames=StateFrames(mirror, client))
         print("[monitor] ready", flush=True)
-        t_start = time.monotonic()
-        next_table = t_start + (args.table_every or math.inf)
+        next_table = [time.monotonic() + (args.table_every or math.inf)]
+
+        def tick() -> None:
+            mon.check_stale()
+            now = time.monotonic()
+            if args.table_every and now >= next_table[0]:
+                print(mon.table(), flush=True)
+                next_table[0] = now + args.table_every
+
+        def all_done() -> bool:
+            return args.exit_when_done is not None and sum(t.done for t in mon.tracks.values()) >= args.exit_when_done
+
         try:
-            while not stop.is_set():
-                try:
-                    kind, msg = feed.queue.get(timeout=0.1)
-                    mon.handle(kind, msg)
-                except queue.Empty:
-                    pass
-                mon.check_stale()
-                now = time.monotonic()
-                if args.table_every and now >= next_table:
-                    print(mon.table(), flush=True)
-                    next_table = now + args.table_every
-                if args.duration is not None and now - t_start >= args.duration:
-                    break
-                if args.exit_when_done is not None and sum(t.done for t in mon.tracks.values()) >= args.exit_when_done:
-                    break
+            feed.pump(mon.handle, stop, tick=tick, until=all_done, duration_s=args.duration)
             feed.close()
             feed.drain(mon.handle, args.drain_timeout)
             summary = mon.summary()

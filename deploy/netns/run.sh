@@ -259,7 +259,7 @@ show_network >"$RESULTS/network.txt"
 for h in "${HOSTS[@]}"; do { echo "== $(ns "$h")"; ip -n "$(ns "$h")" -br addr; ip -n "$(ns "$h")" route; } >>"$RESULTS/network.txt"; done
 ((DEFAULT_RESULTS == 0)) || ln -sfn "$ID" "$REPO/results/netns/latest"
 
-# vehicles: the demo's list (clients/demo.py), spread over the vehicle hosts in turn
+# vehicles: the demo's list (clients/programs/demo.py), spread over the vehicle hosts in turn
 mapfile -t VLINES < <("$PY" - "$VEHICLES" <<'EOF'
 import sys
 from clients.programs.demo import VEHICLES
@@ -272,7 +272,7 @@ for n, a in VEHICLES:
     if not want or n in want:
         print(" ".join([n, *a]))
 EOF
-) || die "cannot read the vehicle list from clients/demo.py" 2
+) || die "cannot read the vehicle list from clients/programs/demo.py" 2
 N_VEH=${#VLINES[@]}
 ((N_VEH > 0)) || die "no vehicle chosen" 2
 WALL="$("$PY" -c "import sys; print(f'{max(float(sys.argv[1]) - 3.0, 2.0):g}')" "$DURATION")"
@@ -339,7 +339,7 @@ for h in "${HOSTS[@]}"; do addrs+="$h=$(addr "$h") "; done
 "$PY" - "$RESULTS" "$ID" "$CORE_EP" "$codes" "$hosts" "$addrs" "$((SECONDS - T0))" "$INTERRUPTED" <<'EOF'
 import json, sys
 from pathlib import Path
-from clients.programs.demo import _final_table
+from clients.programs.demo import final_table
 res, rid, ep, codes, hosts, addrs, wall, interrupted = sys.argv[1:]
 res = Path(res)
 kv = lambda s: dict(x.split("=", 1) for x in s.split())
@@ -361,7 +361,7 @@ out.update(run_id=rid, endpoint=ep, addresses=addr, exit_codes={k: int(v) for k,
            caller_netns=(res / "caller-netns.txt").read_text().strip(),
            wall_s=int(wall), interrupted=bool(int(interrupted)))
 (res / "summary.json").write_text(json.dumps(out, indent=2))
-print(_final_table(out))
+print(final_table(out))
 per_host = {}
 for c in conns:
     per_host[c["host"]] = per_host.get(c["host"], 0) + 1
