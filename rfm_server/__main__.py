@@ -8,6 +8,7 @@ import os
 import signal
 import sys
 import threading
+import tomllib
 from pathlib import Path
 
 from rfm_server.protocol import codec
@@ -26,6 +27,7 @@ def default_frames_file() -> str | None:
 
 
 def build_parser() -> argparse.ArgumentParser:
+    """The ``rfm-server`` command line (each option fills one :class:`~rfm_server.service.ServiceConfig` field)."""
     p = argparse.ArgumentParser(
         prog="rfm-server",
         description="The RFM server: one authoritative frame tree served over zenoh.",
@@ -57,6 +59,19 @@ def build_parser() -> argparse.ArgumentParser:
 
 
 def main(argv: list[str] | None = None) -> int:
+    """Run the daemon until SIGINT or SIGTERM.
+
+    Parameters
+    ----------
+    argv : list of str, optional
+        The arguments (default: ``sys.argv[1:]``).
+
+    Returns
+    -------
+    int
+        0 after a clean stop; 2 if the frames or snapshot file cannot be loaded or the session
+        cannot be opened (a ``startup_failed`` log line says why).
+    """
     args = build_parser().parse_args(argv)
     from rfm_server.service import RfmService, ServiceConfig, log, setup_logging
 
@@ -83,7 +98,7 @@ def main(argv: list[str] | None = None) -> int:
     signal.signal(signal.SIGTERM, on_signal)
     try:
         service = RfmService(cfg)
-    except (errors.FrameError, OSError, ValueError) as exc:
+    except (errors.FrameError, OSError, tomllib.TOMLDecodeError) as exc:
         log("startup_failed", logging.ERROR, error=str(exc), kind=type(exc).__name__)
         return 2
     try:

@@ -1,4 +1,4 @@
-"""Issue 6 over the network: the ``kinematics`` queryable, and the aircraft vehicle flown with it.
+"""Frame kinematics over the network: the ``kinematics`` queryable, and the aircraft vehicle flown with it.
 
 Every server is a separate process on a free loopback port (``tests/conftest.py``); the aircraft
 vehicle is a separate process too (``python -m clients.programs.cli vehicle --preset aircraft``). Nothing
