@@ -180,3 +180,94 @@ def procs(tmp_path: Path) -> Iterator[Any]:
     yield start
     for p in reversed(started):
         p.stop(signal.SIGINT, 20.0)
+
+
+#: the vehicles of the shared end-to-end run: name -> ``rfm vehicle`` arguments. Two heliocentric
+#: vehicles on the paper's orbit (plain float32 and intermediate frame, differently rotated
+#: navigation frames) and one Earth orbiter in an intermediate frame under the Kepler-moving Earth.
+E2E_VEHICLES = {
+    "helio-plain": ["--preset", "helio", "--frames", "plain", "--nav-rotation", "20", "--nav-tilt", "10"],
+    "helio-if": ["--preset", "helio", "--frames", "intermediate", "--nav-rotation", "-35", "--M", "90"],
+    "earth-sat": ["--preset", "earth", "--frames", "intermediate"],
+}
+#: a vehicle nobody was told about: under Mars, in an intermediate frame, with a fresh name
+PROBE_ARGS = ["--preset", "helio", "--parent", "mars", "--a", "0.05", "--e", "0.1", "--mu", "3.2e-7",
+              "--duration", "200", "--dt", "0.0078125", "--frames", "intermediate"]
+
+
+class SystemRun:
+    """What one run of the whole system left: processes (ended), their exit codes, the tap's
+    messages, the monitor's and display's summaries and the recording, and the server (still
+    running, for independent checks)."""
+
+    def __init__(self, tmp: Path) -> None:
+        self.tmp = tmp
+        self.codes: dict[str, int] = {}
+        self.texts: dict[str, str] = {}
+        self.mon_json = tmp / "mon.json"
+        self.disp_json = tmp / "disp.json"
+        self.rrd = tmp / "run.rrd"
+        self.probe = ""
+        self.frames_before: list[str] = []
+        self.argv: dict[str, list[str]] = {}
+        self.server: ServerProcess | None = None
+        self.tap: Any = None
+
+    def check_exit(self, *names: str) -> None:
+        for n in names:
+            assert self.codes.get(n) == 0, f"{n} exited with {self.codes.get(n)}:\n{self.texts.get(n, '')[-3000:]}"
+
+
+@pytest.fixture(scope="session")
+def system_run(tmp_path_factory: pytest.TempPathFactory) -> Iterator[SystemRun]:
+    """One run of server, error monitor, display and four vehicles as separate processes over
+    loopback (about 8 s wall), shared by the end-to-end and discovery tests. The monitor and
+    the display start before any vehicle exists, with no vehicle or frame name given; a tap
+    subscribes to the same states and errors."""
+    import uuid
+
+    import zenoh
+
+    from _wait import Tap
+    from clients import connect
+
+    run = SystemRun(tmp_path_factory.mktemp("system-run"))
+    tmp = run.tmp
+    srv = run.server = start_server("--snapshot", str(tmp / "snap.msgpack"), log_path=tmp / "server.log")
+    children: list[Child] = []
+
+    def start(name: str, *args: str) -> Child:
+        run.argv[name] = list(args)
+        p = Child(name, [sys.executable, "-m", "clients.programs.cli", *args], tmp / f"{name}.log")
+        children.append(p)
+        return p
+
+    session = zenoh.open(zenoh_client_config(srv.port))
+    try:
+        run.tap = Tap(session)
+        run.probe = f"probe-{uuid.uuid4().hex[:6]}"
+        with connect(srv.endpoint, client_id="system-run-before") as c:
+            run.frames_before = c.list_frames()
+        ep = ["--endpoint", srv.endpoint]
+        n_veh = str(len(E2E_VEHICLES) + 1)
+        mon = start("monitor", "monitor", *ep, "--exit-when-done", n_veh, "--summary", str(run.mon_json),
+                    "--table-every", "0")
+        disp = start("display", "display", *ep, "--exit-when-done", n_veh, "--save", str(run.rrd), "--view",
+                     "helio=sun:AU", "--view", "earth=earth:km:50000", "--summary", str(run.disp_json))
+        mon.wait_line("[monitor] ready", 60)
+        disp.wait_line("[display] ready", 60)
+        vehicles = [start(n, "vehicle", "--name", n, *ep, *a, "--wall-duration", "3", "--rate", "15", "--quiet")
+                    for n, a in [*E2E_VEHICLES.items(), (run.probe, PROBE_ARGS)]]
+        for p in [*vehicles, mon, disp]:
+            try:
+                run.codes[p.name] = p.wait(120)
+            except TimeoutError:
+                run.codes[p.name] = p.stop(signal.SIGINT, 20.0)
+            run.texts[p.name] = p.text()
+        run.tap.close()
+        yield run
+    finally:
+        for p in reversed(children):
+            p.stop(signal.SIGINT, 20.0)
+        session.close()
+        srv.kill()

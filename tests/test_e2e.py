@@ -1,11 +1,10 @@
 """End to end: server, vehicles, monitor and display as separate processes over loopback.
 
-One short scenario (about 8 s wall): two heliocentric vehicles on the paper's orbit, one plain
-float32 and one in an intermediate frame, in differently rotated navigation frames, and one
-Earth-orbiting vehicle in an intermediate frame under the Kepler-moving Earth. The test
-listens to the same zenoh traffic (states and errors) and checks the monitor's errors, the
-display's recording, and every exit code. Processes come from the ``procs`` fixture
-(``tests/conftest.py``, :class:`clients.processes.Child`).
+The run is ``system_run`` (``tests/conftest.py``, shared with ``test_discovery.py``): two
+heliocentric vehicles on the paper's orbit, one plain float32 and one in an intermediate frame,
+in differently rotated navigation frames, and one Earth-orbiting vehicle in an intermediate
+frame under the Kepler-moving Earth. The test listens to the same zenoh traffic (states and
+errors) and checks the monitor's errors, the display's recording, and every exit code.
 """
 
 from __future__ import annotations
@@ -13,49 +12,14 @@ from __future__ import annotations
 import json
 import signal
 import sys
-import threading
 from pathlib import Path
-from typing import Any, Callable
+from typing import Any
 
 import numpy as np
 import pytest
 
-from clients.processes import REPO, Child
-from rfm_server.protocol import codec
-
-
-class Tap:
-    """The test's own subscriber to states and errors (to compare with what others did);
-    :meth:`wait` wakes on every message."""
-
-    def __init__(self, session: Any, prefix: str = "rfm") -> None:
-        self.states: dict[str, list[dict[str, Any]]] = {}
-        self.errors: dict[str, list[dict[str, Any]]] = {}
-        self.lock = threading.Condition()
-        self.subs = [session.declare_subscriber(f"{prefix}/state/*", self._state),
-                     session.declare_subscriber(f"{prefix}/error/*", self._error)]
-
-    def _state(self, s: Any) -> None:
-        m = codec.decode(s.payload.to_bytes(), "vehicle_state")
-        with self.lock:
-            self.states.setdefault(m["vehicle"], []).append(m)
-            self.lock.notify_all()
-
-    def _error(self, s: Any) -> None:
-        m = codec.decode(s.payload.to_bytes(), "vehicle_error")
-        with self.lock:
-            self.errors.setdefault(m["vehicle"], []).append(m)
-            self.lock.notify_all()
-
-    def wait(self, predicate: Callable[["Tap"], Any], timeout_s: float, what: str) -> None:
-        """Return once ``predicate(tap)`` holds (checked on every message received)."""
-        with self.lock:
-            if not self.lock.wait_for(lambda: predicate(self), timeout_s):
-                raise AssertionError(f"timed out after {timeout_s} s waiting for {what}")
-
-    def close(self) -> None:
-        for s in self.subs:
-            s.undeclare()
+from clients.processes import Child
+from tests.conftest import E2E_VEHICLES
 
 
 def read_rrd(path: Path) -> dict[str, list[Any]]:
@@ -86,38 +50,18 @@ def rrd_points(batches: list[Any]) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
     return np.asarray(seqs)[order], np.asarray(ts)[order], np.asarray(ps, dtype=np.float64)[order]
 
 
-VEHICLES = {
-    "helio-plain": ["--preset", "helio", "--frames", "plain", "--nav-rotation", "20", "--nav-tilt", "10"],
-    "helio-if": ["--preset", "helio", "--frames", "intermediate", "--nav-rotation", "-35", "--M", "90"],
-    "earth-sat": ["--preset", "earth", "--frames", "intermediate"],
-}
-
-
-def test_distributed_simulation_end_to_end(server_factory, session_factory, procs, tmp_path):
+def test_distributed_simulation_end_to_end(system_run):
+    """The monitor's errors, the display's recording and every exit code of the shared run
+    (``system_run`` in ``tests/conftest.py``), checked against the tap and the server."""
     from clients.client import connect
     from clients.programs.monitor import truth_state
 
-    srv = server_factory("--snapshot", str(tmp_path / "snap.msgpack"))
-    ep = ["--endpoint", srv.endpoint]
-    tap = Tap(session_factory(srv.port))
-    rrd = tmp_path / "e2e.rrd"
-    mon = procs("monitor", "monitor", *ep, "--exit-when-done", "3", "--summary", str(tmp_path / "mon.json"),
-                "--table-every", "0")
-    disp = procs("display", "display", *ep, "--exit-when-done", "3", "--save", str(rrd), "--view", "helio=sun:AU",
-                 "--view", "earth=earth:km:50000", "--summary", str(tmp_path / "disp.json"))
-    mon.wait_line("[monitor] ready", 60)
-    disp.wait_line("[display] ready", 60)
-    vehicles = {n: procs(n, "vehicle", "--name", n, *ep, *a, "--wall-duration", "4", "--rate", "15", "--quiet")
-                for n, a in VEHICLES.items()}
-    for n, v in vehicles.items():
-        assert v.wait(90) == 0, v.text()
-    assert mon.wait(90) == 0, mon.text()
-    assert disp.wait(120) == 0, disp.text()
-    tap.close()
+    run, tap, srv = system_run, system_run.tap, system_run.server
+    run.check_exit(*E2E_VEHICLES, "monitor", "display")
 
-    summary = json.loads((tmp_path / "mon.json").read_text())["vehicles"]
-    assert set(summary) == set(VEHICLES)
-    for n in VEHICLES:
+    summary = json.loads(run.mon_json.read_text())["vehicles"]
+    assert set(summary) == set(E2E_VEHICLES) | {run.probe}
+    for n in E2E_VEHICLES:
         states = tap.states[n]
         assert states[-1]["done"] and len(states) == states[-1]["seq"] + 1, f"{n}: states lost"
         s = summary[n]
@@ -135,7 +79,7 @@ def test_distributed_simulation_end_to_end(server_factory, session_factory, proc
 
     # independent check of the monitor: transform a few published states ourselves
     with connect(srv.endpoint, client_id="e2e-checker") as c:
-        for n in VEHICLES:
+        for n in E2E_VEHICLES:
             st = tap.states[n]
             for m in (st[1], st[len(st) // 2], st[-1]):
                 got = c.transform(m["initial"]["frame"], m["frame"], m["t"], m["position"] + m["velocity"])
@@ -145,8 +89,8 @@ def test_distributed_simulation_end_to_end(server_factory, session_factory, proc
                 assert err == pytest.approx(mine["position_error"], rel=1e-6, abs=1e-12)
 
         # the recording: entities, one Points3D row per state, positions = the states in the sun frame
-        ent = read_rrd(rrd)
-        for n in VEHICLES:
+        ent = read_rrd(run.rrd)
+        for n in E2E_VEHICLES:
             assert f"/helio/vehicles/{n}/trajectory" in ent
             assert f"/errors/position/{n}" in ent and f"/helio/frames/{n}.nav" in ent
             seqs, ts, ps = rrd_points(ent[f"/helio/vehicles/{n}/position"])

@@ -7,7 +7,7 @@ import json
 
 import pytest
 
-from test_e2e import Tap
+from _wait import Tap
 
 
 @pytest.mark.slow
