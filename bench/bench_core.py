@@ -1,11 +1,11 @@
-"""Benchmark of the RFM core (issue 2): cached lookups, depth sweep, batch transforms.
+"""Benchmark of the RFM core: cached lookups, depth sweep, batch transforms.
 
 Not a test. Run from the repository root::
 
     python bench/bench_core.py            # full run (about 2 minutes, 2 GB for pytransform3d at 10,000 frames)
     python bench/bench_core.py --quick    # small sizes, seconds
 
-Prints markdown tables (recorded in docs/BENCHMARKS.md, section "Core (issue 2)").
+Prints markdown tables (recorded in docs/BENCHMARKS.md, section "Core: lookups, depth, batches").
 
 1. **Single cached lookup + apply**: one state through ``FrameTree.transform_states`` on random
    static trees of 10, 1,000 and 10,000 frames, side by side with pytransform3d's

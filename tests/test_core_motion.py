@@ -1,5 +1,5 @@
 """Motion models in isolation: sampled (Hermite, slerp, window), uniform, fixed, Kepler,
-composed, and their dict forms (issue 2)."""
+composed, and their dict forms."""
 
 from __future__ import annotations
 

@@ -1,4 +1,4 @@
-"""Property tests of the frame tree on seeded random trees (issue 2, "How it is checked").
+"""Property tests of the frame tree on seeded random trees.
 
 Trees of up to 1,000 frames and depth 20 mix the four public motion models (fixed, uniform,
 sampled, Kepler) and the length units m / km / AU and time units s / TU. Properties:
@@ -382,8 +382,8 @@ def test_batch_equals_row_by_row(big_tree):
     max_depth=st.integers(1, 20),
     t=st.sampled_from(QUERY_TIMES_S),
 )
-# regression: inverting the composed target->shared chain lost 5e-10 relative in velocities
-# (omega x r of a rotating link cancelled against a Kepler orbit of 1.7e11 m below it)
+# pinned: inverting the composed target->shared chain would lose 5e-10 relative in velocities
+# (omega x r of a rotating link cancelling against a Kepler orbit of 1.7e11 m below it)
 @example(seed=8, n_frames=6, max_depth=2, t=0.0)
 def test_hypothesis_small_trees_round_trip_and_path(seed, n_frames, max_depth, t):
     tree, parents = random_tree(seed, n_frames, max_depth)

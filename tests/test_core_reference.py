@@ -1,4 +1,4 @@
-"""Reference data from outside authorities (issue 2, "How it is checked").
+"""Reference data from outside authorities.
 
 Provenance of each reference:
 

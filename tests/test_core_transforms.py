@@ -1,4 +1,4 @@
-"""StateTransform algebra and application (issue 2): orders 1-3, inverse, composition,
+"""StateTransform algebra and application: orders 1-3, inverse, composition,
 the omega x r terms, unit scales, shapes and dtypes."""
 
 from __future__ import annotations

@@ -1,5 +1,5 @@
 """The frame tree: enumerated shapes x query times x frame pairs, error cases, path cache
-invalidation, re-parenting and re-rooting (issue 2, "How it is checked").
+invalidation, re-parenting and re-rooting.
 
 Every transform is checked against an independent oracle: the 6x6 state matrices of the
 definitions, built here from the motion states (``Motion.state``) with the unit factors written
@@ -611,8 +611,8 @@ def test_composed_static_paths_follow_topology_and_time_varying_paths_are_not_ca
 
 @pytest.mark.parametrize("warm", [True, False])
 def test_redefine_units_rescales_cached_static_links(warm):
-    """Regression: a static link cached before a change of units kept the old unit factors
-    (its own and its children's), so the frame did not move to where its new units put it."""
+    """A static link cached before a change of units is recomputed with the new unit factors
+    (its own and its children's): the frame moves to where its new units put it."""
     tree = FrameTree("w")
     tree.add("b", "w", FixedMotion([1.0, 0, 0]))
     tree.add("c", "b", FixedMotion([1.0, 0, 0]))

@@ -599,9 +599,9 @@ class _Edge:
 class ComposedMotion(Motion):
     """Motion of a frame given by a chain of captured edges (applied first to last).
 
-    Used by :meth:`FrameTree.reparent`: the frame's old motion, followed by the path from its
-    old parent to its new one, captured as motion objects so that later changes of topology
-    cannot break it. ``t`` is in the new parent's time unit; ``to_tree`` converts it back to
+    Used by :meth:`FrameTree.reparent`: the frame's own motion (always the first edge, so a
+    sampled frame keeps taking samples), followed by the path from its original parent to its
+    current one, captured as motion objects so that later changes of topology cannot break it. ``t`` is in the new parent's time unit; ``to_tree`` converts it back to
     the tree time the captured edges expect.
     """
 

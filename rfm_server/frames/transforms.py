@@ -1,6 +1,8 @@
 """State transforms between two frames at one instant.
 
-A :class:`StateTransform` named ``T_a2b`` maps kinematic states given in frame ``a`` into frame
+**Direction** (stated here once for the whole core): ``FrameTree.transform(target, source, t)``
+returns ``T_source2target``, which maps coordinates given in ``source`` into ``target``. A
+:class:`StateTransform` named ``T_a2b`` maps kinematic states given in frame ``a`` into frame
 ``b``. It is the affine map ``y = M @ x + c`` on stacked (position, velocity[, acceleration])
 vectors, with ``M`` block lower triangular (``docs/design.md`` section 3)::
 
@@ -35,13 +37,27 @@ def _inv_scaled_rotation(d: np.ndarray) -> np.ndarray:
 
 
 class StateTransform:
-    """Affine map of kinematic states from a source frame to a target frame.
+    """Affine map ``T_a2b`` of kinematic states from a source frame ``a`` to a target frame ``b``.
+
+    Parameters
+    ----------
+    matrix : ndarray, shape (3*order, 3*order)
+        ``M``, block lower triangular (module docstring); not copied.
+    offset : ndarray, shape (3*order,)
+        ``c``: the source origin's position (+ velocity (+ acceleration)) in the target frame,
+        target units; not copied. Its length sets ``order``.
 
     Attributes
     ----------
     matrix : ndarray, shape (3*order, 3*order)
     offset : ndarray, shape (3*order,)
-    order : int, 1, 2 or 3
+    order : int
+        1, 2 or 3 kinematic levels.
+
+    Notes
+    -----
+    A transform that :meth:`FrameTree.transform` returns from its cache of static paths has
+    read-only arrays; build a new one (or copy the arrays) to change it.
     """
 
     __slots__ = ("matrix", "offset", "order")
@@ -54,6 +70,7 @@ class StateTransform:
     # ------------------------------------------------------------------ construction
     @classmethod
     def identity(cls, order: int = 2) -> "StateTransform":
+        """``T_a2a``: the identity of ``order`` 1, 2 or 3 (``matrix`` shape (3*order, 3*order))."""
         return cls(np.eye(3 * order), np.zeros(3 * order))
 
     @classmethod
@@ -70,12 +87,27 @@ class StateTransform:
         sa: float = 1.0,
         order: int = 2,
     ) -> "StateTransform":
-        """Child->parent transform of a frame whose state relative to its parent is given.
+        """``T_child2parent`` of a frame whose state relative to its parent is given.
 
-        ``R`` child->parent rotation; ``p, v, a`` the child origin's position, velocity and
-        acceleration; ``omega, alpha`` its angular velocity and acceleration, all in parent
-        axes and parent units. ``sx, sv, sa`` convert child length, velocity and acceleration
-        units into the parent's.
+        Parameters
+        ----------
+        R : ndarray, shape (3, 3)
+            ``R_child2parent``: rotates child coordinates into parent axes.
+        p, v, a : ndarray, shape (3,)
+            The child origin's position, velocity and acceleration in parent axes and units
+            (``a`` is read only for ``order`` 3, ``v`` for ``order`` >= 2).
+        omega, alpha : ndarray, shape (3,)
+            The child's angular velocity (rad per parent time unit) and angular acceleration
+            (rad per parent time unit squared), parent axes.
+        sx, sv, sa : float
+            Parent length, velocity and acceleration units per child unit (1.0: same units).
+        order : int
+            1, 2 or 3 kinematic levels.
+
+        Returns
+        -------
+        StateTransform
+            ``T_child2parent``, ``matrix`` shape (3*order, 3*order).
         """
         # a unit factor of 1.0 skips its (exact) multiplication: fewer small numpy calls
         n = 3 * order
@@ -102,7 +134,23 @@ class StateTransform:
 
     # ------------------------------------------------------------------ algebra
     def __matmul__(self, other: "StateTransform") -> "StateTransform":
-        """``self @ other``: apply ``other`` first. Orders must match."""
+        """Composition ``T_a2c = T_b2c @ T_a2b`` (``self`` is ``T_b2c``, ``other`` ``T_a2b``).
+
+        Parameters
+        ----------
+        other : StateTransform
+            ``T_a2b``, of the same order.
+
+        Returns
+        -------
+        StateTransform
+            ``T_a2c``: ``other`` applied first.
+
+        Raises
+        ------
+        InvalidDefinitionError
+            If the orders differ.
+        """
         if self.order != other.order:
             raise errors.InvalidDefinitionError(
                 f"cannot compose transforms of order {self.order} and {other.order}; truncate the higher one"
@@ -120,7 +168,14 @@ class StateTransform:
         return StateTransform(_dot(m, other.matrix), _dot(m, other.offset) + self.offset)
 
     def inverse(self) -> "StateTransform":
-        """The inverse map, computed block by block (diagonal blocks are scaled rotations)."""
+        """``T_b2a`` of this ``T_a2b``, computed block by block (the diagonal blocks are scaled
+        rotations, inverted by transposition), more accurate than a general matrix inverse.
+
+        Returns
+        -------
+        StateTransform
+            The inverse map, same order.
+        """
         L = self.matrix
         k = self.order
         B = np.zeros_like(L)
@@ -139,16 +194,44 @@ class StateTransform:
         return StateTransform(B, -(B @ self.offset))
 
     def truncated(self, order: int) -> "StateTransform":
-        """The same map keeping only the first ``order`` kinematic levels."""
+        """The same map keeping only the first ``order`` kinematic levels.
+
+        Parameters
+        ----------
+        order : int
+            1 to ``self.order``.
+
+        Returns
+        -------
+        StateTransform
+            Views of this transform's arrays (``matrix`` shape (3*order, 3*order)).
+        """
         n = 3 * order
         return StateTransform(self.matrix[:n, :n], self.offset[:n])
 
     # ------------------------------------------------------------------ application
     def apply(self, states, keep_dtype: bool = False) -> np.ndarray:
-        """Transform states of shape (3,), (6,), (9,) or (N, 3|6|9) from source to target.
+        """Express states given in the source frame in the target frame: ``y = M @ x + c``.
 
-        The state width selects positions only, position + velocity, or + acceleration;
-        it must not exceed ``3 * order``. float64 out unless ``keep_dtype``.
+        Parameters
+        ----------
+        states : array_like, shape (3,), (6,), (9,), (n, 3), (n, 6) or (n, 9)
+            Positions (source length unit), + velocities, + accelerations (source units). The
+            width must not exceed ``3 * order``.
+        keep_dtype : bool
+            Return the input's dtype (e.g. float32) instead of float64; the arithmetic is
+            float64 either way.
+
+        Returns
+        -------
+        ndarray, same shape as ``states``
+            The states in the target frame and its units.
+
+        Raises
+        ------
+        InvalidDefinitionError
+            For values that are not numbers, a shape not listed above, or a width beyond the
+            transform's order (``field`` ``"states"``).
         """
         try:
             x = np.asarray(states)
@@ -172,7 +255,7 @@ class StateTransform:
         if x.ndim == 2 and x.shape[0] > _CHUNK_ROWS:
             # in blocks small enough that OpenBLAS stays on one thread: its threaded GEMM on a
             # tall (N, 6) x (6, 6) product is up to 50x slower when the other cores are busy
-            # (docs/BENCHMARKS.md, "Core (issue 2)"); single-threaded it costs ~10%
+            # (docs/BENCHMARKS.md, core section); single-threaded it costs ~10%
             out = np.empty(x.shape, dtype=np.float64)
             mt = m.T
             for s in range(0, x.shape[0], _CHUNK_ROWS):
@@ -187,7 +270,13 @@ class StateTransform:
         return out
 
     def as_matrix4(self) -> np.ndarray:
-        """Homogeneous 4x4 matrix of the position part (paper eqs. 3-5)."""
+        """Homogeneous matrix of the position part (paper eqs. 3-5).
+
+        Returns
+        -------
+        ndarray, shape (4, 4)
+            ``H_a2b`` with ``H[:3, :3] = sx R`` and ``H[:3, 3]`` the source origin in the target.
+        """
         h = np.eye(4)
         h[0:3, 0:3] = self.matrix[0:3, 0:3]
         h[0:3, 3] = self.offset[0:3]
@@ -195,19 +284,19 @@ class StateTransform:
 
     @property
     def rotation(self) -> np.ndarray:
-        """Source->target rotation (3, 3), unit scale removed."""
+        """``R_a2b``, shape (3, 3): the source->target rotation, unit scale removed."""
         d = self.matrix[0:3, 0:3]
         return d / np.sqrt(float(np.einsum("ij,ij->", d, d)) / 3.0)
 
     @property
     def scale(self) -> float:
-        """Length scale source unit -> target unit."""
+        """Target length units per source length unit (1.0 for the same units)."""
         d = self.matrix[0:3, 0:3]
         return float(np.sqrt(np.einsum("ij,ij->", d, d) / 3.0))
 
     @property
     def translation(self) -> np.ndarray:
-        """Position of the source origin in the target frame (target units)."""
+        """Position of the source origin in the target frame, shape (3,), target length unit."""
         return self.offset[0:3]
 
     def __repr__(self) -> str:

@@ -188,6 +188,13 @@ class FrameTree:
             return False
 
     def frame(self, name: str) -> Frame:
+        """The :class:`Frame` called ``name``.
+
+        Raises
+        ------
+        UnknownFrameError
+            If there is none; the message counts the frames and names the global frame.
+        """
         try:
             return self._frames[name]
         except (KeyError, TypeError):
@@ -213,6 +220,7 @@ class FrameTree:
             return out
 
     def children(self, name: str) -> list[str]:
+        """Names of the frames defined relative to ``name``, sorted."""
         return sorted(self.frame(name).children)
 
     def depth(self, name: str) -> int:
@@ -232,8 +240,39 @@ class FrameTree:
     ) -> Frame:
         """Register a new frame defined relative to ``parent``.
 
-        Units default to the parent's. Refuses a duplicate or unsafe name, an unknown parent,
-        self-parenting, a motion that is not a :class:`Motion`, and unknown units.
+        Parameters
+        ----------
+        name : str
+            The new frame's name (:mod:`~rfm_server.frames.names` rule).
+        parent : str
+            Its definition frame, already in the tree.
+        motion : Motion
+            Its motion relative to ``parent``, in the parent's axes and units.
+        length_unit, time_unit : str, optional
+            Units of coordinates expressed in the new frame; default the parent's.
+        owner : str, optional
+            The client that may update or remove it.
+        metadata : dict, optional
+            Free-form attributes, copied.
+
+        Returns
+        -------
+        Frame
+            The new frame (a leaf: no cached path changes).
+
+        Raises
+        ------
+        InvalidNameError
+            For a name that breaks the rule.
+        DuplicateFrameError
+            If ``name`` is taken.
+        CycleError
+            If ``parent`` is ``name``.
+        UnknownFrameError
+            For an unknown ``parent``.
+        InvalidDefinitionError
+            For a ``motion`` that is not a :class:`Motion`, unknown units or metadata that is
+            not a mapping (``field`` names which).
         """
         with self._lock:
             validate_frame_name(name, "name")
@@ -275,7 +314,15 @@ class FrameTree:
             f._static = {}
 
     def update_motion(self, name: str, motion: _Motion) -> None:
-        """Replace a frame's motion, same parent: a motion update, the path cache stays."""
+        """Replace a frame's motion, same parent: a motion update, the path cache stays.
+
+        Raises
+        ------
+        UnknownFrameError
+            For an unknown ``name``.
+        InvalidDefinitionError
+            For the root of the definitions, or a ``motion`` that is not a :class:`Motion`.
+        """
         with self._lock:
             f = self._definable(name)
             if not isinstance(motion, _Motion):
@@ -283,12 +330,39 @@ class FrameTree:
             self._set_motion(f, motion)
 
     def add_samples(self, name: str, t, position, velocity=None, orientation=None, angular_velocity=None) -> int:
-        """Append samples to a sampled frame (times in its parent's time unit).
+        """Append samples to a sampled frame.
 
-        A sampled frame that was re-parented keeps taking samples: they stay expressed relative
-        to the definition frame its owner sampled it in (the first link of its
-        :class:`ComposedMotion`), so an owner that never heard of the re-parenting goes on
-        publishing as before.
+        A sampled frame that was re-parented (any number of times) keeps taking samples: they
+        stay expressed relative to the definition frame its owner sampled it in (the first
+        link of its :class:`ComposedMotion`), so an owner that never heard of the re-parenting
+        goes on publishing as before.
+
+        Parameters
+        ----------
+        name : str
+            A frame whose motion is a :class:`SampledMotion` (possibly re-parented).
+        t : array_like, shape (n,)
+            Sample times, strictly increasing and after the last sample held, in the time unit
+            of the frame the samples are relative to.
+        position : array_like, shape (n, 3)
+            The frame origin's positions, that frame's axes and length unit.
+        velocity, angular_velocity : array_like, shape (n, 3), optional
+            Velocities and angular velocities (rad per time unit); zeros if not given.
+        orientation : array_like, shape (n, 4), optional
+            Unit quaternions ``q_self2parent``; identity if not given.
+
+        Returns
+        -------
+        int
+            The number of samples held after the append.
+
+        Raises
+        ------
+        UnknownFrameError
+            For an unknown ``name``.
+        InvalidDefinitionError
+            For a frame that is not sampled, or samples refused by
+            :meth:`SampledMotion.add_samples` (none of them is kept).
         """
         with self._lock:
             f = self._definable(name)
@@ -309,7 +383,33 @@ class FrameTree:
         length_unit: str | None = None,
         time_unit: str | None = None,
     ) -> None:
-        """Change a frame's definition. A new parent or new units change the topology."""
+        """Change a frame's definition in place: its motion, its parent, its units.
+
+        A new parent or new units change the topology (the path cache is cleared); a new motion
+        alone is a motion update. The frame moves in space to where the new definition puts it
+        (compare :meth:`reparent`, which keeps it where it is).
+
+        Parameters
+        ----------
+        name : str
+            The frame to change.
+        motion : Motion, optional
+            Its new motion, relative to the new parent; required with a new parent.
+        parent : str, optional
+            Its new definition frame.
+        length_unit, time_unit : str, optional
+            New units of coordinates in the frame (its children's unit factors follow).
+
+        Raises
+        ------
+        UnknownFrameError
+            For an unknown ``name`` or ``parent``.
+        CycleError
+            If ``parent`` is the frame or defined below it.
+        InvalidDefinitionError
+            For the root of the definitions, a new parent without a motion, a ``motion`` that is
+            not a :class:`Motion`, or unknown units.
+        """
         with self._lock:
             f = self._definable(name)
             new_parent = f.parent if parent is None else parent
@@ -344,9 +444,24 @@ class FrameTree:
     def reparent(self, name: str, new_parent: str) -> None:
         """Define ``name`` relative to ``new_parent`` keeping its motion in space unchanged.
 
-        Its parameters are re-expressed: the new motion is the old one followed by the path from
-        the old parent to the new one (a :class:`ComposedMotion`, or a :class:`FixedMotion` when
-        every link involved is static).
+        The new motion is the old one followed by the path from the old parent to the new one,
+        captured as it is now (a :class:`ComposedMotion`; a :class:`FixedMotion` when every link
+        involved is static). The chain stays flat over repeated re-parentings, a link followed
+        by its inverse cancels, and re-parenting back to the original definition frame restores
+        the original motion object. Clears the path cache.
+
+        Parameters
+        ----------
+        name : str
+            The frame to move in the tree (not in space).
+        new_parent : str
+            Its new definition frame; the same parent is a no-op.
+
+        Raises
+        ------
+        FrameError
+            The errors of :meth:`redefine` with a new parent: :class:`UnknownFrameError`,
+            :class:`CycleError`, :class:`InvalidDefinitionError` for the root of the definitions.
         """
         with self._lock:
             f = self._definable(name)
@@ -381,8 +496,25 @@ class FrameTree:
     def remove(self, name: str, recursive: bool = False) -> list[str]:
         """Remove a frame (and, with ``recursive``, every frame defined below it).
 
-        Refuses the root of the definitions, the global frame, and a frame with children
-        unless ``recursive``. Returns the names removed.
+        Parameters
+        ----------
+        name : str
+            The frame to remove.
+        recursive : bool
+            Also remove the frames defined below it.
+
+        Returns
+        -------
+        list of str
+            The names removed, parents first.
+
+        Raises
+        ------
+        UnknownFrameError
+            For an unknown ``name``.
+        InvalidDefinitionError
+            For the root of the definitions, a frame with children without ``recursive``, or a
+            subtree holding the global frame.
         """
         with self._lock:
             f = self._definable(name)
@@ -404,7 +536,15 @@ class FrameTree:
             return doomed
 
     def set_global(self, name: str) -> None:
-        """Make ``name`` the global frame (the top of the tree); nothing moves in space."""
+        """Make ``name`` the global frame (the top of the tree for depths); nothing moves in space.
+
+        Re-orients the links and clears the path cache; no definition changes.
+
+        Raises
+        ------
+        UnknownFrameError
+            For an unknown ``name``.
+        """
         with self._lock:
             self.frame(name)
             if name == self.global_frame:
@@ -413,6 +553,7 @@ class FrameTree:
             self._topology_changed()
 
     def set_stale(self, name: str, stale: bool = True) -> None:
+        """Mark a frame stale (its owner is gone) or fresh again; :class:`UnknownFrameError` if unknown."""
         self.frame(name).stale = bool(stale)
 
     def _set_motion(self, f: Frame, motion: _Motion) -> None:
@@ -515,20 +656,68 @@ class FrameTree:
             return entry
 
     def path(self, target: str, source: str) -> list[str]:
-        """Frame names from ``source`` up to the shared node and down to ``target``."""
+        """The transformation path between two frames.
+
+        Parameters
+        ----------
+        target, source : str
+            Frame names, in the order of :meth:`transform`.
+
+        Returns
+        -------
+        list of str
+            Names from ``source`` up to the shared node and down to ``target``, both included.
+
+        Raises
+        ------
+        UnknownFrameError
+            For an unknown name (``field`` ``"target"`` or ``"source"``).
+        NotConnectedError
+            If no path links them.
+        """
         up_a, up_b, shared = self._steps(target, source)
         return [f.name for f in up_a] + [shared] + [f.name for f in reversed(up_b)]
 
     def shared_node(self, target: str, source: str) -> str:
+        """The name of the frame where the path from ``source`` to ``target`` turns from climbing
+        to descending (their deepest common ancestor towards the global frame); errors as
+        :meth:`path`."""
         return self._steps(target, source)[2]
 
     def path_frames(self, target: str, source: str) -> list[Frame]:
+        """The :class:`Frame` objects of :meth:`path`, in the same order; errors as :meth:`path`."""
         up_a, up_b, shared = self._steps(target, source)
         return list(up_a) + [self._frames[shared]] + list(reversed(up_b))
 
     # ------------------------------------------------------------------ transforms
     def transform(self, target: str, source: str, t: float, order: int = 2) -> _StateTransform:
-        """``T_source2target`` at time ``t`` (tree time unit), of kinematic ``order`` 1, 2 or 3."""
+        """``T_source2target`` at one instant (direction: :mod:`~rfm_server.frames.transforms`).
+
+        Parameters
+        ----------
+        target, source : str
+            Frame names.
+        t : float
+            Time, float64, in the tree's time unit (:attr:`time_unit`, the root's).
+        order : int
+            Kinematic levels: 1 (positions), 2 (+ velocities) or 3 (+ accelerations).
+
+        Returns
+        -------
+        StateTransform
+            ``T_source2target``, ``matrix`` shape (3*order, 3*order), from source units to
+            target units. A path of static links is composed once and cached: that transform
+            has read-only arrays and is shared by later callers.
+
+        Raises
+        ------
+        UnknownFrameError, NotConnectedError
+            As :meth:`path`.
+        PastExtrapolationError, FutureExtrapolationError
+            If ``t`` is outside the window of a sampled frame on the path.
+        InvalidDefinitionError
+            For a ``t`` that is not a finite number (``field`` ``"t"``) or another ``order``.
+        """
         try:
             t = float(t)
             T = self._static_paths.get((target, source, order))
@@ -574,17 +763,41 @@ class FrameTree:
     def transform_states(self, target: str, source: str, t: float, states, keep_dtype: bool = False) -> np.ndarray:
         """Express ``states`` given in ``source`` in ``target`` at time ``t``.
 
-        ``states``: shape (3,), (6,), (9,) or (N, 3|6|9): positions, + velocities, + accelerations.
+        Parameters
+        ----------
+        target, source : str
+            Frame names.
+        t : float
+            Time in the tree's time unit.
+        states : array_like, shape (3,), (6,), (9,), (n, 3), (n, 6) or (n, 9)
+            Positions (+ velocities (+ accelerations)) in ``source`` axes and units; the width
+            selects the order of the transform.
+        keep_dtype : bool
+            Return the input's dtype instead of float64.
+
+        Returns
+        -------
+        ndarray, same shape as ``states``
+            The states in ``target`` axes and units.
+
+        Raises
+        ------
+        FrameError
+            As :meth:`transform`, and :class:`InvalidDefinitionError` for states that are not
+            numbers of one of the shapes above (``field`` ``"states"``).
         """
         try:
-            width = np.shape(states)[-1] if np.ndim(states) else 0
-        except ValueError:  # a ragged list: StateTransform.apply says what is wrong
-            width = 0
+            x = np.asarray(states)
+        except (TypeError, ValueError):  # a ragged list: StateTransform.apply says what is wrong
+            x, width = states, 0
+        else:
+            width = x.shape[-1] if x.ndim else 0
         order = width // 3 if width in (3, 6, 9) else 2
-        return self.transform(target, source, t, order).apply(states, keep_dtype=keep_dtype)
+        return self.transform(target, source, t, order).apply(x, keep_dtype=keep_dtype)
 
     def matrix4(self, target: str, source: str, t: float) -> np.ndarray:
-        """Homogeneous 4x4 ``T_source2target`` for positions."""
+        """``H_source2target``, shape (4, 4): the homogeneous matrix of the position part of
+        :meth:`transform` (order 1); errors as :meth:`transform`."""
         return self.transform(target, source, t, order=1).as_matrix4()
 
     # ------------------------------------------------------------------ serialisation
