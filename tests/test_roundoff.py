@@ -70,3 +70,60 @@ def test_terms_and_totals():
     vals = np.array([[1.0, 40.0], [3.0, 0.5]])
     np.testing.assert_array_equal(R.conventional_total(vals, 24),
                                   R.lsb_bound(vals[0], 24) + R.lsb_bound(vals[1], 24))
+
+
+# ---------------------------------------------------------------------------- the one bound, two users
+def test_roundoff_bound_in_an_intermediate_frame_by_hand():
+    """float32 (N = 24): levels 2**-3 and 2**-10, 1000 steps, frame position 40 (LSB 2**-18,
+    below the level: exact jumps, eq. 27 = 0); re-anchoring into 1.5 x 2**-3 (LSB 2**-26)."""
+    cp, cv = np.full(2, 2.0**-3), np.full(2, 2.0**-10)
+    kp, kv = np.array([4, 6]), np.array([2, 3])
+    pos, vel = R.roundoff_bound(24, 1000, crit_position=cp, crit_velocity=cv, jumps_position=kp,
+                                jumps_velocity=kv, frame_position=40.0, frame_velocity=0.2)
+    per_pos = 2.0**-26 * 1000 + 2.0**-26 * kv  # eq. 26 x k_dt + eq. 28 x k_V (the LSB of 0.1875 is 2**-26)
+    per_vel = np.full(2, 2.0**-33 * 1000)
+    assert pos == pytest.approx(np.linalg.norm(per_pos), rel=1e-15)
+    assert vel == pytest.approx(np.linalg.norm(per_vel), rel=1e-15)
+    # a frame parameter whose LSB is above the level: each jump loses that LSB (eq. 27)
+    pos_big, _ = R.roundoff_bound(24, 1000, crit_position=cp, crit_velocity=cv, jumps_position=kp,
+                                  jumps_velocity=kv, frame_position=2.0**30, frame_velocity=0.2)
+    assert pos_big == pytest.approx(np.linalg.norm(per_pos + 2.0**7 * kp), rel=1e-15)
+
+
+def test_roundoff_bound_without_an_intermediate_frame_is_eq11_summed():
+    lsb = np.array([[2.0**-20, 2.0**-21], [2.0**-19, 2.0**-22]])  # two runs, two elements
+    pos, vel = R.roundoff_bound(24, 500, mean_lsb_position=lsb, mean_lsb_velocity=lsb / 8)
+    assert pos.shape == (2,)
+    np.testing.assert_allclose(pos, np.linalg.norm(500 * lsb, axis=1), rtol=1e-15)
+    np.testing.assert_allclose(vel, pos / 8, rtol=1e-15)
+    with pytest.raises(ValueError, match="mean_lsb"):
+        R.roundoff_bound(24, 500)
+    with pytest.raises(ValueError, match="frame_position"):
+        R.roundoff_bound(24, 500, crit_position=1.0, crit_velocity=1.0)
+
+
+def _if_message(initial_position):
+    return {"dtype": "float32", "step": 1000, "position": [0.01, 0.02, 0.0], "velocity": [1e-4, 0.0, 0.0],
+            "initial": {"position": initial_position, "velocity": [0.0, 0.2, 0.0]},
+            "intermediate": {"name": "v/if0", "critical_position": [0.125] * 3, "critical_velocity": [2.0**-10] * 3,
+                             "jumps_position": [4, 6, 0], "jumps_velocity": [2, 3, 0]}}
+
+
+def test_monitor_and_study_use_the_same_bound():
+    """The monitor's bound of a vehicle's state and the study's estimate of a run are
+    roundoff_bound of the same numbers, including eq. 27 for a frame far from its origin."""
+    from clients.programs.monitor import roundoff_bounds
+    from rfm_server.precision.study import roundoff_estimate
+
+    for r0 in ([40.0, 0.0, 0.0], [2.0**30, 0.0, 0.0]):
+        got = roundoff_bounds(_if_message(r0))
+        want = R.roundoff_bound(24, 1000, crit_position=[0.125] * 3, crit_velocity=[2.0**-10] * 3,
+                                jumps_position=[4, 6, 0], jumps_velocity=[2, 3, 0], frame_position=max(r0),
+                                frame_velocity=0.2)
+        assert got == (float(want[0]), float(want[1]))
+    assert roundoff_bounds(_if_message([2.0**30, 0.0, 0.0]))[0] > 6 * 2.0**7  # the lost jump bits count (eq. 27)
+    rs = np.full((4, 1, 3), 2.0**30)
+    vs = np.full((4, 1, 3), 0.2)
+    est = roundoff_estimate("f32_if", 1000, 0.5, (rs, vs, vs), 0.125, 2.0**-10,
+                            np.array([[4, 6, 0]]), np.array([[2, 3, 0]]))
+    assert est[0][0] == pytest.approx(roundoff_bounds(_if_message([2.0**30, 0.0, 0.0]))[0], rel=1e-15)

@@ -1,26 +1,32 @@
-"""The quick study reproduces the paper's observations 1 and 2 on its own numbers."""
+"""The quick study reproduces the paper's observations 1 and 2 on its own numbers; the program
+writes its files and figures, and without numba or matplotlib says how to install them."""
 
 import json
 import os
+import subprocess
+import sys
+import textwrap
+from pathlib import Path
 
 import numpy as np
 import pytest
 
 from clients.programs import study
+from rfm_server.precision import study as core
 
 
 @pytest.fixture(scope="module")
 def quick(tmp_path_factory):
     out = tmp_path_factory.mktemp("study")
-    cfg = study.StudyConfig.quick(out=str(out), workers=2, sweep_e=[0.2583, 0.9],
-                                  metric_settings=["f32", "f32_if"])
-    res = study.run_study(cfg, progress=False)
+    cfg = core.StudyConfig.quick(out=str(out), workers=2, sweep_e=[0.2583, 0.9],
+                                 metric_settings=["f32", "f32_if"])
+    res = core.run_study(cfg)
     paths = study.write_outputs(res, cfg.out) + study.make_figures(res, cfg.out)
     return cfg, res, paths
 
 
 def _means(res, setting, key="err_exact_pos_mean", e=0.2583, units="canonical"):
-    rows = study._select(res["rows"], setting, e, units)
+    rows = core.select(res["rows"], setting, e, units)
     return np.array([r[key] for r in rows]), [r["n_steps"] for r in rows]
 
 
@@ -83,3 +89,80 @@ def test_cli_main_quick_smoke(tmp_path, capsys):
     out = capsys.readouterr().out
     assert "ratio_f32_over_f32_if" in out
     assert (tmp_path / "study.csv").exists()
+
+
+def test_numpy_backend_gives_the_same_study_numbers():
+    """The pure study on the numpy path (no numba) reproduces the compiled kernels' errors bit for bit."""
+    kw = dict(steps_per_orbit=[200], runs=3, sweep_e=[], metric_settings=[], workers=1,
+              settings=["f32", "f32_if", "f32_if_kahan"])
+    a = core.run_study(core.StudyConfig.quick(**kw))
+    b = core.run_study(core.StudyConfig.quick(backend="numpy", **kw))
+    for ra, rb in zip(a["runs"], b["runs"]):
+        assert ra["setting"] == rb["setting"]
+        assert ra["err_exact_pos"] == rb["err_exact_pos"] and ra["est_roundoff_pos"] == rb["est_roundoff_pos"]
+
+
+_BLOCKER = textwrap.dedent("""
+    import sys
+
+    class _Blocked:
+        def find_spec(self, name, path=None, target=None):
+            if name.split(".")[0] in ("numba", "matplotlib"):
+                raise ModuleNotFoundError(f"No module named {name!r} (blocked by the test)", name=name)
+            return None
+
+    sys.meta_path.insert(0, _Blocked())
+    sys.argv = ["rfm"] + sys.argv[1:]
+    from clients.programs.cli import main
+    raise SystemExit(main())
+""")
+
+
+@pytest.mark.parametrize("extra", [[], ["--no-figures"]])
+def test_study_without_numba_or_matplotlib_says_how_to_install_them(tmp_path, extra):
+    root = Path(__file__).resolve().parents[1]
+    proc = subprocess.run([sys.executable, "-c", _BLOCKER, "study", "--quick", "--out", str(tmp_path), *extra],
+                          capture_output=True, text=True, cwd=root, timeout=120)
+    assert proc.returncode == study.EXIT_MISSING_DEPENDENCY != 0, proc.stderr
+    lines = proc.stderr.strip().splitlines()
+    assert len(lines) == 1 and "Traceback" not in proc.stderr, proc.stderr
+    assert "pip install" in lines[0] and "[study]" in lines[0], lines[0]
+    assert ("numba and matplotlib" if not extra else "needs numba,") in lines[0], lines[0]
+    assert not any(tmp_path.iterdir())  # nothing ran, nothing written
+
+
+def test_vehicle_and_server_paths_do_not_import_numba():
+    """The integrator's default backend runs on numpy when numba cannot be imported, with the
+    same bits, and the server package imports no numba."""
+    code = textwrap.dedent("""
+        import sys
+
+        class _Blocked:
+            def find_spec(self, name, path=None, target=None):
+                if name.split(".")[0] == "numba":
+                    raise ModuleNotFoundError("No module named 'numba' (blocked)", name=name)
+                return None
+
+        sys.meta_path.insert(0, _Blocked())
+        import numpy as np
+        import rfm_server.service, clients.programs.vehicle
+        from rfm_server.precision import integrators as I
+        ln = I.make_lanes(np.array([[40.0, 0.0, 0.0]]), np.array([[0.0, 0.158, 0.0]]), np.float32)
+        I.integrate(ln, 0.5, 10, 1.0)
+        assert not I.numba_available() and "numba" not in sys.modules
+        try:
+            I.integrate(ln, 0.5, 1, 1.0, backend="numba")
+        except ImportError as exc:
+            assert "rfm[study]" in str(exc)
+        else:
+            raise AssertionError("backend='numba' ran without numba")
+        print(repr(ln.x.tolist()))
+    """)
+    root = Path(__file__).resolve().parents[1]
+    proc = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, cwd=root, timeout=120)
+    assert proc.returncode == 0, proc.stderr
+    from rfm_server.precision import integrators as I
+
+    ln = I.make_lanes(np.array([[40.0, 0.0, 0.0]]), np.array([[0.0, 0.158, 0.0]]), np.float32)
+    I.integrate(ln, 0.5, 10, 1.0, backend="numba")
+    assert proc.stdout.strip() == repr(ln.x.tolist())

@@ -13,6 +13,11 @@ smallest value that added to 1.0 is not lost: 2**-23 = 1.19e-7 (float32), 2**-52
 * eq. 28  per velocity jump, from re-anchoring the frame's analytic position
 * eq. 29, 30  totals per element j over k_dt steps, k_P,j and k_V,j jumps.
 
+:func:`roundoff_bound` is the one estimate of a state's maximum round-off built from these
+(eqs. 29-30 in an intermediate frame, eq. 11 summed over steps without), used by the study and
+by the error monitor alike; :func:`compensated_bound` is its counterpart for compensated
+summation (beyond the paper).
+
 All functions accept scalars or arrays (broadcasting) and return float64.
 
 A tiny N-bit binary floating-point emulator (:func:`round_bits`, :func:`add_bits`) in exact
@@ -41,6 +46,8 @@ __all__ = [
     "position_total",
     "velocity_total",
     "conventional_total",
+    "roundoff_bound",
+    "compensated_bound",
     "round_bits",
     "add_bits",
 ]
@@ -135,6 +142,105 @@ def conventional_total(values, N=24, axis=0):
     estimates the same sum.
     """
     return np.sum(lsb_bound(values, N), axis=axis)
+
+
+def _norm(per_element) -> np.ndarray:
+    return np.linalg.norm(np.asarray(per_element, dtype=np.float64), axis=-1)
+
+
+def roundoff_bound(N, n_steps, *, mean_lsb_position=None, mean_lsb_velocity=None,
+                   crit_position=None, crit_velocity=None, jumps_position=0, jumps_velocity=0,
+                   frame_position=None, frame_velocity=None, reanchor_value=None):
+    """Estimated maximum round-off (position, velocity) of a state after ``n_steps`` steps.
+
+    Per element j, then the Euclidean norm over the elements (the last axis):
+
+    * in an intermediate frame (``crit_position`` given): eq. 29 and 30 with the per-step term
+      of eq. 26 (LSB of the critical level, the bound of the frame-relative state), the per-jump
+      term of eq. 27 (LSB of the frame parameter ``frame_position`` / ``frame_velocity``, zero
+      for a single-bit level at or above it) and, per velocity jump, the re-anchoring term of
+      eq. 28 applied to ``reanchor_value``;
+    * without (``crit_position`` None): eq. 11 summed over the steps,
+      ``n_steps * mean_lsb`` with ``mean_lsb`` the mean LSB of each element along the
+      trajectory (``conventional_total`` of a sample, scaled to the step count).
+
+    Parameters
+    ----------
+    N : int or dtype
+        Mantissa bits of the state (24 for float32) or its dtype.
+    n_steps : int
+        Time steps taken, k_dt.
+    mean_lsb_position, mean_lsb_velocity : array_like, shape (..., D)
+        Without an intermediate frame: mean of :func:`lsb_bound` of each element of the
+        position and velocity along the trajectory (length unit, length / time unit).
+    crit_position, crit_velocity : array_like, shape (D,) or scalar
+        Critical levels of the intermediate frame.
+    jumps_position, jumps_velocity : array_like, shape (..., D)
+        Jumps made per element, k_P,j and k_V,j.
+    frame_position, frame_velocity : array_like, broadcastable to (..., D)
+        Largest magnitude the frame's position and velocity take (for eq. 27).
+    reanchor_value : array_like, optional
+        Magnitude of what absorbs the rounding of a re-anchoring at a velocity jump (eq. 28):
+        the bound of the frame-relative position, ``1.5 * crit_position`` (default), when the
+        remainder is moved into the vehicle's state; the frame's position with the paper's
+        lossy re-anchoring.
+
+    Returns
+    -------
+    position, velocity : ndarray, shape (...)
+        Bounds in the state's length unit and length / time unit.
+
+    Raises
+    ------
+    ValueError
+        Without an intermediate frame and without both mean LSBs; with one and without both
+        frame magnitudes.
+    """
+    if crit_position is None:
+        if mean_lsb_position is None or mean_lsb_velocity is None:
+            raise ValueError("without an intermediate frame the bound needs mean_lsb_position and mean_lsb_velocity")
+        return (_norm(np.asarray(mean_lsb_position, dtype=np.float64) * n_steps),
+                _norm(np.asarray(mean_lsb_velocity, dtype=np.float64) * n_steps))
+    if frame_position is None or frame_velocity is None:
+        raise ValueError("in an intermediate frame the bound needs frame_position and frame_velocity (eq. 27)")
+    cp = np.asarray(crit_position, dtype=np.float64)
+    cv = np.asarray(crit_velocity, dtype=np.float64)
+    reanchor = 1.5 * cp if reanchor_value is None else reanchor_value
+    pos = position_total(per_step_term(cp, N), n_steps, update_term(frame_position, cp, N), jumps_position,
+                         propagation_term(reanchor, N), jumps_velocity)
+    vel = velocity_total(per_step_term(cv, N), n_steps, update_term(frame_velocity, cv, N), jumps_velocity)
+    return _norm(pos), _norm(vel)
+
+
+def compensated_bound(N, n_steps, mean_lsb_increment_position, mean_lsb_increment_velocity,
+                      final_position, final_velocity, reanchor_term=0.0):
+    """Estimated maximum round-off (position, velocity) with compensated (Kahan) summation.
+
+    Beyond the paper: each step loses at most the LSB of its increment (``|v| dt``,
+    ``|a| dt``; in an intermediate frame ``|u| dt <= Cr_V dt``), plus one read-out LSB of the
+    final value, plus (in an intermediate frame) ``reanchor_term``, the eq. 28 round-off of the
+    re-anchorings already multiplied by their count. Per element, then the Euclidean norm.
+
+    Parameters
+    ----------
+    N : int or dtype
+        Mantissa bits of the state or its dtype.
+    n_steps : int
+        Time steps taken.
+    mean_lsb_increment_position, mean_lsb_increment_velocity : array_like, shape (..., D)
+        Mean LSB of the per-step increments of each element.
+    final_position, final_velocity : array_like, broadcastable to (..., D)
+        Magnitude bounding the final state of each element (its read-out LSB).
+    reanchor_term : array_like, broadcastable to (..., D)
+        Added to the position.
+
+    Returns
+    -------
+    position, velocity : ndarray, shape (...)
+    """
+    pos = n_steps * np.asarray(mean_lsb_increment_position, dtype=np.float64) + lsb_bound(final_position, N)
+    vel = n_steps * np.asarray(mean_lsb_increment_velocity, dtype=np.float64) + lsb_bound(final_velocity, N)
+    return _norm(pos + reanchor_term), _norm(vel)
 
 
 # --------------------------------------------------------------------------------------
