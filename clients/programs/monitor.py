@@ -88,32 +88,30 @@ class AircraftTruth:
 
 
 def roundoff_bounds(msg: dict[str, Any], track: "VehicleTrack | None" = None) -> tuple[float | None, float | None]:
-    """Estimated maximum round-off (position, velocity) of a vehicle's state, in its units.
+    """Estimated maximum round-off (position, velocity) of a vehicle's state, in its units:
+    :func:`rfm_server.precision.roundoff.roundoff_bound` on what the messages say.
 
-    With an intermediate frame: eqs. 29-30 per element, with the per-step term of eq. 26 (LSB of
-    the critical level, the bound of the IF-relative state), the per-jump term of eq. 27 (zero:
-    single-bit levels) and, per velocity jump, the re-anchoring term of eq. 28 applied to the
-    vehicle's IF-relative position (at most 1.5 levels). Without: eq. 11 summed over steps,
-    estimated from the states seen (mean LSB of the published elements times the step count).
-    Element bounds are combined as a Euclidean norm.
+    With an intermediate frame: its levels and jump counts from the ``intermediate`` block, the
+    frame parameter's magnitude (eq. 27) taken as the largest element of the ``initial`` state
+    (the orbit's scale) and the re-anchoring rounding absorbed by the vehicle's IF-relative
+    position (the vehicles re-anchor exactly). Without: the mean LSB of the published elements
+    seen so far (``track``); None when none was seen.
     """
     N = roundoff.mantissa_bits(msg.get("dtype", "float32"))
     steps = int(msg.get("step", 0))
     im = msg.get("intermediate")
     if im is not None:
-        cp = np.asarray(im["critical_position"])
-        cv = np.asarray(im["critical_velocity"])
-        kp = np.asarray(im["jumps_position"])
-        kv = np.asarray(im["jumps_velocity"])
-        pos = roundoff.position_total(roundoff.per_step_term(cp, N), steps, roundoff.update_term(cp, cp, N), kp,
-                                      roundoff.propagation_term(1.5 * cp, N), kv)
-        vel = roundoff.velocity_total(roundoff.per_step_term(cv, N), steps, roundoff.update_term(cv, cv, N), kv)
-        return float(np.linalg.norm(pos)), float(np.linalg.norm(vel))
+        initial = msg.get("initial") or msg
+        pos, vel = roundoff.roundoff_bound(
+            N, steps, crit_position=im["critical_position"], crit_velocity=im["critical_velocity"],
+            jumps_position=im["jumps_position"], jumps_velocity=im["jumps_velocity"],
+            frame_position=np.max(np.abs(initial["position"])), frame_velocity=np.max(np.abs(initial["velocity"])))
+        return float(pos), float(vel)
     if track is None or track.lsb_samples == 0:
         return None, None
-    pos = track.lsb_pos_sum / track.lsb_samples * steps
-    vel = track.lsb_vel_sum / track.lsb_samples * steps
-    return float(np.linalg.norm(pos)), float(np.linalg.norm(vel))
+    pos, vel = roundoff.roundoff_bound(N, steps, mean_lsb_position=track.lsb_pos_sum / track.lsb_samples,
+                                       mean_lsb_velocity=track.lsb_vel_sum / track.lsb_samples)
+    return float(pos), float(vel)
 
 
 @dataclass
