@@ -238,7 +238,7 @@ class StateTransform:
         except (TypeError, ValueError):  # a ragged list
             x = np.empty(0, dtype=object)
         width = x.shape[-1] if x.ndim else 0
-        if x.ndim not in (1, 2) or width not in (3, 6, 9) or x.dtype.kind not in "biuf":
+        if x.ndim not in (1, 2) or width not in (3, 6, 9) or (x.dtype is not _F64 and x.dtype.kind not in "biuf"):
             raise errors.InvalidDefinitionError(
                 f"states must be numbers of shape (3|6|9,) or (N, 3|6|9), got {x.dtype} of shape {x.shape}", "states"
             )

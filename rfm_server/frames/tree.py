@@ -27,7 +27,6 @@ a motion update. The transform is composed along the path (paper eq. 12)::
 from __future__ import annotations
 
 import math
-import re
 import threading
 from collections import deque
 from typing import Any, Iterable, Iterator
