@@ -1,4 +1,4 @@
-"""Aircraft over a rotating Earth (clients/aircraft.py): one force model, any navigation frame."""
+"""Aircraft over a rotating Earth (rfm_server/dynamics/aircraft.py): one force model, any navigation frame."""
 
 from __future__ import annotations
 
@@ -148,7 +148,7 @@ class _ListOnlyClient:
 @pytest.mark.parametrize("tree_time_unit", ["s", "min"])
 def test_aircraft_vehicle_steps_on_t0_plus_n_dt_in_tree_time(tree_time_unit):
     """The vehicle's model time is t0 + n dt from its step count, in the tree's time unit,
-    at a J2000-scale start (t += h drifted by 1e-4 s over 2000 steps there)."""
+    at a J2000-scale start (where accumulating t += h would drift by about 1e-4 s over 2000 steps)."""
     from types import SimpleNamespace
 
     from clients.programs.vehicle import AircraftVehicle

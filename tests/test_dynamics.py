@@ -1,4 +1,4 @@
-"""Frame-aware dynamics (issue 6): the RFM supplies the navigation frame's motion, one 6-DOF
+"""Frame-aware dynamics: the RFM supplies the navigation frame's motion, one 6-DOF
 model flies in any frame.
 
 Tiers: (1) outside authority: Coriolis deflections of falling and projected bodies, textbook
@@ -39,8 +39,8 @@ from rfm_server.frames.motion import FixedMotion, KeplerMotion, SampledMotion, U
 from rfm_server.frames.rotations import matrix_to_quat, quat_multiply, quat_to_matrix, quat_to_rotvec, rotvec_to_quat
 from rfm_server.frames.tree import FrameTree
 from rfm_server.frames.units import AU_M, MU_EARTH_M3_PER_S2, MU_SUN_M3_PER_S2
+from rfm_server.dynamics.aircraft import OMEGA_EARTH_RAD_S  # IERS nominal, rad/s
 
-OMEGA_EARTH_RAD_S = 7.2921159e-5  # IERS nominal mean angular velocity of the Earth
 MM = 1e-3
 UM = 1e-6
 
@@ -609,7 +609,8 @@ J2000_SCALE_T0_S = 7.0e8  # seconds since J2000 in 2022: ulp 1.2e-7 s
 
 def test_run_keeps_time_as_start_plus_step_count_times_step():
     """At a J2000-scale start, t0 + k dt from the step count: no drift between the recorded
-    and the integrated time (t += h drifted 9.5e-5 s over 2000 steps: 0.095 m at 1 km/s)."""
+    and the integrated time (accumulating t += h would drift by about 1e-4 s over these 2000
+    steps, 0.1 m at 1 km/s)."""
     body = RigidBody6DOF(FrameTree("E"), "E", "E", 1.0, [1, 1, 1], velocity=[1000.0, 0, 0], t0=J2000_SCALE_T0_S)
     tr = body.run(100.0, 0.05)
     assert body.t == J2000_SCALE_T0_S + 100.0
