@@ -58,8 +58,8 @@ class Child:
         A label for messages.
     cmd : list of str
         The command line.
-    log_path : Path
-        File receiving the output (appended to).
+    log_path : Path or None
+        File receiving the output (appended to); None: the output is read and dropped.
     env : dict, optional
         Environment (default :func:`child_env`).
     cwd : Path, optional
@@ -73,11 +73,12 @@ class Child:
         More :class:`subprocess.Popen` arguments (``preexec_fn``, ``close_fds`` ...).
     """
 
-    def __init__(self, name: str, cmd: list[str], log_path: Path, env: dict[str, str] | None = None,
+    def __init__(self, name: str, cmd: list[str], log_path: Path | None, env: dict[str, str] | None = None,
                  cwd: Path | None = None, stdin: bool = False, split_stderr: bool = False, **popen: Any) -> None:
         self.name = name
         self.cmd = list(cmd)
-        self.log_path = Path(log_path)
+        self.log_path = Path(os.devnull if log_path is None else log_path)
+        self._keep = log_path is not None
         self.lines: list[str] = []
         self._taken = 0
         self._cond = threading.Condition()
@@ -96,6 +97,8 @@ class Child:
         for raw in self.proc.stdout:
             self._log.write(raw)
             self._log.flush()
+            if not self._keep:
+                continue
             with self._cond:
                 self.lines.append(raw.decode("utf-8", "replace").rstrip("\r\n"))
                 self._cond.notify_all()

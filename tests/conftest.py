@@ -9,11 +9,12 @@ frames of their own names; ``server`` is a fresh one per test.
 
 from __future__ import annotations
 
+import itertools
 import json
 import signal
 import sys
 from pathlib import Path
-from typing import Any, Iterator
+from typing import Any, Callable, Iterator, TypeVar
 
 import pytest
 
@@ -22,6 +23,23 @@ from clients.processes import REPO, Child, ServerProcess, child_env, free_port, 
 __all__ = ["REPO", "TESTS", "free_port", "child_env", "zenoh_client_config", "ServerProcess", "Agent"]
 
 TESTS = Path(__file__).resolve().parent
+T = TypeVar("T")
+
+
+def _tracked(make: Callable[..., T], end: Callable[[T], Any]) -> Iterator[Callable[..., T]]:
+    """The body of a factory fixture: yields ``make``, remembering what it made, and ends every
+    one with ``end`` at teardown (the last made first)."""
+    made: list[T] = []
+
+    def tracked(*args: Any, **kw: Any) -> T:
+        made.append(make(*args, **kw))
+        return made[-1]
+
+    try:
+        yield tracked
+    finally:
+        for x in reversed(made):
+            end(x)
 
 
 def zenoh_client_config(port: int, auth: tuple[str, str] | None = None) -> Any:
@@ -47,19 +65,15 @@ def server_factory(tmp_path: Path) -> Iterator[Any]:
     """``start(*args, port=None, prefix="rfm", timeout_s=20, auth=None)`` -> a ready
     :class:`~clients.processes.ServerProcess`; all ended at teardown. (``auth`` is accepted for
     servers that require zenoh user/password: readiness is the server's own log line.)"""
-    started: list[ServerProcess] = []
+    n = itertools.count()
 
     def start(*args: str, port: int | None = None, prefix: str = "rfm", timeout_s: float = 20.0,
               auth: tuple[str, str] | None = None) -> ServerProcess:
         p = port or free_port()
-        sp = start_server(*args, port=p, prefix=prefix, timeout_s=timeout_s,
-                          log_path=tmp_path / f"server-{p}-{len(started)}.log")
-        started.append(sp)
-        return sp
+        return start_server(*args, port=p, prefix=prefix, timeout_s=timeout_s,
+                            log_path=tmp_path / f"server-{p}-{next(n)}.log")
 
-    yield start
-    for sp in started:
-        sp.kill()
+    yield from _tracked(start, ServerProcess.kill)
 
 
 @pytest.fixture
@@ -84,16 +98,7 @@ def session_factory() -> Iterator[Any]:
     """``open(port)`` -> a zenoh client session to 127.0.0.1:port, closed at teardown."""
     import zenoh
 
-    opened: list[Any] = []
-
-    def open_(port: int) -> Any:
-        s = zenoh.open(zenoh_client_config(port))
-        opened.append(s)
-        return s
-
-    yield open_
-    for s in opened:
-        s.close()
+    yield from _tracked(lambda port: zenoh.open(zenoh_client_config(port)), lambda s: s.close())
 
 
 @pytest.fixture
@@ -101,16 +106,7 @@ def client_factory() -> Iterator[Any]:
     """``make(server, **kw)`` -> a connected :class:`clients.RfmClient`, closed at teardown."""
     from clients import connect
 
-    made: list[Any] = []
-
-    def make(server: ServerProcess, **kw: Any) -> Any:
-        c = connect(server.endpoint, prefix=server.prefix, **kw)
-        made.append(c)
-        return c
-
-    yield make
-    for c in made:
-        c.close()
+    yield from _tracked(lambda server, **kw: connect(server.endpoint, prefix=server.prefix, **kw), lambda c: c.close())
 
 
 class Agent(Child):
@@ -153,16 +149,8 @@ class Agent(Child):
 @pytest.fixture
 def agent_factory(tmp_path: Path) -> Iterator[Any]:
     """``make(server, client_id)`` -> a ready :class:`Agent`; all ended at teardown."""
-    made: list[Agent] = []
-
-    def make(server: ServerProcess, client_id: str) -> Agent:
-        a = Agent(server.endpoint, client_id, tmp_path / f"agent-{client_id}.log", server.prefix)
-        made.append(a)
-        return a
-
-    yield make
-    for a in made:
-        a.close()
+    yield from _tracked(lambda server, client_id: Agent(server.endpoint, client_id, tmp_path / f"agent-{client_id}.log",
+                                                       server.prefix), Agent.close)
 
 
 @pytest.fixture
@@ -170,16 +158,8 @@ def procs(tmp_path: Path) -> Iterator[Any]:
     """``start(name, *args)`` -> ``python -m clients.programs.cli *args`` as a
     :class:`~clients.processes.Child` (output in ``tmp_path/<name>.log``); every one ended
     (SIGINT first) at teardown."""
-    started: list[Child] = []
-
-    def start(name: str, *args: str) -> Child:
-        p = Child(name, [sys.executable, "-m", "clients.programs.cli", *args], tmp_path / f"{name}.log")
-        started.append(p)
-        return p
-
-    yield start
-    for p in reversed(started):
-        p.stop(signal.SIGINT, 20.0)
+    yield from _tracked(lambda name, *args: Child(name, [sys.executable, "-m", "clients.programs.cli", *args],
+                                                  tmp_path / f"{name}.log"), lambda p: p.stop(signal.SIGINT, 20.0))
 
 
 #: the vehicles of the shared end-to-end run: name -> ``rfm vehicle`` arguments. Two heliocentric

@@ -29,7 +29,6 @@ import argparse
 import json
 import os
 import signal
-import subprocess
 import sys
 import threading
 import time
@@ -39,6 +38,7 @@ from typing import Any
 import numpy as np
 
 from clients.feed import StateFeed, StateFrames
+from clients.processes import Child, child_env
 from clients.programs._run import run_program
 from rfm_server.frames import errors
 from rfm_server.frames.units import length_unit_m
@@ -284,34 +284,14 @@ def build_parser() -> argparse.ArgumentParser:
     return p
 
 
-def _start_viewer(args: argparse.Namespace) -> subprocess.Popen[bytes]:
-    env = dict(os.environ)
-    env.setdefault("CI", "1")  # no analytics files in the home folder
+def _start_viewer(args: argparse.Namespace) -> Child:
+    """The ``rerun`` web viewer bound to 127.0.0.1, in its own process group (the ``rerun``
+    entry point is a wrapper that starts the real binary as a child: both end together)."""
     cmd = [os.path.join(os.path.dirname(sys.executable), "rerun"), "--serve-web", "--bind", "127.0.0.1",
            "--port", str(args.grpc_port), "--web-viewer-port", str(args.web_port), "--hide-welcome-screen"]
     if not os.path.exists(cmd[0]):
         cmd[0] = "rerun"
-    # its own process group: the `rerun` entry point is a wrapper that starts the real binary as a child
-    return subprocess.Popen(cmd, env=env, stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL,
-                            start_new_session=True)
-
-
-def _stop_group(proc: subprocess.Popen[bytes]) -> None:
-    """End the viewer's whole process group (SIGTERM, then SIGKILL)."""
-    for sig in (signal.SIGTERM, signal.SIGKILL):
-        try:
-            os.killpg(proc.pid, sig)
-        except ProcessLookupError:
-            break
-        try:
-            proc.wait(timeout=10)
-            break
-        except subprocess.TimeoutExpired:
-            continue
-    try:  # the wrapper may be gone while the binary lingers: make sure the group is empty
-        os.killpg(proc.pid, signal.SIGKILL)
-    except ProcessLookupError:
-        pass
+    return Child("rerun-viewer", cmd, None, env=child_env())  # CI=1: no analytics files in the home folder
 
 
 def run(args: argparse.Namespace, stop: threading.Event) -> int:
@@ -375,7 +355,7 @@ def run(args: argparse.Namespace, stop: threading.Event) -> int:
                         pass
                 except KeyboardInterrupt:
                     pass
-            _stop_group(viewer)
+            viewer.stop(signal.SIGTERM, 10.0)
     if args.save:
         print(f"[display] recording saved to {args.save}", flush=True)
     return 0

@@ -10,7 +10,7 @@ the estimated round-off bound (:mod:`rfm_server.precision.roundoff`: eqs. 26-30 
 eq. 11 summed over steps without).
 
 A vehicle whose state carries a ``model`` block is not a two-body orbit. For ``kind:
-"aircraft"`` (``rfm vehicle --preset aircraft``, issue 6) the truth is
+"aircraft"`` (``rfm vehicle --preset aircraft``) the truth is
 :mod:`rfm_server.dynamics.aircraft`'s model run in-process in float64 (:class:`AircraftTruth`: the frames
 of ``earth_frames`` and the trimmed aircraft of ``make_aircraft``, stepped with the vehicle's
 dt, as ``simulate`` runs them), in the vehicle's NED navigation frame; the error is then what
