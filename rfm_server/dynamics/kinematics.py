@@ -48,6 +48,7 @@ from dataclasses import dataclass
 from typing import Any
 
 import numpy as np
+from numpy.typing import ArrayLike
 
 from rfm_server.frames.errors import ExtrapolationError, InvalidDefinitionError
 from rfm_server.frames.motion import FrameState
@@ -312,12 +313,22 @@ class ApparentAcceleration:
     total: np.ndarray
 
 
-def apparent_acceleration(kin: NavKinematics, r_nav, v_nav) -> ApparentAcceleration:
+def apparent_acceleration(kin: NavKinematics, r_nav: ArrayLike, v_nav: ArrayLike) -> ApparentAcceleration:
     """Eq. 15: apparent acceleration of a point at ``r_nav`` moving at ``v_nav`` relative to ``n``.
 
-    ``r_nav``, ``v_nav``: shape (3,), ``n`` axes, in the units of ``kin``'s ``_nav`` fields.
-    ``frame = a_ni``, ``euler = alpha x r``, ``centripetal = omega x (omega x r)``,
-    ``coriolis = 2 omega x v``.
+    Parameters
+    ----------
+    kin : NavKinematics
+        Of ``n`` relative to the inertial frame; its ``_nav`` fields are used.
+    r_nav, v_nav : array_like, shape (3,)
+        Position and velocity relative to ``n``, ``n`` axes, the nav-side units of ``kin``.
+
+    Returns
+    -------
+    ApparentAcceleration
+        ``frame = a_ni``, ``euler = alpha x r``, ``centripetal = omega x (omega x r)``,
+        ``coriolis = 2 omega x v`` and their ``total``, each shape (3,), ``n`` axes,
+        nav-side length / time^2.
     """
     r = np.asarray(r_nav, dtype=np.float64)
     v = np.asarray(v_nav, dtype=np.float64)
@@ -329,17 +340,48 @@ def apparent_acceleration(kin: NavKinematics, r_nav, v_nav) -> ApparentAccelerat
     return ApparentAcceleration(frame, euler, centripetal, coriolis, frame + euler + centripetal + coriolis)
 
 
-def body_apparent_acceleration(omega_bn_body, v_body) -> np.ndarray:
-    """Eq. 16: ``omega_bn x v_b``, the transport term of a velocity differentiated in body axes."""
+def body_apparent_acceleration(omega_bn_body: ArrayLike, v_body: ArrayLike) -> np.ndarray:
+    """Eq. 16: ``omega_bn x v_b``, the transport term of a velocity differentiated in body axes.
+
+    Parameters
+    ----------
+    omega_bn_body : array_like, shape (3,)
+        Angular velocity of the body relative to ``n``, body axes, rad per time unit.
+    v_body : array_like, shape (3,)
+        Velocity relative to ``n``, body axes, length / time unit.
+
+    Returns
+    -------
+    ndarray, shape (3,)
+        Length / time unit^2, body axes.
+    """
     return _cross(np.asarray(omega_bn_body, dtype=np.float64), np.asarray(v_body, dtype=np.float64))
 
 
 def translational_acceleration_body(
-    force_body, mass: float, R_nav2body, apparent_nav: ApparentAcceleration | np.ndarray, omega_bn_body, v_body
+    force_body: ArrayLike, mass: float, R_nav2body: ArrayLike, apparent_nav: ApparentAcceleration | np.ndarray,
+    omega_bn_body: ArrayLike, v_body: ArrayLike,
 ) -> np.ndarray:
     """Eq. 13 in body axes: ``dv_b/dt|_b = F_b/m - R_n2b a_app - omega_bn x v_b``.
 
-    ``v_body`` is the velocity relative to ``n`` expressed in body axes.
+    Parameters
+    ----------
+    force_body : array_like, shape (3,)
+        External force, body axes, mass * length / time^2.
+    mass : float
+    R_nav2body : array_like, shape (3, 3)
+        Rotates ``n`` axes into body axes.
+    apparent_nav : ApparentAcceleration or ndarray, shape (3,)
+        Eq. 15 (or its total), ``n`` axes.
+    omega_bn_body : array_like, shape (3,)
+        Angular velocity of the body relative to ``n``, body axes.
+    v_body : array_like, shape (3,)
+        Velocity relative to ``n``, body axes.
+
+    Returns
+    -------
+    ndarray, shape (3,)
+        ``dv_b/dt`` taken in body axes, length / time^2.
     """
     a_app = apparent_nav.total if isinstance(apparent_nav, ApparentAcceleration) else np.asarray(apparent_nav)
     return (
@@ -359,8 +401,25 @@ def angular_acceleration_body(
 ) -> tuple[np.ndarray, np.ndarray]:
     """Eqs. 14, 18-21: ``d omega_bn / dt`` in body axes, and ``omega_bi`` (body axes).
 
-    ``inertia`` (3, 3) about the centre of mass in body axes, ``inertia_inv`` its inverse,
-    ``moment_body`` (3,) about the centre of mass; the units those of ``kin``.
+    Parameters
+    ----------
+    inertia, inertia_inv : ndarray, shape (3, 3)
+        Inertia tensor about the centre of mass in body axes (mass * length^2) and its inverse.
+    moment_body : array_like, shape (3,)
+        External moment about the centre of mass, body axes.
+    omega_bn_body : array_like, shape (3,)
+        Angular velocity of the body relative to ``n``, body axes, rad per time unit.
+    R_nav2body : ndarray, shape (3, 3)
+        Rotates ``n`` axes into body axes.
+    kin : NavKinematics
+        Of ``n``; its ``_nav`` fields (the units of the other arguments) are used.
+
+    Returns
+    -------
+    domega_bn : ndarray, shape (3,)
+        Rad per time unit^2, body axes.
+    omega_bi : ndarray, shape (3,)
+        The body's angular velocity relative to the inertial frame, body axes (eq. 19).
     """
     w_bn = np.asarray(omega_bn_body, dtype=np.float64)
     w_ni_b = R_nav2body @ kin.angular_velocity_nav  # eq. 20
