@@ -61,7 +61,8 @@ def states_order(states: Any) -> tuple[np.ndarray, int]:
     Raises
     ------
     InvalidMessageError
-        The last axis is not 3, 6 or 9 wide (field ``states``), as the server refuses it.
+        Not numbers, not finite, or the last axis not 3, 6 or 9 wide (field ``states``): what
+        the server refuses.
     """
     try:
         x = states if type(states) is np.ndarray else np.asarray(states)
@@ -75,6 +76,8 @@ def states_order(states: Any) -> tuple[np.ndarray, int]:
     if width not in (3, 6, 9) or x.ndim > 2:
         raise errors.InvalidMessageError(
             f"states must have shape (3|6|9,) or (n, 3|6|9), got shape {list(x.shape)}", "states")
+    if not np.isfinite(x).all():
+        raise errors.InvalidMessageError("states must be finite (no NaN or infinity)", "states")
     return x, width // 3
 
 

@@ -135,10 +135,10 @@ class Child:
                 left = deadline - time.monotonic()
                 if self._eof or left <= 0:
                     why = f"exited with {self.proc.poll()}" if self._eof else f"still running after {timeout_s:g} s"
-                    raise TimeoutError(f"{self.name}: {match!r} not printed ({why}); output:\n{self.tail_locked()}")
+                    raise TimeoutError(f"{self.name}: {match!r} not printed ({why}); output:\n{self._tail_locked()}")
                 self._cond.wait(left)
 
-    def tail_locked(self, n_chars: int = 3000) -> str:
+    def _tail_locked(self, n_chars: int = 3000) -> str:
         return "\n".join(self.lines)[-n_chars:]
 
     def read_line(self, timeout_s: float = 30.0) -> str:
@@ -147,7 +147,7 @@ class Child:
             if not self._cond.wait_for(lambda: len(self.lines) > self._taken or self._eof, timeout_s):
                 raise TimeoutError(f"{self.name}: no line within {timeout_s:g} s")
             if len(self.lines) <= self._taken:
-                raise EOFError(f"{self.name} ended (rc={self.proc.poll()}); output:\n{self.tail_locked()}")
+                raise EOFError(f"{self.name} ended (rc={self.proc.poll()}); output:\n{self._tail_locked()}")
             self._taken += 1
             return self.lines[self._taken - 1]
 
@@ -191,10 +191,11 @@ class Child:
             except ProcessLookupError:
                 pass
 
-    def stop(self, sig: int = signal.SIGTERM, timeout_s: float = 15.0) -> int:
-        """End the child: ``sig``, then SIGTERM, then SIGKILL, each with a deadline; then
-        SIGKILL to whatever is left of its process group. Returns the exit code."""
-        steps = [(sig, timeout_s)] + [(s, 5.0) for s in (signal.SIGTERM, signal.SIGKILL) if s != sig]
+    def stop(self, sig: int = signal.SIGTERM, timeout_s: float = 15.0, escalate_s: float = 5.0) -> int:
+        """End the child: ``sig`` and up to ``timeout_s`` seconds, then SIGTERM, then SIGKILL,
+        ``escalate_s`` seconds each; then SIGKILL to whatever is left of its process group.
+        Returns the exit code."""
+        steps = [(sig, timeout_s)] + [(s, escalate_s) for s in (signal.SIGTERM, signal.SIGKILL) if s != sig]
         for s, wait in steps:
             if self.proc.poll() is not None:
                 break

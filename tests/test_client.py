@@ -104,6 +104,7 @@ def test_one_lookup_interface(shared_server, client_factory):
             (lambda f: f.transform("sun", "iface-s", 1e9, [0.0, 0.0, 0.0]), errors.FutureExtrapolationError),
             (lambda f: f.transform("sun", "iface-s", -1e9, [0.0, 0.0, 0.0]), errors.PastExtrapolationError),
             (lambda f: f.transform("sun", "iface-a", 0.0, [0.0, 0.0]), errors.InvalidMessageError),
+            (lambda f: f.transform("sun", "iface-a", 0.0, [0.0, float("nan"), 0.0]), errors.InvalidMessageError),
             (lambda f: f.lookup("sun", "iface-a", 0.0, 4), errors.InvalidMessageError),
         ]
         for call, kind in cases:
@@ -287,3 +288,73 @@ def test_listener_stays_equal_to_server_under_random_changes(shared_server, clie
             local = tf.transform(target, source, t, [[0.1, 0.2, 0.3, 0.0, 0.0, 0.0]])
             np.testing.assert_allclose(local, remote, rtol=1e-12, atol=1e-9 * max(1.0, np.abs(remote).max()))
         assert tf.resyncs == 1  # followed by events alone, no gap
+
+
+def test_mirror_first_asks_the_server_only_for_what_the_mirror_lacks():
+    class Stub(FrameLookup):
+        def __init__(self, exc=None):
+            self.exc, self.calls = exc, 0
+
+        def lookup(self, target, source, t, order=2):
+            self.calls += 1
+            if self.exc:
+                raise self.exc
+            return TransformResult(None, [source, target], [])
+
+        def transform(self, target, source, t, states, *, keep_dtype=False):
+            return self.lookup(target, source, t) and np.asarray(states)
+
+    server = Stub()
+    for exc, asks_server in ((None, False), (errors.UnknownFrameError("x"), True),
+                             (errors.FutureExtrapolationError("x"), True), (errors.NotConnectedError("x"), False)):
+        mirror, server.calls = Stub(exc), 0
+        frames = MirrorFirst(mirror, server)
+        if exc is None or asks_server:
+            frames.lookup("a", "b", 0.0)
+            frames.transform("a", "b", 0.0, [0.0, 0.0, 0.0])
+        else:
+            with pytest.raises(type(exc)):
+                frames.lookup("a", "b", 0.0)
+        assert server.calls == (2 if asks_server else 0) and frames.fallbacks == server.calls
+
+
+def test_mirror_holds_state_frame_follows_the_jump_counters():
+    from clients.feed import mirror_holds_state_frame
+    from rfm_server.frames.motion import IntermediateMotion
+    from rfm_server.frames.tree import FrameTree
+
+    tree = FrameTree("sun", "DU", "TU")
+    tree.add("v/nav", "sun", FixedMotion([1.0, 0.0, 0.0]))
+    im = IntermediateMotion([0.0], [[0.0] * 3], [[0.5, 0.0, 0.0]], [[0.0] * 3], jumps_position=[1, 0, 0])
+    tree.add("v/if0", "v/nav", im)
+    state = {"frame": "v/if0", "intermediate": {"name": "v/if0", "jumps_position": [1, 0, 0], "jumps_velocity": [0, 0, 0]}}
+    assert mirror_holds_state_frame(tree, state)
+    assert not mirror_holds_state_frame(tree, {**state, "intermediate": {**state["intermediate"], "jumps_position": [2, 0, 0]}})
+    assert mirror_holds_state_frame(tree, {"frame": "v/nav"}) and not mirror_holds_state_frame(tree, {"frame": "w/nav"})
+
+
+def test_child_processes_always_end_with_their_group(tmp_path):
+    """A child that ignores SIGINT and SIGTERM and leaves a grandchild: stop() still ends both."""
+    import os
+    import select
+    import signal
+    import sys
+
+    from clients.processes import Child
+
+    code = ("import signal, subprocess, sys, time\n"
+            "signal.signal(signal.SIGINT, signal.SIG_IGN); signal.signal(signal.SIGTERM, signal.SIG_IGN)\n"
+            "g = subprocess.Popen([sys.executable, '-c', 'import time; time.sleep(600)'])\n"
+            "print('grandchild', g.pid, flush=True)\n"
+            "time.sleep(600)\n")
+    p = Child("stubborn", [sys.executable, "-c", code], tmp_path / "stubborn.log")
+    grandchild = int(p.wait_line("grandchild", 30).split()[1])
+    gone = os.pidfd_open(grandchild)  # readable once the grandchild has ended
+    try:
+        with pytest.raises(TimeoutError):
+            p.wait_line("never printed", 0.2)
+        assert p.stop(signal.SIGINT, 0.5, escalate_s=0.5) == -signal.SIGKILL
+        assert select.select([gone], [], [], 10.0)[0] == [gone]
+    finally:
+        os.close(gone)
+    assert "grandchild" in (tmp_path / "stubborn.log").read_text()
