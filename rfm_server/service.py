@@ -403,10 +403,13 @@ class RfmService:
                 log("internal_error", logging.ERROR, request=kind, error=err.message)
                 result, out = Result(error=err), codec.encode(codec.error_to_wire(err))
             self.state.stats.served(kind, (time.perf_counter() - t0) * 1e6)
-            if result.ok:
-                query.reply(query.key_expr, out)
-            else:
-                query.reply_err(out)
+            try:
+                if result.ok:
+                    query.reply(query.key_expr, out)
+                else:
+                    query.reply_err(out)
+            except zenoh.ZError as exc:  # the querier or the session is gone
+                log("reply_failed", logging.WARNING, request=kind, error=str(exc))
 
     def _on_frames_query(self, query: zenoh.Query) -> None:
         t0 = time.perf_counter()
