@@ -385,7 +385,7 @@ class RemoteTree:
     def transform(self, target: str, source: str, t: float, order: int = 2) -> Any:
         t = float(t)
         return self._cached(("transform", target, source, t, order),
-                            lambda: self.client.lookup(target, source, t, want_transform=True, order=order).transform)
+                            lambda: self.client.lookup(target, source, t, order=order).transform)
 
     def kinematics(self, nav: str, inertial: str, t: float) -> Any:
         t = float(t)
