@@ -22,7 +22,6 @@ listeners resynchronise their mirror; until then listeners keep answering from t
 
 from __future__ import annotations
 
-import json
 import logging
 import os
 import re
