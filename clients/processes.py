@@ -114,9 +114,9 @@ class Child:
     def tail(self, n_chars: int = 3000) -> str:
         return self.text()[-n_chars:]
 
-    def wait_line(self, match: str | Callable[[str], bool], timeout_s: float) -> str:
+    def wait_line(self, match: str | Callable[[str], bool], timeout_s: float, what: str | None = None) -> str:
         """The first line (from the start) containing ``match`` (or for which ``match(line)``
-        is true), waiting up to ``timeout_s`` seconds.
+        is true), waiting up to ``timeout_s`` seconds; ``what`` names it in the error.
 
         Raises
         ------
@@ -135,7 +135,8 @@ class Child:
                 left = deadline - time.monotonic()
                 if self._eof or left <= 0:
                     why = f"exited with {self.proc.poll()}" if self._eof else f"still running after {timeout_s:g} s"
-                    raise TimeoutError(f"{self.name}: {match!r} not printed ({why}); output:\n{self._tail_locked()}")
+                    raise TimeoutError(f"{self.name}: {what or repr(match)} not printed ({why}); output:\n"
+                                       f"{self._tail_locked()}")
                 self._cond.wait(left)
 
     def _tail_locked(self, n_chars: int = 3000) -> str:
@@ -256,7 +257,7 @@ class ServerProcess(Child):
     def wait_ready(self, timeout_s: float = 20.0) -> dict[str, Any]:
         """The server's ``ready`` log event (JSON), waiting up to ``timeout_s`` seconds: it is
         logged once every queryable is declared and the server's liveliness token is up."""
-        return json.loads(self.wait_line(lambda line: log_event(line) == "ready", timeout_s))
+        return json.loads(self.wait_line(lambda line: log_event(line) == "ready", timeout_s, "the 'ready' log event"))
 
     def log_text(self) -> str:
         return self.text()
