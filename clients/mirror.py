@@ -25,8 +25,10 @@ if TYPE_CHECKING:
 __all__ = ["TreeListener"]
 
 _LOG = logging.getLogger("rfm.client")
-#: pause between attempts to resynchronise while no server answers
+#: pause between attempts to resynchronise while no server answers, and how many attempts are
+#: made before waiting for the next server liveliness token (which asks for a resync again)
 RESYNC_RETRY_S = 0.1
+RESYNC_ATTEMPTS = 100
 
 
 class TreeListener(FrameLookup):
@@ -139,11 +141,13 @@ class TreeListener(FrameLookup):
         while not self._closed:
             self._wake.wait()
             self._wake.clear()
-            while not self._closed:
+            for _ in range(RESYNC_ATTEMPTS):
+                if self._closed:
+                    return
                 try:
                     self.resync()
                     break
-                except errors.FrameError:  # no server yet: try again (close() interrupts)
+                except errors.FrameError:  # no server yet: try again (close() interrupts the pause)
                     self._stop.wait(RESYNC_RETRY_S)
                 except zenoh.ZError:  # the session is closing under us
                     return
