@@ -711,3 +711,19 @@ def test_sampled_frame_reparented_many_times_keeps_taking_samples():
     # back at its definition frame the owner's motion itself is restored, not wrapped
     tree.reparent("s", "a")
     assert tree.frame("s").motion.kind == "sampled" and len(tree.frame("s").motion) == len(steps) + 2
+
+
+def test_extrapolation_error_names_the_frame_its_time_unit_and_the_tree_time():
+    """A sampled frame's times are in its parent's time unit (here minutes, the tree's is the
+    second): the error says which frame, which unit, and the query with its tree time."""
+    tree = FrameTree("i", "m", "s")
+    tree.add("p", "i", FixedMotion([0.0, 0, 0]), time_unit="min")
+    ts = np.arange(0.0, 5.5, 0.5)
+    tree.add("s", "p", SampledMotion(ts, np.stack([ts, 0 * ts, 0 * ts], 1), np.tile([1.0, 0, 0], (len(ts), 1))))
+    with pytest.raises(FutureExtrapolationError) as info:
+        tree.transform("i", "s", 600.0)
+    msg = str(info.value)
+    assert "'s' -> 'i'" in msg and "tree time 600.0 s" in msg, msg
+    assert "frame 's'" in msg and "times in min" in msg and "'p'" in msg and "10.0" in msg, msg
+    with pytest.raises(PastExtrapolationError):  # the other direction, the other class
+        tree.transform("s", "i", -600.0)

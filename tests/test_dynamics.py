@@ -739,6 +739,6 @@ def test_extrapolation_errors_name_the_sampled_frame_and_the_unit_of_its_times()
     with pytest.raises(FutureExtrapolationError) as info:
         body.step(30.0)
     msg = str(info.value)
-    assert "sampled frame 's'" in msg and "'p'" in msg and "min" in msg, msg
-    assert "5.25 min" in msg and "tree time 315.0 s" in msg, msg
+    assert "frame 's'" in msg and "'p'" in msg and "times in min" in msg, msg
+    assert "5.25" in msg and "tree time 315.0 s" in msg, msg
     assert body.t == 300.0

@@ -50,10 +50,9 @@ from typing import Any
 import numpy as np
 from numpy.typing import ArrayLike
 
-from rfm_server.frames.errors import ExtrapolationError, InvalidDefinitionError
+from rfm_server.frames.errors import InvalidDefinitionError
 from rfm_server.frames.motion import FrameState
 from rfm_server.frames.transforms import StateTransform
-from rfm_server.frames.units import time_unit_s
 
 __all__ = [
     "NavKinematics",
@@ -63,7 +62,6 @@ __all__ = [
     "body_apparent_acceleration",
     "translational_acceleration_body",
     "angular_acceleration_body",
-    "tree_transform",
 ]
 
 
@@ -72,52 +70,6 @@ def _cross(a: np.ndarray, b: np.ndarray) -> np.ndarray:
     return np.array(
         [a[1] * b[2] - a[2] * b[1], a[2] * b[0] - a[0] * b[2], a[0] * b[1] - a[1] * b[0]]
     )
-
-
-def _sampled_link_out_of_window(tree: Any, target: str, source: str, t: float) -> str:
-    """Which sampled link of the path ``source -> target`` has no data at tree time ``t``, said
-    with the link's frame, its definition frame and the time unit its sample times are in.
-
-    Empty when the tree cannot say (a tree without ``path``/``frame``, or no such link found).
-    """
-    try:
-        names = tree.path(target, source)
-        tree_s = time_unit_s(tree.time_unit)
-        frames = [tree.frame(n) for n in names]
-    except (AttributeError, KeyError, TypeError, ValueError):
-        return ""
-    for a, b in zip(frames, frames[1:]):
-        link = a if a.parent == b.name else b if b.parent == a.name else None
-        motion = getattr(link, "motion", None)
-        window = getattr(motion, "window", None)
-        if not isinstance(window, tuple):
-            continue
-        unit = tree.frame(link.parent).time_unit
-        t_link = t * tree_s / time_unit_s(unit)
-        allowance = float(getattr(motion, "max_extrapolation", 0.0))
-        lo, hi = window
-        if not (lo - allowance <= t_link <= hi + allowance):
-            return (f"sampled frame {link.name!r} (defined in {link.parent!r}, sample times in "
-                    f"{unit}) has samples from {lo!r} to {hi!r} {unit}, asked at {t_link!r} {unit}")
-    return ""
-
-
-def tree_transform(tree: Any, target: str, source: str, t: float, order: int) -> StateTransform:
-    """``T_source2target`` from ``tree.transform(target, source, t, order)``.
-
-    An :class:`~rfm_server.frames.errors.ExtrapolationError` is raised again as the same class
-    with a message that adds the frames asked for, the tree time with its unit and, when the
-    tree can say, the sampled frame whose window was left and the unit of its sample times.
-    Every other error passes unchanged.
-    """
-    try:
-        return tree.transform(target, source, t, order=order)
-    except ExtrapolationError as exc:
-        where = _sampled_link_out_of_window(tree, target, source, t)
-        unit = getattr(tree, "time_unit", "tree time unit")
-        msg = (f"transform {source!r} -> {target!r} at tree time {t!r} {unit}: "
-               f"{where + '; ' if where else ''}{exc.message}")
-        raise type(exc)(msg, exc.field) from None
 
 
 @dataclass(frozen=True)
@@ -290,10 +242,10 @@ def frame_kinematics(tree: Any, nav: str, inertial: str, t: float) -> NavKinemat
     UnknownFrameError, NotConnectedError
         The tree's, unchanged.
     ExtrapolationError
-        The tree's, as the same class, its message naming the frames, the tree time unit and
-        the sampled frame out of its window (:func:`tree_transform`).
+        The tree's: its message names the frames asked for, the tree time with its unit, and
+        the sampled frame out of its window with the unit of its sample times.
     """
-    T = tree_transform(tree, inertial, nav, t, 3)
+    T = tree.transform(inertial, nav, t, 3)
     return NavKinematics.from_transform(T, nav, inertial, t)
 
 

@@ -24,7 +24,6 @@ from rfm_server.dynamics.kinematics import (
     angular_acceleration_body,
     apparent_acceleration,
     frame_kinematics,
-    tree_transform,
 )
 from rfm_server.frames.checks import finite, vec3
 from rfm_server.frames.errors import InvalidDefinitionError
@@ -298,7 +297,7 @@ class RigidBody6DOF:
     def _express(self, frame: str, t: float, r, v, R_b2n) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
         """Position, velocity (model units), ``R_body2frame`` of the body in ``frame``, and the
         angular velocity of nav relative to ``frame`` (``frame`` axes, rad per model time unit)."""
-        T = tree_transform(self.tree, frame, self.nav, t, 2)
+        T = self.tree.transform(frame, self.nav, t, 2)
         lf_n, tf_n = self._factors(self.nav)
         lf_f, tf_f = self._factors(frame)
         x = T.apply(np.concatenate([r / lf_n, v * (tf_n / lf_n)]))

@@ -73,6 +73,7 @@ class Frame:
         "_up_edge",
         "_up_inverted",
         "_tfac",
+        "_motion_time_unit",
         "_sx",
         "_sv",
         "_sa",
@@ -94,6 +95,7 @@ class Frame:
         self._up_edge: Frame | None = None  # frame whose definition is the link to _up
         self._up_inverted = False  # True when the link is traversed against its definition
         self._tfac = 1.0
+        self._motion_time_unit = time_unit  # the parent's time unit, once linked
         self._sx = self._sv = self._sa = 1.0
         self._static: dict[tuple[int, bool], _StateTransform] | None = None
 
@@ -117,9 +119,14 @@ class Frame:
                     T = T.inverse()
                 cache[key] = _frozen(T)
             return T
-        if inverted:
-            return e.motion.inverse_transform(t * e._tfac, order, e._sx, e._sv, e._sa)  # type: ignore[union-attr]
-        return e.motion.transform(t * e._tfac, order, e._sx, e._sv, e._sa)  # type: ignore[union-attr]
+        try:
+            if inverted:
+                return e.motion.inverse_transform(t * e._tfac, order, e._sx, e._sv, e._sa)  # type: ignore[union-attr]
+            return e.motion.transform(t * e._tfac, order, e._sx, e._sv, e._sa)  # type: ignore[union-attr]
+        except errors.ExtrapolationError as exc:
+            # the motion knows only its own times: name the frame and the unit they are in
+            raise type(exc)(f"frame {e.name!r} (motion times in {e._motion_time_unit} of its parent "
+                            f"{e.parent!r}): {exc.message}", exc.field) from None
 
     def captured_edge(self) -> _Edge:
         """This frame's definition as a chain edge: ``T_self2parent`` at tree time."""
@@ -309,6 +316,7 @@ class FrameTree:
         tratio = _time_unit_s(par.time_unit) / _time_unit_s(f.time_unit)
         f._sx, f._sv, f._sa = sx, sx * tratio, sx * tratio * tratio
         f._tfac = self._time_unit_s / _time_unit_s(par.time_unit)
+        f._motion_time_unit = par.time_unit
         if f._static is not None:  # cached static links were computed with the old factors
             f._static = {}
 
@@ -731,13 +739,17 @@ class FrameTree:
             raise errors.InvalidDefinitionError(f"order must be 1, 2 or 3, got {order!r}", "order")
         version = self._static_version
         up_a, up_b, _ = self._steps(target, source)
-        T = _chain(up_a, t, order)
-        # down from the shared node one inverted link at a time: inverting the composed
-        # T_target2shared instead would cancel large omega x r terms of the links above
-        # (1e-10 relative errors in velocities), see tests/test_core_properties.py
-        for f in reversed(up_b):
-            S = f._step(t, order, down=True)
-            T = S if T is None else S @ T
+        try:
+            T = _chain(up_a, t, order)
+            # down from the shared node one inverted link at a time: inverting the composed
+            # T_target2shared instead would cancel large omega x r terms of the links above
+            # (1e-10 relative errors in velocities), see tests/test_core_properties.py
+            for f in reversed(up_b):
+                S = f._step(t, order, down=True)
+                T = S if T is None else S @ T
+        except errors.ExtrapolationError as exc:
+            raise type(exc)(f"transform {source!r} -> {target!r} at tree time {t!r} {self.time_unit}: "
+                            f"{exc.message}", exc.field) from None
         if T is None:
             T = _StateTransform.identity(order)
         if all(f._up_edge._static is not None for f in up_a) and all(  # type: ignore[union-attr]
