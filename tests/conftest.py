@@ -201,7 +201,7 @@ class SystemRun:
 @pytest.fixture(scope="session")
 def system_run(tmp_path_factory: pytest.TempPathFactory) -> Iterator[SystemRun]:
     """One run of server, error monitor, display and four vehicles as separate processes over
-    loopback (about 8 s wall), shared by the end-to-end and discovery tests. The monitor and
+    loopback (about 6 s wall), shared by the end-to-end and discovery tests. The monitor and
     the display start before any vehicle exists, with no vehicle or frame name given; a tap
     subscribes to the same states and errors."""
     import uuid
@@ -236,7 +236,7 @@ def system_run(tmp_path_factory: pytest.TempPathFactory) -> Iterator[SystemRun]:
                      "helio=sun:AU", "--view", "earth=earth:km:50000", "--summary", str(run.disp_json))
         mon.wait_line("[monitor] ready", 60)
         disp.wait_line("[display] ready", 60)
-        vehicles = [start(n, "vehicle", "--name", n, *ep, *a, "--wall-duration", "3", "--rate", "15", "--quiet")
+        vehicles = [start(n, "vehicle", "--name", n, *ep, *a, "--wall-duration", "2", "--rate", "15", "--quiet")
                     for n, a in [*E2E_VEHICLES.items(), (run.probe, PROBE_ARGS)]]
         for p in [*vehicles, mon, disp]:
             try:
