@@ -25,6 +25,8 @@ from typing import Any
 import numpy as np
 import pytest
 
+from clients.processes import Child
+
 pytestmark = pytest.mark.slow
 
 REPO = Path(__file__).resolve().parent.parent
@@ -98,30 +100,28 @@ def test_system_across_network_namespaces(tmp_path):
     res = tmp_path / "netns"
     env = dict(os.environ, RFM_PYTHON=sys.executable)
     t0 = time.monotonic()
-    p = subprocess.Popen(["bash", str(SCRIPT), "run", "--id", rid, "--duration", "8", "--rate", "10",
-                          "--results", str(res)], cwd=str(REPO), env=env, stdout=subprocess.PIPE,
-                         stderr=subprocess.STDOUT, text=True)
+    p = Child("run.sh", ["bash", str(SCRIPT), "run", "--id", rid, "--duration", "8", "--rate", "10",
+                         "--results", str(res)], tmp_path / "run.log", env=env)
     try:
-        out, _ = p.communicate(timeout=80)
-    except subprocess.TimeoutExpired:
+        rc = p.wait(80)
+    except TimeoutError:
         # twice: the script's trap stops everything at once and tears the namespaces down
         p.send_signal(signal.SIGTERM)
         try:
-            p.wait(timeout=0.5)  # the first SIGTERM may already be enough
-        except subprocess.TimeoutExpired:
+            p.wait(0.5)  # the first SIGTERM may already be enough
+        except TimeoutError:
             p.send_signal(signal.SIGTERM)
-        out, _ = p.communicate(timeout=30)
-        pytest.fail(f"run.sh did not finish within 80 s:\n{out[-4000:]}")
+        p.stop(signal.SIGTERM, 30.0)
+        pytest.fail(f"run.sh did not finish within 80 s:\n{p.tail(4000)}")
     finally:
-        if p.poll() is None:
-            p.kill()
-            p.wait()
+        p.stop(signal.SIGTERM, 30.0)  # nothing to do once it has exited
         left = leftovers(rid)
         if left:
             subprocess.run(["bash", str(SCRIPT), "down", "--id", rid], capture_output=True, timeout=60)
+    out = p.text()
     wall = time.monotonic() - t0
     print(f"\nrun.sh run --duration 8 --rate 10: {wall:.1f} s wall\n{out}")
-    assert p.returncode == 0, out[-4000:]
+    assert rc == 0, out[-4000:]
     assert not left, f"left behind after the run: {left}"
 
     s = json.loads((res / "summary.json").read_text())
