@@ -358,3 +358,22 @@ def test_child_processes_always_end_with_their_group(tmp_path):
     finally:
         os.close(gone)
     assert "grandchild" in (tmp_path / "stubborn.log").read_text()
+
+
+def test_a_server_that_does_not_answer_is_a_request_timeout(shared_server, session_factory):
+    """A queryable that holds the query past the deadline: RequestTimeoutError, not a frame error."""
+    held = []
+    session = session_factory(shared_server.port)
+    q = session.declare_queryable("mute/transform", held.append)  # never replies; local to the client's session
+    try:
+        c = RfmClient(session, prefix="mute", client_id="impatient", timeout_s=0.3)
+        try:
+            with pytest.raises(errors.RequestTimeoutError):
+                c.lookup("sun", "moon", 0.0)
+            with pytest.raises(errors.RequestTimeoutError):
+                c.transform("sun", "moon", 0.0, [0.0, 0.0, 0.0])
+        finally:
+            c.close()
+    finally:
+        held.clear()
+        q.undeclare()
