@@ -2,7 +2,8 @@
 
 Subscribes to every vehicle's state and error (``<prefix>/state/*``, ``<prefix>/error/*``),
 knowing no vehicle or frame name in advance, transforms them into its display frame(s) with
-the local mirror of the RFM tree (a server round trip only for what the mirror lacks), and logs to rerun on the ``sim_time`` timeline (duration, seconds of tree time):
+the local mirror of the RFM tree (a server round trip only for what the mirror lacks), and
+logs to rerun on the ``sim_time`` timeline (duration, seconds of tree time):
 
 - ``<view>/vehicles/<v>/position``    Points3D, one row per state received
 - ``<view>/vehicles/<v>/trajectory``  LineStrips3D, the trajectory so far
