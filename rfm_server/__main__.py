@@ -10,6 +10,7 @@ import sys
 import threading
 import tomllib
 from pathlib import Path
+from typing import NoReturn
 
 from rfm_server.protocol import codec
 from rfm_server.frames import errors
@@ -26,9 +27,16 @@ def default_frames_file() -> str | None:
     return None
 
 
+class _Parser(argparse.ArgumentParser):
+    """An argument parser whose refusal is one line (no usage block), exit code 2."""
+
+    def error(self, message: str) -> "NoReturn":  # type: ignore[override]
+        self.exit(2, f"{self.prog}: error: {message} (see {self.prog} --help)\n")
+
+
 def build_parser() -> argparse.ArgumentParser:
     """The ``rfm-server`` command line (each option fills one :class:`~rfm_server.service.ServiceConfig` field)."""
-    p = argparse.ArgumentParser(
+    p = _Parser(
         prog="rfm-server",
         description="The RFM server: one authoritative frame tree served over zenoh.",
     )
@@ -42,20 +50,71 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--zenoh-config", default=None, metavar="FILE.json5",
                    help="zenoh JSON5 configuration (see deploy/); --mode/--listen/--connect override it")
     p.add_argument("--frames", default="default", metavar="FILE.toml",
-                   help="initial frame network (default: deploy/frames/solar_system.toml; 'none': empty tree)")
+                   help="initial frame network (default: deploy/frames/solar_system.toml; 'none': empty tree). "
+                        "With an existing --snapshot the snapshot wins and this file is not applied (a log line "
+                        "says so); move the snapshot away to start from the frames file")
     p.add_argument("--snapshot", default=None, metavar="FILE",
-                   help="snapshot file: every acknowledged definition is written here first; reloaded at start")
+                   help="snapshot file: every acknowledged definition is written here first; reloaded at start. "
+                        "Checksummed; the previous one is kept as FILE.prev. A damaged FILE stops the server "
+                        "with a message saying how to recover (e.g. mv FILE.prev FILE)")
     p.add_argument("--stale-policy", choices=["answer", "refuse"], default="answer",
                    help="queries through frames whose owner is gone: answer (flagged stale) or refuse")
-    p.add_argument("--max-batch", type=int, default=codec.Limits.max_batch,
-                   help="most states or samples in one message")
-    p.add_argument("--max-message-bytes", type=int, default=codec.Limits.max_message_bytes)
+    p.add_argument("--max-batch", type=_positive_int, default=codec.Limits.max_batch,
+                   help=f"most states or samples in one message, and the largest array dimension "
+                        f"(default {codec.Limits.max_batch})")
+    p.add_argument("--max-message-bytes", type=_positive_int, default=codec.Limits.max_message_bytes,
+                   help=f"largest message in bytes (default {codec.Limits.max_message_bytes})")
+    p.add_argument("--max-samples", type=_positive_int, default=codec.Limits.max_samples,
+                   help=f"samples a sampled frame holds (default {codec.Limits.max_samples}): frames defined "
+                        "without max_samples get this cap, larger ones are refused; at the cap the window "
+                        "slides (the oldest sample goes for each new one), and the define reply's "
+                        "frame.motion.max_samples tells the owner")
+    p.add_argument("--max-frames-per-client", type=_positive_int, default=codec.Limits.max_frames_per_client,
+                   help=f"frames one client may own (default {codec.Limits.max_frames_per_client}); "
+                        "more are refused with LimitExceededError")
+    p.add_argument("--max-metadata-depth", type=_positive_int, default=codec.Limits.max_metadata_depth,
+                   help=f"deepest nesting of a frame's metadata (default {codec.Limits.max_metadata_depth})")
+    p.add_argument("--max-metadata-bytes", type=_positive_int, default=codec.Limits.max_metadata_bytes,
+                   help=f"largest metadata of a frame, msgpack bytes (default {codec.Limits.max_metadata_bytes})")
+    p.add_argument("--stale-expiry-s", type=_positive_float, default=None, metavar="SECONDS",
+                   help="remove frames stale (owner gone) for this many seconds, with 'removed' events "
+                        "(default: never; operators remove a stale frame with define op remove_stale)")
     p.add_argument("--root", default="ssb", help="root frame of an empty tree")
     p.add_argument("--length-unit", default="AU", help="root length unit of an empty tree")
     p.add_argument("--time-unit", default="s", help="root time unit (query time) of an empty tree")
     p.add_argument("--server-id", default=None, help="server instance id (default: random)")
-    p.add_argument("--log-level", default=os.environ.get("RFM_LOG_LEVEL", "INFO"))
+    p.add_argument("--log-level", type=_log_level, default=os.environ.get("RFM_LOG_LEVEL", "INFO"),
+                   help=f"one of {', '.join(_LEVELS)} (default: $RFM_LOG_LEVEL or INFO)")
     return p
+
+
+_LEVELS = ("DEBUG", "INFO", "WARNING", "ERROR", "CRITICAL")
+
+
+def _log_level(text: str) -> str:
+    if text.upper() not in _LEVELS:
+        raise argparse.ArgumentTypeError(f"unknown log level {text!r}; use one of {', '.join(_LEVELS)}")
+    return text.upper()
+
+
+def _positive_int(text: str) -> int:
+    try:
+        n = int(text)
+    except ValueError:
+        raise argparse.ArgumentTypeError(f"{text!r} is not an integer") from None
+    if n <= 0:
+        raise argparse.ArgumentTypeError(f"{text!r} must be a positive integer")
+    return n
+
+
+def _positive_float(text: str) -> float:
+    try:
+        x = float(text)
+    except ValueError:
+        raise argparse.ArgumentTypeError(f"{text!r} is not a number of seconds") from None
+    if not (x > 0 and x < float("inf")):
+        raise argparse.ArgumentTypeError(f"{text!r} must be a positive number of seconds")
+    return x
 
 
 def main(argv: list[str] | None = None) -> int:
@@ -69,11 +128,14 @@ def main(argv: list[str] | None = None) -> int:
     Returns
     -------
     int
-        0 after a clean stop; 2 if the frames or snapshot file cannot be loaded or the session
-        cannot be opened (a ``startup_failed`` log line says why).
+        0 after a clean stop; 1 after a stop whose last snapshot could not be written (one
+        ``shutdown_unsaved`` log line names what was not saved, where and why); 2 if the frames
+        or snapshot file cannot be loaded (damaged, not a snapshot: the line says how to
+        recover) or the session cannot be opened (a ``startup_failed`` log line says why).
     """
     args = build_parser().parse_args(argv)
     from rfm_server.service import RfmService, ServiceConfig, log, setup_logging
+    from rfm_server.store import SnapshotError
 
     setup_logging(args.log_level)
     frames = args.frames
@@ -85,8 +147,10 @@ def main(argv: list[str] | None = None) -> int:
         prefix=args.prefix, mode=args.mode or ("peer" if not args.zenoh_config else None), listen=args.listen,
         connect=args.connect, zenoh_config=args.zenoh_config, frames=frames, snapshot=args.snapshot,
         stale_policy=args.stale_policy,
-        limits=codec.Limits(max_batch=args.max_batch, max_message_bytes=args.max_message_bytes),
-        server_id=args.server_id, root=args.root, length_unit=args.length_unit, time_unit=args.time_unit,
+        limits=codec.Limits(max_batch=args.max_batch, max_message_bytes=args.max_message_bytes,
+                            max_samples=args.max_samples, max_frames_per_client=args.max_frames_per_client,
+                            max_metadata_depth=args.max_metadata_depth, max_metadata_bytes=args.max_metadata_bytes),
+        stale_expiry_s=args.stale_expiry_s, server_id=args.server_id, root=args.root, length_unit=args.length_unit, time_unit=args.time_unit,
     )
     stop = threading.Event()
 
@@ -98,7 +162,7 @@ def main(argv: list[str] | None = None) -> int:
     signal.signal(signal.SIGTERM, on_signal)
     try:
         service = RfmService(cfg)
-    except (errors.FrameError, OSError, tomllib.TOMLDecodeError) as exc:
+    except (errors.FrameError, OSError, tomllib.TOMLDecodeError, SnapshotError) as exc:
         log("startup_failed", logging.ERROR, error=str(exc), kind=type(exc).__name__)
         return 2
     try:
@@ -110,6 +174,9 @@ def main(argv: list[str] | None = None) -> int:
         service.wait(stop)
     finally:
         service.close()
+    if service.unsaved:
+        log("shutdown_unsaved", logging.ERROR, message=f"stopped, but {service.unsaved}")
+        return 1
     log("stopped")
     return 0
 

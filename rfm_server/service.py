@@ -49,7 +49,7 @@ from rfm_server.frames.tree import FrameTree
 from rfm_server.netconfig import DEFAULT_ENDPOINT, make_zenoh_config
 from rfm_server.protocol import codec
 from rfm_server.protocol.handlers import EVENT_KINDS, REQUEST_KINDS, SERVICE_VERSION, FrameService, Result
-from rfm_server.store import FileStore
+from rfm_server.store import FileStore, SnapshotError
 
 __all__ = ["ServiceConfig", "RfmService", "load_frames_file", "JsonFormatter", "log", "setup_logging",
            "SERVICE_VERSION"]
@@ -113,6 +113,8 @@ class ServiceConfig:
     limits: codec.Limits = field(default_factory=codec.Limits)
     server_id: str | None = None
     snapshot_interval_s: float = 0.5
+    #: remove frames stale for this long (seconds); None: never (operators use op remove_stale)
+    stale_expiry_s: float | None = None
     root: str = "ssb"
     length_unit: str = "AU"
     time_unit: str = "s"
@@ -198,10 +200,17 @@ class RfmService:
         The tree to serve; by default the snapshot (if ``cfg.snapshot`` exists), else the frames
         file, else an empty tree.
 
+    Startup rule for ``--frames`` with ``--snapshot``: an existing snapshot wins (it holds every
+    acknowledged change); the frames file is then not applied, and one ``frames_not_applied``
+    log line says so and how to apply it (move the snapshot away and restart). Without a
+    snapshot file the frames file builds the tree, which is written as the first snapshot.
+
     Raises
     ------
     OSError
         The snapshot or frames file cannot be read.
+    SnapshotError
+        The snapshot is damaged or not a snapshot (the message says how to recover).
     FrameError
         Their content is not a valid tree, or the configuration is invalid (stale policy).
     """
@@ -212,10 +221,13 @@ class RfmService:
         self.server_id = cfg.server_id or uuid.uuid4().hex[:12]
         self.store = FileStore(cfg.snapshot) if cfg.snapshot else None
         self.loaded_from = "argument"
+        self._stale_since: dict[str, float] = {}
+        #: why the last snapshot at :meth:`close` could not be written (None: saved or nothing to save)
+        self.unsaved: str | None = None
         if tree is None:
             tree = self._load_tree()
         self.state = FrameService(tree, self.server_id, prefix=self.prefix, stale_policy=cfg.stale_policy,
-                                  limits=cfg.limits, store=self.store)
+                                  limits=cfg.limits, store=self.store, stale_expiry_s=cfg.stale_expiry_s)
         self.session: zenoh.Session | None = None
         self._stop = threading.Event()
         self._decls: list[Any] = []
@@ -229,10 +241,24 @@ class RfmService:
 
     # ---------------------------------------------------------------- start / stop
     def _load_tree(self) -> FrameTree:
+        if self.store is not None:
+            gone = self.store.remove_leftovers()
+            if gone:
+                log("snapshot_leftovers_removed", logging.WARNING, files=gone)
         if self.store is not None and self.store.exists():
             tree, data = self.store.load()
             self.loaded_from = "snapshot"
-            log("snapshot_loaded", path=self.store.path, frames=len(tree), saved_by=data.get("server_id"))
+            self._stale_since = data.get("stale_since") or {}
+            log("snapshot_loaded", path=self.store.path, frames=len(tree), saved_by=data.get("server_id"),
+                format_version=self.store.loaded_version)
+            if self.store.loaded_version == 1:
+                log("snapshot_without_checksum", logging.WARNING, path=self.store.path,
+                    message="a format-1 snapshot (no checksum) was loaded; the next save writes format 2")
+            if self.cfg.frames:
+                log("frames_not_applied", logging.WARNING, frames=self.cfg.frames, snapshot=self.store.path,
+                    message=f"the snapshot {self.store.path} holds the tree ({len(tree)} frames); the frames file "
+                            f"{self.cfg.frames} was not applied. To start from the frames file, move the snapshot "
+                            f"away (mv {self.store.path} {self.store.path}.old) and restart")
             return tree
         if self.cfg.frames:
             tree = load_frames_file(self.cfg.frames)
@@ -268,7 +294,7 @@ class RfmService:
             # the set of live clients before deciding which restored frames are stale
             seen = [self._client_of(str(r.ok.key_expr)) for r in live.get(f"{p}/alive/*", timeout=0.3)
                     if r.ok is not None]
-            self.state.start(seen)
+            self.state.start(seen, self._stale_since)
             for kind in REQUEST_KINDS:
                 self._decls.append(s.declare_queryable(f"{p}/{kind}", self._server_of(kind)))
             self._decls += [
@@ -281,16 +307,20 @@ class RfmService:
         except BaseException:
             self.close()
             raise
-        if self.store is not None:
-            self._snap_thread = threading.Thread(target=self._snapshot_loop, name="rfm-snapshot", daemon=True)
+        if self.store is not None or self.cfg.stale_expiry_s is not None:
+            self._snap_thread = threading.Thread(target=self._snapshot_loop, name="rfm-housekeeping", daemon=True)
             self._snap_thread.start()
         log("ready", prefix=p, server_id=self.server_id, frames=len(self.tree), loaded_from=self.loaded_from,
-            stale_policy=self.cfg.stale_policy, snapshot=self.cfg.snapshot,
+            stale_policy=self.cfg.stale_policy, snapshot=self.cfg.snapshot, stale_expiry_s=self.cfg.stale_expiry_s,
             listen=self.cfg.listen or (None if self.cfg.zenoh_config else DEFAULT_LISTEN))
         return self
 
     def close(self) -> None:
-        """Undeclare every zenoh object, write a last snapshot, close the session (idempotent)."""
+        """Undeclare every zenoh object, write a last snapshot, close the session (idempotent).
+
+        A last snapshot that cannot be written is logged (``snapshot_failed``) and described in
+        :attr:`unsaved` (what was not saved, where, and why) for the caller's exit message.
+        """
         self._stop.set()
         if self._snap_thread is not None:
             self._snap_thread.join(timeout=5)
@@ -306,7 +336,8 @@ class RfmService:
         try:
             self.state.persist_if_dirty()
         except OSError as exc:
-            log("snapshot_failed", logging.ERROR, path=self.cfg.snapshot, error=str(exc))
+            self.unsaved = self.state.unsaved_summary(exc)
+            log("snapshot_failed", logging.ERROR, path=self.cfg.snapshot, error=str(exc), message=self.unsaved)
         if self.session is not None:
             self.session.close()
             self.session = None
@@ -324,11 +355,28 @@ class RfmService:
             pass
 
     def _snapshot_loop(self) -> None:
+        """Every ``snapshot_interval_s``: expire stale frames (events published) and write the
+        snapshot if the tree changed."""
+        failing = False
         while not self._stop.wait(self.cfg.snapshot_interval_s):
+            if self.cfg.stale_expiry_s is not None:
+                with self.state.lock:
+                    result = self.state.expire_stale()
+                    self._publish_all(result.events)
+                for level, event, fields in result.log:
+                    log(event, level, **fields)
+            if self.store is None:
+                continue
             try:
                 self.state.persist_if_dirty()
             except OSError as exc:
-                log("snapshot_failed", logging.ERROR, path=self.cfg.snapshot, error=str(exc))
+                if not failing:  # once per failing spell, not twice a second
+                    log("snapshot_failed", logging.ERROR, path=self.cfg.snapshot, error=str(exc))
+                failing = True
+            else:
+                if failing:
+                    log("snapshot_saved_again", logging.WARNING, path=self.cfg.snapshot)
+                failing = False
 
     # ---------------------------------------------------------------- output
     def _publish_all(self, events: list[dict[str, Any]]) -> None:

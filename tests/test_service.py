@@ -234,7 +234,9 @@ def test_snapshot_signals_and_refusal_log(server_factory, session_factory, tmp_p
     ok, _ = query(s, "rfm/define", {"v": 1, "op": "define", "client_id": "c", "frame": {
         "name": "pad", "parent": "earth_fixed", "motion": {"kind": "fixed", "position": [6378.0, 0.0, 0.0]}}})
     assert ok
-    data = codec.unpack(snap.read_bytes())  # on disk at ack time
+    from rfm_server.store import decode_snapshot
+
+    _, data, _ = decode_snapshot(snap.read_bytes())  # on disk at ack time
     assert "pad" in [d["name"] for d in data["frames"]]
     assert not [p for p in os.listdir(tmp_path) if ".tmp-" in p]
     ok, r = query(s, "rfm/define", {"v": 1, "op": "define", "client_id": "c", "frame": {
@@ -267,6 +269,8 @@ def test_file_store_writes_atomically(tmp_path):
     store.save(snap)
     tree, data = store.load()
     assert data == snap and tree.frame("sun").stale and tree.frame("sun").owner == "c"
+    store.save({**snap, "saved_at": 1.0})  # the previous one is kept beside it
+    assert store.load()[1]["saved_at"] == 1.0 and FileStore(store.prev).load()[1]["saved_at"] == 0.0
     busy = tmp_path / "busy.snap"  # the rename fails (a non-empty folder is in the way)
     busy.mkdir()
     (busy / "keep").write_text("x")
@@ -275,7 +279,7 @@ def test_file_store_writes_atomically(tmp_path):
     assert (busy / "keep").read_text() == "x"
     with pytest.raises(OSError):
         FileStore(tmp_path / "missing" / "tree.snap").save(snap)
-    assert sorted(os.listdir(tmp_path)) == ["busy.snap", "tree.snap"]  # no temporary file left
+    assert sorted(os.listdir(tmp_path)) == ["busy.snap", "tree.snap", "tree.snap.prev"]  # no temporary file left
 
 
 @pytest.mark.parametrize("name", ["peer", "router", "client", "router-secure", "client-secure", "server-usrpwd-acl"])

@@ -56,6 +56,11 @@ __all__ = [
     "error_to_wire",
     "error_from_wire",
     "MESSAGE_NAMES",
+    "CLIENT_ID_PATTERN",
+    "is_client_id",
+    "peek_client_id",
+    "metadata_depth",
+    "check_finite",
 ]
 
 PROTOCOL_VERSION = 1
@@ -90,13 +95,44 @@ _SMALL_ARRAY = 512
 
 @dataclass(frozen=True)
 class Limits:
-    """Size limits applied when decoding (a message beyond one is refused, never truncated)."""
+    """The server's bounds (a message or a request beyond one is refused with a
+    :class:`~rfm_server.frames.errors.LimitExceededError` naming the limit and the
+    ``rfm-server`` option that raises it; nothing is truncated).
 
+    The decoding limits (message bytes, batch, strings, containers, nesting) apply to every
+    message; the others are the :class:`~rfm_server.protocol.handlers.FrameService`'s.
+    """
+
+    #: largest message, bytes (``--max-message-bytes``).
     max_message_bytes: int = 256 * 1024 * 1024
-    #: most rows (states or samples) in one array of a message.
+    #: most rows (states or samples) in one array of a message, and the largest dimension of
+    #: any array (``--max-batch``).
     max_batch: int = 2_000_000
     max_string_bytes: int = 1 << 20
     max_container_len: int = 1 << 20
+    #: deepest nesting of a frame's metadata (a map holding a map is depth 2;
+    #: ``--max-metadata-depth``). A whole message may nest :data:`MESSAGE_DEPTH_MARGIN` levels
+    #: deeper (its own structure around the metadata) before decoding refuses it.
+    max_metadata_depth: int = 32
+    #: largest metadata of a frame, msgpack bytes (``--max-metadata-bytes``).
+    max_metadata_bytes: int = 64 * 1024
+    #: samples a sampled frame holds (``--max-samples``): the default ``max_samples`` of a
+    #: frame defined without one, and the largest one accepted. The window slides: a frame at
+    #: its cap drops its oldest sample for each new one, and the define reply's
+    #: ``frame.motion.max_samples`` tells the owner the cap in force.
+    max_samples: int = 100_000
+    #: frames one client may own, intermediate frames included (``--max-frames-per-client``).
+    max_frames_per_client: int = 10_000
+
+    @property
+    def max_depth(self) -> int:
+        """The deepest nesting decoding accepts in any message."""
+        return self.max_metadata_depth + MESSAGE_DEPTH_MARGIN
+
+
+#: levels of nesting a message may add around a frame's metadata (frame_definition -> frame ->
+#: metadata is 3; motions with edges add a few)
+MESSAGE_DEPTH_MARGIN = 16
 
 
 DEFAULT_LIMITS = Limits()
@@ -192,7 +228,12 @@ def array_from_wire(
         raise _invalid(f"{field}.shape must be 1 or 2 non-negative integers, got {shape!r}", field + ".shape")
     if shape[0] > limits.max_batch:
         raise _limit(
-            f"{field} has {shape[0]} rows; the server's limit is {limits.max_batch}", field
+            f"{field} has {shape[0]} rows; the server's limit is {limits.max_batch} (--max-batch)", field
+        )
+    if shape[-1] > limits.max_batch:
+        raise _limit(
+            f"{field} has a dimension of {shape[-1]}; the server's limit is {limits.max_batch} (--max-batch)",
+            field + ".shape",
         )
     count = 1
     for n in shape:
@@ -281,29 +322,126 @@ def unpack(payload: bytes | bytearray, limits: Limits = DEFAULT_LIMITS) -> Any:
 
 
 def _arrays_and_finite(obj: Any, path: str, limits: Limits) -> Any:
-    """Convert array maps to numpy arrays and refuse non-finite floats, in place where possible."""
-    if isinstance(obj, dict):
-        if "data" in obj and "dtype" in obj and "shape" in obj and len(obj) == 3:
-            return array_from_wire(obj, path or "array", limits)
-        for k, v in obj.items():
-            if isinstance(v, float):
-                if not math.isfinite(v):
-                    f = f"{path}.{k}" if path else k
-                    raise _invalid(f"{f} is {v}; NaN and infinities are refused", f)
-            elif isinstance(v, (dict, list)):
-                obj[k] = _arrays_and_finite(v, f"{path}.{k}" if path else k, limits)
-        return obj
-    if isinstance(obj, list):
-        if len(obj) > limits.max_batch:
-            raise _limit(f"{path} has {len(obj)} items; the server's limit is {limits.max_batch}", path)
-        for i, v in enumerate(obj):
-            if isinstance(v, float):
-                if not math.isfinite(v):
-                    raise _invalid(f"{path}[{i}] is {v}; NaN and infinities are refused", f"{path}[{i}]")
-            elif isinstance(v, (dict, list)):
-                obj[i] = _arrays_and_finite(v, f"{path}[{i}]", limits)
-        return obj
-    return obj
+    """Convert array maps to numpy arrays and refuse non-finite floats, in place where possible.
+
+    Iterative (an explicit stack), so no nesting can exhaust Python's recursion; a message
+    nested deeper than ``limits.max_depth`` is refused with a ``LimitExceededError``.
+    """
+    root = [obj]
+    # (container, key in it, path, depth) of every value still to visit
+    stack: list[tuple[Any, Any, str, int]] = [(root, 0, path, 0)]
+    max_depth = limits.max_depth
+    while stack:
+        holder, key, p, depth = stack.pop()
+        v = holder[key]
+        if isinstance(v, dict):
+            if depth >= max_depth:
+                raise _limit(f"{p or 'the message'} is nested more than {max_depth} levels deep; the server's "
+                             f"limit is {max_depth} (--max-metadata-depth plus {MESSAGE_DEPTH_MARGIN})", p or None)
+            if "data" in v and "dtype" in v and "shape" in v and len(v) == 3:
+                holder[key] = array_from_wire(v, p or "array", limits)
+                continue
+            for k, x in v.items():
+                if isinstance(x, float):
+                    if not math.isfinite(x):
+                        f = f"{p}.{k}" if p else k
+                        raise _invalid(f"{f} is {x}; NaN and infinities are refused", f)
+                elif isinstance(x, (dict, list)):
+                    stack.append((v, k, f"{p}.{k}" if p else k, depth + 1))
+        elif isinstance(v, list):
+            if depth >= max_depth:
+                raise _limit(f"{p or 'the message'} is nested more than {max_depth} levels deep; the server's "
+                             f"limit is {max_depth} (--max-metadata-depth plus {MESSAGE_DEPTH_MARGIN})", p or None)
+            if len(v) > limits.max_batch:
+                raise _limit(f"{p} has {len(v)} items; the server's limit is {limits.max_batch} (--max-batch)", p)
+            for i, x in enumerate(v):
+                if isinstance(x, float):
+                    if not math.isfinite(x):
+                        raise _invalid(f"{p}[{i}] is {x}; NaN and infinities are refused", f"{p}[{i}]")
+                elif isinstance(x, (dict, list)):
+                    stack.append((v, i, f"{p}[{i}]", depth + 1))
+    return root[0]
+
+
+def metadata_depth(obj: Any) -> int:
+    """The nesting depth of a metadata value (a scalar is 0, ``{}`` is 1, ``{"a": {}}`` is 2),
+    computed without recursion."""
+    deepest = 0
+    stack = [(obj, 1)]
+    while stack:
+        v, d = stack.pop()
+        if isinstance(v, dict):
+            deepest = max(deepest, d)
+            stack.extend((x, d + 1) for x in v.values() if isinstance(x, (dict, list)))
+        elif isinstance(v, (list, tuple)):
+            deepest = max(deepest, d)
+            stack.extend((x, d + 1) for x in v if isinstance(x, (dict, list, tuple)))
+    return deepest
+
+
+def check_finite(value: Any, field: str, what: str = "result") -> None:
+    """Refuse a computed value (a float, an array, or a map or list of them) holding NaN or an
+    infinity: a ``LimitExceededError`` naming ``field``, so no ``ok`` reply carries one.
+
+    Raises
+    ------
+    LimitExceededError
+        Some element of ``value`` is not finite (e.g. a conversion to another unit, or to
+        float32 with ``keep_dtype``, overflowed).
+    """
+    stack = [(value, field)]
+    while stack:
+        v, f = stack.pop()
+        if isinstance(v, np.ndarray):
+            if v.dtype.kind in "fc" and not np.isfinite(v).all():
+                bad = np.argwhere(~np.isfinite(v))[0].tolist()
+                raise _limit(f"the {what} {f} overflows {v.dtype} (a non-finite value at index {bad}); "
+                             "ask in a frame with larger units, or without keep_dtype", f)
+        elif isinstance(v, float):
+            if not math.isfinite(v):
+                raise _limit(f"the {what} {f} overflows float64 ({v})", f)
+        elif isinstance(v, dict):
+            stack.extend((x, f"{f}.{k}") for k, x in v.items() if isinstance(x, (dict, list, float, np.ndarray)))
+        elif isinstance(v, list):
+            stack.extend((x, f"{f}[{i}]") for i, x in enumerate(v) if isinstance(x, (dict, list, float, np.ndarray)))
+
+
+#: the client-id rule of ``schemas/common.json`` (``client_id``), as a Python regex
+CLIENT_ID_PATTERN = r"^[A-Za-z0-9_.:-]+(?![\s\S])"
+_CLIENT_ID_RE = re.compile(CLIENT_ID_PATTERN)
+MAX_CLIENT_ID_LENGTH = 128
+
+
+def is_client_id(x: Any) -> bool:
+    """True if ``x`` is a string that follows the client-id rule (one safe zenoh key chunk)."""
+    return type(x) is str and 1 <= len(x) <= MAX_CLIENT_ID_LENGTH and _CLIENT_ID_RE.match(x) is not None
+
+
+def peek_client_id(payload: bytes | bytearray | None, limits: Limits = DEFAULT_LIMITS) -> str | None:
+    """The ``client_id`` of a message that may not decode, read defensively: the entries of the
+    outer msgpack map are read one by one until ``client_id`` (what follows it, even garbage,
+    is never read); None unless it is there and follows the client-id rule.
+
+    Used to send the refusal of an undecodable or invalid update to its sender.
+    """
+    if not payload or len(payload) > limits.max_message_bytes:
+        return None
+    u = msgpack.Unpacker(raw=False, strict_map_key=False, max_buffer_size=len(payload),
+                         max_str_len=limits.max_string_bytes, max_bin_len=limits.max_message_bytes,
+                         max_array_len=limits.max_container_len, max_map_len=limits.max_container_len,
+                         max_ext_len=0)
+    try:
+        u.feed(payload)
+        n = u.read_map_header()
+        for _ in range(min(n, 64)):
+            k = u.unpack()
+            if k == "client_id":
+                v = u.unpack()
+                return v if is_client_id(v) else None
+            u.skip()
+    except (ValueError, TypeError, msgpack.UnpackException, msgpack.StackError):
+        return None  # not a map, or broken before its client_id
+    return None
 
 
 def decode(
@@ -821,7 +959,7 @@ def _fast_array(a: dict[str, Any], limits: Limits) -> np.ndarray | None:
         return None
     if len(shape) == 2:
         n1 = shape[1]
-        if type(n1) is not int:
+        if type(n1) is not int or n1 > limits.max_batch:
             return None
         count = n0 * n1
     else:

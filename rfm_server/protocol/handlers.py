@@ -31,6 +31,7 @@ those snapshots in the background.
 from __future__ import annotations
 
 import logging
+import math
 import threading
 import time
 import traceback
@@ -249,21 +250,33 @@ class FrameService:
         Wall-clock seconds (``time.time`` by default); tests pass a fake one.
     store : SnapshotStore or None
         Where snapshots go; None: nothing is persisted (``persisted`` is false in replies).
+    stale_expiry_s : float or None
+        A frame stale for this long (seconds of ``clock``) is removed by :meth:`expire_stale`
+        (``removed`` events, persisted); None: stale frames stay until their owner comes back
+        or an operator removes them (define op ``remove_stale``).
 
     Raises
     ------
     InvalidMessageError
-        An unknown stale policy (field ``stale_policy``).
+        An unknown stale policy (field ``stale_policy``), a stale expiry that is not a positive
+        number (``stale_expiry_s``).
     """
 
     def __init__(self, tree: FrameTree, server_id: str, *, prefix: str = "rfm", stale_policy: str = "answer",
                  limits: codec.Limits | None = None, clock: Callable[[], float] = time.time,
-                 store: SnapshotStore | None = None) -> None:
+                 store: SnapshotStore | None = None, stale_expiry_s: float | None = None) -> None:
         if stale_policy not in STALE_POLICIES:
             raise errors.InvalidMessageError(
                 f"stale_policy must be 'answer' or 'refuse', got {stale_policy!r}", "stale_policy")
+        if stale_expiry_s is not None and not (isinstance(stale_expiry_s, (int, float))
+                                               and math.isfinite(stale_expiry_s) and stale_expiry_s > 0):
+            raise errors.InvalidMessageError(
+                f"stale_expiry_s must be a positive number of seconds, got {stale_expiry_s!r}", "stale_expiry_s")
         self.tree = tree
         self.server_id = server_id
+        self.stale_expiry_s = stale_expiry_s
+        #: when each stale frame became stale (``clock`` seconds)
+        self.stale_since: dict[str, float] = {}
         self.prefix = prefix.rstrip("/")
         self.stale_policy = stale_policy
         self.limits = limits if limits is not None else codec.Limits()
@@ -278,6 +291,10 @@ class FrameService:
         self.seq = 0
         #: the tree changed since the last snapshot
         self.dirty = False
+        #: the frames changed since the last snapshot (for the message when it cannot be saved)
+        self.unsaved: set[str] = set()
+        self.saved_at_s: float | None = None
+        self._cap_samples()
         self._handlers: dict[str, Callable[[dict[str, Any]], Result]] = {
             "define": self.define, "transform": self.transform, "path": self.path, "list": self.list_frames,
             "status": self.status, "intermediate": self.intermediate_request, "kinematics": self.kinematics,
@@ -385,7 +402,8 @@ class FrameService:
             d["stale"] = self.tree.frame(d["name"]).stale
             frames.append(d)
         return {"v": 1, "kind": "rfm-snapshot", "server_id": self.server_id, "saved_at": self.clock(),
-                "root": self.tree.root_dict(), "frames": frames}
+                "root": self.tree.root_dict(), "frames": frames,
+                "stale_since": {n: t for n, t in self.stale_since.items() if n in self.tree}}
 
     def persist(self) -> bool:
         """Write the snapshot now (no-op without a store); returns whether one was written.
@@ -400,7 +418,17 @@ class FrameService:
                 return False
             self.store.save(self.snapshot_data())
             self.dirty = False
+            self.unsaved.clear()
+            self.saved_at_s = self.clock()
             return True
+
+    def unsaved_summary(self, exc: BaseException) -> str:
+        """One sentence: what could not be saved, where, why (for a shutdown that cannot save)."""
+        names = sorted(self.unsaved)
+        what = (f"the changes to {len(names)} frame(s) ({', '.join(names[:5])}{', ...' if len(names) > 5 else ''})"
+                if names else "the latest changes")
+        since = "" if self.saved_at_s is None else f" since the snapshot written at {self.saved_at_s:.3f}"
+        return f"{what}{since} could not be saved to {self.snapshot_where}: {exc}"
 
     def persist_if_dirty(self) -> bool:
         """Write the snapshot if the tree changed since the last one (the daemon's periodic
@@ -433,6 +461,8 @@ class FrameService:
             for d in dicts or ():
                 self.tree.add_from_dict(d)
                 self.tree.set_stale(d["name"], d["stale"])
+                if d["stale"]:
+                    self.stale_since.setdefault(d["name"], self.clock())
 
     def _transaction(self, op: str, name: str, touched: list[str], apply: Callable[[], Any]) -> Any:
         """Apply a change of the definitions and persist it; undo it if persisting fails.
@@ -446,9 +476,16 @@ class FrameService:
         ------
         InternalError
             The snapshot could not be written; the frames ``touched`` are as before the change.
+        FrameError
+            ``apply`` refused; the frames ``touched`` are as before it started.
         """
-        before = self._capture(touched) if self.store is not None else {}
-        out = apply()
+        before = self._capture(touched)
+        try:
+            out = apply()
+        except BaseException:  # a refusal half-way through: nothing of it stays
+            if codec.encode(self._capture(touched)) != codec.encode(before):
+                self._restore(before)
+            raise
         try:
             self.persist()
         except OSError as exc:
@@ -460,22 +497,36 @@ class FrameService:
 
     # ------------------------------------------------------------------ requests
     def define(self, msg: dict[str, Any]) -> Result:
-        """``define_request``: define, upsert, redefine or remove a frame owned by ``client_id``.
+        """``define_request``: define, upsert, redefine or remove a frame owned by ``client_id``,
+        or (op ``remove_stale``) remove a stale frame whatever its owner: the operator's way to
+        clear frames whose owner is gone for good.
+
+        A sampled motion without ``max_samples`` gets the server's cap
+        (:attr:`codec.Limits.max_samples`); the window then slides (the oldest sample goes for
+        each new one) and the reply's ``frame.motion.max_samples`` says so.
 
         Raises
         ------
         DuplicateFrameError
             ``define`` of a name already taken by another definition.
         NotOwnerError
-            A change of a frame the client does not own (field ``client_id``).
+            A change of a frame the client does not own (field ``client_id``); ``remove_stale``
+            of a frame that is not stale.
         InvalidDefinitionError, InvalidMessageError
-            A definition without parent or motion, a redefine naming neither.
+            A definition without parent or motion, a redefine naming neither; ``remove_stale``
+            of a frame with frames below it that are not stale.
+        LimitExceededError
+            Metadata deeper or larger than the limits (field ``frame.metadata``), ``max_samples``
+            above the server's cap (``frame.motion.max_samples``), a client's frame count at its
+            limit (``client_id``). The message names the ``rfm-server`` option that raises it.
         InternalError
             The snapshot could not be written (the change was undone).
         """
         op, cid = msg["op"], msg["client_id"]
         with self.lock:
             tree = self.tree
+            if op == "remove_stale":
+                return self._remove_stale_request(msg["name"], cid)
             if op in ("define", "upsert"):
                 fd = msg["frame"]
                 name = fd["name"]
@@ -484,6 +535,8 @@ class FrameService:
                         f"frame {name!r} needs a definition frame (parent); only the root has none", "frame.parent")
                 if fd.get("motion") is None:
                     raise errors.InvalidDefinitionError(f"frame {name!r} needs a motion", "frame.motion")
+                self._check_metadata(fd.get("metadata"), "frame.metadata")
+                fd = {**fd, "motion": self._capped(fd["motion"], "frame.motion")}
                 if name in tree:
                     f = tree.frame(name)
                     if f.owner == cid and _same_definition(tree, name, fd):
@@ -502,6 +555,7 @@ class FrameService:
                         f.stale = False
                 else:
                     event = "defined"
+                    self._check_frame_count(cid, name)
 
                     def apply() -> None:
                         tree.add(name, fd["parent"], motion_from_dict(fd["motion"]), fd.get("length_unit"),
@@ -516,7 +570,7 @@ class FrameService:
 
                 def apply() -> None:
                     if "motion" in msg:
-                        tree.redefine(name, motion=motion_from_dict(msg["motion"]), parent=msg.get("parent"))
+                        tree.redefine(name, motion=self._motion(msg["motion"], "motion"), parent=msg.get("parent"))
                     else:
                         tree.reparent(name, msg["parent"])
             else:  # remove (the schema's enum refuses any other op)
@@ -527,6 +581,7 @@ class FrameService:
                 def apply() -> None:
                     tree.remove(name)
             self._transaction(op, name, [name], apply)
+            self.stale_since.pop(name, None)
             frame = None if event == "removed" else self.frame_dict(name)
             ev = self._event(event, name, frame=frame, stale=False, global_frame=tree.global_frame)
             reply = {"v": 1, "ok": True, "op": op, "name": name, "topology_version": tree.topology_version,
@@ -540,11 +595,141 @@ class FrameService:
             out.log.append((logging.INFO, event, {"client_id": cid, "name": name, "op": op}))
             return out
 
+    # ------------------------------------------------------------------ limits
+    def _capped(self, d: dict[str, Any], field: str) -> dict[str, Any]:
+        """A motion map with the server's sample cap: a sampled motion without ``max_samples``
+        gets :attr:`codec.Limits.max_samples`; one asking for more is refused."""
+        if not isinstance(d, dict) or d.get("kind") != "sampled":
+            return d
+        cap = self.limits.max_samples
+        want = d.get("max_samples")
+        if want is None:
+            return {**d, "max_samples": cap}
+        if isinstance(want, (int, float)) and not isinstance(want, bool) and want > cap:
+            raise errors.LimitExceededError(
+                f"{field}.max_samples is {want}; the server's limit is {cap} samples per frame "
+                "(rfm-server --max-samples)", f"{field}.max_samples")
+        return d
+
+    def _motion(self, d: dict[str, Any], field: str) -> Any:
+        return motion_from_dict(self._capped(d, field))
+
+    def _cap_samples(self) -> None:
+        """Give every sampled frame of the tree (e.g. restored from a snapshot) the server's cap
+        if it has none (its oldest samples beyond the cap go at its next update)."""
+        for n in self.tree.frames():
+            m = self.tree.frame(n).motion
+            edges = getattr(m, "edges", None)
+            for mm in [m] + [e.motion for e in edges or ()]:
+                if getattr(mm, "kind", None) == "sampled" and mm.max_samples is None:
+                    mm.max_samples = self.limits.max_samples
+
+    def _check_metadata(self, meta: Any, field: str) -> None:
+        if not meta:
+            return
+        depth = codec.metadata_depth(meta)
+        if depth > self.limits.max_metadata_depth:
+            raise errors.LimitExceededError(
+                f"{field} is nested {depth} levels deep; the server's limit is {self.limits.max_metadata_depth} "
+                "(rfm-server --max-metadata-depth)", field)
+        size = len(codec.encode(meta))
+        if size > self.limits.max_metadata_bytes:
+            raise errors.LimitExceededError(
+                f"{field} is {size} bytes of msgpack; the server's limit is {self.limits.max_metadata_bytes} "
+                "(rfm-server --max-metadata-bytes)", field)
+
+    def _check_frame_count(self, cid: str | None, name: str) -> None:
+        """Refuse a new frame of ``cid`` if it owns as many frames as the limit allows."""
+        if cid is None:
+            return
+        cap = self.limits.max_frames_per_client
+        owned = sum(1 for n in self.tree.frames() if self.tree.frame(n).owner == cid)
+        if owned >= cap:
+            raise errors.LimitExceededError(
+                f"client {cid!r} owns {owned} frames; the server's limit is {cap} frames per client "
+                f"(rfm-server --max-frames-per-client), so {name!r} was not defined", "client_id")
+
+    # ------------------------------------------------------------------ stale frames
+    def _removable_stale(self, name: str) -> list[str]:
+        """The frames at and below stale frame ``name`` (children first), if every one is stale."""
+        doomed = self.tree.subtree(name)
+        live = [n for n in doomed if not self.tree.frame(n).stale]
+        if live:
+            raise errors.InvalidDefinitionError(
+                f"frame {name!r} has frames below it that are not stale ({', '.join(live[:6])}"
+                f"{'...' if len(live) > 6 else ''}); their owners must remove them first", "name")
+        return doomed
+
+    def _remove_frames(self, op: str, name: str, doomed: list[str]) -> list[dict[str, Any]]:
+        """Remove ``name`` and the frames below it in one persisted transaction; the ``removed``
+        events, children first."""
+        self._transaction(op, name, [name], lambda: self.tree.remove(name, recursive=True))
+        events = []
+        for n in reversed(doomed):
+            self.stale_since.pop(n, None)
+            events.append(self._event("removed", n, frame=None, stale=False, global_frame=self.tree.global_frame))
+        return events
+
+    def _remove_stale_request(self, name: str, cid: str) -> Result:
+        f = self.tree.frame(name)
+        if not f.stale:
+            raise errors.NotOwnerError(
+                f"frame {name!r} is not stale (its owner {f.owner!r} is alive, or it is the server's); "
+                "only stale frames can be removed with op 'remove_stale'", "name")
+        doomed = self._removable_stale(name)
+        events = self._remove_frames("remove_stale", name, doomed)
+        reply = {"v": 1, "ok": True, "op": "remove_stale", "name": name, "topology_version": self.tree.topology_version,
+                 "frame": None, "persisted": self.store is not None}
+        return Result(reply, events, persisted=self.store is not None,
+                      log=[(logging.WARNING, "stale_removed", {"by": cid, "name": name, "owner": f.owner,
+                                                              "frames": doomed})])
+
+    def _mark_stale(self, name: str, stale: bool) -> None:
+        self.tree.set_stale(name, stale)
+        if stale:
+            self.stale_since.setdefault(name, self.clock())
+        else:
+            self.stale_since.pop(name, None)
+
+    def expire_stale(self) -> Result:
+        """Remove the frames stale for ``stale_expiry_s`` or longer (with the frames below them,
+        if those are stale too), persisted like a removal; ``removed`` events, children first.
+        A no-op without an expiry. The daemon calls it periodically.
+
+        Returns
+        -------
+        Result
+            The events and a log record per frame removed; ``error`` if the snapshot could not
+            be written (nothing removed, tried again at the next call).
+        """
+        out = Result()
+        if self.stale_expiry_s is None:
+            return out
+        with self.lock:
+            now = self.clock()
+            due = sorted(n for n, t0 in self.stale_since.items()
+                         if now - t0 >= self.stale_expiry_s and n in self.tree and self.tree.frame(n).stale)
+            for n in due:
+                if n not in self.tree:  # removed with an expired parent
+                    continue
+                try:
+                    doomed = self._removable_stale(n)
+                    out.events += self._remove_frames("stale expiry", n, doomed)
+                except errors.FrameError as exc:
+                    out.error = exc
+                    out.log.append((logging.WARNING, "stale_expiry_failed", {"name": n, "error": exc.message}))
+                    continue
+                out.log.append((logging.WARNING, "stale_expired", {
+                    "name": n, "frames": doomed, "stale_for_s": now - self.stale_since.get(n, now),
+                    "stale_expiry_s": self.stale_expiry_s}))
+        out.persisted = bool(out.events) and self.store is not None
+        return out
+
     def _same_again(self, op: str, name: str) -> Result:
         """The owner defined a frame exactly as it is: accepted, and fresh again if stale."""
         events = []
         if self.tree.frame(name).stale:
-            self.tree.set_stale(name, False)
+            self._mark_stale(name, False)
             self.dirty = True
             events.append(self._event("fresh", name, stale=False, frame=self.frame_dict(name)))
         reply = {"v": 1, "ok": True, "op": op, "name": name, "topology_version": self.tree.topology_version,
@@ -586,10 +771,14 @@ class FrameService:
         out: dict[str, Any] = {"v": 1, "target": target, "source": source, "t": t,
                                "path": [f.name for f in frames], "stale": stale, "topology_version": topo}
         if states is not None:
-            out["states"] = T.apply(states, keep_dtype=bool(msg.get("keep_dtype", False)))
+            with np.errstate(over="ignore", invalid="ignore"):  # an overflow is refused just below
+                out["states"] = res = T.apply(states, keep_dtype=bool(msg.get("keep_dtype", False)))
+            codec.check_finite(res, "states", "transformed states")
         if states is None or msg.get("want_matrix"):
             out["matrix"] = T.matrix
             out["offset"] = T.offset
+            codec.check_finite(T.offset, "offset", "transform")
+            codec.check_finite(T.matrix, "matrix", "transform")
         return Result(out)
 
     def path(self, msg: dict[str, Any]) -> Result:
@@ -629,7 +818,11 @@ class FrameService:
                 "topology_version": self.tree.topology_version,
                 "updates_applied": self.stats.updates_applied, "stale_policy": self.stale_policy,
                 "snapshot": self.snapshot_where,
-                "limits": {"max_batch": self.limits.max_batch, "max_message_bytes": self.limits.max_message_bytes},
+                "limits": {"max_batch": self.limits.max_batch, "max_message_bytes": self.limits.max_message_bytes,
+                           "max_samples": self.limits.max_samples,
+                           "max_frames_per_client": self.limits.max_frames_per_client,
+                           "max_metadata_depth": self.limits.max_metadata_depth,
+                           "max_metadata_bytes": self.limits.max_metadata_bytes},
             }
         out["requests_served"], out["errors"] = self.stats.counts()
         out["latency_us"] = self.stats.percentiles()
@@ -648,11 +841,12 @@ class FrameService:
         with self.lock:
             tree = self.tree
             if op == "jump":
-                reply = handle_intermediate_request(tree, self.intermediate, msg, cid)
+                reply = self._finite_jump(msg, cid)
                 events = []
                 if reply.get("changed"):
                     name = reply["name"]
                     self.dirty = True
+                    self.unsaved.add(name)
                     events.append(self._event("updated", name,
                                               motion=self.intermediate.motion(name).to_dict(last=PUBLISHED_SEGMENTS),
                                               stale=tree.frame(name).stale))
@@ -660,8 +854,14 @@ class FrameService:
             if op == "create" and msg.get("name") is None and isinstance(msg.get("vehicle"), str):
                 msg = {**msg, "name": self.intermediate.free_name(msg["vehicle"])}
             name = str(msg.get("name"))
-            reply = self._transaction(op, name, [name] if msg.get("name") is not None else [],
-                                      lambda: handle_intermediate_request(tree, self.intermediate, msg, cid))
+            if op == "create" and name not in tree:
+                self._check_frame_count(cid, name)
+            def apply() -> dict[str, Any]:
+                r = handle_intermediate_request(tree, self.intermediate, msg, cid)
+                codec.check_finite(r, "intermediate")
+                return r
+
+            reply = self._transaction(op, name, [name] if msg.get("name") is not None else [], apply)
             name = reply["name"]
             if op == "create":
                 events = [self._event("defined", name, frame=frame_dict(tree, name, PUBLISHED_SEGMENTS),
@@ -671,13 +871,22 @@ class FrameService:
                           for n in reversed(reply.pop("removed", [name]))]
             return Result(reply, events, persisted=self.store is not None)
 
+    def _finite_jump(self, msg: dict[str, Any], cid: str | None) -> dict[str, Any]:
+        """A jump, its reply checked finite (its times are checked before the change by
+        :func:`~rfm_server.protocol.intermediate.handle_intermediate_request`)."""
+        reply = handle_intermediate_request(self.tree, self.intermediate, msg, cid)
+        codec.check_finite(reply, "intermediate")
+        return reply
+
     def kinematics(self, msg: dict[str, Any]) -> Result:
         """``kinematics_request``: the motion of ``nav`` relative to ``inertial``
         (:func:`~rfm_server.protocol.kinematics.handle_kinematics_request`). The reply has no
         stale list: stale frames on the path are answered unless the policy refuses them."""
         with self.lock:
             self._stale_on(self.tree.path_frames(msg["inertial"], msg["nav"]))
-            return Result(handle_kinematics_request(self.tree, msg))
+            reply = handle_kinematics_request(self.tree, msg)
+        codec.check_finite(reply, "kinematics")
+        return Result(reply)
 
     # ------------------------------------------------------------------ owners' updates
     def update(self, key: str, payload: bytes | None) -> Result:
@@ -689,7 +898,9 @@ class FrameService:
         Result
             ``reply`` None when applied. Refused (not decodable, key and name disagree, not the
             owner, not applicable): ``error`` and the ``error_reply`` map, to be sent to
-            ``P/refused/<refused_to>`` when the update named its client.
+            ``P/refused/<refused_to>`` when the update named its client. An update that does not
+            decode or validate still names its client if the outer msgpack map holds a valid
+            ``client_id`` before the damage (:func:`~rfm_server.protocol.codec.peek_client_id`).
         """
         msg: dict[str, Any] | None = None
         try:
@@ -697,7 +908,9 @@ class FrameService:
             return self._apply_update(key, msg)
         except Exception as exc:  # noqa: BLE001 -- every failure becomes the one error reply
             out = self._refused("update", exc, msg)
-            out.refused_to = msg.get("client_id") if msg else None
+            # a message that did not decode or validate: its client id read from the raw map
+            cid = msg.get("client_id") if msg else codec.peek_client_id(payload, self.limits)
+            out.refused_to = cid if codec.is_client_id(cid) else None
             return out
 
     def _apply_update(self, key: str, msg: dict[str, Any]) -> Result:
@@ -714,22 +927,29 @@ class FrameService:
                                       s.get("angular_velocity"))
                 ev = self._event("updated", name, samples=s, stale=self.tree.frame(name).stale)
             else:
-                self.tree.update_motion(name, motion_from_dict(msg["motion"]))
+                self.tree.update_motion(name, self._motion(msg["motion"], "motion"))
                 ev = self._event("updated", name, motion=msg["motion"], stale=self.tree.frame(name).stale)
             self.dirty = True
+            self.unsaved.add(name)
             self.stats.updates_applied += 1
         return Result(None, [ev], request=msg, dirty=True)
 
     # ------------------------------------------------------------------ liveliness
-    def start(self, alive: Iterable[str]) -> None:
+    def start(self, alive: Iterable[str], stale_since: dict[str, float] | None = None) -> None:
         """At startup: the clients whose tokens are up; frames of every other owner are stale
-        (no events: nobody has subscribed yet)."""
+        (no events: nobody has subscribed yet). ``stale_since``: when restored frames became
+        stale (the snapshot's ``stale_since``); the others stale from now on."""
         with self.lock:
             self.alive.update(alive)
+            now = self.clock()
+            known = stale_since or {}
             for name in self.tree.frames():
                 f = self.tree.frame(name)
                 if f.owner is not None and f.owner not in self.alive:
                     f.stale = True
+                if f.stale:
+                    t0 = known.get(name)
+                    self.stale_since[name] = float(t0) if isinstance(t0, (int, float)) and math.isfinite(t0) else now
 
     def client_up(self, cid: str, announce: bool = True) -> Result:
         """Client ``cid``'s liveliness token appeared: its stale frames are fresh again
@@ -739,11 +959,12 @@ class FrameService:
             fresh = [n for n in self.tree.frames() if self.tree.frame(n).owner == cid and self.tree.frame(n).stale]
             events = []
             for n in fresh:
-                self.tree.set_stale(n, False)
+                self._mark_stale(n, False)
                 if announce:
                     events.append(self._event("fresh", n, stale=False, frame=self.frame_dict(n)))
             if fresh:
                 self.dirty = True
+                self.unsaved.update(fresh)
         return Result(None, events, dirty=bool(fresh),
                       log=[(logging.INFO, "client_up", {"client_id": cid, "frames_fresh": fresh})])
 
@@ -754,10 +975,11 @@ class FrameService:
             owned = [n for n in self.tree.frames() if self.tree.frame(n).owner == cid]
             events = []
             for n in owned:
-                self.tree.set_stale(n, True)
+                self._mark_stale(n, True)
                 events.append(self._event("stale", n, stale=True, frame=self.frame_dict(n)))
             if owned:
                 self.dirty = True
+                self.unsaved.update(owned)
         return Result(None, events, dirty=bool(owned),
                       log=[(logging.WARNING, "client_down", {"client_id": cid, "frames_stale": owned})])
 

@@ -199,6 +199,14 @@ def _need(request: dict[str, Any], key: str, op: str) -> Any:
     return request[key]
 
 
+def _finite_time(value: Any, field: str) -> Any:
+    """``value`` (a time or times converted to a frame's time unit) if finite, else refused."""
+    if not np.all(np.isfinite(value)):
+        raise InvalidMessageError(
+            f"{field} overflows when converted to the frame's time unit; use a smaller time", field)
+    return value
+
+
 def _tfac(tree: FrameTree, frame: str) -> float:
     """Factor converting tree time to the time unit of ``frame``'s coordinates."""
     return time_unit_s(tree.time_unit) / time_unit_s(tree.frame(frame).time_unit)
@@ -224,7 +232,8 @@ def handle_intermediate_request(tree: FrameTree, manager: IntermediateFrameManag
         t_tree = float(_need(request, "t", op))
         k = _tfac(tree, parent)
         epoch = request.get("epoch")
-        epoch_p = None if epoch is None else (np.asarray(epoch, dtype=np.float64) * k).tolist()
+        _finite_time(t_tree * k, "t")
+        epoch_p = None if epoch is None else _finite_time(np.asarray(epoch, dtype=np.float64) * k, "epoch").tolist()
         cp = request.get("critical_position")
         if cp is None and request.get("critical_level") is not None:
             cp = [2.0 ** int(request["critical_level"])] * 3
@@ -240,7 +249,8 @@ def handle_intermediate_request(tree: FrameTree, manager: IntermediateFrameManag
         k = _tfac(tree, f.parent)  # type: ignore[arg-type]
         t_tree = float(_need(request, "t", op))
         epoch = request.get("epoch")
-        epoch_p = np.full(3, t_tree * k) if epoch is None else np.asarray(epoch, dtype=np.float64) * k
+        _finite_time(t_tree * k, "t")
+        epoch_p = np.full(3, t_tree * k) if epoch is None else _finite_time(np.asarray(epoch, dtype=np.float64) * k, "epoch")
         reply["changed"] = manager.jump(name, client_id, t_tree * k, epoch_p, _need(request, "position", op),
                                         _need(request, "velocity", op), request.get("jumps_position"),
                                         request.get("jumps_velocity"))
