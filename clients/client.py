@@ -145,7 +145,16 @@ class RfmClient(FrameLookup):
         self.refusals: list[errors.FrameError] = []
         self._refused = threading.Condition()
         self._decls: list[Any] = []
-        self._token = session.liveliness().declare_token(f"{self.prefix}/alive/{self.client_id}")
+        token = f"{self.prefix}/alive/{self.client_id}"
+        # one live session per client id: zenoh merges identical liveliness tokens, so neither the
+        # server nor the first holder could tell that a second one took over its frames
+        if any(r.ok is not None for r in session.liveliness().get(token, timeout=min(timeout_s, 1.0))):
+            if owns_session:
+                session.close()
+            raise errors.InvalidNameError(
+                f"client id {self.client_id!r} is in use by a live session (token {token} exists); "
+                "choose another id or name, or stop the other process first", "client_id")
+        self._token = session.liveliness().declare_token(token)
         self._decls.append(
             session.declare_subscriber(f"{self.prefix}/refused/{self.client_id}", self._on_refused))
         self._decls.append(

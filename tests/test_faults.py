@@ -265,3 +265,222 @@ def test_samples_published_across_a_server_restart_are_all_kept(server_factory, 
     except AssertionError:
         raise AssertionError((len(got), sorted(set(want) - set(got))[:10])) from None
     assert srv2.terminate() == 0
+
+
+# ------------------------------------------------------------------------------ damaged snapshots
+
+import json  # noqa: E402
+import os  # noqa: E402
+import signal  # noqa: E402
+import subprocess  # noqa: E402
+import sys  # noqa: E402
+
+from rfm_server.protocol.handlers import FrameService  # noqa: E402
+from rfm_server.service import load_frames_file  # noqa: E402
+from rfm_server.store import FileStore, SnapshotError, decode_snapshot, encode_snapshot  # noqa: E402
+from tests.conftest import REPO, child_env, free_port  # noqa: E402
+
+
+def _good_snapshot_data(extra_frames: int = 3) -> dict:
+    from rfm_server.__main__ import default_frames_file
+
+    svc = FrameService(load_frames_file(default_frames_file()), "srv-snap", clock=lambda: 1234.5)
+    for k in range(extra_frames):
+        r = svc.request("define", codec.encode({"v": 1, "op": "define", "client_id": "c", "frame": {
+            "name": f"pad{k}", "parent": "earth_fixed", "motion": {"kind": "fixed", "position": [6378.0 + k, 0, 0]}}}))
+        assert r.ok, r.reply
+    return svc.snapshot_data()
+
+
+def _variants(good: bytes, data: dict) -> dict[str, bytes]:
+    """20 damaged versions of the snapshot file ``good`` (whose map is ``data``)."""
+    head = good.index(b"\n") + 1
+
+    def flip(pos: int, bit: int = 0) -> bytes:
+        b = bytearray(good)
+        b[pos] ^= 1 << bit
+        return bytes(b)
+
+    coord = good.index(codec.encode(6378.0 + 1))  # a stored coordinate: a flipped bit must not load
+    with_body = lambda obj: encode_snapshot(obj)  # noqa: E731 -- checksum right, structure wrong
+    no_root = {k: v for k, v in data.items() if k != "root"}
+    no_frames = {k: v for k, v in data.items() if k != "frames"}
+    orphan = dict(data, frames=data["frames"] + [dict(data["frames"][-1], name="orphan", parent="nowhere")])
+    bad_motion = dict(data, frames=[dict(data["frames"][0], motion={"kind": "warp"})] + data["frames"][1:])
+    return {
+        "flip-coordinate": flip(coord + 3, 2),
+        "flip-body-start": flip(head),
+        "flip-body-end": flip(len(good) - 1, 7),
+        "flip-header-digest": flip(good.index(b"sha256=") + 9, 0),
+        "flip-header-length": flip(good.index(b"bytes=") + 6, 0),
+        "truncated-half": good[: len(good) // 2],
+        "truncated-one-byte": good[:-1],
+        "truncated-header": good[: head - 5],
+        "header-only": good[:head],
+        "empty": b"",
+        "extended": good + b"\x00garbage",
+        "version-3": good.replace(b"RFMSNAP 2", b"RFMSNAP 3", 1),
+        "legacy-number": codec.encode(42),
+        "legacy-list": codec.encode([1, 2, 3]),
+        "legacy-nil": codec.encode(None),
+        "checksummed-number": with_body(7),
+        "checksummed-list": with_body([data]),
+        "no-root": with_body(no_root),
+        "no-frames": with_body(no_frames),
+        "frames-not-a-list": with_body(dict(data, frames={"a": 1})),
+        "frame-without-name": with_body(dict(data, frames=[{"parent": "ssb"}])),
+        "orphan-frame": with_body(orphan),
+        "bad-motion": with_body(bad_motion),
+        "random-bytes": bytes(random.Random(5).randrange(256) for _ in range(300)),
+    }
+
+
+def test_every_damaged_snapshot_variant_is_refused_with_its_file_and_problem(tmp_path):
+    data = _good_snapshot_data()
+    store = FileStore(tmp_path / "tree.snap")
+    store.save(data)
+    store.save(data)  # the second save keeps the first as .prev
+    good = (tmp_path / "tree.snap").read_bytes()
+    assert decode_snapshot(good)[1] == data and (tmp_path / "tree.snap.prev").read_bytes() == good
+    variants = _variants(good, data)
+    assert len(variants) >= 20
+    for name, raw in variants.items():
+        (tmp_path / "tree.snap").write_bytes(raw)
+        with pytest.raises(SnapshotError) as ei:
+            store.load()
+        msg = str(ei.value)
+        assert msg.startswith(str(tmp_path / "tree.snap")), (name, msg)
+        assert f"mv {store.prev} {store.path}" in msg and "intact" in msg, (name, msg)  # how to recover
+    # the same damage without an intact .prev: says so
+    (tmp_path / "tree.snap.prev").write_bytes(variants["truncated-half"])
+    (tmp_path / "tree.snap").write_bytes(variants["flip-coordinate"])
+    with pytest.raises(SnapshotError, match="checksum mismatch.*damaged too"):
+        store.load()
+    os.unlink(tmp_path / "tree.snap.prev")
+    with pytest.raises(SnapshotError, match="no previous snapshot"):
+        store.load()
+    # only .prev left (the operator removed the main file): refused, with the command
+    (tmp_path / "tree.snap.prev").write_bytes(good)
+    os.unlink(tmp_path / "tree.snap")
+    with pytest.raises(SnapshotError, match="is missing but"):
+        store.load()
+
+
+def test_a_format_1_snapshot_still_loads():
+    data = _good_snapshot_data()
+    tree, out, version = decode_snapshot(codec.encode(data))
+    assert version == 1 and out == data and "pad0" in tree
+
+
+def _run_server(*args: str, timeout: float = 60) -> subprocess.CompletedProcess:
+    return subprocess.run([sys.executable, "-m", "rfm_server", "--listen", f"tcp/127.0.0.1:{free_port()}", *args],
+                          capture_output=True, timeout=timeout, env=child_env(), cwd=str(REPO))
+
+
+@pytest.mark.parametrize("variant", ["flip-coordinate", "truncated-half", "legacy-number", "legacy-nil",
+                                     "no-frames", "orphan-frame"])
+def test_the_server_refuses_a_damaged_snapshot_in_one_line_and_keeps_it(tmp_path, variant):
+    data = _good_snapshot_data()
+    store = FileStore(tmp_path / "tree.snap")
+    store.save(data)
+    store.save(data)
+    raw = _variants((tmp_path / "tree.snap").read_bytes(), data)[variant]
+    (tmp_path / "tree.snap").write_bytes(raw)
+    out = _run_server("--snapshot", str(tmp_path / "tree.snap"))
+    err = out.stderr.decode()
+    assert out.returncode == 2, err
+    assert "Traceback" not in err
+    lines = [json.loads(x) for x in err.splitlines() if x.startswith("{")]
+    failed = [e for e in lines if e["event"] == "startup_failed"]
+    assert len(failed) == 1 and str(tmp_path / "tree.snap") in failed[0]["error"], err
+    assert f"mv {store.prev}" in failed[0]["error"]
+    assert (tmp_path / "tree.snap").read_bytes() == raw  # never overwritten
+    assert FileStore(store.prev).load()[1] == data  # the last good state is kept
+
+
+# ------------------------------------------------------------------------------ --frames with a snapshot
+
+
+def test_frames_file_with_an_existing_snapshot_is_not_applied_and_says_so(server_factory, session_factory, tmp_path):
+    snap = tmp_path / "tree.snap"
+    srv = server_factory("--snapshot", str(snap))
+    s = session_factory(srv.port)
+    ok, r = query(s, "rfm/define", {"v": 1, "op": "define", "client_id": "c", "frame": {
+        "name": "pad", "parent": "earth_fixed", "motion": {"kind": "fixed", "position": [6378.0, 0.0, 0.0]}}})
+    assert ok, r
+    assert srv.terminate() == 0
+    other = tmp_path / "other.toml"
+    other.write_text('[tree]\nroot = "ssb"\n[[frames]]\nname = "extra"\nparent = "ssb"\nmotion = { kind = "fixed" }\n')
+    srv2 = server_factory("--snapshot", str(snap), "--frames", str(other), port=srv.port)
+    from tests.test_service import query_retry
+
+    ok, r = query_retry(s, "rfm/list", {"v": 1, "names_only": True})
+    assert ok and "pad" in r["names"] and "extra" not in r["names"]  # the snapshot won
+    [line] = [e for e in srv2.log_events() if e["event"] == "frames_not_applied"]
+    assert line["frames"] == str(other) and line["snapshot"] == str(snap)
+    assert "was not applied" in line["message"] and f"mv {snap}" in line["message"]
+    assert srv2.terminate() == 0
+
+
+# ------------------------------------------------------------------------------ a full disk
+
+
+@pytest.fixture
+def small_disk(tmp_path):
+    """A 2 MB tmpfs mounted for the test (root only; skipped elsewhere)."""
+    mnt = tmp_path / "disk"
+    mnt.mkdir()
+    r = subprocess.run(["mount", "-t", "tmpfs", "-o", "size=2m", "tmpfs", str(mnt)], capture_output=True)
+    if r.returncode != 0:
+        pytest.skip(f"cannot mount a small tmpfs here: {r.stderr.decode().strip()}")
+    try:
+        yield mnt
+    finally:
+        subprocess.run(["umount", "-l", str(mnt)], capture_output=True)
+
+
+def _fill(folder) -> None:
+    """Write a file until the disk refuses, in ever smaller pieces (down to one byte)."""
+    fd = os.open(folder / "filler", os.O_WRONLY | os.O_CREAT, 0o600)
+    try:
+        chunk = 1 << 16
+        while chunk:
+            try:
+                os.write(fd, b"\0" * chunk)
+            except OSError:
+                chunk //= 2
+    finally:
+        os.close(fd)
+
+
+def test_full_disk_undoes_changes_and_sigterm_says_what_was_not_saved(server_factory, session_factory, small_disk):
+    snap = small_disk / "tree.snap"
+    srv = server_factory("--snapshot", str(snap))
+    s = session_factory(srv.port)
+    ok, r = query(s, "rfm/define", {"v": 1, "op": "define", "client_id": "rover", "frame": {
+        "name": "track", "parent": "earth", "motion": {"kind": "sampled", "t": [0.0], "position": [[7000.0, 0, 0]]}}})
+    assert ok, r
+    saved = snap.read_bytes()
+    _fill(small_disk)
+    ok, r = query(s, "rfm/define", {"v": 1, "op": "define", "client_id": "rover", "frame": {
+        "name": "late", "parent": "earth", "motion": {"kind": "fixed"}}})
+    assert not ok and r["code"] == errors.InternalError.code and "undone" in r["message"], r
+    ok, r = query(s, "rfm/intermediate", {"v": 1, "op": "create", "client_id": "rover", "parent": "earth",
+                                          "vehicle": "rover", "t": 0.0, "position": [7000.0, 0, 0],
+                                          "velocity": [0, 7.5, 0], "critical_position": [1024.0] * 3,
+                                          "critical_velocity": [1.0] * 3})
+    assert not ok and "undone" in r["message"], r
+    ok, r = query(s, "rfm/list", {"v": 1, "names_only": True})
+    assert "late" not in r["names"] and not any(n.startswith("rover/") for n in r["names"])
+    s.put("rfm/update/track", codec.encode({"v": 1, "name": "track", "client_id": "rover",
+                                             "samples": {"t": [1.0], "position": [[7001.0, 0, 0]]}}))
+    poll_until(lambda: query(s, "rfm/status", {"v": 1})[1]["updates_applied"] == 1, 10.0, "the update applied")
+    rc = srv.terminate()
+    log = srv.log_text()
+    assert rc == 1, log
+    assert "Traceback" not in log
+    [line] = [e for e in srv.log_events() if e["event"] == "shutdown_unsaved"]
+    assert "track" in line["message"] and str(snap) in line["message"] and "No space left" in line["message"]
+    assert sorted(p.name for p in small_disk.iterdir()) == ["filler", "tree.snap", "tree.snap.prev"]  # no temporary file
+    assert snap.read_bytes() == saved  # the last good snapshot is intact
+    assert "late" not in [d["name"] for d in decode_snapshot(saved)[1]["frames"]]
