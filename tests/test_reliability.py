@@ -531,3 +531,59 @@ def test_operator_removal_refused_over_live_frames_and_undone_on_a_full_disk():
     seq = svc.seq
     refused(call(svc, "define", req), errors.InternalError)
     assert "probe" in svc.tree and "probe/bob_cam" in svc.tree and svc.tree.frame("probe").stale and svc.seq == seq
+
+
+# ------------------------------------------------------------------------------ over the wire
+
+
+def test_hostile_updates_over_the_wire_each_reach_their_sender(server, session_factory):
+    """Every hostile update that names a client gets its error_reply on P/refused/<client_id>."""
+    from _wait import Collector
+
+    s = session_factory(server.port)
+    ok, r = __import__("tests.test_service", fromlist=["query"]).query(s, "rfm/define", {
+        "v": 1, "op": "define", "client_id": "veh", "frame": {
+            "name": "track", "parent": "earth", "motion": {"kind": "sampled", "t": [0.0, 1.0],
+                                                           "position": [[0.0, 0, 0], [1.0, 0, 0]]}}})
+    assert ok, r
+    got = Collector()
+    sub = s.declare_subscriber("rfm/refused/*", lambda smp: got.append(
+        (str(smp.key_expr).rsplit("/", 1)[1], codec.unpack(smp.payload.to_bytes()))))
+    try:
+        rng = random.Random(7)
+        sent = []
+        for i in range(300):
+            cid = f"fz{i}"
+            s.put("rfm/update/track", _hostile_update(rng, cid))
+            sent.append(cid)
+        got.wait_for(lambda items: len(items) >= len(sent), 20.0, "a refusal per hostile update")
+        items = got.snapshot()
+        assert sorted(c for c, _ in items) == sorted(sent)  # none silent, none doubled
+        for _, reply in items:
+            codec.schemas().check("error_reply", reply)
+            assert reply["code"] != errors.InternalError.code and reply.get("field"), reply
+    finally:
+        sub.undeclare()
+    assert server.terminate() == 0
+
+
+def test_a_second_client_with_a_live_clients_id_is_refused(server):
+    from clients.client import connect
+
+    with connect(server.endpoint, client_id="twin") as first:
+        first.define("twin_frame", "earth", {"kind": "fixed", "position": [7000.0, 0, 0]})
+        with pytest.raises(errors.InvalidNameError, match="in use by a live session") as ei:
+            connect(server.endpoint, client_id="twin")
+        assert ei.value.field == "client_id"
+        assert first.lookup("earth", "twin_frame", 0.0).path  # the first one is untouched
+        assert "twin" in first.status()["clients_alive"]
+    from _wait import poll_until
+
+    def reconnect():  # free once the first one's token is gone from the server
+        try:
+            return connect(server.endpoint, client_id="twin")
+        except errors.InvalidNameError:
+            return None
+
+    again = poll_until(reconnect, 10.0, "the id free again")
+    again.close()
