@@ -144,9 +144,9 @@ def test_system_across_network_namespaces(tmp_path):
     assert set(per_host) == {"veh1", "veh2", "view"}, s["router_connections"]
     for h in per_host:
         assert per_host[h] >= sum(1 for n in procs if procs[n]["host"] == h and n != "server")
-    server_log = (res / "logs" / "server.log").read_text()
-    for n in VEHICLES:
-        assert f'"client_id": "vehicle-{n}"' in server_log
+    # the server's structured log names every vehicle's client among those it served
+    events = [json.loads(ln) for ln in (res / "logs" / "server.log").read_text().splitlines() if ln.startswith("{")]
+    assert {f"vehicle-{n}" for n in VEHICLES} <= {e.get("client_id") for e in events}
 
     # the monitor (view host) computed errors of every vehicle (veh hosts) through the server (core)
     v = s["vehicles"]
