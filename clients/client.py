@@ -251,7 +251,8 @@ class RfmClient(FrameLookup):
 
     def _reannounce(self) -> None:
         """Upsert every owned frame, parents first. A parent owned by another client may not be
-        back yet (a server restarted without a snapshot): such frames are retried for a while.
+        back yet (a server restarted without a snapshot): such frames are retried whenever a frame
+        event of their parent arrives, for up to :data:`REANNOUNCE_PATIENCE_S`.
 
         Each frame's announcement is built and sent under the client lock, so no update of that
         frame is published between the two: an update published meanwhile would otherwise reach
@@ -261,27 +262,44 @@ class RfmClient(FrameLookup):
         with self._lock:
             pending = list(self._owned)
         deadline = time.monotonic() + REANNOUNCE_PATIENCE_S
-        while pending and not self._closed:
-            waiting = []
-            for name in pending:
-                with self._lock:
-                    if name not in self._owned:
-                        continue
-                    fd = self._announcement(name)
-                    try:
-                        self.request("define", {"v": 1, "op": "upsert", "client_id": self.client_id, "frame": fd})
-                    except (errors.ServerUnavailableError, errors.UnknownFrameError):
-                        waiting.append(name)
-                    except errors.FrameError as exc:
-                        _LOG.warning("re-announcement of %r refused: %s", name, exc)
-                    except zenoh.ZError:  # the session is closing under us
-                        return
-            pending = waiting
-            if pending:
+        arrived = threading.Event()  # a frame event of a parent waited for
+        watched: dict[str, Any] = {}
+        try:
+            while pending and not self._closed:
+                arrived.clear()
+                waiting = []
+                for name in pending:
+                    with self._lock:
+                        if name not in self._owned:
+                            continue
+                        fd = self._announcement(name)
+                        try:
+                            self.request("define", {"v": 1, "op": "upsert", "client_id": self.client_id, "frame": fd})
+                        except (errors.ServerUnavailableError, errors.UnknownFrameError):
+                            waiting.append(name)
+                        except errors.FrameError as exc:
+                            _LOG.warning("re-announcement of %r refused: %s", name, exc)
+                        except zenoh.ZError:  # the session is closing under us
+                            return
+                pending = waiting
+                if not pending:
+                    break
+                parents = {self._owned[n]["parent"] for n in pending if n in self._owned} - set(watched)
+                for parent in parents:
+                    watched[parent] = self.session.declare_subscriber(
+                        f"{self.prefix}/frames/{parent}", lambda _sample: arrived.set())
+                if parents:  # a parent may have come back before its subscription: try again now
+                    continue
                 if time.monotonic() > deadline:
                     _LOG.warning("could not re-announce %s", pending)
                     break
-                time.sleep(0.1)
+                arrived.wait(max(deadline - time.monotonic(), 0.0))
+        finally:
+            for sub in watched.values():
+                try:
+                    sub.undeclare()
+                except zenoh.ZError:
+                    pass
         self.reannounced.set()
 
     # ------------------------------------------------------------------ definitions
