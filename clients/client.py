@@ -50,6 +50,8 @@ _LOG = logging.getLogger("rfm.client")
 REANNOUNCE_MAX_SAMPLES = 10_000
 #: how long re-announcement keeps retrying frames whose parent is not (yet) known to the server.
 REANNOUNCE_PATIENCE_S = 10.0
+#: pause between attempts to open a zenoh session while the router is not listening yet
+SESSION_RETRY_S = 0.1
 _SAMPLE_DEFAULTS = {"velocity": [0.0, 0.0, 0.0], "orientation": [1.0, 0.0, 0.0, 0.0], "angular_velocity": [0.0, 0.0, 0.0]}
 
 
@@ -101,7 +103,8 @@ def connect(
                 if time.monotonic() >= deadline:
                     raise errors.ServerUnavailableError(
                         f"cannot open a zenoh session to {endpoint!r}: {exc}") from None
-                time.sleep(0.1)
+                # no event to wait on: a client-mode session refuses to open until the router listens
+                time.sleep(SESSION_RETRY_S)
                 conf = _zenoh_config(endpoint, mode, zenoh_config)
     client = RfmClient(session, prefix=prefix, client_id=client_id, timeout_s=timeout_s, owns_session=owns)
     if wait_s > 0:
