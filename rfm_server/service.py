@@ -222,12 +222,14 @@ class RfmService:
         self.store = FileStore(cfg.snapshot) if cfg.snapshot else None
         self.loaded_from = "argument"
         self._stale_since: dict[str, float] = {}
+        self._journal_seq = 0
         #: why the last snapshot at :meth:`close` could not be written (None: saved or nothing to save)
         self.unsaved: str | None = None
         if tree is None:
             tree = self._load_tree()
         self.state = FrameService(tree, self.server_id, prefix=self.prefix, stale_policy=cfg.stale_policy,
                                   limits=cfg.limits, store=self.store, stale_expiry_s=cfg.stale_expiry_s)
+        self.state.journal_seq = self._journal_seq  # new journal records follow the ones loaded
         self.session: zenoh.Session | None = None
         self._stop = threading.Event()
         self._decls: list[Any] = []
@@ -249,8 +251,14 @@ class RfmService:
             tree, data = self.store.load()
             self.loaded_from = "snapshot"
             self._stale_since = data.get("stale_since") or {}
+            self._journal_seq = int(data.get("journal_seq", 0))
             log("snapshot_loaded", path=self.store.path, frames=len(tree), saved_by=data.get("server_id"),
-                format_version=self.store.loaded_version)
+                format_version=self.store.loaded_version, journal_records_replayed=self.store.replayed,
+                journal_seq=self._journal_seq)
+            if self.store.torn_record_dropped:
+                log("journal_torn_record_dropped", logging.WARNING, path=self.store.journal,
+                    message="the last journal record was cut short (a crash while it was written, never "
+                            "acknowledged); it was dropped")
             if self.store.loaded_version == 1:
                 log("snapshot_without_checksum", logging.WARNING, path=self.store.path,
                     message="a format-1 snapshot (no checksum) was loaded; the next save writes format 2")

@@ -9,6 +9,18 @@ A file without the header whose first byte opens a msgpack map is a version-1 sn
 before the header existed): it is loaded, with a log line saying it has no checksum, and the
 next save writes version 2.
 
+Journal. Between two snapshots every acknowledged change is one record appended to
+``<file>.journal`` (and fsynced) before the reply: the frames the change touched, as they are
+after it, with a sequence number; so an acknowledgement costs in proportion to the change, not
+to the whole state. Each record is framed as ``b"RJ"``, its length (uint32 LE), the CRC-32 of
+its body (uint32 LE), then the msgpack body. When the journal has grown past the snapshot's
+size (at least :data:`MIN_COMPACT_BYTES`), the next periodic write is a full snapshot
+(compaction) that records the last sequence number it includes (``journal_seq``), and the
+journal is emptied. At load the records after the snapshot's ``journal_seq`` are replayed in
+order; a record cut short at the very end (a crash during its append: it was never
+acknowledged) is dropped and the file truncated to the last whole record; any other damage, or
+a record that does not follow the snapshot, is a :class:`SnapshotError`.
+
 Writing is atomic and keeps the last good state: the new snapshot goes to a temporary file in the
 same folder (fsync), the current snapshot becomes ``<file>.prev`` (a hard link, so ``<file>`` is
 never missing), the temporary file is renamed over ``<file>``, and the folder is fsynced. A crash
@@ -31,14 +43,63 @@ import glob
 import hashlib
 import os
 import re
+import struct
+import zlib
 from typing import Any
 
 from rfm_server.frames import errors
 from rfm_server.frames.tree import FrameTree
 from rfm_server.protocol import codec
-from rfm_server.protocol.handlers import tree_from_snapshot
+from rfm_server.protocol.handlers import apply_journal_record, tree_from_snapshot
 
-__all__ = ["FileStore", "SnapshotError", "FORMAT_VERSION", "encode_snapshot", "decode_snapshot"]
+__all__ = ["FileStore", "SnapshotError", "FORMAT_VERSION", "MIN_COMPACT_BYTES", "encode_snapshot",
+           "decode_snapshot", "encode_record", "read_journal"]
+
+#: the journal is compacted once it is larger than the snapshot and than this many bytes
+MIN_COMPACT_BYTES = 1 << 20
+_REC = struct.Struct("<2sII")  # magic, body length, CRC-32 of the body
+
+
+def encode_record(rec: dict[str, Any]) -> bytes:
+    """The framed bytes of one journal record."""
+    body = codec.encode(rec)
+    return _REC.pack(b"RJ", len(body), zlib.crc32(body)) + body
+
+
+def read_journal(raw: bytes, where: str = "<journal>") -> tuple[list[dict[str, Any]], int]:
+    """The records of a journal's bytes and the length of its whole records (a record cut
+    short at the end is left out: ``length < len(raw)`` then).
+
+    Raises
+    ------
+    SnapshotError
+        A damaged record that is not the last one, or a record that is not a map with ``seq``
+        and ``frames``.
+    """
+    out: list[dict[str, Any]] = []
+    pos = 0
+    while pos < len(raw):
+        if len(raw) - pos < _REC.size:
+            break  # a header cut short: the last append did not finish
+        magic, size, crc = _REC.unpack_from(raw, pos)
+        body = raw[pos + _REC.size: pos + _REC.size + size]
+        if magic != b"RJ":
+            raise SnapshotError(f"{where}: damaged journal record {len(out) + 1} at byte {pos} (bad frame)")
+        if len(body) < size:
+            break  # cut short at the end
+        if zlib.crc32(body) != crc:
+            if pos + _REC.size + size == len(raw):
+                break  # the last record, torn while written
+            raise SnapshotError(f"{where}: journal record {len(out) + 1} at byte {pos} fails its checksum")
+        try:
+            rec = codec.unpack(body)
+        except errors.FrameError as exc:
+            raise SnapshotError(f"{where}: journal record {len(out) + 1} is not msgpack: {exc.message}") from None
+        if not (isinstance(rec, dict) and isinstance(rec.get("seq"), int) and isinstance(rec.get("frames"), dict)):
+            raise SnapshotError(f"{where}: journal record {len(out) + 1} is not a record (seq, frames)")
+        out.append(rec)
+        pos += _REC.size + size
+    return out, pos
 
 #: the snapshot file format written (see the module docstring)
 FORMAT_VERSION = 2
@@ -129,8 +190,14 @@ class FileStore:
     def __init__(self, path: str | os.PathLike[str]) -> None:
         self.path = os.fspath(path)
         self.prev = self.path + ".prev"
+        self.journal = self.path + ".journal"
         #: the format version of the snapshot loaded (1: no checksum), None before a load
         self.loaded_version: int | None = None
+        #: journal records replayed at the last load, and whether a torn last record was dropped
+        self.replayed = 0
+        self.torn_record_dropped = False
+        self.journal_bytes = os.path.getsize(self.journal) if os.path.exists(self.journal) else 0
+        self.snapshot_bytes = os.path.getsize(self.path) if os.path.exists(self.path) else 0
 
     @property
     def where(self) -> str:
@@ -184,7 +251,82 @@ class FileStore:
         except SnapshotError as exc:
             raise SnapshotError(f"{exc}; {self._prev_advice()}") from None
         self.loaded_version = version
+        self._replay(tree, data)
         return tree, data
+
+    def _replay(self, tree: FrameTree, data: dict[str, Any]) -> None:
+        """Apply the journal records after the snapshot's ``journal_seq`` to ``tree`` and
+        ``data`` (its ``journal_seq`` and ``stale_since`` move with them)."""
+        self.replayed, self.torn_record_dropped = 0, False
+        if not os.path.exists(self.journal):
+            self.journal_bytes = 0
+            return
+        with open(self.journal, "rb") as fh:
+            raw = fh.read()
+        records, whole = read_journal(raw, self.journal)
+        base = data.get("journal_seq", 0)
+        if not isinstance(base, int):
+            raise SnapshotError(f"{self.path}: journal_seq is {base!r}, not an integer")
+        seq = base
+        for rec in records:
+            if rec["seq"] <= base:
+                continue  # already in the snapshot (compaction stopped before emptying the journal)
+            if rec["seq"] != seq + 1:
+                raise SnapshotError(
+                    f"{self.journal}: record {rec['seq']} does not follow the snapshot {self.path} (journal_seq "
+                    f"{seq}); if {self.path} was replaced by hand, move the journal away (mv {self.journal} "
+                    f"{self.journal}.old) to start from the snapshot alone")
+            try:
+                apply_journal_record(tree, rec)
+            except (errors.FrameError, KeyError, TypeError, ValueError, AttributeError) as exc:
+                raise SnapshotError(f"{self.journal}: record {rec['seq']} cannot be replayed: {exc}") from None
+            since = rec.get("stale_since")
+            if isinstance(since, dict):
+                data["stale_since"] = since
+            seq = rec["seq"]
+            self.replayed += 1
+        data["journal_seq"] = seq
+        if whole < len(raw):  # a torn last record (never acknowledged): cut it off before appending
+            os.truncate(self.journal, whole)
+            self.torn_record_dropped = True
+        self.journal_bytes = whole
+
+    def append(self, rec: dict[str, Any]) -> None:
+        """Append one journal record and fsync it (durable on return).
+
+        Raises
+        ------
+        OSError
+            It could not be written; the journal is cut back to what it was.
+        """
+        payload = encode_record(rec)
+        created = not os.path.exists(self.journal)
+        fd = os.open(self.journal, os.O_WRONLY | os.O_APPEND | os.O_CREAT, 0o644)
+        try:
+            try:
+                view = memoryview(payload)
+                while view:  # a short write is retried: a full disk then raises its own error
+                    view = view[os.write(fd, view):]
+                os.fsync(fd)
+            except OSError:
+                os.ftruncate(fd, self.journal_bytes)  # no partial record stays behind
+                raise
+        finally:
+            os.close(fd)
+        self.journal_bytes += len(payload)
+        if created:
+            self._fsync_folder()
+
+    def compaction_due(self) -> bool:
+        """True once the journal is larger than the snapshot and :data:`MIN_COMPACT_BYTES`."""
+        return self.journal_bytes > max(MIN_COMPACT_BYTES, self.snapshot_bytes)
+
+    def _fsync_folder(self) -> None:
+        dfd = os.open(os.path.dirname(os.path.abspath(self.path)), os.O_RDONLY)
+        try:
+            os.fsync(dfd)
+        finally:
+            os.close(dfd)
 
     def _prev_advice(self) -> str:
         """What the refusal of a damaged snapshot tells the operator about ``.prev``."""
@@ -196,8 +338,8 @@ class FileStore:
         except (SnapshotError, OSError) as exc:
             return f"the previous snapshot is damaged too ({exc}); move both away to start afresh"
         return (f"the previous snapshot {self.prev} is intact ({len(tree)} frames, saved at "
-                f"{data.get('saved_at')}): to start from it run 'mv {self.prev} {self.path}' (the changes "
-                "after it are lost)")
+                f"{data.get('saved_at')}): to start from it run 'mv {self.prev} {self.path}' and move "
+                f"{self.journal} away if it is there (the changes after it are lost)")
 
     def save(self, data: dict[str, Any]) -> None:
         """Write the snapshot map ``data`` atomically, the current one kept as ``.prev`` (see the
@@ -210,7 +352,6 @@ class FileStore:
             temporary file is left.
         """
         payload = encode_snapshot(data)
-        folder = os.path.dirname(os.path.abspath(self.path))
         tmp = self._tmp()
         try:
             with open(tmp, "wb") as fh:
@@ -227,11 +368,18 @@ class FileStore:
                 except FileNotFoundError:
                     pass
             raise
-        dfd = os.open(folder, os.O_RDONLY)
-        try:
-            os.fsync(dfd)
-        finally:
-            os.close(dfd)
+        self._fsync_folder()
+        self.snapshot_bytes = len(payload)
+        # the snapshot holds every record up to its journal_seq: the journal starts again
+        # (if emptying fails, those records are skipped at load by their seq)
+        if self.journal_bytes or os.path.exists(self.journal):
+            try:
+                os.truncate(self.journal, 0)
+                self.journal_bytes = 0
+            except FileNotFoundError:
+                self.journal_bytes = 0
+            except OSError:
+                pass
 
     def _keep_previous(self) -> None:
         """``<path>`` becomes ``<path>.prev`` too (a hard link: ``<path>`` stays in place)."""

@@ -458,22 +458,28 @@ def test_full_disk_undoes_changes_and_sigterm_says_what_was_not_saved(server_fac
     srv = server_factory("--snapshot", str(snap))
     s = session_factory(srv.port)
     ok, r = query(s, "rfm/define", {"v": 1, "op": "define", "client_id": "rover", "frame": {
-        "name": "track", "parent": "earth", "motion": {"kind": "sampled", "t": [0.0], "position": [[7000.0, 0, 0]]}}})
+        "name": "track", "parent": "earth", "motion": {"kind": "sampled", "t": [float(k) for k in range(20)],
+                                                       "position": [[7000.0 + k, 0, 0] for k in range(20)]}}})
     assert ok, r
     saved = snap.read_bytes()
     _fill(small_disk)
-    ok, r = query(s, "rfm/define", {"v": 1, "op": "define", "client_id": "rover", "frame": {
-        "name": "late", "parent": "earth", "motion": {"kind": "fixed"}}})
+    # the journal's last block may still take a few small records: define until the disk refuses
+    for k in range(100):
+        ok, r = query(s, "rfm/define", {"v": 1, "op": "define", "client_id": "rover", "frame": {
+            "name": f"late{k}", "parent": "earth", "motion": {"kind": "fixed"}}})
+        if not ok:
+            break
     assert not ok and r["code"] == errors.InternalError.code and "undone" in r["message"], r
+    late = f"late{k}"
     ok, r = query(s, "rfm/intermediate", {"v": 1, "op": "create", "client_id": "rover", "parent": "earth",
                                           "vehicle": "rover", "t": 0.0, "position": [7000.0, 0, 0],
                                           "velocity": [0, 7.5, 0], "critical_position": [1024.0] * 3,
                                           "critical_velocity": [1.0] * 3})
     assert not ok and "undone" in r["message"], r
     ok, r = query(s, "rfm/list", {"v": 1, "names_only": True})
-    assert "late" not in r["names"] and not any(n.startswith("rover/") for n in r["names"])
+    assert late not in r["names"] and not any(n.startswith("rover/") for n in r["names"])
     s.put("rfm/update/track", codec.encode({"v": 1, "name": "track", "client_id": "rover",
-                                             "samples": {"t": [1.0], "position": [[7001.0, 0, 0]]}}))
+                                             "samples": {"t": [20.0], "position": [[7020.0, 0, 0]]}}))
     poll_until(lambda: query(s, "rfm/status", {"v": 1})[1]["updates_applied"] == 1, 10.0, "the update applied")
     rc = srv.terminate()
     log = srv.log_text()
@@ -481,6 +487,135 @@ def test_full_disk_undoes_changes_and_sigterm_says_what_was_not_saved(server_fac
     assert "Traceback" not in log
     [line] = [e for e in srv.log_events() if e["event"] == "shutdown_unsaved"]
     assert "track" in line["message"] and str(snap) in line["message"] and "No space left" in line["message"]
-    assert sorted(p.name for p in small_disk.iterdir()) == ["filler", "tree.snap", "tree.snap.prev"]  # no temporary file
-    assert snap.read_bytes() == saved  # the last good snapshot is intact
-    assert "late" not in [d["name"] for d in decode_snapshot(saved)[1]["frames"]]
+    assert sorted(p.name for p in small_disk.iterdir()) == ["filler", "tree.snap", "tree.snap.journal"]  # no temporary file
+    assert snap.read_bytes() == saved  # the snapshot is intact
+    tree, _ = FileStore(snap).load()  # and with its journal: every acknowledged change, not the refused one
+    assert "track" in tree and late not in tree and all(f"late{j}" in tree for j in range(k))
+
+
+# ------------------------------------------------------------------------------ the journal
+
+
+def _journal_svc(path, clock=None):
+    from tests.test_protocol import FakeClock, small_tree
+
+    store = FileStore(path)
+    svc = FrameService(small_tree(), "srv-j", clock=clock or FakeClock(), store=store)
+    svc.persist()
+    return svc, store
+
+
+def _define(svc, cid, name, parent="earth", **motion):
+    r = svc.request("define", codec.encode({"v": 1, "op": "define", "client_id": cid, "frame": {
+        "name": name, "parent": parent, "motion": {"kind": "fixed", **motion}}}))
+    assert r.ok, r.reply
+    return r
+
+
+def _state(tree):
+    return [dict(d, stale=tree.frame(d["name"]).stale) for d in tree.to_dicts()]
+
+
+def test_journal_replays_every_acknowledged_change(tmp_path):
+    svc, store = _journal_svc(tmp_path / "t.snap")
+    svc.client_up("alice")
+    _define(svc, "alice", "probe", position=[7000.0, 0, 0])
+    _define(svc, "alice", "probe/cam", parent="probe")
+    _define(svc, "bob", "rock")
+    assert svc.request("define", codec.encode({"v": 1, "op": "redefine", "client_id": "alice", "name": "probe",
+                                                "parent": "moon"})).ok
+    assert svc.request("define", codec.encode({"v": 1, "op": "remove", "client_id": "bob", "name": "rock"})).ok
+    svc.client_down("alice")  # stale flags: written by the periodic call, as a record
+    assert svc.persist_if_dirty() and store.journal_bytes > 0
+    snapshot_size = os.path.getsize(store.path)
+    tree, data = FileStore(store.path).load()
+    assert _state(tree) == _state(svc.tree) and data["journal_seq"] == svc.journal_seq == 6
+    assert data["stale_since"] == svc.stale_since and set(svc.stale_since) == {"probe", "probe/cam"}
+    assert os.path.getsize(store.path) == snapshot_size  # the acks did not rewrite the snapshot
+
+
+def test_journal_compaction_empties_it_and_a_half_done_one_is_harmless(tmp_path, monkeypatch):
+    import rfm_server.store as store_mod
+
+    monkeypatch.setattr(store_mod, "MIN_COMPACT_BYTES", 2000)
+    svc, store = _journal_svc(tmp_path / "t.snap")
+    for k in range(30):
+        _define(svc, "c", f"f{k}")
+    assert store.compaction_due()
+    journal_before = (tmp_path / "t.snap.journal").read_bytes()
+    assert svc.persist_if_dirty()  # the compaction: a full snapshot, journal emptied
+    assert store.journal_bytes == 0 and os.path.getsize(store.journal) == 0
+    tree, data = FileStore(store.path).load()
+    assert _state(tree) == _state(svc.tree) and data["journal_seq"] == 30
+    # a compaction stopped before emptying the journal: its records are in the snapshot, skipped
+    (tmp_path / "t.snap.journal").write_bytes(journal_before)
+    _define(svc, "c", "after")  # appended after them
+    st = FileStore(store.path)
+    tree, data = st.load()
+    assert _state(tree) == _state(svc.tree) and st.replayed == 1
+
+
+def test_a_torn_last_record_is_dropped_and_other_damage_refused(tmp_path):
+    svc, store = _journal_svc(tmp_path / "t.snap")
+    _define(svc, "c", "a1")
+    _define(svc, "c", "a2")
+    good = (tmp_path / "t.snap.journal").read_bytes()
+    (tmp_path / "t.snap.journal").write_bytes(good[:-5])  # the last append cut short by a crash
+    st = FileStore(store.path)
+    tree, data = st.load()
+    assert "a1" in tree and "a2" not in tree and st.torn_record_dropped and data["journal_seq"] == 1
+    assert 0 < os.path.getsize(st.journal) < len(good) - 5  # cut back to the last whole record
+    svc2 = FrameService(tree, "srv-j2", clock=svc.clock, store=st)
+    svc2.journal_seq = data["journal_seq"]
+    _define(svc2, "c", "a3")  # appends after the last whole record
+    assert {"a1", "a3"} <= set(FileStore(store.path).load()[0].frames())
+    raw = bytearray((tmp_path / "t.snap.journal").read_bytes())
+    raw[12] ^= 0x10  # inside the first record's body
+    (tmp_path / "t.snap.journal").write_bytes(bytes(raw))
+    with pytest.raises(SnapshotError, match="record 1 .*checksum"):
+        FileStore(store.path).load()
+
+
+def test_a_journal_that_does_not_follow_the_snapshot_is_refused(tmp_path):
+    svc, store = _journal_svc(tmp_path / "t.snap")
+    _define(svc, "c", "a1")
+    svc.persist()  # snapshot with journal_seq 1, .prev without it
+    _define(svc, "c", "a2")  # journal: record 2
+    os.replace(store.prev, store.path)  # an operator puts .prev back (journal_seq 0)
+    with pytest.raises(SnapshotError, match="does not follow.*mv .*journal"):
+        FileStore(store.path).load()
+
+
+def test_an_acknowledgement_costs_in_proportion_to_the_change(tmp_path):
+    """At 1,000 frames an acknowledged define appends one small record; the snapshot is not
+    rewritten."""
+    svc, store = _journal_svc(tmp_path / "t.snap")
+    for k in range(1000):
+        _define(svc, "c", f"f{k}")
+    svc.persist()
+    size = os.path.getsize(store.path)
+    j0 = store.journal_bytes
+    _define(svc, "c", "one_more")
+    assert store.journal_bytes - j0 < 1000 < size // 100
+    assert os.path.getsize(store.path) == size
+
+
+def test_journal_across_two_sigkills_keeps_every_acknowledged_define(server_factory, session_factory, tmp_path):
+    from tests.test_service import query_retry
+
+    snap = tmp_path / "t.snap"
+    srv = server_factory("--snapshot", str(snap))
+    s = session_factory(srv.port)
+    names = []
+    for round_ in range(3):
+        for k in range(3):
+            name = f"r{round_}k{k}"
+            ok, r = query_retry(s, "rfm/define", {"v": 1, "op": "define", "client_id": "c", "frame": {
+                "name": name, "parent": "earth", "motion": {"kind": "fixed", "position": [7000.0 + k, 0, 0]}}})
+            assert ok, r
+            names.append(name)
+        srv.kill()
+        srv = server_factory("--snapshot", str(snap), port=srv.port)
+        ok, r = query_retry(s, "rfm/list", {"v": 1, "names_only": True})
+        assert set(names) <= set(r["names"]), (names, r["names"])
+    assert srv.terminate() == 0

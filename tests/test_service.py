@@ -234,10 +234,10 @@ def test_snapshot_signals_and_refusal_log(server_factory, session_factory, tmp_p
     ok, _ = query(s, "rfm/define", {"v": 1, "op": "define", "client_id": "c", "frame": {
         "name": "pad", "parent": "earth_fixed", "motion": {"kind": "fixed", "position": [6378.0, 0.0, 0.0]}}})
     assert ok
-    from rfm_server.store import decode_snapshot
+    from rfm_server.store import FileStore
 
-    _, data, _ = decode_snapshot(snap.read_bytes())  # on disk at ack time
-    assert "pad" in [d["name"] for d in data["frames"]]
+    tree, _ = FileStore(snap).load()  # on disk (snapshot and journal) at ack time
+    assert "pad" in tree
     assert not [p for p in os.listdir(tmp_path) if ".tmp-" in p]
     ok, r = query(s, "rfm/define", {"v": 1, "op": "define", "client_id": "c", "frame": {
         "name": "bad*name", "parent": "earth", "motion": {"kind": "fixed"}}})

@@ -303,7 +303,7 @@ def unpack(payload: bytes | bytearray, limits: Limits = DEFAULT_LIMITS) -> Any:
     """msgpack decode with limits only (no schema); malformed bytes -> InvalidMessageError."""
     if len(payload) > limits.max_message_bytes:
         raise _limit(
-            f"message of {len(payload)} bytes; the server's limit is {limits.max_message_bytes}",
+            f"message of {len(payload)} bytes; the server's limit is {limits.max_message_bytes} (--max-message-bytes)",
             "<payload>",
         )
     try:

@@ -20,12 +20,15 @@ events of a request of a kind in :data:`EVENT_KINDS` (and of updates and livelin
 holds that lock across the call and the publication, so publication order is ``seq`` order.
 Read-only kinds return no events and may be called without it.
 
-Persistence. A change of the tree's definitions (define, upsert, redefine, remove, intermediate
-create and release) is one transaction: the frames it touches are captured as they were, the
-change is applied, the snapshot is written through the store, and on ``OSError`` the captured
-frames are restored and the request is refused with an ``InternalError`` naming the snapshot.
-Motion updates and jumps only mark the state :attr:`~FrameService.dirty`; the daemon writes
-those snapshots in the background.
+Persistence. A change of the tree's definitions (define, upsert, redefine, remove, remove_stale,
+stale expiry, intermediate create and release) is one transaction: the frames it touches are
+captured as they were, the change is applied, it is made durable through the store, and on
+``OSError`` (or a refusal half-way) the captured frames are restored and the request is refused
+with an ``InternalError`` naming the snapshot. A store with ``append`` (the file store) keeps a
+journal: the change is one record of the frames it touched, so an acknowledgement costs in
+proportion to the change, and the store says when a full snapshot (the compaction) is due. A
+store with only ``save`` gets the whole snapshot each time. Motion updates and jumps only mark
+the state :attr:`~FrameService.dirty`; the daemon makes them durable in the background.
 """
 
 from __future__ import annotations
@@ -64,6 +67,7 @@ __all__ = [
     "SERVICE_VERSION",
     "STALE_POLICIES",
     "tree_from_snapshot",
+    "apply_journal_record",
 ]
 
 SERVICE_VERSION = "0.1.0"
@@ -79,9 +83,31 @@ class SnapshotStore(Protocol):
     """Where the snapshot goes: ``save(data)`` writes the whole map or raises ``OSError``.
 
     ``where`` (optional) names the place for messages and the status reply, e.g. a path.
+    A journaling store also has ``append(record)`` (one change, durable on return, or
+    ``OSError``) and ``compaction_due()`` (True when the next write should be a full ``save``,
+    after which the journal restarts).
     """
 
     def save(self, data: dict[str, Any]) -> None: ...
+
+
+def apply_journal_record(tree: FrameTree, rec: dict[str, Any]) -> None:
+    """Replay one journal record on ``tree``: each named subtree put back as recorded (a
+    record holds absolute states, so replaying it again changes nothing).
+
+    Raises
+    ------
+    FrameError
+        A record whose frames cannot be put in the tree.
+    KeyError, TypeError, ValueError
+        A record that is not shaped like one (the caller names the file and record).
+    """
+    for n, dicts in rec["frames"].items():
+        if n in tree:
+            tree.remove(n, recursive=True)
+        for d in dicts or ():
+            tree.add_from_dict(d)
+            tree.set_stale(d["name"], bool(d.get("stale")))
 
 
 class MemoryStore:
@@ -294,6 +320,8 @@ class FrameService:
         #: the frames changed since the last snapshot (for the message when it cannot be saved)
         self.unsaved: set[str] = set()
         self.saved_at_s: float | None = None
+        #: the number of the last journal record written or replayed (journaling stores only)
+        self.journal_seq = 0
         self._cap_samples()
         self._handlers: dict[str, Callable[[dict[str, Any]], Result]] = {
             "define": self.define, "transform": self.transform, "path": self.path, "list": self.list_frames,
@@ -403,7 +431,8 @@ class FrameService:
             frames.append(d)
         return {"v": 1, "kind": "rfm-snapshot", "server_id": self.server_id, "saved_at": self.clock(),
                 "root": self.tree.root_dict(), "frames": frames,
-                "stale_since": {n: t for n, t in self.stale_since.items() if n in self.tree}}
+                "stale_since": {n: t for n, t in self.stale_since.items() if n in self.tree},
+                "journal_seq": self.journal_seq}
 
     def persist(self) -> bool:
         """Write the snapshot now (no-op without a store); returns whether one was written.
@@ -431,12 +460,42 @@ class FrameService:
         return f"{what}{since} could not be saved to {self.snapshot_where}: {exc}"
 
     def persist_if_dirty(self) -> bool:
-        """Write the snapshot if the tree changed since the last one (the daemon's periodic
-        call); returns whether one was written. Raises ``OSError`` like :meth:`persist`."""
+        """Make the changes since the last write durable (the daemon's periodic call): with a
+        journaling store, one journal record of the frames changed, or a full snapshot (the
+        compaction) once the store says the journal is due; otherwise a full snapshot. Returns
+        whether anything was written. Raises ``OSError`` like :meth:`persist`."""
         with self.lock:
+            journal = getattr(self.store, "append", None)
+            if journal is not None and self.store.compaction_due():  # type: ignore[union-attr]
+                return self.persist()
             if not self.dirty:
                 return False
-            return self.persist()
+            if journal is None or not self.unsaved:
+                return self.persist()
+            self._append(sorted(self.unsaved))
+            self.dirty = False
+            return True
+
+    def _append(self, names: list[str]) -> None:
+        """One journal record: the frames at and below ``names`` as they are now (None: gone)
+        and the stale times; written before ``journal_seq`` moves. Raises ``OSError``."""
+        rec = {"seq": self.journal_seq + 1, "frames": self._capture(names),
+               "stale_since": {n: t for n, t in self.stale_since.items() if n in self.tree}}
+        self.store.append(rec)  # type: ignore[union-attr]
+        self.journal_seq = rec["seq"]
+        self.unsaved.difference_update(names)
+        self.saved_at_s = self.clock()
+
+    def _durable(self, touched: list[str]) -> None:
+        """Make one change of the definitions durable before its reply: a journal record of the
+        frames ``touched`` (cost in proportion to the change) with a journaling store, else the
+        whole snapshot. Raises ``OSError``."""
+        if self.store is None:
+            return
+        if getattr(self.store, "append", None) is None:
+            self.persist()
+            return
+        self._append(touched)
 
     def _capture(self, names: Iterable[str]) -> dict[str, list[dict[str, Any]] | None]:
         """The frames at and below each of ``names`` as they are (None: no such frame)."""
@@ -487,7 +546,7 @@ class FrameService:
                 self._restore(before)
             raise
         try:
-            self.persist()
+            self._durable(touched)
         except OSError as exc:
             self._restore(before)
             raise errors.InternalError(
@@ -731,6 +790,7 @@ class FrameService:
         if self.tree.frame(name).stale:
             self._mark_stale(name, False)
             self.dirty = True
+            self.unsaved.add(name)
             events.append(self._event("fresh", name, stale=False, frame=self.frame_dict(name)))
         reply = {"v": 1, "ok": True, "op": op, "name": name, "topology_version": self.tree.topology_version,
                  "frame": self.frame_dict(name), "persisted": self.store is not None}
