@@ -6,6 +6,7 @@ and memory stores); the daemon-level faults (snapshot files, disk full, signals)
 
 from __future__ import annotations
 
+import json
 import math
 import random
 
@@ -440,6 +441,7 @@ def test_stale_frames_expire_after_the_configured_time():
     clock.t_s += 1.0
     r = svc.expire_stale()
     assert [(e["event"], e["name"]) for e in r.events] == [("removed", "probe/cam"), ("removed", "probe")]
+    assert [f["stale_for_s"] for _, ev, f in r.log if ev == "stale_expired"] == [3600.0]
     assert r.persisted and "probe" not in svc.tree and "lander" in svc.tree
     assert "probe" not in [d["name"] for d in store.last["frames"]]
     assert svc.expire_stale().events == []
@@ -587,3 +589,58 @@ def test_a_second_client_with_a_live_clients_id_is_refused(server):
 
     again = poll_until(reconnect, 10.0, "the id free again")
     again.close()
+
+
+def test_fuzz_over_the_wire_every_key_listener_alive(server, session_factory, client_factory):
+    """2,000 allowed-but-extreme messages on every queryable key and the update channel of a
+    real server: no code 16, no non-finite ok reply, a listener that keeps following, the
+    server's own frames unchanged, the server alive."""
+    from tests.test_service import query
+
+    s = session_factory(server.port)
+    watcher = client_factory(server, client_id="fz-watcher")
+    ok, before = query(s, "rfm/list", {"v": 1})
+    server_frames = [f for f in before["frames"] if f["owner"] is None]
+    rng = random.Random(424242)
+    codes: dict[int, int] = {}
+    with watcher.listener() as tf:
+        assert tf.wait_synced(10.0)
+        for i, (kind, name, payload) in enumerate(_extreme_requests(rng, before["names"], 2000)):
+            if kind == "update":
+                s.put(f"rfm/update/{name}", payload)
+                continue
+            ok, r = query(s, f"rfm/{kind}", payload)
+            if ok:
+                assert not _nonfinite(r), (i, kind, r)
+                codes[0] = codes.get(0, 0) + 1
+            else:
+                assert r["code"] != errors.InternalError.code, (i, kind, codec.unpack(payload), r)
+                codes[r["code"]] = codes.get(r["code"], 0) + 1
+        ok, r = query(s, "rfm/define", {"v": 1, "op": "upsert", "client_id": "fz-end", "frame": {
+            "name": "fz_end", "parent": "earth", "motion": {"kind": "fixed", "position": [1.0, 2.0, 3.0]}}})
+        assert ok, r
+        assert tf.wait_for(lambda t: "fz_end" in t, 10.0)  # the listener survived every event
+    ok, after = query(s, "rfm/list", {"v": 1})
+    assert [f for f in after["frames"] if f["owner"] is None] == server_frames
+    ok, st = query(s, "rfm/status", {"v": 1})
+    assert ok and "InternalError" not in st["errors"], st["errors"]
+    assert codes.get(0, 0) > 100 and len(codes) >= 4, codes
+    assert server.terminate() == 0
+
+
+def test_stale_expiry_in_the_daemon_removes_and_persists(server_factory, agent_factory, client_factory, tmp_path):
+    snap = tmp_path / "t.snap"
+    srv = server_factory("--snapshot", str(snap), "--stale-expiry-s", "0.5")
+    owner = agent_factory(srv, "short-lived")
+    owner.call("define", name="lost_probe", parent="earth", motion={"kind": "fixed", "position": [7000.0, 0, 0]})
+    watcher = client_factory(srv, client_id="expiry-watcher")
+    with watcher.listener() as tf:
+        assert tf.wait_for(lambda t: "lost_probe" in t, 10.0)
+        owner.kill()
+        assert tf.wait_for(lambda t: "lost_probe" not in t, 10.0)  # stale, then removed
+    line = json.loads(srv.wait_line(lambda ln: '"stale_expired"' in ln, 10.0))
+    assert line["name"] == "lost_probe" and line["stale_for_s"] >= 0.5
+    assert srv.terminate() == 0
+    from rfm_server.store import FileStore
+
+    assert "lost_probe" not in FileStore(snap).load()[0]

@@ -771,6 +771,7 @@ class FrameService:
             for n in due:
                 if n not in self.tree:  # removed with an expired parent
                     continue
+                t0 = self.stale_since.get(n, now)
                 try:
                     doomed = self._removable_stale(n)
                     out.events += self._remove_frames("stale expiry", n, doomed)
@@ -779,7 +780,7 @@ class FrameService:
                     out.log.append((logging.WARNING, "stale_expiry_failed", {"name": n, "error": exc.message}))
                     continue
                 out.log.append((logging.WARNING, "stale_expired", {
-                    "name": n, "frames": doomed, "stale_for_s": now - self.stale_since.get(n, now),
+                    "name": n, "frames": doomed, "stale_for_s": now - t0,
                     "stale_expiry_s": self.stale_expiry_s}))
         out.persisted = bool(out.events) and self.store is not None
         return out
