@@ -644,3 +644,56 @@ def test_stale_expiry_in_the_daemon_removes_and_persists(server_factory, agent_f
     from rfm_server.store import FileStore
 
     assert "lost_probe" not in FileStore(snap).load()[0]
+
+
+# ------------------------------------------------------------------------------ figures (slow)
+
+
+class _SnapshotOnly:
+    """A file store without its journal: every acknowledgement rewrites the whole snapshot."""
+
+    def __init__(self, path) -> None:
+        from rfm_server.store import FileStore
+
+        self._fs = FileStore(path)
+        self.where = self._fs.where
+
+    def save(self, data) -> None:
+        self._fs.save(data)
+
+
+@pytest.mark.slow
+@pytest.mark.parametrize("n_samples", [0, 100])
+def test_ack_cost_at_1000_frames_journal_vs_whole_snapshot(tmp_path, n_samples):
+    """Prints the figures of docs/reliability.md (run with -s)."""
+    import os
+    import statistics
+    import time
+
+    from rfm_server.frames.tree import FrameTree
+    from rfm_server.store import FileStore
+
+    svc = FrameService(FrameTree("ssb", "AU", "s"), "s", clock=FakeClock())
+    for k in range(1000):
+        m = ({"kind": "fixed", "position": [1.0, 0, 0]} if not n_samples else
+             {"kind": "sampled", "t": [float(i) for i in range(n_samples)],
+              "position": [[float(i), 0, 0] for i in range(n_samples)]})
+        assert call(svc, "define", {"v": 1, "op": "define", "client_id": "c", "frame": {
+            "name": f"f{k}", "parent": "ssb", "motion": m}}).ok
+    out = {}
+    for label, store in (("whole snapshot", _SnapshotOnly(tmp_path / "a.snap")),
+                         ("journal", FileStore(tmp_path / "b.snap"))):
+        svc.store = store
+        svc.persist()
+        ts = []
+        for k in range(20):
+            t0 = time.perf_counter()
+            r = call(svc, "define", {"v": 1, "op": "define", "client_id": "c", "frame": {
+                "name": f"new{label[0]}{k}", "parent": "ssb", "motion": {"kind": "fixed"}}})
+            ts.append(time.perf_counter() - t0)
+            assert r.ok and r.persisted
+        out[label] = statistics.median(ts) * 1e3
+    size_mb = os.path.getsize(tmp_path / "b.snap") / 1e6
+    print(f"\n1000 frames x {n_samples} samples (snapshot {size_mb:.2f} MB): define ack median "
+          f"{out['whole snapshot']:.1f} ms with the whole snapshot, {out['journal']:.2f} ms with the journal")
+    assert out["journal"] < out["whole snapshot"]
