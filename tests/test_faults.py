@@ -479,7 +479,8 @@ def test_full_disk_undoes_changes_and_sigterm_says_what_was_not_saved(server_fac
     ok, r = query(s, "rfm/list", {"v": 1, "names_only": True})
     assert late not in r["names"] and not any(n.startswith("rover/") for n in r["names"])
     s.put("rfm/update/track", codec.encode({"v": 1, "name": "track", "client_id": "rover",
-                                             "samples": {"t": [20.0], "position": [[7020.0, 0, 0]]}}))
+                                             "samples": {"t": np.arange(20.0, 520.0),  # more than a block
+                                                         "position": np.full((500, 3), 7020.0)}}))
     poll_until(lambda: query(s, "rfm/status", {"v": 1})[1]["updates_applied"] == 1, 10.0, "the update applied")
     rc = srv.terminate()
     log = srv.log_text()
@@ -619,3 +620,57 @@ def test_journal_across_two_sigkills_keeps_every_acknowledged_define(server_fact
         ok, r = query_retry(s, "rfm/list", {"v": 1, "names_only": True})
         assert set(names) <= set(r["names"]), (names, r["names"])
     assert srv.terminate() == 0
+
+
+def _samples(svc, name, t0, n=1, cid="veh"):
+    r = svc.update(f"rfm/update/{name}", codec.encode({"v": 1, "name": name, "client_id": cid, "samples": {
+        "t": np.arange(t0, t0 + n, dtype=float), "position": np.full((n, 3), t0)}}))
+    assert r.ok, r.reply
+
+
+def test_sample_updates_are_journaled_as_batches_not_whole_frames(tmp_path):
+    svc, store = _journal_svc(tmp_path / "t.snap")
+    svc.client_up("veh")
+    r = svc.request("define", codec.encode({"v": 1, "op": "define", "client_id": "veh", "frame": {
+        "name": "track", "parent": "earth", "motion": {"kind": "sampled", "t": [float(k) for k in range(1000)],
+                                                       "position": [[float(k), 0, 0] for k in range(1000)]}}}))
+    assert r.ok
+    j0 = store.journal_bytes
+    for k in range(10):
+        _samples(svc, "track", 1000.0 + k)
+    assert svc.persist_if_dirty()
+    assert store.journal_bytes - j0 < 3000  # ten samples, not the thousand held
+    tree, _ = FileStore(store.path).load()
+    assert _state(tree) == _state(svc.tree)
+
+
+def test_batches_with_stale_flags_removals_and_releases_replay_exactly(tmp_path, monkeypatch):
+    svc, store = _journal_svc(tmp_path / "t.snap")
+    svc.client_up("veh")
+    assert svc.request("intermediate", codec.encode({
+        "v": 1, "op": "create", "client_id": "veh", "parent": "earth", "vehicle": "veh", "t": 0.0,
+        "position": [7000.0, 0, 0], "velocity": [0, 7.5, 0], "critical_position": [1024.0] * 3,
+        "critical_velocity": [1.0] * 3})).ok
+    for name, parent in (("track", "earth"), ("sub", "veh/if0"), ("other", "moon")):
+        assert svc.request("define", codec.encode({"v": 1, "op": "define", "client_id": "veh", "frame": {
+            "name": name, "parent": parent, "motion": {"kind": "sampled", "t": [0.0], "position": [[0.0, 0, 0]],
+                                                       "max_samples": 50}}})).ok
+    _samples(svc, "track", 1.0, 3)
+    _samples(svc, "sub", 1.0, 2)
+    _samples(svc, "other", 1.0, 2)
+    svc.client_down("veh")  # every frame of veh: whole state, batches dropped
+    _samples(svc, "track", 4.0, 2)
+    svc.client_up("veh")
+    _samples(svc, "track", 6.0, 60)  # past the cap of 50: the whole (slid) frame instead
+    _samples(svc, "sub", 3.0, 2)
+    _samples(svc, "other", 3.0, 1)
+    assert svc.persist_if_dirty()
+    _samples(svc, "sub", 5.0, 1)  # then the frame goes with its parent's release
+    _samples(svc, "other", 4.0, 1)
+    r = svc.request("intermediate", codec.encode({"v": 1, "op": "release", "client_id": "veh", "name": "veh/if0"}))
+    assert r.ok and "sub" not in svc.tree
+    _samples(svc, "other", 5.0, 1)
+    assert svc.persist_if_dirty()
+    tree, _ = FileStore(store.path).load()
+    assert _state(tree) == _state(svc.tree)
+    assert tree.frame("track").motion.window == (16.0, 65.0)

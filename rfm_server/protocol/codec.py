@@ -120,7 +120,7 @@ class Limits:
     #: frame defined without one, and the largest one accepted. The window slides: a frame at
     #: its cap drops its oldest sample for each new one, and the define reply's
     #: ``frame.motion.max_samples`` tells the owner the cap in force.
-    max_samples: int = 100_000
+    max_samples: int = 10_000
     #: frames one client may own, intermediate frames included (``--max-frames-per-client``).
     max_frames_per_client: int = 10_000
 

@@ -109,6 +109,14 @@ def apply_journal_record(tree: FrameTree, rec: dict[str, Any]) -> None:
             tree.add_from_dict(d)
             tree.set_stale(d["name"], bool(d.get("stale")))
 
+    def arr(x: Any) -> Any:
+        return codec.array_from_wire(x, "samples") if isinstance(x, dict) else x
+
+    for n, batches in rec.get("samples", {}).items():
+        for b in batches:
+            tree.add_samples(n, arr(b["t"]), arr(b["position"]), arr(b.get("velocity")), arr(b.get("orientation")),
+                             arr(b.get("angular_velocity")))
+
 
 class MemoryStore:
     """A snapshot store in memory: ``saved`` holds every map saved, the last one last."""
@@ -319,6 +327,10 @@ class FrameService:
         self.dirty = False
         #: the frames changed since the last snapshot (for the message when it cannot be saved)
         self.unsaved: set[str] = set()
+        #: sample batches applied since the last write, per frame not in :attr:`unsaved` (a
+        #: journal records these instead of the whole frame)
+        self.pending_samples: dict[str, list[dict[str, Any]]] = {}
+        self._pending_rows: dict[str, int] = {}
         self.saved_at_s: float | None = None
         #: the number of the last journal record written or replayed (journaling stores only)
         self.journal_seq = 0
@@ -448,12 +460,33 @@ class FrameService:
             self.store.save(self.snapshot_data())
             self.dirty = False
             self.unsaved.clear()
+            self.pending_samples.clear()
+            self._pending_rows.clear()
             self.saved_at_s = self.clock()
             return True
 
+    def _touch(self, names: Iterable[str]) -> None:
+        """Frames whose whole state must be written next (their pending sample batches with it)."""
+        for n in names:
+            self.unsaved.add(n)
+            self.pending_samples.pop(n, None)
+            self._pending_rows.pop(n, None)
+
+    def _pending(self, name: str, samples: dict[str, Any]) -> None:
+        """Remember a sample batch applied to ``name`` for the next journal record; past the
+        frame's cap of rows the whole frame is smaller, so it is written instead."""
+        if name in self.unsaved:
+            return
+        rows = self._pending_rows.get(name, 0) + int(np.shape(samples["t"])[0] if np.ndim(samples["t"]) else 1)
+        if rows > self.limits.max_samples:
+            self._touch([name])
+            return
+        self.pending_samples.setdefault(name, []).append(samples)
+        self._pending_rows[name] = rows
+
     def unsaved_summary(self, exc: BaseException) -> str:
         """One sentence: what could not be saved, where, why (for a shutdown that cannot save)."""
-        names = sorted(self.unsaved)
+        names = sorted(self.unsaved | set(self.pending_samples))
         what = (f"the changes to {len(names)} frame(s) ({', '.join(names[:5])}{', ...' if len(names) > 5 else ''})"
                 if names else "the latest changes")
         since = "" if self.saved_at_s is None else f" since the snapshot written at {self.saved_at_s:.3f}"
@@ -470,20 +503,30 @@ class FrameService:
                 return self.persist()
             if not self.dirty:
                 return False
-            if journal is None or not self.unsaved:
+            if journal is None or not (self.unsaved or self.pending_samples):
                 return self.persist()
-            self._append(sorted(self.unsaved))
+            self._append(sorted(self.unsaved), with_samples=True)
             self.dirty = False
             return True
 
-    def _append(self, names: list[str]) -> None:
-        """One journal record: the frames at and below ``names`` as they are now (None: gone)
-        and the stale times; written before ``journal_seq`` moves. Raises ``OSError``."""
-        rec = {"seq": self.journal_seq + 1, "frames": self._capture(names),
-               "stale_since": {n: t for n, t in self.stale_since.items() if n in self.tree}}
+    def _append(self, names: list[str], with_samples: bool = False) -> None:
+        """One journal record: the frames at and below ``names`` as they are now (None: gone),
+        the stale times, and (``with_samples``) the sample batches applied to other frames since
+        the last write; written before ``journal_seq`` moves. Raises ``OSError``."""
+        frames = self._capture(names)
+        covered = set(names) | {d["name"] for ds in frames.values() for d in ds or ()}
+        # batches of frames whose whole state is in this record, or that are gone, are not needed
+        drop = [n for n in self.pending_samples if n in covered or n not in self.tree]
+        rec: dict[str, Any] = {"seq": self.journal_seq + 1, "frames": frames,
+                               "stale_since": {n: t for n, t in self.stale_since.items() if n in self.tree}}
+        if with_samples:
+            rec["samples"] = {n: b for n, b in self.pending_samples.items() if n not in drop}
         self.store.append(rec)  # type: ignore[union-attr]
         self.journal_seq = rec["seq"]
-        self.unsaved.difference_update(names)
+        self.unsaved.difference_update(covered)
+        for n in drop + list(rec.get("samples", ())):
+            self.pending_samples.pop(n, None)
+            self._pending_rows.pop(n, None)
         self.saved_at_s = self.clock()
 
     def _durable(self, touched: list[str]) -> None:
@@ -791,7 +834,7 @@ class FrameService:
         if self.tree.frame(name).stale:
             self._mark_stale(name, False)
             self.dirty = True
-            self.unsaved.add(name)
+            self._touch([name])
             events.append(self._event("fresh", name, stale=False, frame=self.frame_dict(name)))
         reply = {"v": 1, "ok": True, "op": op, "name": name, "topology_version": self.tree.topology_version,
                  "frame": self.frame_dict(name), "persisted": self.store is not None}
@@ -907,7 +950,7 @@ class FrameService:
                 if reply.get("changed"):
                     name = reply["name"]
                     self.dirty = True
-                    self.unsaved.add(name)
+                    self._touch([name])
                     events.append(self._event("updated", name,
                                               motion=self.intermediate.motion(name).to_dict(last=PUBLISHED_SEGMENTS),
                                               stale=tree.frame(name).stale))
@@ -987,11 +1030,12 @@ class FrameService:
                 self.tree.add_samples(name, s["t"], s["position"], s.get("velocity"), s.get("orientation"),
                                       s.get("angular_velocity"))
                 ev = self._event("updated", name, samples=s, stale=self.tree.frame(name).stale)
+                self._pending(name, s)
             else:
                 self.tree.update_motion(name, self._motion(msg["motion"], "motion"))
                 ev = self._event("updated", name, motion=msg["motion"], stale=self.tree.frame(name).stale)
+                self._touch([name])
             self.dirty = True
-            self.unsaved.add(name)
             self.stats.updates_applied += 1
         return Result(None, [ev], request=msg, dirty=True)
 
@@ -1025,7 +1069,7 @@ class FrameService:
                     events.append(self._event("fresh", n, stale=False, frame=self.frame_dict(n)))
             if fresh:
                 self.dirty = True
-                self.unsaved.update(fresh)
+                self._touch(fresh)
         return Result(None, events, dirty=bool(fresh),
                       log=[(logging.INFO, "client_up", {"client_id": cid, "frames_fresh": fresh})])
 
@@ -1040,7 +1084,7 @@ class FrameService:
                 events.append(self._event("stale", n, stale=True, frame=self.frame_dict(n)))
             if owned:
                 self.dirty = True
-                self.unsaved.update(owned)
+                self._touch(owned)
         return Result(None, events, dirty=bool(owned),
                       log=[(logging.WARNING, "client_down", {"client_id": cid, "frames_stale": owned})])
 
