@@ -490,7 +490,9 @@ class RfmService:
         self._log(result, "update")
         if not result.ok and result.refused_to and self.session is not None:
             try:
-                self.session.put(f"{self.prefix}/refused/{result.refused_to}", codec.encode(result.reply))
+                # BLOCK, as for frame events: a refusal is never dropped by congestion control
+                self.session.put(f"{self.prefix}/refused/{result.refused_to}", codec.encode(result.reply),
+                                 congestion_control=zenoh.CongestionControl.BLOCK)
             except zenoh.ZError as exc:
                 log("refusal_not_sent", logging.ERROR, client_id=result.refused_to, error=str(exc))
 

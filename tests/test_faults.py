@@ -674,3 +674,30 @@ def test_batches_with_stale_flags_removals_and_releases_replay_exactly(tmp_path,
     tree, _ = FileStore(store.path).load()
     assert _state(tree) == _state(svc.tree)
     assert tree.frame("track").motion.window == (16.0, 65.0)
+
+
+def test_read_only_folder_undoes_changes_and_sigterm_says_so(server_factory, session_factory, small_disk):
+    snap = small_disk / "tree.snap"
+    srv = server_factory("--snapshot", str(snap))
+    s = session_factory(srv.port)
+    ok, r = query(s, "rfm/define", {"v": 1, "op": "define", "client_id": "rover", "frame": {
+        "name": "track", "parent": "earth", "motion": {"kind": "sampled", "t": [0.0], "position": [[7000.0, 0, 0]]}}})
+    assert ok, r
+    r = subprocess.run(["mount", "-o", "remount,ro", str(small_disk)], capture_output=True)
+    assert r.returncode == 0, r.stderr
+    ok, r = query(s, "rfm/define", {"v": 1, "op": "define", "client_id": "rover", "frame": {
+        "name": "late", "parent": "earth", "motion": {"kind": "fixed"}}})
+    assert not ok and r["code"] == errors.InternalError.code and "undone" in r["message"], r
+    ok, r = query(s, "rfm/list", {"v": 1, "names_only": True})
+    assert "late" not in r["names"] and "track" in r["names"]
+    s.put("rfm/update/track", codec.encode({"v": 1, "name": "track", "client_id": "rover",
+                                             "samples": {"t": [1.0], "position": [[7001.0, 0, 0]]}}))
+    poll_until(lambda: query(s, "rfm/status", {"v": 1})[1]["updates_applied"] == 1, 10.0, "the update applied")
+    rc = srv.terminate()
+    log = srv.log_text()
+    assert rc == 1 and "Traceback" not in log, log
+    [line] = [e for e in srv.log_events() if e["event"] == "shutdown_unsaved"]
+    assert "track" in line["message"] and "Read-only file system" in line["message"]
+    subprocess.run(["mount", "-o", "remount,rw", str(small_disk)], capture_output=True)
+    tree, _ = FileStore(snap).load()
+    assert "track" in tree and "late" not in tree

@@ -540,6 +540,15 @@ def test_operator_removal_refused_over_live_frames_and_undone_on_a_full_disk():
 
 def test_hostile_updates_over_the_wire_each_reach_their_sender(server, session_factory):
     """Every hostile update that names a client gets its error_reply on P/refused/<client_id>."""
+    _wire_hostile(server, session_factory, 300)
+
+
+@pytest.mark.slow
+def test_hostile_updates_over_the_wire_5000(server, session_factory):
+    _wire_hostile(server, session_factory, 5000)
+
+
+def _wire_hostile(server, session_factory, n):
     from _wait import Collector
 
     s = session_factory(server.port)
@@ -554,11 +563,11 @@ def test_hostile_updates_over_the_wire_each_reach_their_sender(server, session_f
     try:
         rng = random.Random(7)
         sent = []
-        for i in range(300):
+        for i in range(n):
             cid = f"fz{i}"
             s.put("rfm/update/track", _hostile_update(rng, cid))
             sent.append(cid)
-        got.wait_for(lambda items: len(items) >= len(sent), 20.0, "a refusal per hostile update")
+        got.wait_for(lambda items: len(items) >= len(sent), 20.0 + n / 100, "a refusal per hostile update")
         items = got.snapshot()
         assert sorted(c for c, _ in items) == sorted(sent)  # none silent, none doubled
         for _, reply in items:
@@ -595,17 +604,26 @@ def test_fuzz_over_the_wire_every_key_listener_alive(server, session_factory, cl
     """2,000 allowed-but-extreme messages on every queryable key and the update channel of a
     real server: no code 16, no non-finite ok reply, a listener that keeps following, the
     server's own frames unchanged, the server alive."""
+    _wire_fuzz(server, session_factory, client_factory, 2000, 424242)
+
+
+@pytest.mark.slow
+def test_fuzz_over_the_wire_20000(server, session_factory, client_factory):
+    _wire_fuzz(server, session_factory, client_factory, 20000, 7)
+
+
+def _wire_fuzz(server, session_factory, client_factory, n, seed):
     from tests.test_service import query
 
     s = session_factory(server.port)
     watcher = client_factory(server, client_id="fz-watcher")
     ok, before = query(s, "rfm/list", {"v": 1})
     server_frames = [f for f in before["frames"] if f["owner"] is None]
-    rng = random.Random(424242)
+    rng = random.Random(seed)
     codes: dict[int, int] = {}
     with watcher.listener() as tf:
         assert tf.wait_synced(10.0)
-        for i, (kind, name, payload) in enumerate(_extreme_requests(rng, before["names"], 2000)):
+        for i, (kind, name, payload) in enumerate(_extreme_requests(rng, before["names"], n)):
             if kind == "update":
                 s.put(f"rfm/update/{name}", payload)
                 continue
