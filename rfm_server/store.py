@@ -281,11 +281,17 @@ class FileStore:
             except (errors.FrameError, KeyError, TypeError, ValueError, AttributeError) as exc:
                 raise SnapshotError(f"{self.journal}: record {rec['seq']} cannot be replayed: {exc}") from None
             since = rec.get("stale_since")
-            if isinstance(since, dict):
-                data["stale_since"] = since
+            if isinstance(since, dict):  # the stale times of the frames in the record
+                merged = data.setdefault("stale_since", {})
+                for n, t in since.items():
+                    if t is None:
+                        merged.pop(n, None)
+                    else:
+                        merged[n] = t
             seq = rec["seq"]
             self.replayed += 1
         data["journal_seq"] = seq
+        data["stale_since"] = {n: t for n, t in data.get("stale_since", {}).items() if n in tree}
         if whole < len(raw):  # a torn last record (never acknowledged): cut it off before appending
             os.truncate(self.journal, whole)
             self.torn_record_dropped = True

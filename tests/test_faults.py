@@ -533,6 +533,10 @@ def test_journal_replays_every_acknowledged_change(tmp_path):
     assert _state(tree) == _state(svc.tree) and data["journal_seq"] == svc.journal_seq == 6
     assert data["stale_since"] == svc.stale_since and set(svc.stale_since) == {"probe", "probe/cam"}
     assert os.path.getsize(store.path) == snapshot_size  # the acks did not rewrite the snapshot
+    svc.client_up("alice")  # fresh again: the stale times go too
+    assert svc.persist_if_dirty()
+    tree, data = FileStore(store.path).load()
+    assert _state(tree) == _state(svc.tree) and data["stale_since"] == {} == svc.stale_since
 
 
 def test_journal_compaction_empties_it_and_a_half_done_one_is_harmless(tmp_path, monkeypatch):

@@ -511,14 +511,15 @@ class FrameService:
 
     def _append(self, names: list[str], with_samples: bool = False) -> None:
         """One journal record: the frames at and below ``names`` as they are now (None: gone),
-        the stale times, and (``with_samples``) the sample batches applied to other frames since
+        their stale times, and (``with_samples``) the sample batches applied to other frames since
         the last write; written before ``journal_seq`` moves. Raises ``OSError``."""
         frames = self._capture(names)
         covered = set(names) | {d["name"] for ds in frames.values() for d in ds or ()}
         # batches of frames whose whole state is in this record, or that are gone, are not needed
         drop = [n for n in self.pending_samples if n in covered or n not in self.tree]
+        # the stale times of the frames recorded (None: not stale, or gone), not of every frame
         rec: dict[str, Any] = {"seq": self.journal_seq + 1, "frames": frames,
-                               "stale_since": {n: t for n, t in self.stale_since.items() if n in self.tree}}
+                               "stale_since": {n: self.stale_since.get(n) for n in sorted(covered)}}
         if with_samples:
             rec["samples"] = {n: b for n, b in self.pending_samples.items() if n not in drop}
         self.store.append(rec)  # type: ignore[union-attr]
