@@ -715,3 +715,27 @@ def test_ack_cost_at_1000_frames_journal_vs_whole_snapshot(tmp_path, n_samples):
     print(f"\n1000 frames x {n_samples} samples (snapshot {size_mb:.2f} MB): define ack median "
           f"{out['whole snapshot']:.1f} ms with the whole snapshot, {out['journal']:.2f} ms with the journal")
     assert out["journal"] < out["whole snapshot"]
+
+
+@pytest.mark.parametrize("motion", [
+    {"kind": "kepler", "mu": 1.0, "a": 1e200, "e": 0.0},
+    {"kind": "kepler", "mu": 1.0, "a": 1e-110, "e": 0.0},
+    {"kind": "kepler", "mu": 1e-300, "a": 1e300, "e": 0.5, "mean_anomaly": 1e300},
+    {"kind": "uniform", "velocity": [1e308, 1e308, 1e308], "epoch": -1e308},
+    {"kind": "fixed", "position": [1.7976931348623157e308, 0.0, 0.0]},
+])
+def test_pinned_extremes_are_answered_without_internal_error(motion):
+    """Pinned examples of the fuzz: each definition is refused cleanly or accepted, and every
+    query through it is answered without code 16 and without non-finite values."""
+    svc = make()
+    r = call(svc, "define", {"v": 1, "op": "define", "client_id": "c", "frame": {
+        "name": "x", "parent": "earth", "motion": motion}})
+    assert r.ok or r.reply["code"] != errors.InternalError.code, r.reply
+    if not r.ok:
+        return
+    for t in (0.0, 1e10, -1e308):
+        for kind, msg in (("transform", {"v": 1, "target": "sun", "source": "x", "t": t, "states": np.ones((1, 6))}),
+                          ("transform", {"v": 1, "target": "x", "source": "moon", "t": t}),
+                          ("kinematics", {"v": 1, "nav": "x", "inertial": "ssb", "t": t})):
+            q = call(svc, kind, msg)
+            assert q.reply["code"] != errors.InternalError.code if not q.ok else not _nonfinite(q.reply), q.reply
