@@ -49,7 +49,7 @@ from rfm_server.frames.tree import FrameTree
 from rfm_server.netconfig import DEFAULT_ENDPOINT, make_zenoh_config
 from rfm_server.protocol import codec
 from rfm_server.protocol.handlers import EVENT_KINDS, REQUEST_KINDS, SERVICE_VERSION, FrameService, Result
-from rfm_server.store import FileStore, SnapshotError
+from rfm_server.store import FileStore
 
 __all__ = ["ServiceConfig", "RfmService", "load_frames_file", "JsonFormatter", "log", "setup_logging",
            "SERVICE_VERSION"]
@@ -209,7 +209,7 @@ class RfmService:
     ------
     OSError
         The snapshot or frames file cannot be read.
-    SnapshotError
+    rfm_server.store.SnapshotError
         The snapshot is damaged or not a snapshot (the message says how to recover).
     FrameError
         Their content is not a valid tree, or the configuration is invalid (stale policy).

@@ -271,7 +271,6 @@ def test_samples_published_across_a_server_restart_are_all_kept(server_factory, 
 
 import json  # noqa: E402
 import os  # noqa: E402
-import signal  # noqa: E402
 import subprocess  # noqa: E402
 import sys  # noqa: E402
 

@@ -10,7 +10,6 @@ import json
 import math
 import random
 
-import msgpack
 import numpy as np
 import pytest
 
@@ -37,7 +36,7 @@ def _sampled_svc() -> FrameService:
 
 def _map_bytes(*pairs: tuple[str, object]) -> bytes:
     """A msgpack map written entry by entry, in this order (so ``client_id`` may come first)."""
-    return msgpack.packb({}) [:0] + bytes([0x80 | len(pairs)]) + b"".join(
+    return bytes([0x80 | len(pairs)]) + b"".join(
         codec.encode(k) + codec.encode(v) for k, v in pairs)
 
 
