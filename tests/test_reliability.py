@@ -226,6 +226,21 @@ def test_frames_per_client_are_bounded():
                                    "critical_position": [1024.0] * 3, "critical_velocity": [1.0] * 3})
     refused(r, errors.LimitExceededError, "client_id")
     assert call(svc, "status", {"v": 1}).reply["limits"]["max_frames_per_client"] == 2
+    assert call(svc, "define", {"v": 1, "op": "remove", "client_id": "alice", "name": "a1"}).ok
+    assert define(svc, "alice", "a3").ok  # room again after a removal
+    refused(define(svc, "alice", "a4"), errors.LimitExceededError, "client_id")
+
+
+def test_frame_counts_stay_right_when_a_define_is_undone():
+    store = FailingStore()
+    svc = make(store, limits=codec.Limits(max_frames_per_client=2))
+    store.failing = False
+    assert define(svc, "alice", "a1").ok
+    store.failing = True
+    refused(define(svc, "alice", "a2"), errors.InternalError)  # undone: not counted
+    store.failing = False
+    assert define(svc, "alice", "a2").ok
+    refused(define(svc, "alice", "a3"), errors.LimitExceededError, "client_id")
 
 
 # ------------------------------------------------------------------------------ nothing non-finite in an ok reply

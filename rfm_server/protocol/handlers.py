@@ -334,6 +334,8 @@ class FrameService:
         self.saved_at_s: float | None = None
         #: the number of the last journal record written or replayed (journaling stores only)
         self.journal_seq = 0
+        self._counts: dict[Any, int] = {}
+        self._counts_key: tuple[int, int] | None = None
         self._cap_samples()
         self._handlers: dict[str, Callable[[dict[str, Any]], Result]] = {
             "define": self.define, "transform": self.transform, "path": self.path, "list": self.list_frames,
@@ -683,7 +685,10 @@ class FrameService:
 
                 def apply() -> None:
                     tree.remove(name)
+            key_before = (tree.topology_version, len(tree))
             self._transaction(op, name, [name], apply)
+            if event == "defined":
+                self._counted(cid, key_before)
             self.stale_since.pop(name, None)
             frame = None if event == "removed" else self.frame_dict(name)
             ev = self._event(event, name, frame=frame, stale=False, global_frame=tree.global_frame)
@@ -741,12 +746,30 @@ class FrameService:
                 f"{field} is {size} bytes of msgpack; the server's limit is {self.limits.max_metadata_bytes} "
                 "(rfm-server --max-metadata-bytes)", field)
 
+    def _owner_counts(self) -> dict[Any, int]:
+        """Frames per owner, recounted only when the tree changed otherwise than by
+        :meth:`_counted` (its key: topology version and frame count)."""
+        key = (self.tree.topology_version, len(self.tree))
+        if self._counts_key != key:
+            counts: dict[Any, int] = {}
+            for n in self.tree.frames():
+                o = self.tree.frame(n).owner
+                counts[o] = counts.get(o, 0) + 1
+            self._counts, self._counts_key = counts, key
+        return self._counts
+
+    def _counted(self, cid: str | None, key_before: tuple[int, int]) -> None:
+        """One frame of ``cid`` was added since ``key_before``: keep the counts current."""
+        if self._counts_key == key_before:
+            self._counts[cid] = self._counts.get(cid, 0) + 1
+            self._counts_key = (self.tree.topology_version, len(self.tree))
+
     def _check_frame_count(self, cid: str | None, name: str) -> None:
         """Refuse a new frame of ``cid`` if it owns as many frames as the limit allows."""
         if cid is None:
             return
         cap = self.limits.max_frames_per_client
-        owned = sum(1 for n in self.tree.frames() if self.tree.frame(n).owner == cid)
+        owned = self._owner_counts().get(cid, 0)
         if owned >= cap:
             raise errors.LimitExceededError(
                 f"client {cid!r} owns {owned} frames; the server's limit is {cap} frames per client "
