@@ -166,16 +166,36 @@ def near_valid(draw):
     return name, msg
 
 
-@settings(max_examples=800, deadline=None)
-@given(near_valid())
-@example(("transform_request", {"v": 1.0, "target": "earth", "source": "moon", "t": 0}))
-@example(("transform_request", {"v": True, "target": "earth", "source": "moon", "t": 0}))
-def test_compiled_validator_agrees_with_jsonschema(case):
+def _two_tiers(strategy_args, default_examples, slow_examples, pinned=()):
+    """One property check as two tests: ``default_examples`` in the default tier and
+    ``slow_examples`` (the thorough count) in the slow tier, which CI runs too; the pinned
+    ``@example`` regressions run in both."""
+
+    def wrap(check):
+        def build(n):
+            test = given(*strategy_args)(check)
+            for case in pinned:
+                test = example(case)(test)
+            return settings(max_examples=n, deadline=None)(test)
+
+        return build(default_examples), pytest.mark.slow(build(slow_examples))
+
+    return wrap
+
+
+def _compiled_validator_agrees_with_jsonschema(case):
     name, msg = case
     expected = VALIDATORS[name].is_valid(msg)
     assert SCHEMAS.is_valid(name, msg) == expected
     if name in SCHEMAS.fast_valid:  # the specialised fast path of the hot messages, too
         assert SCHEMAS.fast_valid[name](msg) == expected
+
+
+test_compiled_validator_agrees_with_jsonschema, test_compiled_validator_agrees_with_jsonschema_thorough = (
+    _two_tiers((near_valid(),), 200, 800, pinned=[
+        ("transform_request", {"v": 1.0, "target": "earth", "source": "moon", "t": 0}),
+        ("transform_request", {"v": True, "target": "earth", "source": "moon", "t": 0}),
+    ])(_compiled_validator_agrees_with_jsonschema))
 
 
 @settings(max_examples=300, deadline=None)
@@ -230,14 +250,7 @@ def near_valid_fast(draw):
     return name, msg
 
 
-@settings(max_examples=1500, deadline=None)
-@given(near_valid_fast())
-@example(("transform_request", {"v": 1, "target": "a\n", "source": "b", "t": 0}))
-@example(("transform_request", {"v": 1, "target": "a", "source": "b", "t": 0, "order": 2.0}))
-@example(("transform_request", {"v": 1, "target": "a", "source": "b", "t": 0, "order": True}))
-@example(("transform_reply", {"v": 1, "target": "a", "source": "b", "t": 0, "path": [], "stale": [],
-                              "topology_version": 2.0}))
-def test_fast_path_agrees_with_jsonschema_and_the_general_decoder(case):
+def _fast_path_agrees_with_jsonschema_and_the_general_decoder(case):
     """The fast validator == jsonschema; the fast decode == the general decode (result or error)."""
     name, msg = case
     expected = VALIDATORS[name].is_valid(msg)
@@ -265,6 +278,17 @@ def test_fast_path_agrees_with_jsonschema_and_the_general_decoder(case):
                 assert type(a[1][k]) is type(b[1][k]) and a[1][k] == b[1][k]
     else:
         assert a == b
+
+
+(test_fast_path_agrees_with_jsonschema_and_the_general_decoder,
+ test_fast_path_agrees_with_jsonschema_and_the_general_decoder_thorough) = _two_tiers(
+    (near_valid_fast(),), 300, 1500, pinned=[
+        ("transform_request", {"v": 1, "target": "a\n", "source": "b", "t": 0}),
+        ("transform_request", {"v": 1, "target": "a", "source": "b", "t": 0, "order": 2.0}),
+        ("transform_request", {"v": 1, "target": "a", "source": "b", "t": 0, "order": True}),
+        ("transform_reply", {"v": 1, "target": "a", "source": "b", "t": 0, "path": [], "stale": [],
+                             "topology_version": 2.0}),
+    ])(_fast_path_agrees_with_jsonschema_and_the_general_decoder)
 
 
 def test_templates_are_valid():

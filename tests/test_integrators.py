@@ -99,6 +99,7 @@ def test_numba_bit_identical_to_numpy(mode):
     np.testing.assert_allclose(out["numpy"].trunc, out["numba"].trunc, rtol=1e-12)
 
 
+@pytest.mark.slow  # two uncached compilations per kernel: about 14 s on two cores
 @pytest.mark.parametrize("name", ["kernel_scalar", "kernel_vec"])
 def test_kernel_has_no_fma(name):
     # a non-cached compilation of the same function with the same options (cached code
