@@ -25,7 +25,7 @@ from __future__ import annotations
 import numba
 import numpy as np
 
-__all__ = ["KERNEL_OPTIONS", "BLOCK", "kernel_vec", "kernel_scalar"]
+__all__ = ["KERNEL_OPTIONS", "BLOCK", "kernel_vec", "kernel_scalar", "kernel_if32", "kernel_floor"]
 
 #: compile options: no fast-math flags at all (hence no 'contract', no FMA), numpy error model
 #: (no zero-division checks), no bounds checks
@@ -333,3 +333,233 @@ def kernel_vec(x, u, p_if, v_if, n_anchor, k_pos, k_vel, comp_x, comp_u, trunc,
                 p_if[l0 + l, d] = pb[d, l]
                 v_if[l0 + l, d] = vb[d, l]
                 n_anchor[l0 + l, d] = nab[d, l]
+
+
+@numba.njit(cache=True, **KERNEL_OPTIONS)
+def kernel_if32(x, u, p_if, v_if, k_pos, k_vel, comp_x, comp_u, trunc32, n_steps, dts_a, mu_a,
+                A, B, E, crit_pos, crit_vel, kahan, track_trunc):
+    """Setting ``f32_if``: an intermediate frame in float32 arithmetic only (blocks of ``BLOCK``
+    lanes, like :func:`kernel_vec`).
+
+    The frame's position ``p_if`` is fixed between its exact single-bit jumps; its velocity
+    ``v_if`` enters the position derivative as an offset, ``dx/dt = v_if + u`` (each stage's
+    derivative ``fl(v_if + u_stage)``); gravity sees ``fl(p_if + x_stage)``. Velocity jumps
+    change ``v_if`` and ``u`` by ``-+Cr_V`` (exact) and re-anchor nothing. No float64 value is
+    computed anywhere in this function (no time is needed: nothing depends on ``t``); the
+    truncation estimate is accumulated in float32 (``trunc32``, (L, 2)).
+    """
+    L, D = x.shape
+    dts = dts_a[0]
+    mu = mu_a[0]
+    ft = x.dtype
+    bidx, nb = _nonzero(B)
+    eidx, ne = _nonzero(E)
+    Bk = BLOCK
+    xb = np.empty((D, Bk), dtype=ft)
+    ub = np.empty((D, Bk), dtype=ft)
+    cxb = np.empty((D, Bk), dtype=ft)
+    cub = np.empty((D, Bk), dtype=ft)
+    pb = np.empty((D, Bk), dtype=ft)
+    vb = np.empty((D, Bk), dtype=ft)
+    kx = np.empty((6, D, Bk), dtype=ft)
+    ku = np.empty((6, D, Bk), dtype=ft)
+    rr = np.empty((D, Bk), dtype=ft)
+    r2 = np.empty(Bk, dtype=ft)
+    g = np.empty(Bk, dtype=ft)
+    incx = np.empty(Bk, dtype=ft)
+    incu = np.empty(Bk, dtype=ft)
+    ex = np.empty(Bk, dtype=ft)
+    eu = np.empty(Bk, dtype=ft)
+    etx = np.empty(Bk, dtype=ft)
+    etu = np.empty(Bk, dtype=ft)
+    tx = np.empty(Bk, dtype=ft)
+    tu = np.empty(Bk, dtype=ft)
+    for l0 in range(0, L, Bk):
+        nl = min(Bk, L - l0)
+        for l in range(nl):
+            tx[l] = trunc32[l0 + l, 0]
+            tu[l] = trunc32[l0 + l, 1]
+        for d in range(D):
+            for l in range(nl):
+                xb[d, l] = x[l0 + l, d]
+                ub[d, l] = u[l0 + l, d]
+                cxb[d, l] = comp_x[l0 + l, d]
+                cub[d, l] = comp_u[l0 + l, d]
+                pb[d, l] = p_if[l0 + l, d]
+                vb[d, l] = v_if[l0 + l, d]
+        for n in range(n_steps):
+            for i in range(6):
+                for d in range(D):
+                    if i == 0:
+                        for l in range(nl):
+                            rr[d, l] = xb[d, l]
+                            kx[0, d, l] = ub[d, l]
+                    else:
+                        a0 = A[i, 0]
+                        for l in range(nl):
+                            incx[l] = a0 * kx[0, d, l]
+                            incu[l] = a0 * ku[0, d, l]
+                        for j in range(1, i):
+                            aj = A[i, j]
+                            for l in range(nl):
+                                incx[l] = incx[l] + aj * kx[j, d, l]
+                                incu[l] = incu[l] + aj * ku[j, d, l]
+                        for l in range(nl):
+                            rr[d, l] = xb[d, l] + dts * incx[l]
+                            kx[i, d, l] = ub[d, l] + dts * incu[l]
+                    for l in range(nl):
+                        rr[d, l] = pb[d, l] + rr[d, l]
+                        kx[i, d, l] = vb[d, l] + kx[i, d, l]
+                for l in range(nl):
+                    r2[l] = rr[0, l] * rr[0, l]
+                for d in range(1, D):
+                    for l in range(nl):
+                        r2[l] = r2[l] + rr[d, l] * rr[d, l]
+                for l in range(nl):
+                    g[l] = -((mu / r2[l]) / np.sqrt(r2[l]))
+                for d in range(D):
+                    for l in range(nl):
+                        ku[i, d, l] = g[l] * rr[d, l]
+            if track_trunc:
+                for l in range(nl):
+                    etx[l] = 0
+                    etu[l] = 0
+            for d in range(D):
+                j = bidx[0]
+                bj = B[j]
+                for l in range(nl):
+                    incx[l] = bj * kx[j, d, l]
+                    incu[l] = bj * ku[j, d, l]
+                for jj in range(1, nb):
+                    j = bidx[jj]
+                    bj = B[j]
+                    for l in range(nl):
+                        incx[l] = incx[l] + bj * kx[j, d, l]
+                        incu[l] = incu[l] + bj * ku[j, d, l]
+                for l in range(nl):
+                    incx[l] = dts * incx[l]
+                    incu[l] = dts * incu[l]
+                if track_trunc:
+                    j = eidx[0]
+                    ej = E[j]
+                    for l in range(nl):
+                        ex[l] = ej * kx[j, d, l]
+                        eu[l] = ej * ku[j, d, l]
+                    for jj in range(1, ne):
+                        j = eidx[jj]
+                        ej = E[j]
+                        for l in range(nl):
+                            ex[l] = ex[l] + ej * kx[j, d, l]
+                            eu[l] = eu[l] + ej * ku[j, d, l]
+                    for l in range(nl):
+                        ex[l] = dts * ex[l]
+                        eu[l] = dts * eu[l]
+                        etx[l] = etx[l] + ex[l] * ex[l]
+                        etu[l] = etu[l] + eu[l] * eu[l]
+                if kahan:
+                    for l in range(nl):
+                        xb[d, l], cxb[d, l] = _kahan(xb[d, l], cxb[d, l], incx[l])
+                        ub[d, l], cub[d, l] = _kahan(ub[d, l], cub[d, l], incu[l])
+                else:
+                    for l in range(nl):
+                        xb[d, l] = xb[d, l] + incx[l]
+                        ub[d, l] = ub[d, l] + incu[l]
+            if track_trunc:
+                for l in range(nl):
+                    tx[l] = tx[l] + np.sqrt(etx[l])
+                    tu[l] = tu[l] + np.sqrt(etu[l])
+            for d in range(D):
+                cv = crit_vel[d]
+                cp = crit_pos[d]
+                for l in range(nl):
+                    if ub[d, l] >= cv:
+                        vb[d, l] = vb[d, l] + cv
+                        ub[d, l] = ub[d, l] - cv
+                        k_vel[l0 + l, d] += 1
+                    elif ub[d, l] <= -cv:
+                        vb[d, l] = vb[d, l] - cv
+                        ub[d, l] = ub[d, l] + cv
+                        k_vel[l0 + l, d] += 1
+                    pb[d, l], xb[d, l], jumped = _position_jump(pb[d, l], xb[d, l], cp)
+                    k_pos[l0 + l, d] += jumped
+        for l in range(nl):
+            trunc32[l0 + l, 0] = tx[l]
+            trunc32[l0 + l, 1] = tu[l]
+        for d in range(D):
+            for l in range(nl):
+                x[l0 + l, d] = xb[d, l]
+                u[l0 + l, d] = ub[d, l]
+                comp_x[l0 + l, d] = cxb[d, l]
+                comp_u[l0 + l, d] = cub[d, l]
+                p_if[l0 + l, d] = pb[d, l]
+                v_if[l0 + l, d] = vb[d, l]
+
+
+@numba.njit(cache=True, **KERNEL_OPTIONS)
+def kernel_floor(x, u, trunc, n_steps, dt, dts_a, mu_a, A, B, E):
+    """The ``floor`` reference: the state ``x, u`` kept in float64 (exact enough), only the
+    gravity and the RK weighted sum in float32. Per stage: the stage state in float64 from the
+    float32 stage derivatives (weights ``A`` float32 values, products and sums in float64),
+    ``k_x = fl32(u_stage)``, ``k_u = gravity(fl32(x_stage))`` in float32; per step the increment
+    ``fl32(dt32 * sum_j fl32(b_j k_j))`` in float32 added to the float64 state. Lanes one at a
+    time; ``trunc`` (float64) gets the embedded estimate of the float32 stage derivatives."""
+    L, D = x.shape
+    dts = dts_a[0]
+    mu = mu_a[0]
+    kx = np.empty((6, D), dtype=np.float32)
+    ku = np.empty((6, D), dtype=np.float32)
+    r = np.empty(D, dtype=np.float32)
+    xl = np.empty(D, dtype=np.float64)
+    ul = np.empty(D, dtype=np.float64)
+    bidx, nb = _nonzero(B)
+    eidx, ne = _nonzero(E)
+    for lane in range(L):
+        for d in range(D):
+            xl[d] = x[lane, d]
+            ul[d] = u[lane, d]
+        for n in range(n_steps):
+            for i in range(6):
+                for d in range(D):
+                    if i == 0:
+                        xs = xl[d]
+                        us = ul[d]
+                    else:
+                        accx = np.float64(A[i, 0]) * np.float64(kx[0, d])
+                        accu = np.float64(A[i, 0]) * np.float64(ku[0, d])
+                        for j in range(1, i):
+                            accx = accx + np.float64(A[i, j]) * np.float64(kx[j, d])
+                            accu = accu + np.float64(A[i, j]) * np.float64(ku[j, d])
+                        xs = xl[d] + dt * accx
+                        us = ul[d] + dt * accu
+                    r[d] = np.float32(xs)
+                    kx[i, d] = np.float32(us)
+                r2 = r[0] * r[0]
+                for d in range(1, D):
+                    r2 = r2 + r[d] * r[d]
+                gg = -((mu / r2) / np.sqrt(r2))
+                for d in range(D):
+                    ku[i, d] = gg * r[d]
+            et_x = 0.0
+            et_u = 0.0
+            for d in range(D):
+                incx = B[bidx[0]] * kx[bidx[0], d]
+                incu = B[bidx[0]] * ku[bidx[0], d]
+                for jj in range(1, nb):
+                    incx = incx + B[bidx[jj]] * kx[bidx[jj], d]
+                    incu = incu + B[bidx[jj]] * ku[bidx[jj], d]
+                incx = dts * incx
+                incu = dts * incu
+                ex = 0.0
+                eu = 0.0
+                for jj in range(ne):
+                    ex += np.float64(E[eidx[jj]]) * np.float64(kx[eidx[jj], d])
+                    eu += np.float64(E[eidx[jj]]) * np.float64(ku[eidx[jj], d])
+                et_x += (dt * ex) * (dt * ex)
+                et_u += (dt * eu) * (dt * eu)
+                xl[d] = xl[d] + np.float64(incx)
+                ul[d] = ul[d] + np.float64(incu)
+            trunc[lane, 0] += np.sqrt(et_x)
+            trunc[lane, 1] += np.sqrt(et_u)
+        for d in range(D):
+            x[lane, d] = xl[d]
+            u[lane, d] = ul[d]

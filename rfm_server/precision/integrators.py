@@ -63,8 +63,11 @@ __all__ = [
     "BACKENDS",
     "INSTALL_HINT",
     "numba_available",
+    "FRAMES",
 ]
 
+#: the values of ``make_lanes(frame=...)`` / ``integrate(frame=...)``
+FRAMES = ("analytic", "offset")
 #: the values of ``integrate(backend=...)``
 BACKENDS = ("auto", "numba", "numba_scalar", "numpy")
 #: the command that installs the optional compiled kernels (and the study's figures)
@@ -205,6 +208,9 @@ class Lanes:
     comp_u: np.ndarray  # Kahan compensation of u
     trunc: np.ndarray  # (L, 2) float64: sum over steps of |embedded error| (pos, vel)
     n: int = 0  # steps done (time t = n * dt, float64)
+    #: how the intermediate frame moves: "analytic" (P_IF(t) = p_if + v_if (t - t_anchor), re-anchored at
+    #: velocity jumps) or "offset" (p_if fixed between exact jumps, v_if an offset of dx/dt; float32 only)
+    frame: str = "analytic"
 
     @property
     def dtype(self):
@@ -214,7 +220,7 @@ class Lanes:
         return Lanes(**{k: (v.copy() if isinstance(v, np.ndarray) else v) for k, v in self.__dict__.items()})
 
 
-def make_lanes(r0, v0, dtype=np.float32, crit_pos=None, crit_vel=None) -> Lanes:
+def make_lanes(r0, v0, dtype=np.float32, crit_pos=None, crit_vel=None, frame: str = "analytic") -> Lanes:
     """Lanes at step 0 from initial states.
 
     Parameters
@@ -227,7 +233,11 @@ def make_lanes(r0, v0, dtype=np.float32, crit_pos=None, crit_vel=None) -> Lanes:
         start: its anchor is the initial state rounded to the nearest multiple of the level
         (exact), and the vehicle's IF-relative state is the exact remainder, so the
         represented initial state is unchanged.
+    frame : {"analytic", "offset"}
+        How the frame moves (see :class:`Lanes`); ``integrate(frame=...)`` must say the same.
     """
+    if frame not in FRAMES:
+        raise ValueError(f"frame must be one of {FRAMES}, got {frame!r}")
     r0 = np.asarray(r0).astype(dtype)
     v0 = np.asarray(v0).astype(dtype)
     L, D = r0.shape
@@ -241,17 +251,26 @@ def make_lanes(r0, v0, dtype=np.float32, crit_pos=None, crit_vel=None) -> Lanes:
     else:
         p_if, v_if, x, u = z.copy(), z.copy(), r0.copy(), v0.copy()
     return Lanes(x, u, p_if, v_if, zi.copy(), zi.copy(), zi.copy(), z.copy(), z.copy(),
-                 np.zeros((L, 2)), 0)
+                 np.zeros((L, 2)), 0, frame)
 
 
 def nav_state(lanes: Lanes, dt: float):
     """Float64 heliocentric state ``(r, v)`` of each lane at its current time ``n dt``.
 
-    Read-out (not simulation): ``P_IF(t) + x`` evaluated in float64.
+    The one read-out of every setting (not simulation), evaluated in float64 from the stored
+    numbers: frame position + offset + compensation,
+    ``r = P_IF(t) + (x - c_x)`` and ``v = v_if + (u - c_u)``, with ``P_IF(t) = p_if + v_if (t -
+    t_anchor)`` for the analytic frame, ``p_if`` for the offset frame, 0 without a frame, and
+    ``c`` the Kahan compensation (0 without compensated summation; the compensated sum ``s`` with
+    compensation ``c`` stands for ``s - c``).
     """
-    tau = (lanes.n - lanes.n_anchor).astype(np.float64) * dt
-    r = lanes.p_if.astype(np.float64) + lanes.v_if.astype(np.float64) * tau + lanes.x.astype(np.float64)
-    v = lanes.v_if.astype(np.float64) + lanes.u.astype(np.float64)
+    x = lanes.x.astype(np.float64) - lanes.comp_x.astype(np.float64)
+    u = lanes.u.astype(np.float64) - lanes.comp_u.astype(np.float64)
+    r = lanes.p_if.astype(np.float64) + x
+    if lanes.frame == "analytic":
+        tau = (lanes.n - lanes.n_anchor).astype(np.float64) * dt
+        r = r + lanes.v_if.astype(np.float64) * tau
+    v = lanes.v_if.astype(np.float64) + u
     return r, v
 
 
@@ -374,9 +393,150 @@ def _integrate_numpy(s: Lanes, dt, n_steps, mu, kahan, use_if, crit_pos, crit_ve
     s.n += n_steps
 
 
+def _integrate_numpy_if32(s: Lanes, n_steps, mu, kahan, crit_pos, crit_vel, track_trunc):
+    """numpy twin of ``_kernels.kernel_if32`` (the float32-only offset frame), same operations in
+    the same order."""
+    f32 = np.float32
+    T = _tab(f32)
+    A, B, E = T["a"], T["b"], T["e"]
+    dts = s._dts
+    mu_s = f32(mu)
+    L, D = s.x.shape
+    kx = np.empty((6, L, D), dtype=f32)
+    ku = np.empty((6, L, D), dtype=f32)
+    bidx = [j for j in range(6) if B[j] != 0]
+    eidx = [j for j in range(6) if E[j] != 0]
+    x, u = s.x.copy(), s.u.copy()
+    tr = s.trunc.astype(f32)
+    for _ in range(n_steps):
+        for i in range(6):
+            if i == 0:
+                xs, us = x, u
+            else:
+                accx = A[i, 0] * kx[0]
+                accu = A[i, 0] * ku[0]
+                for j in range(1, i):
+                    accx = accx + A[i, j] * kx[j]
+                    accu = accu + A[i, j] * ku[j]
+                xs = x + dts * accx
+                us = u + dts * accu
+            r = s.p_if + xs
+            kx[i] = s.v_if + us
+            ku[i] = _gravity_np(r, mu_s)
+        incx = B[bidx[0]] * kx[bidx[0]]
+        incu = B[bidx[0]] * ku[bidx[0]]
+        for j in bidx[1:]:
+            incx = incx + B[j] * kx[j]
+            incu = incu + B[j] * ku[j]
+        incx = dts * incx
+        incu = dts * incu
+        if track_trunc:
+            ex = E[eidx[0]] * kx[eidx[0]]
+            eu = E[eidx[0]] * ku[eidx[0]]
+            for j in eidx[1:]:
+                ex = ex + E[j] * kx[j]
+                eu = eu + E[j] * ku[j]
+            ex = dts * ex
+            eu = dts * eu
+            etx = ex[:, 0] * ex[:, 0]
+            etu = eu[:, 0] * eu[:, 0]
+            for d in range(1, D):
+                etx = etx + ex[:, d] * ex[:, d]
+                etu = etu + eu[:, d] * eu[:, d]
+            tr[:, 0] = tr[:, 0] + np.sqrt(etx)
+            tr[:, 1] = tr[:, 1] + np.sqrt(etu)
+        if kahan:
+            y = incx - s.comp_x
+            t = x + y
+            s.comp_x[...] = (t - x) - y
+            x = t
+            y = incu - s.comp_u
+            t = u + y
+            s.comp_u[...] = (t - u) - y
+            u = t
+        else:
+            x = x + incx
+            u = u + incu
+        for d in range(D):
+            cv, cp = crit_vel[d], crit_pos[d]
+            up = u[:, d] >= cv
+            un = (u[:, d] <= -cv) & ~up
+            sg = np.where(up, cv, np.where(un, -cv, f32(0))).astype(f32)
+            m = up | un
+            s.v_if[m, d] = s.v_if[m, d] + sg[m]
+            u[m, d] = u[m, d] - sg[m]
+            s.k_vel[m, d] += 1
+            xp = x[:, d] >= cp
+            xn = (x[:, d] <= -cp) & ~xp
+            sg = np.where(xp, cp, np.where(xn, -cp, f32(0))).astype(f32)
+            m = xp | xn
+            s.p_if[m, d] = s.p_if[m, d] + sg[m]
+            x[m, d] = x[m, d] - sg[m]
+            s.k_pos[m, d] += 1
+    s.x[...] = x
+    s.u[...] = u
+    s.trunc[...] = tr
+    s.n += n_steps
+
+
+def _integrate_numpy_floor(s: Lanes, dt, n_steps, mu):
+    """numpy twin of ``_kernels.kernel_floor`` (float64 state, float32 gravity and weighted sum)."""
+    f32 = np.float32
+    T = _tab(f32)
+    A, B, E = T["a"], T["b"], T["e"]
+    A64, E64 = A.astype(np.float64), E.astype(np.float64)
+    dts = f32(dt)
+    mu_s = f32(mu)
+    L, D = s.x.shape
+    kx = np.empty((6, L, D), dtype=f32)
+    ku = np.empty((6, L, D), dtype=f32)
+    bidx = [j for j in range(6) if B[j] != 0]
+    eidx = [j for j in range(6) if E[j] != 0]
+    x, u = s.x.copy(), s.u.copy()
+    for _ in range(n_steps):
+        for i in range(6):
+            if i == 0:
+                xs, us = x, u
+            else:
+                accx = A64[i, 0] * kx[0].astype(np.float64)
+                accu = A64[i, 0] * ku[0].astype(np.float64)
+                for j in range(1, i):
+                    accx = accx + A64[i, j] * kx[j].astype(np.float64)
+                    accu = accu + A64[i, j] * ku[j].astype(np.float64)
+                xs = x + dt * accx
+                us = u + dt * accu
+            r = xs.astype(f32)
+            kx[i] = us.astype(f32)
+            ku[i] = _gravity_np(r, mu_s)
+        incx = B[bidx[0]] * kx[bidx[0]]
+        incu = B[bidx[0]] * ku[bidx[0]]
+        for j in bidx[1:]:
+            incx = incx + B[j] * kx[j]
+            incu = incu + B[j] * ku[j]
+        incx = dts * incx
+        incu = dts * incu
+        ex = np.zeros((L, D))
+        eu = np.zeros((L, D))
+        for j in eidx:
+            ex = ex + E64[j] * kx[j].astype(np.float64)
+            eu = eu + E64[j] * ku[j].astype(np.float64)
+        etx = np.zeros(L)
+        etu = np.zeros(L)
+        for d in range(D):
+            etx = etx + (dt * ex[:, d]) * (dt * ex[:, d])
+            etu = etu + (dt * eu[:, d]) * (dt * eu[:, d])
+        s.trunc[:, 0] += np.sqrt(etx)
+        s.trunc[:, 1] += np.sqrt(etu)
+        x = x + incx.astype(np.float64)
+        u = u + incu.astype(np.float64)
+    s.x[...] = x
+    s.u[...] = u
+    s.n += n_steps
+
+
 def integrate(lanes: Lanes, dt: float, n_steps: int, mu: float, *, kahan: bool = False,
               crit_pos=None, crit_vel=None, backend: str = "auto",
-              track_trunc: bool = True, exact_reanchor: bool = True) -> Lanes:
+              track_trunc: bool = True, exact_reanchor: bool = True, floor: bool = False) -> Lanes:
     """Advance all lanes by ``n_steps`` fixed RK5 steps of ``dt`` (in place; returns lanes).
 
     Parameters
@@ -404,7 +564,14 @@ def integrate(lanes: Lanes, dt: float, n_steps: int, mu: float, *, kahan: bool =
         ``lanes.trunc`` (float64), the truncation estimate.
     exact_reanchor : bool
         At velocity jumps, keep the IF anchor exact and move the remainder into ``x``
-        (default), or round the anchor (the paper's lossy variant, eq. 28).
+        (default), or round the anchor (the paper's lossy variant, eq. 28). Analytic frames only.
+    floor : bool
+        The study's ``floor`` reference: float64 lanes, gravity and the RK weighted sum in float32
+        (``_kernels.kernel_floor``); no frame, no compensation.
+
+    The frame's kind is the lanes' (``make_lanes(frame=...)``): an ``"offset"`` frame
+    (float32 only, ``_kernels.kernel_if32``) needs float32 lanes and the levels; its compiled form
+    is the vectorised one for both numba backends.
     """
     if float(lanes.dtype.type(dt)) != float(dt):
         raise ValueError(
@@ -419,6 +586,34 @@ def integrate(lanes: Lanes, dt: float, n_steps: int, mu: float, *, kahan: bool =
         raise ValueError(f"backend must be one of {', '.join(map(repr, BACKENDS))}, got {backend!r}")
     if backend == "auto":
         backend = "numba" if numba_available() else "numpy"
+    if floor:
+        if lanes.dtype != np.float64 or use_if or kahan:
+            raise ValueError("floor=True needs float64 lanes, no frame and no compensation")
+        if backend == "numpy":
+            _integrate_numpy_floor(lanes, float(dt), int(n_steps), mu)
+            return lanes
+        K = _compiled_kernels()
+        T = _tab(np.float32)
+        K.kernel_floor(lanes.x, lanes.u, lanes.trunc, int(n_steps), float(dt), np.array([dt], np.float32),
+                       np.array([mu], np.float32), T["a"], T["b"], T["e"])
+        lanes.n += int(n_steps)
+        return lanes
+    if lanes.frame == "offset":
+        if lanes.dtype != np.float32 or not use_if:
+            raise ValueError("an offset frame needs float32 lanes and the critical levels")
+        lanes._dts = np.float32(dt)
+        if backend == "numpy":
+            _integrate_numpy_if32(lanes, int(n_steps), mu, kahan, cp, cv, track_trunc)
+            return lanes
+        K = _compiled_kernels()
+        T = _tab(np.float32)
+        tr32 = lanes.trunc.astype(np.float32)
+        K.kernel_if32(lanes.x, lanes.u, lanes.p_if, lanes.v_if, lanes.k_pos, lanes.k_vel, lanes.comp_x,
+                      lanes.comp_u, tr32, int(n_steps), np.array([dt], np.float32), np.array([mu], np.float32),
+                      T["a"], T["b"], T["e"], cp, cv, bool(kahan), bool(track_trunc))
+        lanes.trunc[...] = tr32
+        lanes.n += int(n_steps)
+        return lanes
     if backend == "numpy":
         _integrate_numpy(lanes, float(dt), int(n_steps), mu, kahan, use_if, cp, cv,
                          track_trunc, exact_reanchor)

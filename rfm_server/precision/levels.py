@@ -101,14 +101,17 @@ def select_level(increment, frame_value, dtype=np.float32, max_roundoff_per_step
     return cr
 
 
-def select_levels_for_orbit(a, e, mu, dt, dim=2, dtype=np.float32, max_roundoff_per_step=None):
+def select_levels_for_orbit(a, e, mu, dt, dim=2, dtype=np.float32, max_roundoff_per_step=None,
+                            frame="analytic"):
     """Position and velocity critical levels for a two-body orbit (eqs. 24-25).
 
     Bounds used, per element (all elements alike, the orientation being arbitrary):
     velocity increment ``a_max dt`` with ``a_max = mu / r_p**2``; velocity frame parameter
     ``v_p`` (periapsis speed); position increment ``|u| dt <= 2 Cr_V dt`` (the vehicle's
     IF-relative velocity stays below twice its level); position frame parameter ``r_a``
-    (apoapsis distance).
+    (apoapsis distance). With ``frame="offset"`` (the frame's position is fixed between its
+    jumps and its velocity is an offset of the vehicle's, see ``integrators.Lanes``) the
+    position increment is the whole velocity's, ``(v_p + 2 Cr_V) dt``.
 
     Returns
     -------
@@ -122,7 +125,8 @@ def select_levels_for_orbit(a, e, mu, dt, dim=2, dtype=np.float32, max_roundoff_
     mr = None if max_roundoff_per_step is None else np.broadcast_to(max_roundoff_per_step, (2,))
     cr_vel = select_level(acc_max * dt * ones, v_p * ones, dtype,
                           None if mr is None else mr[1])
-    cr_pos = select_level(2.0 * cr_vel * dt, r_a * ones, dtype,
+    pos_inc = 2.0 * cr_vel * dt if frame == "analytic" else (v_p + 2.0 * cr_vel) * dt
+    cr_pos = select_level(pos_inc, r_a * ones, dtype,
                           None if mr is None else mr[0])
     return cr_pos, cr_vel
 
