@@ -30,7 +30,7 @@ import threading
 import time
 import uuid
 from collections import deque
-from typing import Any, Iterable
+from typing import Any, Callable, Iterable
 
 import numpy as np
 import zenoh
@@ -43,13 +43,16 @@ from rfm_server.frames.transforms import StateTransform
 from rfm_server.netconfig import DEFAULT_ENDPOINT, make_zenoh_config
 from rfm_server.protocol import codec
 
-__all__ = ["connect", "RfmClient", "DEFAULT_ENDPOINT"]
+__all__ = ["connect", "RfmClient", "DEFAULT_ENDPOINT", "check_locator", "zenoh_message", "Interrupted"]
 
 _LOG = logging.getLogger("rfm.client")
 #: most samples kept per owned sampled frame for re-announcement after a server restart.
 REANNOUNCE_MAX_SAMPLES = 10_000
 #: how long re-announcement keeps retrying frames whose parent is not (yet) known to the server.
 REANNOUNCE_PATIENCE_S = 10.0
+#: most updates published and not yet acknowledged by the server (``P/ack/<client_id>``):
+#: :meth:`RfmClient.update` waits beyond it (back-pressure instead of zenoh's queue filling)
+UPDATE_WINDOW = 256
 #: pause between attempts to open a zenoh session while the router is not listening yet
 SESSION_RETRY_S = 0.1
 _SAMPLE_DEFAULTS = {"velocity": [0.0, 0.0, 0.0], "orientation": [1.0, 0.0, 0.0, 0.0], "angular_velocity": [0.0, 0.0, 0.0]}
@@ -71,6 +74,50 @@ def _zenoh_config(endpoint: str | Iterable[str] | None, mode: str | None, zenoh_
                              default_listen=["tcp/127.0.0.1:0"], default_connect=[DEFAULT_ENDPOINT])
 
 
+#: a zenoh locator ``<protocol>/<address>[?<metadata>][#<config>]``; for the IP protocols the
+#: address is ``host:port`` (``[v6]:port`` for IPv6)
+_IP_PROTOCOLS = ("tcp", "udp", "tls", "quic", "ws")
+_LOCATOR = re.compile(r"(?P<proto>[a-z][a-z0-9-]*)/(?P<addr>[^?#]+)(\?[^#]*)?(#.*)?")
+_IP_ADDR = re.compile(r"(\[[0-9A-Fa-f:.]+\]|[^:\[\]/]+):(?P<port>[0-9]{1,5})")
+_RUST_PLACE = re.compile(r"\s*\bat\s+/\S+?\.rs:\d+(:\d+)?\.?")
+
+
+def check_locator(text: str) -> str:
+    """``text`` if it is a zenoh locator (``tcp/127.0.0.1:7447``), else ``InvalidMessageError``
+    (field ``endpoint``) naming it and the form expected. IP protocols (tcp, udp, tls, quic,
+    ws) need ``host:port`` with a port in 1-65535.
+
+    >>> check_locator("tcp/127.0.0.1:7447")
+    'tcp/127.0.0.1:7447'
+    >>> check_locator("127.0.0.1:7447")
+    Traceback (most recent call last):
+    ...
+    rfm_server.frames.errors.InvalidMessageError: endpoint '127.0.0.1:7447' is not a zenoh locator: use PROTOCOL/HOST:PORT, e.g. tcp/127.0.0.1:7447
+    """
+    m = _LOCATOR.fullmatch(text or "")
+    if m is None:
+        raise errors.InvalidMessageError(
+            f"endpoint {text!r} is not a zenoh locator: use PROTOCOL/HOST:PORT, e.g. tcp/{text or '127.0.0.1:7447'}"
+            if text and "/" not in text else
+            f"endpoint {text!r} is not a zenoh locator: use PROTOCOL/HOST:PORT, e.g. tcp/127.0.0.1:7447", "endpoint")
+    if m["proto"] in _IP_PROTOCOLS:
+        a = _IP_ADDR.fullmatch(m["addr"])
+        if a is None or not 1 <= int(a["port"]) <= 65535:
+            raise errors.InvalidMessageError(
+                f"endpoint {text!r}: {m['proto']} needs HOST:PORT with a port in 1-65535, e.g. "
+                f"{m['proto']}/127.0.0.1:7447", "endpoint")
+    return text
+
+
+def zenoh_message(exc: BaseException) -> str:
+    """A zenoh error's text without the Rust source places (``at /root/.cargo/...rs:86.``)."""
+    return _RUST_PLACE.sub("", str(exc)).strip()
+
+
+class Interrupted(Exception):
+    """The wait for the server was interrupted (``stop`` set, e.g. by Ctrl-C)."""
+
+
 def connect(
     endpoint: str | Iterable[str] | None = None,
     *,
@@ -81,20 +128,46 @@ def connect(
     timeout_s: float = 5.0,
     wait_s: float = 10.0,
     session: zenoh.Session | None = None,
+    stop: threading.Event | None = None,
+    announce: Callable[[str], None] | None = None,
 ) -> "RfmClient":
     """Open a zenoh session to the RFM server and return a client (a context manager).
 
     ``endpoint``: zenoh locator(s) of the server or of a router in front of it (default
-    ``tcp/127.0.0.1:7447``); ``mode``: zenoh mode of this process (default ``client``);
-    ``zenoh_config``: a JSON5 file (``deploy/zenoh/client.json5``) whose endpoints and mode are
-    kept unless ``endpoint`` / ``mode`` are given.
-    Waits up to ``wait_s`` for the server to answer a status query (0: do not wait).
+    ``tcp/127.0.0.1:7447``), checked with :func:`check_locator` before anything is opened;
+    ``mode``: zenoh mode of this process (default ``client``); ``zenoh_config``: a JSON5 file
+    (``deploy/zenoh/client.json5``) whose endpoints and mode are kept unless ``endpoint`` /
+    ``mode`` are given.
+    Waits up to ``wait_s`` in all for a session to open and the server to answer a status query
+    (0: do not wait). ``stop``: an event that ends the wait at once (:class:`Interrupted`), so a
+    Ctrl-C is honoured at every moment; ``announce(text)``: told once, at the start, what is
+    waited for and for how long, and once if the wait is longer than a moment.
     ``session``: use an existing session (the client does not close it).
+
+    Raises
+    ------
+    InvalidMessageError
+        ``endpoint`` is not a locator (field ``endpoint``).
+    ServerUnavailableError
+        No session or no server within ``wait_s``.
+    Interrupted
+        ``stop`` was set while waiting.
     """
+    if endpoint is not None:
+        for ep in [endpoint] if isinstance(endpoint, str) else list(endpoint):
+            check_locator(ep)
+    where = endpoint if isinstance(endpoint, str) or endpoint is None else ", ".join(endpoint)
+    where = where or (f"the endpoints of {zenoh_config}" if zenoh_config else DEFAULT_ENDPOINT)
+    stop = stop or threading.Event()
+    wait_s = max(wait_s, 0.0)
+    deadline = time.monotonic() + wait_s
     owns = session is None
     if session is None:
-        conf = _zenoh_config(endpoint, mode, zenoh_config)
-        deadline = time.monotonic() + max(wait_s, 0.0)
+        try:
+            conf = _zenoh_config(endpoint, mode, zenoh_config)
+        except zenoh.ZError as exc:
+            raise errors.InvalidMessageError(f"zenoh configuration: {zenoh_message(exc)}", "zenoh_config") from None
+        told = False
         while True:
             try:
                 session = zenoh.open(conf)
@@ -102,14 +175,23 @@ def connect(
             except zenoh.ZError as exc:
                 if time.monotonic() >= deadline:
                     raise errors.ServerUnavailableError(
-                        f"cannot open a zenoh session to {endpoint!r}: {exc}") from None
+                        f"cannot open a zenoh session to {where} within {wait_s:g} s: {zenoh_message(exc)}") from None
+                if not told and announce is not None:
+                    announce(f"waiting up to {wait_s:g} s for a zenoh router at {where} (Ctrl-C to stop)")
+                    told = True
                 # no event to wait on: a client-mode session refuses to open until the router listens
-                time.sleep(SESSION_RETRY_S)
+                if stop.wait(SESSION_RETRY_S):
+                    raise Interrupted(f"interrupted while waiting for a zenoh router at {where}") from None
                 conf = _zenoh_config(endpoint, mode, zenoh_config)
     client = RfmClient(session, prefix=prefix, client_id=client_id, timeout_s=timeout_s, owns_session=owns)
     if wait_s > 0:
         try:
-            client.wait_for_server(wait_s)
+            if not client._server_seen.is_set() and announce is not None:
+                client._server_seen.wait(min(0.5, wait_s))  # the usual case: the token is there at once
+                if not client._server_seen.is_set():
+                    announce(f"waiting up to {max(deadline - time.monotonic(), 0.0):.0f} s for an RFM server "
+                             f"(prefix {prefix!r}) at {where} (Ctrl-C to stop)")
+            client.wait_for_server(max(deadline - time.monotonic(), 0.5), stop=stop)
         except BaseException:
             client.close()
             raise
@@ -144,9 +226,24 @@ class RfmClient(FrameLookup):
         self._closed = False
         self.server_id: str | None = None
         self._server_seen = threading.Event()
+        #: set while a server's liveliness token is seen (cleared when it goes: restart, outage)
+        self.server_alive = threading.Event()
         self.reannounced = threading.Event()
         self.refusals: list[errors.FrameError] = []
         self._refused = threading.Condition()
+        # flow control of updates (see flush and docs/design.md, "Updates")
+        #: most updates unacknowledged before update() waits; None: no flow control (a server
+        #: that never acknowledges)
+        self.window: int | None = UPDATE_WINDOW
+        #: why the flush at close failed (None: everything published was handled, or nothing was)
+        self.unflushed: str | None = None
+        self._flow = threading.Condition()
+        self._sent = 0  # updates published by this client
+        self._base = 0  # ... of them before the acknowledging server came (a restart forgives them)
+        self._acked = (0, 0)  # (applied, refused) by the acknowledging server
+        self._prior = (0, 0)  # (applied, refused) by earlier servers
+        self._ack_server: str | None = None
+        self._acks_seen = False
         self._decls: list[Any] = []
         token = f"{self.prefix}/alive/{self.client_id}"
         # one live session per client id: zenoh merges identical liveliness tokens, so neither the
@@ -160,15 +257,29 @@ class RfmClient(FrameLookup):
         self._token = session.liveliness().declare_token(token)
         self._decls.append(
             session.declare_subscriber(f"{self.prefix}/refused/{self.client_id}", self._on_refused))
+        self._decls.append(session.declare_subscriber(f"{self.prefix}/ack/{self.client_id}", self._on_ack))
         self._decls.append(
             session.liveliness().declare_subscriber(f"{self.prefix}/server/*", self._on_server, history=True))
 
     # ------------------------------------------------------------------ lifecycle
     def close(self) -> None:
-        """Undeclare everything (token first: the server marks owned frames stale) and close."""
+        """Flush (:meth:`flush`: wait until every update published is applied or refused), then
+        undeclare everything (token first: the server marks owned frames stale) and close.
+
+        A flush that fails (no server, or no acknowledgement within ``timeout_s``) is logged and
+        kept in :attr:`unflushed`; the session is closed all the same.
+        """
         if self._closed:
             return
+        if self._sent and self.window is not None:
+            try:
+                self.flush()
+            except errors.FrameError as exc:
+                self.unflushed = str(exc)
+                _LOG.warning("closing with updates not acknowledged: %s", exc)
         self._closed = True
+        with self._flow:
+            self._flow.notify_all()
         for lst in list(self._listeners):
             lst.close()
         for d in list(self._publishers.values()) + self._decls:
@@ -214,20 +325,27 @@ class RfmClient(FrameLookup):
                     return codec.decode(ok.payload.to_bytes(), schema)
                 raise codec.error_from_wire(reply.err.payload.to_bytes())
         except zenoh.ZError as exc:
-            raise errors.ServerUnavailableError(f"cannot query {key}: {exc}") from None
+            raise errors.ServerUnavailableError(f"cannot query {key}: {zenoh_message(exc)}") from None
         raise errors.ServerUnavailableError(
             f"no RFM server answered {key} (is rfm-server running with prefix {self.prefix!r}?)")
 
-    def wait_for_server(self, timeout_s: float = 10.0) -> dict[str, Any]:
+    def wait_for_server(self, timeout_s: float = 10.0, stop: threading.Event | None = None) -> dict[str, Any]:
         """Block until the server's liveliness token is seen, then return its status.
 
         The token (``<prefix>/server/<id>``) is declared once the server serves every request,
-        so no query is sent before. Raises ``ServerUnavailableError`` at the deadline.
+        so no query is sent before. Raises ``ServerUnavailableError`` at the deadline, and
+        :class:`Interrupted` as soon as ``stop`` is set.
         """
         deadline = time.monotonic() + timeout_s
-        if not self._server_seen.wait(timeout_s):
-            raise errors.ServerUnavailableError(
-                f"no RFM server with prefix {self.prefix!r} appeared within {timeout_s:g} s")
+        while not self._server_seen.is_set():
+            left = deadline - time.monotonic()
+            if left <= 0:
+                raise errors.ServerUnavailableError(
+                    f"no RFM server with prefix {self.prefix!r} appeared within {timeout_s:g} s")
+            if stop is not None and stop.is_set():
+                raise Interrupted(f"interrupted while waiting for an RFM server with prefix {self.prefix!r}")
+            # the token's arrival sets _server_seen; the slice only bounds how late a stop is seen
+            self._server_seen.wait(min(left, 0.1) if stop is not None else left)
         return self.status(timeout_s=max(deadline - time.monotonic(), 1.0))
 
     def _on_refused(self, sample: zenoh.Sample) -> None:
@@ -237,6 +355,92 @@ class RfmClient(FrameLookup):
             self._refused.notify_all()
         _LOG.warning("update refused by the server: %s", exc)
 
+    # ------------------------------------------------------------------ flow control of updates
+    def _on_ack(self, sample: zenoh.Sample) -> None:
+        try:
+            ack = codec.decode(sample.payload.to_bytes(), "update_ack")
+        except errors.FrameError as exc:
+            _LOG.warning("bad update acknowledgement: %s", exc)
+            return
+        with self._flow:
+            if ack["server_id"] != self._ack_server:
+                self._rebase(ack["server_id"])
+            self._acks_seen = True
+            self._acked = (ack["applied"], ack["refused"])
+            self._flow.notify_all()
+
+    def _rebase(self, server_id: str) -> None:
+        """A new acknowledging server (caller holds ``_flow``): updates not acknowledged by the
+        previous one are forgiven (re-announcement sends the samples kept); counts go on."""
+        if self._ack_server is not None:
+            a, r = self._acked
+            self._prior = (self._prior[0] + a, self._prior[1] + r)
+            self._base = self._sent
+        self._acked = (0, 0)
+        self._ack_server = server_id
+
+    def _handled(self) -> int:
+        return self._base + self._acked[0] + self._acked[1]
+
+    def flow(self) -> dict[str, Any]:
+        """Counts of this client's updates: ``sent``, ``applied`` and ``refused`` (told by the
+        server's acknowledgements), ``unacknowledged`` (sent, not yet handled), ``window``."""
+        with self._flow:
+            return {"sent": self._sent, "applied": self._prior[0] + self._acked[0],
+                    "refused": self._prior[1] + self._acked[1], "unacknowledged": self._sent - self._handled(),
+                    "window": self.window}
+
+    def flush(self, timeout_s: float | None = None) -> dict[str, Any]:
+        """Wait until every update published so far is applied or refused by the server; the
+        counts (:meth:`flow`). Refusals themselves are in :attr:`refusals`.
+
+        Raises
+        ------
+        RequestTimeoutError
+            Some are still not acknowledged after ``timeout_s`` (default the client's timeout):
+            the server is gone, overloaded, or does not acknowledge updates.
+        """
+        t = self.timeout_s if timeout_s is None else timeout_s
+        with self._flow:
+            target = self._sent
+            if not self._flow.wait_for(lambda: self._handled() >= target, t):
+                left = target - self._handled()
+                raise errors.RequestTimeoutError(
+                    f"{left} of the {target} updates published are not acknowledged by the server after {t:g} s "
+                    f"(applied {self._prior[0] + self._acked[0]}, refused {self._prior[1] + self._acked[1]})")
+        return self.flow()
+
+    def _admit(self) -> None:
+        """Wait while :attr:`window` updates are unacknowledged (back-pressure from the server)."""
+        if self.window is None:
+            return
+        with self._flow:
+            if self._sent - self._handled() < self.window:
+                return
+            if self._flow.wait_for(lambda: self._closed or self._sent - self._handled() < (self.window or 1 << 62),
+                                   self.timeout_s):
+                if self._closed:
+                    raise errors.ServerUnavailableError("the client is closed")
+                return
+            if not self._acks_seen:  # a server that does not acknowledge (older than this library)
+                _LOG.warning("the server acknowledges no updates: flow control is off for this client")
+                self.window = None
+                return
+            raise errors.RequestTimeoutError(
+                f"{self._sent - self._handled()} updates published are not acknowledged by the server after "
+                f"{self.timeout_s:g} s; this update was not sent (server gone or overloaded)")
+
+    def _put_update(self, name: str, msg: dict[str, Any]) -> None:
+        """Publish one update (caller holds ``_lock``, after :meth:`_admit`)."""
+        with self._flow:
+            self._sent += 1
+        try:
+            self._publisher(name).put(codec.encode(msg))
+        except BaseException:
+            with self._flow:
+                self._sent -= 1
+            raise
+
     def wait_refusals(self, count: int = 1, timeout_s: float = 5.0) -> bool:
         """Wait until :attr:`refusals` holds at least ``count`` refusals; False at the deadline."""
         with self._refused:
@@ -244,10 +448,12 @@ class RfmClient(FrameLookup):
 
     def _on_server(self, sample: zenoh.Sample) -> None:
         if sample.kind != zenoh.SampleKind.PUT:
+            self.server_alive.clear()
             return
         sid = str(sample.key_expr).rsplit("/", 1)[-1]
         previous, self.server_id = self.server_id, sid
         self._server_seen.set()
+        self.server_alive.set()
         if previous is not None and previous != sid:
             # a restarted server: re-announce owned frames (in a thread: no queries in a callback)
             threading.Thread(target=self._reannounce, name="rfm-reannounce", daemon=True).start()
@@ -385,19 +591,26 @@ class RfmClient(FrameLookup):
     ) -> None:
         """Publish samples of an owned sampled frame (times in its parent's time unit).
 
-        Fire-and-forget (reliable, blocking congestion control): the server applies and
-        re-publishes them; a refusal arrives on ``<prefix>/refused/<client_id>`` and is kept in
-        :attr:`refusals`.
+        Asynchronous with a window: the server applies and re-publishes them, and acknowledges
+        on ``<prefix>/ack/<client_id>``; a refusal arrives on ``<prefix>/refused/<client_id>`` and
+        is kept in :attr:`refusals`. With :attr:`window` updates unacknowledged this call waits
+        (back-pressure); :meth:`flush` waits for all; :meth:`flow` counts them.
+
+        Raises
+        ------
+        RequestTimeoutError
+            The window stayed full for ``timeout_s`` (nothing was sent).
         """
         t_arr = np.atleast_1d(np.asarray(t, dtype=np.float64))
         samples: dict[str, Any] = {"t": t_arr, "position": np.atleast_2d(np.asarray(position, dtype=np.float64))}
         for key, val in (("velocity", velocity), ("orientation", orientation), ("angular_velocity", angular_velocity)):
             if val is not None:
                 samples[key] = np.atleast_2d(np.asarray(val, dtype=np.float64))
+        self._admit()
         with self._lock:
             self._seq += 1
             msg = {"v": 1, "name": name, "client_id": self.client_id, "seq": self._seq, "samples": samples}
-            self._publisher(name).put(codec.encode(msg))
+            self._put_update(name, msg)
             self._keep_samples(name, samples)
 
     def _keep_samples(self, name: str, samples: dict[str, Any]) -> None:
@@ -434,10 +647,11 @@ class RfmClient(FrameLookup):
     def update_motion(self, name: str, motion: Motion | dict[str, Any]) -> None:
         """Publish new motion parameters of an owned frame (same parent)."""
         md = _motion_dict(motion)
+        self._admit()
         with self._lock:
             self._seq += 1
             msg = {"v": 1, "name": name, "client_id": self.client_id, "seq": self._seq, "motion": md}
-            self._publisher(name).put(codec.encode(msg))
+            self._put_update(name, msg)
             if name in self._owned:
                 self._owned[name]["motion"] = md
 

@@ -1,11 +1,20 @@
 """Vehicle states from the network, for programs that transform them (monitor, display).
 
 :class:`StateFeed` subscribes to every vehicle's state (``<prefix>/state/*``), optionally to
-their errors (``<prefix>/error/*``), and to client liveliness, knowing no vehicle in advance;
-zenoh callbacks only decode and queue, a worker thread takes the queue (:meth:`StateFeed.pump`),
-so no query is ever made inside a callback. :class:`StateFrames` answers the transforms of one
-state from the local mirror once the mirror holds the state's frame as its publisher had it,
-and from the server otherwise.
+their errors (``<prefix>/error/*``), to client liveliness and to the server's, knowing no
+vehicle in advance; zenoh callbacks only decode and queue, a worker thread takes the queue
+(:meth:`StateFeed.pump`), so no query is ever made inside a callback. :class:`StateFrames`
+answers the transforms of one state from the local mirror once the mirror holds the state's
+frame as its publisher had it, and from the server otherwise; :class:`HeldStates` keeps, in
+order, the states that cannot be answered yet (no server, a jump report not yet replayed) and
+hands them over the moment they can; :class:`Presence` tells a vehicle that has gone from a
+server that is unavailable.
+
+Nothing is lost in an outage: states and errors are published with
+:func:`declare_state_publisher` (zenoh's advanced publisher: a cache of the last
+:data:`STATE_CACHE` messages and a heartbeat) and received with an advanced subscriber that
+detects gaps and fetches the missed messages from the publisher's cache once the route is back
+(a restart of the router the clients connect to included).
 """
 
 from __future__ import annotations
@@ -15,16 +24,45 @@ import threading
 import time
 from typing import Any, Callable
 
+from collections import deque
+
 import zenoh
+import zenoh.ext as zext
 
 from clients.lookup import FrameLookup, MirrorFirst
 from rfm_server.frames import errors
 from rfm_server.frames.tree import FrameTree
 from rfm_server.protocol import codec
 
-__all__ = ["StateFeed", "StateFrames", "mirror_holds_state_frame"]
+__all__ = ["StateFeed", "StateFrames", "HeldStates", "Presence", "mirror_holds_state_frame",
+           "declare_state_publisher", "STATE_CACHE", "HEARTBEAT_S"]
 
 Handler = Callable[[str, dict[str, Any]], None]
+#: messages each state (or error) publisher keeps for subscribers that missed them: 10,000 is
+#: more than 8 minutes at 20 states per second
+STATE_CACHE = 10_000
+#: period of the publishers' heartbeat (last sequence number), seconds: how soon a subscriber
+#: notices that the last messages before a silence were missed
+HEARTBEAT_S = 0.5
+
+
+def declare_state_publisher(session: Any, key: str) -> Any:
+    """A reliable, blocking publisher on ``key`` that keeps its last :data:`STATE_CACHE`
+    messages for the subscribers of :class:`StateFeed` to recover what an outage lost (zenoh's
+    ``AdvancedPublisher`` with a cache, a heartbeat every :data:`HEARTBEAT_S` and publisher
+    detection). Plain subscribers receive its messages as usual. ``put`` and ``undeclare``."""
+    return zext.declare_advanced_publisher(
+        session, key, congestion_control=zenoh.CongestionControl.BLOCK, reliability=zenoh.Reliability.RELIABLE,
+        cache=zext.CacheConfig(STATE_CACHE), sample_miss_detection=zext.MissDetectionConfig(heartbeat=HEARTBEAT_S),
+        publisher_detection=True)
+
+
+def _recovering_subscriber(session: Any, key: str, callback: Callable[[Any], None]) -> Any:
+    """An advanced subscriber on ``key``: gaps are detected (sequence numbers, heartbeats) and
+    filled from the publishers' caches; publishers that appear later send their history."""
+    return zext.declare_advanced_subscriber(
+        session, key, callback, history=zext.HistoryConfig(detect_late_publishers=True, max_samples=STATE_CACHE),
+        recovery=zext.RecoveryConfig(heartbeat=True), subscriber_detection=True)
 
 
 class StateFeed:
@@ -42,7 +80,9 @@ class StateFeed:
         Queue bound (0: unbounded; a full queue blocks zenoh's network thread).
 
     Queued items are ``(kind, msg)``: ``"state"`` (``schemas/vehicle_state.json``), ``"error"``
-    (``schemas/vehicle_error.json``), ``"alive"`` / ``"gone"`` (``{"client_id": ...}``).
+    (``schemas/vehicle_error.json``), ``"alive"`` / ``"gone"`` (``{"client_id": ...}``),
+    ``"server_up"`` / ``"server_down"`` (``{"server_id": ...}``). :attr:`server_up` is whether a
+    server's liveliness token is seen now, :attr:`server_since` the monotonic time it changed.
     """
 
     def __init__(self, session: Any, prefix: str = "rfm", errors_too: bool = False, maxsize: int = 0):
@@ -51,10 +91,14 @@ class StateFeed:
         self.received = 0
         self.malformed = 0
         self.gone_clients: set[str] = set()
-        self._decls = [session.declare_subscriber(f"{prefix}/state/*", self._decoded("state", "vehicle_state"))]
+        self.servers: set[str] = set()
+        self.server_up = False
+        self.server_since = time.monotonic()
+        self._decls = [_recovering_subscriber(session, f"{prefix}/state/*", self._decoded("state", "vehicle_state"))]
         if errors_too:
-            self._decls.append(session.declare_subscriber(f"{prefix}/error/*", self._decoded("error", "vehicle_error")))
+            self._decls.append(_recovering_subscriber(session, f"{prefix}/error/*", self._decoded("error", "vehicle_error")))
         self._decls.append(session.liveliness().declare_subscriber(f"{prefix}/alive/*", self._on_alive, history=True))
+        self._decls.append(session.liveliness().declare_subscriber(f"{prefix}/server/*", self._on_server, history=True))
 
     def _decoded(self, kind: str, schema: str) -> Callable[[Any], None]:
         """A subscriber callback queueing ``(kind, message)`` for messages valid under ``schema``."""
@@ -79,6 +123,18 @@ class StateFeed:
         else:
             self.gone_clients.discard(cid)
             self.queue.put(("alive", {"client_id": cid}))
+
+    def _on_server(self, sample: Any) -> None:
+        sid = str(sample.key_expr).rsplit("/", 1)[-1]
+        if sample.kind == zenoh.SampleKind.DELETE:
+            self.servers.discard(sid)
+        else:
+            self.servers.add(sid)
+        up = bool(self.servers)
+        if up != self.server_up:
+            self.server_up = up
+            self.server_since = time.monotonic()
+            self.queue.put(("server_up" if up else "server_down", {"server_id": sid}))
 
     def close(self) -> None:
         """Undeclare the subscriptions (what is queued stays; see :meth:`drain`)."""
@@ -136,6 +192,141 @@ def mirror_holds_state_frame(tree: FrameTree, msg: dict[str, Any]) -> bool:
         return False
     return all(int(a) >= int(b) for a, b in zip(kp, im["jumps_position"])) and all(
         int(a) >= int(b) for a, b in zip(kv, im["jumps_velocity"]))
+
+
+class HeldStates:
+    """States whose transforms cannot be answered yet, kept in arrival order per vehicle.
+
+    A state is handed to ``compute(msg, lookup)`` at once when it can be: the mirror holds its
+    frame as the vehicle had it (:func:`mirror_holds_state_frame`), or a server is up to answer
+    what the mirror lacks. Otherwise (no server; or a server back but the vehicle's queued jump
+    reports not yet replayed, for at most ``patience_s``) it is held, and so is every later
+    state of the same vehicle, until :meth:`retry` can hand them over in order. ``compute``
+    raising ``ServerUnavailableError`` (a server that went away under it) holds the state too.
+
+    Parameters
+    ----------
+    frames : StateFrames
+        Where lookups are answered.
+    server_up : callable
+        Whether a server is up now (:attr:`StateFeed.server_up`).
+    patience_s : float
+        Longest wait, with a server up, for the mirror to reach a held state's frame before
+        the server answers it.
+    max_held : int
+        Most states held in all; past it the oldest are handed to the server (counted in
+        :attr:`forced`).
+    """
+
+    def __init__(self, frames: "StateFrames", server_up: Callable[[], bool], patience_s: float = 10.0,
+                 max_held: int = 200_000) -> None:
+        self.frames = frames
+        self.server_up = server_up
+        self.patience_s = patience_s
+        self.max_held = max_held
+        self.held: dict[str, deque[tuple[dict[str, Any], float, Callable[..., None]]]] = {}
+        self.count = 0
+        self.ever_held = 0
+        self.forced = 0
+
+    def __len__(self) -> int:
+        return self.count
+
+    def submit(self, msg: dict[str, Any], compute: Callable[[dict[str, Any], FrameLookup], None]) -> None:
+        q = self.held.get(msg["vehicle"])
+        if q or not self._try(msg, compute, None):
+            self.held.setdefault(msg["vehicle"], deque()).append((msg, time.monotonic(), compute))
+            self.count += 1
+            self.ever_held += 1
+            if self.count > self.max_held:
+                self._force_oldest()
+
+    def retry(self) -> int:
+        """Hand over what can be, oldest first per vehicle; the number handed over."""
+        done = 0
+        for name, q in list(self.held.items()):
+            while q:
+                msg, since, compute = q[0]
+                if not self._try(msg, compute, since):
+                    break
+                q.popleft()
+                self.count -= 1
+                done += 1
+            if not q:
+                del self.held[name]
+        return done
+
+    def wait(self, timeout_s: float) -> bool:
+        """Wait up to ``timeout_s`` for the mirror to reach the frame of a held state (at the head
+        of its vehicle's queue); whether it did."""
+        heads = [q[0][0] for q in self.held.values() if q]
+        if not heads:
+            return True
+        return self.frames.mirror.wait_for(lambda tree: any(mirror_holds_state_frame(tree, m) for m in heads), timeout_s)
+
+    def _force_oldest(self) -> None:
+        name = min(self.held, key=lambda n: self.held[n][0][1])
+        msg, _, compute = self.held[name].popleft()
+        self.count -= 1
+        self.forced += 1
+        try:
+            compute(msg, self.frames.server)
+        except errors.ServerUnavailableError:
+            compute(msg, self.frames.mirror)  # no server: the mirror's answer, or the caller's error count
+
+    def _try(self, msg: dict[str, Any], compute: Callable[[dict[str, Any], FrameLookup], None],
+             since: float | None) -> bool:
+        mirror = self.frames.mirror
+        if mirror.wait_for(lambda tree: mirror_holds_state_frame(tree, msg), 0.0):
+            lookup: FrameLookup = self.frames.local
+        elif not self.server_up():
+            return False
+        elif since is not None and time.monotonic() - since < self.patience_s:
+            return False  # a server is back: the vehicle replays its jump reports, the mirror follows
+        else:
+            lookup = self.frames.for_state(msg)
+        try:
+            compute(msg, lookup)
+        except errors.ServerUnavailableError:
+            return False
+        return True
+
+
+class Presence:
+    """Whether a vehicle is stale, telling a vehicle that has gone from a server that is away.
+
+    A client's liveliness token also disappears for everybody when the router between them
+    restarts (the RFM server is often that router): a ``gone`` is only believed if a server is
+    still up ``grace_s`` later. Silence (no state for ``stale_after_s``) counts only once a
+    server has been up for ``stale_after_s`` (states held up by an outage are still arriving).
+    """
+
+    def __init__(self, feed: StateFeed, stale_after_s: float, grace_s: float = 1.0) -> None:
+        self.feed = feed
+        self.stale_after_s = stale_after_s
+        self.grace_s = grace_s
+        self._gone: dict[str, float] = {}
+
+    def gone(self, client_id: str) -> None:
+        self._gone[client_id] = time.monotonic()
+
+    def alive(self, client_id: str) -> None:
+        self._gone.pop(client_id, None)
+
+    def verdict(self, client_id: str | None, last_wall: float) -> str | None:
+        """Why the vehicle of ``client_id`` last heard of at ``last_wall`` is stale, or None."""
+        now = time.monotonic()
+        if not self.feed.server_up:
+            return None  # server unavailable: not a statement about the vehicle
+        t_gone = self._gone.get(client_id or "")
+        if t_gone is not None and now - t_gone >= self.grace_s:
+            if self.feed.server_since > t_gone:  # the server went and came back meanwhile: an outage
+                self._gone.pop(client_id or "", None)
+            else:
+                return "its client left"
+        if now - max(last_wall, self.feed.server_since) > self.stale_after_s:
+            return f"no state for {now - last_wall:.1f} s"
+        return None
 
 
 class StateFrames:

@@ -272,6 +272,17 @@ class TreeListener(FrameLookup):
         with self._lock:
             return frame_kinematics(self._current(), nav, inertial, t)
 
+    def kinematics_as_served(self, nav: str, inertial: str, t: float) -> Any:
+        """What :meth:`RfmClient.kinematics <clients.client.RfmClient.kinematics>` returns (both
+        sides in ``nav``'s units), computed from the mirror by the server's own code
+        (:func:`~rfm_server.protocol.kinematics.handle_kinematics_request`): the same numbers
+        as the server's answer on the same tree."""
+        from rfm_server.protocol.kinematics import handle_kinematics_request, kinematics_from_reply
+
+        with self._lock:
+            reply = handle_kinematics_request(self._current(), {"v": 1, "nav": nav, "inertial": inertial, "t": float(t)})
+        return kinematics_from_reply(reply)
+
     def frames(self) -> list[str]:
         """Names of the mirrored tree, parents first."""
         with self._lock:

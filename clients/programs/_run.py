@@ -1,35 +1,110 @@
 """What every long-running client program does around its work: stop on SIGINT/SIGTERM, and
-turn the errors it cannot recover from into a one-line message and an exit code."""
+turn the errors it cannot recover from into a one-line message and an exit code.
+
+Exit codes of ``rfm vehicle``, ``rfm monitor``, ``rfm display`` and ``rfm demo``:
+
+=====  ==================================================================================
+0      the run finished
+1      the run finished but did not do what was asked (e.g. every update refused)
+2      a bad argument or a refused request (one line names it)
+3      no RFM server answered before the deadline (``--wait``)
+130    interrupted (SIGINT or SIGTERM) before the run finished
+=====  ==================================================================================
+"""
 
 from __future__ import annotations
 
 import argparse
+import re
 import signal
 import sys
 import threading
-from typing import Callable
+from typing import Any, Callable
 
 from rfm_server.frames import errors
 
-__all__ = ["run_program", "EXIT_USAGE", "EXIT_NO_SERVER"]
+__all__ = ["run_program", "add_connection_args", "endpoint_arg", "EXIT_USAGE", "EXIT_NO_SERVER",
+           "EXIT_INTERRUPTED", "EXIT_FAILED", "stopped_code", "plain"]
 
+#: the run finished without doing what was asked
+EXIT_FAILED = 1
 #: a refused request or a bad argument (a :class:`~rfm_server.frames.errors.FrameError`)
 EXIT_USAGE = 2
 #: no RFM server answered before the deadline
 EXIT_NO_SERVER = 3
+#: stopped by SIGINT or SIGTERM before the end of the run (the shell's 128 + SIGINT)
+EXIT_INTERRUPTED = 130
+
+
+_NUMPY_REPR = re.compile(r"np\.(?:float|int|uint|bool_?|str_)\d*\(([^()]*)\)")
+
+
+def plain(text: str) -> str:
+    """``text`` for a person: numpy scalar reprs (``np.float64(29.125)``) as plain numbers and
+    zenoh's Rust source places removed.
+
+    >>> plain("requested t=np.float64(29.125) but latest np.int64(3)")
+    'requested t=29.125 but latest 3'
+    """
+    from clients.client import zenoh_message
+
+    return zenoh_message(_NUMPY_REPR.sub(r"\1", text))
+
+
+def endpoint_arg(text: str) -> str:
+    """argparse type of ``--endpoint``: a zenoh locator (:func:`clients.client.check_locator`)."""
+    from clients.client import check_locator
+
+    try:
+        return check_locator(text)
+    except errors.FrameError as exc:
+        raise argparse.ArgumentTypeError(str(exc)) from None
+
+
+def add_connection_args(p: argparse.ArgumentParser, wait_s: float = 20.0) -> None:
+    """``--endpoint`` (checked at once), ``--prefix``, ``--zenoh-config`` and ``--wait``."""
+    p.add_argument("--endpoint", default="tcp/127.0.0.1:7447", type=endpoint_arg,
+                   help="zenoh locator of the RFM server, PROTOCOL/HOST:PORT (default tcp/127.0.0.1:7447)")
+    p.add_argument("--prefix", default="rfm", help="key prefix of the RFM network (default rfm)")
+    p.add_argument("--zenoh-config", default=None, help="a zenoh JSON5 configuration file")
+    p.add_argument("--wait", type=float, default=wait_s, metavar="S",
+                   help=f"seconds to wait for the RFM server at start (default {wait_s:g}; announced at once)")
+
+
+def stopped_code(stop: threading.Event) -> int:
+    """``EXIT_INTERRUPTED`` if ``stop`` was set (a signal), else 0."""
+    return EXIT_INTERRUPTED if stop.is_set() else 0
 
 
 def run_program(prog: str, run: Callable[[argparse.Namespace, threading.Event], int], args: argparse.Namespace) -> int:
     """Call ``run(args, stop)``; ``stop`` is set by SIGINT or SIGTERM so ``run`` ends cleanly
-    (closing its sessions) and returns its own exit code."""
+    (closing its sessions) and returns its own exit code (:data:`EXIT_INTERRUPTED` when it was
+    stopped before its end). A second signal while ``run`` is ending raises KeyboardInterrupt.
+    Errors it cannot recover from become one line on stderr and an exit code."""
+    import zenoh
+
+    from clients.client import Interrupted, zenoh_message
+
     stop = threading.Event()
-    signal.signal(signal.SIGINT, lambda *_: stop.set())
-    signal.signal(signal.SIGTERM, lambda *_: stop.set())
+
+    def on_signal(*_: Any) -> None:
+        if stop.is_set():
+            raise KeyboardInterrupt
+        stop.set()
+
+    signal.signal(signal.SIGINT, on_signal)
+    signal.signal(signal.SIGTERM, on_signal)
     try:
         return run(args, stop)
+    except (Interrupted, KeyboardInterrupt) as exc:
+        print(f"rfm {prog}: {plain(str(exc)) or 'interrupted'}", file=sys.stderr)
+        return EXIT_INTERRUPTED
     except errors.ServerUnavailableError as exc:
-        print(f"rfm {prog}: {exc}", file=sys.stderr)
+        print(f"rfm {prog}: {plain(str(exc))}", file=sys.stderr)
         return EXIT_NO_SERVER
     except errors.FrameError as exc:
-        print(f"rfm {prog}: {type(exc).__name__}: {exc}", file=sys.stderr)
+        print(f"rfm {prog}: {type(exc).__name__}: {plain(str(exc))}", file=sys.stderr)
+        return EXIT_USAGE
+    except zenoh.ZError as exc:
+        print(f"rfm {prog}: zenoh: {zenoh_message(exc)}", file=sys.stderr)
         return EXIT_USAGE

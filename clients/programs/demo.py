@@ -66,6 +66,8 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--recording", default="recordings/demo.rrd", help="rerun recording written by the display")
     p.add_argument("--results", default="results/demo", help="folder of the summary and the process logs")
     p.add_argument("--serve", action="store_true", help="also serve the rerun web viewer on 127.0.0.1 (URL printed)")
+    p.add_argument("--grpc-port", type=int, default=9876, help="--serve: the viewer's gRPC port (default 9876)")
+    p.add_argument("--web-port", type=int, default=9090, help="--serve: the web viewer's HTTP port (default 9090)")
     p.add_argument("--connect", default=None, metavar="URL", help="also stream to a running rerun viewer")
     p.add_argument("--rate", type=float, default=20.0, help="state publications per second per vehicle")
     p.add_argument("--vehicles", default=",".join(n for n, _ in VEHICLES),
@@ -76,8 +78,39 @@ def build_parser() -> argparse.ArgumentParser:
     return p
 
 
+def chosen_vehicles(text: str, with_aircraft: bool = False) -> list[tuple[str, list[str]]]:
+    """The vehicles named in ``--vehicles`` (comma-separated), in the table's order.
+
+    Raises
+    ------
+    ValueError
+        A name not in the table (all unknown ones named, with the known ones), or none given.
+    """
+    known = [n for n, _ in VEHICLES + OPTIONAL_VEHICLES]
+    wanted = [w.strip() for w in text.split(",") if w.strip()] + (["aircraft"] if with_aircraft else [])
+    unknown = [w for w in wanted if w not in known]
+    if unknown:
+        raise ValueError(f"unknown vehicle{'s' if len(unknown) > 1 else ''} {', '.join(map(repr, unknown))} in "
+                         f"--vehicles; known: {', '.join(known)}")
+    if not wanted:
+        raise ValueError(f"--vehicles names no vehicle; known: {', '.join(known)}")
+    return [v for v in VEHICLES + OPTIONAL_VEHICLES if v[0] in wanted]
+
+
 def main(argv: list[str] | None = None) -> int:
-    args = build_parser().parse_args(argv)
+    parser = build_parser()
+    args = parser.parse_args(argv)
+    try:
+        chosen = chosen_vehicles(args.vehicles, args.with_aircraft)
+    except ValueError as exc:
+        parser.error(str(exc))  # one line and exit 2
+    if args.serve:
+        from clients.programs.display import port_taken
+
+        for opt, port in (("--grpc-port", args.grpc_port), ("--web-port", args.web_port)):
+            if port_taken(port):
+                parser.error(f"{opt} {port}: port {port} on 127.0.0.1 is in use by another program; "
+                             f"choose a free one (e.g. {opt} {port + 1})")
     results = Path(args.results)
     logs = results / "logs"
     logs.mkdir(parents=True, exist_ok=True)
@@ -86,8 +119,6 @@ def main(argv: list[str] | None = None) -> int:
     endpoint = f"tcp/127.0.0.1:{port}"
     env = child_env()
     py = sys.executable
-    wanted = args.vehicles.split(",") + (["aircraft"] if args.with_aircraft else [])
-    chosen = [v for v in VEHICLES + OPTIONAL_VEHICLES if v[0] in wanted]
     n_veh = len(chosen)
     summary_path = results / "summary.json"
     snapshot = results / "server-snapshot.msgpack"
@@ -112,10 +143,12 @@ def main(argv: list[str] | None = None) -> int:
     signal.signal(signal.SIGTERM, on_sigint)
     t_begin = time.monotonic()
     ok = True
+    early = False
     try:
         print(f"[demo] server on {endpoint} (logs in {logs})", flush=True)
         start("server", [py, "-m", "rfm_server", "--listen", endpoint, "--snapshot", str(snapshot)])
-        _wait_line(procs["server"], lambda line: log_event(line) == "ready", 30, "the server did not start")
+        _wait_line(procs["server"], lambda line: log_event(line) == "ready", 30, "the server did not start",
+                   lambda: interrupted)
         common = ["--endpoint", endpoint]
         start("monitor", [py, "-m", "clients.programs.cli", "monitor", *common, "--exit-when-done", str(n_veh),
                           "--summary", str(summary_path), "--table-every", "2"])
@@ -125,12 +158,13 @@ def main(argv: list[str] | None = None) -> int:
         if any(n == "aircraft" for n, _ in chosen):
             disp += ["--view", AIRCRAFT_VIEW]
         if args.serve:
-            disp += ["--serve"]
+            disp += ["--serve", "--grpc-port", str(args.grpc_port), "--web-port", str(args.web_port),
+                     "--viewer-log", str(logs / "rerun-viewer.log")]
         if args.connect:
             disp += ["--connect", args.connect]
         start("display", disp)
         for name in ("monitor", "display"):
-            _wait_line(procs[name], f"[{name}] ready", 60, f"the {name} did not start")
+            _wait_line(procs[name], f"[{name}] ready", 60, f"the {name} did not start", lambda: interrupted)
         if args.serve:
             for line in procs["display"].text().splitlines():
                 if "web viewer" in line:
@@ -146,7 +180,7 @@ def main(argv: list[str] | None = None) -> int:
         for name, _ in chosen:  # the live table every 3 s while the vehicles run
             while not interrupted and procs[name].alive and time.monotonic() < deadline:
                 try:
-                    procs[name].wait(max(min(next_print, deadline) - time.monotonic(), 0.0))
+                    procs[name].wait(max(min(next_print, deadline, time.monotonic() + 0.5) - time.monotonic(), 0.0))
                 except TimeoutError:
                     pass
                 if not args.quiet and time.monotonic() >= next_print:
@@ -156,6 +190,7 @@ def main(argv: list[str] | None = None) -> int:
                     next_print = time.monotonic() + 3.0
         if interrupted:
             print("[demo] interrupted: stopping the vehicles", flush=True)
+        early = interrupted  # a Ctrl-C from here on only ends the viewer's serving
         for name, _ in chosen:
             codes[name] = procs[name].stop(signal.SIGINT, 20)
         for name in ("monitor", "display"):
@@ -177,6 +212,9 @@ def main(argv: list[str] | None = None) -> int:
             except TimeoutError:
                 pass
             codes[name] = p.stop(signal.SIGINT, 30)
+    except _Interrupted:
+        early = True
+        print("[demo] interrupted while starting: stopping everything", flush=True)
     except RuntimeError as exc:
         print(f"[demo] {exc}", file=sys.stderr, flush=True)
         ok = False
@@ -195,6 +233,9 @@ def main(argv: list[str] | None = None) -> int:
     summary_path.write_text(json.dumps(out, indent=2))
     print(final_table(out), flush=True)
     print(f"[demo] recording: {args.recording}   summary: {summary_path}   logs: {logs}", flush=True)
+    if early:
+        print("[demo] interrupted before the end of the run (exit 130)", file=sys.stderr, flush=True)
+        return 130
     if bad:
         print(f"[demo] processes that did not exit 0: {bad} (see their logs)", file=sys.stderr, flush=True)
     return 0 if ok and not bad else 1
@@ -213,11 +254,25 @@ def _last_table(text: str) -> str:
     return ""
 
 
-def _wait_line(p: Child, match: Any, timeout_s: float, what: str) -> None:
-    try:
-        p.wait_line(match, timeout_s)
-    except TimeoutError as exc:
-        raise RuntimeError(f"{what}: {exc}") from None
+class _Interrupted(Exception):
+    pass
+
+
+def _wait_line(p: Child, match: Any, timeout_s: float, what: str, interrupted: Any = lambda: False) -> None:
+    """Wait for ``p`` to print ``match``, up to ``timeout_s``; ``RuntimeError`` naming ``what``
+    (with its output) if it ends or the deadline passes; ``_Interrupted`` within 0.2 s of a
+    Ctrl-C (``interrupted()`` true)."""
+    deadline = time.monotonic() + timeout_s
+    while True:
+        if interrupted():
+            raise _Interrupted()
+        left = deadline - time.monotonic()
+        try:
+            p.wait_line(match, max(min(left, 0.2), 0.0))
+            return
+        except TimeoutError as exc:
+            if not p.alive or left <= 0.2:
+                raise RuntimeError(f"{what}: {exc}") from None
 
 
 def final_table(out: dict[str, Any]) -> str:

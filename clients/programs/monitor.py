@@ -38,8 +38,8 @@ from typing import Any, Callable
 
 import numpy as np
 
-from clients.feed import StateFeed, StateFrames
-from clients.programs._run import run_program
+from clients.feed import HeldStates, Presence, StateFeed, StateFrames, declare_state_publisher
+from clients.programs._run import add_connection_args, plain, run_program, stopped_code
 from rfm_server.protocol import codec
 from rfm_server.frames import errors
 from rfm_server.frames import kepler
@@ -183,6 +183,9 @@ class Monitor:
         self.client = client
         self.feed = feed
         self.frames = frames
+        self.held = None if frames is None else HeldStates(frames, lambda: feed.server_up)
+        self.presence = Presence(feed, stale_after_s)
+        self._server_lost_at: float | None = None
         self.stale_after_s = stale_after_s
         self.tracks: dict[str, VehicleTrack] = {}
         self.tree_time_unit = client.request("list", {"v": 1, "names_only": True})["time_unit"]
@@ -194,13 +197,9 @@ class Monitor:
     def _put(self, vehicle: str, msg: dict[str, Any]) -> None:
         if not self.publish:
             return
-        import zenoh
-
         pub = self._pubs.get(vehicle)
         if pub is None:
-            pub = self.client.session.declare_publisher(
-                f"{self.client.prefix}/error/{vehicle}", congestion_control=zenoh.CongestionControl.BLOCK,
-                reliability=zenoh.Reliability.RELIABLE)
+            pub = declare_state_publisher(self.client.session, f"{self.client.prefix}/error/{vehicle}")
             self._pubs[vehicle] = pub
         pub.put(codec.encode(msg))
         self.errors_published += 1
@@ -211,19 +210,47 @@ class Monitor:
         if kind == "state":
             self.on_state(msg)
         elif kind == "gone":
-            for tr in self.tracks.values():
-                if tr.client_id == msg["client_id"] and not tr.done:
-                    self._mark_stale(tr, "its client left")
+            self.presence.gone(msg["client_id"])
         elif kind == "alive":
+            self.presence.alive(msg["client_id"])
             for tr in self.tracks.values():
                 if tr.client_id == msg["client_id"] and tr.status == "stale":
                     tr.status = "live"
+        elif kind == "server_down":
+            self._server_lost_at = time.monotonic()
+            print(f"[monitor] server unavailable: states are kept and transformed from the local mirror "
+                  f"(vehicles are not stale for that)", flush=True)
+        elif kind == "server_up":
+            if self._server_lost_at is not None:
+                held = len(self.held) if self.held is not None else 0
+                print(f"[monitor] server back after {time.monotonic() - self._server_lost_at:.1f} s "
+                      f"(id {msg['server_id']}); {held} states held for it", flush=True)
+            self._server_lost_at = None
 
     def check_stale(self) -> None:
-        now = time.monotonic()
+        if self.held is not None:
+            self.held.retry()
         for tr in self.tracks.values():
-            if tr.status == "live" and now - tr.last_wall > self.stale_after_s:
-                self._mark_stale(tr, f"no state for {now - tr.last_wall:.1f} s")
+            if tr.status == "live":
+                why = self.presence.verdict(tr.client_id, tr.last_wall)
+                if why is not None:
+                    self._mark_stale(tr, why)
+
+    def finish(self, timeout_s: float) -> None:
+        """Hand over the states still held (waiting for the mirror, or the server), for at most
+        ``timeout_s``; what is left counts as unresolved."""
+        if self.held is None:
+            return
+        deadline = time.monotonic() + timeout_s
+        self.held.retry()
+        while len(self.held) and time.monotonic() < deadline:
+            self.held.wait(min(0.5, deadline - time.monotonic()))
+            self.held.retry()
+        for q in self.held.held.values():
+            for msg, _, _ in q:
+                self.tracks[msg["vehicle"]].unresolved += 1
+        if len(self.held):
+            print(f"[monitor] {len(self.held)} states could not be transformed before the deadline", flush=True)
 
     def _mark_stale(self, tr: VehicleTrack, why: str) -> None:
         if tr.status == "stale":
@@ -289,14 +316,34 @@ class Monitor:
             tr.lsb_pos_sum += roundoff.lsb_bound(x[:3], N)
             tr.lsb_vel_sum += roundoff.lsb_bound(x[3:], N)
             tr.lsb_samples += 1
-        try:
+        if self.held is None:
             lookup = self.client if self.frames is None else self.frames.for_state(msg)
-            res = lookup.lookup(tr.truth_frame, msg["frame"], msg["t"], x.size // 3)
+            try:
+                self._compute(msg, lookup)
+            except errors.ServerUnavailableError as exc:
+                self._unresolved(tr, msg, exc)
+        else:
+            self.held.submit(msg, self._compute)
+
+    def _unresolved(self, tr: VehicleTrack, msg: dict[str, Any], exc: errors.FrameError) -> None:
+        tr.unresolved += 1
+        if tr.unresolved <= 3 or tr.unresolved % 100 == 0:
+            print(f"[monitor] {tr.name}: cannot transform {msg['frame']!r} -> {tr.truth_frame!r} at "
+                  f"t = {float(msg['t']):.9g}: {type(exc).__name__}: {plain(str(exc))}", flush=True)
+
+    def _compute(self, msg: dict[str, Any], lookup: Any) -> None:
+        """The error of state ``msg`` with transforms from ``lookup``; ``ServerUnavailableError``
+        propagates (the state is held and tried again), other refusals count as unresolved."""
+        name = msg["vehicle"]
+        tr = self.tracks[name]
+        ini = msg["initial"]
+        x = np.asarray(msg["position"] + msg["velocity"], dtype=np.float64)
+        try:
+            res = lookup.lookup(ini["frame"], msg["frame"], msg["t"], x.size // 3)
+        except errors.ServerUnavailableError:
+            raise
         except errors.FrameError as exc:
-            tr.unresolved += 1
-            if tr.unresolved <= 3 or tr.unresolved % 100 == 0:
-                print(f"[monitor] {name}: cannot transform {msg['frame']!r} -> {tr.truth_frame!r} at t={msg['t']!r}: "
-                      f"{type(exc).__name__}: {exc}", flush=True)
+            self._unresolved(tr, msg, exc)
             return
         got = res.transform.apply(x)
         if tr.model_truth is not None:
@@ -337,7 +384,8 @@ class Monitor:
         return {"vehicles": {n: tr.summary() for n, tr in sorted(self.tracks.items())},
                 "states_received": self.feed.received, "malformed": self.feed.malformed,
                 "errors_published": self.errors_published,
-                "server_lookups": None if self.frames is None else self.frames.fallbacks}
+                "server_lookups": None if self.frames is None else self.frames.fallbacks,
+                "held_for_the_server": None if self.held is None else self.held.ever_held}
 
     def close(self) -> None:
         for p in self._pubs.values():
@@ -347,9 +395,7 @@ class Monitor:
 
 def build_parser() -> argparse.ArgumentParser:
     p = argparse.ArgumentParser(prog="rfm monitor", description="Error monitor: vehicle states vs analytic truth.")
-    p.add_argument("--endpoint", default="tcp/127.0.0.1:7447")
-    p.add_argument("--prefix", default="rfm")
-    p.add_argument("--zenoh-config", default=None)
+    add_connection_args(p)
     p.add_argument("--duration", type=float, default=None, help="stop after this many wall seconds")
     p.add_argument("--exit-when-done", type=int, default=None, metavar="N",
                    help="stop once N vehicles have said they are done")
@@ -363,8 +409,9 @@ def build_parser() -> argparse.ArgumentParser:
 def run(args: argparse.Namespace, stop: threading.Event) -> int:
     from clients.client import connect
 
-    with connect(args.endpoint, prefix=args.prefix, client_id=f"monitor-{os.getpid()}",
-                 zenoh_config=args.zenoh_config, wait_s=20.0) as client, client.listener() as mirror:
+    with connect(args.endpoint, prefix=args.prefix, client_id=f"monitor-{os.getpid()}", zenoh_config=args.zenoh_config,
+                 wait_s=args.wait, stop=stop, announce=lambda text: print(f"[monitor] {text}", flush=True)) as client, \
+            client.listener() as mirror:
         feed = StateFeed(client.session, args.prefix)
         mon = Monitor(client, feed, args.stale_after, frames=StateFrames(mirror, client))
         print("[monitor] ready", flush=True)
@@ -384,6 +431,7 @@ def run(args: argparse.Namespace, stop: threading.Event) -> int:
             feed.pump(mon.handle, stop, tick=tick, until=all_done, duration_s=args.duration)
             feed.close()
             feed.drain(mon.handle, args.drain_timeout)
+            mon.finish(args.drain_timeout)
             summary = mon.summary()
             print("[monitor] final summary\n" + mon.table(), flush=True)
             if args.summary:
@@ -396,7 +444,7 @@ def run(args: argparse.Namespace, stop: threading.Event) -> int:
         finally:
             feed.close()
             mon.close()
-    return 0
+    return stopped_code(stop)
 
 
 def main(argv: list[str] | None = None) -> int:

@@ -43,11 +43,13 @@ import math
 import sys
 import threading
 import time
+from collections import deque
 from typing import Any
 
 import numpy as np
 
-from clients.programs._run import run_program
+from clients.feed import declare_state_publisher
+from clients.programs._run import EXIT_FAILED, EXIT_INTERRUPTED, add_connection_args, run_program
 from rfm_server.frames import errors
 from rfm_server.frames import kepler
 from rfm_server.frames.motion import FixedMotion, SampledMotion, UniformMotion
@@ -115,9 +117,7 @@ def build_parser() -> argparse.ArgumentParser:
     g.add_argument("--altitude", type=float, default=None, help="initial height above the NED origin, m (default 1000)")
     g.add_argument("--airspeed", type=float, default=None, help="trimmed airspeed, m/s (default 60)")
     g.add_argument("--heading", type=float, default=None, help="heading from north, deg (default 0)")
-    p.add_argument("--endpoint", default="tcp/127.0.0.1:7447", help="zenoh endpoint of the RFM server")
-    p.add_argument("--prefix", default="rfm")
-    p.add_argument("--zenoh-config", default=None)
+    add_connection_args(p)
     p.add_argument("--quiet", action="store_true")
     return p
 
@@ -159,7 +159,7 @@ def _remove_leftovers(client: Any, name: str, nav: str, log: Any) -> None:
 class Vehicle:
     """The simulator state and its conversation with the RFM (one per process)."""
 
-    def __init__(self, args: argparse.Namespace, client: Any, log: Any = print):
+    def __init__(self, args: argparse.Namespace, client: Any, log: Any = print, log_always: Any = None):
         from rfm_server.precision import integrators
 
         self.integrators = integrators
@@ -185,6 +185,10 @@ class Vehicle:
         self.body = f"{self.name}/body"
         self.if_name: str | None = None
         self.seq = 0
+        self.updates = 0
+        self.log_always = log_always or log
+        self._jumps: deque[dict[str, Any]] = deque()  # jump reports not yet acknowledged, in order
+        self._jumps_held = False
         listing = client.request("list", {"v": 1, "names_only": True})
         self.tree_time_unit = listing["time_unit"]
         #: nav time unit -> tree time unit
@@ -240,10 +244,7 @@ class Vehicle:
                                    **({"crit_pos": self.cp, "crit_vel": self.cv} if self.use_if else {}))
         if self.use_if:
             self._create_if()
-        self.publisher = self.client.session.declare_publisher(
-            f"{self.client.prefix}/state/{self.name}",
-            congestion_control=__import__("zenoh").CongestionControl.BLOCK,
-            reliability=__import__("zenoh").Reliability.RELIABLE)
+        self.publisher = declare_state_publisher(self.client.session, f"{self.client.prefix}/state/{self.name}")
 
     def _segment(self) -> dict[str, Any]:
         L = self.lanes
@@ -264,19 +265,40 @@ class Vehicle:
 
     def _report_jump(self) -> None:
         """Tell the server the IF's motion in force now, if it changed (synchronously: a state
-        published afterwards is always transformable)."""
+        published afterwards is always transformable). While no server answers, the reports
+        are queued in order, said once, and replayed when a server answers again (each is a
+        segment of the frame's piecewise motion: none may be skipped)."""
         seg = self._segment()
         key = (tuple(seg["epoch"]), tuple(seg["position"]), tuple(seg["velocity"]))
-        if key == self._sent_segment:
-            return
-        L = self.lanes
-        msg = {"op": "jump", "name": self.if_name, **seg,
-               "jumps_position": L.k_pos[0].tolist(), "jumps_velocity": L.k_vel[0].tolist()}
-        try:
-            self.client.intermediate(msg)
-        except errors.UnknownFrameError:  # a server that lost it (restart without snapshot)
-            self._create_if()
-        self._sent_segment = key
+        if key != self._sent_segment:
+            L = self.lanes
+            self._jumps.append({"op": "jump", "name": self.if_name, **seg,
+                                "jumps_position": L.k_pos[0].tolist(), "jumps_velocity": L.k_vel[0].tolist()})
+            self._sent_segment = key
+        self._flush_jumps()
+
+    def _flush_jumps(self) -> None:
+        replayed = 0
+        while self._jumps:
+            try:
+                self.client.intermediate(self._jumps[0])
+            except errors.UnknownFrameError:  # a server that lost it (restart without snapshot)
+                self._create_if()  # with the segment in force now: older ones are gone with that server
+                self._jumps.clear()
+                break
+            except errors.ServerUnavailableError:  # also RequestTimeoutError
+                if not self._jumps_held:
+                    self._jumps_held = True
+                    self.log_always(f"[{self.name}] no server answers: jump reports queued until it is back")
+                return
+            except errors.FrameError as exc:
+                self.log_always(f"[{self.name}] jump report refused: {type(exc).__name__}: {exc}")
+            self._jumps.popleft()
+            replayed += 1
+        if self._jumps_held:
+            self._jumps_held = False
+            self.log_always(f"[{self.name}] server answers again: {replayed} queued jump report"
+                            f"{'' if replayed == 1 else 's'} replayed")
 
     # ---------------------------------------------------------------- stepping
     def advance(self, n_target: int) -> None:
@@ -317,15 +339,13 @@ class Vehicle:
         from rfm_server.protocol import codec
 
         if self.use_if:
-            try:
-                self._report_jump()
-            except errors.FrameError as exc:  # server away: the next publication retries
-                self.log(f"[{self.name}] jump report failed: {type(exc).__name__}: {exc}")
+            self._report_jump()
         # body frame sample (nav frame, float64 read-out), fire-and-forget
         if self.lanes.n > self._body_n:
             r, v = self.integrators.nav_state(self.lanes, self.dt)
             try:
                 self.client.update(self.body, [self.t_nav(self.lanes.n)], r, v, [_body_quat(r[0], v[0])])
+                self.updates += 1
             except errors.FrameError as exc:
                 self.log(f"[{self.name}] body update failed: {exc}")
             self._body_n = self.lanes.n
@@ -341,31 +361,47 @@ class Vehicle:
 
 # ============================================================================ aircraft
 class RemoteTree:
-    """What :class:`~rfm_server.dynamics.RigidBody6DOF` needs of a tree, every value asked of the
-    RFM server by query: ``transform(target, source, t, order)`` (``<prefix>/transform``),
-    ``kinematics(nav, inertial, t)`` (``<prefix>/kinematics``), ``frame(name)`` (units, from the
-    frame's definition) and ``time_unit`` (the tree's).
+    """What :class:`~rfm_server.dynamics.RigidBody6DOF` needs of a tree, every value the RFM
+    server's: ``transform(target, source, t, order)``, ``kinematics(nav, inertial, t)``,
+    ``frame(name)`` (units, from the frame's definition) and ``time_unit`` (the tree's).
+
+    With a ``mirror`` (the local :class:`~clients.mirror.TreeListener`), each value is computed
+    from the mirror exactly as the server computes it (the same tree code on the same
+    definitions: the ``<prefix>/transform`` and ``<prefix>/kinematics`` answers, bit for bit),
+    and the server is asked only for what the mirror lacks; so the aircraft flies on through a
+    server restart or outage. Without one, every value is a query.
 
     Answers are cached per exact ``(query, frames, t, order)`` in a small LRU: a fixed-step RK4
     asks at t, t + h/2 (twice) and t + h, which is the next step's t, so one step costs two
-    queries of each kind. Nothing is assumed constant in time.
+    lookups of each kind. Nothing is assumed constant in time. :attr:`queries` counts the
+    server's answers, :attr:`local` the mirror's.
     """
 
-    def __init__(self, client: Any, cache_size: int = 16):
+    def __init__(self, client: Any, cache_size: int = 16, mirror: Any = None):
         from collections import OrderedDict
 
         self.client = client
+        self.mirror = mirror
         self.time_unit = client.request("list", {"v": 1, "names_only": True})["time_unit"]
         self._units: dict[str, Any] = {}
         self._cache: "OrderedDict[tuple, Any]" = OrderedDict()
         self._size = cache_size
         self.queries = {"kinematics": 0, "transform": 0}
+        self.local = {"kinematics": 0, "transform": 0}
 
-    def _cached(self, key: tuple, ask: Any) -> Any:
+    def _cached(self, key: tuple, local: Any, ask: Any) -> Any:
         hit = self._cache.get(key)
         if hit is None:
-            hit = ask()
-            self.queries[key[0]] += 1
+            hit = None
+            if self.mirror is not None:
+                try:
+                    hit = local()
+                    self.local[key[0]] += 1
+                except (errors.UnknownFrameError, errors.FutureExtrapolationError):
+                    hit = None  # the mirror lacks it (not yet received): the server has it
+            if hit is None:
+                hit = ask()
+                self.queries[key[0]] += 1
             self._cache[key] = hit
             if len(self._cache) > self._size:
                 self._cache.popitem(last=False)
@@ -378,18 +414,27 @@ class RemoteTree:
         if f is None:
             from types import SimpleNamespace
 
-            fd = self.client.frame(name)
+            fd = None
+            if self.mirror is not None:
+                try:
+                    fd = self.mirror.definition(name)
+                except errors.FrameError:
+                    fd = None
+            if fd is None:
+                fd = self.client.frame(name)
             f = self._units[name] = SimpleNamespace(name=name, length_unit=fd["length_unit"], time_unit=fd["time_unit"])
         return f
 
     def transform(self, target: str, source: str, t: float, order: int = 2) -> Any:
         t = float(t)
         return self._cached(("transform", target, source, t, order),
+                            lambda: self.mirror.lookup(target, source, t, order=order).transform,
                             lambda: self.client.lookup(target, source, t, order=order).transform)
 
     def kinematics(self, nav: str, inertial: str, t: float) -> Any:
         t = float(t)
-        return self._cached(("kinematics", nav, inertial, t), lambda: self.client.kinematics(nav, inertial, t))
+        return self._cached(("kinematics", nav, inertial, t), lambda: self.mirror.kinematics_as_served(nav, inertial, t),
+                            lambda: self.client.kinematics(nav, inertial, t))
 
 
 def _network_body_class() -> Any:
@@ -415,7 +460,7 @@ class AircraftVehicle:
     ``finished``, ``n``, ``close``).
     """
 
-    def __init__(self, args: argparse.Namespace, client: Any, log: Any = print):
+    def __init__(self, args: argparse.Namespace, client: Any, log: Any = print, log_always: Any = None):
         pre = dict(PRESETS[args.preset])
         for k in ("dt", "duration", "parent", "inertial", "lat", "lon", "altitude", "airspeed", "heading"):
             val = getattr(args, k, None)
@@ -431,7 +476,9 @@ class AircraftVehicle:
         self.body = f"{self.name}/body"
         self.if_name = None
         self.seq = 0
-        self.remote = RemoteTree(client)
+        self.updates = 0
+        self.mirror = client.listener() if hasattr(client, "listener") else None  # closed with the client
+        self.remote = RemoteTree(client, mirror=self.mirror)
         self.tree_time_unit = self.remote.time_unit
         self.k_tree = time_unit_s(self.time_unit) / time_unit_s(self.tree_time_unit)  # nav s -> tree units
         self.t0_tree = float(args.t0)
@@ -509,9 +556,7 @@ class AircraftVehicle:
                                          max_extrapolation=max(8 * self.dt, 5.0), max_samples=2000),
                            metadata={"vehicle": self.name, "role": "body"})
         self._body_n = 0
-        self.publisher = self.client.session.declare_publisher(
-            f"{self.client.prefix}/state/{self.name}", congestion_control=zenoh.CongestionControl.BLOCK,
-            reliability=zenoh.Reliability.RELIABLE)
+        self.publisher = declare_state_publisher(self.client.session, f"{self.client.prefix}/state/{self.name}")
 
     # ---------------------------------------------------------------- stepping
     def t_tree(self, n: int) -> float:
@@ -548,6 +593,7 @@ class AircraftVehicle:
             try:
                 self.client.update(self.body, [self.t_nav(self._n)], [s.position], [s.velocity],
                                    [s.q_body2nav])
+                self.updates += 1
             except errors.FrameError as exc:
                 self.log(f"[{self.name}] body update failed: {exc}")
             self._body_n = self._n
@@ -558,17 +604,57 @@ class AircraftVehicle:
         if self.publisher is not None:
             self.publisher.undeclare()
             self.publisher = None
-        q = self.remote.queries
-        self.log(f"[{self.name}] {q['kinematics']} kinematics and {q['transform']} transform queries")
+        q, m = self.remote.queries, self.remote.local
+        self.log(f"[{self.name}] kinematics and transforms: {m['kinematics']} and {m['transform']} from the local "
+                 f"mirror, {q['kinematics']} and {q['transform']} asked of the server")
+
+
+def _connect(args: argparse.Namespace, stop: threading.Event, note: Any) -> Any:
+    """The vehicle's connection, client id ``vehicle-<name>``: a second vehicle of the same
+    name while the first runs is refused here (the library refuses a live client id), before
+    it touches anything, and the message says so in the vehicle's terms."""
+    from clients.client import connect
+
+    try:
+        return connect(args.endpoint, prefix=args.prefix, client_id=f"vehicle-{args.name}",
+                       zenoh_config=args.zenoh_config, wait_s=args.wait, stop=stop, announce=note)
+    except errors.InvalidNameError as exc:
+        if exc.field != "client_id" or "in use" not in str(exc):
+            raise
+        raise errors.InvalidNameError(
+            f"a vehicle named {args.name!r} is already running (its client id vehicle-{args.name} is live); "
+            "choose another --name or stop that vehicle first", "name") from None
+
+
+class ServerWatch:
+    """One line when the server goes away, one when it is back (from the client's view of the
+    server's liveliness token); :meth:`check` is called from the program's loop."""
+
+    def __init__(self, client: Any, who: str, say: Any) -> None:
+        self.client, self.who, self.say = client, who, say
+        self.up = client.server_alive.is_set()
+        self.lost_at: float | None = None
+
+    def check(self) -> None:
+        up = self.client.server_alive.is_set()
+        if up == self.up:
+            return
+        self.up = up
+        if not up:
+            self.lost_at = time.monotonic()
+            self.say(f"[{self.who}] server unavailable: going on from the local state")
+        else:
+            away = "" if self.lost_at is None else f" after {time.monotonic() - self.lost_at:.1f} s"
+            self.say(f"[{self.who}] server back{away} (id {self.client.server_id})")
 
 
 def run(args: argparse.Namespace, stop: threading.Event) -> int:
-    from clients.client import connect
-
     say = (lambda *a: None) if args.quiet else (lambda *a: print(*a, flush=True))
-    with connect(args.endpoint, prefix=args.prefix, client_id=f"vehicle-{args.name}",
-                 zenoh_config=args.zenoh_config, wait_s=20.0) as client:
-        veh = (AircraftVehicle if PRESETS[args.preset].get("kind") == "aircraft" else Vehicle)(args, client, log=say)
+    note = lambda *a: print(*a, flush=True)  # noqa: E731 - said even with --quiet
+    with _connect(args, stop, lambda text: note(f"[{args.name}] {text}")) as client:
+        veh = (AircraftVehicle if PRESETS[args.preset].get("kind") == "aircraft" else Vehicle)(
+            args, client, log=say, log_always=note)
+        watch = ServerWatch(client, veh.name, note)
         try:
             veh.setup()
             scale = args.time_scale
@@ -578,7 +664,7 @@ def run(args: argparse.Namespace, stop: threading.Event) -> int:
             if scale is None:
                 scale = sim_total / 20.0
             say(f"[{veh.name}] ready: frames {veh.nav}, {veh.body}{', ' + veh.if_name if veh.if_name else ''}; "
-                f"dt {veh.dt} {veh.time_unit}, {veh.n_total} steps, time scale {scale:g} {veh.time_unit}/s")
+                f"dt {veh.dt:g} {veh.time_unit}, {veh.n_total} steps, time scale {scale:g} {veh.time_unit}/s")
             period = 1.0 / args.rate
             veh.publish()
             wall0 = time.monotonic()
@@ -590,6 +676,7 @@ def run(args: argparse.Namespace, stop: threading.Event) -> int:
                 else:
                     target = veh.n + args.steps_per_publish
                 veh.advance(target)
+                watch.check()
                 veh.publish(done=veh.finished)
                 if scale > 0:
                     stop.wait(max(0.0, wall0 + k * period - time.monotonic()))
@@ -599,6 +686,31 @@ def run(args: argparse.Namespace, stop: threading.Event) -> int:
                 f"(t = {veh.t_nav(veh.n):.6g} {veh.time_unit}), {veh.seq} states published")
         finally:
             veh.close()
+        rc = refusal_verdict(veh.name, veh.updates, client)
+        if not veh.finished:
+            print(f"rfm vehicle: {veh.name} interrupted at step {veh.n} of {veh.n_total}", file=sys.stderr)
+            return EXIT_INTERRUPTED
+    return rc
+
+
+def refusal_verdict(name: str, updates: int, client: Any, settle_s: float = 1.0) -> int:
+    """0, or ``EXIT_FAILED`` with one line when the server refused every update sent (a run
+    that moved nothing on the server is not a success); a partial refusal is counted in one
+    line. Refusals arrive asynchronously: up to ``settle_s`` is given for the last ones."""
+    if updates == 0:
+        return 0
+    if client.refusals:
+        client.wait_refusals(updates, settle_s)
+    refused = len(client.refusals)
+    if refused == 0:
+        return 0
+    last = client.refusals[-1]
+    if refused >= updates:
+        print(f"rfm vehicle: {name}: all {updates} updates were refused by the server "
+              f"(last: {type(last).__name__}: {last})", file=sys.stderr)
+        return EXIT_FAILED
+    print(f"rfm vehicle: {name}: {refused} of {updates} updates were refused by the server "
+          f"(last: {type(last).__name__}: {last})", file=sys.stderr)
     return 0
 
 
