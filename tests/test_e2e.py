@@ -132,3 +132,56 @@ def test_rfm_demo_command(tmp_path):
     assert v["earth-sat"]["position_error_final"] * 10 < v["earth-plain"]["position_error_final"]
     ent = read_rrd(rec)
     assert all(f"/helio/vehicles/{n}/position" in ent for n in v)
+
+
+class _Recording:
+    """The ``rr`` module as the display uses it, logging into one recording stream."""
+
+    def __init__(self, rec: Any) -> None:
+        self._rec = rec
+
+    def __getattr__(self, name: str) -> Any:
+        import rerun as rr
+
+        return getattr(self._rec, name) if name in ("log", "set_time", "send_blueprint") else getattr(rr, name)
+
+
+def test_display_stream_is_linear_in_the_states(shared_server, client_factory, tmp_path):
+    """Each state adds a bounded number of bytes to the recording (one trajectory segment, not
+    the whole line again): the file after 2N states is less than 2.2 times the file after N,
+    and every trajectory row read back holds one segment (2 points)."""
+    import rerun as rr
+    from rerun.chunk import RrdReader
+
+    from clients.programs.display import Display, parse_view
+
+    rfm = client_factory(shared_server)
+    path = tmp_path / "stream.rrd"
+    rec = rr.RecordingStream("rfm-stream-test")
+    rec.save(str(path))
+    with rfm.listener() as mirror:
+        disp = Display(rfm, mirror, _Recording(rec), [parse_view("helio=sun:AU"), parse_view("near=earth:km")])
+        n = 300
+        sizes = {}
+        for k in range(2 * n):
+            a = 2 * np.pi * k / 500.0
+            disp.on_state({"v": 1, "vehicle": "ring", "client_id": "ring-1", "seq": k, "t": 10.0 * k, "frame": "earth",
+                           "position": [7000.0 * np.cos(a), 7000.0 * np.sin(a), 0.0],
+                           "velocity": [-7.5 * np.sin(a), 7.5 * np.cos(a), 0.0], "setting": "plain", "done": False,
+                           "frames": ["earth"]})
+            if k + 1 in (n, 2 * n):
+                rec.flush(timeout_sec=30.0)
+                sizes[k + 1] = path.stat().st_size
+    rec.disconnect()
+    assert disp.logged_states == 2 * n and disp.unresolved == 0
+    print(f"recording: {sizes[n]} B after {n} states, {sizes[2 * n]} B after {2 * n}")
+    assert sizes[2 * n] < 2.2 * sizes[n]
+    assert sizes[2 * n] / (2 * n) < 3000  # bytes per state, both views
+    rows = 0
+    for ch in RrdReader(str(path)).stream():
+        if ch.entity_path.endswith("/vehicles/ring/trajectory"):
+            for strips in ch.to_record_batch().column("LineStrips3D:strips").to_pylist():
+                if strips:
+                    assert len(strips) == 1 and len(strips[0]) == 2
+                    rows += 1
+    assert rows == 2 * (2 * n - 1)  # one segment per state after the first, in each view
