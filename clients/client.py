@@ -403,7 +403,13 @@ class RfmClient(FrameLookup):
         t = self.timeout_s if timeout_s is None else timeout_s
         with self._flow:
             target = self._sent
-            if not self._flow.wait_for(lambda: self._handled() >= target, t):
+            done = self._flow.wait_for(lambda: self._handled() >= target, t)
+        if not done and not self._acks_seen and self._server_acks() is False:
+            _LOG.warning("the server does not acknowledge updates: nothing to wait for (flow control off)")
+            self.window = None
+            return self.flow()
+        with self._flow:
+            if self._handled() < target:
                 left = target - self._handled()
                 raise errors.RequestTimeoutError(
                     f"{left} of the {target} updates published are not acknowledged by the server after {t:g} s "
@@ -422,13 +428,25 @@ class RfmClient(FrameLookup):
                 if self._closed:
                     raise errors.ServerUnavailableError("the client is closed")
                 return
-            if not self._acks_seen:  # a server that does not acknowledge (older than this library)
-                _LOG.warning("the server acknowledges no updates: flow control is off for this client")
-                self.window = None
+        if not self._acks_seen and self._server_acks() is False:
+            # a server older than this library: it never acknowledges, so no window
+            _LOG.warning("the server does not acknowledge updates: flow control is off for this client")
+            self.window = None
+            return
+        with self._flow:
+            if self._sent - self._handled() < (self.window or 1 << 62):
                 return
             raise errors.RequestTimeoutError(
                 f"{self._sent - self._handled()} updates published are not acknowledged by the server after "
                 f"{self.timeout_s:g} s; this update was not sent (server gone or overloaded)")
+
+    def _server_acks(self) -> bool | None:
+        """Whether the server acknowledges updates (its status lists the ``update_queue`` limit);
+        None if it does not answer."""
+        try:
+            return "update_queue" in self.status(timeout_s=self.timeout_s).get("limits", {})
+        except errors.FrameError:
+            return None
 
     def _put_update(self, name: str, msg: dict[str, Any]) -> None:
         """Publish one update (caller holds ``_lock``, after :meth:`_admit`)."""

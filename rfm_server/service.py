@@ -16,6 +16,7 @@ key                            kind         message (``schemas/``)
 ``P/frames/**``                queryable    frame_definition per frame (late joiners)
 ``P/update/<name>``            subscriber   frame_update (owners' samples and parameters)
 ``P/refused/<client_id>``      publication  error_reply for a refused update (no reply channel)
+``P/ack/<client_id>``          publication  update_ack: how many of a client's updates were handled
 ``P/alive/<client_id>``        liveliness   clients' tokens (owner gone -> its frames stale)
 ``P/server/<server_id>``       liveliness   the server's token (a new id = a restarted server)
 =============================  ===========  ====================================================
@@ -39,6 +40,7 @@ import sys
 import threading
 import time
 import uuid
+from collections import deque
 from dataclasses import dataclass, field
 from typing import Any
 
@@ -115,6 +117,11 @@ class ServiceConfig:
     snapshot_interval_s: float = 0.5
     #: remove frames stale for this long (seconds); None: never (operators use op remove_stale)
     stale_expiry_s: float | None = None
+    #: most owners' updates waiting to be applied (count and bytes); beyond, refused (code 13)
+    update_queue: int = 20_000
+    update_queue_bytes: int = 64 << 20
+    #: most updates applied per acquisition of the state lock
+    update_batch: int = 256
     root: str = "ssb"
     length_unit: str = "AU"
     time_unit: str = "s"
@@ -230,11 +237,23 @@ class RfmService:
         self.state = FrameService(tree, self.server_id, prefix=self.prefix, stale_policy=cfg.stale_policy,
                                   limits=cfg.limits, store=self.store, stale_expiry_s=cfg.stale_expiry_s)
         self.state.journal_seq = self._journal_seq  # new journal records follow the ones loaded
+        self.state.update_queue = cfg.update_queue
         self.session: zenoh.Session | None = None
         self._stop = threading.Event()
         self._decls: list[Any] = []
         self._event_pubs: dict[str, Any] = {}  # one publisher per frame key, declared on first event
         self._snap_thread: threading.Thread | None = None
+        # owners' updates: queued by the subscriber callback (never blocking zenoh's thread),
+        # applied in batches by one worker; see docs/design.md, "Updates"
+        self._uq: deque[tuple[str, bytes]] = deque()
+        self._uq_bytes = 0
+        self._uq_cond = threading.Condition()
+        self._uq_stop = False
+        self._overflow: dict[str, int] = {}  # client id -> updates refused for a full queue, not yet told
+        self._flow: dict[str, list[int]] = {}  # client id -> [applied, refused, handled since the last ack]
+        self._ack_pubs: dict[str, Any] = {}
+        self._update_sub: Any = None
+        self._update_thread: threading.Thread | None = None
 
     @property
     def tree(self) -> FrameTree:
@@ -305,10 +324,10 @@ class RfmService:
             self.state.start(seen, self._stale_since)
             for kind in REQUEST_KINDS:
                 self._decls.append(s.declare_queryable(f"{p}/{kind}", self._server_of(kind)))
-            self._decls += [
-                s.declare_queryable(f"{p}/frames/**", self._on_frames_query),
-                s.declare_subscriber(f"{p}/update/**", self._on_update),
-            ]
+            self._decls.append(s.declare_queryable(f"{p}/frames/**", self._on_frames_query))
+            self._update_thread = threading.Thread(target=self._update_loop, name="rfm-updates", daemon=True)
+            self._update_thread.start()
+            self._update_sub = s.declare_subscriber(f"{p}/update/**", self._on_update)
             if self.store is not None and self.loaded_from != "snapshot":
                 self.state.persist()
             self._decls.append(live.declare_token(f"{p}/server/{self.server_id}"))
@@ -330,11 +349,26 @@ class RfmService:
         :attr:`unsaved` (what was not saved, where, and why) for the caller's exit message.
         """
         self._stop.set()
+        # no more updates; those queued are applied (and acknowledged) before the last snapshot
+        if self._update_sub is not None:
+            try:
+                self._update_sub.undeclare()
+            except zenoh.ZError as exc:
+                log("undeclare_failed", logging.DEBUG, error=str(exc))
+            self._update_sub = None
+        with self._uq_cond:
+            self._uq_stop = True
+            self._uq_cond.notify_all()
+        if self._update_thread is not None:
+            self._update_thread.join(timeout=30)
+            self._update_thread = None
         if self._snap_thread is not None:
             self._snap_thread.join(timeout=5)
             self._snap_thread = None
         with self.state.lock:
             pubs, self._event_pubs = list(self._event_pubs.values()), {}
+            pubs += list(self._ack_pubs.values())
+            self._ack_pubs = {}
         for d in pubs + list(reversed(self._decls)):
             try:
                 d.undeclare()
@@ -484,17 +518,114 @@ class RfmService:
 
     # ---------------------------------------------------------------- subscribers
     def _on_update(self, sample: zenoh.Sample) -> None:
-        with self.state.lock:
-            result = self.state.update(str(sample.key_expr), sample.payload.to_bytes())
-            self._publish_all(result.events)
-        self._log(result, "update")
-        if not result.ok and result.refused_to and self.session is not None:
+        """Queue an owner's update (zenoh's thread is never held by the tree). A full queue
+        refuses it: the worker tells its client (one ``LimitExceededError`` per batch on
+        ``P/refused/<client_id>``, and in the ``refused`` count of ``P/ack/<client_id>``)."""
+        raw = sample.payload.to_bytes()
+        key = str(sample.key_expr)
+        with self._uq_cond:
+            if len(self._uq) < self.cfg.update_queue and self._uq_bytes + len(raw) <= self.cfg.update_queue_bytes:
+                self._uq.append((key, raw))
+                self._uq_bytes += len(raw)
+                if len(self._uq) == 1:
+                    self._uq_cond.notify()
+                return
+        cid = codec.peek_client_id(raw, self.cfg.limits)
+        self.state.stats.error("LimitExceededError")
+        with self._uq_cond:
+            if cid is not None:
+                self._overflow[cid] = self._overflow.get(cid, 0) + 1
+                self._uq_cond.notify()
+            else:
+                self._overflow[""] = self._overflow.get("", 0) + 1
+
+    def _update_loop(self) -> None:
+        """Apply queued updates in batches (one state-lock acquisition each), publish their events,
+        send refusals and acknowledgements. At close, the queue is drained first."""
+        batch_max = max(1, self.cfg.update_batch)
+        while True:
+            with self._uq_cond:
+                while not self._uq and not self._overflow and not self._uq_stop:
+                    self._uq_cond.wait()
+                if not self._uq and not self._overflow and self._uq_stop:
+                    return
+                n = min(len(self._uq), batch_max)
+                batch = [self._uq.popleft() for _ in range(n)]
+                self._uq_bytes -= sum(len(raw) for _, raw in batch)
+                overflow, self._overflow = self._overflow, {}
             try:
-                # BLOCK, as for frame events: a refusal is never dropped by congestion control
-                self.session.put(f"{self.prefix}/refused/{result.refused_to}", codec.encode(result.reply),
-                                 congestion_control=zenoh.CongestionControl.BLOCK)
-            except zenoh.ZError as exc:
-                log("refusal_not_sent", logging.ERROR, client_id=result.refused_to, error=str(exc))
+                self._apply_batch(batch, overflow)
+            except Exception as exc:  # noqa: BLE001 -- the worker must survive anything
+                log("internal_error", logging.ERROR, request="update", error=repr(exc))
+
+    def _apply_batch(self, batch: list[tuple[str, bytes]], overflow: dict[str, int]) -> None:
+        results: list[Result] = []
+        touched: set[str] = set()
+        with self.state.lock:
+            for key, raw in batch:
+                result = self.state.update(key, raw)
+                self._publish_all(result.events)
+                results.append(result)
+                cid = result.refused_to if not result.ok else (result.request or {}).get("client_id")
+                if cid is not None:
+                    f = self._flow.get(cid)
+                    if f is None:
+                        f = self._flow[cid] = [0, 0, 0]
+                    f[0 if result.ok else 1] += 1
+                    f[2] += 1
+                    touched.add(cid)
+            for cid, count in overflow.items():
+                if cid:
+                    f = self._flow.setdefault(cid, [0, 0, 0])
+                    f[1] += count
+                    f[2] += count
+                    touched.add(cid)
+        for result in results:
+            self._log(result, "update")
+            if not result.ok and result.refused_to:
+                self._send_refusal(result.refused_to, result.reply)
+        for cid, count in overflow.items():
+            lim = self.cfg.update_queue
+            msg = (f"{count} update(s) refused: the server's update queue is full ({lim} updates or "
+                   f"{self.cfg.update_queue_bytes} bytes waiting); slow down, or publish with the client library, "
+                   f"whose acknowledged window never overflows it")
+            log("refused", logging.WARNING, request="update", code=13, error="LimitExceededError", message=msg,
+                client_id=cid or None, count=count)
+            if cid:
+                self._send_refusal(cid, codec.error_to_wire(errors.LimitExceededError(msg, "update_queue")))
+        for cid in touched:
+            self._send_ack(cid)
+
+    def _send_refusal(self, cid: str, reply: dict[str, Any] | None) -> None:
+        if self.session is None:
+            return
+        try:
+            # BLOCK, as for frame events: a refusal is never dropped by congestion control
+            self.session.put(f"{self.prefix}/refused/{cid}", codec.encode(reply),
+                             congestion_control=zenoh.CongestionControl.BLOCK)
+        except zenoh.ZError as exc:
+            log("refusal_not_sent", logging.ERROR, client_id=cid, error=str(exc))
+
+    def _send_ack(self, cid: str) -> None:
+        """``update_ack`` on ``P/ack/<cid>``: the client's updates applied and refused so far."""
+        f = self._flow.get(cid)
+        if f is None or self.session is None:
+            return
+        f[2] = 0
+        msg = {"v": 1, "client_id": cid, "server_id": self.server_id, "applied": f[0], "refused": f[1]}
+        try:
+            pub = self._ack_pubs.get(cid)
+            if pub is None:
+                if len(self._ack_pubs) >= 10_000:
+                    for old in self._ack_pubs.values():
+                        old.undeclare()
+                    self._ack_pubs.clear()
+                pub = self._ack_pubs[cid] = self.session.declare_publisher(
+                    f"{self.prefix}/ack/{cid}", congestion_control=zenoh.CongestionControl.BLOCK,
+                    reliability=zenoh.Reliability.RELIABLE)
+            pub.put(codec.encode(msg))
+        except zenoh.ZError as exc:
+            log("ack_not_sent", logging.ERROR, client_id=cid, error=str(exc))
 
     def _client_of(self, key: str) -> str:
         return key[len(self.prefix) + len("/alive/"):]
@@ -502,10 +633,18 @@ class RfmService:
     def _on_liveliness(self, sample: zenoh.Sample) -> None:
         cid = self._client_of(str(sample.key_expr))
         with self.state.lock:
+            # a new session (or a reconnected one) counts its updates from 0
+            self._flow.pop(cid, None)
             if sample.kind == zenoh.SampleKind.PUT:
                 result = self.state.client_up(cid, announce=True)
             else:
                 result = self.state.client_down(cid)
+                pub = self._ack_pubs.pop(cid, None)
+                if pub is not None:
+                    try:
+                        pub.undeclare()
+                    except zenoh.ZError:
+                        pass
             self._publish_all(result.events)
         self._log(result, "liveliness")
 

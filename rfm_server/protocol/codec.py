@@ -84,6 +84,7 @@ MESSAGE_NAMES = (
     "status_request",
     "status_reply",
     "error_reply",
+    "update_ack",
 )
 
 _WIRE_DTYPES = {"<f8": np.dtype("<f8"), "<f4": np.dtype("<f4")}

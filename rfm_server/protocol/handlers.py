@@ -343,6 +343,9 @@ class FrameService:
         }
 
     # ------------------------------------------------------------------ entry points
+    #: most updates queued by the adapter (``P/ack/<client_id>`` acknowledges them); None: no queue
+    update_queue: int | None = None
+
     def request(self, kind: str, payload: bytes | None) -> Result:
         """Decode ``payload`` as a ``<kind>_request`` and answer it (:meth:`handle`).
 
@@ -952,6 +955,8 @@ class FrameService:
                            "max_metadata_depth": self.limits.max_metadata_depth,
                            "max_metadata_bytes": self.limits.max_metadata_bytes},
             }
+            if self.update_queue is not None:  # the adapter queues updates and acknowledges them
+                out["limits"]["update_queue"] = self.update_queue
         out["requests_served"], out["errors"] = self.stats.counts()
         out["latency_us"] = self.stats.percentiles()
         return Result(out)
