@@ -497,16 +497,17 @@ def kernel_if32(x, u, p_if, v_if, k_pos, k_vel, comp_x, comp_u, trunc32, n_steps
 
 @numba.njit(cache=True, **KERNEL_OPTIONS)
 def kernel_floor(x, u, trunc, n_steps, dt, dts_a, mu_a, A, B, E):
-    """The ``floor`` reference: the state ``x, u`` kept in float64 (exact enough), only the
-    gravity and the RK weighted sum in float32. Per stage: the stage state in float64 from the
-    float32 stage derivatives (weights ``A`` float32 values, products and sums in float64),
-    ``k_x = fl32(u_stage)``, ``k_u = gravity(fl32(x_stage))`` in float32; per step the increment
-    ``fl32(dt32 * sum_j fl32(b_j k_j))`` in float32 added to the float64 state. Lanes one at a
-    time; ``trunc`` (float64) gets the embedded estimate of the float32 stage derivatives."""
+    """The ``floor`` reference: the state ``x, u`` and the kinematics kept in float64 (exact
+    enough), only the gravity and its RK weighted sum in float32. Per stage: the stage state in
+    float64 (weights ``A`` the float32 tableau's values, products and sums in float64),
+    ``k_x = u_stage`` (float64), ``k_u = gravity(fl32(x_stage))`` in float32; per step the
+    velocity increment ``fl32(dt32 * sum_j fl32(b_j k_u,j))`` in float32 and the position
+    increment in float64, added to the float64 state. Lanes one at a time; ``trunc`` (float64)
+    gets the embedded estimate of the stage derivatives."""
     L, D = x.shape
     dts = dts_a[0]
     mu = mu_a[0]
-    kx = np.empty((6, D), dtype=np.float32)
+    kx = np.empty((6, D), dtype=np.float64)
     ku = np.empty((6, D), dtype=np.float32)
     r = np.empty(D, dtype=np.float32)
     xl = np.empty(D, dtype=np.float64)
@@ -532,7 +533,7 @@ def kernel_floor(x, u, trunc, n_steps, dt, dts_a, mu_a, A, B, E):
                         xs = xl[d] + dt * accx
                         us = ul[d] + dt * accu
                     r[d] = np.float32(xs)
-                    kx[i, d] = np.float32(us)
+                    kx[i, d] = us
                 r2 = r[0] * r[0]
                 for d in range(1, D):
                     r2 = r2 + r[d] * r[d]
@@ -542,21 +543,21 @@ def kernel_floor(x, u, trunc, n_steps, dt, dts_a, mu_a, A, B, E):
             et_x = 0.0
             et_u = 0.0
             for d in range(D):
-                incx = B[bidx[0]] * kx[bidx[0], d]
+                incx = np.float64(B[bidx[0]]) * kx[bidx[0], d]
                 incu = B[bidx[0]] * ku[bidx[0], d]
                 for jj in range(1, nb):
-                    incx = incx + B[bidx[jj]] * kx[bidx[jj], d]
+                    incx = incx + np.float64(B[bidx[jj]]) * kx[bidx[jj], d]
                     incu = incu + B[bidx[jj]] * ku[bidx[jj], d]
-                incx = dts * incx
+                incx = dt * incx
                 incu = dts * incu
                 ex = 0.0
                 eu = 0.0
                 for jj in range(ne):
-                    ex += np.float64(E[eidx[jj]]) * np.float64(kx[eidx[jj], d])
+                    ex += np.float64(E[eidx[jj]]) * kx[eidx[jj], d]
                     eu += np.float64(E[eidx[jj]]) * np.float64(ku[eidx[jj], d])
                 et_x += (dt * ex) * (dt * ex)
                 et_u += (dt * eu) * (dt * eu)
-                xl[d] = xl[d] + np.float64(incx)
+                xl[d] = xl[d] + incx
                 ul[d] = ul[d] + np.float64(incu)
             trunc[lane, 0] += np.sqrt(et_x)
             trunc[lane, 1] += np.sqrt(et_u)

@@ -480,7 +480,7 @@ def _integrate_numpy_if32(s: Lanes, n_steps, mu, kahan, crit_pos, crit_vel, trac
 
 
 def _integrate_numpy_floor(s: Lanes, dt, n_steps, mu):
-    """numpy twin of ``_kernels.kernel_floor`` (float64 state, float32 gravity and weighted sum)."""
+    """numpy twin of ``_kernels.kernel_floor`` (float64 state and kinematics, float32 gravity and its weighted sum)."""
     f32 = np.float32
     T = _tab(f32)
     A, B, E = T["a"], T["b"], T["e"]
@@ -488,7 +488,7 @@ def _integrate_numpy_floor(s: Lanes, dt, n_steps, mu):
     dts = f32(dt)
     mu_s = f32(mu)
     L, D = s.x.shape
-    kx = np.empty((6, L, D), dtype=f32)
+    kx = np.empty((6, L, D), dtype=np.float64)
     ku = np.empty((6, L, D), dtype=f32)
     bidx = [j for j in range(6) if B[j] != 0]
     eidx = [j for j in range(6) if E[j] != 0]
@@ -498,27 +498,28 @@ def _integrate_numpy_floor(s: Lanes, dt, n_steps, mu):
             if i == 0:
                 xs, us = x, u
             else:
-                accx = A64[i, 0] * kx[0].astype(np.float64)
+                accx = A64[i, 0] * kx[0]
                 accu = A64[i, 0] * ku[0].astype(np.float64)
                 for j in range(1, i):
-                    accx = accx + A64[i, j] * kx[j].astype(np.float64)
+                    accx = accx + A64[i, j] * kx[j]
                     accu = accu + A64[i, j] * ku[j].astype(np.float64)
                 xs = x + dt * accx
                 us = u + dt * accu
             r = xs.astype(f32)
-            kx[i] = us.astype(f32)
+            kx[i] = us
             ku[i] = _gravity_np(r, mu_s)
-        incx = B[bidx[0]] * kx[bidx[0]]
+        B64 = B.astype(np.float64)
+        incx = B64[bidx[0]] * kx[bidx[0]]
         incu = B[bidx[0]] * ku[bidx[0]]
         for j in bidx[1:]:
-            incx = incx + B[j] * kx[j]
+            incx = incx + B64[j] * kx[j]
             incu = incu + B[j] * ku[j]
-        incx = dts * incx
+        incx = dt * incx
         incu = dts * incu
         ex = np.zeros((L, D))
         eu = np.zeros((L, D))
         for j in eidx:
-            ex = ex + E64[j] * kx[j].astype(np.float64)
+            ex = ex + E64[j] * kx[j]
             eu = eu + E64[j] * ku[j].astype(np.float64)
         etx = np.zeros(L)
         etu = np.zeros(L)
@@ -527,7 +528,7 @@ def _integrate_numpy_floor(s: Lanes, dt, n_steps, mu):
             etu = etu + (dt * eu[:, d]) * (dt * eu[:, d])
         s.trunc[:, 0] += np.sqrt(etx)
         s.trunc[:, 1] += np.sqrt(etu)
-        x = x + incx.astype(np.float64)
+        x = x + incx
         u = u + incu.astype(np.float64)
     s.x[...] = x
     s.u[...] = u

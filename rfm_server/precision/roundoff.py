@@ -13,10 +13,14 @@ smallest value that added to 1.0 is not lost: 2**-23 = 1.19e-7 (float32), 2**-52
 * eq. 28  per velocity jump, from re-anchoring the frame's analytic position
 * eq. 29, 30  totals per element j over k_dt steps, k_P,j and k_V,j jumps.
 
-:func:`roundoff_bound` is the one estimate of a state's maximum round-off built from these
-(eqs. 29-30 in an intermediate frame, eq. 11 summed over steps without), used by the study and
-by the error monitor alike; :func:`compensated_bound` is its counterpart for compensated
-summation (beyond the paper).
+:func:`roundoff_budget` is the per-step budget built from these (eqs. 29-30 in an intermediate
+frame, eq. 11 summed over steps without); :func:`compensated_budget` its counterpart for
+compensated summation (beyond the paper). Neither bounds the error of a simulation: they leave
+out the rounding of the derivative evaluation and the growth of errors along the orbit.
+:func:`roundoff_bound` (beyond the paper) adds both: every rounding of a step as an
+independent error of at most half an LSB, carried to the end by the orbit's state transition
+matrix (:func:`orbit_growth`), plus the truncation estimate carried the same way; it is the
+bound the study's coverage check and the error monitor use.
 
 All functions accept scalars or arrays (broadcasting) and return float64.
 
@@ -46,8 +50,12 @@ __all__ = [
     "position_total",
     "velocity_total",
     "conventional_total",
+    "roundoff_budget",
+    "compensated_budget",
     "roundoff_bound",
-    "compensated_bound",
+    "orbit_growth",
+    "BOUND_K",
+    "SCHEMES",
     "round_bits",
     "add_bits",
 ]
@@ -148,10 +156,13 @@ def _norm(per_element) -> np.ndarray:
     return np.linalg.norm(np.asarray(per_element, dtype=np.float64), axis=-1)
 
 
-def roundoff_bound(N, n_steps, *, mean_lsb_position=None, mean_lsb_velocity=None,
+def roundoff_budget(N, n_steps, *, mean_lsb_position=None, mean_lsb_velocity=None,
                    crit_position=None, crit_velocity=None, jumps_position=0, jumps_velocity=0,
                    frame_position=None, frame_velocity=None, reanchor_value=None):
-    """Estimated maximum round-off (position, velocity) of a state after ``n_steps`` steps.
+    """Per-step round-off budget (position, velocity) of a state after ``n_steps`` steps: the
+    paper's eqs. 26-30 summed, *not* a bound on the error (it leaves out the rounding of the
+    derivative evaluation and the growth of errors over the orbit; :func:`roundoff_bound` is
+    the bound).
 
     Per element j, then the Euclidean norm over the elements (the last axis):
 
@@ -212,9 +223,10 @@ def roundoff_bound(N, n_steps, *, mean_lsb_position=None, mean_lsb_velocity=None
     return _norm(pos), _norm(vel)
 
 
-def compensated_bound(N, n_steps, mean_lsb_increment_position, mean_lsb_increment_velocity,
+def compensated_budget(N, n_steps, mean_lsb_increment_position, mean_lsb_increment_velocity,
                       final_position, final_velocity, reanchor_term=0.0):
-    """Estimated maximum round-off (position, velocity) with compensated (Kahan) summation.
+    """Per-step round-off budget (position, velocity) with compensated (Kahan) summation (like
+    :func:`roundoff_budget`, not a bound on the error).
 
     Beyond the paper: each step loses at most the LSB of its increment (``|v| dt``,
     ``|a| dt``; in an intermediate frame ``|u| dt <= Cr_V dt``), plus one read-out LSB of the
@@ -241,6 +253,189 @@ def compensated_bound(N, n_steps, mean_lsb_increment_position, mean_lsb_incremen
     pos = n_steps * np.asarray(mean_lsb_increment_position, dtype=np.float64) + lsb_bound(final_position, N)
     vel = n_steps * np.asarray(mean_lsb_increment_velocity, dtype=np.float64) + lsb_bound(final_velocity, N)
     return _norm(pos + reanchor_term), _norm(vel)
+
+
+#: the bound is ``BOUND_K`` standard deviations of the modelled round-off (plus the systematic terms):
+#: a Gaussian error of any dimension exceeds 3 sigma of its total spread in less than 0.3 % of runs
+BOUND_K = 3.0
+#: the values of ``roundoff_bound(scheme=...)``
+SCHEMES = ("plain", "if_analytic", "if_offset", "floor")
+#: relative roundings counted per gravity evaluation, each uniform within half an LSB: the stage position
+#: (twice: 1/r**2 doubles its relative error), r2, sqrt, two divisions, the product, and two for the frame's
+#: position added to the stage position
+GRAVITY_ROUNDINGS = 9
+#: sum of the squared 5th-order Cash-Karp weights: independent errors of the six stage derivatives reach the
+#: step's increment with this variance factor
+STAGE_WEIGHT2 = float(sum(Fraction(n, d) ** 2 for n, d in ((37, 378), (250, 621), (125, 594), (512, 1771))))
+#: variance of the roundings of the RK weighted sum of one element per step, in units of the increment's
+#: rounding variance: 4 products (their squared weights, 0.30), 3 partial sums (0.25 + 0.5 + 1), the
+#: product by dt (1), rounded up
+SUM_ROUNDINGS = 3.1
+
+
+def _var(X, N):
+    """Variance of one rounding to nearest of values of magnitude ``X``: uniform within half an LSB."""
+    return lsb_bound(X, N) ** 2 / 12.0
+
+
+def orbit_growth(r0, v0, mu, t_end, n_samples=64):
+    """Samples of a two-body orbit and its state transition matrices to the end.
+
+    ``r0, v0`` (L, D) float64 initial states (D = 2 in the orbit's plane XY, or 3), ``t_end`` the
+    time integrated. Returns ``(rs, vs, acc, phi)``: positions, velocities, accelerations at
+    ``n_samples`` mid-interval times, each (S, L, D), and ``phi`` (S, L, 2D, 2D) =
+    d(r, v)(t_end) / d(r, v)(t_s) by central differences of the float64 Kepler propagation.
+    """
+    from rfm_server.frames import kepler
+
+    r0 = np.asarray(r0, dtype=np.float64)
+    v0 = np.asarray(v0, dtype=np.float64)
+    L, D = r0.shape
+    pad = lambda a: a if D == 3 else np.concatenate([a, np.zeros(a.shape[:-1] + (3 - D,))], axis=-1)
+    ts = (np.arange(n_samples) + 0.5) / n_samples * float(t_end)
+    rs, vs = kepler.propagate(pad(r0)[None], pad(v0)[None], ts[:, None], mu)
+    acc = kepler.acceleration(rs, mu)
+    scale_r = np.linalg.norm(r0, axis=-1)[None, :, None]
+    scale_v = np.linalg.norm(v0, axis=-1)[None, :, None]
+    rem = (float(t_end) - ts)[:, None]
+    phi = np.empty((n_samples, L, 2 * D, 2 * D))
+    for k in range(2 * D):
+        h = (1e-6 * (scale_r if k < D else scale_v))[..., 0]
+        outs = []
+        for sgn in (1.0, -1.0):
+            dr = np.zeros_like(rs)
+            dv = np.zeros_like(vs)
+            if k < D:
+                dr[..., k] = sgn * h
+            else:
+                dv[..., k - D] = sgn * h
+            rf, vf = kepler.propagate(rs + dr, vs + dv, rem, mu)
+            outs.append(np.concatenate([rf[..., :D], vf[..., :D]], axis=-1))
+        phi[..., :, k] = (outs[0] - outs[1]) / (2 * h[..., None])
+    return rs[..., :D], vs[..., :D], acc[..., :D], phi
+
+
+def roundoff_bound(N, n_steps, dt, positions, velocities, accelerations, *, scheme="plain", kahan=False,
+                   crit_position=None, crit_velocity=None, jumps_position=0.0, jumps_velocity=0.0,
+                   reanchor="exact", growth=None, truncation=(0.0, 0.0), k=BOUND_K):
+    """A bound (position, velocity) on the error of a state after ``n_steps`` steps of ``dt``
+    (beyond the paper; :func:`roundoff_budget` is the paper's per-step budget).
+
+    Model. Every rounding of a step is an independent error, uniform within half an LSB of the
+    value rounded (variance ``LSB**2 / 12``); per step and element:
+
+    * the state update ``x + inc`` (LSB of the state held: the heliocentric value without a
+      frame, ``1.5 Cr_P`` / ``Cr_V`` in a frame; with Kahan summation instead two roundings of the
+      increment; none for the ``floor``'s float64 state);
+    * the weighted sum of the increment (:data:`SUM_ROUNDINGS` roundings of ``|x_dot| dt``);
+    * the derivative evaluation, per stage, weighted by :data:`STAGE_WEIGHT2`: the position
+      derivative's rounding (``|v|`` in the offset frame, ``fl(v_if + u)``, and without a frame;
+      ``2 Cr_V`` in the analytic frame) times dt, and :data:`GRAVITY_ROUNDINGS` relative roundings
+      of the acceleration times dt (for ``floor`` only the velocity's terms: its state and
+      kinematics are float64);
+    * per velocity jump, the re-anchoring of an analytic frame (eq. 28): two roundings of
+      ``1.5 Cr_P`` (``reanchor="exact"``) or of the frame position ``|r|`` (``"paper"``);
+      eq. 27 per position jump (0 for exact single-bit jumps) added linearly.
+
+    Each error is carried to the end by the orbit's state transition matrix ``growth``
+    (:func:`orbit_growth`; identity if None), the variances summed over the steps (the samples
+    standing for equal shares of them), and the bound is ``k`` standard deviations of the total
+    plus the systematic terms: the truncation estimates (sums of the magnitudes of the embedded
+    estimates, position and velocity, from a float64 integration of the same initial states:
+    computed from float32 stage derivatives they measure those derivatives' rounding, not the
+    truncation) carried by the mean growth.
+
+    Parameters
+    ----------
+    N : int or dtype
+        Mantissa bits of the float arithmetic (24 for float32).
+    n_steps, dt : int, float
+        Steps taken and their size.
+    positions, velocities, accelerations : array_like (S, ..., D)
+        The trajectory (float64) at S sample times spread evenly over the steps.
+    scheme : one of :data:`SCHEMES`
+    kahan : bool
+        Compensated summation of the state update.
+    crit_position, crit_velocity : array_like (D,) or scalar
+        Levels of the intermediate frame (schemes ``if_*``).
+    jumps_position, jumps_velocity : array_like (..., D)
+        Jumps made per element.
+    reanchor : {"exact", "paper"}
+        Re-anchoring of the analytic frame at velocity jumps.
+    growth : array_like (S, ..., 2D, 2D), optional
+        State transition matrices from each sample time to the end.
+    truncation : (array_like (...), array_like (...))
+        Truncation estimates of position and velocity.
+    k : float
+        Standard deviations of the bound (:data:`BOUND_K`).
+
+    Returns
+    -------
+    position, velocity : ndarray (...)
+    """
+    if scheme not in SCHEMES:
+        raise ValueError(f"scheme must be one of {SCHEMES}, got {scheme!r}")
+    N = _n_of(N)
+    rs = np.abs(np.asarray(positions, dtype=np.float64))
+    vs = np.abs(np.asarray(velocities, dtype=np.float64))
+    ac = np.abs(np.asarray(accelerations, dtype=np.float64))
+    S, D = rs.shape[0], rs.shape[-1]
+    u2 = 2.0 ** (-2 * N)  # unit round-off squared
+    a_norm = np.linalg.norm(ac, axis=-1, keepdims=True)
+    in_if = scheme.startswith("if_")
+    if in_if:
+        cp = np.broadcast_to(np.asarray(crit_position, dtype=np.float64), (D,))
+        cv = np.broadcast_to(np.asarray(crit_velocity, dtype=np.float64), (D,))
+    # position derivative and increment magnitudes
+    xdot = (2.0 * cv + 0.0 * vs) if scheme == "if_analytic" else vs
+    inc_x, inc_u = xdot * dt, ac * dt
+    if scheme == "floor":  # float64 state and kinematics: only the velocity's float32 terms below
+        var_x = np.zeros_like(rs)
+        var_u = np.zeros_like(vs)
+        inc_x = xdot = 0.0 * vs
+    elif kahan:
+        var_x = 2 * _var(inc_x, N)
+        var_u = 2 * _var(inc_u, N)
+    elif in_if:
+        var_x = _var(1.5 * cp + 0.0 * rs, N)
+        var_u = _var(cv + 0.0 * vs, N)
+    else:
+        var_x = _var(rs, N)
+        var_u = _var(vs, N)
+    var_x = var_x + SUM_ROUNDINGS * _var(inc_x, N) + STAGE_WEIGHT2 * dt * dt * _var(xdot, N)
+    var_u = var_u + SUM_ROUNDINGS * _var(inc_u, N) + STAGE_WEIGHT2 * (a_norm * dt) ** 2 * GRAVITY_ROUNDINGS * u2 / 3.0
+    kv = np.asarray(jumps_velocity, dtype=np.float64)
+    kp = np.asarray(jumps_position, dtype=np.float64)
+    var_jump = np.zeros_like(rs)
+    sys_x = np.zeros(rs.shape[1:])
+    if scheme == "if_analytic":
+        held = 1.5 * cp + 0.0 * rs if reanchor == "exact" else np.linalg.norm(rs, axis=-1, keepdims=True) + 0.0 * rs
+        var_jump = 2 * _var(held, N)
+        if reanchor != "exact":  # the float32 time since the anchor, |v| LSB(tau) / 2
+            tau = n_steps * dt / np.maximum(kv, 1.0)
+            var_jump = var_jump + 2 * vs ** 2 * _var(tau, N)
+        var_jump = var_jump * kv / n_steps  # per step, the jumps spread evenly
+    if in_if:
+        sys_x = update_term(np.max(rs, axis=0), cp, N) * kp
+    var_x = var_x + var_jump
+    if growth is None:
+        eye = np.eye(2 * D)
+        phi = np.broadcast_to(eye, rs.shape[:-1] + (2 * D, 2 * D))
+    else:
+        phi = np.asarray(growth, dtype=np.float64)
+    col2 = phi ** 2  # (S, ..., 2D, 2D): row i (final), column j (injected)
+    w = n_steps / S
+    var_in = np.concatenate([var_x, var_u], axis=-1)[..., None, :]  # (S, ..., 1, 2D)
+    tot = w * np.sum(col2 * var_in, axis=0)  # (..., 2D, 2D) summed over samples
+    var_pos = np.sum(tot[..., :D, :], axis=(-2, -1))
+    var_vel = np.sum(tot[..., D:, :], axis=(-2, -1))
+    g = np.mean(np.linalg.norm(phi.reshape(phi.shape[:-2] + (2, D, 2, D)), axis=(-3, -1)), axis=0)  # (..., 2, 2)
+    tp = np.asarray(truncation[0], dtype=np.float64)
+    tv = np.asarray(truncation[1], dtype=np.float64)
+    sysx = np.linalg.norm(np.broadcast_to(sys_x, rs.shape[1:]), axis=-1)
+    pos = k * np.sqrt(var_pos) + g[..., 0, 0] * (tp + sysx) + g[..., 0, 1] * tv
+    vel = k * np.sqrt(var_vel) + g[..., 1, 0] * (tp + sysx) + g[..., 1, 1] * tv
+    return pos, vel
 
 
 # --------------------------------------------------------------------------------------
