@@ -297,15 +297,19 @@ class Presence:
 
     A client's liveliness token also disappears for everybody when the router between them
     restarts (the RFM server is often that router): a ``gone`` is only believed if a server is
-    still up ``grace_s`` later. Silence (no state for ``stale_after_s``) counts only once a
-    server has been up for ``stale_after_s`` (states held up by an outage are still arriving).
+    still up ``grace_s`` later. After an outage every client reconnects on its own schedule
+    (zenoh retries with a growing period, up to 4 s by default) and then sends what it
+    published meanwhile: for ``reconnect_s`` after a server is back, neither a missing token
+    nor silence makes a vehicle stale. Silence means no state for ``stale_after_s``.
     """
 
-    def __init__(self, feed: StateFeed, stale_after_s: float, grace_s: float = 1.0) -> None:
+    def __init__(self, feed: StateFeed, stale_after_s: float, grace_s: float = 1.0, reconnect_s: float = 8.0) -> None:
         self.feed = feed
         self.stale_after_s = stale_after_s
         self.grace_s = grace_s
+        self.reconnect_s = reconnect_s
         self._gone: dict[str, float] = {}
+        self._t0 = time.monotonic()
 
     def gone(self, client_id: str) -> None:
         self._gone[client_id] = time.monotonic()
@@ -318,13 +322,18 @@ class Presence:
         now = time.monotonic()
         if not self.feed.server_up:
             return None  # server unavailable: not a statement about the vehicle
+        back = self.feed.server_since
+        # a server that came back (not the first one seen) leaves every client time to reconnect
+        settling = back > self._t0 + 0.5 and now - back < self.reconnect_s
         t_gone = self._gone.get(client_id or "")
         if t_gone is not None and now - t_gone >= self.grace_s:
-            if self.feed.server_since > t_gone:  # the server went and came back meanwhile: an outage
-                self._gone.pop(client_id or "", None)
-            else:
+            if t_gone >= back:
                 return "its client left"
-        if now - max(last_wall, self.feed.server_since) > self.stale_after_s:
+            if not settling:
+                return "its client left and did not come back after the server did"
+        if settling:
+            return None
+        if now - last_wall > self.stale_after_s:
             return f"no state for {now - last_wall:.1f} s"
         return None
 
