@@ -88,30 +88,46 @@ class AircraftTruth:
 
 
 def roundoff_bounds(msg: dict[str, Any], track: "VehicleTrack | None" = None) -> tuple[float | None, float | None]:
-    """Estimated maximum round-off (position, velocity) of a vehicle's state, in its units:
-    :func:`rfm_server.precision.roundoff.roundoff_bound` on what the messages say.
+    """Bound (position, velocity) on the round-off of a vehicle's state, in its units: the study's
+    bound, :func:`rfm_server.precision.roundoff.roundoff_bound`, on what the messages say.
 
-    With an intermediate frame: its levels and jump counts from the ``intermediate`` block, the
-    frame parameter's magnitude (eq. 27) taken as the largest element of the ``initial`` state
-    (the orbit's scale) and the re-anchoring rounding absorbed by the vehicle's IF-relative
-    position (the vehicles re-anchor exactly). Without: the mean LSB of the published elements
-    seen so far (``track``); None when none was seen.
+    A two-body vehicle (``initial`` with ``mu``): its orbit is the float64 Kepler propagation of
+    the ``initial`` state, sampled over the ``step * dt`` integrated, with its state transition
+    matrices (:func:`~rfm_server.precision.roundoff.orbit_growth`); with an intermediate frame
+    the levels and jump counts of the ``intermediate`` block (an analytic frame re-anchored
+    exactly, as the vehicles integrate: the study's ``f32_if_x64``); the truncation term is the
+    message's embedded estimate (from float32 stage derivatives it also counts their rounding:
+    looser, still a bound). A vehicle of another model (no ``mu``): the published elements seen
+    so far (``track``) as the state's magnitudes, no growth (None when none was seen).
     """
     N = roundoff.mantissa_bits(msg.get("dtype", "float32"))
     steps = int(msg.get("step", 0))
+    dt = msg.get("dt")
+    ini = msg.get("initial") or {}
+    trunc = msg.get("truncation") or [0.0, 0.0]
     im = msg.get("intermediate")
-    if im is not None:
-        initial = msg.get("initial") or msg
-        pos, vel = roundoff.roundoff_bound(
-            N, steps, crit_position=im["critical_position"], crit_velocity=im["critical_velocity"],
-            jumps_position=im["jumps_position"], jumps_velocity=im["jumps_velocity"],
-            frame_position=np.max(np.abs(initial["position"])), frame_velocity=np.max(np.abs(initial["velocity"])))
-        return float(pos), float(vel)
-    if track is None or track.lsb_samples == 0:
+    if steps <= 0 or dt is None:
         return None, None
-    pos, vel = roundoff.roundoff_bound(N, steps, mean_lsb_position=track.lsb_pos_sum / track.lsb_samples,
-                                       mean_lsb_velocity=track.lsb_vel_sum / track.lsb_samples)
-    return float(pos), float(vel)
+    if "mu" in ini and "model" not in msg:
+        r0 = np.asarray(ini["position"], dtype=np.float64).reshape(1, -1)
+        v0 = np.asarray(ini["velocity"], dtype=np.float64).reshape(1, -1)
+        rs, vs, acc, phi = roundoff.orbit_growth(r0, v0, float(ini["mu"]), steps * float(dt), n_samples=32)
+    else:
+        if track is None or track.lsb_samples == 0:
+            return None, None
+        # magnitudes whose LSB is the mean LSB seen (2**(e - N + 1) is the LSB of 2**e)
+        rs = (track.lsb_pos_sum / track.lsb_samples * 2.0 ** (N - 1))[None, None]
+        vs = (track.lsb_vel_sum / track.lsb_samples * 2.0 ** (N - 1))[None, None]
+        acc, phi = np.zeros_like(vs), None
+    kw: dict[str, Any] = {}
+    if im is not None:
+        kw = dict(scheme="if_analytic", reanchor="exact", crit_position=im["critical_position"],
+                  crit_velocity=im["critical_velocity"],
+                  jumps_position=np.asarray(im["jumps_position"], dtype=float)[None],
+                  jumps_velocity=np.asarray(im["jumps_velocity"], dtype=float)[None])
+    pos, vel = roundoff.roundoff_bound(N, steps, float(dt), rs, vs, acc, growth=phi,
+                                       truncation=(float(trunc[0]), float(trunc[1])), **kw)
+    return float(pos[0]), float(vel[0])
 
 
 @dataclass
