@@ -235,3 +235,27 @@ def test_vehicle_whose_updates_are_all_refused_exits_1(shared_server, monkeypatc
     assert rc == 1, err
     line = [ln for ln in err.splitlines() if ln.startswith("rfm vehicle:")][-1]
     assert "op-refused: all" in line and "updates were refused" in line and "NotOwnerError" in line
+
+
+@pytest.mark.slow
+def test_display_serve_checks_its_viewer_started(shared_server, tmp_path):
+    """``--serve`` on free ports: the URL is printed only once the viewer says it serves, its
+    ports are then bound, and its output is in ``--viewer-log`` (not thrown away)."""
+    from clients.programs.display import port_taken
+
+    grpc, web = free_port(), free_port()
+    log = tmp_path / "viewer.log"
+    p = Child("display", [*CLI, "display", "--endpoint", shared_server.endpoint, "--serve", "--grpc-port", str(grpc),
+                          "--web-port", str(web), "--viewer-log", str(log), "--save", str(tmp_path / "d.rrd")],
+              tmp_path / "display.log")
+    try:
+        line = p.wait_line("[display] web viewer:", 40)
+        assert f"http://127.0.0.1:{web}/" in line and str(log) in line
+        assert port_taken(grpc) and port_taken(web)
+        p.wait_line("[display] ready", 30)
+        p.send_signal(signal.SIGINT)
+        rc = p.wait(40)
+    finally:
+        p.stop(signal.SIGINT, 20.0)
+    assert rc == 130, p.text()
+    assert "Hosting a web-viewer" in log.read_text()
