@@ -7,11 +7,14 @@ own; the ones that need a server of their own say so with ``server``.
 from __future__ import annotations
 
 import inspect
+import time
 
 import numpy as np
 import pytest
 
 from clients import FrameLookup, MirrorFirst, RfmClient, TransformResult, TreeListener, connect
+from clients.feed import StateFrames
+from clients.processes import free_port
 from rfm_server.frames import errors
 from rfm_server.frames.motion import FixedMotion, UniformMotion
 from rfm_server.service import load_frames_file
@@ -377,3 +380,107 @@ def test_a_server_that_does_not_answer_is_a_request_timeout(shared_server, sessi
     finally:
         held.clear()
         q.undeclare()
+
+
+class _Feed:
+    """What Presence and HeldStates read of a StateFeed."""
+
+    def __init__(self) -> None:
+        self.server_up, self.server_since = True, 0.0
+
+
+class _Mirror:
+    """A mirror holding a FrameTree; ``wait_for`` checks its predicate once (no waiting)."""
+
+    def __init__(self, tree) -> None:
+        self.tree = tree
+
+    def wait_for(self, predicate, timeout_s=0.0):
+        return bool(predicate(self.tree))
+
+
+def test_held_states_keep_order_until_the_mirror_reaches_their_frame():
+    """No server: a state whose intermediate frame jumped beyond the mirror is held, and so is
+    every later state of that vehicle (even those the mirror could answer); the moment the
+    mirror reaches the jump, all go out in arrival order. Another vehicle is not held up."""
+    from clients.feed import HeldStates
+    from rfm_server.frames.motion import IntermediateMotion
+    from rfm_server.frames.tree import FrameTree
+
+    tree = FrameTree("sun", "DU", "TU")
+    tree.add("v/nav", "sun", FixedMotion([1.0, 0.0, 0.0]))
+    tree.add("w/nav", "sun", FixedMotion([2.0, 0.0, 0.0]))
+    tree.add("v/if0", "v/nav", IntermediateMotion([0.0], [[0.0] * 3], [[0.5, 0.0, 0.0]], [[0.0] * 3],
+                                                  jumps_position=[1, 0, 0]))
+    feed = _Feed()
+    feed.server_up = False
+    frames = StateFrames(_Mirror(tree), server=None)
+    held = HeldStates(frames, lambda: feed.server_up)
+    done: list[tuple[str, int]] = []
+
+    def compute(msg, lookup):
+        assert lookup is frames.local
+        done.append((msg["vehicle"], msg["seq"]))
+
+    def state(vehicle, seq, jumps=None):
+        if jumps is None:
+            return {"vehicle": vehicle, "seq": seq, "frame": f"{vehicle}/nav"}
+        return {"vehicle": vehicle, "seq": seq, "frame": "v/if0",
+                "intermediate": {"name": "v/if0", "jumps_position": jumps, "jumps_velocity": [0, 0, 0]}}
+
+    held.submit(state("v", 0, [1, 0, 0]), compute)
+    held.submit(state("v", 1, [2, 0, 0]), compute)  # the jump the mirror has not heard of
+    held.submit(state("v", 2, [1, 0, 0]), compute)  # answerable, but after a held one
+    held.submit(state("w", 0), compute)
+    assert done == [("v", 0), ("w", 0)] and len(held) == 2
+    assert held.retry() == 0 and len(held) == 2
+    tree.frame("v/if0").motion.jumps_position[:] = [2, 0, 0]  # the replayed jump report arrived
+    assert held.retry() == 2 and len(held) == 0
+    assert done == [("v", 0), ("w", 0), ("v", 1), ("v", 2)] and held.ever_held == 2
+
+
+def test_presence_tells_an_outage_from_a_vehicle_that_left(monkeypatch):
+    import clients.feed as feed_mod
+
+    now = [100.0]
+    monkeypatch.setattr(feed_mod.time, "monotonic", lambda: now[0])
+    feed = _Feed()
+    feed.server_since = 99.9  # the first server, seen at start
+    pr = feed_mod.Presence(feed, stale_after_s=2.0, grace_s=1.0, reconnect_s=8.0)
+    # a vehicle that leaves while the server is up: stale once the grace has passed
+    pr.gone("a")
+    assert pr.verdict("a", last_wall=100.0) is None
+    now[0] = 101.5
+    assert pr.verdict("a", last_wall=100.0) == "its client left"
+    # an outage: every token goes with the router; nothing is stale while the server is away
+    pr.alive("a")
+    pr.gone("a"), pr.gone("b")
+    feed.server_up = False
+    now[0] = 112.0
+    assert pr.verdict("a", 101.5) is None and pr.verdict("b", 101.5) is None
+    # the server is back: clients have reconnect_s to come back and send what they published
+    feed.server_up, feed.server_since = True, 112.0
+    pr.alive("a")
+    now[0] = 115.0
+    assert pr.verdict("a", 101.5) is None and pr.verdict("b", 101.5) is None
+    now[0] = 120.5
+    assert pr.verdict("a", 120.0) is None  # back and publishing
+    assert pr.verdict("b", 101.5) == "its client left and did not come back after the server did"
+    assert pr.verdict("a", 117.0).startswith("no state for")  # back, then silent
+
+
+def test_connect_checks_the_locator_and_its_wait_is_interruptible():
+    import threading
+
+    from clients.client import Interrupted
+
+    with pytest.raises(errors.InvalidMessageError, match="not a zenoh locator"):
+        connect("127.0.0.1:7447", wait_s=0)
+    stop = threading.Event()
+    told: list[str] = []
+    threading.Timer(0.3, stop.set).start()
+    t0 = time.monotonic()
+    with pytest.raises(Interrupted):
+        connect(f"tcp/127.0.0.1:{free_port()}", wait_s=30, stop=stop, announce=told.append)
+    assert time.monotonic() - t0 < 5
+    assert told and "waiting up to 30 s for a zenoh router" in told[0]
