@@ -128,6 +128,9 @@ class ServiceConfig:
 
 
 DEFAULT_LISTEN = [DEFAULT_ENDPOINT]
+#: an update arriving this long after the last one was handled, with none queued, is applied at
+#: once on zenoh's thread (low latency at low rates); otherwise it is queued for the worker
+INLINE_IDLE_S = 0.001
 
 
 _DEG = math.pi / 180.0
@@ -249,6 +252,8 @@ class RfmService:
         self._uq_bytes = 0
         self._uq_cond = threading.Condition()
         self._uq_stop = False
+        self._busy = False  # an update being applied (by the worker, or inline)
+        self._idle_since = 0.0  # when the last one was done (time.monotonic)
         self._overflow: dict[str, int] = {}  # client id -> updates refused for a full queue, not yet told
         self._flow: dict[str, list[int]] = {}  # client id -> [applied, refused, handled since the last ack]
         self._ack_pubs: dict[str, Any] = {}
@@ -524,6 +529,27 @@ class RfmService:
         raw = sample.payload.to_bytes()
         key = str(sample.key_expr)
         with self._uq_cond:
+            # a quiet moment (nothing queued or being applied, the tree free): applied at once,
+            # without the worker's wake-up; zenoh's thread never waits for the state lock
+            inline = (not self._uq and not self._busy and not self._overflow and not self._uq_stop
+                      and time.monotonic() - self._idle_since >= INLINE_IDLE_S
+                      and self.state.lock.acquire(blocking=False))
+            if inline:
+                self._busy = True
+        if inline:
+            try:
+                self._apply_batch([(key, raw)], {})
+            except Exception as exc:  # noqa: BLE001 -- zenoh's thread must survive anything
+                log("internal_error", logging.ERROR, request="update", error=repr(exc))
+            finally:
+                self.state.lock.release()
+                with self._uq_cond:
+                    self._busy = False
+                    self._idle_since = time.monotonic()
+                    if self._uq or self._overflow:
+                        self._uq_cond.notify()
+            return
+        with self._uq_cond:
             if len(self._uq) < self.cfg.update_queue and self._uq_bytes + len(raw) <= self.cfg.update_queue_bytes:
                 self._uq.append((key, raw))
                 self._uq_bytes += len(raw)
@@ -545,10 +571,11 @@ class RfmService:
         batch_max = max(1, self.cfg.update_batch)
         while True:
             with self._uq_cond:
-                while not self._uq and not self._overflow and not self._uq_stop:
+                while self._busy or (not self._uq and not self._overflow and not self._uq_stop):
                     self._uq_cond.wait()
                 if not self._uq and not self._overflow and self._uq_stop:
                     return
+                self._busy = True
                 n = min(len(self._uq), batch_max)
                 batch = [self._uq.popleft() for _ in range(n)]
                 self._uq_bytes -= sum(len(raw) for _, raw in batch)
@@ -557,6 +584,10 @@ class RfmService:
                 self._apply_batch(batch, overflow)
             except Exception as exc:  # noqa: BLE001 -- the worker must survive anything
                 log("internal_error", logging.ERROR, request="update", error=repr(exc))
+            finally:
+                with self._uq_cond:
+                    self._busy = False
+                    self._idle_since = time.monotonic()
 
     def _apply_batch(self, batch: list[tuple[str, bytes]], overflow: dict[str, int]) -> None:
         results: list[Result] = []

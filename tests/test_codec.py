@@ -210,7 +210,9 @@ def test_compiled_validator_agrees_on_arbitrary_values(name, msg):
 def test_fast_path_is_installed_for_the_shipped_schemas():
     # a schema change (other than annotations) disables it until _FAST_FINGERPRINT is updated
     # with the fast path's checks reviewed against the new schema
-    assert sorted(SCHEMAS.fast) == sorted(SCHEMAS.fast_valid) == ["transform_reply", "transform_request"]
+    assert sorted(SCHEMAS.fast_valid) == ["transform_reply", "transform_request"]
+    # the sample messages' fast decoders (tests/test_flow.py checks them against the general path)
+    assert sorted(SCHEMAS.fast) == ["frame_definition", "frame_update", "transform_reply", "transform_request"]
 
 
 _REPLY_ARR = {"dtype": "<f8", "shape": [1, 6], "data": b"\0" * 48}

@@ -157,6 +157,59 @@ def test_a_server_that_never_acknowledges_turns_the_window_off(service, monkeypa
     assert rfm.unflushed is None
 
 
+# ------------------------------------------------------------------ the sample messages' fast decoders
+_A3 = {"dtype": "<f8", "shape": [1, 3], "data": bytes(24)}
+_T1 = {"dtype": "<f8", "shape": [1], "data": bytes(8)}
+_TEMPLATES = {
+    "frame_update": {"v": 1, "name": "probe/cam", "client_id": "c-1", "seq": 3,
+                     "samples": {"t": _T1, "position": _A3, "velocity": _A3, "orientation": None}},
+    "frame_definition": {"v": 1, "event": "updated", "name": "probe", "seq": 7, "server_id": "s1",
+                         "topology_version": 2, "stale": False, "samples": {"t": _T1, "position": _A3}},
+}
+_VALUES = [None, 1, 1.0, True, 0, -1, 2.5, float("nan"), float("inf"), "x", "a b", "c-1", [], [1.0], [[1.0, 2.0, 3.0]],
+           {}, _A3, _T1, {"dtype": "<f4", "shape": [1, 3], "data": bytes(12)},
+           {"dtype": "<f8", "shape": [1, 3], "data": bytes(16)}, {"dtype": "<i4", "shape": [1], "data": bytes(4)},
+           {"dtype": "<f8", "shape": [1], "data": b"\x00" * 7 + b"\x7f" + b""},
+           {"dtype": "<f8", "shape": [1], "data": bytes.fromhex("000000000000f87f")},  # NaN
+           {"dtype": "<f8", "shape": [1.0], "data": bytes(8)}, {"dtype": "<f8", "shape": [True], "data": bytes(8)},
+           {"event": "updated"}, "updated", "snapshot", "bogus", {"kind": "fixed", "position": [0.0, 0.0, 0.0]}]
+
+
+def _outcome(schema_set, name, raw):
+    try:
+        out = codec.decode(raw, name, schema_set=schema_set)
+    except errors.FrameError as exc:
+        return ("error", type(exc).__name__, exc.field, str(exc))
+    return ("ok", repr(codec.to_wire(out)))
+
+
+def test_fast_sample_decoders_agree_with_the_general_path():
+    """frame_update and frame_definition (the messages of every sample) take a fast decoder;
+    on valid and damaged variants it gives the general path's result or error, exactly."""
+    import copy
+    import random
+
+    fast, general = codec.schemas(), codec.SchemaSet()
+    general.fast.clear()
+    assert "frame_update" in fast.fast and "frame_definition" in fast.fast
+    rng = random.Random(10)
+    for i in range(1500):
+        name = rng.choice(sorted(_TEMPLATES))
+        msg = copy.deepcopy(_TEMPLATES[name])
+        for _ in range(rng.randint(0, 3)):
+            holder = msg["samples"] if rng.random() < 0.4 and isinstance(msg.get("samples"), dict) else msg
+            key = rng.choice(sorted(holder) + ["extra", "seq", "motion", "angular_velocity", "frame"])
+            if rng.random() < 0.25:
+                holder.pop(key, None)
+            else:
+                holder[key] = copy.deepcopy(rng.choice(_VALUES))
+        try:
+            raw = codec.encode(msg)
+        except (TypeError, ValueError):
+            continue
+        assert _outcome(fast, name, raw) == _outcome(general, name, raw), (i, name, msg)
+
+
 @pytest.mark.slow
 def test_flood_8_publishers_30s_2_queriers(tmp_path):
     """docs/reliability.md's flood figures: 0 silent losses, 0 link resets, bounded memory."""

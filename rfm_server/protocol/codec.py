@@ -825,8 +825,10 @@ def _best(errs: list[Any]) -> Any:
 #: the schema keys whose meaning the fast path hard-codes (annotations are left out)
 _FAST_SCHEMA_PARTS = (("transform_request", None), ("transform_reply", None),
                       ("common", "version"), ("common", "frame_name"), ("common", "time"),
-                      ("common", "ndarray"))
-_FAST_FINGERPRINT = "fe8563009b25937898a1ebd5acea745cfa98fb1b1aa6569966d34e4808b40e18"
+                      ("common", "ndarray"),
+                      ("frame_update", None), ("frame_definition", None), ("common", "client_id"),
+                      ("common", "series"))
+_FAST_FINGERPRINT = "5af980a8c065a8c8907d9b357a3c395117aba93f8307571a56faf266dee2208b"
 
 
 def _strip_annotations(x: Any) -> Any:
@@ -1011,14 +1013,112 @@ def _fast_transform_reply(m: Any, limits: Limits) -> Any:
     return m
 
 
+# owners' sample updates and the server's ``updated`` events: the messages of every sample, so
+# the publish-to-monitor path (docs/BENCHMARKS.md, "Publish-to-monitor latency"). Only their
+# common form takes the fast path: samples as array maps (or null for the optional ones), no
+# ``motion`` / ``frame`` / ``owner`` / ``global_frame``; anything else goes the general way.
+_SAMPLE_KEYS = frozenset(("t", "position", "velocity", "orientation", "angular_velocity"))
+_SAMPLE_REQUIRED = frozenset(("t", "position"))
+_UPD_REQUIRED = frozenset(("v", "name", "client_id", "samples"))
+_UPD_ALLOWED = _UPD_REQUIRED | {"seq"}
+_EV_REQUIRED = frozenset(("v", "event", "name", "seq", "server_id"))
+_EV_ALLOWED = _EV_REQUIRED | {"topology_version", "stale", "samples"}
+_EV_KINDS = frozenset(("snapshot", "defined", "redefined", "updated", "removed", "stale", "fresh"))
+
+
+def _is_version(v: Any) -> bool:
+    return (type(v) is int or type(v) is float) and v == 1
+
+
+def _valid_samples(s: Any) -> bool:
+    if type(s) is not dict:
+        return False
+    keys = s.keys()
+    if not (_SAMPLE_REQUIRED <= keys and keys <= _SAMPLE_KEYS):
+        return False
+    for k, a in s.items():
+        if a is None:
+            if k in _SAMPLE_REQUIRED:
+                return False
+        elif not _is_ndarray(a):
+            return False
+    return True
+
+
+def _valid_frame_update(m: Any) -> bool:
+    if type(m) is not dict:
+        return False
+    keys = m.keys()
+    if not (_UPD_REQUIRED <= keys and keys <= _UPD_ALLOWED):
+        return False
+    if "seq" in m:
+        q = m["seq"]
+        if not _is_json_int(q) or q < 0:
+            return False
+    return (_is_version(m["v"]) and _is_frame_name(m["name"]) and is_client_id(m["client_id"])
+            and _valid_samples(m["samples"]))
+
+
+def _valid_frame_event(m: Any) -> bool:
+    if type(m) is not dict:
+        return False
+    keys = m.keys()
+    if not (_EV_REQUIRED <= keys and keys <= _EV_ALLOWED):
+        return False
+    q, e = m["seq"], m["event"]
+    if not _is_json_int(q) or q < 0 or type(e) is not str or e not in _EV_KINDS:
+        return False
+    if "topology_version" in m:
+        tv = m["topology_version"]
+        if not _is_json_int(tv) or tv < 0:
+            return False
+    if "stale" in m and type(m["stale"]) is not bool:
+        return False
+    if "samples" in m and not _valid_samples(m["samples"]):
+        return False
+    return _is_version(m["v"]) and _is_frame_name(m["name"]) and type(m["server_id"]) is str
+
+
+def _fast_samples(m: dict[str, Any], limits: Limits) -> Any:
+    """Convert the (valid) sample arrays of ``m``; None where the general path would refuse."""
+    s = m.get("samples")
+    if s is None:
+        return m
+    arrays = []
+    for k, a in s.items():
+        if a is not None:
+            arr = _fast_array(a, limits)
+            if arr is None:
+                return None
+            arrays.append((k, arr))
+    for v in m.values():
+        if type(v) is float and not math.isfinite(v):
+            return None
+    for k, arr in arrays:
+        s[k] = arr
+    return m
+
+
+def _fast_frame_update(m: Any, limits: Limits) -> Any:
+    return _fast_samples(m, limits) if _valid_frame_update(m) else None
+
+
+def _fast_frame_event(m: Any, limits: Limits) -> Any:
+    return _fast_samples(m, limits) if _valid_frame_event(m) else None
+
+
 _FAST_DECODERS: dict[str, Callable[[Any, Limits], Any]] = {
     "transform_request": _fast_transform_request,
     "transform_reply": _fast_transform_reply,
+    "frame_update": _fast_frame_update,
+    "frame_definition": _fast_frame_event,
 }
 _FAST_VALID: dict[str, Callable[[Any], bool]] = {
     "transform_request": _valid_transform_request,
     "transform_reply": _valid_transform_reply,
 }
+# (the sample messages' validators above are partial -- False also for valid messages outside
+# the common form -- so they are not exact validators, only the fast decoders' gate)
 
 
 # --------------------------------------------------------------------------------------------

@@ -1,0 +1,258 @@
+"""Publish-to-monitor latency: RFM beside bare zenoh pub/sub on the same route, in one command.
+
+    python bench/bench_latency.py [--samples 2000] [--runs 3] [--period-ms 2] [--json out.json]
+
+Route and processes (all on 127.0.0.1, free ports, every process ended here):
+
+    owner process  --update-->  rfm-server process  --frame event-->  monitor process
+    (RfmClient.update)          (applies, re-publishes)                (TreeListener sees it)
+
+    owner process  --put------>  relay process       --put--------->  monitor process
+    (bare session)              (bare zenoh peer: subscribes,          (bare subscriber
+                                 re-publishes the bytes)                callback)
+
+The owner and monitor processes hold both routes (an RfmClient and a bare zenoh session each,
+client mode, connected to the server or to the relay, which are peers listening like the server
+does); samples alternate between the routes at a fixed period, so both see the same load. The
+bare payload has the RFM update's size. Latency is the monitor's arrival time minus the owner's
+send time, both CLOCK_MONOTONIC (one clock for every process on a machine). RFM's arrival is
+when ``TreeListener.wait_for`` sees the sample in the mirror (what a monitor thread can use);
+bare zenoh's is the subscriber callback. The first 10 % of each run are a warm-up, dropped.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import os
+import platform
+import sys
+import tempfile
+import threading
+import time
+from pathlib import Path
+
+import numpy as np
+
+REPO = Path(__file__).resolve().parent.parent
+if str(REPO) not in sys.path:
+    sys.path.insert(0, str(REPO))
+
+from clients.processes import Child, child_env, free_port, start_server  # noqa: E402
+
+NAME = "latprobe"
+
+
+def _zconf(port: int, listen: bool):
+    import zenoh
+
+    c = zenoh.Config()
+    c.insert_json5("mode", '"peer"' if listen else '"client"')
+    c.insert_json5("scouting/multicast/enabled", "false")
+    key = "listen/endpoints" if listen else "connect/endpoints"
+    c.insert_json5(key, json.dumps([f"tcp/127.0.0.1:{port}"]))
+    return c
+
+
+def run_relay(port: int) -> None:
+    """Bare zenoh peer standing where the server stands: every sample on bench/lat/in is put again
+    on bench/lat/out (reliable, blocking congestion control, as the server's events)."""
+    import zenoh
+
+    with zenoh.open(_zconf(port, listen=True)) as s:
+        pub = s.declare_publisher("bench/lat/out", congestion_control=zenoh.CongestionControl.BLOCK,
+                                  reliability=zenoh.Reliability.RELIABLE)
+        sub = s.declare_subscriber("bench/lat/in", lambda sample: pub.put(sample.payload.to_bytes()))
+        print(json.dumps({"ready": "relay"}), flush=True)
+        sys.stdin.readline()
+        sub.undeclare()
+        pub.undeclare()
+
+
+def run_owner(endpoint: str, relay_port: int, samples: int, period_s: float) -> None:
+    import zenoh
+
+    from clients.client import connect
+    from rfm_server.protocol import codec
+
+    with connect(endpoint, wait_s=20.0) as rfm, zenoh.open(_zconf(relay_port, listen=False)) as bare:
+        rfm.define(NAME, "ssb", {"kind": "sampled", "t": [0.0], "position": [[0.0, 0.0, 0.0]], "max_samples": 1000})
+        pub = bare.declare_publisher("bench/lat/in", congestion_control=zenoh.CongestionControl.BLOCK,
+                                     reliability=zenoh.Reliability.RELIABLE)
+        size = len(codec.encode({"v": 1, "name": NAME, "client_id": rfm.client_id, "seq": 1,
+                                 "samples": {"t": np.array([1.0]), "position": np.zeros((1, 3))}}))
+        print(json.dumps({"ready": "owner", "payload_bytes": size}), flush=True)
+        sys.stdin.readline()
+        pos = np.zeros((1, 3))
+        sent_rfm, sent_bare = [], []
+        pad = bytes(max(size - 8, 0))
+        next_t = time.monotonic()
+        for k in range(1, samples + 1):
+            for route in ("rfm", "bare") if k % 2 else ("bare", "rfm"):  # neither always goes first
+                next_t += period_s / 2
+                delay = next_t - time.monotonic()
+                if delay > 0:
+                    time.sleep(delay)  # the send rate, not a wait for the network
+                t0 = time.monotonic()
+                if route == "rfm":
+                    rfm.update(NAME, float(k), pos)
+                    sent_rfm.append(t0)
+                else:
+                    pub.put(k.to_bytes(8, "little") + pad)
+                    sent_bare.append(t0)
+        rfm.flush(10.0)
+        pub.undeclare()
+        print(json.dumps({"rfm": sent_rfm, "bare": sent_bare}), flush=True)
+
+
+def run_monitor(endpoint: str, relay_port: int, samples: int) -> None:
+    import zenoh
+
+    from clients.client import connect
+
+    seen_bare = [0.0] * (samples + 1)
+    bare_done = threading.Event()
+
+    def on_bare(sample):
+        now = time.monotonic()
+        k = int.from_bytes(sample.payload.to_bytes()[:8], "little")
+        if 0 < k <= samples:
+            seen_bare[k] = now
+            if k == samples:
+                bare_done.set()
+
+    with connect(endpoint, wait_s=20.0) as rfm, zenoh.open(_zconf(relay_port, listen=False)) as bare, \
+            rfm.listener() as lst:
+        sub = bare.declare_subscriber("bench/lat/out", on_bare)
+        # the breakdown: when the server's event reaches this process (before the mirror's work)
+        event_at: list[float] = []
+        evsub = rfm.session.declare_subscriber(f"{rfm.prefix}/frames/{NAME}", lambda s: event_at.append(time.monotonic()))
+        # ... and when the owner's update itself reaches this process through the server's zenoh
+        # routing (no RFM work: zenoh alone on the RFM route)
+        raw_at: list[float] = []
+        rawsub = rfm.session.declare_subscriber(f"{rfm.prefix}/update/{NAME}", lambda s: raw_at.append(time.monotonic()))
+        if not lst.wait_for(lambda tree: NAME in tree, 20.0):
+            raise SystemExit("the probe frame never reached the mirror")
+        print(json.dumps({"ready": "monitor"}), flush=True)
+        seen_rfm = [0.0] * (samples + 1)
+        k = 1
+        box = [0.0]
+
+        def last(tree):
+            box[0] = tree.frame(NAME).motion.window[1]
+            return box[0] >= k
+
+        while k <= samples:
+            if not lst.wait_for(last, 20.0):
+                break
+            now = time.monotonic()
+            top = int(box[0])
+            for j in range(k, min(top, samples) + 1):
+                seen_rfm[j] = now
+            k = top + 1
+        bare_done.wait(20.0)
+        sub.undeclare()
+        evsub.undeclare()
+        rawsub.undeclare()
+        event_at = (event_at + [0.0] * samples)[:samples]
+        raw_at = (raw_at + [0.0] * samples)[:samples]
+        print(json.dumps({"rfm": seen_rfm[1:], "bare": seen_bare[1:], "rfm_event": event_at, "rfm_route_raw": raw_at}),
+              flush=True)
+
+
+def _pct(xs: list[float]) -> dict[str, float]:
+    a = np.asarray(xs) * 1e6
+    return {"p50_us": round(float(np.percentile(a, 50)), 1), "p99_us": round(float(np.percentile(a, 99)), 1),
+            "max_us": round(float(a.max()), 1), "n": int(a.size)}
+
+
+def one_run(samples: int, period_s: float, logs: Path) -> dict:
+    env = child_env()
+    srv = start_server(log_path=logs / "server.log")
+    relay_port = free_port()
+    me = [sys.executable, str(Path(__file__).resolve())]
+    kids: list[Child] = []
+    try:
+        relay = Child("relay", me + ["--relay", str(relay_port)], logs / "relay.log", env=env, stdin=True,
+                      split_stderr=True)
+        kids.append(relay)
+        relay.wait_line('"ready"', 20.0)
+        owner = Child("owner", me + ["--owner", srv.endpoint, str(relay_port), str(samples), str(period_s)],
+                      logs / "owner.log", env=env, stdin=True, split_stderr=True)
+        kids.append(owner)
+        ready = json.loads(owner.wait_line('"ready"', 30.0))
+        owner.read_line(5.0)
+        monitor = Child("monitor", me + ["--monitor", srv.endpoint, str(relay_port), str(samples)],
+                        logs / "monitor.log", env=env, stdin=True, split_stderr=True)
+        kids.append(monitor)
+        monitor.wait_line('"ready"', 30.0)
+        monitor.read_line(5.0)
+        owner.send("go")
+        timeout = samples * period_s + 60.0
+        sent = json.loads(owner.read_line(timeout))
+        seen = json.loads(monitor.read_line(60.0))
+        relay.send("end")
+        for k in kids:
+            k.wait(20.0)
+    finally:
+        for k in kids:
+            k.stop()
+        srv.terminate()
+    warm = samples // 10
+    out = {"payload_bytes": ready["payload_bytes"]}
+    sent["rfm_event"] = sent["rfm_route_raw"] = sent["rfm"]
+    for route in ("rfm", "bare", "rfm_event", "rfm_route_raw"):
+        lat = [b - a for a, b in zip(sent[route][warm:], seen[route][warm:]) if b > 0]
+        out[route] = _pct(lat)
+        out[route]["missing"] = sum(1 for b in seen[route] if b == 0)
+    out["p50_ratio"] = round(out["rfm"]["p50_us"] / out["bare"]["p50_us"], 2)
+    return out
+
+
+def main() -> int:
+    ap = argparse.ArgumentParser(description="publish-to-monitor latency, RFM vs bare zenoh")
+    ap.add_argument("--samples", type=int, default=2000, help="samples per route per run")
+    ap.add_argument("--runs", type=int, default=3)
+    ap.add_argument("--period-ms", type=float, default=2.0, help="time between two samples of one route")
+    ap.add_argument("--json", type=Path, default=None)
+    ap.add_argument("--relay", type=int, default=None, help=argparse.SUPPRESS)
+    ap.add_argument("--owner", nargs=4, default=None, help=argparse.SUPPRESS)
+    ap.add_argument("--monitor", nargs=3, default=None, help=argparse.SUPPRESS)
+    a = ap.parse_args()
+    if a.relay is not None:
+        run_relay(a.relay)
+        return 0
+    if a.owner is not None:
+        run_owner(a.owner[0], int(a.owner[1]), int(a.owner[2]), float(a.owner[3]))
+        return 0
+    if a.monitor is not None:
+        run_monitor(a.monitor[0], int(a.monitor[1]), int(a.monitor[2]))
+        return 0
+    runs = []
+    with tempfile.TemporaryDirectory(prefix="rfm-latency-") as tmp:
+        for i in range(a.runs):
+            logs = Path(tmp) / f"run{i}"
+            logs.mkdir()
+            r = one_run(a.samples, a.period_ms / 1e3, logs)
+            runs.append(r)
+            print(f"run {i + 1}: RFM p50 {r['rfm']['p50_us']} us p99 {r['rfm']['p99_us']} us | bare zenoh p50 "
+                  f"{r['bare']['p50_us']} us p99 {r['bare']['p99_us']} us | p50 ratio {r['p50_ratio']} "
+                  f"(missing rfm {r['rfm']['missing']}, bare {r['bare']['missing']}; RFM event at the monitor's zenoh "
+                  f"callback: p50 {r['rfm_event']['p50_us']} us; the update itself routed by the server's zenoh: p50 "
+                  f"{r['rfm_route_raw']['p50_us']} us)", flush=True)
+    summary = {
+        "date": time.strftime("%Y-%m-%d %H:%M UTC", time.gmtime()), "machine": f"{platform.machine()}, "
+        f"{os.cpu_count()} cores, {platform.platform()}", "python": platform.python_version(),
+        "samples": a.samples, "runs": runs, "period_ms": a.period_ms,
+        "range": {route: {q: [min(r[route][q] for r in runs), max(r[route][q] for r in runs)]
+                          for q in ("p50_us", "p99_us")} for route in ("rfm", "bare")},
+        "p50_ratio_range": [min(r["p50_ratio"] for r in runs), max(r["p50_ratio"] for r in runs)],
+    }
+    print(json.dumps(summary["range"]), "p50 ratio", summary["p50_ratio_range"])
+    if a.json:
+        a.json.write_text(json.dumps(summary, indent=1))
+    return 0
+
+
+if __name__ == "__main__":
+    raise SystemExit(main())
