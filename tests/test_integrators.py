@@ -1,4 +1,5 @@
-"""Tests of rfm_server.precision.integrators: exact weights, order, numba == numpy, no FMA."""
+"""Tests of rfm_server.precision.integrators: exact weights, order, numba == numpy, no FMA, the
+float32-only frame without float64 arithmetic, the floor reference, the fair read-out."""
 
 from fractions import Fraction
 
@@ -120,6 +121,102 @@ def test_kernel_has_no_fma(name):
     assert asm.count("mulss") + asm.count("mulps") > 10  # float32 multiplies are there
     assert len(asm) > 1000
     assert "vfmadd" not in asm and "vfmsub" not in asm and "vfnmadd" not in asm
+
+
+@pytest.mark.parametrize("kahan", [False, True])
+def test_offset_frame_numba_bit_identical_to_numpy(kahan):
+    """The float32-only frame (f32_if): compiled kernel and numpy twin give the same bits, in
+    two chunks, over more than one SIMD block; jumps of both kinds happen."""
+    pytest.importorskip("numba")
+    r, v = _orbit(70)
+    P = kepler.period(40.0, MU)
+    N = 3000
+    dt = float(np.float32(P / N))
+    cp, cv = IM.select_levels_for_orbit(40.0, 0.2583, MU, dt, frame="offset")
+    v_p = np.sqrt(MU / 40.0 * 1.2583 / 0.7417)
+    assert cp[0] > v_p * dt  # above the whole velocity's increment (eq. 25 for this frame)
+    out = {}
+    for be in ("numpy", "numba", "numba_scalar"):
+        ln = I.make_lanes(r, v, np.float32, cp, cv, frame="offset")
+        I.integrate(ln, dt, N // 2, MU, backend=be, kahan=kahan, crit_pos=cp, crit_vel=cv)
+        I.integrate(ln, dt, N - N // 2, MU, backend=be, kahan=kahan, crit_pos=cp, crit_vel=cv)
+        out[be] = ln
+    for be in ("numba", "numba_scalar"):
+        for f in ("x", "u", "p_if", "v_if", "comp_x", "comp_u", "k_pos", "k_vel", "trunc"):
+            assert np.array_equal(getattr(out["numpy"], f), getattr(out[be], f)), (be, f)
+    assert np.all(out["numba"].k_vel > 0) and np.all(out["numba"].k_pos > 0)
+    assert out["numba"].x.dtype == np.float32 and np.all(out["numba"].n_anchor == 0)
+
+
+def test_floor_numba_bit_identical_to_numpy_and_below_float32():
+    pytest.importorskip("numba")
+    r, v = _orbit(5)
+    r32, v32 = r.astype(np.float32).astype(float), v.astype(np.float32).astype(float)
+    P = kepler.period(40.0, MU)
+    N = 4000
+    dt = float(np.float32(P / N))
+    out = {}
+    for be in ("numpy", "numba"):
+        ln = I.make_lanes(r32, v32, np.float64)
+        I.integrate(ln, dt, N // 2, MU, backend=be, floor=True)
+        I.integrate(ln, dt, N - N // 2, MU, backend=be, floor=True)
+        out[be] = ln
+    for f in ("x", "u", "trunc"):
+        assert np.array_equal(getattr(out["numpy"], f), getattr(out["numba"], f)), f
+    rt, _ = kepler.propagate(np.c_[r32, np.zeros(5)], np.c_[v32, np.zeros(5)], N * dt, MU)
+    rf, _ = I.nav_state(out["numba"], dt)
+    err = np.linalg.norm(rf - rt[:, :2], axis=1)
+    assert np.all(err > 1e-9) and np.mean(err) < 1e-5  # float32 gravity shows, no float32 state error
+    with pytest.raises(ValueError, match="floor"):
+        I.integrate(I.make_lanes(r32, v32, np.float32), dt, 1, MU, floor=True)
+
+
+def test_read_out_includes_the_compensation():
+    """nav_state reads every setting out alike: frame position + offset + compensation (the
+    compensated sum s with compensation c stands for s - c)."""
+    r, v = _orbit(2)
+    ln = I.make_lanes(r, v, np.float32)
+    ln.comp_x[...] = np.float32(1e-6)
+    ln.comp_u[...] = np.float32(-2e-8)
+    rr, vv = I.nav_state(ln, 0.5)
+    np.testing.assert_array_equal(rr, ln.x.astype(float) - np.float32(1e-6).astype(float))
+    np.testing.assert_array_equal(vv, ln.u.astype(float) + np.float32(2e-8).astype(float))
+    # an offset frame's position does not move with its velocity
+    cp, cv = np.full(2, 0.125), np.full(2, 2.0**-10)
+    lo = I.make_lanes(r, v, np.float32, cp, cv, frame="offset")
+    lo.n = 100
+    ro, vo = I.nav_state(lo, 0.5)
+    np.testing.assert_array_equal(ro, lo.p_if.astype(float) + lo.x.astype(float))
+    np.testing.assert_array_equal(vo, lo.v_if.astype(float) + lo.u.astype(float))
+    with pytest.raises(ValueError, match="frame"):
+        I.make_lanes(r, v, np.float32, frame="moving")
+
+
+@pytest.mark.slow  # an uncached compilation of the kernel: about 10-20 s on two shared cores
+def test_f32_if_kernel_has_no_float64_arithmetic():
+    """The float32-only frame's kernel (setting f32_if): its LLVM IR names no double value at all
+    (no float64 arithmetic, conversion or constant), while float32 arithmetic and sqrt are there;
+    the machine code has no scalar or packed double instruction. Read from a non-cached
+    compilation with the kernel options (cached code cannot be inspected)."""
+    numba = pytest.importorskip("numba")
+    from rfm_server.precision import _kernels as K
+
+    k = numba.njit(**K.KERNEL_OPTIONS)(K.kernel_if32.py_func)
+    r, v = _orbit(3)
+    cp, cv = np.full(2, 0.125), np.full(2, 2.0**-10)
+    ln = I.make_lanes(r, v, np.float32, cp, cv, frame="offset")
+    T = I.tableau(np.float32)
+    tr = np.zeros((3, 2), np.float32)
+    k(ln.x, ln.u, ln.p_if, ln.v_if, ln.k_pos, ln.k_vel, ln.comp_x, ln.comp_u, tr, 3,
+      np.array([0.5], np.float32), np.array([1.0], np.float32), T["a"], T["b"], T["e"],
+      cp.astype(np.float32), cv.astype(np.float32), True, True)
+    ir = "\n".join(k.inspect_llvm().values())
+    assert "fadd" in ir and "fmul" in ir and "fdiv" in ir and "float" in ir and "sqrt.f32" in ir.replace("v8f32", "f32")
+    assert "double" not in ir and "f64" not in ir, [ln_ for ln_ in ir.splitlines() if "double" in ln_ or "f64" in ln_][:5]
+    asm = "\n".join(k.inspect_asm().values())
+    assert "mulss" in asm or "mulps" in asm
+    for ins in ("addsd", "subsd", "mulsd", "divsd", "sqrtsd", "cvtss2sd", "cvtsd2ss", "addpd", "mulpd", "divpd"):
+        assert ins not in asm, ins
 
 
 def test_refuses_dt_not_representable():
