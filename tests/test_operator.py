@@ -259,3 +259,17 @@ def test_display_serve_checks_its_viewer_started(shared_server, tmp_path):
         p.stop(signal.SIGINT, 20.0)
     assert rc == 130, p.text()
     assert "Hosting a web-viewer" in log.read_text()
+
+
+def test_ctrl_c_while_the_display_waits_for_its_view_frame_exits_130(shared_server, tmp_path):
+    p = Child("display", [*CLI, "display", "--endpoint", shared_server.endpoint, "--save", str(tmp_path / "d.rrd"),
+                          "--view", "v=later"], tmp_path / "display.log")
+    try:
+        p.wait_line("waiting up to 30 s for it", 30)
+        t0 = time.monotonic()
+        p.send_signal(signal.SIGINT)
+        rc = p.wait(15)
+        assert time.monotonic() - t0 < 5
+    finally:
+        p.stop(signal.SIGKILL, 5.0)
+    assert rc == 130 and "interrupted while waiting for frame 'later'" in _one_line_error(p.text()), p.text()

@@ -207,10 +207,13 @@ def main(argv: list[str] | None = None) -> int:
                             pass
                 except TimeoutError:
                     pass
-            try:
-                p.wait(40)
-            except TimeoutError:
-                pass
+            until = time.monotonic() + 40.0  # they exit once every vehicle is done; a Ctrl-C is passed on at once
+            seen = interrupted
+            while p.alive and time.monotonic() < until and interrupted == seen:
+                try:
+                    p.wait(0.5)
+                except TimeoutError:
+                    pass
             codes[name] = p.stop(signal.SIGINT, 30)
     except _Interrupted:
         early = True

@@ -132,7 +132,7 @@ class Display:
 
     def __init__(self, client: Any, mirror: Any, rr: Any, views: list[View], frames_every: int = 5,
                  stale_after_s: float = 2.0, feed: StateFeed | None = None, view_wait_s: float | None = None,
-                 say: Any = None):
+                 say: Any = None, stop: threading.Event | None = None):
         self.client = client
         self.mirror = mirror
         self.frames = StateFrames(mirror, client)
@@ -155,7 +155,18 @@ class Display:
                 if say is not None:
                     say(f"[display] frame {v.frame!r} of view {v.name!r} is not on the server yet: "
                         f"waiting up to {wait_s:g} s for it")
-                if not mirror.wait_for(lambda tree: v.frame in tree, wait_s):
+                deadline = time.monotonic() + wait_s
+                found = False
+                while not found and (stop is None or not stop.is_set()):
+                    left = deadline - time.monotonic()
+                    found = mirror.wait_for(lambda tree: v.frame in tree, max(min(left, 0.2), 0.0))
+                    if left <= 0.2:
+                        break
+                if stop is not None and stop.is_set():
+                    from clients.client import Interrupted
+
+                    raise Interrupted(f"interrupted while waiting for frame {v.frame!r}")
+                if not found:
                     raise errors.UnknownFrameError(
                         f"display frame {v.frame!r} (view {v.name!r}) is not on the server (waited {wait_s:g} s); "
                         f"frames there: {', '.join(mirror.frames()[:12])}{' ...' if len(mirror.frames()) > 12 else ''}",
@@ -494,7 +505,7 @@ def run(args: argparse.Namespace, stop: threading.Event) -> int:
                 if args.duration is not None:
                     view_wait = max(min(view_wait, args.duration - (time.monotonic() - t_start)), 0.0)
                 disp = Display(client, mirror, rr, views, args.frames_every, args.stale_after, feed=feed,
-                               view_wait_s=view_wait, say=say)
+                               view_wait_s=view_wait, say=say, stop=stop)
                 rr.send_blueprint(blueprint(views))
                 print(f"[display] ready: views {', '.join(f'{v.name}={v.frame} ({v.unit})' for v in views)}", flush=True)
 
