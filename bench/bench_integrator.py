@@ -2,9 +2,11 @@
 
 Reports lane-steps per second, single core, side by side in one run:
 
-* numba kernel vectorised over lanes (``backend="numba"``, the default), plain and with
-  intermediate frames, and the one-lane-at-a-time kernel (``backend="numba_scalar"``),
-  both from ``rfm_server.precision._kernels`` (numba: ``pip install 'rfm[study]'``);
+* numba kernel vectorised over lanes (``backend="numba"``, the default), plain, with the
+  analytic intermediate frame (the study's ``f32_if_x64``), with the float32-only offset frame
+  (``f32_if``, ``kernel_if32``), the ``floor`` reference (``kernel_floor``, lanes one at a
+  time), and the one-lane-at-a-time kernel (``backend="numba_scalar"``), all from
+  ``rfm_server.precision._kernels`` (numba: ``pip install 'rfm[study]'``);
 * numpy path (``backend="numpy"``, vectorised over lanes);
 * a C loop of the same arithmetic (``bench/rk5_twobody.c``), compiled now with
   ``gcc -O2 -fno-fast-math -ffp-contract=off`` if gcc is available: the baseline ratio.
@@ -45,19 +47,21 @@ def _lanes(L):
     return r, v
 
 
-def bench_python(backend, L, N, use_if=False, repeat=3):
+def bench_python(backend, L, N, use_if=False, repeat=3, frame="analytic", floor=False):
     dt = float(np.float32(0.0155))
     r, v = _lanes(L)
     cp = cv = None
     if use_if:
-        cp, cv = IM.select_levels_for_orbit(40.0, 0.2583, 1.0, dt)
+        cp, cv = IM.select_levels_for_orbit(40.0, 0.2583, 1.0, dt, frame=frame)
+    dtype = np.float64 if floor else np.float32
+    kw = dict(crit_pos=cp, crit_vel=cv, backend=backend, track_trunc=False, floor=floor)
     best = 0.0
-    warm = I.make_lanes(r, v, np.float32, cp, cv)
-    I.integrate(warm, dt, 5, 1.0, crit_pos=cp, crit_vel=cv, backend=backend, track_trunc=False)
+    warm = I.make_lanes(r, v, dtype, cp, cv, frame=frame)
+    I.integrate(warm, dt, 5, 1.0, **kw)
     for _ in range(repeat):
-        ln = I.make_lanes(r, v, np.float32, cp, cv)
+        ln = I.make_lanes(r, v, dtype, cp, cv, frame=frame)
         t0 = time.perf_counter()
-        I.integrate(ln, dt, N, 1.0, crit_pos=cp, crit_vel=cv, backend=backend, track_trunc=False)
+        I.integrate(ln, dt, N, 1.0, **kw)
         best = max(best, L * N / (time.perf_counter() - t0))
     return best
 
@@ -90,6 +94,8 @@ def main(argv=None):
     res = {}
     res["numba_plain"] = bench_python("numba", a.lanes, a.steps)
     res["numba_if"] = bench_python("numba", a.lanes, a.steps, use_if=True)
+    res["numba_if32"] = bench_python("numba", a.lanes, a.steps, use_if=True, frame="offset")
+    res["numba_floor"] = bench_python("numba", a.lanes, a.steps // 4, floor=True)
     res["numba_scalar_plain"] = bench_python("numba_scalar", a.lanes, a.steps)
     res["numpy_plain"] = bench_python("numpy", a.numpy_lanes, a.numpy_steps, repeat=2)
     res["numpy_if"] = bench_python("numpy", a.numpy_lanes, a.numpy_steps, use_if=True, repeat=2)
@@ -100,6 +106,8 @@ def main(argv=None):
     print("float32 Cash-Karp RK5 two-body, D = 2, lane-steps per second, one core")
     print(f"  {'numba kernel, plain':32s} {res['numba_plain']:12.3e}")
     print(f"  {'numba kernel, interm. frames':32s} {res['numba_if']:12.3e}")
+    print(f"  {'numba kernel, float32-only frame':32s} {res['numba_if32']:12.3e}")
+    print(f"  {'numba kernel, floor (float64)':32s} {res['numba_floor']:12.3e}")
     print(f"  {'numba scalar kernel, plain':32s} {res['numba_scalar_plain']:12.3e}")
     print(f"  {'numpy path, plain':32s} {res['numpy_plain']:12.3e}")
     print(f"  {'numpy path, interm. frames':32s} {res['numpy_if']:12.3e}")

@@ -69,6 +69,20 @@ def test_select_levels_for_orbit_scale_with_dt():
     assert np.all(cv1 > acc_max * 0.016) and np.all(cv1 / 2 <= max(acc_max * 0.016, 0.3 * 2**-23))
 
 
+def test_offset_frame_levels_cover_the_whole_velocity():
+    """For the float32-only frame (its position fixed between jumps) the position level is above
+    the whole velocity's increment per step, (v_p + 2 Cr_V) dt, and still a single bit at or
+    above the frame position's LSB: its jumps stay exact."""
+    dt = 0.016
+    cp_a, cv_a = IM.select_levels_for_orbit(40.0, 0.2583, 1.0, dt)
+    cp_o, cv_o = IM.select_levels_for_orbit(40.0, 0.2583, 1.0, dt, frame="offset")
+    v_p = np.sqrt(1.0 / 40.0 * 1.2583 / 0.7417)
+    np.testing.assert_array_equal(cv_o, cv_a)
+    assert np.all(cp_o > (v_p + 2 * cv_o) * dt) and np.all(cp_o / 2 <= (v_p + 2 * cv_o) * dt)
+    assert np.all(cp_o > cp_a) and np.all(IM.is_single_bit(cp_o))
+    assert np.all(cp_o >= R.lsb_bound(40 * 1.2583, np.float32))
+
+
 def test_frame_state_at_and_update_conserve_nav_state():
     lv_p, lv_v = 2.0**-12, 2.0**-14
     r = np.array([30.123, -20.456])
