@@ -400,7 +400,15 @@ def run_study(cfg: StudyConfig, on_progress: Callable[[int], None] | None = None
     for name in ("f32", "f64", "f32_if", "floor", "f32_if_x64"):
         c = dict(a_du=cfg.a_du, runs=1, seed=0, backend=cfg.backend)
         run_task(dict(setting=name, e=cfg.e, units="canonical", n_steps=2, cfg=c, bounds=False))
-    sweep = _run_all(level_sweep_tasks(cfg), cfg, report)
+    # phase 1: the level sweep and the float64 runs (their embedded estimates are the truncation
+    # term of every bound); phase 2: everything else
+    todo = tasks(cfg, None)
+    first = [t for t in todo if t["setting"] == "f64" and t.get("bounds", True)]
+    sweep_tasks = level_sweep_tasks(cfg)
+    phase1 = sorted(sweep_tasks + first, key=_cost, reverse=True)
+    out1 = _run_all(phase1, cfg, report)
+    sweep = [r for r in out1 if r["setting"] == "f32_if_paper"]
+    results = [r for r in out1 if r["setting"] == "f64"]
     sweep_rows, best = [], {}
     for r in sweep:
         m, lo, hi = _ci_mean(r["err_exact_pos"])
@@ -413,14 +421,11 @@ def run_study(cfg: StudyConfig, on_progress: Callable[[int], None] | None = None
         if cand:
             b = min(cand, key=lambda x: x["err_exact_pos_mean"])
             best[n] = (b["shift_pos"], b["shift_vel"])
-    # the float64 runs first: their embedded estimates are the truncation term of every bound
     todo = tasks(cfg, best)
-    first = [t for t in todo if t["setting"] == "f64" and t.get("bounds", True)]
-    results = _run_all(first, cfg, report)
     trunc = {(r["e"], r["units"], r["n_steps"]): (r["est_trunc_pos"], r["est_trunc_vel"]) for r in results}
     rest = []
     for t in todo:
-        if t in first:
+        if t["setting"] == "f64" and t.get("bounds", True):
             continue
         key = (t["e"], t["units"], t["n_steps"])
         if key in trunc and t.get("runs", cfg.runs) == cfg.runs:
