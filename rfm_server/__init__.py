@@ -1,6 +1,8 @@
 """RFM: a Reference Frame Manager (Kalaver & Pritchett) as a pure core plus a zenoh service.
 
-The core (this package without :mod:`rfm_server.service`) imports no network code.
+The core (:mod:`rfm_server.frames`, with :mod:`rfm_server.precision`, :mod:`rfm_server.dynamics`
+and :mod:`rfm_server.protocol` built on it) imports no network code; :mod:`rfm_server.netconfig`,
+:mod:`rfm_server.store` and :mod:`rfm_server.service` are the daemon around it.
 Conventions are stated once in ``docs/design.md``: ``transform(target, source, t)`` maps
 coordinates given in ``source`` into ``target``.
 """

@@ -154,3 +154,19 @@ def test_benchmark_runs_and_meets_the_aims(tmp_path):
     row = next(r for r in figures["lookup"] if r["n"] == 1000)
     assert row["p3d_us"] / row["rfm6_us"] >= 3.0
     assert figures["batch"]["rfm"] >= 10e6
+
+
+def test_the_schema_carries_the_frame_name_rule_of_the_core():
+    """One rule per fact: the wire contract's frame_name is the core's pattern and length."""
+    import json
+    from pathlib import Path
+
+    from rfm_server.frames import names
+
+    common = json.loads((Path(__file__).resolve().parents[1] / "schemas" / "common.json").read_text())
+    rule = common["$defs"]["frame_name"]
+    assert rule["pattern"] == names.FRAME_NAME_PATTERN
+    assert rule["maxLength"] == names.MAX_NAME_LENGTH and rule["minLength"] == 1
+    # the same verdict as the tree's check, trailing newline included
+    for name in ("a", "sun/earth", "a\n", "a/", "/a", "a//b", "x" * 201, "a b", "a*"):
+        assert names.is_frame_name(name) == (name in ("a", "sun/earth"))

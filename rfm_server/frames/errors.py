@@ -1,7 +1,7 @@
 """The one error taxonomy of RFM, shared by the core, the server and the wire.
 
 Every error has a stable integer ``code`` and a ``name``; on the wire an error travels as
-``{"code": int, "name": str, "message": str}`` (``schemas/error.json``) and is rebuilt on the
+``{"code": int, "name": str, "message": str}`` (``schemas/error_reply.json``, with ``field`` when one is known) and is rebuilt on the
 client side as the same exception class by :func:`from_code`.
 
 ::

@@ -12,6 +12,9 @@ Every model is evaluated at a float64 time ``t`` in the **parent's time unit** a
   unless a per-frame allowance ``max_extrapolation`` says otherwise.
 - :class:`KeplerMotion`: a body on a two-body orbit around its parent, from orbital elements;
   translation only (axes stay parallel to the parent's).
+- :class:`IntermediateMotion`: an intermediate frame relative to its navigation frame (same
+  axes; position analytic in time between the velocity jumps its owner reports, each jump a
+  segment of history), the tree side of the paper's "Managing Round Off Error".
 
 One internal model serves the tree: :class:`ComposedMotion` (a frame re-parented at runtime
 keeps its motion in space).

@@ -3,7 +3,7 @@
 A frame name is one or more chunks of letters, digits and ``_ . + = ~ : -`` separated by single
 ``/``, at most :data:`MAX_NAME_LENGTH` characters: usable as the tail of a zenoh key expression
 (no ``*``, ``$``, ``?``, ``#``, ``@``, whitespace, empty chunk, leading or trailing ``/``).
-``tests/test_schemas.py`` checks that the schema's ``frame_name`` carries this very pattern and
+``tests/test_core_api.py`` checks that the schema's ``frame_name`` carries this very pattern and
 length.
 """
 

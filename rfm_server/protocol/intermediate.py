@@ -1,11 +1,12 @@
-"""Intermediate frames in the tree: the motion model, the manager, and the request handler.
+"""Intermediate frames on the wire: the manager and the request handler.
 
 The numerics (critical levels, exact splits and jumps, eqs. 22-25) live in
-:mod:`rfm_server.precision.levels`; this module is the tree side (paper, "Managing Round Off Error"):
+:mod:`rfm_server.precision.levels` and the motion model in :mod:`rfm_server.frames.motion`;
+this module manages the frames in a tree (paper, "Managing Round Off Error"):
 
-- :class:`IntermediateMotion`: the motion of an intermediate frame (IF) relative to its
-  navigation frame. Same orientation as the navigation frame; position analytic in time between
-  velocity jumps, per element ``j``::
+- :class:`~rfm_server.frames.motion.IntermediateMotion`: the motion of an intermediate frame
+  (IF) relative to its navigation frame. Same orientation as the navigation frame; position
+  analytic in time between velocity jumps, per element ``j``::
 
       P_j(t) = p_j + v_j (t - epoch_j)        for  t_start[k] <= t < t_start[k+1]
 
