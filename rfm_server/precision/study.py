@@ -170,6 +170,20 @@ def levels_for(setting, a, e, mu, dt, shift=(0, 0)):
     return cp * 2.0 ** shift[0], cv * 2.0 ** shift[1]
 
 
+_GROWTH: dict = {}
+
+
+def _growth(a, e, mu, runs, seed, n_steps, dt, r0, v0):
+    """:func:`rfm_server.precision.roundoff.orbit_growth` of a case's runs, computed once per process
+    and case (every setting of a case starts from the same states)."""
+    key = (a, e, mu, runs, seed, n_steps, dt)
+    if key not in _GROWTH:
+        if len(_GROWTH) > 16:
+            _GROWTH.clear()
+        _GROWTH[key] = R.orbit_growth(r0, v0, mu, n_steps * dt)
+    return _GROWTH[key]
+
+
 def run_task(task: dict[str, Any]) -> dict[str, Any]:
     """Integrate one (setting, e, units, n_steps) case over all its runs.
 
@@ -231,7 +245,7 @@ def run_task(task: dict[str, Any]) -> dict[str, Any]:
         wall_s=wall, lane_steps=n_steps * runs,
     )
     if task.get("bounds", True):
-        rs, vs, acc, phi = R.orbit_growth(r0, v0, mu, n_steps * dt)
+        rs, vs, acc, phi = _growth(a, e, mu, runs, seed, n_steps, dt, r0, v0)
         bud_p, bud_v = roundoff_budget(setting, n_steps, dt, (rs, vs, acc),
                                        0.0 if cr_pos is None else cr_pos[0], 0.0 if cr_vel is None else cr_vel[0],
                                        kp, kv)
