@@ -15,9 +15,10 @@ The owner and monitor processes hold both routes (an RfmClient and a bare zenoh 
 client mode, connected to the server or to the relay, which are peers listening like the server
 does); samples alternate between the routes at a fixed period, so both see the same load. The
 bare payload has the RFM update's size. Latency is the monitor's arrival time minus the owner's
-send time, both CLOCK_MONOTONIC (one clock for every process on a machine). RFM's arrival is
-when ``TreeListener.wait_for`` sees the sample in the mirror (what a monitor thread can use);
-bare zenoh's is the subscriber callback. The first 10 % of each run are a warm-up, dropped.
+send time, both CLOCK_MONOTONIC (one clock for every process on a machine). bare zenoh's is the subscriber callback. RFM's arrival is when the monitor's mirror has applied
+the frame event (a ``TreeListener`` subclass notes the time in ``_apply``; from then on every
+lookup sees the sample), and also reported: when a thread blocked in ``TreeListener.wait_for``
+has woken. The first 10 % of each run are a warm-up, dropped.
 """
 
 from __future__ import annotations
@@ -105,12 +106,15 @@ def run_owner(endpoint: str, relay_port: int, samples: int, period_s: float) -> 
         print(json.dumps({"rfm": sent_rfm, "bare": sent_bare}), flush=True)
 
 
-def run_monitor(endpoint: str, relay_port: int, samples: int) -> None:
+def run_monitor(endpoint: str, relay_port: int, samples: int, breakdown: bool) -> None:
     import zenoh
 
     from clients.client import connect
+    from clients.mirror import TreeListener
 
     seen_bare = [0.0] * (samples + 1)
+    seen_rfm = [0.0] * (samples + 1)  # the mirror holds the sample (any lookup sees it from then on)
+    woke_rfm = [0.0] * (samples + 1)  # a thread waiting on the mirror (wait_for) has woken
     bare_done = threading.Event()
 
     def on_bare(sample):
@@ -121,43 +125,59 @@ def run_monitor(endpoint: str, relay_port: int, samples: int) -> None:
             if k == samples:
                 bare_done.set()
 
-    with connect(endpoint, wait_s=20.0) as rfm, zenoh.open(_zconf(relay_port, listen=False)) as bare, \
-            rfm.listener() as lst:
+    class Timed(TreeListener):
+        """The mirror, noting when each sample of the probe frame is applied (instrumentation only)."""
+
+        def _apply(self, ev):
+            super()._apply(ev)
+            if ev.get("name") == NAME and "samples" in ev:
+                now = time.monotonic()
+                for t in np.atleast_1d(ev["samples"]["t"]).tolist():
+                    if 0 < t <= samples:
+                        seen_rfm[int(t)] = now
+
+    with connect(endpoint, wait_s=20.0) as rfm, zenoh.open(_zconf(relay_port, listen=False)) as bare:
+        lst = Timed(rfm)
         sub = bare.declare_subscriber("bench/lat/out", on_bare)
-        # the breakdown: when the server's event reaches this process (before the mirror's work)
+        extra = []
         event_at: list[float] = []
-        evsub = rfm.session.declare_subscriber(f"{rfm.prefix}/frames/{NAME}", lambda s: event_at.append(time.monotonic()))
-        # ... and when the owner's update itself reaches this process through the server's zenoh
-        # routing (no RFM work: zenoh alone on the RFM route)
         raw_at: list[float] = []
-        rawsub = rfm.session.declare_subscriber(f"{rfm.prefix}/update/{NAME}", lambda s: raw_at.append(time.monotonic()))
-        if not lst.wait_for(lambda tree: NAME in tree, 20.0):
-            raise SystemExit("the probe frame never reached the mirror")
-        print(json.dumps({"ready": "monitor"}), flush=True)
-        seen_rfm = [0.0] * (samples + 1)
-        k = 1
-        box = [0.0]
+        if breakdown:
+            # when the server's event reaches this process (before the mirror's work), and when the
+            # owner's update itself does, routed by the server's zenoh (zenoh alone on the RFM route)
+            extra = [rfm.session.declare_subscriber(f"{rfm.prefix}/frames/{NAME}",
+                                                    lambda s: event_at.append(time.monotonic())),
+                     rfm.session.declare_subscriber(f"{rfm.prefix}/update/{NAME}",
+                                                    lambda s: raw_at.append(time.monotonic()))]
+        try:
+            if not lst.wait_for(lambda tree: NAME in tree, 20.0):
+                raise SystemExit("the probe frame never reached the mirror")
+            print(json.dumps({"ready": "monitor"}), flush=True)
+            k = 1
+            box = [0.0]
 
-        def last(tree):
-            box[0] = tree.frame(NAME).motion.window[1]
-            return box[0] >= k
+            def last(tree):
+                box[0] = tree.frame(NAME).motion.window[1]
+                return box[0] >= k
 
-        while k <= samples:
-            if not lst.wait_for(last, 20.0):
-                break
-            now = time.monotonic()
-            top = int(box[0])
-            for j in range(k, min(top, samples) + 1):
-                seen_rfm[j] = now
-            k = top + 1
-        bare_done.wait(20.0)
-        sub.undeclare()
-        evsub.undeclare()
-        rawsub.undeclare()
-        event_at = (event_at + [0.0] * samples)[:samples]
-        raw_at = (raw_at + [0.0] * samples)[:samples]
-        print(json.dumps({"rfm": seen_rfm[1:], "bare": seen_bare[1:], "rfm_event": event_at, "rfm_route_raw": raw_at}),
-              flush=True)
+            while k <= samples:
+                if not lst.wait_for(last, 20.0):
+                    break
+                now = time.monotonic()
+                top = int(box[0])
+                for j in range(k, min(top, samples) + 1):
+                    woke_rfm[j] = now
+                k = top + 1
+            bare_done.wait(20.0)
+        finally:
+            for d in [sub, *extra]:
+                d.undeclare()
+            lst.close()
+        out = {"rfm": seen_rfm[1:], "rfm_woken": woke_rfm[1:], "bare": seen_bare[1:]}
+        if breakdown:
+            out["rfm_event"] = (event_at + [0.0] * samples)[:samples]
+            out["rfm_route_raw"] = (raw_at + [0.0] * samples)[:samples]
+        print(json.dumps(out), flush=True)
 
 
 def _pct(xs: list[float]) -> dict[str, float]:
@@ -166,7 +186,7 @@ def _pct(xs: list[float]) -> dict[str, float]:
             "max_us": round(float(a.max()), 1), "n": int(a.size)}
 
 
-def one_run(samples: int, period_s: float, logs: Path) -> dict:
+def one_run(samples: int, period_s: float, logs: Path, breakdown: bool = False) -> dict:
     env = child_env()
     srv = start_server(log_path=logs / "server.log")
     relay_port = free_port()
@@ -182,7 +202,7 @@ def one_run(samples: int, period_s: float, logs: Path) -> dict:
         kids.append(owner)
         ready = json.loads(owner.wait_line('"ready"', 30.0))
         owner.read_line(5.0)
-        monitor = Child("monitor", me + ["--monitor", srv.endpoint, str(relay_port), str(samples)],
+        monitor = Child("monitor", me + ["--monitor", srv.endpoint, str(relay_port), str(samples), str(int(breakdown))],
                         logs / "monitor.log", env=env, stdin=True, split_stderr=True)
         kids.append(monitor)
         monitor.wait_line('"ready"', 30.0)
@@ -200,8 +220,10 @@ def one_run(samples: int, period_s: float, logs: Path) -> dict:
         srv.terminate()
     warm = samples // 10
     out = {"payload_bytes": ready["payload_bytes"]}
-    sent["rfm_event"] = sent["rfm_route_raw"] = sent["rfm"]
-    for route in ("rfm", "bare", "rfm_event", "rfm_route_raw"):
+    routes = [r for r in ("rfm", "bare", "rfm_woken", "rfm_event", "rfm_route_raw") if r in seen]
+    for r in routes[2:]:
+        sent[r] = sent["rfm"]
+    for route in routes:
         lat = [b - a for a, b in zip(sent[route][warm:], seen[route][warm:]) if b > 0]
         out[route] = _pct(lat)
         out[route]["missing"] = sum(1 for b in seen[route] if b == 0)
@@ -217,7 +239,9 @@ def main() -> int:
     ap.add_argument("--json", type=Path, default=None)
     ap.add_argument("--relay", type=int, default=None, help=argparse.SUPPRESS)
     ap.add_argument("--owner", nargs=4, default=None, help=argparse.SUPPRESS)
-    ap.add_argument("--monitor", nargs=3, default=None, help=argparse.SUPPRESS)
+    ap.add_argument("--breakdown", action="store_true",
+                    help="also time the event's and the raw update's arrival at the monitor (2 more subscribers)")
+    ap.add_argument("--monitor", nargs=4, default=None, help=argparse.SUPPRESS)
     a = ap.parse_args()
     if a.relay is not None:
         run_relay(a.relay)
@@ -226,26 +250,30 @@ def main() -> int:
         run_owner(a.owner[0], int(a.owner[1]), int(a.owner[2]), float(a.owner[3]))
         return 0
     if a.monitor is not None:
-        run_monitor(a.monitor[0], int(a.monitor[1]), int(a.monitor[2]))
+        run_monitor(a.monitor[0], int(a.monitor[1]), int(a.monitor[2]), a.monitor[3] == "1")
         return 0
     runs = []
     with tempfile.TemporaryDirectory(prefix="rfm-latency-") as tmp:
         for i in range(a.runs):
             logs = Path(tmp) / f"run{i}"
             logs.mkdir()
-            r = one_run(a.samples, a.period_ms / 1e3, logs)
+            r = one_run(a.samples, a.period_ms / 1e3, logs, a.breakdown)
             runs.append(r)
-            print(f"run {i + 1}: RFM p50 {r['rfm']['p50_us']} us p99 {r['rfm']['p99_us']} us | bare zenoh p50 "
-                  f"{r['bare']['p50_us']} us p99 {r['bare']['p99_us']} us | p50 ratio {r['p50_ratio']} "
-                  f"(missing rfm {r['rfm']['missing']}, bare {r['bare']['missing']}; RFM event at the monitor's zenoh "
-                  f"callback: p50 {r['rfm_event']['p50_us']} us; the update itself routed by the server's zenoh: p50 "
-                  f"{r['rfm_route_raw']['p50_us']} us)", flush=True)
+            more = ""
+            if a.breakdown:
+                more = (f"; RFM event at the monitor's zenoh callback p50 {r['rfm_event']['p50_us']} us, the update "
+                        f"itself routed by the server's zenoh p50 {r['rfm_route_raw']['p50_us']} us")
+            print(f"run {i + 1}: RFM (mirror holds the sample) p50 {r['rfm']['p50_us']} us p99 {r['rfm']['p99_us']} us"
+                  f" | bare zenoh p50 {r['bare']['p50_us']} us p99 {r['bare']['p99_us']} us | p50 ratio "
+                  f"{r['p50_ratio']} | a thread waiting on the mirror woken: p50 {r['rfm_woken']['p50_us']} us p99 "
+                  f"{r['rfm_woken']['p99_us']} us (missing rfm {r['rfm']['missing']}, bare {r['bare']['missing']}"
+                  f"{more})", flush=True)
     summary = {
         "date": time.strftime("%Y-%m-%d %H:%M UTC", time.gmtime()), "machine": f"{platform.machine()}, "
         f"{os.cpu_count()} cores, {platform.platform()}", "python": platform.python_version(),
         "samples": a.samples, "runs": runs, "period_ms": a.period_ms,
         "range": {route: {q: [min(r[route][q] for r in runs), max(r[route][q] for r in runs)]
-                          for q in ("p50_us", "p99_us")} for route in ("rfm", "bare")},
+                          for q in ("p50_us", "p99_us")} for route in ("rfm", "bare", "rfm_woken")},
         "p50_ratio_range": [min(r["p50_ratio"] for r in runs), max(r["p50_ratio"] for r in runs)],
     }
     print(json.dumps(summary["range"]), "p50 ratio", summary["p50_ratio_range"])

@@ -129,8 +129,9 @@ class ServiceConfig:
 
 DEFAULT_LISTEN = [DEFAULT_ENDPOINT]
 #: an update arriving this long after the last one was handled, with none queued, is applied at
-#: once on zenoh's thread (low latency at low rates); otherwise it is queued for the worker
-INLINE_IDLE_S = 0.001
+#: once on zenoh's thread (low latency at low rates); otherwise it is queued for the worker.
+#: ``RFM_INLINE_IDLE_S`` overrides it (a measurement knob: 1e9 turns the inline path off)
+INLINE_IDLE_S = float(os.environ.get("RFM_INLINE_IDLE_S", "0.001"))
 
 
 _DEG = math.pi / 180.0
