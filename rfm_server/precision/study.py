@@ -4,15 +4,18 @@ eccentricity, units, step count) integrated over all its runs, the summaries and
 Scenario (paper, "Testing of the Reference Frame Manager and Intermediate Frames"): a
 spacecraft on a heliocentric orbit, a = 40 DU, e = 0.2583, canonical units (mu = 1 DU^3/TU^2),
 Sun gravity only, plane XY (2-D state; the integrator is 3-D capable), duration one period
-2 pi 40**1.5 TU, fixed-step Cash-Karp RK5, several time steps, 40 runs per step and setting
+2 pi 40**1.5 TU, fixed-step Cash-Karp RK5, several time steps, 400 runs per step and setting
 with random mean anomaly and argument of periapsis from a fixed seed.
 
-Settings
-    f32            float32, plain (the paper's "without intermediate frames")
-    f32_if         float32 with intermediate frames (the paper)
-    f32_if_kahan   float32 with intermediate frames + compensated summation of the update
-    f32_kahan      float32 with compensated summation alone
-    f64            float64, plain (reference)
+Settings (``SETTINGS``, each with a one-line ``what``; docs/study.md has the table of what is
+float32 and what is float64 in each)
+    f32, f32_kahan                       float32 plain / + compensated summation
+    f32_if_paper[_kahan]                 the paper's method as written (analytic frame, eq. 28's lossy
+                                         float32 re-anchoring), levels by eqs. 24-25
+    f32_if_paper_best[_kahan]            the same at the best level pair of :func:`level_sweep_tasks`
+    f32_if[_kahan]                       intermediate frame in float32 arithmetic only (offset frame)
+    f32_if_x64[_kahan]                   analytic frame re-anchored exactly in float64 (beyond the paper)
+    f64, floor                           float64 reference; float64 state with float32 gravity
 
 Errors at the end of each run
     paper metric   |r_final - r_initial| (and velocity), r_initial as stored
@@ -73,8 +76,8 @@ SETTINGS = {
                              what="f32_if_x64 + Kahan (beyond the paper)"),
     "f64": dict(dtype=np.float64, frame=None, kahan=False, what="float64, plain (reference)"),
     "floor": dict(dtype=np.float64, frame=None, kahan=False, floor=True,
-                  what="floor reference: state kept in float64, only gravity and the RK weighted sum in "
-                       "float32 (what a float32 derivative can reach)"),
+                  what="floor reference: state and kinematics kept in float64, only gravity and its RK "
+                       "weighted sum in float32 (what a float32 gravity evaluation costs)"),
 }
 #: the float32 settings (the candidates for "best float32 setting")
 F32_SETTINGS = [k for k, v in SETTINGS.items() if v["dtype"] is np.float32]
