@@ -295,23 +295,24 @@ def orbit_growth(r0, v0, mu, t_end, n_samples=64):
     ts = (np.arange(n_samples) + 0.5) / n_samples * float(t_end)
     rs, vs = kepler.propagate(pad(r0)[None], pad(v0)[None], ts[:, None], mu)
     acc = kepler.acceleration(rs, mu)
-    scale_r = np.linalg.norm(r0, axis=-1)[None, :, None]
-    scale_v = np.linalg.norm(v0, axis=-1)[None, :, None]
+    scale_r = np.linalg.norm(r0, axis=-1)[None, :]
+    scale_v = np.linalg.norm(v0, axis=-1)[None, :]
     rem = (float(t_end) - ts)[:, None]
-    phi = np.empty((n_samples, L, 2 * D, 2 * D))
-    for k in range(2 * D):
-        h = (1e-6 * (scale_r if k < D else scale_v))[..., 0]
-        outs = []
-        for sgn in (1.0, -1.0):
-            dr = np.zeros_like(rs)
-            dv = np.zeros_like(vs)
+    # all 4D perturbed states in one propagation: axis 0 = (direction k, sign)
+    K = 2 * D
+    h = np.empty((K, n_samples, L))
+    dR = np.zeros((K, 2) + rs.shape)
+    dV = np.zeros((K, 2) + vs.shape)
+    for k in range(K):
+        h[k] = 1e-6 * (scale_r if k < D else scale_v)
+        for j, sgn in enumerate((1.0, -1.0)):
             if k < D:
-                dr[..., k] = sgn * h
+                dR[k, j, ..., k] = sgn * h[k]
             else:
-                dv[..., k - D] = sgn * h
-            rf, vf = kepler.propagate(rs + dr, vs + dv, rem, mu)
-            outs.append(np.concatenate([rf[..., :D], vf[..., :D]], axis=-1))
-        phi[..., :, k] = (outs[0] - outs[1]) / (2 * h[..., None])
+                dV[k, j, ..., k - D] = sgn * h[k]
+    rf, vf = kepler.propagate(rs + dR, vs + dV, np.broadcast_to(rem, (K, 2) + rem.shape), mu)
+    out = np.concatenate([rf[..., :D], vf[..., :D]], axis=-1)  # (K, 2, S, L, 2D)
+    phi = np.moveaxis((out[:, 0] - out[:, 1]) / (2 * h[..., None]), 0, -1)  # (S, L, 2D, 2D)
     return rs[..., :D], vs[..., :D], acc[..., :D], phi
 
 
