@@ -398,12 +398,19 @@ class RfmClient(FrameLookup):
         ------
         RequestTimeoutError
             Some are still not acknowledged after ``timeout_s`` (default the client's timeout):
-            the server is gone, overloaded, or does not acknowledge updates.
+            the server is overloaded or unreachable.
+        ServerUnavailableError
+            Some are not acknowledged and no server is up (they are kept for re-announcement).
         """
         t = self.timeout_s if timeout_s is None else timeout_s
         with self._flow:
             target = self._sent
-            done = self._flow.wait_for(lambda: self._handled() >= target, t)
+            done = self._flow.wait_for(lambda: self._handled() >= target or not self.server_alive.is_set(), t)
+            if self._handled() < target and not self.server_alive.is_set():
+                raise errors.ServerUnavailableError(
+                    f"{target - self._handled()} of the {target} updates published are not acknowledged and no server "
+                    "is up; they are kept for the re-announcement to the next server")
+            done = self._handled() >= target
         if not done and not self._acks_seen and self._server_acks() is False:
             _LOG.warning("the server does not acknowledge updates: nothing to wait for (flow control off)")
             self.window = None
@@ -417,14 +424,18 @@ class RfmClient(FrameLookup):
         return self.flow()
 
     def _admit(self) -> None:
-        """Wait while :attr:`window` updates are unacknowledged (back-pressure from the server)."""
-        if self.window is None:
+        """Wait while :attr:`window` updates are unacknowledged (back-pressure from the server).
+
+        While no server is up (its token gone) nothing waits: the samples are kept for the
+        re-announcement to the next server (bounded, :data:`REANNOUNCE_MAX_SAMPLES` per frame),
+        which forgives what the old one did not acknowledge."""
+        if self.window is None or not self.server_alive.is_set():
             return
         with self._flow:
             if self._sent - self._handled() < self.window:
                 return
-            if self._flow.wait_for(lambda: self._closed or self._sent - self._handled() < (self.window or 1 << 62),
-                                   self.timeout_s):
+            if self._flow.wait_for(lambda: self._closed or not self.server_alive.is_set()
+                                   or self._sent - self._handled() < (self.window or 1 << 62), self.timeout_s):
                 if self._closed:
                     raise errors.ServerUnavailableError("the client is closed")
                 return
@@ -467,9 +478,16 @@ class RfmClient(FrameLookup):
     def _on_server(self, sample: zenoh.Sample) -> None:
         if sample.kind != zenoh.SampleKind.PUT:
             self.server_alive.clear()
+            with self._flow:  # update() no longer waits for acknowledgements (see _admit)
+                self._flow.notify_all()
             return
         sid = str(sample.key_expr).rsplit("/", 1)[-1]
         previous, self.server_id = self.server_id, sid
+        if previous is not None and previous != sid:
+            with self._flow:  # updates in flight to the old server: re-announced, not waited for
+                if self._ack_server != sid:
+                    self._rebase(sid)
+                self._flow.notify_all()
         self._server_seen.set()
         self.server_alive.set()
         if previous is not None and previous != sid:
