@@ -191,18 +191,47 @@ def mirror_holds_state_frame(tree: FrameTree, msg: dict[str, Any]) -> bool:
     if kp is None or kv is None:
         return False
     return all(int(a) >= int(b) for a, b in zip(kp, im["jumps_position"])) and all(
-        int(a) >= int(b) for a, b in zip(kv, im["jumps_velocity"]))
+        int(a) >= int(b) for a, b in zip(kv, im["jumps_velocity"])) and _covers(tree, name, msg)
+
+
+def _covers(tree: FrameTree, name: str, msg: dict[str, Any]) -> bool:
+    """Whether intermediate frame ``name`` of ``tree`` still holds the segment in force at the
+    time of state ``msg``: mirrors keep a window of recent segments (the server's events carry
+    the newest ones), so a mirror far ahead of an old state no longer has the segment that
+    state was expressed in. Segment times are in the frame's parent's time unit; the state's
+    ``t`` is tree time."""
+    from rfm_server.frames.units import time_unit_s
+
+    f = tree.frame(name)
+    segs = getattr(f.motion, "_segs", None)
+    if "t" not in msg or not segs:
+        return True
+    parent_unit = tree.frame(f.parent).time_unit if f.parent is not None else tree.time_unit
+    t_parent = float(msg["t"]) * time_unit_s(tree.time_unit) / time_unit_s(parent_unit)
+    return segs[0][0] <= t_parent * (1.0 + 1e-12)
+
+
+def mirror_is_past_state_frame(tree: FrameTree, msg: dict[str, Any]) -> bool:
+    """Whether ``tree`` has moved past the segment of intermediate-frame state ``msg`` for good
+    (its window starts after the state's time): only the server can answer that state."""
+    name = msg["frame"]
+    im = msg.get("intermediate")
+    if im is None or im.get("name") != name or name not in tree:
+        return False
+    return not _covers(tree, name, msg)
 
 
 class HeldStates:
     """States whose transforms cannot be answered yet, kept in arrival order per vehicle.
 
-    A state is handed to ``compute(msg, lookup)`` at once when it can be: the mirror holds its
-    frame as the vehicle had it (:func:`mirror_holds_state_frame`), or a server is up to answer
-    what the mirror lacks. Otherwise (no server; or a server back but the vehicle's queued jump
-    reports not yet replayed, for at most ``patience_s``) it is held, and so is every later
-    state of the same vehicle, until :meth:`retry` can hand them over in order. ``compute``
-    raising ``ServerUnavailableError`` (a server that went away under it) holds the state too.
+    A state is handed to ``compute(msg, lookup)`` at once when the mirror holds its frame as the
+    vehicle had it (:func:`mirror_holds_state_frame`); lookups then go to the mirror, the server
+    answering only what the mirror lacks. Otherwise it is held, and so is every later state of
+    the same vehicle, until :meth:`retry` can hand them over in order: when the mirror catches
+    up (its events are a moment behind; after an outage, the vehicle replays its queued jump
+    reports), or, with a server up for ``patience_s`` since the state was held, by the server.
+    Nothing here waits. ``compute`` raising ``ServerUnavailableError`` (a server that went away
+    under it) holds the state too.
 
     Parameters
     ----------
@@ -213,15 +242,18 @@ class HeldStates:
     patience_s : float
         Longest wait, with a server up, for the mirror to reach a held state's frame before
         the server answers it.
+    server_since : callable
+        When the server's availability last changed (:attr:`StateFeed.server_since`).
     max_held : int
         Most states held in all; past it the oldest are handed to the server (counted in
         :attr:`forced`).
     """
 
     def __init__(self, frames: "StateFrames", server_up: Callable[[], bool], patience_s: float = 10.0,
-                 max_held: int = 200_000) -> None:
+                 max_held: int = 200_000, server_since: Callable[[], float] = lambda: 0.0) -> None:
         self.frames = frames
         self.server_up = server_up
+        self.server_since = server_since
         self.patience_s = patience_s
         self.max_held = max_held
         self.held: dict[str, deque[tuple[dict[str, Any], float, Callable[..., None]]]] = {}
@@ -276,15 +308,21 @@ class HeldStates:
 
     def _try(self, msg: dict[str, Any], compute: Callable[[dict[str, Any], FrameLookup], None],
              since: float | None) -> bool:
+        """Hand ``msg`` to ``compute`` if it can be answered now; never waits (a held state is
+        tried again by :meth:`retry`, so one slow frame never stalls the others)."""
         mirror = self.frames.mirror
         if mirror.wait_for(lambda tree: mirror_holds_state_frame(tree, msg), 0.0):
             lookup: FrameLookup = self.frames.local
         elif not self.server_up():
             return False
-        elif since is not None and time.monotonic() - since < self.patience_s:
-            return False  # a server is back: the vehicle replays its jump reports, the mirror follows
+        elif mirror.wait_for(lambda tree: mirror_is_past_state_frame(tree, msg), 0.0):
+            lookup = self.frames.server  # the server keeps every segment; the mirror a recent window
+            self.frames.server_answered += 1
+        elif since is None or time.monotonic() - max(since, self.server_since()) < self.patience_s:
+            return False  # the mirror is a moment behind, or a server is back and the vehicle replays its jumps
         else:
-            lookup = self.frames.for_state(msg)
+            lookup = self.frames.server
+            self.frames.server_answered += 1
         try:
             compute(msg, lookup)
         except errors.ServerUnavailableError:

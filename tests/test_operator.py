@@ -235,6 +235,7 @@ def test_vehicle_whose_updates_are_all_refused_exits_1(shared_server, monkeypatc
     assert rc == 1, err
     line = [ln for ln in err.splitlines() if ln.startswith("rfm vehicle:")][-1]
     assert "op-refused: all" in line and "updates were refused" in line and "NotOwnerError" in line
+    assert len(err.splitlines()) <= 3, err  # the refusals themselves: one line, not one per update
 
 
 @pytest.mark.slow

@@ -15,6 +15,7 @@ Exit codes of ``rfm vehicle``, ``rfm monitor``, ``rfm display`` and ``rfm demo``
 from __future__ import annotations
 
 import argparse
+import logging
 import re
 import signal
 import sys
@@ -71,6 +72,33 @@ def add_connection_args(p: argparse.ArgumentParser, wait_s: float = 20.0) -> Non
                    help=f"seconds to wait for the RFM server at start (default {wait_s:g}; announced at once)")
 
 
+class _OneLineLog(logging.Handler):
+    """The library's warnings as one line each on stderr (``rfm PROG: ...``), numbers plain; the
+    same kind of message (its format) at most once every ``every_s`` seconds, with a count of
+    those left out, so a refusal repeated 20 times a second is one line, not a flood."""
+
+    def __init__(self, prog: str, every_s: float = 10.0) -> None:
+        super().__init__(logging.WARNING)
+        self.prog, self.every_s = prog, every_s
+        self._last: dict[str, tuple[float, int]] = {}
+
+    def emit(self, record: logging.LogRecord) -> None:
+        import time
+
+        now = time.monotonic()
+        key = str(record.msg)
+        t_last, skipped = self._last.get(key, (-1e9, 0))
+        if now - t_last < self.every_s:
+            self._last[key] = (t_last, skipped + 1)
+            return
+        self._last[key] = (now, 0)
+        more = f" ({skipped} more like it in {now - t_last:.0f} s)" if skipped else ""
+        try:
+            print(f"rfm {self.prog}: {plain(record.getMessage())}{more}", file=sys.stderr, flush=True)
+        except Exception:  # noqa: BLE001 - logging must never raise
+            self.handleError(record)
+
+
 def stopped_code(stop: threading.Event) -> int:
     """``EXIT_INTERRUPTED`` if ``stop`` was set (a signal), else 0."""
     return EXIT_INTERRUPTED if stop.is_set() else 0
@@ -86,6 +114,10 @@ def run_program(prog: str, run: Callable[[argparse.Namespace, threading.Event], 
     from clients.client import Interrupted, zenoh_message
 
     stop = threading.Event()
+    lib = logging.getLogger("rfm")
+    if not lib.handlers:
+        lib.addHandler(_OneLineLog(prog))
+        lib.propagate = False
 
     def on_signal(*_: Any) -> None:
         if stop.is_set():

@@ -137,7 +137,8 @@ class Display:
         self.mirror = mirror
         self.frames = StateFrames(mirror, client)
         self.feed = feed
-        self.held = None if feed is None else HeldStates(self.frames, lambda: feed.server_up)
+        self.held = None if feed is None else HeldStates(self.frames, lambda: feed.server_up,
+                                                         server_since=lambda: feed.server_since)
         self.presence = None if feed is None else Presence(feed, stale_after_s)
         self._server_lost_at: float | None = None
         self.rr = rr

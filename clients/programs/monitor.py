@@ -199,7 +199,8 @@ class Monitor:
         self.client = client
         self.feed = feed
         self.frames = frames
-        self.held = None if frames is None else HeldStates(frames, lambda: feed.server_up)
+        self.held = None if frames is None else HeldStates(frames, lambda: feed.server_up,
+                                                           server_since=lambda: feed.server_since)
         self.presence = Presence(feed, stale_after_s)
         self._server_lost_at: float | None = None
         self.stale_after_s = stale_after_s

@@ -49,7 +49,7 @@ from typing import Any
 import numpy as np
 
 from clients.feed import declare_state_publisher
-from clients.programs._run import EXIT_FAILED, EXIT_INTERRUPTED, add_connection_args, run_program
+from clients.programs._run import EXIT_FAILED, EXIT_INTERRUPTED, add_connection_args, plain, run_program
 from rfm_server.frames import errors
 from rfm_server.frames import kepler
 from rfm_server.frames.motion import FixedMotion, SampledMotion, UniformMotion
@@ -156,6 +156,29 @@ def _remove_leftovers(client: Any, name: str, nav: str, log: Any) -> None:
             log(f"[{name}] could not remove leftover frame {n!r}: {exc}")
 
 
+#: body samples kept while no server answers (the body frame keeps 2,000)
+BODY_BACKLOG = 2000
+
+
+def send_body_sample(veh: Any, t: float, position: Any, velocity: Any, q_body2nav: Any) -> None:
+    """Publish one body-frame sample of vehicle ``veh``; while no server's liveliness token is
+    seen, samples are kept (the last :data:`BODY_BACKLOG`) and go out as one update when a
+    server is back, so an outage neither loses them nor blocks the vehicle on unacknowledged
+    updates."""
+    backlog = veh.__dict__.setdefault("_body_backlog", deque(maxlen=BODY_BACKLOG))
+    backlog.append((float(t), np.asarray(position, dtype=np.float64), np.asarray(velocity, dtype=np.float64),
+                    np.asarray(q_body2nav, dtype=np.float64)))
+    if not veh.client.server_alive.is_set():
+        return
+    ts, rs, vs, qs = zip(*backlog)
+    try:
+        veh.client.update(veh.body, list(ts), np.stack(rs), np.stack(vs), np.stack(qs))
+        veh.updates += 1
+    except errors.FrameError as exc:
+        veh.log(f"[{veh.name}] body update failed: {type(exc).__name__}: {plain(str(exc))}")
+    backlog.clear()
+
+
 class Vehicle:
     """The simulator state and its conversation with the RFM (one per process)."""
 
@@ -189,6 +212,8 @@ class Vehicle:
         self.log_always = log_always or log
         self._jumps: deque[dict[str, Any]] = deque()  # jump reports not yet acknowledged, in order
         self._jumps_held = False
+        self._jumps_done: deque[dict[str, Any]] = deque(maxlen=4096)  # acknowledged, for a server that lost some
+        self._server_id = client.server_id
         listing = client.request("list", {"v": 1, "names_only": True})
         self.tree_time_unit = listing["time_unit"]
         #: nav time unit -> tree time unit
@@ -277,7 +302,30 @@ class Vehicle:
             self._sent_segment = key
         self._flush_jumps()
 
+    def _check_server_kept_jumps(self) -> None:
+        """After a server restart: re-queue the acknowledged jump reports the new server does
+        not hold (a server killed before it saved them), ahead of the queued ones."""
+        sid = self.client.server_id
+        if sid == self._server_id or not self._jumps_done:
+            self._server_id = sid
+            return
+        try:
+            t_last = self.client.frame(self.if_name)["motion"]["t_start"][-1]
+        except errors.UnknownFrameError:
+            self._server_id = sid  # the whole frame is gone: recreated at the next report
+            return
+        except errors.ServerUnavailableError:
+            return  # try again at the next publication
+        self._server_id = sid
+        t_last_tree = self.t0_tree + (t_last - self.t0_nav) * self.k_tree  # segment times: the nav frame's unit
+        lost = [m for m in self._jumps_done if m["t"] > t_last_tree + 1e-12 * abs(t_last_tree)]
+        if lost:
+            self.log_always(f"[{self.name}] the restarted server lacks {len(lost)} acknowledged jump "
+                            f"report{'s' if len(lost) > 1 else ''}: sending {'them' if len(lost) > 1 else 'it'} again")
+            self._jumps.extendleft(reversed(lost))
+
     def _flush_jumps(self) -> None:
+        self._check_server_kept_jumps()
         replayed = 0
         while self._jumps:
             try:
@@ -292,8 +340,8 @@ class Vehicle:
                     self.log_always(f"[{self.name}] no server answers: jump reports queued until it is back")
                 return
             except errors.FrameError as exc:
-                self.log_always(f"[{self.name}] jump report refused: {type(exc).__name__}: {exc}")
-            self._jumps.popleft()
+                self.log_always(f"[{self.name}] jump report refused: {type(exc).__name__}: {plain(str(exc))}")
+            self._jumps_done.append(self._jumps.popleft())
             replayed += 1
         if self._jumps_held:
             self._jumps_held = False
@@ -343,11 +391,7 @@ class Vehicle:
         # body frame sample (nav frame, float64 read-out), fire-and-forget
         if self.lanes.n > self._body_n:
             r, v = self.integrators.nav_state(self.lanes, self.dt)
-            try:
-                self.client.update(self.body, [self.t_nav(self.lanes.n)], r, v, [_body_quat(r[0], v[0])])
-                self.updates += 1
-            except errors.FrameError as exc:
-                self.log(f"[{self.name}] body update failed: {exc}")
+            send_body_sample(self, self.t_nav(self.lanes.n), r[0], v[0], _body_quat(r[0], v[0]))
             self._body_n = self.lanes.n
         self.publisher.put(codec.encode(self.state_message(done)))
         self.seq += 1
@@ -590,12 +634,7 @@ class AircraftVehicle:
 
         if self._n > self._body_n:
             s = self.model.state
-            try:
-                self.client.update(self.body, [self.t_nav(self._n)], [s.position], [s.velocity],
-                                   [s.q_body2nav])
-                self.updates += 1
-            except errors.FrameError as exc:
-                self.log(f"[{self.name}] body update failed: {exc}")
+            send_body_sample(self, self.t_nav(self._n), s.position, s.velocity, s.q_body2nav)
             self._body_n = self._n
         self.publisher.put(codec.encode(self.state_message(done)))
         self.seq += 1
@@ -707,10 +746,10 @@ def refusal_verdict(name: str, updates: int, client: Any, settle_s: float = 1.0)
     last = client.refusals[-1]
     if refused >= updates:
         print(f"rfm vehicle: {name}: all {updates} updates were refused by the server "
-              f"(last: {type(last).__name__}: {last})", file=sys.stderr)
+              f"(last: {type(last).__name__}: {plain(str(last))})", file=sys.stderr)
         return EXIT_FAILED
     print(f"rfm vehicle: {name}: {refused} of {updates} updates were refused by the server "
-          f"(last: {type(last).__name__}: {last})", file=sys.stderr)
+          f"(last: {type(last).__name__}: {plain(str(last))})", file=sys.stderr)
     return 0
 
 
