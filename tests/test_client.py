@@ -484,3 +484,20 @@ def test_connect_checks_the_locator_and_its_wait_is_interruptible():
         connect(f"tcp/127.0.0.1:{free_port()}", wait_s=30, stop=stop, announce=told.append)
     assert time.monotonic() - t0 < 5
     assert told and "waiting up to 30 s for a zenoh router" in told[0]
+
+
+def test_a_mirror_past_an_old_state_sends_it_to_the_server():
+    """Mirrors keep a window of an intermediate frame's newest segments: a state older than the
+    window is not the mirror's to answer (times: tree in s, the frame's parent in min)."""
+    from clients.feed import mirror_holds_state_frame, mirror_is_past_state_frame
+    from rfm_server.frames.motion import IntermediateMotion
+    from rfm_server.frames.tree import FrameTree
+
+    tree = FrameTree("sun", "km", "s")
+    tree.add("v/nav", "sun", FixedMotion([1.0, 0.0, 0.0]), time_unit="min")
+    seg = [[0.0] * 3]
+    tree.add("v/if0", "v/nav", IntermediateMotion([10.0, 20.0], seg * 2, seg * 2, seg * 2, jumps_position=[2, 0, 0]))
+    im = {"name": "v/if0", "jumps_position": [1, 0, 0], "jumps_velocity": [0, 0, 0]}
+    inside, before = {"frame": "v/if0", "t": 900.0, "intermediate": im}, {"frame": "v/if0", "t": 540.0, "intermediate": im}
+    assert mirror_holds_state_frame(tree, inside) and not mirror_is_past_state_frame(tree, inside)  # 15 min
+    assert not mirror_holds_state_frame(tree, before) and mirror_is_past_state_frame(tree, before)  # 9 min < 10
