@@ -547,7 +547,7 @@ class RfmService:
                 with self._uq_cond:
                     self._busy = False
                     self._idle_since = time.monotonic()
-                    if self._uq or self._overflow:
+                    if self._uq or self._overflow or self._uq_stop:  # the worker waits while busy
                         self._uq_cond.notify()
             return
         with self._uq_cond:
@@ -602,6 +602,9 @@ class RfmService:
                 if cid is not None:
                     f = self._flow.get(cid)
                     if f is None:
+                        if len(self._flow) >= 10_000:  # bounded: forget the counts of clients not alive
+                            for gone in [c for c in self._flow if c not in self.state.alive]:
+                                del self._flow[gone]
                         f = self._flow[cid] = [0, 0, 0]
                     f[0 if result.ok else 1] += 1
                     f[2] += 1
