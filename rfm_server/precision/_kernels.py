@@ -502,65 +502,103 @@ def kernel_floor(x, u, trunc, n_steps, dt, dts_a, mu_a, A, B, E):
     float64 (weights ``A`` the float32 tableau's values, products and sums in float64),
     ``k_x = u_stage`` (float64), ``k_u = gravity(fl32(x_stage))`` in float32; per step the
     velocity increment ``fl32(dt32 * sum_j fl32(b_j k_u,j))`` in float32 and the position
-    increment in float64, added to the float64 state. Lanes one at a time; ``trunc`` (float64)
-    gets the embedded estimate of the stage derivatives."""
+    increment in float64, added to the float64 state. Blocks of ``BLOCK`` lanes like
+    :func:`kernel_vec`; ``trunc`` (float64) gets the embedded estimate of the stage derivatives."""
     L, D = x.shape
     dts = dts_a[0]
     mu = mu_a[0]
-    kx = np.empty((6, D), dtype=np.float64)
-    ku = np.empty((6, D), dtype=np.float32)
-    r = np.empty(D, dtype=np.float32)
-    xl = np.empty(D, dtype=np.float64)
-    ul = np.empty(D, dtype=np.float64)
     bidx, nb = _nonzero(B)
     eidx, ne = _nonzero(E)
-    for lane in range(L):
+    Bk = BLOCK
+    f4 = np.float32
+    f8 = np.float64
+    xb = np.empty((D, Bk), dtype=f8)
+    ub = np.empty((D, Bk), dtype=f8)
+    kx = np.empty((6, D, Bk), dtype=f8)
+    ku = np.empty((6, D, Bk), dtype=f4)
+    rr = np.empty((D, Bk), dtype=f4)
+    r2 = np.empty(Bk, dtype=f4)
+    g = np.empty(Bk, dtype=f4)
+    accx = np.empty(Bk, dtype=f8)
+    accu = np.empty(Bk, dtype=f8)
+    incu = np.empty(Bk, dtype=f4)
+    eu = np.empty(Bk, dtype=f8)
+    etx = np.empty(Bk, dtype=f8)
+    etu = np.empty(Bk, dtype=f8)
+    for l0 in range(0, L, Bk):
+        nl = min(Bk, L - l0)
         for d in range(D):
-            xl[d] = x[lane, d]
-            ul[d] = u[lane, d]
+            for l in range(nl):
+                xb[d, l] = x[l0 + l, d]
+                ub[d, l] = u[l0 + l, d]
         for n in range(n_steps):
             for i in range(6):
                 for d in range(D):
                     if i == 0:
-                        xs = xl[d]
-                        us = ul[d]
+                        for l in range(nl):
+                            rr[d, l] = f4(xb[d, l])
+                            kx[0, d, l] = ub[d, l]
                     else:
-                        accx = np.float64(A[i, 0]) * np.float64(kx[0, d])
-                        accu = np.float64(A[i, 0]) * np.float64(ku[0, d])
+                        a0 = f8(A[i, 0])
+                        for l in range(nl):
+                            accx[l] = a0 * kx[0, d, l]
+                            accu[l] = a0 * f8(ku[0, d, l])
                         for j in range(1, i):
-                            accx = accx + np.float64(A[i, j]) * np.float64(kx[j, d])
-                            accu = accu + np.float64(A[i, j]) * np.float64(ku[j, d])
-                        xs = xl[d] + dt * accx
-                        us = ul[d] + dt * accu
-                    r[d] = np.float32(xs)
-                    kx[i, d] = us
-                r2 = r[0] * r[0]
+                            aj = f8(A[i, j])
+                            for l in range(nl):
+                                accx[l] = accx[l] + aj * kx[j, d, l]
+                                accu[l] = accu[l] + aj * f8(ku[j, d, l])
+                        for l in range(nl):
+                            rr[d, l] = f4(xb[d, l] + dt * accx[l])
+                            kx[i, d, l] = ub[d, l] + dt * accu[l]
+                for l in range(nl):
+                    r2[l] = rr[0, l] * rr[0, l]
                 for d in range(1, D):
-                    r2 = r2 + r[d] * r[d]
-                gg = -((mu / r2) / np.sqrt(r2))
+                    for l in range(nl):
+                        r2[l] = r2[l] + rr[d, l] * rr[d, l]
+                for l in range(nl):
+                    g[l] = -((mu / r2[l]) / np.sqrt(r2[l]))
                 for d in range(D):
-                    ku[i, d] = gg * r[d]
-            et_x = 0.0
-            et_u = 0.0
+                    for l in range(nl):
+                        ku[i, d, l] = g[l] * rr[d, l]
+            for l in range(nl):
+                etx[l] = 0.0
+                etu[l] = 0.0
             for d in range(D):
-                incx = np.float64(B[bidx[0]]) * kx[bidx[0], d]
-                incu = B[bidx[0]] * ku[bidx[0], d]
+                j = bidx[0]
+                bj8 = f8(B[j])
+                bj = B[j]
+                for l in range(nl):
+                    accx[l] = bj8 * kx[j, d, l]
+                    incu[l] = bj * ku[j, d, l]
                 for jj in range(1, nb):
-                    incx = incx + np.float64(B[bidx[jj]]) * kx[bidx[jj], d]
-                    incu = incu + B[bidx[jj]] * ku[bidx[jj], d]
-                incx = dt * incx
-                incu = dts * incu
-                ex = 0.0
-                eu = 0.0
+                    j = bidx[jj]
+                    bj8 = f8(B[j])
+                    bj = B[j]
+                    for l in range(nl):
+                        accx[l] = accx[l] + bj8 * kx[j, d, l]
+                        incu[l] = incu[l] + bj * ku[j, d, l]
+                for l in range(nl):
+                    accx[l] = dt * accx[l]
+                    incu[l] = dts * incu[l]
+                for l in range(nl):
+                    accu[l] = 0.0
+                    eu[l] = 0.0
                 for jj in range(ne):
-                    ex += np.float64(E[eidx[jj]]) * kx[eidx[jj], d]
-                    eu += np.float64(E[eidx[jj]]) * np.float64(ku[eidx[jj], d])
-                et_x += (dt * ex) * (dt * ex)
-                et_u += (dt * eu) * (dt * eu)
-                xl[d] = xl[d] + incx
-                ul[d] = ul[d] + np.float64(incu)
-            trunc[lane, 0] += np.sqrt(et_x)
-            trunc[lane, 1] += np.sqrt(et_u)
+                    j = eidx[jj]
+                    ej = f8(E[j])
+                    for l in range(nl):
+                        accu[l] += ej * kx[j, d, l]
+                        eu[l] += ej * f8(ku[j, d, l])
+                for l in range(nl):
+                    etx[l] += (dt * accu[l]) * (dt * accu[l])
+                    etu[l] += (dt * eu[l]) * (dt * eu[l])
+                    xb[d, l] = xb[d, l] + accx[l]
+                    ub[d, l] = ub[d, l] + f8(incu[l])
+            for l in range(nl):
+                trunc[l0 + l, 0] += np.sqrt(etx[l])
+                trunc[l0 + l, 1] += np.sqrt(etu[l])
         for d in range(D):
-            x[lane, d] = xl[d]
-            u[lane, d] = ul[d]
+            for l in range(nl):
+                x[l0 + l, d] = xb[d, l]
+                u[l0 + l, d] = ub[d, l]
