@@ -297,7 +297,8 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--steps", type=int, nargs="+", default=None, help="steps per orbit, e.g. 400 1600 6400")
     p.add_argument("--seed", type=int, default=None,
                    help="seed of the random initial conditions (default 20240517; the level sweep uses seed + 1)")
-    p.add_argument("--settings", nargs="+", default=None, choices=list(SETTINGS), help="settings (default: all)")
+    p.add_argument("--settings", nargs="+", default=None, choices=list(SETTINGS), metavar="NAME",
+                   help="settings to run (default: all): " + ", ".join(SETTINGS))
     p.add_argument("--workers", type=int, default=None, help="processes (default: 2, capped at the CPU count)")
     p.add_argument("--no-sweep", action="store_true", help="skip the eccentricity sweep (Fig. 7)")
     p.add_argument("--no-metric", action="store_true", help="skip the metric-units run (observation 6)")
