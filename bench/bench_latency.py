@@ -85,7 +85,7 @@ def run_owner(endpoint: str, relay_port: int, samples: int, period_s: float) -> 
         print(json.dumps({"ready": "owner", "payload_bytes": size}), flush=True)
         sys.stdin.readline()
         pos = np.zeros((1, 3))
-        sent_rfm, sent_bare = [], []
+        sent_rfm, sent_bare, call_rfm, call_bare = [], [], [], []
         pad = bytes(max(size - 8, 0))
         next_t = time.monotonic()
         for k in range(1, samples + 1):
@@ -98,12 +98,15 @@ def run_owner(endpoint: str, relay_port: int, samples: int, period_s: float) -> 
                 if route == "rfm":
                     rfm.update(NAME, float(k), pos)
                     sent_rfm.append(t0)
+                    call_rfm.append(time.monotonic() - t0)
                 else:
                     pub.put(k.to_bytes(8, "little") + pad)
                     sent_bare.append(t0)
+                    call_bare.append(time.monotonic() - t0)
         rfm.flush(10.0)
         pub.undeclare()
-        print(json.dumps({"rfm": sent_rfm, "bare": sent_bare}), flush=True)
+        print(json.dumps({"rfm": sent_rfm, "bare": sent_bare, "call_rfm": call_rfm, "call_bare": call_bare}),
+              flush=True)
 
 
 def run_monitor(endpoint: str, relay_port: int, samples: int, breakdown: bool) -> None:
@@ -228,6 +231,7 @@ def one_run(samples: int, period_s: float, logs: Path, breakdown: bool = False) 
         out[route] = _pct(lat)
         out[route]["missing"] = sum(1 for b in seen[route] if b == 0)
     out["p50_ratio"] = round(out["rfm"]["p50_us"] / out["bare"]["p50_us"], 2)
+    out["owner_call"] = {"rfm_update": _pct(sent["call_rfm"][warm:]), "bare_put": _pct(sent["call_bare"][warm:])}
     return out
 
 
@@ -259,9 +263,10 @@ def main() -> int:
             logs.mkdir()
             r = one_run(a.samples, a.period_ms / 1e3, logs, a.breakdown)
             runs.append(r)
-            more = ""
+            more = (f"; owner's call p50: update() {r['owner_call']['rfm_update']['p50_us']} us, bare put "
+                    f"{r['owner_call']['bare_put']['p50_us']} us")
             if a.breakdown:
-                more = (f"; RFM event at the monitor's zenoh callback p50 {r['rfm_event']['p50_us']} us, the update "
+                more += (f"; RFM event at the monitor's zenoh callback p50 {r['rfm_event']['p50_us']} us, the update "
                         f"itself routed by the server's zenoh p50 {r['rfm_route_raw']['p50_us']} us")
             print(f"run {i + 1}: RFM (mirror holds the sample) p50 {r['rfm']['p50_us']} us p99 {r['rfm']['p99_us']} us"
                   f" | bare zenoh p50 {r['bare']['p50_us']} us p99 {r['bare']['p99_us']} us | p50 ratio "
