@@ -136,6 +136,10 @@ class StateFeed:
             self.server_since = time.monotonic()
             self.queue.put(("server_up" if up else "server_down", {"server_id": sid}))
 
+    def wake(self) -> None:
+        """Make :meth:`pump` run its ``tick`` now (an item of kind ``"wake"``, handled as nothing)."""
+        self.queue.put(("wake", {}))
+
     def close(self) -> None:
         """Undeclare the subscriptions (what is queued stays; see :meth:`drain`)."""
         for d in self._decls:

@@ -64,6 +64,9 @@ class TreeListener(FrameLookup):
         self._stop = threading.Event()
         self._resync_lock = threading.Lock()
         self._wake = threading.Event()
+        #: called (without the lock, from zenoh's or the resync thread) after each change of the
+        #: mirror; must be quick and must not block (e.g. put a wake-up on a queue)
+        self.on_change: list[Callable[[], None]] = []
         s = client.session
         self._decls = [
             s.declare_subscriber(f"{self.prefix}/frames/**", self._on_event),
@@ -136,6 +139,7 @@ class TreeListener(FrameLookup):
                     self._apply(ev)
                 self.synced.set()
                 self._changed.notify_all()
+            self._notify()
 
     def _run(self) -> None:
         while not self._closed:
@@ -178,6 +182,11 @@ class TreeListener(FrameLookup):
                 return
             self._apply(ev)
             self._changed.notify_all()
+        self._notify()
+
+    def _notify(self) -> None:
+        for hook in list(self.on_change):
+            hook()
 
     def _apply(self, ev: dict[str, Any]) -> None:
         """Apply one event to the mirror (lock held); anything odd -> resync."""

@@ -507,6 +507,7 @@ def run(args: argparse.Namespace, stop: threading.Event) -> int:
                     view_wait = max(min(view_wait, args.duration - (time.monotonic() - t_start)), 0.0)
                 disp = Display(client, mirror, rr, views, args.frames_every, args.stale_after, feed=feed,
                                view_wait_s=view_wait, say=say, stop=stop)
+                mirror.on_change.append(lambda: len(disp.held or ()) and feed.wake())  # held states: retried at once
                 rr.send_blueprint(blueprint(views))
                 print(f"[display] ready: views {', '.join(f'{v.name}={v.frame} ({v.unit})' for v in views)}", flush=True)
 

@@ -431,6 +431,7 @@ def run(args: argparse.Namespace, stop: threading.Event) -> int:
             client.listener() as mirror:
         feed = StateFeed(client.session, args.prefix)
         mon = Monitor(client, feed, args.stale_after, frames=StateFrames(mirror, client))
+        mirror.on_change.append(lambda: len(mon.held or ()) and feed.wake())  # held states: retried at once
         print("[monitor] ready", flush=True)
         next_table = [time.monotonic() + (args.table_every or math.inf)]
 
