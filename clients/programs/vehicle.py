@@ -24,12 +24,19 @@ server's ``earth_fixed``), its inertial frame is ``--inertial`` (default the ser
 Earth-centred ``earth``); either is defined through the server (like ``rfm_server.dynamics.aircraft``'s
 ``eci`` / ``ecef``) when the tree lacks it. The frame-aware 6-DOF model
 (:class:`~rfm_server.dynamics.RigidBody6DOF`, float64, RK4) takes everything it needs from the
-RFM **by query** (:class:`RemoteTree`): the navigation frame's kinematics relative to the
-inertial frame (``<prefix>/kinematics``) and the force model's transforms (``<prefix>/transform``)
-at every RK4 stage time, cached per exact time (stages at t, t + h/2 twice, t + h = the next
-step's t: two kinematics and two transform queries per step). The kinematics of a uniformly
-rotating Earth are constant, but this is not assumed. States are published in ``<name>/nav``
-(m, m/s) with a ``model`` block from which the monitor runs the same model in-process.
+RFM's tree (:class:`RemoteTree`): the navigation frame's kinematics relative to the inertial
+frame and the force model's transforms at every RK4 stage time, computed from the vehicle's
+local mirror exactly as the server's ``<prefix>/kinematics`` and ``<prefix>/transform`` answer
+them (the server is asked only for what the mirror lacks), so a server restart or outage does
+not stop it; cached per exact time (stages at t, t + h/2 twice, t + h = the next step's t). The
+kinematics of a uniformly rotating Earth are constant, but this is not assumed. States are
+published in ``<name>/nav`` (m, m/s) with a ``model`` block from which the monitor runs the
+same model in-process.
+
+While no server answers, the vehicle goes on: states are published as always (the programs'
+publishers keep a cache for the subscribers that missed them), body samples and jump reports
+are kept and sent, in order, when a server answers again; one line says the server went away,
+one that it is back. Exit codes: ``clients/programs/_run.py``.
 
 Example::
 
@@ -567,8 +574,6 @@ class AircraftVehicle:
         _remove_leftovers(self.client, self.name, self.nav, self.log)
 
     def setup(self) -> None:
-        import zenoh
-
         from rfm_server.dynamics.aircraft import earth_frames, make_aircraft
 
         pre = self.p
