@@ -16,8 +16,22 @@ State of a lane (arrays of shape ``(L, D)``, ``D`` = 2 or 3, dtype float32 or fl
 ``n_anchor``  step index at which ``p_if`` was last re-anchored (int64)
 
 Without intermediate frames ``p_if = v_if = 0`` and ``x, u`` are the heliocentric state.
-With them the IF position at time t is analytic, ``P_IF(t) = p_if + v_if (t - n_anchor dt)``
-(the paper's preferred variant, "position determined analytically from velocity").
+With them the frame moves in one of two ways (``Lanes.frame``):
+
+* ``"analytic"``: the IF position at time t is ``P_IF(t) = p_if + v_if (t - n_anchor dt)`` (the
+  paper's preferred variant, "position determined analytically from velocity"), re-anchored at
+  velocity jumps (exactly in float64, the study's ``f32_if_x64``, or by the paper's lossy float32
+  rounding, ``f32_if_paper``);
+* ``"offset"`` (float32 only, the study's ``f32_if``): ``p_if`` changes only by its exact jumps and
+  ``v_if`` is an offset of the position derivative, ``dx/dt = v_if + u``; a velocity jump moves
+  ``Cr_V`` between ``u`` and ``v_if`` and re-anchors nothing. No float64 arithmetic at all
+  (``_kernels.kernel_if32``).
+
+The ``floor`` reference (``integrate(floor=True)``, float64 lanes) keeps the state and the
+kinematics in float64 and evaluates only gravity and its RK weighted sum in float32.
+
+Read-out (:func:`nav_state`, the same for every setting): frame position + offset + Kahan
+compensation, in float64.
 
 Precision choices (all in the state dtype unless said):
 

@@ -23,6 +23,10 @@ Exactness by construction (float32 as in the paper, or float64):
   to the vehicle's IF-relative position: the only rounding is that of a number smaller than
   about 1.5 levels (eq. 28 applied to the vehicle's small position instead of the frame's).
 
+(That is the analytic frame of the vehicles and of the study's ``f32_if_x64``. The study's
+all-float32 ``f32_if`` uses an offset frame instead, whose position changes only by exact jumps:
+:mod:`rfm_server.precision.integrators`, ``select_levels_for_orbit(frame="offset")``.)
+
 This module has no network code. The class :class:`IntermediateFrameState` is what a frame
 of the tree wraps; the array functions are used by the integrator kernels and tests.
 """
