@@ -371,7 +371,8 @@ def level_sweep_tasks(cfg: StudyConfig) -> list[dict[str, Any]]:
 
 def lane_steps(cfg: StudyConfig) -> int:
     """Lane-steps of a whole study (the progress bar's total)."""
-    return sum(t["n_steps"] * t.get("runs", cfg.runs) for t in level_sweep_tasks(cfg) + tasks(cfg))
+    extra = 0 if "f64" in cfg.settings else sum(cfg.steps_per_orbit) * cfg.runs  # the truncation reference
+    return extra + sum(t["n_steps"] * t.get("runs", cfg.runs) for t in level_sweep_tasks(cfg) + tasks(cfg))
 
 
 def _worker(args):
@@ -421,11 +422,16 @@ def run_study(cfg: StudyConfig, on_progress: Callable[[int], None] | None = None
     # term of every bound); phase 2: everything else
     todo = tasks(cfg, None)
     first = [t for t in todo if t["setting"] == "f64" and t.get("bounds", True)]
+    if "f64" not in cfg.settings:  # run for the truncation term only, not reported
+        c = dict(a_du=cfg.a_du, runs=cfg.runs, seed=cfg.seed, backend=cfg.backend)
+        first = [dict(setting="f64", e=cfg.e, units="canonical", n_steps=n, cfg=c, bounds=False)
+                 for n in cfg.steps_per_orbit]
     sweep_tasks = level_sweep_tasks(cfg)
     phase1 = sorted(sweep_tasks + first, key=_cost, reverse=True)
     out1 = _run_all(phase1, cfg, report)
     sweep = [r for r in out1 if r["setting"] == "f32_if_paper"]
-    results = [r for r in out1 if r["setting"] == "f64"]
+    f64_runs = [r for r in out1 if r["setting"] == "f64"]
+    results = f64_runs if "f64" in cfg.settings else []
     sweep_rows, best = [], {}
     for r in sweep:
         m, lo, hi = _ci_mean(r["err_exact_pos"])
@@ -439,7 +445,7 @@ def run_study(cfg: StudyConfig, on_progress: Callable[[int], None] | None = None
             b = min(cand, key=lambda x: x["err_exact_pos_mean"])
             best[n] = (b["shift_pos"], b["shift_vel"])
     todo = tasks(cfg, best)
-    trunc = {(r["e"], r["units"], r["n_steps"]): (r["est_trunc_pos"], r["est_trunc_vel"]) for r in results}
+    trunc = {(r["e"], r["units"], r["n_steps"]): (r["est_trunc_pos"], r["est_trunc_vel"]) for r in f64_runs}
     rest = []
     for t in todo:
         if t["setting"] == "f64" and t.get("bounds", True):
