@@ -124,7 +124,7 @@ def format_table(study: dict) -> str:
                  + (f" {pr[0]:7.3g} [{pr[1]:6.3g},{pr[2]:6.3g}]" if pr else ""))
     L.append("")
     L.append("Bound (roundoff.roundoff_bound: rounding of every step incl. the derivative evaluation, carried "
-             "by the orbit's state transition matrix, 3 sigma, + truncation):")
+             "by the orbit's state transition matrix, 3.5 sigma, + truncation):")
     L.append("coverage = share of runs with position error <= bound; looseness = mean bound / mean error; "
              "budget = the paper's per-step budget (eqs. 11, 26-30), mean (DU)")
     L.append(f"{'setting':24s} {'steps':>7} {'coverage':>9} {'loose':>7} {'bound':>9} {'budget':>9} "
@@ -261,7 +261,7 @@ def make_figures(study: dict, out_dir: str) -> list[str]:
     fig("fig5_roundoff_budget.png", "budget_pos", "per-step round-off budget (DU)",
         "Fig. 5: the paper's per-step round-off budget in position (eqs. 11, 26-30)", band=False)
     fig("fig5b_roundoff_bound.png", "bound_pos", "round-off bound (DU)",
-        "Round-off bound (roundoff_bound: derivative rounding, orbit growth, 3 sigma)", band=False)
+        "Round-off bound (roundoff_bound: derivative rounding, orbit growth, 3.5 sigma)", band=False)
     fig("fig6_estimated_truncation.png", "est_trunc_pos", "estimated truncation (DU)",
         "Fig. 6: estimated truncation error (sum of embedded RK4(5) estimates)")
     if cfg["sweep_e"]:

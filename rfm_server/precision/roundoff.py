@@ -255,9 +255,11 @@ def compensated_budget(N, n_steps, mean_lsb_increment_position, mean_lsb_increme
     return _norm(pos + reanchor_term), _norm(vel)
 
 
-#: the bound is ``BOUND_K`` standard deviations of the modelled round-off (plus the systematic terms):
-#: a Gaussian error of any dimension exceeds 3 sigma of its total spread in less than 0.3 % of runs
-BOUND_K = 3.0
+#: the bound is ``BOUND_K`` standard deviations of the modelled round-off (plus the systematic terms).
+#: A Gaussian error of any dimension exceeds 3 sigma of its total spread in less than 0.3 % of runs;
+#: with 3 the study's smallest coverage over seeds 1, 2, 3 and 20240517 (400 runs) was 99.3-99.5 %
+#: (plain float32 at 400 steps, float64), so 3.5 leaves a margin above the 99 % aim
+BOUND_K = 3.5
 #: the values of ``roundoff_bound(scheme=...)``
 SCHEMES = ("plain", "if_analytic", "if_offset", "floor")
 #: relative roundings counted per gravity evaluation, each uniform within half an LSB: the stage position
