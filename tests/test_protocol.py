@@ -499,7 +499,8 @@ def test_intermediate_create_jump_release():
             "position": [7000.0, 75.0, 0.0], "velocity": [0.0, 7.5, 0.0]}
     writes = len(store.saved)
     r = call(svc, "intermediate", jump)
-    assert r.ok and r.reply["changed"] and r.dirty and len(store.saved) == writes
+    # durable before the reply: this store does not journal, so the whole snapshot is written
+    assert r.ok and r.reply["changed"] and len(store.saved) == writes + 1
     [ev] = r.events
     assert ev["event"] == "updated" and ev["motion"]["kind"] == "intermediate"
     r = call(svc, "intermediate", {**jump, "t": 11.0})  # the same motion: nothing to publish
@@ -527,6 +528,38 @@ def test_intermediate_persist_failure_is_undone():
     store.failing = True
     refused(call(svc, "intermediate", {"v": 1, "op": "release", "client_id": "v1", "name": name}), errors.InternalError)
     assert _tree_state(svc) == before
+    # a jump that cannot be saved is undone: the frame keeps its segments and counters
+    motion = svc.tree.frame(name).motion
+    segs, counters = motion.to_dict(), motion.jumps_position.tolist()
+    err = refused(call(svc, "intermediate", {"v": 1, "op": "jump", "client_id": "v1", "name": name, "t": 10.0,
+                                             "position": [7000.0, 75.0, 0.0], "velocity": [0.0, 7.5, 0.0],
+                                             "jumps_position": [1, 0, 0]}), errors.InternalError)
+    assert "jump" in err["message"] and store.where in err["message"]
+    assert motion.to_dict() == segs and motion.jumps_position.tolist() == counters
+    assert _tree_state(svc) == before
+
+
+def test_an_acknowledged_jump_is_in_the_journal_before_its_reply(tmp_path):
+    """With the daemon's journaling store, a jump is one small record written before the reply:
+    a server killed right after it (nothing else saved) restarts with the segment."""
+    from rfm_server.store import FileStore
+
+    store = FileStore(tmp_path / "tree.snap")
+    svc = make(store)
+    svc.persist()  # the daemon's first snapshot at start
+    name = _create(svc).reply["name"]
+    size = store.journal_bytes if hasattr(store, "journal_bytes") else None
+    for k in range(1, 4):
+        r = call(svc, "intermediate", {"v": 1, "op": "jump", "client_id": "v1", "name": name, "t": 10.0 * k,
+                                       "position": [7000.0, 75.0 * k, 0.0], "velocity": [0.0, 7.5, 0.0],
+                                       "jumps_position": [0, k, 0]})
+        assert r.ok and r.reply["changed"]
+    tree, _ = FileStore(store.path).load()  # as after a SIGKILL: snapshot + journal replayed
+    restored = tree.frame(name).motion
+    assert restored.to_dict() == svc.tree.frame(name).motion.to_dict()
+    assert len(restored) == 4 and restored.jumps_position.tolist() == [0, 3, 0]
+    if size is not None:  # each record is small: in proportion to the jump, not the frame
+        assert (store.journal_bytes - size) / 3 < 600
 
 
 # ------------------------------------------------------------------------------ late joiners and snapshots

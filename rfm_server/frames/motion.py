@@ -747,6 +747,16 @@ class IntermediateMotion(Motion):
     def __len__(self) -> int:
         return len(self._segs)
 
+    def history(self) -> tuple[Any, ...]:
+        """The segments and jump counters as they are now, for :meth:`restore_history` (the
+        segments are immutable tuples: this copies no array)."""
+        return (self._segs, self.jumps_position.copy(), self.jumps_velocity.copy())
+
+    def restore_history(self, history: tuple[Any, ...]) -> None:
+        """Put back what :meth:`history` returned (a change that could not be kept)."""
+        with self._lock:
+            self._segs, self.jumps_position, self.jumps_velocity = history[0], history[1], history[2]
+
     @property
     def last(self) -> tuple[float, np.ndarray, np.ndarray, np.ndarray]:
         """The newest segment ``(t_start, epoch, position, velocity)``."""

@@ -27,8 +27,10 @@ captured as they were, the change is applied, it is made durable through the sto
 with an ``InternalError`` naming the snapshot. A store with ``append`` (the file store) keeps a
 journal: the change is one record of the frames it touched, so an acknowledgement costs in
 proportion to the change, and the store says when a full snapshot (the compaction) is due. A
-store with only ``save`` gets the whole snapshot each time. Motion updates and jumps only mark
-the state :attr:`~FrameService.dirty`; the daemon makes them durable in the background.
+store with only ``save`` gets the whole snapshot each time. An intermediate frame's jump is
+acknowledged by its reply, so it is durable first: one small journal record of the new segment.
+Owners' sample and motion updates only mark the state :attr:`~FrameService.dirty`; the daemon
+makes them durable in the background.
 """
 
 from __future__ import annotations
@@ -45,7 +47,7 @@ from typing import Any, Callable, Iterable, Protocol
 import numpy as np
 
 from rfm_server.frames import errors
-from rfm_server.frames.motion import motion_from_dict
+from rfm_server.frames.motion import IntermediateMotion, motion_from_dict
 from rfm_server.frames.tree import FrameTree
 from rfm_server.protocol import codec
 from rfm_server.protocol.intermediate import (
@@ -116,6 +118,12 @@ def apply_journal_record(tree: FrameTree, rec: dict[str, Any]) -> None:
         for b in batches:
             tree.add_samples(n, arr(b["t"]), arr(b["position"]), arr(b.get("velocity")), arr(b.get("orientation")),
                              arr(b.get("angular_velocity")))
+    for n, segs in rec.get("jumps", {}).items():
+        motion = tree.frame(n).motion
+        for s in segs:  # a segment already there (the record replayed again) is not added twice
+            motion.append(s["t"], s["epoch"], s["position"], s["velocity"])  # type: ignore[union-attr]
+            motion.jumps_position = np.asarray(s["jumps_position"], dtype=np.int64)  # type: ignore[union-attr]
+            motion.jumps_velocity = np.asarray(s["jumps_velocity"], dtype=np.int64)  # type: ignore[union-attr]
 
 
 class MemoryStore:
@@ -965,8 +973,9 @@ class FrameService:
         """``intermediate_request``: create, jump or release an intermediate frame through the
         :class:`~rfm_server.protocol.intermediate.IntermediateFrameManager`.
 
-        Creations and releases are persisted before the reply (undone if that fails); jumps
-        mark the state dirty. Events: ``defined`` (motion = the newest
+        Creations, releases and jumps are persisted before the reply and undone if that fails
+        (a jump as one small journal record of the new segment, or the whole snapshot with a
+        store that does not journal). Events: ``defined`` (motion = the newest
         :data:`~rfm_server.protocol.intermediate.PUBLISHED_SEGMENTS` segments), ``updated`` for
         a jump that changed the motion, ``removed`` per frame released (children first).
         """
@@ -974,12 +983,10 @@ class FrameService:
         with self.lock:
             tree = self.tree
             if op == "jump":
-                reply = self._finite_jump(msg, cid)
+                reply = self._durable_jump(msg, cid)
                 events = []
                 if reply.get("changed"):
                     name = reply["name"]
-                    self.dirty = True
-                    self._touch([name])
                     events.append(self._event("updated", name,
                                               motion=self.intermediate.motion(name).to_dict(last=PUBLISHED_SEGMENTS),
                                               stale=tree.frame(name).stale))
@@ -1004,11 +1011,47 @@ class FrameService:
                           for n in reversed(reply.pop("removed", [name]))]
             return Result(reply, events, persisted=self.store is not None)
 
-    def _finite_jump(self, msg: dict[str, Any], cid: str | None) -> dict[str, Any]:
+    def _durable_jump(self, msg: dict[str, Any], cid: str | None) -> dict[str, Any]:
         """A jump, its reply checked finite (its times are checked before the change by
-        :func:`~rfm_server.protocol.intermediate.handle_intermediate_request`)."""
-        reply = handle_intermediate_request(self.tree, self.intermediate, msg, cid)
-        codec.check_finite(reply, "intermediate")
+        :func:`~rfm_server.protocol.intermediate.handle_intermediate_request`), durable before
+        the reply: one journal record of the new segment (or the whole snapshot without a
+        journal). On a refusal or a failed write the frame's history is put back.
+
+        Raises
+        ------
+        InternalError
+            The record could not be written; the jump was undone.
+        """
+        name = msg.get("name")
+        motion = self.tree.frame(name).motion if isinstance(name, str) and name in self.tree else None
+        if not isinstance(motion, IntermediateMotion):
+            motion = None  # the handler says what is wrong with the request
+        before = None if motion is None else motion.history()
+        try:
+            reply = handle_intermediate_request(self.tree, self.intermediate, msg, cid)
+            codec.check_finite(reply, "intermediate")
+        except BaseException:
+            if motion is not None:
+                motion.restore_history(before)  # type: ignore[arg-type]
+            raise
+        if not reply.get("changed") or self.store is None:
+            return reply
+        try:
+            if getattr(self.store, "append", None) is None:
+                self.persist()
+            else:
+                t0, e, p, v = motion.last  # type: ignore[union-attr]
+                seg = {"t": t0, "epoch": e.tolist(), "position": p.tolist(), "velocity": v.tolist(),
+                       "jumps_position": motion.jumps_position.tolist(),  # type: ignore[union-attr]
+                       "jumps_velocity": motion.jumps_velocity.tolist()}  # type: ignore[union-attr]
+                rec = {"seq": self.journal_seq + 1, "frames": {}, "stale_since": {}, "jumps": {name: [seg]}}
+                self.store.append(rec)  # type: ignore[union-attr]
+                self.journal_seq = rec["seq"]  # the next full snapshot (compaction) holds it too
+        except OSError as exc:
+            motion.restore_history(before)  # type: ignore[union-attr,arg-type]
+            raise errors.InternalError(
+                f"could not write the snapshot {self.snapshot_where!r} ({exc}); the jump of {name!r} was undone"
+            ) from None
         return reply
 
     def kinematics(self, msg: dict[str, Any]) -> Result:
