@@ -300,6 +300,16 @@ class HeldStates:
             return True
         return self.frames.mirror.wait_for(lambda tree: any(mirror_holds_state_frame(tree, m) for m in heads), timeout_s)
 
+    def drain(self, timeout_s: float) -> int:
+        """Retry the held states until none is left or ``timeout_s`` has passed (a program's
+        last step); the number still held."""
+        deadline = time.monotonic() + timeout_s
+        self.retry()
+        while len(self) and time.monotonic() < deadline:
+            self.wait(min(0.5, deadline - time.monotonic()))
+            self.retry()
+        return len(self)
+
     def _force_oldest(self) -> None:
         name = min(self.held, key=lambda n: self.held[n][0][1])
         msg, _, compute = self.held[name].popleft()

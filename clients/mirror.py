@@ -8,7 +8,7 @@ from __future__ import annotations
 
 import logging
 import threading
-from typing import TYPE_CHECKING, Any, Callable
+from typing import Any, Callable, Protocol
 
 import numpy as np
 import zenoh
@@ -19,10 +19,19 @@ from rfm_server.frames.motion import motion_from_dict
 from rfm_server.frames.tree import FrameTree
 from rfm_server.protocol import codec
 
-if TYPE_CHECKING:
-    from clients.client import RfmClient
-
 __all__ = ["TreeListener"]
+
+
+class _ServerLink(Protocol):
+    """What the mirror needs of its connection (an :class:`~clients.client.RfmClient`): the
+    session it subscribes on, the key prefix, the request path, and the notice that it closed."""
+
+    session: zenoh.Session
+    prefix: str
+
+    def request(self, kind: str, msg: dict[str, Any], timeout_s: float | None = None) -> dict[str, Any]: ...
+
+    def _forget_listener(self, lst: "TreeListener") -> None: ...
 
 _LOG = logging.getLogger("rfm.client")
 #: pause between attempts to resynchronise while no server answers, and how many attempts are
@@ -48,7 +57,7 @@ class TreeListener(FrameLookup):
         :meth:`RfmClient.listener`).
     """
 
-    def __init__(self, client: "RfmClient") -> None:
+    def __init__(self, client: _ServerLink) -> None:
         self.client = client
         self.prefix = client.prefix
         self.tree: FrameTree | None = None

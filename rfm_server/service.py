@@ -427,6 +427,19 @@ class RfmService:
                 failing = False
 
     # ---------------------------------------------------------------- output
+    def _publisher(self, cache: dict[str, Any], name: str, key: str) -> Any:
+        """The reliable, blocking publisher of ``key`` from ``cache`` (declared on first use; the
+        cache is bounded: frames and clients come and go, 10,000 publishers at most)."""
+        pub = cache.get(name)
+        if pub is None:
+            if len(cache) >= 10_000:
+                for old in cache.values():
+                    old.undeclare()
+                cache.clear()
+            pub = cache[name] = self.session.declare_publisher(  # type: ignore[union-attr]
+                key, congestion_control=zenoh.CongestionControl.BLOCK, reliability=zenoh.Reliability.RELIABLE)
+        return pub
+
     def _publish_all(self, events: list[dict[str, Any]]) -> None:
         """Publish frame events in order (caller holds the state lock: seq order)."""
         for ev in events:
@@ -437,15 +450,7 @@ class RfmService:
             return
         name = ev["name"]
         try:
-            pub = self._event_pubs.get(name)
-            if pub is None:
-                if len(self._event_pubs) >= 10_000:  # bound the cache (frames come and go)
-                    for old in self._event_pubs.values():
-                        old.undeclare()
-                    self._event_pubs.clear()
-                pub = self._event_pubs[name] = self.session.declare_publisher(
-                    f"{self.prefix}/frames/{name}", congestion_control=zenoh.CongestionControl.BLOCK,
-                    reliability=zenoh.Reliability.RELIABLE)
+            pub = self._publisher(self._event_pubs, name, f"{self.prefix}/frames/{name}")
             pub.put(codec.encode(ev))
             if ev["event"] == "removed":
                 self._event_pubs.pop(name).undeclare()
@@ -649,15 +654,7 @@ class RfmService:
         f[2] = 0
         msg = {"v": 1, "client_id": cid, "server_id": self.server_id, "applied": f[0], "refused": f[1]}
         try:
-            pub = self._ack_pubs.get(cid)
-            if pub is None:
-                if len(self._ack_pubs) >= 10_000:
-                    for old in self._ack_pubs.values():
-                        old.undeclare()
-                    self._ack_pubs.clear()
-                pub = self._ack_pubs[cid] = self.session.declare_publisher(
-                    f"{self.prefix}/ack/{cid}", congestion_control=zenoh.CongestionControl.BLOCK,
-                    reliability=zenoh.Reliability.RELIABLE)
+            pub = self._publisher(self._ack_pubs, cid, f"{self.prefix}/ack/{cid}")
             pub.put(codec.encode(msg))
         except zenoh.ZError as exc:
             log("ack_not_sent", logging.ERROR, client_id=cid, error=str(exc))

@@ -219,6 +219,14 @@ def _pairs(seed: int, names: list[str], n: int) -> list[tuple[str, str, str]]:
     return [tuple(str(x) for x in rng.choice(names, size=3)) for _ in range(n)]  # type: ignore[misc]
 
 
+def _queries(tree: FrameTree, frames_seed: int, times_seed: int, n: int = 150):
+    """``n`` seeded queries: three frames (``_pairs``) and a time from QUERY_TIMES_S each, with
+    the generator of the times (the tests draw their states from it too)."""
+    rng = np.random.default_rng(times_seed)
+    for a, b, c in _pairs(frames_seed, list(tree), n):
+        yield a, b, c, float(rng.choice(QUERY_TIMES_S)), rng
+
+
 def test_big_tree_has_the_announced_shape(big_tree):
     tree, parents = big_tree
     assert len(tree) == 1000
@@ -232,10 +240,7 @@ def test_big_tree_has_the_announced_shape(big_tree):
 # ---------------------------------------------------------------------- properties
 def test_round_trip_is_identity(big_tree):
     tree, _ = big_tree
-    names = list(tree)
-    rng = np.random.default_rng(1)
-    for a, b, _ in _pairs(2, names, 150):
-        t = float(rng.choice(QUERY_TIMES_S))
+    for a, b, _, t, rng in _queries(tree, 2, 1):
         fa = tree.frame(a)
         x = np.concatenate(
             [rng.normal(size=3) * 1e3 / LENGTH_UNITS_M[fa.length_unit],
@@ -254,10 +259,7 @@ def test_round_trip_is_identity(big_tree):
 
 def test_composition_follows_any_intermediate_frame(big_tree):
     tree, _ = big_tree
-    names = list(tree)
-    rng = np.random.default_rng(3)
-    for a, b, c in _pairs(4, names, 150):
-        t = float(rng.choice(QUERY_TIMES_S))
+    for a, b, c, t, rng in _queries(tree, 4, 3):
         direct = tree.transform(c, a, t)
         T_ab = tree.transform(b, a, t)
         T_bc = tree.transform(c, b, t)
@@ -271,10 +273,7 @@ def test_composition_follows_any_intermediate_frame(big_tree):
 
 def test_inverse_composes_to_identity(big_tree):
     tree, _ = big_tree
-    names = list(tree)
-    rng = np.random.default_rng(5)
-    for a, b, _ in _pairs(6, names, 150):
-        t = float(rng.choice(QUERY_TIMES_S))
+    for a, b, _, t, rng in _queries(tree, 6, 5):
         for order in (1, 2, 3):
             T = tree.transform(b, a, t, order)
             Ti = T.inverse()

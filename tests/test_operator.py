@@ -132,17 +132,25 @@ def test_wait_for_a_router_is_announced_at_once_and_bounded(tmp_path):
     assert time.monotonic() - t0 < 12
 
 
+def _interrupt_when(p: Child, line: str, line_within_s: float, exit_within_s: float,
+                    stop_with: signal.Signals = signal.SIGKILL) -> int:
+    """Ctrl-C to ``p`` once it printed ``line``; its exit code, which must come within
+    ``exit_within_s``. The child is always ended (``stop_with`` first, then harder)."""
+    try:
+        p.wait_line(line, line_within_s)
+        t0 = time.monotonic()
+        p.send_signal(signal.SIGINT)
+        rc = p.wait(3 * exit_within_s)
+        assert time.monotonic() - t0 < exit_within_s
+    finally:
+        p.stop(stop_with, 30.0 if stop_with == signal.SIGINT else 5.0)
+    return rc
+
+
 def test_ctrl_c_while_waiting_for_the_server_exits_130(tmp_path):
     p = Child("vehicle", [*CLI, "vehicle", "--name", "w", "--endpoint", f"tcp/127.0.0.1:{free_port()}"],
               tmp_path / "vehicle.log")
-    try:
-        p.wait_line("waiting up to 20 s", 10)
-        t0 = time.monotonic()
-        p.send_signal(signal.SIGINT)
-        rc = p.wait(5)
-        assert time.monotonic() - t0 < 3
-    finally:
-        p.stop(signal.SIGKILL, 5.0)
+    rc = _interrupt_when(p, "waiting up to 20 s", 10, exit_within_s=3)
     line = _one_line_error(p.text())
     assert rc == 130 and "interrupted" in line, p.text()
 
@@ -150,12 +158,7 @@ def test_ctrl_c_while_waiting_for_the_server_exits_130(tmp_path):
 def test_ctrl_c_while_the_demo_starts_exits_130(tmp_path):
     p = Child("demo", [*CLI, "demo", "--duration", "30", "--results", str(tmp_path / "r"), "--recording",
                        str(tmp_path / "d.rrd"), "--quiet"], tmp_path / "demo.log")
-    try:
-        p.wait_line("[demo] server on", 20)
-        p.send_signal(signal.SIGINT)
-        rc = p.wait(60)
-    finally:
-        p.stop(signal.SIGINT, 30.0)
+    rc = _interrupt_when(p, "[demo] server on", 20, exit_within_s=20, stop_with=signal.SIGINT)
     assert rc == 130, p.text()
     assert "interrupted" in p.text() and "Traceback" not in p.text()
 
@@ -183,12 +186,7 @@ def test_unknown_view_frame_wait_respects_duration(shared_server, tmp_path):
 def test_interrupted_vehicle_exits_130(shared_server, tmp_path):
     p = Child("vehicle", [*CLI, "vehicle", "--name", "op-int", "--endpoint", shared_server.endpoint,
                           "--wall-duration", "60"], tmp_path / "vehicle.log")
-    try:
-        p.wait_line("[op-int] ready", 30)
-        p.send_signal(signal.SIGINT)
-        rc = p.wait(20)
-    finally:
-        p.stop(signal.SIGKILL, 5.0)
+    rc = _interrupt_when(p, "[op-int] ready", 30, exit_within_s=7)
     assert rc == 130, p.text()
     assert "stopped at step" in p.text() and "interrupted at step" in p.text()
 
@@ -265,12 +263,5 @@ def test_display_serve_checks_its_viewer_started(shared_server, tmp_path):
 def test_ctrl_c_while_the_display_waits_for_its_view_frame_exits_130(shared_server, tmp_path):
     p = Child("display", [*CLI, "display", "--endpoint", shared_server.endpoint, "--save", str(tmp_path / "d.rrd"),
                           "--view", "v=later"], tmp_path / "display.log")
-    try:
-        p.wait_line("waiting up to 30 s for it", 30)
-        t0 = time.monotonic()
-        p.send_signal(signal.SIGINT)
-        rc = p.wait(15)
-        assert time.monotonic() - t0 < 5
-    finally:
-        p.stop(signal.SIGKILL, 5.0)
+    rc = _interrupt_when(p, "waiting up to 30 s for it", 30, exit_within_s=5)
     assert rc == 130 and "interrupted while waiting for frame 'later'" in _one_line_error(p.text()), p.text()

@@ -228,12 +228,7 @@ class Display:
         ``timeout_s``; what is left counts as unresolved."""
         if self.held is None:
             return
-        deadline = time.monotonic() + timeout_s
-        self.held.retry()
-        while len(self.held) and time.monotonic() < deadline:
-            self.held.wait(min(0.5, deadline - time.monotonic()))
-            self.held.retry()
-        self.unresolved += len(self.held)
+        self.unresolved += self.held.drain(timeout_s)
 
     def on_state(self, msg: dict[str, Any]) -> None:
         rr = self.rr

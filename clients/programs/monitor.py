@@ -258,11 +258,7 @@ class Monitor:
         ``timeout_s``; what is left counts as unresolved."""
         if self.held is None:
             return
-        deadline = time.monotonic() + timeout_s
-        self.held.retry()
-        while len(self.held) and time.monotonic() < deadline:
-            self.held.wait(min(0.5, deadline - time.monotonic()))
-            self.held.retry()
+        self.held.drain(timeout_s)
         for q in self.held.held.values():
             for msg, _, _ in q:
                 self.tracks[msg["vehicle"]].unresolved += 1

@@ -257,32 +257,36 @@ def array_from_wire(
     return arr
 
 
+_NOT_NUMPY = object()
+
+
+def _numpy_to_wire(obj: Any) -> Any:
+    """The wire form of a numpy array or scalar, or ``_NOT_NUMPY``."""
+    if isinstance(obj, np.ndarray):
+        return array_to_wire(obj)
+    if isinstance(obj, np.bool_):
+        return bool(obj)
+    if isinstance(obj, np.integer):
+        return int(obj)
+    if isinstance(obj, np.floating):
+        return float(obj)
+    return _NOT_NUMPY
+
+
 def to_wire(obj: Any) -> Any:
     """A copy of ``obj`` with numpy arrays and scalars replaced by wire forms (for validation)."""
     if isinstance(obj, dict):
         return {k: to_wire(v) for k, v in obj.items()}
     if isinstance(obj, (list, tuple)):
         return [to_wire(v) for v in obj]
-    if isinstance(obj, np.ndarray):
-        return array_to_wire(obj)
-    if isinstance(obj, np.bool_):
-        return bool(obj)
-    if isinstance(obj, np.integer):
-        return int(obj)
-    if isinstance(obj, np.floating):
-        return float(obj)
-    return obj
+    out = _numpy_to_wire(obj)
+    return obj if out is _NOT_NUMPY else out
 
 
 def _default(obj: Any) -> Any:
-    if isinstance(obj, np.ndarray):
-        return array_to_wire(obj)
-    if isinstance(obj, np.bool_):
-        return bool(obj)
-    if isinstance(obj, np.integer):
-        return int(obj)
-    if isinstance(obj, np.floating):
-        return float(obj)
+    out = _numpy_to_wire(obj)
+    if out is not _NOT_NUMPY:
+        return out
     if isinstance(obj, (set, frozenset)):
         return sorted(obj)
     raise TypeError(f"cannot encode {type(obj).__name__} on the RFM wire")
@@ -500,21 +504,15 @@ _TYPE_TESTS: dict[str, Callable[[Any], bool]] = {
 }
 
 
+_JSON_TYPE_NAMES = ((type(None), "null"), (bool, "boolean"), (int, "integer"), (float, "number"),
+                    (str, "string"), (list, "array"), (dict, "object"))
+
+
 def _json_type(x: Any) -> str:
-    if x is None:
-        return "null"
-    if isinstance(x, bool):
-        return "boolean"
-    if isinstance(x, int):
-        return "integer"
-    if isinstance(x, float):
-        return "number"
-    if isinstance(x, str):
-        return "string"
-    if isinstance(x, list):
-        return "array"
-    if isinstance(x, dict):
-        return "object"
+    """The JSON Schema type name of ``x`` (bool before int: a bool is an int in Python)."""
+    for cls, name in _JSON_TYPE_NAMES:
+        if isinstance(x, cls):
+            return name
     return type(x).__name__
 
 
@@ -695,13 +693,10 @@ class SchemaSet:
             item = self._compile(s["items"], base)
 
             def c_items(x: Any, item: _Check = item) -> Any:
-                if type(x) is not list:
-                    return None
-                for i, v in enumerate(x):
-                    e = item(v)
-                    if e is not None:
-                        e[0].append(i)
-                        return e
+                if type(x) is list:
+                    for i, v in enumerate(x):
+                        if (e := item(v)) is not None:
+                            return _located(e, i)
                 return None
 
             checks.append(c_items)
@@ -727,17 +722,11 @@ class SchemaSet:
                 if type(x) is not dict:
                     return None
                 for k, v in x.items():
-                    fn = props.get(k)
-                    if fn is None:
-                        if forbid:
-                            return ([k], f"unknown field {k!r}")
-                        if addl_fn is None:
-                            continue
-                        fn = addl_fn
-                    e = fn(v)
-                    if e is not None:
-                        e[0].append(k)
-                        return e
+                    fn = props.get(k, addl_fn)
+                    if fn is None and forbid and k not in props:
+                        return ([k], f"unknown field {k!r}")
+                    if fn is not None and (e := fn(v)) is not None:
+                        return _located(e, k)
                 return None
 
             checks.append(c_props)
@@ -838,6 +827,12 @@ def _strip_annotations(x: Any) -> Any:
     if isinstance(x, list):
         return [_strip_annotations(v) for v in x]
     return x
+
+
+def _located(err: Any, key: Any) -> Any:
+    """A nested check's error with ``key`` added to its path (innermost first)."""
+    err[0].append(key)
+    return err
 
 
 def _ecma_pattern(pattern: str) -> re.Pattern[str]:
@@ -1030,11 +1025,13 @@ def _is_version(v: Any) -> bool:
     return (type(v) is int or type(v) is float) and v == 1
 
 
+def _has_keys(m: Any, required: frozenset[str], allowed: frozenset[str]) -> bool:
+    """``m`` is a map holding every ``required`` key and no key outside ``allowed``."""
+    return type(m) is dict and required <= m.keys() <= allowed
+
+
 def _valid_samples(s: Any) -> bool:
-    if type(s) is not dict:
-        return False
-    keys = s.keys()
-    if not (_SAMPLE_REQUIRED <= keys and keys <= _SAMPLE_KEYS):
+    if not _has_keys(s, _SAMPLE_REQUIRED, _SAMPLE_KEYS):
         return False
     for k, a in s.items():
         if a is None:
@@ -1046,10 +1043,7 @@ def _valid_samples(s: Any) -> bool:
 
 
 def _valid_frame_update(m: Any) -> bool:
-    if type(m) is not dict:
-        return False
-    keys = m.keys()
-    if not (_UPD_REQUIRED <= keys and keys <= _UPD_ALLOWED):
+    if not _has_keys(m, _UPD_REQUIRED, _UPD_ALLOWED):
         return False
     if "seq" in m:
         q = m["seq"]
@@ -1060,10 +1054,7 @@ def _valid_frame_update(m: Any) -> bool:
 
 
 def _valid_frame_event(m: Any) -> bool:
-    if type(m) is not dict:
-        return False
-    keys = m.keys()
-    if not (_EV_REQUIRED <= keys and keys <= _EV_ALLOWED):
+    if not _has_keys(m, _EV_REQUIRED, _EV_ALLOWED):
         return False
     q, e = m["seq"], m["event"]
     if not _is_json_int(q) or q < 0 or type(e) is not str or e not in _EV_KINDS:

@@ -1134,14 +1134,7 @@ class FrameService:
         with self.lock:
             self.alive.add(cid)
             fresh = [n for n in self.tree.frames() if self.tree.frame(n).owner == cid and self.tree.frame(n).stale]
-            events = []
-            for n in fresh:
-                self._mark_stale(n, False)
-                if announce:
-                    events.append(self._event("fresh", n, stale=False, frame=self.frame_dict(n)))
-            if fresh:
-                self.dirty = True
-                self._touch(fresh)
+            events = self._set_stale(fresh, False, "fresh" if announce else None)
         return Result(None, events, dirty=bool(fresh),
                       log=[(logging.INFO, "client_up", {"client_id": cid, "frames_fresh": fresh})])
 
@@ -1150,15 +1143,21 @@ class FrameService:
         with self.lock:
             self.alive.discard(cid)
             owned = [n for n in self.tree.frames() if self.tree.frame(n).owner == cid]
-            events = []
-            for n in owned:
-                self._mark_stale(n, True)
-                events.append(self._event("stale", n, stale=True, frame=self.frame_dict(n)))
-            if owned:
-                self.dirty = True
-                self._touch(owned)
+            events = self._set_stale(owned, True, "stale")
         return Result(None, events, dirty=bool(owned),
                       log=[(logging.WARNING, "client_down", {"client_id": cid, "frames_stale": owned})])
+
+    def _set_stale(self, names: list[str], stale: bool, event: str | None) -> list[dict[str, Any]]:
+        """Flag ``names`` stale or fresh (to be saved), with one ``event`` each unless None."""
+        events = []
+        for n in names:
+            self._mark_stale(n, stale)
+            if event is not None:
+                events.append(self._event(event, n, stale=stale, frame=self.frame_dict(n)))
+        if names:
+            self.dirty = True
+            self._touch(names)
+        return events
 
     # ------------------------------------------------------------------ late joiners
     def frames_query(self, selector: str, matches: Callable[[str], bool]) -> Result:
