@@ -4,6 +4,7 @@ from __future__ import annotations
 
 import random
 import time
+from typing import Any
 
 import msgpack
 import numpy as np
@@ -11,9 +12,18 @@ import pytest
 
 from rfm_server.protocol import codec
 from rfm_server.frames import errors
-from _wait import poll_until
+from _wait import Collector
 from tests.test_service import query
 
+
+
+def _acks(session: Any, client_id: str) -> Collector:
+    """The server's acknowledgements of ``client_id``'s updates (``P/ack/<id>``), as they come;
+    the subscriber lives as long as the session."""
+    acks = Collector()
+    acks.subscriber = session.declare_subscriber(  # type: ignore[attr-defined]  # kept: dropping undeclares
+        f"rfm/ack/{client_id}", lambda smp: acks.append(codec.unpack(smp.payload.to_bytes())))
+    return acks
 
 def test_owner_sigkill_marks_frames_stale_within_1s(server, agent_factory, client_factory):
     owner = agent_factory(server, "doomed")
@@ -67,8 +77,7 @@ def test_server_sigkill_and_restart_loses_nothing_acknowledged(server_factory, a
         assert not set(acked) & set(st["stale_frames"])  # owners alive again: fresh
         assert watcher.frame("track")["motion"]["t"][-1] == 3.0
         # the listener resynchronised with the new server and follows it
-        assert tf.wait_for(lambda t: True, 0.1)
-        poll_until(lambda: tf.server_id == st["server_id"], 10, "the listener to follow the new server")
+        assert tf.wait_for(lambda _t: tf.server_id == st["server_id"], 10.0)  # woken by its resync
         b.call("update", name="track", t=[4.0], position=[[4, 0, 0]])
         assert tf.wait_for(lambda t: t.frame("track").motion.window[1] == 4.0, 5.0)
         a.call("define", name="late", parent="a4", motion={"kind": "fixed"})
@@ -227,7 +236,8 @@ def test_restart_without_snapshot_clients_reannounce_everything(server_factory, 
     b.call("define", name="ship", parent="dock", motion={"kind": "sampled", "t": [0.0], "position": [[0, 0, 0]]})
     b.call("update", name="ship", t=[1.0], position=[[1.0, 0, 0]])
     watcher = client_factory(srv, client_id="watcher2")
-    poll_until(lambda: watcher.frame("ship")["motion"]["t"][-1] == 1.0, 5, "the update of 'ship' to reach the server")
+    with watcher.listener() as tf:  # the server's 'updated' event says it applied the sample
+        assert tf.wait_for(lambda t: "ship" in t and t.frame("ship").motion.window[1] == 1.0, 5.0)
     srv.kill()
     srv2 = server_factory(port=srv.port)
     assert a.call("wait_reannounced", timeout_s=15.0) and b.call("wait_reannounced", timeout_s=15.0)
@@ -256,14 +266,13 @@ def test_samples_published_across_a_server_restart_are_all_kept(server_factory, 
     want = [float(i) for i in range(0, 801)]
     got: list[float] = []
 
-    def all_kept() -> bool:
-        got[:] = watcher.frame("probe")["motion"]["t"]
+    def all_kept(tree: Any) -> bool:
+        got[:] = [float(x) for x in tree.frame("probe").motion.to_dict()["t"]] if "probe" in tree else []
         return got == want
 
-    try:
-        poll_until(all_kept, 10, "every published sample on the restarted server", 0.05)
-    except AssertionError:
-        raise AssertionError((len(got), sorted(set(want) - set(got))[:10])) from None
+    with watcher.listener() as tf:  # every 'updated' event wakes it
+        if not tf.wait_for(all_kept, 10.0):
+            raise AssertionError((len(got), sorted(set(want) - set(got))[:10]))
     assert srv2.terminate() == 0
 
 
@@ -477,10 +486,11 @@ def test_full_disk_undoes_changes_and_sigterm_says_what_was_not_saved(server_fac
     assert not ok and "undone" in r["message"], r
     ok, r = query(s, "rfm/list", {"v": 1, "names_only": True})
     assert late not in r["names"] and not any(n.startswith("rover/") for n in r["names"])
+    acks = _acks(s, "rover")
     s.put("rfm/update/track", codec.encode({"v": 1, "name": "track", "client_id": "rover",
                                              "samples": {"t": np.arange(20.0, 520.0),  # more than a block
                                                          "position": np.full((500, 3), 7020.0)}}))
-    poll_until(lambda: query(s, "rfm/status", {"v": 1})[1]["updates_applied"] == 1, 10.0, "the update applied")
+    acks.wait_for(lambda got: any(a.get("applied", 0) >= 1 for a in got), 10.0, "the update's acknowledgement")
     rc = srv.terminate()
     log = srv.log_text()
     assert rc == 1, log
@@ -604,6 +614,7 @@ def test_an_acknowledgement_costs_in_proportion_to_the_change(tmp_path):
     assert os.path.getsize(store.path) == size
 
 
+@pytest.mark.slow  # three server lifetimes; one SIGKILL and restart is in the default tier
 def test_journal_across_two_sigkills_keeps_every_acknowledged_define(server_factory, session_factory, tmp_path):
     from tests.test_service import query_retry
 
@@ -693,9 +704,10 @@ def test_read_only_folder_undoes_changes_and_sigterm_says_so(server_factory, ses
     assert not ok and r["code"] == errors.InternalError.code and "undone" in r["message"], r
     ok, r = query(s, "rfm/list", {"v": 1, "names_only": True})
     assert "late" not in r["names"] and "track" in r["names"]
+    acks = _acks(s, "rover")
     s.put("rfm/update/track", codec.encode({"v": 1, "name": "track", "client_id": "rover",
                                              "samples": {"t": [1.0], "position": [[7001.0, 0, 0]]}}))
-    poll_until(lambda: query(s, "rfm/status", {"v": 1})[1]["updates_applied"] == 1, 10.0, "the update applied")
+    acks.wait_for(lambda got: any(a.get("applied", 0) >= 1 for a in got), 10.0, "the update's acknowledgement")
     rc = srv.terminate()
     log = srv.log_text()
     assert rc == 1 and "Traceback" not in log, log

@@ -592,9 +592,15 @@ def _wire_hostile(server, session_factory, n):
     assert server.terminate() == 0
 
 
-def test_a_second_client_with_a_live_clients_id_is_refused(server):
-    from clients.client import connect
+def test_a_second_client_with_a_live_clients_id_is_refused(server, session_factory):
+    import zenoh
 
+    from clients.client import connect
+    from _wait import Collector
+
+    tokens = Collector()  # the id's liveliness token as the router sees it come and go
+    watch = session_factory(server.port).liveliness().declare_subscriber(
+        "rfm/alive/twin", lambda smp: tokens.append(smp.kind))
     with connect(server.endpoint, client_id="twin") as first:
         first.define("twin_frame", "earth", {"kind": "fixed", "position": [7000.0, 0, 0]})
         with pytest.raises(errors.InvalidNameError, match="in use by a live session") as ei:
@@ -602,23 +608,17 @@ def test_a_second_client_with_a_live_clients_id_is_refused(server):
         assert ei.value.field == "client_id"
         assert first.lookup("earth", "twin_frame", 0.0).path  # the first one is untouched
         assert "twin" in first.status()["clients_alive"]
-    from _wait import poll_until
-
-    def reconnect():  # free once the first one's token is gone from the server
-        try:
-            return connect(server.endpoint, client_id="twin")
-        except errors.InvalidNameError:
-            return None
-
-    again = poll_until(reconnect, 10.0, "the id free again")
+    tokens.wait_for(lambda k: zenoh.SampleKind.DELETE in k, 10.0, "the first one's token to go")
+    watch.undeclare()
+    again = connect(server.endpoint, client_id="twin")  # free again
     again.close()
 
 
 def test_fuzz_over_the_wire_every_key_listener_alive(server, session_factory, client_factory):
-    """2,000 allowed-but-extreme messages on every queryable key and the update channel of a
-    real server: no code 16, no non-finite ok reply, a listener that keeps following, the
-    server's own frames unchanged, the server alive."""
-    _wire_fuzz(server, session_factory, client_factory, 2000, 424242)
+    """600 allowed-but-extreme messages on every queryable key and the update channel of a
+    real server (20,000 in the slow tier): no code 16, no non-finite ok reply, a listener that
+    keeps following, the server's own frames unchanged, the server alive."""
+    _wire_fuzz(server, session_factory, client_factory, 600, 424242)
 
 
 @pytest.mark.slow
