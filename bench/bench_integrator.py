@@ -13,7 +13,7 @@ Reports lane-steps per second, single core, side by side in one run:
 
 Usage::
 
-    /work/venv/bin/python bench/bench_integrator.py [--steps 200000] [--lanes 64] [--json OUT]
+    .venv/bin/python bench/bench_integrator.py [--steps 200000] [--lanes 64] [--json OUT]
 """
 
 from __future__ import annotations

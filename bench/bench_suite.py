@@ -37,13 +37,14 @@ def _run_suite(folder: Path, python: Path, timeout_s: float) -> tuple[float, int
     env = dict(os.environ, CI="1")
     env.pop("PYTHONPATH", None)
     t0 = time.perf_counter()
-    out = subprocess.run([str(python), "-m", "pytest", "-q", "-p", "no:cacheprovider"], cwd=folder,
+    out = subprocess.run([str(python), "-m", "pytest", "-q", "-rf", "-p", "no:cacheprovider"], cwd=folder,
                          capture_output=True, text=True, timeout=timeout_s, env=env)
     wall = time.perf_counter() - t0
     lines = [ln for ln in out.stdout.splitlines() if ln.strip()]
     last = lines[-1] if lines else out.stderr.strip()[-200:]
     if out.returncode != 0:
-        raise SystemExit(f"bench_suite: the suite in {folder} failed (exit {out.returncode}): {last}")
+        failed = "; ".join(ln for ln in lines if ln.startswith("FAILED"))
+        raise SystemExit(f"bench_suite: the suite in {folder} failed (exit {out.returncode}): {last} {failed}")
     m = _SUMMARY.search(last)
     return wall, int(m.group(1)) if m else 0, last
 

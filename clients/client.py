@@ -110,7 +110,7 @@ def check_locator(text: str) -> str:
 
 
 def zenoh_message(exc: BaseException) -> str:
-    """A zenoh error's text without the Rust source places (``at /root/.cargo/...rs:86.``)."""
+    """A zenoh error's text without the Rust source places (``at <cargo home>/...rs:86.``)."""
     return _RUST_PLACE.sub("", str(exc)).strip()
 
 

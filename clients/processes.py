@@ -25,7 +25,7 @@ import time
 from pathlib import Path
 from typing import IO, Any, Callable
 
-__all__ = ["free_port", "child_env", "log_event", "Child", "ServerProcess", "start_server", "REPO"]
+__all__ = ["port_taken", "free_port", "child_env", "log_event", "Child", "ServerProcess", "start_server", "REPO"]
 
 #: the repository's root (the folder holding ``clients`` and ``rfm_server``)
 REPO = Path(__file__).resolve().parent.parent
@@ -292,3 +292,16 @@ def start_server(*args: str, log_path: Path, port: int | None = None, prefix: st
         srv.kill()
         raise
     return srv
+
+
+def port_taken(port: int) -> bool:
+    """Whether TCP ``port`` on 127.0.0.1 cannot be bound now (something listens there)."""
+    import socket
+
+    with socket.socket(socket.AF_INET, socket.SOCK_STREAM) as sock:
+        sock.setsockopt(socket.SOL_SOCKET, socket.SO_REUSEADDR, 1)  # as the viewer binds: TIME_WAIT is no obstacle
+        try:
+            sock.bind(("127.0.0.1", port))
+        except OSError:
+            return True
+    return False

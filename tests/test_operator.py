@@ -240,7 +240,7 @@ def test_vehicle_whose_updates_are_all_refused_exits_1(shared_server, monkeypatc
 def test_display_serve_checks_its_viewer_started(shared_server, tmp_path):
     """``--serve`` on free ports: the URL is printed only once the viewer says it serves, its
     ports are then bound, and its output is in ``--viewer-log`` (not thrown away)."""
-    from clients.programs.display import port_taken
+    from clients.processes import port_taken
 
     grpc, web = free_port(), free_port()
     log = tmp_path / "viewer.log"

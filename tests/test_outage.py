@@ -1,7 +1,7 @@
 """Consumers and vehicles that ride through a server outage.
 
 The RFM server is also the zenoh router the other processes connect to, so while it is down
-nothing flows at all. What must hold (issue 10): no vehicle stops (the aircraft included: its
+nothing flows at all. What must hold: no vehicle stops (the aircraft included: its
 kinematics and transforms come from its local mirror), no state is lost for the monitor or the
 display (states are published with a cache and recovered after the gap; transforms come from
 the local mirror; states whose intermediate frame jumped during the outage are held until the

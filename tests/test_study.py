@@ -1,7 +1,7 @@
 """The quick study reproduces the paper's observations on its own numbers (with the float32-only
 intermediate frame f32_if), its bound bounds, its settings stand where they should (floor, f64,
 the paper's method and its level sweep); the program writes its files and figures, and without
-numba or matplotlib says how to install them. The full default study's aims (issue 12) are a
+numba or matplotlib says how to install them. The full default study's aims are a
 slow test."""
 
 import json
@@ -179,7 +179,7 @@ def test_numpy_backend_gives_the_same_study_numbers():
 
 @pytest.mark.slow  # the full default study: about 45 s on two cores
 def test_full_default_study_meets_the_aims(tmp_path):
-    """Issue 12's aims on the default study (400 runs, seed 20240517, 102400 steps at the smallest
+    """The aims on the default study (400 runs, seed 20240517, 102400 steps at the smallest
     step): f32_if >= 1000x below f32 and f32_if_kahan >= 3000x (lower 95 % confidence limits), the
     best float32 setting within 1.5x of the floor at the two smallest steps, the bound's coverage
     >= 99 % everywhere and looseness <= 20x for the frames, under 60 s of wall time on 2 cores (the

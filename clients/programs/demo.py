@@ -105,7 +105,7 @@ def main(argv: list[str] | None = None) -> int:
     except ValueError as exc:
         parser.error(str(exc))  # one line and exit 2
     if args.serve:
-        from clients.programs.display import port_taken
+        from clients.processes import port_taken
 
         for opt, port in (("--grpc-port", args.grpc_port), ("--web-port", args.web_port)):
             if port_taken(port):

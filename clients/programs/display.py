@@ -48,7 +48,7 @@ from typing import Any
 import numpy as np
 
 from clients.feed import HeldStates, Presence, StateFeed, StateFrames
-from clients.processes import Child, child_env
+from clients.processes import Child, child_env, port_taken
 from clients.programs._run import EXIT_USAGE, add_connection_args, plain, run_program, stopped_code
 from rfm_server.frames import errors
 from rfm_server.frames.units import length_unit_m
@@ -381,19 +381,6 @@ def build_parser() -> argparse.ArgumentParser:
 
 #: longest wait for the rerun viewer to say it serves, seconds
 VIEWER_START_S = 20.0
-
-
-def port_taken(port: int) -> bool:
-    """Whether TCP ``port`` on 127.0.0.1 cannot be bound now (something listens there)."""
-    import socket
-
-    with socket.socket(socket.AF_INET, socket.SOCK_STREAM) as sock:
-        sock.setsockopt(socket.SOL_SOCKET, socket.SO_REUSEADDR, 1)  # as the viewer binds: TIME_WAIT is no obstacle
-        try:
-            sock.bind(("127.0.0.1", port))
-        except OSError:
-            return True
-    return False
 
 
 def check_viewer_url(url: str, timeout_s: float = 2.0) -> None:
