@@ -330,22 +330,23 @@ class RfmClient(FrameLookup):
             f"no RFM server answered {key} (is rfm-server running with prefix {self.prefix!r}?)")
 
     def wait_for_server(self, timeout_s: float = 10.0, stop: threading.Event | None = None) -> dict[str, Any]:
-        """Block until the server's liveliness token is seen, then return its status.
+        """Block until a server's liveliness token is there (not one that went away), then
+        return its status.
 
         The token (``<prefix>/server/<id>``) is declared once the server serves every request,
         so no query is sent before. Raises ``ServerUnavailableError`` at the deadline, and
         :class:`Interrupted` as soon as ``stop`` is set.
         """
         deadline = time.monotonic() + timeout_s
-        while not self._server_seen.is_set():
+        while not self.server_alive.is_set():  # the current server: not one that has gone
             left = deadline - time.monotonic()
             if left <= 0:
                 raise errors.ServerUnavailableError(
                     f"no RFM server with prefix {self.prefix!r} appeared within {timeout_s:g} s")
             if stop is not None and stop.is_set():
                 raise Interrupted(f"interrupted while waiting for an RFM server with prefix {self.prefix!r}")
-            # the token's arrival sets _server_seen; the slice only bounds how late a stop is seen
-            self._server_seen.wait(min(left, 0.1) if stop is not None else left)
+            # the token's arrival sets server_alive; the slice only bounds how late a stop is seen
+            self.server_alive.wait(min(left, 0.1) if stop is not None else left)
         return self.status(timeout_s=max(deadline - time.monotonic(), 1.0))
 
     def _on_refused(self, sample: zenoh.Sample) -> None:
@@ -477,6 +478,8 @@ class RfmClient(FrameLookup):
 
     def _on_server(self, sample: zenoh.Sample) -> None:
         if sample.kind != zenoh.SampleKind.PUT:
+            if str(sample.key_expr).rsplit("/", 1)[-1] != self.server_id:
+                return  # an old server's token, gone after its successor's came
             self.server_alive.clear()
             with self._flow:  # update() no longer waits for acknowledgements (see _admit)
                 self._flow.notify_all()
