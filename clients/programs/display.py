@@ -285,8 +285,10 @@ class Display:
                 continue
             base = f"{v.name}/vehicles/{name}"
             color = _STALE if tr.status == "stale" else tr.color
-            rr.log(f"{base}/position", rr.Points3D([p], colors=[color], radii=[v.axis_length * 0.2],
-                                                   labels=[name], show_labels=True))
+            # the views show every state up to the cursor (the trajectory's segments): a small
+            # point per state, named on hover rather than labelled, keeps the path readable
+            rr.log(f"{base}/position", rr.Points3D([p], colors=[color], radii=[v.axis_length * 0.04],
+                                                   labels=[name], show_labels=False))
             prev = tr.last_point.get(v.name)
             point = p.tolist()
             if prev is not None:  # one new segment per state: the stream is linear in the states
