@@ -1,22 +1,16 @@
-"""Waiting in tests: on a condition variable fed by callbacks, or (only where nothing can be
-notified) by re-checking.
+"""Waiting in tests: on a condition variable fed by callbacks, with a deadline.
 
-:class:`Collector` gathers what zenoh callbacks deliver and lets a test wait, with a deadline,
-until what it gathered satisfies a predicate; :class:`Tap` does so for vehicle states and
-errors. :func:`poll_until` re-checks a condition that no event announces (pixels of a browser's
-rendering settling) at a fixed interval.
+:class:`Collector` gathers what zenoh callbacks deliver and lets a test wait until what it
+gathered satisfies a predicate; :class:`Tap` does so for vehicle states and errors.
 """
 
 from __future__ import annotations
 
 import threading
 import time
-from typing import Any, Callable, TypeVar
+from typing import Any, Callable
 
 from rfm_server.protocol import codec
-
-T = TypeVar("T")
-
 
 class Collector:
     """Items appended from any thread; :meth:`wait_for` wakes on every append."""
@@ -73,17 +67,3 @@ class Tap:
     def close(self) -> None:
         for s in self.subs:
             s.undeclare()
-
-
-def poll_until(predicate: Callable[[], T], timeout_s: float, what: str, interval_s: float = 0.02) -> T:
-    """Return ``predicate()``'s first truthy value, re-checking every ``interval_s`` seconds;
-    ``AssertionError`` naming ``what`` after ``timeout_s`` seconds. Only for conditions that no
-    event announces."""
-    deadline = time.monotonic() + timeout_s
-    while True:
-        value = predicate()
-        if value:
-            return value
-        if time.monotonic() >= deadline:
-            raise AssertionError(f"timed out after {timeout_s} s waiting for {what}")
-        time.sleep(interval_s)

@@ -355,7 +355,7 @@ def test_child_processes_always_end_with_their_group(tmp_path):
     gone = os.pidfd_open(grandchild)  # readable once the grandchild has ended
     try:
         with pytest.raises(TimeoutError):
-            p.wait_line("never printed", 0.2)
+            p.wait_line("never printed", 0.0)  # not there: refused at once, nothing waited for
         assert p.stop(signal.SIGINT, 0.5, escalate_s=0.5) == -signal.SIGKILL
         assert select.select([gone], [], [], 10.0)[0] == [gone]
     finally:
@@ -478,10 +478,14 @@ def test_connect_checks_the_locator_and_its_wait_is_interruptible():
         connect("127.0.0.1:7447", wait_s=0)
     stop = threading.Event()
     told: list[str] = []
-    threading.Timer(0.3, stop.set).start()
+
+    def announce(line: str) -> None:  # the wait has begun: interrupt it now
+        told.append(line)
+        stop.set()
+
     t0 = time.monotonic()
     with pytest.raises(Interrupted):
-        connect(f"tcp/127.0.0.1:{free_port()}", wait_s=30, stop=stop, announce=told.append)
+        connect(f"tcp/127.0.0.1:{free_port()}", wait_s=30, stop=stop, announce=announce)
     assert time.monotonic() - t0 < 5
     assert told and "waiting up to 30 s for a zenoh router" in told[0]
 

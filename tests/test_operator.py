@@ -8,6 +8,7 @@ that did not do what was asked).
 
 from __future__ import annotations
 
+import os
 import signal
 import socket
 import sys
@@ -58,12 +59,12 @@ def test_endpoint_without_protocol_is_refused_in_one_line(prog, tmp_path):
     assert "--endpoint" in line and "'127.0.0.1:7447' is not a zenoh locator" in line and "tcp/127.0.0.1:7447" in line
 
 
-def test_locator_check():
+def test_locator_check(tmp_path):
     from clients.client import check_locator
     from rfm_server.frames.errors import InvalidMessageError
 
     for ok in ("tcp/127.0.0.1:7447", "tcp/[::1]:7447", "udp/10.0.0.1:9", "tls/host.example:7447?x=1",
-               "unixsock-stream//tmp/rfm.sock"):
+               f"unixsock-stream/{tmp_path}/rfm.sock"):
         assert check_locator(ok) == ok
     for bad in ("127.0.0.1:7447", "tcp/127.0.0.1", "tcp/127.0.0.1:99999", "", "tcp/:7447x"):
         with pytest.raises(InvalidMessageError) as exc:
@@ -74,7 +75,8 @@ def test_locator_check():
 def test_messages_are_plain():
     from clients.programs._run import plain
 
-    raw = ("Unable to connect at /root/.cargo/git/checkouts/zenoh-9c5/cc8/zenoh/src/net/runtime/orchestrator.rs:447. "
+    cargo = os.path.join(os.path.expanduser("~"), ".cargo", "git", "checkouts", "zenoh-9c5", "cc8", "zenoh")
+    raw = (f"Unable to connect at {cargo}/src/net/runtime/orchestrator.rs:447. "
            "t = np.float64(29.125), n = np.int64(3)")
     assert plain(raw) == "Unable to connect t = 29.125, n = 3"
 

@@ -32,7 +32,6 @@ from typing import Any, Iterator
 import numpy as np
 import pytest
 
-from _wait import poll_until
 from clients.processes import Child, child_env, free_port
 
 REPO = Path(__file__).resolve().parent.parent
@@ -190,9 +189,10 @@ def test_web_viewer_screenshot_shows_trajectories(children: Children, tmp_path: 
         cdp.call("Emulation.setDeviceMetricsOverride",
                  {"width": WIDTH, "height": HEIGHT, "deviceScaleFactor": 1, "mobile": False}, sid)
         cdp.call("Page.navigate", {"url": url}, sid)
-        # polled, since no event says the rendering has settled: the wasm viewer loads, then
-        # ingests the recording over a few (software-rendered) frames; done when every trajectory
-        # is drawn and the counts stop growing
+        # no event says the rendering has settled: the wasm viewer loads, then ingests the
+        # recording over a few (software-rendered) frames. Screenshots are taken back to back
+        # (each a CDP reply, about 1.5 s apart under software GL); done when every trajectory is
+        # drawn and the counts stop growing between two of them
         png, img, prev, history = b"", None, None, []
 
         def drawn_and_settled() -> bool:
@@ -212,9 +212,8 @@ def test_web_viewer_screenshot_shows_trajectories(children: Children, tmp_path: 
             prev = counts
             return done
 
-        try:  # one screenshot a second; the assertions below say what was missing
-            poll_until(drawn_and_settled, DEADLINE_S, "every trajectory drawn and settled", 1.0)
-        except AssertionError:
+        deadline = time.monotonic() + DEADLINE_S  # then the assertions below say what was missing
+        while not drawn_and_settled() and time.monotonic() < deadline:
             pass
     finally:
         cdp.close()

@@ -19,6 +19,7 @@ from typing import Any, Iterator
 
 import numpy as np
 import pytest
+import zenoh
 
 from rfm_server.frames import errors
 from rfm_server.protocol import codec
@@ -40,17 +41,19 @@ def query(session, key, msg, timeout=5.0):
     raise AssertionError(f"no reply to {key}")
 
 
-def query_retry(session, key, msg, timeout=10.0):
-    """Like :func:`query`, retrying while no server answers (a session reconnecting)."""
-    from _wait import poll_until
+def query_after_server(session, key, msg, timeout=10.0):
+    """Like :func:`query`, once the session sees a server's liveliness token (a session
+    reconnecting to a restarted server, the old one gone: its queries reach it from then on)."""
+    from _wait import Collector
 
-    def attempt():
-        try:
-            return (query(session, key, msg, timeout=1.0),)
-        except AssertionError:  # no reply yet
-            return None
-
-    return poll_until(attempt, timeout, f"a reply on {key}", 0.05)[0]
+    seen = Collector()
+    sub = session.liveliness().declare_subscriber("rfm/server/*", lambda smp: seen.append(smp.kind),
+                                                  history=True)
+    try:
+        seen.wait_for(lambda kinds: zenoh.SampleKind.PUT in kinds, timeout, "a server's token")
+    finally:
+        sub.undeclare()
+    return query(session, key, msg)
 
 
 class Events:
@@ -251,7 +254,7 @@ def test_snapshot_signals_and_refusal_log(server_factory, session_factory, tmp_p
     assert refused[0]["field"] == "frame.name" and refused[0]["request"] == "define"
     assert any(e["event"] == "closed" for e in log)
     srv2 = server_factory("--snapshot", str(snap), "--frames", "none", port=srv.port)
-    ok, r = query_retry(s, "rfm/path", {"v": 1, "target": "sun", "source": "pad"})
+    ok, r = query_after_server(s, "rfm/path", {"v": 1, "target": "sun", "source": "pad"})
     assert ok and r["path"] == ["pad", "earth_fixed", "earth", "sun"]
     assert srv2.terminate() == 0
 
