@@ -292,6 +292,17 @@ def nav_state(lanes: Lanes, dt: float):
 # numpy path: steps outer, lanes vectorised
 
 
+def _weighted_sums(W, idx, kx, ku):
+    """``sum_j W[j] k[j]`` over the stages ``idx`` for positions and velocities, in that order
+    and in the arrays' dtype (the kernels' order: the numpy twins stay bit-identical)."""
+    sx = W[idx[0]] * kx[idx[0]]
+    su = W[idx[0]] * ku[idx[0]]
+    for j in idx[1:]:
+        sx = sx + W[j] * kx[j]
+        su = su + W[j] * ku[j]
+    return sx, su
+
+
 def _gravity_np(r, mu):
     D = r.shape[1]
     r2 = r[:, 0] * r[:, 0]
@@ -337,19 +348,11 @@ def _integrate_numpy(s: Lanes, dt, n_steps, mu, kahan, use_if, crit_pos, crit_ve
                 r = xs
             kx[i] = us
             ku[i] = _gravity_np(r, mu_s)
-        incx = B[bidx[0]] * kx[bidx[0]]
-        incu = B[bidx[0]] * ku[bidx[0]]
-        for j in bidx[1:]:
-            incx = incx + B[j] * kx[j]
-            incu = incu + B[j] * ku[j]
+        incx, incu = _weighted_sums(B, bidx, kx, ku)
         incx = dts * incx
         incu = dts * incu
         if track_trunc:
-            ex = E[eidx[0]] * kx[eidx[0]]
-            eu = E[eidx[0]] * ku[eidx[0]]
-            for j in eidx[1:]:
-                ex = ex + E[j] * kx[j]
-                eu = eu + E[j] * ku[j]
+            ex, eu = _weighted_sums(E, eidx, kx, ku)
             ex = (dts * ex).astype(np.float64)
             eu = (dts * eu).astype(np.float64)
             s.trunc[:, 0] += np.sqrt(np.sum(ex * ex, axis=1))
@@ -437,19 +440,11 @@ def _integrate_numpy_if32(s: Lanes, n_steps, mu, kahan, crit_pos, crit_vel, trac
             r = s.p_if + xs
             kx[i] = s.v_if + us
             ku[i] = _gravity_np(r, mu_s)
-        incx = B[bidx[0]] * kx[bidx[0]]
-        incu = B[bidx[0]] * ku[bidx[0]]
-        for j in bidx[1:]:
-            incx = incx + B[j] * kx[j]
-            incu = incu + B[j] * ku[j]
+        incx, incu = _weighted_sums(B, bidx, kx, ku)
         incx = dts * incx
         incu = dts * incu
         if track_trunc:
-            ex = E[eidx[0]] * kx[eidx[0]]
-            eu = E[eidx[0]] * ku[eidx[0]]
-            for j in eidx[1:]:
-                ex = ex + E[j] * kx[j]
-                eu = eu + E[j] * ku[j]
+            ex, eu = _weighted_sums(E, eidx, kx, ku)
             ex = dts * ex
             eu = dts * eu
             etx = ex[:, 0] * ex[:, 0]
