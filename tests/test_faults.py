@@ -420,9 +420,9 @@ def test_frames_file_with_an_existing_snapshot_is_not_applied_and_says_so(server
     other = tmp_path / "other.toml"
     other.write_text('[tree]\nroot = "ssb"\n[[frames]]\nname = "extra"\nparent = "ssb"\nmotion = { kind = "fixed" }\n')
     srv2 = server_factory("--snapshot", str(snap), "--frames", str(other), port=srv.port)
-    from tests.test_service import query_retry
+    from tests.test_service import query_after_server
 
-    ok, r = query_retry(s, "rfm/list", {"v": 1, "names_only": True})
+    ok, r = query_after_server(s, "rfm/list", {"v": 1, "names_only": True})
     assert ok and "pad" in r["names"] and "extra" not in r["names"]  # the snapshot won
     [line] = [e for e in srv2.log_events() if e["event"] == "frames_not_applied"]
     assert line["frames"] == str(other) and line["snapshot"] == str(snap)
@@ -616,7 +616,7 @@ def test_an_acknowledgement_costs_in_proportion_to_the_change(tmp_path):
 
 @pytest.mark.slow  # three server lifetimes; one SIGKILL and restart is in the default tier
 def test_journal_across_two_sigkills_keeps_every_acknowledged_define(server_factory, session_factory, tmp_path):
-    from tests.test_service import query_retry
+    from tests.test_service import query_after_server
 
     snap = tmp_path / "t.snap"
     srv = server_factory("--snapshot", str(snap))
@@ -625,13 +625,13 @@ def test_journal_across_two_sigkills_keeps_every_acknowledged_define(server_fact
     for round_ in range(3):
         for k in range(3):
             name = f"r{round_}k{k}"
-            ok, r = query_retry(s, "rfm/define", {"v": 1, "op": "define", "client_id": "c", "frame": {
+            ok, r = query(s, "rfm/define", {"v": 1, "op": "define", "client_id": "c", "frame": {
                 "name": name, "parent": "earth", "motion": {"kind": "fixed", "position": [7000.0 + k, 0, 0]}}})
             assert ok, r
             names.append(name)
         srv.kill()
         srv = server_factory("--snapshot", str(snap), port=srv.port)
-        ok, r = query_retry(s, "rfm/list", {"v": 1, "names_only": True})
+        ok, r = query_after_server(s, "rfm/list", {"v": 1, "names_only": True})
         assert set(names) <= set(r["names"]), (names, r["names"])
     assert srv.terminate() == 0
 
