@@ -1,0 +1,211 @@
+"""Who may do what: the roles of a deployment's identities and the key space each role may use.
+
+An *identity* is what the deployment authenticates: a zenoh user name (``transport/auth/usrpwd``)
+or the common name of a client certificate (mutual TLS). In a secured deployment a client's
+``client_id`` is its identity, and every key it may write names it: ``P/define/<id>``,
+``P/intermediate/<id>``, ``P/update/<id>/<frame>``, ``P/alive/<id>``, ``P/admin/<id>``. zenoh's
+access control (rules generated from the same policy by :mod:`rfm_server.acl`) lets an identity
+send only on its own keys, and the server refuses a message whose ``client_id`` is not the key's
+owner, so a writer can change only the frames its identity owns, whatever the message says.
+
+This module is that table, written once: the roles, the actions each role may take, the keys
+of each action, and the policy file that assigns roles. It imports no zenoh.
+
+Roles
+-----
+``reader``
+    Queries (transform, path, list, status, kinematics, access, sync, frame definitions) and
+    subscriptions (frame events, its own acknowledgements and refusals, liveliness).
+``writer``
+    A reader that also defines, updates and removes its own frames, asks for intermediate frames
+    and holds its own liveliness token ``P/alive/<id>``.
+``operator``
+    A writer that also sends administration requests on ``P/admin/<id>`` (removal of stale
+    frames whatever their owner).
+``server``
+    The RFM server: declares the queryables, publishes frame events, acknowledgements and
+    refusals, holds ``P/server/<server_id>``.
+
+Policy file (TOML)::
+
+    [roles]
+    rfm-server = "server"
+    vehicle-leo = "writer"
+    display = "reader"
+    ops = "operator"
+"""
+
+from __future__ import annotations
+
+import re
+import tomllib
+from dataclasses import dataclass
+from pathlib import Path
+from typing import Any, Mapping
+
+from rfm_server.frames import errors
+
+__all__ = [
+    "ROLES",
+    "ROLE_ACTIONS",
+    "REQUEST_ACTIONS",
+    "READ_QUERIES",
+    "IDENTITY_PATTERN",
+    "ZENOH_MESSAGES",
+    "Policy",
+    "ingress_rules",
+]
+
+ROLES = ("reader", "writer", "operator", "server")
+#: the actions each role may take (``read`` < ``write`` < ``admin`` < ``serve``)
+ROLE_ACTIONS: Mapping[str, frozenset[str]] = {
+    "reader": frozenset({"read"}),
+    "writer": frozenset({"read", "write"}),
+    "operator": frozenset({"read", "write", "admin"}),
+    "server": frozenset({"read", "write", "admin", "serve"}),
+}
+#: the read-only query kinds, each served on ``P/<kind>``
+READ_QUERIES = ("transform", "path", "list", "status", "kinematics", "access", "sync")
+#: the action of each request kind (writes are served on ``P/<kind>/<client_id>``)
+REQUEST_ACTIONS: Mapping[str, str] = {**{k: "read" for k in READ_QUERIES},
+                                      "define": "write", "intermediate": "write", "update": "write",
+                                      "admin": "admin"}
+#: an identity is one key chunk: the characters of a client id
+IDENTITY_PATTERN = r"[A-Za-z0-9_.:-]{1,128}"
+#: every message kind of zenoh's access control (zenoh 1.x ``access_control.rules[].messages``)
+ZENOH_MESSAGES = ("put", "delete", "declare_subscriber", "query", "declare_queryable", "reply",
+                  "liveliness_token", "declare_liveliness_subscriber", "liveliness_query")
+
+
+def ingress_rules(role: str, identity: str, prefix: str = "rfm") -> list[tuple[tuple[str, ...], tuple[str, ...]]]:
+    """The messages ``identity`` with ``role`` may send, as ``(zenoh message kinds, key expressions)``
+    pairs: what zenoh's access control allows on ingress from that identity's links.
+
+    Parameters
+    ----------
+    role : str
+        One of :data:`ROLES`.
+    identity : str
+        The authenticated identity (user name or certificate common name), one key chunk.
+    prefix : str
+        The key prefix ``P`` of the RFM network.
+
+    Returns
+    -------
+    list of (tuple of str, tuple of str)
+        Message kinds (:data:`ZENOH_MESSAGES`) and the key expressions they are allowed on.
+
+    Raises
+    ------
+    InvalidDefinitionError
+        An unknown role (field ``role``) or an identity that is not one key chunk (``identity``).
+    """
+    _check_role(role, "role")
+    _check_identity(identity, "identity")
+    p = prefix.rstrip("/")
+    actions = ROLE_ACTIONS[role]
+    if "serve" in actions:
+        return [(ZENOH_MESSAGES, (f"{p}/**",))]
+    rules: list[tuple[tuple[str, ...], tuple[str, ...]]] = [
+        (("query",), tuple(f"{p}/{k}" for k in READ_QUERIES) + (f"{p}/frames/**",)),
+        (("declare_subscriber",), (f"{p}/frames/**", f"{p}/refused/{identity}", f"{p}/ack/{identity}")),
+        (("declare_liveliness_subscriber", "liveliness_query"), (f"{p}/alive/**", f"{p}/server/**")),
+    ]
+    if "write" in actions:
+        rules += [
+            (("put",), (f"{p}/update/{identity}/**",)),
+            (("query",), (f"{p}/define/{identity}", f"{p}/intermediate/{identity}")),
+            (("liveliness_token",), (f"{p}/alive/{identity}",)),
+        ]
+    if "admin" in actions:
+        rules.append((("query",), (f"{p}/admin/{identity}",)))
+    return rules
+
+
+def _check_role(role: Any, field: str) -> str:
+    if role not in ROLE_ACTIONS:
+        raise errors.InvalidDefinitionError(f"unknown role {role!r}; the roles are {', '.join(ROLES)}", field)
+    return role
+
+
+def _check_identity(identity: Any, field: str) -> str:
+    if not isinstance(identity, str) or not re.fullmatch(IDENTITY_PATTERN, identity):
+        raise errors.InvalidDefinitionError(
+            f"identity {identity!r} is not one key chunk: use 1-128 of A-Z a-z 0-9 _ . : -", field)
+    return identity
+
+
+@dataclass(frozen=True)
+class Policy:
+    """The roles of a deployment's identities (see the module docstring for the file format).
+
+    Attributes
+    ----------
+    roles : Mapping[str, str]
+        Identity -> role.
+    source : str or None
+        Where the policy was read from (for messages), None when built in code.
+    """
+
+    roles: Mapping[str, str]
+    source: str | None = None
+
+    def __post_init__(self) -> None:
+        for identity, role in self.roles.items():
+            _check_identity(identity, f"roles.{identity}")
+            _check_role(role, f"roles.{identity}")
+        if "server" not in self.roles.values():
+            raise errors.InvalidDefinitionError(
+                f"{self.source or 'the policy'}: no identity has role 'server' (the RFM server's own login)", "roles")
+
+    @classmethod
+    def from_dict(cls, data: Mapping[str, Any], source: str | None = None) -> "Policy":
+        """A policy from the decoded file: a map with one key ``roles``, identity -> role.
+
+        Raises
+        ------
+        InvalidDefinitionError
+            Another top-level key, a missing or empty ``roles`` table, an unknown role, an
+            identity that is not one key chunk, or no identity with role ``server``.
+        """
+        where = source or "the policy"
+        extra = sorted(set(data) - {"roles"})
+        if extra:
+            raise errors.InvalidDefinitionError(f"{where}: unknown key(s) {extra}; the file has one table [roles]",
+                                                extra[0])
+        roles = data.get("roles")
+        if not isinstance(roles, Mapping) or not roles:
+            raise errors.InvalidDefinitionError(f"{where}: a [roles] table of identity = role lines is required",
+                                                "roles")
+        return cls(dict(roles), source)
+
+    @classmethod
+    def load(cls, path: str | Path) -> "Policy":
+        """Read a policy file (TOML).
+
+        Raises
+        ------
+        OSError
+            The file cannot be read.
+        InvalidDefinitionError
+            The file is not TOML (field ``roles``) or does not follow :meth:`from_dict`.
+        """
+        text = Path(path).read_text(encoding="utf-8")
+        try:
+            data = tomllib.loads(text)
+        except tomllib.TOMLDecodeError as exc:
+            raise errors.InvalidDefinitionError(f"{path}: not TOML: {exc}", "roles") from None
+        return cls.from_dict(data, str(path))
+
+    def role(self, identity: str) -> str | None:
+        """The role of ``identity``, None when the policy does not name it (it may do nothing)."""
+        return self.roles.get(identity)
+
+    def allows(self, identity: str, action: str) -> bool:
+        """Whether ``identity`` may take ``action`` (``read``, ``write``, ``admin`` or ``serve``)."""
+        role = self.roles.get(identity)
+        return role is not None and action in ROLE_ACTIONS[role]
+
+    def identities(self, role: str) -> list[str]:
+        """The identities with ``role``, sorted."""
+        return sorted(i for i, r in self.roles.items() if r == role)
