@@ -8,6 +8,7 @@ coordinates given in ``source`` into ``target``.
 """
 
 from rfm_server.frames.errors import (
+    AccessDeniedError,
     CycleError,
     DuplicateFrameError,
     ExtrapolationError,
@@ -41,6 +42,7 @@ from rfm_server.frames.transforms import StateTransform
 from rfm_server.frames.tree import Frame, FrameTree, validate_frame_name
 
 __all__ = [
+    "AccessDeniedError",
     "ComposedMotion",
     "CycleError",
     "DuplicateFrameError",

@@ -117,6 +117,7 @@ def test_error_codes_are_stable_and_round_trip():
         "ServerUnavailableError": 15,
         "InternalError": 16,
         "RequestTimeoutError": 17,
+        "AccessDeniedError": 18,
     }
     assert {cls.__name__: code for code, cls in errors.CODES.items()} == expected
     for code, cls in errors.CODES.items():

@@ -162,3 +162,21 @@ def test_the_core_raises_no_builtin_error_and_never_the_wire_error():
                 assert name not in builtin or path.name == "errors.py", f"{path.name}:{node.lineno} raises {name}"
         if path.name != "errors.py":
             assert "InvalidMessageError" not in path.read_text(), path.name
+
+
+def test_every_code_is_listed_where_readers_look():
+    """The error_reply schema's code list, the errors module's tree and the design record name
+    every code of errors.CODES, access refusals (18) included."""
+    import json
+    import re
+
+    root = Path(__file__).resolve().parents[1]
+    listed = json.loads((root / "schemas" / "error_reply.json").read_text())["properties"]["code"]["description"]
+    assert dict((int(c), n) for c, n in re.findall(r"(\d+) ([A-Za-z]+Error)", listed)) == \
+        {c: cls.__name__ for c, cls in errors.CODES.items()}
+    doc = errors.__doc__ or ""
+    design = (root / "docs" / "design.md").read_text()
+    for code, cls in errors.CODES.items():
+        assert f"{cls.__name__} ({code})" in doc
+        assert re.search(rf"`{cls.__name__}`\s+\(?{code}\b", design), cls.__name__
+    assert errors.AccessDeniedError.code == 18 and "AccessDeniedError" in errors.__all__

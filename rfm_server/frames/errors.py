@@ -22,7 +22,8 @@ client side as the same exception class by :func:`from_code`.
     ├── StaleFrameError (14)             a frame whose owner is gone (server policy: refuse)
     ├── ServerUnavailableError (15)      no RFM server answered before the deadline
     │   └── RequestTimeoutError (17)         a reply that did not come in time, or was not a reply
-    └── InternalError (16)               a bug: the server could not answer
+    ├── InternalError (16)               a bug: the server could not answer
+    └── AccessDeniedError (18)           a write by an identity or session that may not make it
 
 Every error carries ``message`` and, where one field of a message or argument was wrong,
 ``field`` (a dotted path such as ``"frame.motion.position"``), given to the constructor and
@@ -51,6 +52,7 @@ __all__ = [
     "ServerUnavailableError",
     "RequestTimeoutError",
     "InternalError",
+    "AccessDeniedError",
     "from_code",
     "as_frame_error",
     "CODES",
@@ -162,6 +164,12 @@ class RequestTimeoutError(ServerUnavailableError, code=17):
 
 class InternalError(FrameError, code=16):
     """A bug: the server could not answer."""
+
+
+class AccessDeniedError(FrameError, code=18):
+    """A request the sender may not make: the key's owner is not the message's ``client_id``
+    (field ``client_id``), the owner's role does not allow the action (``client_id``), another
+    live session holds the client id (``session``), or an unscoped write key (``key``)."""
 
 
 def from_code(code: int, message: str, field: str | None = None) -> FrameError:
