@@ -12,16 +12,44 @@
 given in ``source`` come back in ``target``. Errors are the core's exception types
 (:mod:`rfm_server.frames.errors`), rebuilt from the wire code; no server answering is
 :class:`~rfm_server.frames.errors.ServerUnavailableError`, a server that does not answer in time
-:class:`~rfm_server.frames.errors.RequestTimeoutError`.
+:class:`~rfm_server.frames.errors.RequestTimeoutError`, a write the deployment does not allow
+:class:`~rfm_server.frames.errors.AccessDeniedError`.
 
-A client holds a liveliness token ``<prefix>/alive/<client_id>``: when it dies, the server marks
-the frames it owns stale. When the server restarts (a new ``<prefix>/server/<id>`` token), the
-client re-announces the frames it owns (op ``upsert``, with the samples it has published), and
-listeners resynchronise their mirror; until then listeners keep answering from the mirror.
+Keys (``P`` is the prefix, default ``rfm``; ``<id>`` is :attr:`RfmClient.client_id`):
+
+==============================  ======================================================
+``P/define/<id>``               query: define, upsert, redefine, remove own frames
+``P/intermediate/<id>``         query: intermediate-frame requests
+``P/admin/<id>``                query: operators' requests (:meth:`RfmClient.remove_stale`)
+``P/update/<id>/<frame>``       put: samples and motion parameters of an own frame
+``P/alive/<id>``                liveliness token of the client
+``P/ack/<id>``, ``P/refused/<id>``  subscriptions: the server's acknowledgements and refusals
+``P/transform`` ... ``P/access``  read queries (transform, path, list, status, kinematics,
+                                 access, sync) and ``P/frames/**``
+==============================  ======================================================
+
+Every write key names the client id: where the deployment authenticates (zenoh user/password
+or mutual TLS) its access control lets a login send only on keys that name it, so the client id
+must be the login (the default when the zenoh configuration has ``transport/auth/usrpwd/user``;
+give ``client_id`` for a certificate's common name). Every write also carries ``session``, a
+random id made once per client: the server binds a live client id to the first session that
+writes for it and refuses another (the embedded default, where nobody authenticates).
+
+At connect the client asks ``P/access`` which role its identity has. A write that role does not
+allow raises :class:`~rfm_server.frames.errors.AccessDeniedError` at once, without sending; a
+write query that gets no reply while the server is alive and answers reads raises it too (zenoh's
+access control drops a refused message without a word).
+
+A client holds a liveliness token ``P/alive/<client_id>``: when it dies, the server marks
+the frames it owns stale. When the server restarts (a new ``P/server/<id>`` token), the
+client asks for its role again and re-announces the frames it owns (op ``upsert``, with the
+samples it has published), and listeners resynchronise their mirror; until then listeners keep
+answering from the mirror.
 """
 
 from __future__ import annotations
 
+import json
 import logging
 import os
 import re
@@ -37,13 +65,14 @@ import zenoh
 
 from clients.lookup import FrameLookup, TransformResult, check_order, states_order
 from clients.mirror import TreeListener
+from rfm_server.access import IDENTITY_PATTERN, REQUEST_ACTIONS
 from rfm_server.frames import errors
 from rfm_server.frames.motion import Motion
 from rfm_server.frames.transforms import StateTransform
 from rfm_server.netconfig import DEFAULT_ENDPOINT, make_zenoh_config
 from rfm_server.protocol import codec
 
-__all__ = ["connect", "RfmClient", "DEFAULT_ENDPOINT", "check_locator", "zenoh_message", "Interrupted"]
+__all__ = ["connect", "RfmClient", "DEFAULT_ENDPOINT", "check_locator", "zenoh_message", "login_user", "Interrupted"]
 
 _LOG = logging.getLogger("rfm.client")
 #: most samples kept per owned sampled frame for re-announcement after a server restart.
@@ -55,12 +84,24 @@ REANNOUNCE_PATIENCE_S = 10.0
 UPDATE_WINDOW = 256
 #: pause between attempts to open a zenoh session while the router is not listening yet
 SESSION_RETRY_S = 0.1
+#: the reply schema of each write query kind (served on ``P/<kind>/<client_id>``)
+_WRITE_REPLIES = {"define": "define_reply", "intermediate": "intermediate_reply", "admin": "define_reply"}
 _SAMPLE_DEFAULTS = {"velocity": [0.0, 0.0, 0.0], "orientation": [1.0, 0.0, 0.0, 0.0], "angular_velocity": [0.0, 0.0, 0.0]}
 
 
 def _client_id() -> str:
     host = re.sub(r"[^A-Za-z0-9_.:-]", "-", socket.gethostname())[:40] or "host"
     return f"{host}-{os.getpid()}-{uuid.uuid4().hex[:6]}"
+
+
+def login_user(conf: zenoh.Config) -> str | None:
+    """The user name a zenoh configuration authenticates with (``transport/auth/usrpwd/user``),
+    None when it has none."""
+    try:
+        user = json.loads(conf.get_json("transport/auth/usrpwd/user"))
+    except (zenoh.ZError, ValueError):
+        return None
+    return user if isinstance(user, str) and user else None
 
 
 def _motion_dict(motion: Motion | dict[str, Any]) -> dict[str, Any]:
@@ -143,6 +184,10 @@ def connect(
     Ctrl-C is honoured at every moment; ``announce(text)``: told once, at the start, what is
     waited for and for how long, and once if the wait is longer than a moment.
     ``session``: use an existing session (the client does not close it).
+    ``client_id``: the identity the client writes as; default the configuration's
+    ``transport/auth/usrpwd/user`` when it has one (identity and login agree), else
+    ``<host>-<pid>-<random>``. Once the server answers, the client asks ``P/access`` for the
+    identity's role (:attr:`RfmClient.access`).
 
     Raises
     ------
@@ -183,6 +228,8 @@ def connect(
                 if stop.wait(SESSION_RETRY_S):
                     raise Interrupted(f"interrupted while waiting for a zenoh router at {where}") from None
                 conf = _zenoh_config(endpoint, mode, zenoh_config)
+        if client_id is None:
+            client_id = login_user(conf)
     client = RfmClient(session, prefix=prefix, client_id=client_id, timeout_s=timeout_s, owns_session=owns)
     if wait_s > 0:
         try:
@@ -192,6 +239,7 @@ def connect(
                     announce(f"waiting up to {max(deadline - time.monotonic(), 0.0):.0f} s for an RFM server "
                              f"(prefix {prefix!r}) at {where} (Ctrl-C to stop)")
             client.wait_for_server(max(deadline - time.monotonic(), 0.5), stop=stop)
+            client.fetch_access()
         except BaseException:
             client.close()
             raise
@@ -199,7 +247,19 @@ def connect(
 
 
 class RfmClient(FrameLookup):
-    """A connection to the RFM server (see :func:`connect`); its lookups are server round trips."""
+    """A connection to the RFM server (see :func:`connect`); its lookups are server round trips.
+
+    Attributes
+    ----------
+    client_id : str
+        The identity the client writes as: the owner chunk of its write keys and the owner of
+        the frames it defines.
+    session_id : str
+        32 hex characters made once per client, sent as ``session`` with every write.
+    access : dict or None
+        The server's ``P/access`` answer for :attr:`client_id` (``enforced``, ``role``,
+        ``actions``), None while not known (no server answered it yet, or an older server).
+    """
 
     def __init__(
         self,
@@ -213,8 +273,14 @@ class RfmClient(FrameLookup):
         self.prefix = prefix.rstrip("/")
         self._request_names: dict[str, tuple[str, str]] = {}
         self.client_id = client_id or _client_id()
-        if not re.fullmatch(r"[A-Za-z0-9_.:-]{1,128}", self.client_id):
-            raise errors.InvalidNameError(f"client id {self.client_id!r}: use 1-128 of A-Z a-z 0-9 _ . : -")
+        if not re.fullmatch(IDENTITY_PATTERN, self.client_id):
+            if owns_session:
+                session.close()
+            raise errors.InvalidNameError(f"client id {self.client_id!r}: use 1-128 of A-Z a-z 0-9 _ . : -",
+                                          "client_id")
+        self.session_id = uuid.uuid4().hex
+        self.access: dict[str, Any] | None = None
+        self._access_for: str | None = None  # the server id whose P/access answer (or silence) is kept
         self.timeout_s = timeout_s
         self._owns = owns_session
         self._lock = threading.RLock()
@@ -304,11 +370,80 @@ class RfmClient(FrameLookup):
 
     # ------------------------------------------------------------------ plumbing
     def request(self, kind: str, msg: dict[str, Any], timeout_s: float | None = None) -> dict[str, Any]:
-        """Send one query to ``<prefix>/<kind>``; the validated reply, or the error raised."""
+        """Send one query of ``kind``; the validated reply, or the error raised.
+
+        Reads go to ``P/<kind>``; writes (``define``, ``intermediate``, ``admin``) to
+        ``P/<kind>/<client_id>`` with ``session`` added, after :meth:`check_allowed`.
+        """
         names = self._request_names.get(kind)
-        if names is None:  # the key expression and reply schema of each kind, built once
-            names = self._request_names[kind] = (f"{self.prefix}/{kind}", f"{kind}_reply")
-        return self._query(names[0], names[1], codec.encode(msg), timeout_s)
+        if names is None:  # the key expression, reply schema and action of each kind, built once
+            action = REQUEST_ACTIONS.get(kind, "read")
+            if kind in _WRITE_REPLIES:
+                names = (f"{self.prefix}/{kind}/{self.client_id}", _WRITE_REPLIES[kind], action)
+            else:
+                names = (f"{self.prefix}/{kind}", f"{kind}_reply", action)
+            self._request_names[kind] = names
+        key, schema, action = names
+        if action == "read":
+            return self._query(key, schema, codec.encode(msg), timeout_s)
+        op = msg.get("op")
+        self.check_allowed(action, f"{kind} request (op {op!r})" if op else f"{kind} request")
+        try:
+            return self._query(key, schema, codec.encode({**msg, "session": self.session_id}), timeout_s)
+        except errors.ServerUnavailableError as exc:
+            if isinstance(exc, errors.RequestTimeoutError) or not self._reads_answered():
+                raise
+            raise errors.AccessDeniedError(
+                f"no reply to {key} while the RFM server is up and answers reads: the {kind} request was refused "
+                f"by the deployment's access control, or the client id {self.client_id!r} is not your login "
+                "(give the identity you authenticate with as the client id; a server older than this client "
+                "does not serve the key at all)", "client_id") from None
+
+    def _reads_answered(self) -> bool:
+        """Whether a server is up (its token seen) and answers a status query now."""
+        if not self.server_alive.is_set():
+            return False
+        try:
+            self.request("status", {"v": 1}, timeout_s=min(self.timeout_s, 2.0))
+        except errors.FrameError:
+            return False
+        return True
+
+    def fetch_access(self) -> dict[str, Any] | None:
+        """Ask the server (``P/access``) which role :attr:`client_id` has and keep the answer in
+        :attr:`access`; None (and nothing checked before writes) when no server answers it.
+        Called at connect and again at the first write to a new server."""
+        self._access_for = self.server_id
+        try:
+            self.access = self.request("access", {"v": 1, "identity": self.client_id},
+                                       timeout_s=min(self.timeout_s, 2.0))
+        except errors.FrameError as exc:
+            _LOG.debug("no access answer for %r: %s", self.client_id, exc)
+            self.access = None
+        return self.access
+
+    @property
+    def role(self) -> str | None:
+        """The role of :attr:`client_id` in the server's access policy (None: no policy enforced,
+        or not known)."""
+        return None if self.access is None else self.access.get("role")
+
+    def check_allowed(self, action: str, operation: str) -> None:
+        """Raise :class:`~rfm_server.frames.errors.AccessDeniedError` (field ``client_id``) if the
+        server's policy does not let :attr:`client_id` take ``action`` (``write``, ``admin``;
+        see :mod:`rfm_server.access`); ``operation`` names what was asked, for the message.
+        Nothing is sent for a refused call. A policy not known allows everything."""
+        if self._access_for != self.server_id and self.server_alive.is_set():
+            self.fetch_access()  # a server not asked yet (connect without waiting, a restart)
+        a = self.access
+        if a is None or not a.get("enforced") or action in a.get("actions", ()):
+            return
+        role = a.get("role")
+        has = (f"has role {role!r}, which may {', '.join(a.get('actions') or ['nothing'])} only"
+               if role is not None else "has no role in the server's access policy (it may do nothing)")
+        raise errors.AccessDeniedError(
+            f"{operation} refused before sending: identity {self.client_id!r} {has}; {action!r} is needed "
+            f"(ask the deployment's operator for a role that allows it, or use another identity)", "client_id")
 
     def _query(self, key: str, schema: str, payload: bytes | None, timeout_s: float | None) -> dict[str, Any]:
         """One get on ``key``: its first reply decoded with ``schema``, or the error it carries.
@@ -602,6 +737,16 @@ class RfmClient(FrameLookup):
         if pub is not None:
             pub.undeclare()
 
+    def remove_stale(self, name: str) -> dict[str, Any]:
+        """Operators: remove the stale frame ``name`` and the stale frames below it, whatever their
+        owner (the way to clear frames whose owner is gone for good); the server's reply.
+
+        Sent on ``<prefix>/admin/<client_id>``; a role without ``admin`` (writer, reader) raises
+        :class:`~rfm_server.frames.errors.AccessDeniedError` before sending when the policy is
+        known, and is refused by the server otherwise.
+        """
+        return self.request("admin", {"v": 1, "op": "remove_stale", "client_id": self.client_id, "name": name})
+
     @property
     def owned(self) -> list[str]:
         """Names of the frames this client owns, in definition order."""
@@ -612,7 +757,7 @@ class RfmClient(FrameLookup):
         pub = self._publishers.get(name)
         if pub is None:
             pub = self.session.declare_publisher(
-                f"{self.prefix}/update/{name}",
+                f"{self.prefix}/update/{self.client_id}/{name}",
                 congestion_control=zenoh.CongestionControl.BLOCK,
                 reliability=zenoh.Reliability.RELIABLE,
             )
@@ -633,22 +778,27 @@ class RfmClient(FrameLookup):
         Asynchronous with a window: the server applies and re-publishes them, and acknowledges
         on ``<prefix>/ack/<client_id>``; a refusal arrives on ``<prefix>/refused/<client_id>`` and
         is kept in :attr:`refusals`. With :attr:`window` updates unacknowledged this call waits
-        (back-pressure); :meth:`flush` waits for all; :meth:`flow` counts them.
+        (back-pressure); :meth:`flush` waits for all; :meth:`flow` counts them. Published on
+        ``<prefix>/update/<client_id>/<name>``.
 
         Raises
         ------
         RequestTimeoutError
             The window stayed full for ``timeout_s`` (nothing was sent).
+        AccessDeniedError
+            The client's role does not allow writes (nothing was sent).
         """
         t_arr = np.atleast_1d(np.asarray(t, dtype=np.float64))
         samples: dict[str, Any] = {"t": t_arr, "position": np.atleast_2d(np.asarray(position, dtype=np.float64))}
         for key, val in (("velocity", velocity), ("orientation", orientation), ("angular_velocity", angular_velocity)):
             if val is not None:
                 samples[key] = np.atleast_2d(np.asarray(val, dtype=np.float64))
+        self.check_allowed("write", f"update of {name!r}")
         self._admit()
         with self._lock:
             self._seq += 1
-            msg = {"v": 1, "name": name, "client_id": self.client_id, "seq": self._seq, "samples": samples}
+            msg = {"v": 1, "name": name, "client_id": self.client_id, "session": self.session_id, "seq": self._seq,
+                   "samples": samples}
             self._put_update(name, msg)
             self._keep_samples(name, samples)
 
@@ -686,10 +836,12 @@ class RfmClient(FrameLookup):
     def update_motion(self, name: str, motion: Motion | dict[str, Any]) -> None:
         """Publish new motion parameters of an owned frame (same parent)."""
         md = _motion_dict(motion)
+        self.check_allowed("write", f"motion update of {name!r}")
         self._admit()
         with self._lock:
             self._seq += 1
-            msg = {"v": 1, "name": name, "client_id": self.client_id, "seq": self._seq, "motion": md}
+            msg = {"v": 1, "name": name, "client_id": self.client_id, "session": self.session_id, "seq": self._seq,
+                   "motion": md}
             self._put_update(name, msg)
             if name in self._owned:
                 self._owned[name]["motion"] = md

@@ -2,12 +2,29 @@
 
 It answers :class:`~clients.lookup.FrameLookup` in-process, with the same arguments, results and
 errors as the server client, so callers switch between the two without edits.
+
+Keys it uses (``P`` is the prefix): one ``P/list`` query for the whole tree, the subscription
+``P/frames/**`` for the server's frame events, ``P/sync`` to check the mirror, and the
+liveliness of ``P/server/*``.
+
+Integrity: frame events carry the server's id and a server-wide sequence number. The mirror
+applies an event only if it has the current server's id and the next sequence number (a gap or
+another server id -> resync), and it keeps the fingerprint (blake2b, 8 bytes, of the event's
+exact bytes) of the last :data:`FINGERPRINT_RING` events it applied. A second event with an
+applied sequence number and other bytes, an event that does not fit the mirror's tree, or a
+``P/sync`` answer (asked every :attr:`TreeListener.VERIFY_INTERVAL_S` while synced) saying the
+server is behind the mirror or has another fingerprint for the mirror's last event, is a
+*divergence*: counted in :attr:`TreeListener.divergences`, logged as one warning line, and
+followed by a resync from the server's ``list``. So a forged event (from a session that is not
+the server, where the deployment does not stop it) is undone within a verification interval.
 """
 
 from __future__ import annotations
 
+import hashlib
 import logging
 import threading
+import time
 from typing import Any, Callable, Protocol
 
 import numpy as np
@@ -38,6 +55,9 @@ _LOG = logging.getLogger("rfm.client")
 #: made before waiting for the next server liveliness token (which asks for a resync again)
 RESYNC_RETRY_S = 0.1
 RESYNC_ATTEMPTS = 100
+#: events whose fingerprints the mirror keeps (the server keeps as many for ``P/sync``)
+FINGERPRINT_RING = 4096
+_blake2b = hashlib.blake2b
 
 
 class TreeListener(FrameLookup):
@@ -45,6 +65,8 @@ class TreeListener(FrameLookup):
 
     One ``list`` query takes the whole tree, then ``<prefix>/frames/**`` events keep it current
     (events carry a server-wide sequence number: a gap or a new server id triggers a resync).
+    Divergences from the server (see the module docstring) are detected from the events'
+    fingerprints and a ``P/sync`` check every :attr:`VERIFY_INTERVAL_S`, and resynchronised.
     When the server is gone it keeps answering from the mirror; when a server (re)appears it
     resynchronises. :attr:`synced` is set while the mirror follows a live server. Every change
     of the mirror notifies a condition variable, so :meth:`wait_for` returns the moment its
@@ -55,7 +77,18 @@ class TreeListener(FrameLookup):
     client : RfmClient
         The connection whose session and queries the mirror uses (usually made by
         :meth:`RfmClient.listener`).
+
+    Attributes
+    ----------
+    resyncs : int
+        Whole-tree loads so far (the first included).
+    divergences : int
+        Divergences from the server detected (each followed by a resync).
+    VERIFY_INTERVAL_S : float
+        Seconds between two ``P/sync`` checks while synced (settable per listener).
     """
+
+    VERIFY_INTERVAL_S = 1.0
 
     def __init__(self, client: _ServerLink) -> None:
         self.client = client
@@ -65,9 +98,13 @@ class TreeListener(FrameLookup):
         self.last_seq = 0
         self.synced = threading.Event()
         self.resyncs = 0
+        self.divergences = 0
+        # fingerprints of applied events: slot seq % FINGERPRINT_RING holds (seq, blake2b-8)
+        self._ring_seq = [0] * FINGERPRINT_RING
+        self._ring_fp = [b""] * FINGERPRINT_RING
         self._lock = threading.RLock()
         self._changed = threading.Condition(self._lock)
-        self._pending: list[dict[str, Any]] = []
+        self._pending: list[tuple[dict[str, Any], bytes]] = []
         self._syncing = False
         self._closed = False
         self._stop = threading.Event()
@@ -144,15 +181,25 @@ class TreeListener(FrameLookup):
                 self.last_seq = listing.get("seq", 0)
                 pending, self._pending, self._syncing = self._pending, [], False
                 self.resyncs += 1
-                for ev in pending:
-                    self._apply(ev)
+                self._ring_seq = [0] * FINGERPRINT_RING  # what the listing holds has no fingerprint
+                for ev, fp in pending:
+                    self._apply(ev, fp)
                 self.synced.set()
                 self._changed.notify_all()
             self._notify()
 
     def _run(self) -> None:
+        next_check = time.monotonic() + self.VERIFY_INTERVAL_S
         while not self._closed:
-            self._wake.wait()
+            if not self._wake.wait(max(next_check - time.monotonic(), 0.0)):
+                next_check = time.monotonic() + self.VERIFY_INTERVAL_S
+                try:
+                    self.verify()
+                except errors.FrameError as exc:  # no answer: the server's token tells if it went
+                    _LOG.debug("mirror check skipped: %s", exc)
+                except zenoh.ZError:  # the session is closing under us
+                    return
+                continue
             self._wake.clear()
             for _ in range(RESYNC_ATTEMPTS):
                 if self._closed:
@@ -164,6 +211,40 @@ class TreeListener(FrameLookup):
                     self._stop.wait(RESYNC_RETRY_S)
                 except zenoh.ZError:  # the session is closing under us
                     return
+
+    def verify(self) -> bool:
+        """Check the mirror against the server once (``P/sync`` with the mirror's last sequence
+        number): a server behind the mirror, or another fingerprint for the mirror's last event,
+        is a divergence (counted, logged, resynchronised). Returns whether the mirror agreed (or
+        could not be checked: not synced, or a resync came meanwhile). Called every
+        :attr:`VERIFY_INTERVAL_S` by the listener's worker; its errors are the query's."""
+        with self._lock:
+            if self._syncing or not self.synced.is_set() or self.tree is None:
+                return True
+            sid, seq, gen = self.server_id, self.last_seq, self.resyncs
+            slot = seq % FINGERPRINT_RING
+            fp = self._ring_fp[slot] if seq and self._ring_seq[slot] == seq else None
+        reply = self.client.request("sync", {"v": 1, "seq": seq}, timeout_s=max(self.VERIFY_INTERVAL_S, 1.0))
+        with self._changed:
+            if gen != self.resyncs or sid != self.server_id or self._syncing:
+                return True  # the mirror was reloaded meanwhile
+            if reply["server_id"] != sid:
+                self._request_resync()  # another server: as for its events
+                return True
+            if seq > reply["seq"]:
+                self._diverged(f"the mirror is at event {seq}, the server at {reply['seq']}")
+                return False
+            theirs = reply.get("fingerprint")
+            if fp is not None and theirs is not None and theirs != fp.hex():
+                self._diverged(f"event {seq} applied by the mirror is not the server's")
+                return False
+        return True
+
+    def _diverged(self, why: str) -> None:
+        """A divergence from the server (lock held): count it, say it, resync."""
+        self.divergences += 1
+        _LOG.warning("mirror diverged from the server (%s): resynchronising", why)
+        self._request_resync()
 
     def _request_resync(self) -> None:
         self.synced.clear()
@@ -178,18 +259,20 @@ class TreeListener(FrameLookup):
             self.synced.clear()
 
     def _on_event(self, sample: zenoh.Sample) -> None:
+        raw = sample.payload.to_bytes()
         try:
-            ev = codec.decode(sample.payload.to_bytes(), "frame_definition")
+            ev = codec.decode(raw, "frame_definition")
         except errors.FrameError as exc:
             _LOG.warning("ignored a malformed frame event on %s: %s", sample.key_expr, exc)
             return
         if ev["event"] == "snapshot":
             return
+        fp = _blake2b(raw, digest_size=8).digest()
         with self._changed:
             if self._syncing:
-                self._pending.append(ev)
+                self._pending.append((ev, fp))
                 return
-            self._apply(ev)
+            self._apply(ev, fp)
             self._changed.notify_all()
         self._notify()
 
@@ -197,18 +280,24 @@ class TreeListener(FrameLookup):
         for hook in list(self.on_change):
             hook()
 
-    def _apply(self, ev: dict[str, Any]) -> None:
-        """Apply one event to the mirror (lock held); anything odd -> resync."""
+    def _apply(self, ev: dict[str, Any], fp: bytes) -> None:
+        """Apply one event (``fp``: the fingerprint of its bytes) to the mirror (lock held);
+        another server id or a gap -> resync; a divergence -> counted, resync."""
         if ev["server_id"] != self.server_id:
             self._request_resync()
             return
         seq = ev["seq"]
-        if seq <= self.last_seq:
+        slot = seq % FINGERPRINT_RING
+        if seq <= self.last_seq:  # seen already: the same bytes, or one of the two is not the server's
+            if self._ring_seq[slot] == seq and self._ring_fp[slot] != fp:
+                self._diverged(f"two different events {seq}")
             return
         if seq != self.last_seq + 1:
             self._request_resync()
             return
         self.last_seq = seq
+        self._ring_seq[slot] = seq
+        self._ring_fp[slot] = fp
         tree = self.tree
         assert tree is not None
         name = ev["name"]
@@ -234,8 +323,7 @@ class TreeListener(FrameLookup):
             elif kind in ("stale", "fresh"):
                 tree.set_stale(name, kind == "stale")
         except errors.FrameError as exc:
-            _LOG.warning("mirror out of step at event %s (%s %r): %s; resynchronising", seq, kind, name, exc)
-            self._request_resync()
+            self._diverged(f"event {seq} ({kind} {name!r}) does not fit the mirror: {exc}")
 
     def wait_synced(self, timeout_s: float = 10.0) -> bool:
         """Wait until the mirror follows a live server; False at the deadline."""

@@ -6,7 +6,7 @@ Exit codes of ``rfm vehicle``, ``rfm monitor``, ``rfm display`` and ``rfm demo``
 =====  ==================================================================================
 0      the run finished
 1      the run finished but did not do what was asked (e.g. every update refused)
-2      a bad argument or a refused request (one line names it)
+2      a bad argument or a refused request, an access refusal included (one line names it)
 3      no RFM server answered before the deadline (``--wait``)
 130    interrupted (SIGINT or SIGTERM) before the run finished
 =====  ==================================================================================
@@ -24,7 +24,7 @@ from typing import Any, Callable
 
 from rfm_server.frames import errors
 
-__all__ = ["run_program", "add_connection_args", "endpoint_arg", "EXIT_USAGE", "EXIT_NO_SERVER",
+__all__ = ["run_program", "add_connection_args", "client_id_of", "endpoint_arg", "EXIT_USAGE", "EXIT_NO_SERVER",
            "EXIT_INTERRUPTED", "EXIT_FAILED", "stopped_code", "plain"]
 
 #: the run finished without doing what was asked
@@ -62,14 +62,40 @@ def endpoint_arg(text: str) -> str:
         raise argparse.ArgumentTypeError(str(exc)) from None
 
 
-def add_connection_args(p: argparse.ArgumentParser, wait_s: float = 20.0) -> None:
-    """``--endpoint`` (checked at once), ``--prefix``, ``--zenoh-config`` and ``--wait``."""
+def add_connection_args(p: argparse.ArgumentParser, wait_s: float = 20.0, client_id: str | None = None) -> None:
+    """``--endpoint`` (checked at once), ``--prefix``, ``--zenoh-config`` and ``--wait``; with
+    ``client_id`` (the program's own default, as told in the help, e.g. ``display-<pid>``) also
+    ``--client-id`` (read it with :func:`client_id_of`)."""
     p.add_argument("--endpoint", default="tcp/127.0.0.1:7447", type=endpoint_arg,
                    help="zenoh locator of the RFM server, PROTOCOL/HOST:PORT (default tcp/127.0.0.1:7447)")
     p.add_argument("--prefix", default="rfm", help="key prefix of the RFM network (default rfm)")
     p.add_argument("--zenoh-config", default=None, help="a zenoh JSON5 configuration file")
     p.add_argument("--wait", type=float, default=wait_s, metavar="S",
                    help=f"seconds to wait for the RFM server at start (default {wait_s:g}; announced at once)")
+    if client_id is not None:
+        p.add_argument("--client-id", default=None, metavar="ID",
+                       help="the identity this program writes as, the owner of its frames; in a deployment that "
+                            "authenticates, your login (user name or certificate common name). Default: the user "
+                            f"of --zenoh-config's transport/auth/usrpwd, else {client_id}")
+
+
+def client_id_of(args: argparse.Namespace, fallback: str) -> str | None:
+    """The client id a program connects as: ``--client-id``; else None when ``--zenoh-config``
+    authenticates with a user name (the library then takes that name, so identity and login
+    agree); else ``fallback``."""
+    if getattr(args, "client_id", None):
+        return args.client_id
+    if getattr(args, "zenoh_config", None):
+        import zenoh
+
+        from clients.client import login_user
+
+        try:
+            if login_user(zenoh.Config.from_file(args.zenoh_config)) is not None:
+                return None
+        except zenoh.ZError:
+            pass  # connect() says what is wrong with the file
+    return fallback
 
 
 class _OneLineLog(logging.Handler):
@@ -134,6 +160,9 @@ def run_program(prog: str, run: Callable[[argparse.Namespace, threading.Event], 
     except errors.ServerUnavailableError as exc:
         print(f"rfm {prog}: {plain(str(exc))}", file=sys.stderr)
         return EXIT_NO_SERVER
+    except errors.AccessDeniedError as exc:
+        print(f"rfm {prog}: access denied: {plain(str(exc))}", file=sys.stderr)
+        return EXIT_USAGE
     except errors.FrameError as exc:
         print(f"rfm {prog}: {type(exc).__name__}: {plain(str(exc))}", file=sys.stderr)
         return EXIT_USAGE

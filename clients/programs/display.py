@@ -49,7 +49,7 @@ import numpy as np
 
 from clients.feed import HeldStates, Presence, StateFeed, StateFrames
 from clients.processes import Child, child_env, port_taken
-from clients.programs._run import EXIT_USAGE, add_connection_args, plain, run_program, stopped_code
+from clients.programs._run import EXIT_USAGE, add_connection_args, client_id_of, plain, run_program, stopped_code
 from rfm_server.frames import errors
 from rfm_server.frames.units import length_unit_m
 
@@ -355,7 +355,7 @@ class Display:
 
 def build_parser() -> argparse.ArgumentParser:
     p = argparse.ArgumentParser(prog="rfm display", description="Rerun display of the RFM network.")
-    add_connection_args(p)
+    add_connection_args(p, client_id="display-<pid>")
     p.add_argument("--view", action="append", type=parse_view, default=None,
                    help="NAME=FRAME[:UNIT[:RANGE]], repeatable (default helio=sun:AU)")
     p.add_argument("--view-wait", type=float, default=Display.VIEW_FRAME_WAIT_S, metavar="S",
@@ -481,7 +481,8 @@ def run(args: argparse.Namespace, stop: threading.Event) -> int:
     rr.set_sinks(*sinks)
     rc = 0
     try:
-        with connect(args.endpoint, prefix=args.prefix, client_id=f"display-{os.getpid()}", zenoh_config=args.zenoh_config,
+        with connect(args.endpoint, prefix=args.prefix, client_id=client_id_of(args, f"display-{os.getpid()}"),
+                     zenoh_config=args.zenoh_config,
                      wait_s=args.wait, stop=stop, announce=lambda text: say(f"[display] {text}")) as client, \
                 client.listener() as mirror:
             feed = StateFeed(client.session, args.prefix, errors_too=True)

@@ -39,7 +39,7 @@ from typing import Any, Callable
 import numpy as np
 
 from clients.feed import HeldStates, Presence, StateFeed, StateFrames, declare_state_publisher
-from clients.programs._run import add_connection_args, plain, run_program, stopped_code
+from clients.programs._run import add_connection_args, client_id_of, plain, run_program, stopped_code
 from rfm_server.protocol import codec
 from rfm_server.frames import errors
 from rfm_server.frames import kepler
@@ -408,7 +408,7 @@ class Monitor:
 
 def build_parser() -> argparse.ArgumentParser:
     p = argparse.ArgumentParser(prog="rfm monitor", description="Error monitor: vehicle states vs analytic truth.")
-    add_connection_args(p)
+    add_connection_args(p, client_id="monitor-<pid>")
     p.add_argument("--duration", type=float, default=None, help="stop after this many wall seconds")
     p.add_argument("--exit-when-done", type=int, default=None, metavar="N",
                    help="stop once N vehicles have said they are done")
@@ -422,7 +422,8 @@ def build_parser() -> argparse.ArgumentParser:
 def run(args: argparse.Namespace, stop: threading.Event) -> int:
     from clients.client import connect
 
-    with connect(args.endpoint, prefix=args.prefix, client_id=f"monitor-{os.getpid()}", zenoh_config=args.zenoh_config,
+    with connect(args.endpoint, prefix=args.prefix, client_id=client_id_of(args, f"monitor-{os.getpid()}"),
+                 zenoh_config=args.zenoh_config,
                  wait_s=args.wait, stop=stop, announce=lambda text: print(f"[monitor] {text}", flush=True)) as client, \
             client.listener() as mirror:
         feed = StateFeed(client.session, args.prefix)

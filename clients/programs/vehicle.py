@@ -56,7 +56,7 @@ from typing import Any
 import numpy as np
 
 from clients.feed import declare_state_publisher
-from clients.programs._run import EXIT_FAILED, EXIT_INTERRUPTED, add_connection_args, plain, run_program
+from clients.programs._run import EXIT_FAILED, EXIT_INTERRUPTED, add_connection_args, client_id_of, plain, run_program
 from rfm_server.frames import errors
 from rfm_server.frames import kepler
 from rfm_server.frames.motion import FixedMotion, SampledMotion, UniformMotion
@@ -124,7 +124,7 @@ def build_parser() -> argparse.ArgumentParser:
     g.add_argument("--altitude", type=float, default=None, help="initial height above the NED origin, m (default 1000)")
     g.add_argument("--airspeed", type=float, default=None, help="trimmed airspeed, m/s (default 60)")
     g.add_argument("--heading", type=float, default=None, help="heading from north, deg (default 0)")
-    add_connection_args(p)
+    add_connection_args(p, client_id="vehicle-NAME (NAME: --name)")
     p.add_argument("--quiet", action="store_true")
     return p
 
@@ -159,6 +159,8 @@ def _remove_leftovers(client: Any, name: str, nav: str, log: Any) -> None:
                 client.intermediate({"op": "release", "name": n})
             else:
                 client.remove(n)
+        except errors.AccessDeniedError:
+            raise  # the run cannot write at all: one line and an exit code (run_program)
         except errors.FrameError as exc:
             log(f"[{name}] could not remove leftover frame {n!r}: {exc}")
 
@@ -181,6 +183,8 @@ def send_body_sample(veh: Any, t: float, position: Any, velocity: Any, q_body2na
     try:
         veh.client.update(veh.body, list(ts), np.stack(rs), np.stack(vs), np.stack(qs))
         veh.updates += 1
+    except errors.AccessDeniedError:
+        raise  # not allowed to write: the run ends with one line (run_program), not a line per sample
     except errors.FrameError as exc:
         veh.log(f"[{veh.name}] body update failed: {type(exc).__name__}: {plain(str(exc))}")
     backlog.clear()
@@ -346,6 +350,8 @@ class Vehicle:
                     self._jumps_held = True
                     self.log_always(f"[{self.name}] no server answers: jump reports queued until it is back")
                 return
+            except errors.AccessDeniedError:
+                raise  # not allowed to write: the run ends with one line (run_program)
             except errors.FrameError as exc:
                 self.log_always(f"[{self.name}] jump report refused: {type(exc).__name__}: {plain(str(exc))}")
             self._jumps_done.append(self._jumps.popleft())
@@ -654,17 +660,22 @@ class AircraftVehicle:
 
 
 def _connect(args: argparse.Namespace, stop: threading.Event, note: Any) -> Any:
-    """The vehicle's connection, client id ``vehicle-<name>``: a second vehicle of the same
-    name while the first runs is refused here (the library refuses a live client id), before
-    it touches anything, and the message says so in the vehicle's terms."""
+    """The vehicle's connection, client id ``--client-id`` (default the zenoh configuration's
+    user, else ``vehicle-<name>``): a second vehicle with the same client id while the first
+    runs is refused here (the library refuses a live client id), before it touches anything,
+    and the message says so in the vehicle's terms."""
     from clients.client import connect
 
+    cid = client_id_of(args, f"vehicle-{args.name}")
     try:
-        return connect(args.endpoint, prefix=args.prefix, client_id=f"vehicle-{args.name}",
+        return connect(args.endpoint, prefix=args.prefix, client_id=cid,
                        zenoh_config=args.zenoh_config, wait_s=args.wait, stop=stop, announce=note)
     except errors.InvalidNameError as exc:
         if exc.field != "client_id" or "in use" not in str(exc):
             raise
+        if cid != f"vehicle-{args.name}":
+            raise errors.InvalidNameError(f"{exc.message}; give this vehicle another --client-id (or login)",
+                                          "client_id") from None
         raise errors.InvalidNameError(
             f"a vehicle named {args.name!r} is already running (its client id vehicle-{args.name} is live); "
             "choose another --name or stop that vehicle first", "name") from None
