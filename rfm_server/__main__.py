@@ -57,6 +57,10 @@ def build_parser() -> argparse.ArgumentParser:
                    help="snapshot file: every acknowledged definition is written here first; reloaded at start. "
                         "Checksummed; the previous one is kept as FILE.prev. A damaged FILE stops the server "
                         "with a message saying how to recover (e.g. mv FILE.prev FILE)")
+    p.add_argument("--access", default=None, metavar="FILE.toml",
+                   help="access policy: a [roles] table of identity = role (reader, writer, operator, server; "
+                        "see rfm_server.access). Writes are then refused unless the key's owner has a role that "
+                        "allows them, and rfm/access reports roles. Default: none (everyone may do everything)")
     p.add_argument("--stale-policy", choices=["answer", "refuse"], default="answer",
                    help="queries through frames whose owner is gone: answer (flagged stale) or refuse")
     p.add_argument("--max-batch", type=_positive_int, default=codec.Limits.max_batch,
@@ -129,8 +133,8 @@ def main(argv: list[str] | None = None) -> int:
     -------
     int
         0 after a clean stop; 1 after a stop whose last snapshot could not be written (one
-        ``shutdown_unsaved`` log line names what was not saved, where and why); 2 if the frames
-        or snapshot file cannot be loaded (damaged, not a snapshot: the line says how to
+        ``shutdown_unsaved`` log line names what was not saved, where and why); 2 if the frames,
+        snapshot or access policy file cannot be loaded (damaged, not a snapshot: the line says how to
         recover) or the session cannot be opened (a ``startup_failed`` log line says why).
     """
     args = build_parser().parse_args(argv)
@@ -146,7 +150,7 @@ def main(argv: list[str] | None = None) -> int:
     cfg = ServiceConfig(
         prefix=args.prefix, mode=args.mode or ("peer" if not args.zenoh_config else None), listen=args.listen,
         connect=args.connect, zenoh_config=args.zenoh_config, frames=frames, snapshot=args.snapshot,
-        stale_policy=args.stale_policy,
+        stale_policy=args.stale_policy, access=args.access,
         limits=codec.Limits(max_batch=args.max_batch, max_message_bytes=args.max_message_bytes,
                             max_samples=args.max_samples, max_frames_per_client=args.max_frames_per_client,
                             max_metadata_depth=args.max_metadata_depth, max_metadata_bytes=args.max_metadata_bytes),

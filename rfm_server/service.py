@@ -2,32 +2,42 @@
 
 Key expressions (``P`` is the configurable prefix, default ``rfm``):
 
-=============================  ===========  ====================================================
-key                            kind         message (``schemas/``)
-=============================  ===========  ====================================================
-``P/define``                   queryable    define_request -> define_reply
-``P/transform``                queryable    transform_request -> transform_reply
-``P/path``                     queryable    path_request -> path_reply
-``P/list``                     queryable    list_request -> list_reply
-``P/status``                   queryable    status_request -> status_reply
-``P/intermediate``             queryable    intermediate_request -> intermediate_reply
-``P/kinematics``               queryable    kinematics_request -> kinematics_reply     
-``P/frames/<name>``            publication  frame_definition (every accepted change, by the server)
-``P/frames/**``                queryable    frame_definition per frame (late joiners)
-``P/update/<name>``            subscriber   frame_update (owners' samples and parameters)
-``P/refused/<client_id>``      publication  error_reply for a refused update (no reply channel)
-``P/ack/<client_id>``          publication  update_ack: how many of a client's updates were handled
-``P/alive/<client_id>``        liveliness   clients' tokens (owner gone -> its frames stale)
-``P/server/<server_id>``       liveliness   the server's token (a new id = a restarted server)
-=============================  ===========  ====================================================
+==================================  ===========  ===============================================
+key                                 kind         message (``schemas/``)
+==================================  ===========  ===============================================
+``P/transform``                     queryable    transform_request -> transform_reply
+``P/path``                          queryable    path_request -> path_reply
+``P/list``                          queryable    list_request -> list_reply
+``P/status``                        queryable    status_request -> status_reply
+``P/kinematics``                    queryable    kinematics_request -> kinematics_reply
+``P/access``                        queryable    access_request -> access_reply (roles)
+``P/sync``                          queryable    sync_request -> sync_reply (event fingerprints)
+``P/frames/**``                     queryable    frame_definition per frame (late joiners)
+``P/define/<client_id>``            queryable    define_request -> define_reply (the client's frames)
+``P/intermediate/<client_id>``      queryable    intermediate_request -> intermediate_reply
+``P/admin/<client_id>``             queryable    define_request op remove_stale -> define_reply
+``P/update/<client_id>/<name>``     subscriber   frame_update (owners' samples and parameters)
+``P/define``, ``P/intermediate``    queryable    refused: AccessDeniedError naming the scoped key
+``P/frames/<name>``                 publication  frame_definition (every accepted change, by the server)
+``P/refused/<client_id>``           publication  error_reply for a refused update (no reply channel)
+``P/ack/<client_id>``               publication  update_ack: how many of a client's updates were handled
+``P/alive/<client_id>``             liveliness   clients' tokens (owner gone -> its frames stale)
+``P/server/<server_id>``            liveliness   the server's token (a new id = a restarted server)
+==================================  ===========  ===============================================
+
+Writes are owner-scoped: the key names the client, and the server refuses a message whose
+``client_id`` is not the key's owner (``AccessDeniedError``); see
+:class:`~rfm_server.protocol.handlers.FrameService`, "Who may write". With ``access`` (a policy
+file, :class:`rfm_server.access.Policy`) the owner's role must allow the action too.
 
 Errors are ``reply_err`` with an ``error_reply`` payload. Every refusal is logged as a JSON line
 on stderr saying what was refused and why.
 
-This module is the zenoh adapter only: every rule (definitions, ownership, stale policy, events,
-what to persist) is :class:`rfm_server.protocol.handlers.FrameService`'s. Each queryable callback
-decodes nothing itself: it hands the payload to the service, publishes the events returned, and
-replies with the reply or the error returned. The snapshot file is :class:`rfm_server.store.FileStore`.
+This module is the zenoh adapter only: every rule (definitions, ownership, who may write, stale
+policy, events, what to persist) is :class:`rfm_server.protocol.handlers.FrameService`'s. Each
+queryable callback decodes nothing itself: it hands the payload (and for a write the key's owner
+chunk) to the service, publishes the events returned (encoded by the service, which records
+their fingerprints), and replies with the reply or the error returned. The snapshot file is :class:`rfm_server.store.FileStore`.
 """
 
 from __future__ import annotations
@@ -46,11 +56,20 @@ from typing import Any
 
 import zenoh
 
+from rfm_server.access import Policy
 from rfm_server.frames import errors
 from rfm_server.frames.tree import FrameTree
 from rfm_server.netconfig import DEFAULT_ENDPOINT, make_zenoh_config
 from rfm_server.protocol import codec
-from rfm_server.protocol.handlers import EVENT_KINDS, REQUEST_KINDS, SERVICE_VERSION, FrameService, Result
+from rfm_server.protocol.handlers import (
+    EVENT_KINDS,
+    READ_KINDS,
+    SCOPED_KINDS,
+    SERVICE_VERSION,
+    UNSCOPED_KINDS,
+    FrameService,
+    Result,
+)
 from rfm_server.store import FileStore
 
 __all__ = ["ServiceConfig", "RfmService", "load_frames_file", "JsonFormatter", "log", "setup_logging",
@@ -125,6 +144,8 @@ class ServiceConfig:
     root: str = "ssb"
     length_unit: str = "AU"
     time_unit: str = "s"
+    #: access policy file (TOML, :class:`rfm_server.access.Policy`); None: everyone may do everything
+    access: str | None = None
 
 
 DEFAULT_LISTEN = [DEFAULT_ENDPOINT]
@@ -219,11 +240,12 @@ class RfmService:
     Raises
     ------
     OSError
-        The snapshot or frames file cannot be read.
+        The snapshot, frames or access policy file cannot be read.
     rfm_server.store.SnapshotError
         The snapshot is damaged or not a snapshot (the message says how to recover).
     FrameError
-        Their content is not a valid tree, or the configuration is invalid (stale policy).
+        Their content is not a valid tree, the policy file is not a valid policy (the message
+        names the file), or the configuration is invalid (stale policy).
     """
 
     def __init__(self, cfg: ServiceConfig, tree: FrameTree | None = None) -> None:
@@ -236,10 +258,12 @@ class RfmService:
         self._journal_seq = 0
         #: why the last snapshot at :meth:`close` could not be written (None: saved or nothing to save)
         self.unsaved: str | None = None
+        self.policy = self._load_policy(cfg.access) if cfg.access else None
         if tree is None:
             tree = self._load_tree()
         self.state = FrameService(tree, self.server_id, prefix=self.prefix, stale_policy=cfg.stale_policy,
-                                  limits=cfg.limits, store=self.store, stale_expiry_s=cfg.stale_expiry_s)
+                                  limits=cfg.limits, store=self.store, stale_expiry_s=cfg.stale_expiry_s,
+                                  policy=self.policy)
         self.state.journal_seq = self._journal_seq  # new journal records follow the ones loaded
         self.state.update_queue = cfg.update_queue
         self.session: zenoh.Session | None = None
@@ -267,6 +291,18 @@ class RfmService:
         return self.state.tree
 
     # ---------------------------------------------------------------- start / stop
+    @staticmethod
+    def _load_policy(path: str) -> Policy:
+        """The access policy of ``path``; a refusal's message names the file."""
+        try:
+            policy = Policy.load(path)
+        except errors.FrameError as exc:
+            if path in exc.message:
+                raise
+            raise type(exc)(f"{path}: {exc.message}", exc.field) from None
+        log("access_policy_loaded", path=path, identities=len(policy.roles))
+        return policy
+
     def _load_tree(self) -> FrameTree:
         if self.store is not None:
             gone = self.store.remove_leftovers()
@@ -328,8 +364,12 @@ class RfmService:
             seen = [self._client_of(str(r.ok.key_expr)) for r in live.get(f"{p}/alive/*", timeout=0.3)
                     if r.ok is not None]
             self.state.start(seen, self._stale_since)
-            for kind in REQUEST_KINDS:
-                self._decls.append(s.declare_queryable(f"{p}/{kind}", self._server_of(kind)))
+            for kind in READ_KINDS:
+                self._decls.append(s.declare_queryable(f"{p}/{kind}", self._server_of(kind, False)))
+            for kind in SCOPED_KINDS:  # the owner is the key's last chunk
+                self._decls.append(s.declare_queryable(f"{p}/{kind}/*", self._server_of(kind, True)))
+            for kind in UNSCOPED_KINDS:  # answered with a refusal naming the scoped key
+                self._decls.append(s.declare_queryable(f"{p}/{kind}", self._server_of(kind, False)))
             self._decls.append(s.declare_queryable(f"{p}/frames/**", self._on_frames_query))
             self._update_thread = threading.Thread(target=self._update_loop, name="rfm-updates", daemon=True)
             self._update_thread.start()
@@ -345,6 +385,7 @@ class RfmService:
             self._snap_thread.start()
         log("ready", prefix=p, server_id=self.server_id, frames=len(self.tree), loaded_from=self.loaded_from,
             stale_policy=self.cfg.stale_policy, snapshot=self.cfg.snapshot, stale_expiry_s=self.cfg.stale_expiry_s,
+            access=self.cfg.access,
             listen=self.cfg.listen or (None if self.cfg.zenoh_config else DEFAULT_LISTEN))
         return self
 
@@ -451,14 +492,14 @@ class RfmService:
         name = ev["name"]
         try:
             pub = self._publisher(self._event_pubs, name, f"{self.prefix}/frames/{name}")
-            pub.put(codec.encode(ev))
+            pub.put(self.state.encode_event(ev))
             if ev["event"] == "removed":
                 self._event_pubs.pop(name).undeclare()
         except zenoh.ZError as exc:  # a closing session: the event is lost with the server
             log("publish_failed", logging.ERROR, name=name, event_kind=ev["event"], seq=ev["seq"], error=str(exc))
 
-    def _log(self, result: Result, kind: str) -> None:
-        """Log the result's records and, if it is a refusal of a ``kind`` request, why."""
+    def _log(self, result: Result, kind: str, key: str | None = None) -> None:
+        """Log the result's records and, if it is a refusal of a ``kind`` request (on ``key``), why."""
         for level, event, fields in result.log:
             log(event, level, **fields)
         exc = result.error
@@ -467,6 +508,8 @@ class RfmService:
         fields: dict[str, Any] = {"request": kind, "code": exc.code, "error": exc.name, "message": exc.message}
         if exc.field is not None:
             fields["field"] = exc.field
+        if key is not None:
+            fields["key"] = key
         msg = result.request
         if msg:
             for k in ("client_id", "op", "target", "source"):
@@ -479,23 +522,27 @@ class RfmService:
         log("refused", logging.WARNING, **fields)
 
     # ---------------------------------------------------------------- queryables
-    def _server_of(self, kind: str) -> Any:
-        return lambda query: self._serve(query, kind)
+    def _server_of(self, kind: str, scoped: bool) -> Any:
+        base = f"{self.prefix}/{kind}/"
+        if scoped:
+            return lambda query: self._serve(query, kind, str(query.key_expr)[len(base):])
+        return lambda query: self._serve(query, kind, None)
 
-    def _serve(self, query: zenoh.Query, kind: str) -> None:
-        """Hand the payload to the service, publish its events, reply. Counters and latency are
-        recorded before the reply leaves, so a status query sent after a reply counts it."""
+    def _serve(self, query: zenoh.Query, kind: str, owner: str | None) -> None:
+        """Hand the payload (and the key's owner chunk, for a write) to the service, publish its
+        events, reply. Counters and latency are recorded before the reply leaves, so a status
+        query sent after a reply counts it."""
         t0 = time.perf_counter()
         with query:
             payload = query.payload
             raw = payload.to_bytes() if payload is not None else b""
             if kind in EVENT_KINDS:
                 with self.state.lock:
-                    result = self.state.request(kind, raw)
+                    result = self.state.request(kind, raw, owner)
                     self._publish_all(result.events)
             else:
-                result = self.state.request(kind, raw)
-            self._log(result, kind)
+                result = self.state.request(kind, raw, owner)
+            self._log(result, kind, None if result.ok else str(query.key_expr))
             try:
                 out = codec.encode(result.reply)
             except Exception as exc:  # noqa: BLE001 -- an unencodable reply is an internal failure
@@ -562,7 +609,7 @@ class RfmService:
                 if len(self._uq) == 1:
                     self._uq_cond.notify()
                 return
-        cid = codec.peek_client_id(raw, self.cfg.limits)
+        cid = self.state.key_owner(key) or codec.peek_client_id(raw, self.cfg.limits)
         self.state.stats.error("LimitExceededError")
         with self._uq_cond:
             if cid is not None:
@@ -620,8 +667,8 @@ class RfmService:
                     f[1] += count
                     f[2] += count
                     touched.add(cid)
-        for result in results:
-            self._log(result, "update")
+        for (key, _), result in zip(batch, results):
+            self._log(result, "update", None if result.ok else key)
             if not result.ok and result.refused_to:
                 self._send_refusal(result.refused_to, result.reply)
         for cid, count in overflow.items():

@@ -13,7 +13,7 @@ from rfm_server.frames import errors
 from rfm_server.frames.motion import FixedMotion
 from rfm_server.frames.tree import FrameTree
 from rfm_server.protocol import codec
-from rfm_server.protocol.handlers import FrameService, MemoryStore, Result, tree_from_snapshot
+from rfm_server.protocol.handlers import SCOPED_KINDS, FrameService, MemoryStore, Result, tree_from_snapshot
 
 from tests.conftest import REPO, child_env
 
@@ -58,9 +58,23 @@ def make(store=None, **kw) -> FrameService:
     return FrameService(small_tree(), "srv-1", clock=kw.pop("clock", FakeClock()), store=store, **kw)
 
 
-def call(svc: FrameService, kind: str, msg) -> Result:
-    """A request as the daemon hands it over: encoded bytes, decoded and validated first."""
-    return svc.request(kind, msg if isinstance(msg, (bytes, bytearray)) else codec.encode(msg))
+OWN = object()  # a write on the key of the client its message names
+
+
+def call(svc: FrameService, kind: str, msg, owner=OWN) -> Result:
+    """A request as the daemon hands it over: encoded bytes, decoded and validated first; a write
+    kind on ``P/<kind>/<owner>`` (by default the message's own client's key; None: the unscoped
+    key ``P/<kind>``)."""
+    if owner is OWN:
+        owner = msg.get("client_id") if isinstance(msg, dict) and kind in SCOPED_KINDS else None
+    return svc.request(kind, msg if isinstance(msg, (bytes, bytearray)) else codec.encode(msg), owner)
+
+
+def upd(svc: FrameService, msg, key: str | None = None) -> Result:
+    """An update put on ``key``, by default the client's own ``rfm/update/<client_id>/<name>``."""
+    if key is None:
+        key = f"rfm/update/{msg['client_id']}/{msg['name']}"
+    return svc.update(key, msg if isinstance(msg, (bytes, bytearray)) else codec.encode(msg))
 
 
 def define(svc: FrameService, cid: str, name: str, parent: str = "earth", position=(7000.0, 0.0, 0.0),
@@ -328,7 +342,7 @@ BAD = [
         "name": "bad*name", "parent": "earth", "motion": {"kind": "fixed"}}}, errors.InvalidMessageError, "frame.name", ""),
     ("define", {"v": 1, "op": "explode", "client_id": "c", "name": "earth"}, errors.InvalidMessageError, "op", ""),
     ("status", codec.encode([1, 2, 3]), errors.InvalidMessageError, None, ""),
-    ("intermediate", {"v": 1, "op": "fly"}, errors.InvalidMessageError, None, ""),
+    ("intermediate", {"v": 1, "op": "fly", "client_id": "v1"}, errors.InvalidMessageError, "op", ""),
     ("intermediate", {"v": 1, "op": "create", "client_id": "v1", "parent": "sun",
                       "position": [1.0, 0.0, float("nan")], "t": 0.0}, errors.InvalidMessageError, None, ""),
     ("intermediate", {"v": 1, "op": "release", "client_id": "v1", "name": "ghost"}, errors.UnknownFrameError, None, "ghost"),
@@ -430,15 +444,15 @@ def test_updates_from_the_owner_are_applied_and_published():
     svc = make(MemoryStore())
     _sampled(svc)
     writes = len(svc.store.saved)
-    r = svc.update("rfm/update/track", codec.encode({"v": 1, "name": "track", "client_id": "veh", "samples": {
-        "t": [2.0, 3.0], "position": [[2.0, 0, 0], [3.0, 0, 0]]}}))
+    r = upd(svc, {"v": 1, "name": "track", "client_id": "veh", "samples": {
+        "t": [2.0, 3.0], "position": [[2.0, 0, 0], [3.0, 0, 0]]}})
     assert r.ok and r.reply is None and r.dirty and svc.dirty
     [ev] = r.events
     assert ev["event"] == "updated" and list(ev["samples"]["t"]) == [2.0, 3.0]
     codec.schemas().check("frame_definition", codec.to_wire(ev))
     assert svc.tree.frame("track").motion.window == (0.0, 3.0)
-    r = svc.update("rfm/update/track", codec.encode({"v": 1, "name": "track", "client_id": "veh", "motion": {
-        "kind": "sampled", "t": [5.0], "position": [[5.0, 0, 0]]}}))
+    r = upd(svc, {"v": 1, "name": "track", "client_id": "veh", "motion": {
+        "kind": "sampled", "t": [5.0], "position": [[5.0, 0, 0]]}})
     assert r.ok and r.events[0]["motion"]["t"] == [5.0]
     assert len(svc.store.saved) == writes  # updates are written later, in the background
     assert svc.persist_if_dirty() and not svc.dirty and not svc.persist_if_dirty()
@@ -449,18 +463,19 @@ def test_refused_updates_go_back_to_their_sender(monkeypatch):
     svc = make()
     _sampled(svc)
     samples = {"t": [2.0], "position": [[2.0, 0, 0]]}
-    r = svc.update("rfm/update/moon", codec.encode({"v": 1, "name": "track", "client_id": "veh", "samples": samples}))
-    assert refused(r, errors.InvalidMessageError, "name")["message"].endswith("expected rfm/update/track")
+    r = upd(svc, {"v": 1, "name": "track", "client_id": "veh", "samples": samples}, "rfm/update/veh/moon")
+    assert refused(r, errors.InvalidMessageError, "name")["message"].endswith("expected rfm/update/veh/track")
     assert r.refused_to == "veh"
-    r = svc.update("rfm/update/track", codec.encode({"v": 1, "name": "track", "client_id": "intruder",
-                                                     "samples": samples}))
+    r = upd(svc, {"v": 1, "name": "track", "client_id": "intruder", "samples": samples})
     refused(r, errors.NotOwnerError, "client_id")
     assert r.refused_to == "intruder"
-    r = svc.update("rfm/update/track", b"\xc1")
+    r = svc.update("rfm/update/veh/track", b"\xc1")
     refused(r, errors.InvalidMessageError, "<payload>")
-    assert r.refused_to is None  # nobody to tell; the daemon logs it
-    r = svc.update("rfm/update/track", codec.encode({"v": 1, "name": "track", "client_id": "veh",
-                                                     "samples": {"t": [0.5], "position": [[9.0, 0, 0]]}}))
+    assert r.refused_to == "veh"  # the key's owner
+    r = svc.update("rfm/update/track", b"\xc1")
+    refused(r, errors.AccessDeniedError, "key")
+    assert r.refused_to is None  # an unscoped key and no client id: nobody to tell; the daemon logs it
+    r = upd(svc, {"v": 1, "name": "track", "client_id": "veh", "samples": {"t": [0.5], "position": [[9.0, 0, 0]]}})
     refused(r, errors.InvalidDefinitionError)  # a sample before the last one
     assert r.refused_to == "veh"
 
@@ -468,7 +483,7 @@ def test_refused_updates_go_back_to_their_sender(monkeypatch):
         raise RuntimeError("disk on fire")
 
     monkeypatch.setattr(svc.tree, "add_samples", broken)
-    r = svc.update("rfm/update/track", codec.encode({"v": 1, "name": "track", "client_id": "veh", "samples": samples}))
+    r = upd(svc, {"v": 1, "name": "track", "client_id": "veh", "samples": samples})
     assert refused(r, errors.InternalError)["message"] == "update: RuntimeError: disk on fire"
     assert r.refused_to == "veh"
     assert svc.tree.frame("track").motion.window == (0.0, 1.0)
@@ -590,3 +605,269 @@ def test_snapshot_round_trip_keeps_owners_and_stale_flags():
     assert tree.to_dicts() == svc.tree.to_dicts() and tree.frame("probe").stale
     with pytest.raises(errors.InvalidMessageError):
         tree_from_snapshot({"kind": "something else"})
+
+
+# ------------------------------------------------------------------------------ who may write
+
+S_A = "a" * 32  # two sessions (uuid4().hex form)
+S_B = "b" * 32
+
+
+def denied(result: Result, field: str, *words: str) -> dict:
+    """An AccessDeniedError (code 18) naming ``field``, whose message holds every one of ``words``."""
+    err = refused(result, errors.AccessDeniedError, field)
+    assert err["code"] == 18
+    for w in words:
+        assert w in err["message"], (w, err["message"])
+    return err
+
+
+def _owned_setup(svc: FrameService) -> None:
+    """alice owns probe (fixed) and track (sampled) and an intermediate frame; bob owns nothing."""
+    assert define(svc, "alice", "probe").ok
+    _sampled(svc, "alice")
+    assert _create(svc, "alice").ok
+
+
+@pytest.mark.parametrize("case", ["define", "upsert", "redefine", "remove", "create", "jump", "release", "update"])
+def test_a_key_owner_that_is_not_the_message_client_is_refused(case):
+    """bob's message on alice's key (or alice's name in a message on bob's key): refused with
+    field client_id, nothing changes, nothing is published."""
+    svc = make()
+    _owned_setup(svc)
+    inter = next(n for n in svc.tree.frames() if n.startswith("veh"))
+    before, seq = _tree_state(svc), svc.seq
+    fd = {"name": "probe", "parent": "moon", "motion": {"kind": "fixed"}}
+    msgs = {
+        "define": ("define", {"v": 1, "op": "define", "client_id": "bob", "frame": {**fd, "name": "new"}}),
+        "upsert": ("define", {"v": 1, "op": "upsert", "client_id": "bob", "frame": fd}),
+        "redefine": ("define", {"v": 1, "op": "redefine", "client_id": "bob", "name": "probe", "parent": "moon"}),
+        "remove": ("define", {"v": 1, "op": "remove", "client_id": "bob", "name": "probe"}),
+        "create": ("intermediate", {"v": 1, "op": "create", "client_id": "bob", "parent": "earth", "vehicle": "x",
+                                    "t": 0.0, "position": [7000.0, 0, 0], "velocity": [0, 7.5, 0],
+                                    "critical_position": [1024.0] * 3, "critical_velocity": [1.0] * 3}),
+        "jump": ("intermediate", {"v": 1, "op": "jump", "client_id": "bob", "name": inter, "t": 10.0,
+                                  "position": [7000.0, 75.0, 0.0], "velocity": [0.0, 7.5, 0.0],
+                                  "jumps_position": [0, 1, 0]}),
+        "release": ("intermediate", {"v": 1, "op": "release", "client_id": "bob", "name": inter}),
+    }
+    if case == "update":
+        msg = {"v": 1, "name": "track", "client_id": "bob", "samples": {"t": [2.0], "position": [[2.0, 0, 0]]}}
+        r = upd(svc, msg, "rfm/update/alice/track")
+        denied(r, "client_id", "rfm/update/alice/track", "'bob'", "rfm/update/bob/track")
+        assert r.refused_to == "alice"  # the key's owner: the authenticated sender in a secured deployment
+        r = upd(svc, {**msg, "client_id": "alice"}, "rfm/update/bob/track")  # alice's id on bob's key
+        denied(r, "client_id")
+        assert r.refused_to == "bob"
+    else:
+        kind, msg = msgs[case]
+        denied(call(svc, kind, msg, owner="alice"), "client_id", f"rfm/{kind}/alice", "'bob'", f"rfm/{kind}/bob")
+        # and alice's own id in a message sent on bob's key
+        denied(call(svc, kind, {**msg, "client_id": "alice"}, owner="bob"), "client_id", f"rfm/{kind}/bob")
+    assert _tree_state(svc) == before and svc.seq == seq
+    assert svc.stats.counts()[1] == {"AccessDeniedError": 2}
+
+
+def test_a_wildcard_owner_chunk_is_no_one():
+    svc = make()
+    msg = {"v": 1, "op": "define", "client_id": "alice", "frame": {
+        "name": "probe", "parent": "earth", "motion": {"kind": "fixed"}}}
+    for owner in ("*", "**", "$*"):  # a get on P/define/* reaches the queryable with that chunk
+        denied(call(svc, "define", msg, owner=owner), "client_id")
+    assert "probe" not in svc.tree
+
+
+def test_unscoped_write_keys_are_refused_naming_the_scoped_key():
+    svc = make()
+    _owned_setup(svc)
+    before, seq = _tree_state(svc), svc.seq
+    d = {"v": 1, "op": "redefine", "client_id": "alice", "name": "probe", "parent": "moon"}
+    denied(call(svc, "define", d, owner=None), "key", "rfm/define takes no requests", "rfm/define/alice")
+    denied(call(svc, "define", {**d, "op": "remove_stale"}, owner=None), "key", "rfm/admin/alice")
+    denied(call(svc, "intermediate", {"v": 1, "op": "release", "client_id": "alice", "name": "probe"}, owner=None),
+           "key", "rfm/intermediate/alice")
+    denied(call(svc, "define", b"\xc1", owner=None), "key", "rfm/define/<client_id>")  # whatever it holds
+    assert svc.handle("define", d).error.field == "key"  # handle without an owner: the same refusal
+    samples = {"t": [2.0], "position": [[2.0, 0, 0]]}
+    r = upd(svc, {"v": 1, "name": "track", "client_id": "alice", "samples": samples}, "rfm/update/track")
+    denied(r, "key", "rfm/update/track takes no updates", "rfm/update/alice/track")
+    assert r.refused_to == "alice"  # the client the message names
+    # a frame name of two chunks on the old key P/update/<name>: refused as unscoped, to its client
+    assert define(svc, "alice", "sat/cam").ok
+    before, seq = _tree_state(svc), svc.seq
+    r = upd(svc, {"v": 1, "name": "sat/cam", "client_id": "alice", "motion": {"kind": "fixed"}}, "rfm/update/sat/cam")
+    denied(r, "key", "rfm/update/alice/sat/cam")
+    assert r.refused_to == "alice"
+    assert upd(svc, {"v": 1, "name": "sat/cam", "client_id": "alice", "motion": {"kind": "fixed"}}).ok  # its own key
+    assert svc.seq == seq + 1
+
+
+def test_remove_stale_only_on_the_admin_key():
+    svc = make()
+    assert define(svc, "alice", "probe").ok
+    svc.client_down("alice")
+    before, seq = _tree_state(svc), svc.seq
+    req = {"v": 1, "op": "remove_stale", "client_id": "ops", "name": "probe"}
+    denied(call(svc, "define", req), "key", "operator request", "rfm/admin/ops")
+    assert _tree_state(svc) == before and svc.seq == seq
+    refused(call(svc, "admin", {"v": 1, "op": "remove", "client_id": "ops", "name": "probe"}),
+            errors.InvalidMessageError, "op")
+    denied(call(svc, "admin", req, owner="alice"), "client_id")
+    assert _tree_state(svc) == before
+    r = call(svc, "admin", req)
+    assert r.ok and r.reply["op"] == "remove_stale" and "probe" not in svc.tree
+    assert [e["event"] for e in r.events] == ["removed"]
+    codec.schemas().check("define_reply", r.reply)
+
+
+def _policy(**roles):
+    from rfm_server.access import Policy
+
+    return Policy({"rfm-server": "server", **roles}, "roles.toml")
+
+
+def test_a_policy_allows_each_role_its_actions_only():
+    svc = make(policy=_policy(veh="writer", display="reader", ops="operator"))
+    fd = {"name": "probe", "parent": "earth", "motion": {"kind": "fixed"}}
+    for cid, role in (("display", "'reader'"), ("stranger", "no role")):
+        denied(call(svc, "define", {"v": 1, "op": "define", "client_id": cid, "frame": fd}), "client_id",
+               role, "roles.toml", "'write'")
+        denied(_create(svc, cid), "client_id", "'write'")
+    assert "probe" not in svc.tree and svc.seq == 0
+    assert call(svc, "define", {"v": 1, "op": "define", "client_id": "veh", "frame": fd}).ok
+    _sampled(svc, "veh")
+    svc.client_down("veh")  # gone: its frames stale
+    before, seq = _tree_state(svc), svc.seq
+    # a reader's update, on its own key, for a frame it claims: refused before ownership is looked at
+    r = upd(svc, {"v": 1, "name": "track", "client_id": "display", "samples": {"t": [2.0], "position": [[2.0, 0, 0]]}})
+    denied(r, "client_id", "'reader'")
+    assert r.refused_to == "display"
+    req = {"v": 1, "op": "remove_stale", "client_id": "veh", "name": "probe"}
+    denied(call(svc, "admin", req), "client_id", "role 'writer'", "'admin'", "rfm/admin/veh")
+    assert _tree_state(svc) == before and svc.seq == seq
+    assert call(svc, "admin", {**req, "client_id": "ops"}).ok and "probe" not in svc.tree
+    assert call(svc, "transform", {"v": 1, "target": "sun", "source": "moon", "t": 0.0}).ok  # reads: anyone
+
+
+def test_access_replies():
+    r = call(make(), "access", {"v": 1, "identity": "anyone"})
+    assert r.reply == {"v": 1, "enforced": False, "identity": "anyone", "role": None,
+                       "actions": ["admin", "read", "write"]}
+    codec.schemas().check("access_reply", r.reply)
+    svc = make(policy=_policy(veh="writer", display="reader", ops="operator"))
+    want = {"veh": ("writer", ["read", "write"]), "display": ("reader", ["read"]),
+            "ops": ("operator", ["admin", "read", "write"]), "rfm-server": ("server", ["admin", "read", "serve", "write"]),
+            "stranger": (None, [])}
+    for identity, (role, actions) in want.items():
+        r = call(svc, "access", {"v": 1, "identity": identity})
+        assert r.reply == {"v": 1, "enforced": True, "identity": identity, "role": role, "actions": actions}
+        codec.schemas().check("access_reply", r.reply)
+    refused(call(svc, "access", {"v": 1, "identity": "a/b"}), errors.InvalidMessageError, "identity")
+    refused(call(svc, "access", {"v": 1}), errors.InvalidMessageError)
+
+
+def test_a_live_client_id_is_held_by_its_first_session():
+    svc = make()
+    svc.client_up("alice")
+    fd = {"name": "probe", "parent": "earth", "motion": {"kind": "fixed"}}
+    r = call(svc, "define", {"v": 1, "op": "define", "client_id": "alice", "session": S_A, "frame": fd})
+    assert r.ok and svc.sessions == {"alice": S_A}
+    assert any(rec[1] == "session_bound" for rec in r.log)
+    before, seq = _tree_state(svc), svc.seq
+    attempts = [
+        ("define", {"v": 1, "op": "redefine", "client_id": "alice", "name": "probe", "parent": "moon"}),
+        ("define", {"v": 1, "op": "remove", "client_id": "alice", "name": "probe"}),
+        ("define", {"v": 1, "op": "define", "client_id": "alice", "frame": {**fd, "name": "other"}}),
+        ("intermediate", {"v": 1, "op": "release", "client_id": "alice", "name": "probe"}),
+        ("admin", {"v": 1, "op": "remove_stale", "client_id": "alice", "name": "probe"}),
+    ]
+    for kind, msg in attempts:
+        for session in (S_B, None):  # another session, or none
+            m = msg if session is None else {**msg, "session": session}
+            err = denied(call(svc, kind, m), "session", "client id 'alice' is held by another live session",
+                         "rfm/alive/alice")
+            assert S_A not in err["message"]  # the holder's session is never told
+    upd_msg = {"v": 1, "name": "probe", "client_id": "alice", "motion": {"kind": "fixed", "position": [1.0, 0, 0]}}
+    for m in ({**upd_msg, "session": S_B}, upd_msg):
+        r = upd(svc, m)
+        denied(r, "session")
+        assert r.refused_to == "alice"
+    assert _tree_state(svc) == before and svc.seq == seq
+    # the holder goes on
+    assert upd(svc, {**upd_msg, "session": S_A}).ok
+    assert call(svc, "define", {**attempts[0][1], "session": S_A}).ok
+    # its token goes: the binding ends, the next live session takes the id
+    svc.client_down("alice")
+    assert svc.sessions == {}
+    svc.client_up("alice")
+    assert upd(svc, {**upd_msg, "session": S_B}).ok and svc.sessions == {"alice": S_B}
+    denied(upd(svc, {**upd_msg, "session": S_A}), "session")
+
+
+def test_no_binding_without_a_token_or_without_a_session():
+    svc = make()
+    fd = {"name": "probe", "parent": "earth", "motion": {"kind": "fixed"}}
+    # no token up: a session is not bound (nothing would ever end the binding)
+    assert call(svc, "define", {"v": 1, "op": "define", "client_id": "alice", "session": S_A, "frame": fd}).ok
+    assert svc.sessions == {}
+    svc.client_up("alice")
+    # a write without a session binds nothing (clients that carry none share the id, as before)
+    m = {"v": 1, "op": "redefine", "client_id": "alice", "name": "probe", "parent": "moon"}
+    assert call(svc, "define", m).ok and svc.sessions == {}
+    assert call(svc, "define", {**m, "parent": "earth", "session": S_B}).ok and svc.sessions == {"alice": S_B}
+    refused(call(svc, "define", {**m, "session": "A" * 32}), errors.InvalidMessageError, "session")
+    refused(call(svc, "define", {**m, "session": "a" * 31}), errors.InvalidMessageError, "session")
+    refused(upd(svc, {"v": 1, "name": "probe", "client_id": "alice", "session": "a" * 32 + "\n",
+                      "motion": {"kind": "fixed"}}), errors.InvalidMessageError, "session")
+
+
+def test_bindings_are_rebuilt_after_a_restart():
+    """A restarted server knows no session: the first write of the live client (its
+    re-announcement) binds it again, and another session is refused from then on."""
+    store = MemoryStore()
+    svc = make(store)
+    svc.client_up("alice")
+    fd = {"name": "probe", "parent": "earth", "motion": {"kind": "fixed"}}
+    assert call(svc, "define", {"v": 1, "op": "define", "client_id": "alice", "session": S_A, "frame": fd}).ok
+    svc.persist()
+    again = FrameService(tree_from_snapshot(store.last), "srv-2", clock=FakeClock(), store=store)
+    again.start(["alice"], store.last["stale_since"])
+    assert again.sessions == {}
+    assert call(again, "define", {"v": 1, "op": "upsert", "client_id": "alice", "session": S_A, "frame": fd}).ok
+    assert again.sessions == {"alice": S_A}
+    denied(call(again, "define", {"v": 1, "op": "remove", "client_id": "alice", "session": S_B, "name": "probe"}),
+           "session")
+    assert "probe" in again.tree
+
+
+def test_sync_replies_fingerprint_the_bytes_published():
+    import hashlib
+
+    from rfm_server.protocol.handlers import SYNC_RING
+
+    svc = make()
+    r = call(svc, "sync", {"v": 1, "seq": 0})
+    assert r.reply == {"v": 1, "server_id": "srv-1", "seq": 0, "fingerprint": None}
+    codec.schemas().check("sync_reply", r.reply)
+    raws = {}
+    for i in range(3):
+        for ev in define(svc, "c", f"p{i}").events:
+            raws[ev["seq"]] = svc.encode_event(ev)
+            assert raws[ev["seq"]] == codec.encode(ev)  # the bytes published are the event's encoding
+    for seq, raw in raws.items():
+        r = call(svc, "sync", {"v": 1, "seq": seq})
+        assert r.reply == {"v": 1, "server_id": "srv-1", "seq": 3,
+                           "fingerprint": hashlib.blake2b(raw, digest_size=8).hexdigest()}
+        codec.schemas().check("sync_reply", r.reply)
+    assert call(svc, "sync", {"v": 1, "seq": 4}).reply["fingerprint"] is None  # newer than the current seq
+    for seq in range(4, SYNC_RING + 10):  # the ring keeps the newest SYNC_RING
+        svc.seq = seq
+        svc.record_published(seq, b"%d" % seq)
+    assert call(svc, "sync", {"v": 1, "seq": 3}).reply["fingerprint"] is None
+    assert call(svc, "sync", {"v": 1, "seq": 9}).reply["fingerprint"] is None  # older than the ring
+    assert call(svc, "sync", {"v": 1, "seq": 10}).reply["fingerprint"] == hashlib.blake2b(
+        b"10", digest_size=8).hexdigest()
+    svc.seq += 1  # an event never published (none recorded): unknown
+    assert call(svc, "sync", {"v": 1, "seq": svc.seq}).reply["fingerprint"] is None
+    refused(call(svc, "sync", {"v": 1, "seq": -1}), errors.InvalidMessageError, "seq")
+    refused(call(svc, "sync", {"v": 1}), errors.InvalidMessageError)

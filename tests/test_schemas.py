@@ -100,6 +100,10 @@ def test_what_the_code_sends_validates(shared_server, client_factory, session_fa
             reference_check("frame_update", m)
         elif "op" in m:
             reference_check("define_request", m)
+        elif "identity" in m:
+            reference_check("access_request", m)
+        elif set(m) == {"v", "seq"}:
+            reference_check("sync_request", m)
         elif "target" in m and "t" in m:
             reference_check("transform_request", m)
         elif "target" in m:
@@ -112,7 +116,8 @@ def test_what_the_code_sends_validates(shared_server, client_factory, session_fa
     for schema, msg in replies:
         reference_check(schema, msg)
     assert {s for s, _ in replies} >= {"define_reply", "transform_reply", "path_reply", "list_reply", "status_reply",
-                                       "frame_definition"}
+                                       "frame_definition", "access_reply"}
+    assert any("session" in m for m in sent)  # the writes carry the client's session
     assert events
     for ev in events:
         reference_check("frame_definition", ev)
@@ -127,5 +132,6 @@ def test_standalone_client_needs_only_zenoh_msgpack_and_schemas(shared_server):
     assert out.returncode == 0, out.stderr.decode()
     res = json.loads(out.stdout.decode().strip().splitlines()[-1])
     assert res["ack"] is True and res["project_imported"] is False
+    assert res["enforced"] is False and res["sync_seq"] >= 2
     assert res["path"] == ["lander", "moon"]
     np.testing.assert_allclose(res["states"], [[1737.4, 0, 0, 0, 0, 0], [1738.4, 0, 0, 0, 0.001, 0]])

@@ -58,6 +58,8 @@ __all__ = [
     "MESSAGE_NAMES",
     "CLIENT_ID_PATTERN",
     "is_client_id",
+    "SESSION_PATTERN",
+    "is_session",
     "peek_client_id",
     "metadata_depth",
     "check_finite",
@@ -85,6 +87,10 @@ MESSAGE_NAMES = (
     "status_reply",
     "error_reply",
     "update_ack",
+    "access_request",
+    "access_reply",
+    "sync_request",
+    "sync_reply",
 )
 
 _WIRE_DTYPES = {"<f8": np.dtype("<f8"), "<f4": np.dtype("<f4")}
@@ -415,6 +421,16 @@ def check_finite(value: Any, field: str, what: str = "result") -> None:
 CLIENT_ID_PATTERN = r"^[A-Za-z0-9_.:-]+(?![\s\S])"
 _CLIENT_ID_RE = re.compile(CLIENT_ID_PATTERN)
 MAX_CLIENT_ID_LENGTH = 128
+
+
+#: the session rule of ``schemas/common.json`` (``session``): 32 lowercase hex characters
+SESSION_PATTERN = r"^[0-9a-f]{32}(?![\s\S])"
+_SESSION_RE = re.compile(SESSION_PATTERN)
+
+
+def is_session(x: Any) -> bool:
+    """True if ``x`` is a session id (32 lowercase hex characters, as ``uuid.uuid4().hex``)."""
+    return type(x) is str and len(x) == 32 and _SESSION_RE.match(x) is not None
 
 
 def is_client_id(x: Any) -> bool:
@@ -816,8 +832,8 @@ _FAST_SCHEMA_PARTS = (("transform_request", None), ("transform_reply", None),
                       ("common", "version"), ("common", "frame_name"), ("common", "time"),
                       ("common", "ndarray"),
                       ("frame_update", None), ("frame_definition", None), ("common", "client_id"),
-                      ("common", "series"))
-_FAST_FINGERPRINT = "5af980a8c065a8c8907d9b357a3c395117aba93f8307571a56faf266dee2208b"
+                      ("common", "series"), ("common", "session"))
+_FAST_FINGERPRINT = "14c592888eddccb3336d5e2ee53cccbffae809372f28aac2c6c1372aa9e8b4c7"
 
 
 def _strip_annotations(x: Any) -> Any:
@@ -1015,7 +1031,7 @@ def _fast_transform_reply(m: Any, limits: Limits) -> Any:
 _SAMPLE_KEYS = frozenset(("t", "position", "velocity", "orientation", "angular_velocity"))
 _SAMPLE_REQUIRED = frozenset(("t", "position"))
 _UPD_REQUIRED = frozenset(("v", "name", "client_id", "samples"))
-_UPD_ALLOWED = _UPD_REQUIRED | {"seq"}
+_UPD_ALLOWED = _UPD_REQUIRED | {"seq", "session"}
 _EV_REQUIRED = frozenset(("v", "event", "name", "seq", "server_id"))
 _EV_ALLOWED = _EV_REQUIRED | {"topology_version", "stale", "samples"}
 _EV_KINDS = frozenset(("snapshot", "defined", "redefined", "updated", "removed", "stale", "fresh"))
@@ -1045,9 +1061,12 @@ def _valid_samples(s: Any) -> bool:
 def _valid_frame_update(m: Any) -> bool:
     if not _has_keys(m, _UPD_REQUIRED, _UPD_ALLOWED):
         return False
-    if "seq" in m:
-        q = m["seq"]
-        if not _is_json_int(q) or q < 0:
+    if len(m) > 4:
+        if "seq" in m:
+            q = m["seq"]
+            if not _is_json_int(q) or q < 0:
+                return False
+        if "session" in m and not is_session(m["session"]):
             return False
     return (_is_version(m["v"]) and _is_frame_name(m["name"]) and is_client_id(m["client_id"])
             and _valid_samples(m["samples"]))

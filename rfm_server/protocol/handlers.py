@@ -35,6 +35,7 @@ makes them durable in the background.
 
 from __future__ import annotations
 
+import hashlib
 import logging
 import math
 import threading
@@ -46,6 +47,7 @@ from typing import Any, Callable, Iterable, Protocol
 
 import numpy as np
 
+from rfm_server.access import READ_QUERIES, REQUEST_ACTIONS, ROLE_ACTIONS, Policy
 from rfm_server.frames import errors
 from rfm_server.frames.motion import IntermediateMotion, motion_from_dict
 from rfm_server.frames.tree import FrameTree
@@ -65,7 +67,11 @@ __all__ = [
     "SnapshotStore",
     "MemoryStore",
     "REQUEST_KINDS",
+    "READ_KINDS",
+    "SCOPED_KINDS",
+    "UNSCOPED_KINDS",
     "EVENT_KINDS",
+    "SYNC_RING",
     "SERVICE_VERSION",
     "STALE_POLICIES",
     "tree_from_snapshot",
@@ -74,10 +80,23 @@ __all__ = [
 
 SERVICE_VERSION = "0.1.0"
 
-#: the queryable request kinds, each decoded with the schema ``<kind>_request``
-REQUEST_KINDS = ("define", "transform", "path", "list", "status", "intermediate", "kinematics")
+#: the read-only query kinds, each served on ``P/<kind>`` to anyone (``rfm_server.access.READ_QUERIES``)
+READ_KINDS: tuple[str, ...] = tuple(READ_QUERIES)
+#: the write kinds, each served on ``P/<kind>/<client_id>``: the key names its owner, who must be
+#: the message's ``client_id`` (``admin`` takes ``define_request`` messages with op ``remove_stale``)
+SCOPED_KINDS = ("define", "intermediate", "admin")
+#: the unscoped write keys ``P/<kind>`` still answered, with an ``AccessDeniedError`` naming the
+#: scoped key to use
+UNSCOPED_KINDS = ("define", "intermediate")
+#: every request kind; each is decoded with the schema :data:`REQUEST_SCHEMAS` names
+REQUEST_KINDS = SCOPED_KINDS + READ_KINDS
+#: the schema of each request kind
+REQUEST_SCHEMAS = {**{k: f"{k}_request" for k in REQUEST_KINDS}, "admin": "define_request"}
 #: the request kinds whose handlers may return frame events
-EVENT_KINDS = frozenset({"define", "intermediate"})
+EVENT_KINDS = frozenset({"define", "intermediate", "admin"})
+#: events whose fingerprint the server keeps for ``P/sync`` (the newest ones)
+SYNC_RING = 4096
+_ANYONE_ACTIONS = sorted(ROLE_ACTIONS["operator"])  # what everyone may do without a policy
 STALE_POLICIES = ("answer", "refuse")
 
 
@@ -164,7 +183,8 @@ class Result:
     dirty : bool
         The tree changed without a snapshot being written (motion updates, jumps).
     refused_to : str or None
-        For a refused update: the client to send the ``error_reply`` to (``P/refused/<id>``).
+        For a refused update: the client to send the ``error_reply`` to (``P/refused/<id>``):
+        the key's owner, or for an unscoped key the message's ``client_id``.
     replies : list of (str, dict)
         For the late-joiners' frames query: ``(frame name, frame_definition)`` per match.
     log : list of (int, str, dict)
@@ -295,7 +315,24 @@ class FrameService:
     stale_expiry_s : float or None
         A frame stale for this long (seconds of ``clock``) is removed by :meth:`expire_stale`
         (``removed`` events, persisted); None: stale frames stay until their owner comes back
-        or an operator removes them (define op ``remove_stale``).
+        or an operator removes them (op ``remove_stale`` on ``P/admin/<id>``).
+    policy : rfm_server.access.Policy or None
+        The access policy (``rfm-server --access``): a write's key owner must have a role that
+        allows the kind's action (:data:`rfm_server.access.REQUEST_ACTIONS`). None: everyone may
+        do everything (the embedded default).
+
+    Who may write. A write (define, intermediate, admin request, update) arrives on a key that
+    names its owner; the handlers refuse with
+    :class:`~rfm_server.frames.errors.AccessDeniedError`, the frames unchanged:
+
+    - an unscoped key (``P/define``, ``P/intermediate``, ``P/update/<name>``): field ``key``, the
+      message naming the scoped key to use;
+    - a key owner that is not the message's ``client_id`` (field ``client_id``);
+    - with a policy, a key owner whose role does not allow the action (field ``client_id``);
+    - a client id bound to another session (field ``session``): the first write carrying a
+      ``session`` while the client's liveliness token is up binds ``client_id -> session``; while
+      the binding stands (until :meth:`client_down`), a write for that id with another session or
+      none is refused. After a restart the bindings are rebuilt from the first writes.
 
     Raises
     ------
@@ -306,7 +343,8 @@ class FrameService:
 
     def __init__(self, tree: FrameTree, server_id: str, *, prefix: str = "rfm", stale_policy: str = "answer",
                  limits: codec.Limits | None = None, clock: Callable[[], float] = time.time,
-                 store: SnapshotStore | None = None, stale_expiry_s: float | None = None) -> None:
+                 store: SnapshotStore | None = None, stale_expiry_s: float | None = None,
+                 policy: Policy | None = None) -> None:
         if stale_policy not in STALE_POLICIES:
             raise errors.InvalidMessageError(
                 f"stale_policy must be 'answer' or 'refuse', got {stale_policy!r}", "stale_policy")
@@ -325,6 +363,12 @@ class FrameService:
         self.clock = clock
         self.store = store
         self.intermediate = IntermediateFrameManager(tree)
+        self.policy = policy
+        #: live client id -> the session bound to it (see "Who may write")
+        self.sessions: dict[str, str] = {}
+        #: ``seq % SYNC_RING`` -> (seq, blake2b-8 digest of the bytes published for it)
+        self._published: list[tuple[int, bytes] | None] = [None] * SYNC_RING
+        self._update_base = f"{self.prefix}/update/"
         self.stats = RequestStats()
         self.started_s = clock()
         #: held across a handler call and the publication of its events (seq order)
@@ -348,14 +392,16 @@ class FrameService:
         self._handlers: dict[str, Callable[[dict[str, Any]], Result]] = {
             "define": self.define, "transform": self.transform, "path": self.path, "list": self.list_frames,
             "status": self.status, "intermediate": self.intermediate_request, "kinematics": self.kinematics,
+            "access": self.access, "sync": self.sync, "admin": self.admin,
         }
 
     # ------------------------------------------------------------------ entry points
     #: most updates queued by the adapter (``P/ack/<client_id>`` acknowledges them); None: no queue
     update_queue: int | None = None
 
-    def request(self, kind: str, payload: bytes | None) -> Result:
-        """Decode ``payload`` as a ``<kind>_request`` and answer it (:meth:`handle`).
+    def request(self, kind: str, payload: bytes | None, owner: str | None = None) -> Result:
+        """Decode ``payload`` as the request of ``kind`` (:data:`REQUEST_SCHEMAS`) and answer it
+        (:meth:`handle`).
 
         Parameters
         ----------
@@ -363,22 +409,29 @@ class FrameService:
             One of :data:`REQUEST_KINDS`.
         payload : bytes or None
             The query's msgpack payload; empty or None is a bare ``{"v": 1}``.
+        owner : str or None
+            For a write kind (:data:`SCOPED_KINDS`), the owner chunk of the key it came on
+            (``P/<kind>/<owner>``); None: the unscoped key ``P/<kind>``, refused. Ignored for
+            the read kinds.
 
         Returns
         -------
         Result
-            The reply, or the ``error_reply`` of an undecodable or invalid request.
+            The reply, or the ``error_reply`` of an undecodable, invalid or refused request.
         """
         if kind not in self._handlers:
             return self._unknown_kind(kind, None)
+        if kind in SCOPED_KINDS and owner is None:
+            return self._refused(kind, self._unscoped(kind, payload), None)
         try:
-            msg = codec.decode(payload, f"{kind}_request", self.limits)
+            msg = codec.decode(payload, REQUEST_SCHEMAS[kind], self.limits)
         except Exception as exc:  # noqa: BLE001 -- every failure becomes the one error reply
             return self._refused(kind, exc, None)
-        return self.handle(kind, msg)
+        return self.handle(kind, msg, owner)
 
-    def handle(self, kind: str, msg: dict[str, Any]) -> Result:
-        """Answer one decoded, schema-validated request of ``kind``.
+    def handle(self, kind: str, msg: dict[str, Any], owner: str | None = None) -> Result:
+        """Answer one decoded, schema-validated request of ``kind``; a write kind is first
+        checked against its key's ``owner`` (see "Who may write" in the class docstring).
 
         Returns
         -------
@@ -390,11 +443,112 @@ class FrameService:
         if fn is None:
             return self._unknown_kind(kind, msg)
         try:
+            bound = None
+            if kind in SCOPED_KINDS:
+                if owner is None:
+                    raise self._unscoped(kind, msg)
+                bound = self._authorize(kind, owner, msg)
             result = fn(msg)
         except Exception as exc:  # noqa: BLE001 -- every failure becomes the one error reply
             return self._refused(kind, exc, msg)
         result.request = msg
+        if bound is not None:
+            result.log.append(bound)
         return result
+
+    # ------------------------------------------------------------------ who may write
+    def _unscoped(self, kind: str, payload: bytes | dict[str, Any] | None) -> errors.AccessDeniedError:
+        """The refusal of a request on the unscoped key ``P/<kind>``, naming the scoped key."""
+        if isinstance(payload, dict):
+            cid, op = payload.get("client_id"), payload.get("op")
+        else:
+            cid, op = codec.peek_client_id(payload, self.limits), None
+            try:
+                op = codec.decode(payload, REQUEST_SCHEMAS[kind], self.limits).get("op")
+            except Exception:  # noqa: BLE001 -- only for a better message: the key is wrong anyway
+                pass
+        to = "admin" if op == "remove_stale" else kind
+        scoped = f"{self.prefix}/{to}/{cid if codec.is_client_id(cid) else '<client_id>'}"
+        return errors.AccessDeniedError(
+            f"{self.prefix}/{kind} takes no requests: writes go on the key that names their client; "
+            f"send this request on {scoped}", "key")
+
+    def _authorize(self, kind: str, owner: str, msg: dict[str, Any]) -> tuple[int, str, dict[str, Any]] | None:
+        """Check a write of ``kind`` that came on ``P/<kind>/<owner>``; bind its session. Returns
+        the log record of a new binding, or None.
+
+        Raises
+        ------
+        AccessDeniedError
+            See "Who may write" in the class docstring.
+        """
+        cid = msg["client_id"]
+        key = f"{self.prefix}/{kind}/{owner}"
+        if owner != cid:
+            raise errors.AccessDeniedError(
+                f"{key} is the key of client {owner!r}, but the message names client_id {cid!r}: a client "
+                f"writes only on its own keys ({self.prefix}/{kind}/{cid} for {cid!r})", "client_id")
+        self._check_role(owner, REQUEST_ACTIONS[kind], key)
+        with self.lock:
+            return self._check_session(cid, msg.get("session"))
+
+    def _check_role(self, identity: str, action: str, key: str) -> None:
+        if self.policy is None or self.policy.allows(identity, action):
+            return
+        role = self.policy.role(identity)
+        has = f"role {role!r}" if role is not None else "no role"
+        raise errors.AccessDeniedError(
+            f"identity {identity!r} has {has} in the access policy ({self.policy.source or 'the policy'}), "
+            f"which does not allow {action!r}: {key} refused", "client_id")
+
+    def _check_session(self, cid: str, session: str | None) -> tuple[int, str, dict[str, Any]] | None:
+        """Bind or check ``cid``'s session (caller holds the lock); the log record of a new binding."""
+        bound = self.sessions.get(cid)
+        if bound is None:
+            if session is not None and cid in self.alive:
+                self.sessions[cid] = session
+                return (logging.INFO, "session_bound", {"client_id": cid})
+            return None
+        if session != bound:
+            what = "this write carries no session" if session is None else "this write comes from another session"
+            raise errors.AccessDeniedError(
+                f"client id {cid!r} is held by another live session; {what}. Use another client id, or "
+                f"wait until the holder's token {self.prefix}/alive/{cid} goes", "session")
+        return None
+
+    def access(self, msg: dict[str, Any]) -> Result:
+        """``access_request``: the role and actions of ``identity`` under the access policy
+        (without one, ``enforced`` false and every action but ``serve``)."""
+        identity = msg["identity"]
+        if self.policy is None:
+            return Result({"v": 1, "enforced": False, "identity": identity, "role": None,
+                           "actions": list(_ANYONE_ACTIONS)})
+        role = self.policy.role(identity)
+        return Result({"v": 1, "enforced": True, "identity": identity, "role": role,
+                       "actions": sorted(ROLE_ACTIONS[role]) if role is not None else []})
+
+    def encode_event(self, ev: dict[str, Any]) -> bytes:
+        """The bytes to publish for frame event ``ev``, their fingerprint recorded for
+        :meth:`sync` (the one encode of the event; caller holds the lock, as for publication)."""
+        raw = codec.encode(ev)
+        self.record_published(ev["seq"], raw)
+        return raw
+
+    def record_published(self, seq: int, raw: bytes) -> None:
+        """Remember the blake2b-8 digest of ``raw``, the bytes published for event ``seq``
+        (the newest :data:`SYNC_RING` are kept)."""
+        self._published[seq % SYNC_RING] = (seq, hashlib.blake2b(raw, digest_size=8).digest())
+
+    def sync(self, msg: dict[str, Any]) -> Result:
+        """``sync_request``: the current seq and the fingerprint (16 hex characters) of the bytes
+        published for event ``seq``; null for 0, a seq newer than the current one, one older than
+        the newest :data:`SYNC_RING` events, or one never published."""
+        q = int(msg["seq"])
+        with self.lock:
+            cur = self.seq
+            ent = self._published[q % SYNC_RING] if 0 < q <= cur else None
+        fp = ent[1].hex() if ent is not None and ent[0] == q else None
+        return Result({"v": 1, "server_id": self.server_id, "seq": cur, "fingerprint": fp})
 
     def _unknown_kind(self, kind: str, msg: dict[str, Any] | None) -> Result:
         return self._refused(kind, errors.InvalidMessageError(
@@ -612,10 +766,34 @@ class FrameService:
         return out
 
     # ------------------------------------------------------------------ requests
+    def admin(self, msg: dict[str, Any]) -> Result:
+        """An operator request on ``P/admin/<client_id>`` (a ``define_request``): op
+        ``remove_stale`` removes a stale frame, and the stale frames below it, whatever its
+        owner: the way to clear frames whose owner is gone for good.
+
+        Raises
+        ------
+        InvalidMessageError
+            Another op (field ``op``): those go on ``P/define/<client_id>``.
+        NotOwnerError
+            The frame is not stale (field ``name``).
+        InvalidDefinitionError
+            Frames below it are not stale (field ``name``).
+        InternalError
+            The snapshot could not be written (the removal was undone).
+        """
+        op, cid = msg["op"], msg["client_id"]
+        if op != "remove_stale":
+            raise errors.InvalidMessageError(
+                f"{self.prefix}/admin/{cid} takes operator requests (op 'remove_stale'); op {op!r} goes on "
+                f"{self.prefix}/define/{cid}", "op")
+        with self.lock:
+            return self._remove_stale_request(msg["name"], cid)
+
     def define(self, msg: dict[str, Any]) -> Result:
-        """``define_request``: define, upsert, redefine or remove a frame owned by ``client_id``,
-        or (op ``remove_stale``) remove a stale frame whatever its owner: the operator's way to
-        clear frames whose owner is gone for good.
+        """``define_request`` on ``P/define/<client_id>``: define, upsert, redefine or remove a
+        frame owned by ``client_id`` (op ``remove_stale`` is refused: it goes on
+        ``P/admin/<client_id>``, :meth:`admin`).
 
         A sampled motion without ``max_samples`` gets the server's cap
         (:attr:`codec.Limits.max_samples`); the window then slides (the oldest sample goes for
@@ -625,12 +803,12 @@ class FrameService:
         ------
         DuplicateFrameError
             ``define`` of a name already taken by another definition.
+        AccessDeniedError
+            Op ``remove_stale`` (field ``key``, naming ``P/admin/<client_id>``).
         NotOwnerError
-            A change of a frame the client does not own (field ``client_id``); ``remove_stale``
-            of a frame that is not stale.
+            A change of a frame the client does not own (field ``client_id``).
         InvalidDefinitionError, InvalidMessageError
-            A definition without parent or motion, a redefine naming neither; ``remove_stale``
-            of a frame with frames below it that are not stale.
+            A definition without parent or motion, a redefine naming neither.
         LimitExceededError
             Metadata deeper or larger than the limits (field ``frame.metadata``), ``max_samples``
             above the server's cap (``frame.motion.max_samples``), a client's frame count at its
@@ -639,10 +817,12 @@ class FrameService:
             The snapshot could not be written (the change was undone).
         """
         op, cid = msg["op"], msg["client_id"]
+        if op == "remove_stale":
+            raise errors.AccessDeniedError(
+                f"op 'remove_stale' is an operator request: send it on {self.prefix}/admin/{cid} "
+                f"({self.prefix}/define/{cid} takes define, upsert, redefine and remove)", "key")
         with self.lock:
             tree = self.tree
-            if op == "remove_stale":
-                return self._remove_stale_request(msg["name"], cid)
             if op in ("define", "upsert"):
                 fd = msg["frame"]
                 name = fd["name"]
@@ -1066,37 +1246,68 @@ class FrameService:
 
     # ------------------------------------------------------------------ owners' updates
     def update(self, key: str, payload: bytes | None) -> Result:
-        """A ``frame_update`` published by an owner on ``key`` (``P/update/<name>``): new
-        samples or a new motion for its frame, published again as an ``updated`` event.
+        """A ``frame_update`` published by an owner on ``key`` (``P/update/<client_id>/<name>``):
+        new samples or a new motion for its frame, published again as an ``updated`` event.
 
         Returns
         -------
         Result
-            ``reply`` None when applied. Refused (not decodable, key and name disagree, not the
-            owner, not applicable): ``error`` and the ``error_reply`` map, to be sent to
-            ``P/refused/<refused_to>`` when the update named its client. An update that does not
-            decode or validate still names its client if the outer msgpack map holds a valid
-            ``client_id`` before the damage (:func:`~rfm_server.protocol.codec.peek_client_id`).
+            ``reply`` None when applied. Refused (not decodable, an unscoped key, a key owner
+            that is not the message's client, key and name disagree, a role or session refused,
+            not the owner, not applicable): ``error`` and the ``error_reply`` map, to be sent to
+            ``P/refused/<refused_to>``: the key's owner, or the message's ``client_id`` for an
+            unscoped key. An update that does not decode or validate on an unscoped key still
+            names its client if the outer msgpack map holds a valid ``client_id`` before the
+            damage (:func:`~rfm_server.protocol.codec.peek_client_id`).
         """
         msg: dict[str, Any] | None = None
         try:
+            base = self._update_base
+            if key.startswith(base) and "/" not in key[len(base):]:  # P/update/<name>: refused whatever it holds
+                cid = codec.peek_client_id(payload, self.limits)
+                raise errors.AccessDeniedError(
+                    f"{key} takes no updates: updates go on the key that names their client; publish on "
+                    f"{base}{cid if cid is not None else '<client_id>'}/{key[len(base):]}", "key")
             msg = codec.decode(payload, "frame_update", self.limits)
             return self._apply_update(key, msg)
         except Exception as exc:  # noqa: BLE001 -- every failure becomes the one error reply
             out = self._refused("update", exc, msg)
-            # a message that did not decode or validate: its client id read from the raw map
-            cid = msg.get("client_id") if msg else codec.peek_client_id(payload, self.limits)
+            cid = None
+            if not (isinstance(exc, errors.AccessDeniedError) and exc.field == "key"):
+                cid = self.key_owner(key)
+            if cid is None:  # an unscoped key: the client the message names (read from the raw map
+                # if it did not decode or validate)
+                cid = msg.get("client_id") if msg else codec.peek_client_id(payload, self.limits)
             out.refused_to = cid if codec.is_client_id(cid) else None
             return out
 
+    def key_owner(self, key: str) -> str | None:
+        """The owner chunk of an update key ``P/update/<owner>/<name>``, None for another key."""
+        if not key.startswith(self._update_base):
+            return None
+        owner, sep, _ = key[len(self._update_base):].partition("/")
+        return owner if sep and codec.is_client_id(owner) else None
+
     def _apply_update(self, key: str, msg: dict[str, Any]) -> Result:
-        name = msg["name"]
-        expected = f"{self.prefix}/update/{name}"
-        if key != expected:
+        name, cid = msg["name"], msg["client_id"]
+        base = self._update_base
+        rest = key[len(base):] if key.startswith(base) else ""
+        owner, sep, in_key = rest.partition("/")
+        if rest == name or not sep:
+            raise errors.AccessDeniedError(
+                f"{key} takes no updates: updates go on the key that names their client; publish on "
+                f"{base}{cid}/{name}", "key")
+        if owner != cid:
+            raise errors.AccessDeniedError(
+                f"{key} is the key of client {owner!r}, but the update names client_id {cid!r}: a client "
+                f"publishes only on its own keys ({base}{cid}/{name} for {cid!r})", "client_id")
+        if in_key != name:
             raise errors.InvalidMessageError(
-                f"update for frame {name!r} published on {key!r}; expected {expected}", "name")
+                f"update for frame {name!r} published on {key!r}; expected {base}{cid}/{name}", "name")
+        self._check_role(owner, "write", key)
         with self.lock:
-            self._owned(name, msg["client_id"], "update")
+            bound = self._check_session(cid, msg.get("session"))
+            self._owned(name, cid, "update")
             if "samples" in msg:
                 s = msg["samples"]
                 self.tree.add_samples(name, s["t"], s["position"], s.get("velocity"), s.get("orientation"),
@@ -1109,7 +1320,10 @@ class FrameService:
                 self._touch([name])
             self.dirty = True
             self.stats.updates_applied += 1
-        return Result(None, [ev], request=msg, dirty=True)
+        out = Result(None, [ev], request=msg, dirty=True)
+        if bound is not None:
+            out.log.append(bound)
+        return out
 
     # ------------------------------------------------------------------ liveliness
     def start(self, alive: Iterable[str], stale_since: dict[str, float] | None = None) -> None:
@@ -1139,9 +1353,11 @@ class FrameService:
                       log=[(logging.INFO, "client_up", {"client_id": cid, "frames_fresh": fresh})])
 
     def client_down(self, cid: str) -> Result:
-        """Client ``cid``'s token disappeared: every frame it owns is stale (``stale`` events)."""
+        """Client ``cid``'s token disappeared: every frame it owns is stale (``stale`` events),
+        and its session binding ends."""
         with self.lock:
             self.alive.discard(cid)
+            self.sessions.pop(cid, None)
             owned = [n for n in self.tree.frames() if self.tree.frame(n).owner == cid]
             events = self._set_stale(owned, True, "stale")
         return Result(None, events, dirty=bool(owned),
