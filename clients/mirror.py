@@ -245,6 +245,7 @@ class TreeListener(FrameLookup):
         self.divergences += 1
         _LOG.warning("mirror diverged from the server (%s): resynchronising", why)
         self._request_resync()
+        self._changed.notify_all()
 
     def _request_resync(self) -> None:
         self.synced.clear()

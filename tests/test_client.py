@@ -7,6 +7,7 @@ own; the ones that need a server of their own say so with ``server``.
 from __future__ import annotations
 
 import inspect
+import re
 import time
 
 import numpy as np
@@ -17,6 +18,7 @@ from clients.feed import StateFrames
 from clients.processes import free_port
 from rfm_server.frames import errors
 from rfm_server.frames.motion import FixedMotion, UniformMotion
+from rfm_server.protocol import codec
 from rfm_server.service import load_frames_file
 from tests.conftest import REPO
 
@@ -505,3 +507,144 @@ def test_a_mirror_past_an_old_state_sends_it_to_the_server():
     inside, before = {"frame": "v/if0", "t": 900.0, "intermediate": im}, {"frame": "v/if0", "t": 540.0, "intermediate": im}
     assert mirror_holds_state_frame(tree, inside) and not mirror_is_past_state_frame(tree, inside)  # 15 min
     assert not mirror_holds_state_frame(tree, before) and mirror_is_past_state_frame(tree, before)  # 9 min < 10
+
+
+class _CountingSession:
+    """A zenoh session that records what the client sends through it (gets, puts, publishers)."""
+
+    def __init__(self, session) -> None:
+        self._session, self.sent = session, []
+
+    def get(self, key, *args, **kw):
+        self.sent.append(("get", str(key)))
+        return self._session.get(key, *args, **kw)
+
+    def put(self, key, *args, **kw):
+        self.sent.append(("put", str(key)))
+        return self._session.put(key, *args, **kw)
+
+    def declare_publisher(self, key, *args, **kw):
+        self.sent.append(("publisher", str(key)))
+        return self._session.declare_publisher(key, *args, **kw)
+
+    def __getattr__(self, name):
+        return getattr(self._session, name)
+
+
+def _write_policy(path, roles: dict[str, str]):
+    path.write_text("[roles]\n" + "".join(f'"{i}" = "{r}"\n' for i, r in roles.items()))
+    return path
+
+
+def test_a_write_the_role_forbids_is_refused_before_sending(server_factory, client_factory, tmp_path):
+    """Server with an access policy (``--access``): the client learns its role at connect; a
+    reader's writes and a writer's administration raise AccessDeniedError at once, naming the
+    identity, its role and the operation, with nothing sent; an operator removes a stale frame."""
+    policy = _write_policy(tmp_path / "roles.toml", {"rfm-server": "server", "ro-display": "reader",
+                                                     "rw-vehicle": "writer", "rw-gone": "writer", "ops": "operator"})
+    srv = server_factory("--access", str(policy))
+    reader = client_factory(srv, client_id="ro-display")
+    assert reader.access == {"v": 1, "enforced": True, "identity": "ro-display", "role": "reader", "actions": ["read"]}
+    assert reader.role == "reader"
+    counted = reader.session = _CountingSession(reader.session)
+    calls = {
+        "define": lambda: reader.define("ro-frame", "earth", FixedMotion()),
+        "redefine": lambda: reader.redefine("earth", FixedMotion()),
+        "remove": lambda: reader.remove("earth"),
+        "intermediate": lambda: reader.intermediate({"op": "release", "name": "earth"}),
+        "update": lambda: reader.update("earth", [0.0], [[0.0, 0.0, 0.0]]),
+        "motion update": lambda: reader.update_motion("earth", FixedMotion()),
+        "admin": lambda: reader.remove_stale("earth"),
+    }
+    for what, call in calls.items():
+        with pytest.raises(errors.AccessDeniedError) as exc_info:
+            call()
+        msg = str(exc_info.value)
+        assert exc_info.value.field == "client_id" and exc_info.value.code == 18
+        assert "'ro-display'" in msg and "'reader'" in msg and what in msg, msg
+    assert counted.sent == []  # refused here: no round trip
+    assert "earth" in reader.list_frames()  # reads are a reader's to make
+
+    writer = client_factory(srv, client_id="rw-vehicle")
+    assert writer.role == "writer"
+    writer.define("rw-frame", "earth", FixedMotion([1.0, 0.0, 0.0]))
+    counted = writer.session = _CountingSession(writer.session)
+    with pytest.raises(errors.AccessDeniedError, match="'rw-vehicle' has role 'writer'.*'admin' is needed"):
+        writer.remove_stale("rw-frame")
+    assert counted.sent == []
+
+    # the same refusal made by the server when the client does not know its role
+    reader.session = reader.session._session
+    reader.access, reader._access_for = None, reader.server_id
+    with pytest.raises(errors.AccessDeniedError):
+        reader.define("ro-frame", "earth", FixedMotion())
+    assert "ro-frame" not in reader.list_frames()
+
+    # an operator clears the stale frames of a writer that has gone
+    ops = client_factory(srv, client_id="ops")
+    with ops.listener() as tf:
+        with connect(srv.endpoint, client_id="rw-gone") as gone:
+            gone.define("gone-frame", "earth", FixedMotion([0.0, 1.0, 0.0]))
+        assert tf.wait_for(lambda t: "gone-frame" in t and t.frame("gone-frame").stale, 10.0)
+        ops.remove_stale("gone-frame")
+        assert tf.wait_for(lambda t: "gone-frame" not in t, 5.0)
+    assert "gone-frame" not in ops.list_frames()
+
+
+def test_the_login_is_the_client_id_and_a_silent_refusal_is_an_access_error(server_factory, tmp_path):
+    """User/password with zenoh access control generated from the policy: the client id
+    defaults to the login; a client id that is not the login has its writes dropped by zenoh,
+    which the client reports as AccessDeniedError naming the key, not as a missing server."""
+    from rfm_server import acl
+    from rfm_server.access import Policy
+
+    policy = _write_policy(tmp_path / "roles.toml", {"rfm-server": "server", "vehicle-leo": "writer",
+                                                     "vehicle-geo": "writer", "display": "reader"})
+    creds = tmp_path / "credentials.txt"
+    creds.write_text("rfm-server:pw-s\nvehicle-leo:pw-l\nvehicle-geo:pw-g\ndisplay:pw-d\n")
+    port = free_port()
+    conf = acl.server_config(Policy.load(policy), "usrpwd", listen=f"tcp/127.0.0.1:{port}", credentials=str(creds))
+    server_conf = tmp_path / "server.json5"
+    server_conf.write_text(acl.render(conf))
+    srv = server_factory("--zenoh-config", str(server_conf), "--access", str(policy), port=port)
+
+    def client_conf(user: str, password: str):
+        path = tmp_path / f"client-{user}.json5"
+        path.write_text('{ mode: "client", connect: { endpoints: ["%s"] }, scouting: { multicast: { enabled: false } },'
+                        ' transport: { auth: { usrpwd: { user: "%s", password: "%s" } } } }' % (srv.endpoint, user, password))
+        return str(path)
+
+    leo = client_conf("vehicle-leo", "pw-l")
+    with connect(zenoh_config=leo, wait_s=10) as c:
+        assert c.client_id == "vehicle-leo" and c.role == "writer"
+        c.define("leo-frame", "earth", FixedMotion([1.0, 0.0, 0.0]))
+        assert c.frame("leo-frame")["owner"] == "vehicle-leo"
+    with connect(zenoh_config=leo, client_id="vehicle-geo", wait_s=10, timeout_s=2.0) as c:
+        assert c.role == "writer"  # vehicle-geo may write, but this login is vehicle-leo
+        with pytest.raises(errors.AccessDeniedError, match="no reply to rfm/define/vehicle-geo.*not your login"):
+            c.define("geo-frame", "earth", FixedMotion())
+    with connect(zenoh_config=client_conf("display", "pw-d"), wait_s=10) as c:
+        assert c.client_id == "display" and c.role == "reader"
+        with pytest.raises(errors.AccessDeniedError, match="'display' has role 'reader'"):
+            c.define("display-frame", "earth", FixedMotion())
+        assert "leo-frame" in c.list_frames() and "geo-frame" not in c.list_frames()
+
+
+def test_every_write_names_its_client_and_carries_its_session(shared_server, client_factory, session_factory):
+    """The scoped keys and the ``session`` field on the wire, seen by a raw subscriber."""
+    from _wait import Collector
+
+    c = client_factory(shared_server, client_id="scoped")
+    assert re.fullmatch(r"[0-9a-f]{32}", c.session_id)
+    seen = Collector()
+    tap = session_factory(shared_server.port)
+    sub = tap.declare_subscriber("rfm/update/**", lambda s: seen.append((str(s.key_expr), codec.unpack(s.payload.to_bytes()))))
+    try:
+        c.define("scoped/track", "earth", {"kind": "sampled", "t": [0.0], "position": [[0.0, 0.0, 0.0]]})
+        c.update("scoped/track", [1.0], [[1.0, 0.0, 0.0]])
+        seen.wait_for(lambda items: items, 5.0, "the update on the wire")
+        key, msg = seen.snapshot()[0]
+        assert key == "rfm/update/scoped/scoped/track" and msg["session"] == c.session_id
+        assert c.flush()["applied"] == 1
+    finally:
+        sub.undeclare()
