@@ -17,16 +17,18 @@ given in ``source`` come back in ``target``. Errors are the core's exception typ
 
 Keys (``P`` is the prefix, default ``rfm``; ``<id>`` is :attr:`RfmClient.client_id`):
 
-==============================  ======================================================
-``P/define/<id>``               query: define, upsert, redefine, remove own frames
-``P/intermediate/<id>``         query: intermediate-frame requests
-``P/admin/<id>``                query: operators' requests (:meth:`RfmClient.remove_stale`)
-``P/update/<id>/<frame>``       put: samples and motion parameters of an own frame
-``P/alive/<id>``                liveliness token of the client
+==================================  ======================================================
+``P/define/<id>``                   query: define, upsert, redefine, remove own frames
+``P/intermediate/<id>``             query: intermediate-frame requests
+``P/admin/<id>``                    query: operators' requests (:meth:`RfmClient.remove_stale`)
+``P/update/<id>/<frame>``           put: samples and motion parameters of an own frame
+``P/alive/<id>``                    liveliness token of the client
 ``P/ack/<id>``, ``P/refused/<id>``  subscriptions: the server's acknowledgements and refusals
-``P/transform`` ... ``P/access``  read queries (transform, path, list, status, kinematics,
-                                 access, sync) and ``P/frames/**``
-==============================  ======================================================
+``P/<kind>``                        read queries: transform, path, list, status, kinematics,
+                                    access (the identity's role), sync (mirror checks)
+``P/frames/**``                     frame definitions (query) and events (subscription)
+``P/server/*``                      liveliness of the server (a new id: a restarted server)
+==================================  ======================================================
 
 Every write key names the client id: where the deployment authenticates (zenoh user/password
 or mutual TLS) its access control lets a login send only on keys that name it, so the client id
@@ -42,8 +44,8 @@ access control drops a refused message without a word).
 
 A client holds a liveliness token ``P/alive/<client_id>``: when it dies, the server marks
 the frames it owns stale. When the server restarts (a new ``P/server/<id>`` token), the
-client asks for its role again and re-announces the frames it owns (op ``upsert``, with the
-samples it has published), and listeners resynchronise their mirror; until then listeners keep
+client re-announces the frames it owns (op ``upsert``, with the samples it has published;
+its role asked again before the first of them), and listeners resynchronise their mirror; until then listeners keep
 answering from the mirror.
 """
 

@@ -648,3 +648,17 @@ def test_every_write_names_its_client_and_carries_its_session(shared_server, cli
         assert c.flush()["applied"] == 1
     finally:
         sub.undeclare()
+
+
+def test_a_program_refused_access_says_so_in_one_line(server_factory, procs, tmp_path):
+    """``rfm vehicle`` as a reader identity (``--client-id``): one line naming the refusal and
+    exit code 2, no traceback."""
+    policy = _write_policy(tmp_path / "roles.toml", {"rfm-server": "server", "display": "reader"})
+    srv = server_factory("--access", str(policy))
+    p = procs("veh", "vehicle", "--name", "ro", "--client-id", "display", "--endpoint", srv.endpoint,
+              "--wall-duration", "1", "--quiet")
+    assert p.wait(60) == 2
+    lines = [ln for ln in p.text().splitlines() if ln.strip()]
+    assert "Traceback" not in p.text()
+    assert [ln for ln in lines if ln.startswith("rfm vehicle: access denied:")] == lines[-1:], lines
+    assert "'display' has role 'reader'" in lines[-1]
