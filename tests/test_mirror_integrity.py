@@ -118,6 +118,13 @@ def test_the_periodic_check_finds_a_mirror_ahead_of_the_server(server_factory, c
     c = client_factory(srv, client_id="integ-ahead")
     forger = session_factory(srv.port)
     with c.listener() as tf:
+        c.define("ahead-a", "earth", FixedMotion([1.0, 0.0, 0.0]))
+        assert tf.wait_for(lambda t: "ahead-a" in t, 5.0)
+        with tf._lock:
+            seq, fp = tf.last_seq, tf._ring_fp[tf.last_seq % FINGERPRINT_RING]
+            assert tf._ring_seq[seq % FINGERPRINT_RING] == seq
+        # the server fingerprints the bytes it published exactly as the mirror does
+        assert c.request("sync", {"v": 1, "seq": seq})["fingerprint"] == fp.hex()
         assert tf.verify() and tf.divergences == 0
         forge(forger, tf, "defined", "ghost", **_forged_fields("defined", "ghost"))
         assert tf.wait_for(lambda t: "ghost" in t, 5.0)  # applied: it looked like the server's
@@ -155,3 +162,21 @@ def test_an_event_of_another_server_is_not_applied(shared_server, client_factory
         assert tf.wait_for(lambda t: tf.resyncs > r0, 10.0)
         wait_equal_to_server(tf, c)
         assert "other-ghost" not in tf
+
+
+def test_the_periodic_check_finds_a_last_event_that_is_not_the_servers(server_factory, client_factory, monkeypatch):
+    """The mirror's last event with a fingerprint the server does not have (what a forged event
+    leaves when the server's own event of that seq never reached this mirror): a divergence."""
+    monkeypatch.setattr(TreeListener, "VERIFY_INTERVAL_S", 3600.0)  # the test calls verify() itself
+    srv = server_factory()
+    c = client_factory(srv, client_id="integ-print")
+    with c.listener() as tf:
+        c.define("print-a", "earth", FixedMotion([1.0, 0.0, 0.0]))
+        assert tf.wait_for(lambda t: "print-a" in t, 5.0)
+        assert tf.verify()
+        with tf._lock:
+            tf._ring_fp[tf.last_seq % FINGERPRINT_RING] = bytes(8)
+        assert tf.verify() is False and tf.divergences == 1
+        assert tf.wait_for(lambda t: tf.resyncs == 2 and tf.synced.is_set(), 10.0)
+        wait_equal_to_server(tf, c)
+        assert tf.verify()
