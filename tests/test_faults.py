@@ -95,7 +95,7 @@ def _bad_requests(rng: random.Random, n: int, max_batch: int):
     """(key, payload) pairs, each of which must be refused."""
     valid_t = {"v": 1, "target": "moon", "source": "mars", "t": 0.0}
     for _ in range(n):
-        k = rng.randrange(16)
+        k = rng.randrange(17)
         if k == 0:  # not msgpack at all / truncated
             raw = bytes(rng.randrange(256) for _ in range(rng.randrange(1, 40)))
             try:
@@ -103,7 +103,7 @@ def _bad_requests(rng: random.Random, n: int, max_batch: int):
                     raw = b"\xc1" + raw
             except Exception:  # noqa: BLE001 -- we want undecodable bytes, whatever the reason
                 pass
-            yield rng.choice(["rfm/transform", "rfm/define", "rfm/path", "rfm/list"]), raw
+            yield rng.choice(["rfm/transform", "rfm/define/fuzz", "rfm/path", "rfm/list"]), raw
         elif k == 1:
             yield "rfm/transform", codec.encode(valid_t)[: rng.randrange(1, 20)]
         elif k == 2:  # missing field
@@ -137,19 +137,19 @@ def _bad_requests(rng: random.Random, n: int, max_batch: int):
             m[rng.choice(["target", "source"])] = rng.choice(WILD)
             yield "rfm/transform", codec.encode(m)
         elif k == 7:  # define with unsafe name
-            yield "rfm/define", codec.encode({"v": 1, "op": "define", "client_id": "fuzz", "frame": {
+            yield "rfm/define/fuzz", codec.encode({"v": 1, "op": "define", "client_id": "fuzz", "frame": {
                 "name": rng.choice(WILD), "parent": "earth", "motion": {"kind": "fixed"}}})
         elif k == 8:  # cycle: no client owns 'earth' -> NotOwner; or self-parent
             name = rng.choice(["sun", "earth", "moon"])
-            yield "rfm/define", codec.encode({"v": 1, "op": "redefine", "client_id": "fuzz", "name": name,
+            yield "rfm/define/fuzz", codec.encode({"v": 1, "op": "redefine", "client_id": "fuzz", "name": name,
                                               "parent": rng.choice(["moon", "earth_fixed", name]),
                                               "motion": {"kind": "fixed"}})
         elif k == 9:  # non-owner removal / duplicate definition
             name = rng.choice(["sun", "earth", "moon", "mars"])
             if rng.random() < 0.5:
-                yield "rfm/define", codec.encode({"v": 1, "op": "remove", "client_id": "fuzz", "name": name})
+                yield "rfm/define/fuzz", codec.encode({"v": 1, "op": "remove", "client_id": "fuzz", "name": name})
             else:
-                yield "rfm/define", codec.encode({"v": 1, "op": "define", "client_id": "fuzz", "frame": {
+                yield "rfm/define/fuzz", codec.encode({"v": 1, "op": "define", "client_id": "fuzz", "frame": {
                     "name": name, "parent": "ssb", "motion": {"kind": "fixed"}}})
         elif k == 10:  # oversized batch
             m = dict(valid_t)
@@ -168,18 +168,25 @@ def _bad_requests(rng: random.Random, n: int, max_batch: int):
                                  {"kind": "kepler", "mu": 1, "a": 1, "e": 1.5},
                                  {"kind": "fixed", "position": [float("nan"), 0, 0]},
                                  {"kind": "uniform", "spin": 3}])
-            yield "rfm/define", codec.encode({"v": 1, "op": "define", "client_id": "fuzz", "frame": {
+            yield "rfm/define/fuzz", codec.encode({"v": 1, "op": "define", "client_id": "fuzz", "frame": {
                 "name": f"new{rng.randrange(10**6)}", "parent": "earth", "motion": motion}})
         elif k == 13:  # wrong version / extra field / bad op
             m = rng.choice([dict(valid_t, v=2), dict(valid_t, extra=1),
                             {"v": 1, "op": "explode", "client_id": "fuzz", "name": "earth"}])
-            yield ("rfm/define" if "op" in m else "rfm/transform"), codec.encode(m)
+            yield ("rfm/define/fuzz" if "op" in m else "rfm/transform"), codec.encode(m)
         elif k == 14:  # bad list root / not a map at all
             yield rng.choice([("rfm/list", codec.encode({"v": 1, "root": rng.choice(WILD + ["ghost"])})),
                               ("rfm/status", codec.encode([1, 2, 3])), ("rfm/path", codec.encode("hello"))])
-        else:  # bad client ids
-            yield "rfm/define", codec.encode({"v": 1, "op": "remove", "client_id": rng.choice(["", "a b", "x/y", "*"]),
-                                              "name": "earth"})
+        elif k == 15:  # bad client ids
+            yield "rfm/define/fuzz", codec.encode({"v": 1, "op": "remove", "client_id": rng.choice(["", "a b", "x/y", "*"]),
+                                                   "name": "earth"})
+        else:  # writes on an unscoped key, on another client's key, or operator requests on the define key
+            m = rng.choice([{"v": 1, "op": "remove", "client_id": "fuzz", "name": "earth"},
+                            {"v": 1, "op": "remove_stale", "client_id": "fuzz", "name": "moon"},
+                            {"v": 1, "op": "release", "client_id": "fuzz", "name": "moon"}])
+            kind = "intermediate" if m["op"] == "release" else "define"
+            keys = [f"rfm/{kind}", f"rfm/{kind}/other"] + (["rfm/define/fuzz"] if m["op"] == "remove_stale" else [])
+            yield rng.choice(keys), codec.encode(m)
 
 
 def _fuzz(server_factory, session_factory, n, seed):
@@ -199,7 +206,7 @@ def _fuzz(server_factory, session_factory, n, seed):
         codes[r["code"]] = codes.get(r["code"], 0) + 1
     # garbage on the update channel too (no reply there; the server must survive it)
     for i in range(200):
-        s.put(f"rfm/update/{rng.choice(['earth', 'moon', 'ghost'])}",
+        s.put(f"rfm/update/{rng.choice(['', 'fuzz/', 'other/'])}{rng.choice(['earth', 'moon', 'ghost'])}",
               rng.choice([b"\xc1", codec.encode({"v": 1, "name": "earth", "client_id": "fuzz", "samples": {"t": [0.0], "position": [[0, 0, 0]]}}),
                           codec.encode({"v": 1, "name": "moon", "client_id": "fuzz", "motion": {"kind": "fixed"}})]))
     ok, after = query(s, "rfm/list", {"v": 1})
@@ -211,7 +218,7 @@ def _fuzz(server_factory, session_factory, n, seed):
     ok, st = query(s, "rfm/status", {"v": 1})
     assert sum(st["errors"].values()) >= n
     expected = {errors.InvalidMessageError.code, errors.UnknownFrameError.code, errors.NotOwnerError.code,
-                errors.LimitExceededError.code, errors.InvalidDefinitionError.code}
+                errors.LimitExceededError.code, errors.InvalidDefinitionError.code, errors.AccessDeniedError.code}
     assert expected <= set(codes), codes
     assert srv.terminate() == 0
     return codes
@@ -295,7 +302,7 @@ def _good_snapshot_data(extra_frames: int = 3) -> dict:
     svc = FrameService(load_frames_file(default_frames_file()), "srv-snap", clock=lambda: 1234.5)
     for k in range(extra_frames):
         r = svc.request("define", codec.encode({"v": 1, "op": "define", "client_id": "c", "frame": {
-            "name": f"pad{k}", "parent": "earth_fixed", "motion": {"kind": "fixed", "position": [6378.0 + k, 0, 0]}}}))
+            "name": f"pad{k}", "parent": "earth_fixed", "motion": {"kind": "fixed", "position": [6378.0 + k, 0, 0]}}}), "c")
         assert r.ok, r.reply
     return svc.snapshot_data()
 
@@ -413,7 +420,7 @@ def test_frames_file_with_an_existing_snapshot_is_not_applied_and_says_so(server
     snap = tmp_path / "tree.snap"
     srv = server_factory("--snapshot", str(snap))
     s = session_factory(srv.port)
-    ok, r = query(s, "rfm/define", {"v": 1, "op": "define", "client_id": "c", "frame": {
+    ok, r = query(s, "rfm/define/c", {"v": 1, "op": "define", "client_id": "c", "frame": {
         "name": "pad", "parent": "earth_fixed", "motion": {"kind": "fixed", "position": [6378.0, 0.0, 0.0]}}})
     assert ok, r
     assert srv.terminate() == 0
@@ -465,7 +472,7 @@ def test_full_disk_undoes_changes_and_sigterm_says_what_was_not_saved(server_fac
     snap = small_disk / "tree.snap"
     srv = server_factory("--snapshot", str(snap))
     s = session_factory(srv.port)
-    ok, r = query(s, "rfm/define", {"v": 1, "op": "define", "client_id": "rover", "frame": {
+    ok, r = query(s, "rfm/define/rover", {"v": 1, "op": "define", "client_id": "rover", "frame": {
         "name": "track", "parent": "earth", "motion": {"kind": "sampled", "t": [float(k) for k in range(20)],
                                                        "position": [[7000.0 + k, 0, 0] for k in range(20)]}}})
     assert ok, r
@@ -473,13 +480,13 @@ def test_full_disk_undoes_changes_and_sigterm_says_what_was_not_saved(server_fac
     _fill(small_disk)
     # the journal's last block may still take a few small records: define until the disk refuses
     for k in range(100):
-        ok, r = query(s, "rfm/define", {"v": 1, "op": "define", "client_id": "rover", "frame": {
+        ok, r = query(s, "rfm/define/rover", {"v": 1, "op": "define", "client_id": "rover", "frame": {
             "name": f"late{k}", "parent": "earth", "motion": {"kind": "fixed"}}})
         if not ok:
             break
     assert not ok and r["code"] == errors.InternalError.code and "undone" in r["message"], r
     late = f"late{k}"
-    ok, r = query(s, "rfm/intermediate", {"v": 1, "op": "create", "client_id": "rover", "parent": "earth",
+    ok, r = query(s, "rfm/intermediate/rover", {"v": 1, "op": "create", "client_id": "rover", "parent": "earth",
                                           "vehicle": "rover", "t": 0.0, "position": [7000.0, 0, 0],
                                           "velocity": [0, 7.5, 0], "critical_position": [1024.0] * 3,
                                           "critical_velocity": [1.0] * 3})
@@ -487,7 +494,7 @@ def test_full_disk_undoes_changes_and_sigterm_says_what_was_not_saved(server_fac
     ok, r = query(s, "rfm/list", {"v": 1, "names_only": True})
     assert late not in r["names"] and not any(n.startswith("rover/") for n in r["names"])
     acks = _acks(s, "rover")
-    s.put("rfm/update/track", codec.encode({"v": 1, "name": "track", "client_id": "rover",
+    s.put("rfm/update/rover/track", codec.encode({"v": 1, "name": "track", "client_id": "rover",
                                              "samples": {"t": np.arange(20.0, 520.0),  # more than a block
                                                          "position": np.full((500, 3), 7020.0)}}))
     acks.wait_for(lambda got: any(a.get("applied", 0) >= 1 for a in got), 10.0, "the update's acknowledgement")
@@ -517,7 +524,7 @@ def _journal_svc(path, clock=None):
 
 def _define(svc, cid, name, parent="earth", **motion):
     r = svc.request("define", codec.encode({"v": 1, "op": "define", "client_id": cid, "frame": {
-        "name": name, "parent": parent, "motion": {"kind": "fixed", **motion}}}))
+        "name": name, "parent": parent, "motion": {"kind": "fixed", **motion}}}), cid)
     assert r.ok, r.reply
     return r
 
@@ -533,8 +540,8 @@ def test_journal_replays_every_acknowledged_change(tmp_path):
     _define(svc, "alice", "probe/cam", parent="probe")
     _define(svc, "bob", "rock")
     assert svc.request("define", codec.encode({"v": 1, "op": "redefine", "client_id": "alice", "name": "probe",
-                                                "parent": "moon"})).ok
-    assert svc.request("define", codec.encode({"v": 1, "op": "remove", "client_id": "bob", "name": "rock"})).ok
+                                                "parent": "moon"}), "alice").ok
+    assert svc.request("define", codec.encode({"v": 1, "op": "remove", "client_id": "bob", "name": "rock"}), "bob").ok
     svc.client_down("alice")  # stale flags: written by the periodic call, as a record
     assert svc.persist_if_dirty() and store.journal_bytes > 0
     snapshot_size = os.path.getsize(store.path)
@@ -625,7 +632,7 @@ def test_journal_across_two_sigkills_keeps_every_acknowledged_define(server_fact
     for round_ in range(3):
         for k in range(3):
             name = f"r{round_}k{k}"
-            ok, r = query(s, "rfm/define", {"v": 1, "op": "define", "client_id": "c", "frame": {
+            ok, r = query(s, "rfm/define/c", {"v": 1, "op": "define", "client_id": "c", "frame": {
                 "name": name, "parent": "earth", "motion": {"kind": "fixed", "position": [7000.0 + k, 0, 0]}}})
             assert ok, r
             names.append(name)
@@ -637,7 +644,7 @@ def test_journal_across_two_sigkills_keeps_every_acknowledged_define(server_fact
 
 
 def _samples(svc, name, t0, n=1, cid="veh"):
-    r = svc.update(f"rfm/update/{name}", codec.encode({"v": 1, "name": name, "client_id": cid, "samples": {
+    r = svc.update(f"rfm/update/{cid}/{name}", codec.encode({"v": 1, "name": name, "client_id": cid, "samples": {
         "t": np.arange(t0, t0 + n, dtype=float), "position": np.full((n, 3), t0)}}))
     assert r.ok, r.reply
 
@@ -647,7 +654,7 @@ def test_sample_updates_are_journaled_as_batches_not_whole_frames(tmp_path):
     svc.client_up("veh")
     r = svc.request("define", codec.encode({"v": 1, "op": "define", "client_id": "veh", "frame": {
         "name": "track", "parent": "earth", "motion": {"kind": "sampled", "t": [float(k) for k in range(1000)],
-                                                       "position": [[float(k), 0, 0] for k in range(1000)]}}}))
+                                                       "position": [[float(k), 0, 0] for k in range(1000)]}}}), "veh")
     assert r.ok
     j0 = store.journal_bytes
     for k in range(10):
@@ -664,11 +671,11 @@ def test_batches_with_stale_flags_removals_and_releases_replay_exactly(tmp_path,
     assert svc.request("intermediate", codec.encode({
         "v": 1, "op": "create", "client_id": "veh", "parent": "earth", "vehicle": "veh", "t": 0.0,
         "position": [7000.0, 0, 0], "velocity": [0, 7.5, 0], "critical_position": [1024.0] * 3,
-        "critical_velocity": [1.0] * 3})).ok
+        "critical_velocity": [1.0] * 3}), "veh").ok
     for name, parent in (("track", "earth"), ("sub", "veh/if0"), ("other", "moon")):
         assert svc.request("define", codec.encode({"v": 1, "op": "define", "client_id": "veh", "frame": {
             "name": name, "parent": parent, "motion": {"kind": "sampled", "t": [0.0], "position": [[0.0, 0, 0]],
-                                                       "max_samples": 50}}})).ok
+                                                       "max_samples": 50}}}), "veh").ok
     _samples(svc, "track", 1.0, 3)
     _samples(svc, "sub", 1.0, 2)
     _samples(svc, "other", 1.0, 2)
@@ -681,7 +688,7 @@ def test_batches_with_stale_flags_removals_and_releases_replay_exactly(tmp_path,
     assert svc.persist_if_dirty()
     _samples(svc, "sub", 5.0, 1)  # then the frame goes with its parent's release
     _samples(svc, "other", 4.0, 1)
-    r = svc.request("intermediate", codec.encode({"v": 1, "op": "release", "client_id": "veh", "name": "veh/if0"}))
+    r = svc.request("intermediate", codec.encode({"v": 1, "op": "release", "client_id": "veh", "name": "veh/if0"}), "veh")
     assert r.ok and "sub" not in svc.tree
     _samples(svc, "other", 5.0, 1)
     assert svc.persist_if_dirty()
@@ -694,18 +701,18 @@ def test_read_only_folder_undoes_changes_and_sigterm_says_so(server_factory, ses
     snap = small_disk / "tree.snap"
     srv = server_factory("--snapshot", str(snap))
     s = session_factory(srv.port)
-    ok, r = query(s, "rfm/define", {"v": 1, "op": "define", "client_id": "rover", "frame": {
+    ok, r = query(s, "rfm/define/rover", {"v": 1, "op": "define", "client_id": "rover", "frame": {
         "name": "track", "parent": "earth", "motion": {"kind": "sampled", "t": [0.0], "position": [[7000.0, 0, 0]]}}})
     assert ok, r
     r = subprocess.run(["mount", "-o", "remount,ro", str(small_disk)], capture_output=True)
     assert r.returncode == 0, r.stderr
-    ok, r = query(s, "rfm/define", {"v": 1, "op": "define", "client_id": "rover", "frame": {
+    ok, r = query(s, "rfm/define/rover", {"v": 1, "op": "define", "client_id": "rover", "frame": {
         "name": "late", "parent": "earth", "motion": {"kind": "fixed"}}})
     assert not ok and r["code"] == errors.InternalError.code and "undone" in r["message"], r
     ok, r = query(s, "rfm/list", {"v": 1, "names_only": True})
     assert "late" not in r["names"] and "track" in r["names"]
     acks = _acks(s, "rover")
-    s.put("rfm/update/track", codec.encode({"v": 1, "name": "track", "client_id": "rover",
+    s.put("rfm/update/rover/track", codec.encode({"v": 1, "name": "track", "client_id": "rover",
                                              "samples": {"t": [1.0], "position": [[7001.0, 0, 0]]}}))
     acks.wait_for(lambda got: any(a.get("applied", 0) >= 1 for a in got), 10.0, "the update's acknowledgement")
     rc = srv.terminate()
