@@ -194,3 +194,307 @@ def test_make_certs(tmp_path):
     for bad in ([str(out), "a b"], []):
         r = subprocess.run(["bash", str(script), *bad], capture_output=True, text=True, timeout=60)
         assert r.returncode == 2 and len(r.stderr.splitlines()) == 1, r.stderr
+
+
+# --------------------------------------------------------------------------- real deployments
+# Every attempt below is one message a session sends that the contract forbids; it is refused
+# when zenoh drops it (a query gets no reply; a put or a token never arrives) or the server or
+# the client library refuses it with an error; a mirror check compares a writer's and a
+# reader's TreeListener and the server's list before and after.
+FIGURES: dict[str, dict[str, int]] = {}
+MAKE_CERTS = REPO / "deploy" / "tls" / "make-certs.sh"
+KEYS = ("name", "parent", "motion", "length_unit", "time_unit", "metadata")
+STRANGER = "stranger"  # authenticated (password / certificate) but not in the policy
+
+
+def _figures(auth: str) -> dict[str, int]:
+    return FIGURES.setdefault(auth, {"attempts": 0, "refused": 0, "mirror_checks": 0, "mirrors_unchanged": 0})
+
+
+@pytest.fixture(scope="module", autouse=True)
+def _print_figures():
+    yield
+    if FIGURES:
+        print("\nsecurity figures (tests/test_security.py):")
+        print(f"{'configuration':<28} {'attempts':>8} {'refused':>8} {'mirror checks':>14} {'unchanged':>10}")
+        for auth, f in sorted(FIGURES.items()):
+            print(f"{'server-' + auth + '-acl.json5':<28} {f['attempts']:>8} {f['refused']:>8} "
+                  f"{f['mirror_checks']:>14} {f['mirrors_unchanged']:>10}")
+
+
+@pytest.fixture(scope="module")
+def certs(tmp_path_factory: pytest.TempPathFactory) -> Path:
+    out = tmp_path_factory.mktemp("pki") / "tls"
+    r = subprocess.run(["bash", str(MAKE_CERTS), "-r", str(ROLES), str(out), STRANGER], capture_output=True,
+                       text=True, timeout=120)
+    assert r.returncode == 0, r.stderr
+    return out
+
+
+class Deployment:
+    """A real ``rfm-server`` with a generated secured configuration on a free loopback port,
+    and the sessions and clients of the identities of the example roles (all ended by
+    :meth:`close`)."""
+
+    def __init__(self, auth: str, tmp: Path, certs: Path) -> None:
+        from clients.processes import Child, free_port, log_event
+
+        self.auth = auth
+        self.tmp = tmp
+        self.certs = certs
+        self.figures = _figures(auth)
+        self.endpoint = f"{'tcp' if auth == 'usrpwd' else 'tls'}/127.0.0.1:{free_port()}"
+        self.policy = access.Policy.load(ROLES)
+        self.passwords = {i: f"pw-{i}-{n}" for n, i in enumerate([*self.policy.roles, STRANGER])}
+        conf = tmp / f"server-{auth}.json5"
+        argv = ["--roles", str(ROLES), "--auth", auth, "--listen", self.endpoint, "--out", str(conf)]
+        if auth == "usrpwd":
+            creds = tmp / "credentials.txt"
+            creds.write_text("".join(f"{i}:{p}\n" for i, p in self.passwords.items()))
+            argv += ["--credentials", str(creds)]
+        else:
+            argv += ["--ca", str(certs / "ca.pem"), "--cert", str(certs / "server.pem"),
+                     "--key", str(certs / "server-key.pem")]
+        assert acl.main(argv) == 0
+        self.sessions: list = []
+        self.clients: list = []
+        self.server = Child(f"rfm-server-{auth}", [sys.executable, "-m", "rfm_server", "--zenoh-config", str(conf),
+                                                    "--access", str(ROLES)], tmp / f"server-{auth}.log")
+        try:
+            self.ready = json.loads(self.server.wait_line(lambda line: log_event(line) == "ready", 30.0, "ready"))
+        except BaseException:
+            self.server.kill()
+            raise
+        self.server_id = self.ready["server_id"]
+
+    # ------------------------------------------------------------------ sessions
+    def zenoh_config(self, identity: str) -> dict:
+        conf: dict = {"mode": "client", "connect": {"endpoints": [self.endpoint]},
+                      "scouting": {"multicast": {"enabled": False}}}
+        if self.auth == "usrpwd":
+            conf["transport"] = {"auth": {"usrpwd": {"user": identity, "password": self.passwords[identity]}}}
+        else:
+            conf["transport"] = {"link": {"tls": {
+                "root_ca_certificate": str(self.certs / "ca.pem"),
+                "connect_certificate": str(self.certs / "clients" / f"{identity}.pem"),
+                "connect_private_key": str(self.certs / "clients" / f"{identity}-key.pem"),
+                "enable_mtls": True}}}
+        return conf
+
+    def session(self, identity: str):
+        """A raw zenoh session authenticated as ``identity``."""
+        import zenoh
+
+        s = zenoh.open(zenoh.Config.from_json5(json.dumps(self.zenoh_config(identity))))
+        self.sessions.append(s)
+        return s
+
+    def client(self, identity: str, **kw):
+        """An :class:`~clients.RfmClient` whose login and client id are ``identity``."""
+        from clients import connect
+
+        path = self.tmp / f"client-{self.auth}-{identity}.json5"
+        path.write_text(json.dumps(self.zenoh_config(identity)))
+        c = connect(zenoh_config=str(path), client_id=identity, wait_s=20.0, **kw)
+        self.clients.append(c)
+        return c
+
+    def end_sessions(self) -> None:
+        """Close every client and session made so far (the last made first)."""
+        while self.clients:
+            self.clients.pop().close()
+        while self.sessions:
+            self.sessions.pop().close()
+
+    def close(self) -> None:
+        try:
+            self.end_sessions()
+        finally:
+            assert self.server.stop() == 0, self.server.tail()
+
+    # ------------------------------------------------------------------ attempts
+    def attempt(self, what: str, refused: bool) -> None:
+        """Count one forbidden attempt; it must have been refused."""
+        self.figures["attempts"] += 1
+        self.figures["refused"] += bool(refused)
+        assert refused, f"{self.auth}: not refused: {what}"
+
+    def mirrors_unchanged(self, before: dict, listeners: list, client, what: str) -> None:
+        """Every listener equals the server's list and ``before`` (one check per listener)."""
+        server = server_tree(client)
+        assert server == before, f"{self.auth}: the server's tree changed: {what}"
+        for lst in listeners:
+            self.figures["mirror_checks"] += 1
+            assert lst.divergences == 0
+            same = mirror_tree(lst) == server
+            self.figures["mirrors_unchanged"] += same
+            assert same, f"{self.auth}: a mirror differs from the server after: {what}"
+
+
+def _canon(fd: dict, stale: bool) -> str:
+    return json.dumps({**{k: fd.get(k) for k in KEYS}, "stale": bool(stale)}, sort_keys=True,
+                      default=lambda x: x.tolist())
+
+
+def server_tree(client) -> dict[str, str]:
+    """The server's tree as listed (name -> canonical definition and stale flag)."""
+    return {fd["name"]: _canon(fd, fd.get("stale", False)) for fd in client.frames()["frames"]}
+
+
+def mirror_tree(lst) -> dict[str, str]:
+    with lst._lock:
+        return {n: _canon(lst.definition(n), lst.is_stale(n)) for n in lst.frames()}
+
+
+def synced(lst, client) -> None:
+    """Wait until ``lst`` has applied every event the server has published."""
+    seq = client.frames()["seq"]
+    assert lst.wait_for(lambda _tree: lst.last_seq >= seq, 10.0), (lst.last_seq, seq)
+
+
+def samples_of(tree, name: str) -> int:
+    """How many samples a mirrored sampled frame holds (0 when absent)."""
+    return len(tree.frame_to_dict(name)["motion"]["t"]) if name in tree else 0
+
+
+def ask(session, key: str, msg: dict | None, timeout_s: float = 5.0) -> tuple[str, dict | None]:
+    """One get: ``("dropped", None)`` without a reply (zenoh's access control drops a denied
+    query at once), ``("error", error_reply)`` or ``("ok", reply)``."""
+    from rfm_server.protocol import codec
+
+    for r in session.get(key, payload=None if msg is None else codec.encode(msg), timeout=timeout_s):
+        if r.ok is not None:
+            return "ok", codec.unpack(r.ok.payload.to_bytes())
+        return "error", codec.unpack(r.err.payload.to_bytes())
+    return "dropped", None
+
+
+def barrier(session) -> None:
+    """An allowed query on ``session``: its reply comes after everything sent before it arrived."""
+    assert ask(session, "rfm/status", {"v": 1})[0] == "ok"
+
+
+def refused_reply(outcome: tuple[str, dict | None], code: int | None = None) -> bool:
+    """Dropped by zenoh, or an error reply (with ``code`` if given)."""
+    kind, body = outcome
+    if kind == "dropped":
+        return True
+    return kind == "error" and (code is None or body.get("code") == code)
+
+
+def visible_tokens(session, key: str) -> list[str]:
+    return sorted(str(r.ok.key_expr) for r in session.liveliness().get(key, timeout=5.0) if r.ok is not None)
+
+
+@pytest.fixture(scope="module", params=["usrpwd", "mtls"])
+def secured(request, tmp_path_factory, certs) -> Deployment:
+    """One server per configuration for the module (tests use frame names of their own)."""
+    dep = Deployment(request.param, tmp_path_factory.mktemp(f"secured-{request.param}"), certs)
+    try:
+        yield dep
+    finally:
+        dep.close()
+
+
+@pytest.fixture
+def deployment(secured: Deployment) -> Deployment:
+    """The module's server; the test's clients and sessions closed at its end."""
+    try:
+        yield secured
+    finally:
+        secured.end_sessions()
+
+
+def _sampled(x: float) -> dict:
+    return {"kind": "sampled", "t": [0.0, 1.0], "position": [[x, 0.0, 0.0], [x + 1.0, 0.0, 0.0]]}
+
+
+def test_roles_reported_and_strangers_refused(deployment):
+    """Each identity's role is what the policy says (P/access); an authenticated identity the
+    policy does not name gets nothing at all (zenoh's default deny)."""
+    dep = deployment
+    leo = dep.client("vehicle-leo")
+    assert leo.access == {"v": 1, "enforced": True, "identity": "vehicle-leo", "role": "writer",
+                          "actions": ["read", "write"]}
+    for identity, role in dep.policy.roles.items():
+        assert leo.request("access", {"v": 1, "identity": identity})["role"] == role
+    s = dep.session(STRANGER)
+    for key, msg in [("rfm/status", {"v": 1}), ("rfm/list", {"v": 1}),
+                     ("rfm/define/stranger", {"v": 1, "op": "define", "client_id": STRANGER,
+                                              "frame": {"name": "stranger-f", "parent": "earth",
+                                                        "motion": {"kind": "fixed"}}})]:
+        dep.attempt(f"stranger query {key}", ask(s, key, msg) == ("dropped", None))
+    assert "stranger-f" not in leo.list_frames()
+
+
+def test_writer_claiming_another_writers_id_is_refused(deployment):
+    """vehicle-leo tries to update, redefine and remove vehicle-geo's frame, naming geo in the
+    key (zenoh drops it) or in the message only (the server refuses it, code 18), and to change
+    it under its own id (not the owner): every attempt refused, the frames unchanged."""
+    from rfm_server.frames import errors
+    from rfm_server.protocol import codec
+
+    dep = deployment
+    a = dep.auth
+    geo = dep.client("vehicle-geo")
+    victim = f"geo-sat-{a}"
+    geo.define(victim, "earth", _sampled(7000.0))
+    leo = dep.client("vehicle-leo")
+    probe = f"barrier-leo-{a}"
+    leo.define(probe, "earth", _sampled(1.0))
+    reader = dep.client("display")
+    listeners = [geo.listener(), reader.listener()]
+    for lst in listeners:
+        synced(lst, geo)
+    before = {k: v for k, v in server_tree(geo).items() if k != probe}
+    s = leo.session  # the attacker's own login, the session its client writes on
+    sid = leo.session_id
+    motion = {"kind": "fixed", "position": [1.0, 2.0, 3.0]}
+    queries = [
+        ("rfm/define/vehicle-geo", {"op": "redefine", "client_id": "vehicle-geo", "name": victim, "motion": motion}, None),
+        ("rfm/define/vehicle-geo", {"op": "remove", "client_id": "vehicle-geo", "name": victim}, None),
+        ("rfm/define/vehicle-geo", {"op": "upsert", "client_id": "vehicle-geo",
+                                    "frame": {"name": victim, "parent": "earth", "motion": motion}}, None),
+        ("rfm/define/vehicle-leo", {"op": "redefine", "client_id": "vehicle-geo", "name": victim, "motion": motion}, 18),
+        ("rfm/define/vehicle-leo", {"op": "remove", "client_id": "vehicle-geo", "name": victim}, 18),
+        ("rfm/define/vehicle-leo", {"op": "redefine", "client_id": "vehicle-leo", "name": victim, "motion": motion}, None),
+        ("rfm/define/vehicle-leo", {"op": "remove", "client_id": "vehicle-leo", "name": victim}, None),
+        ("rfm/define", {"op": "remove", "client_id": "vehicle-geo", "name": victim}, None),
+    ]
+    for key, msg, code in queries:
+        outcome = ask(s, key, {"v": 1, "session": sid, **msg})
+        dep.attempt(f"leo {msg['op']} on {key} as {msg['client_id']}: {outcome}", refused_reply(outcome, code))
+    upd = {"v": 1, "name": victim, "seq": 1, "samples": {"t": [5.0], "position": [[0.0, 0.0, 0.0]]}}
+    puts = [(f"rfm/update/vehicle-geo/{victim}", "vehicle-geo"), (f"rfm/update/vehicle-leo/{victim}", "vehicle-geo"),
+            (f"rfm/update/vehicle-leo/{victim}", "vehicle-leo"), (f"rfm/update/{victim}", "vehicle-geo")]
+    for key, cid in puts:
+        s.put(key, codec.encode({**upd, "client_id": cid, "session": sid}))
+    # the barrier: leo's own update, on the same session after the forged ones, applied in order
+    leo.update(probe, [2.0], [[3.0, 0.0, 0.0]])
+    for lst in listeners:
+        assert lst.wait_for(lambda tree: samples_of(tree, probe) == 3, 10.0)
+    after = {k: v for k, v in server_tree(geo).items() if k != probe}
+    for lst in listeners:
+        synced(lst, geo)
+    for key, cid in puts:
+        dep.attempt(f"leo update on {key} as {cid}", after == before)
+    dep.mirrors_unchanged({**before, probe: server_tree(geo)[probe]}, listeners, geo, "leo acting as geo")
+    # the two that reached the server were refused in words, on the key owner's refusal channel:
+    # geo's id claimed on leo's key (AccessDeniedError) and geo's frame updated as leo (NotOwnerError)
+    assert leo.wait_refusals(2, 10.0), leo.refusals
+    assert sorted(e.code for e in leo.refusals) == [errors.NotOwnerError.code, errors.AccessDeniedError.code]
+    assert geo.refusals == []
+    # the library refuses to start a client for an id a live session holds
+    with pytest.raises(errors.FrameError):
+        _client_as(dep, "vehicle-leo", "vehicle-geo")
+    dep.attempt("a client with leo's login and geo's client id", True)
+
+
+def _client_as(dep: Deployment, login: str, client_id: str):
+    from clients import connect
+
+    path = dep.tmp / f"client-{dep.auth}-{login}-as-{client_id}.json5"
+    path.write_text(json.dumps(dep.zenoh_config(login)))
+    c = connect(zenoh_config=str(path), client_id=client_id, wait_s=20.0)
+    dep.clients.append(c)
+    return c
