@@ -662,3 +662,25 @@ def test_a_program_refused_access_says_so_in_one_line(server_factory, procs, tmp
     assert "Traceback" not in p.text()
     assert [ln for ln in lines if ln.startswith("rfm vehicle: access denied:")] == lines[-1:], lines
     assert "'display' has role 'reader'" in lines[-1]
+
+
+def test_rfm_admin_removes_stale_frames_for_an_operator_only(server_factory, client_factory, procs, tmp_path):
+    """``rfm admin remove-stale``: an operator removes a gone writer's stale frame; a writer is
+    refused in one line (exit 2); ``rfm admin access`` prints the identity's role."""
+    policy = _write_policy(tmp_path / "roles.toml", {"rfm-server": "server", "w-left": "writer", "ops": "operator"})
+    srv = server_factory("--access", str(policy))
+    ep = ["--endpoint", srv.endpoint]
+    watcher = client_factory(srv, client_id="ops-watch")
+    with watcher.listener() as tf:
+        with connect(srv.endpoint, client_id="w-left") as gone:
+            gone.define("left-frame", "earth", FixedMotion([0.0, 0.0, 1.0]))
+        assert tf.wait_for(lambda t: "left-frame" in t and t.frame("left-frame").stale, 10.0)
+        refused = procs("admin-w", "admin", *ep, "--client-id", "w-left", "remove-stale", "left-frame")
+        assert refused.wait(60) == 2
+        assert "access denied:" in refused.text() and "'w-left' has role 'writer'" in refused.text()
+        assert "Traceback" not in refused.text()
+        ok = procs("admin-ops", "admin", *ep, "--client-id", "ops", "remove-stale", "left-frame")
+        assert ok.wait(60) == 0 and "removed left-frame" in ok.text()
+        assert tf.wait_for(lambda t: "left-frame" not in t, 5.0)
+    who = procs("admin-who", "admin", *ep, "--client-id", "ops", "access")
+    assert who.wait(60) == 0 and "identity ops: role operator, actions admin, read, write" in who.text()

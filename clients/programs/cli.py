@@ -5,6 +5,7 @@
 ``rfm vehicle``  one vehicle simulator
 ``rfm monitor``  the error monitor
 ``rfm display``  the rerun display
+``rfm admin``    an operator's requests (remove stale frames) and an identity's role
 ``rfm study``    the paper's round-off study
 """
 
@@ -19,6 +20,7 @@ _COMMANDS = {
     "vehicle": ("clients.programs.vehicle", "one vehicle simulator"),
     "monitor": ("clients.programs.monitor", "the error monitor"),
     "display": ("clients.programs.display", "the rerun display"),
+    "admin": ("clients.programs.admin", "operator requests: remove-stale, and access (an identity's role)"),
     "study": ("clients.programs.study", "the paper's round-off study"),
 }
 

@@ -1,0 +1,69 @@
+"""``rfm admin``: an operator's requests to the RFM server, and what an identity may do.
+
+    rfm admin access                                 # this identity's role and actions
+    rfm admin remove-stale NAME [NAME ...]           # remove stale frames whatever their owner
+
+``remove-stale`` goes to ``P/admin/<client id>`` (:meth:`clients.client.RfmClient.remove_stale`):
+with an access policy only an operator may send it; a frame that is not stale is refused. The
+client id is ``--client-id``, else the user of ``--zenoh-config``'s ``transport/auth/usrpwd``,
+else ``admin-<pid>``. Exit codes are those of :mod:`clients.programs._run` (an access refusal is
+one line and exit 2).
+"""
+
+from __future__ import annotations
+
+import argparse
+import os
+import sys
+import threading
+
+from clients.programs._run import add_connection_args, client_id_of, plain, run_program
+from rfm_server.frames import errors
+
+
+def build_parser() -> argparse.ArgumentParser:
+    p = argparse.ArgumentParser(prog="rfm admin", description="Operator requests to the RFM server.")
+    add_connection_args(p, wait_s=10.0, client_id="admin-<pid>")
+    sub = p.add_subparsers(dest="command", required=True)
+    sub.add_parser("access", help="print this identity's role and the actions it may take")
+    rs = sub.add_parser("remove-stale", help="remove stale frames (and the stale frames below them), whatever their owner")
+    rs.add_argument("names", nargs="+", metavar="NAME")
+    return p
+
+
+def run(args: argparse.Namespace, stop: threading.Event) -> int:
+    from clients.client import connect
+
+    with connect(args.endpoint, prefix=args.prefix, client_id=client_id_of(args, f"admin-{os.getpid()}"),
+                 zenoh_config=args.zenoh_config, wait_s=args.wait, stop=stop,
+                 announce=lambda text: print(f"rfm admin: {text}", file=sys.stderr, flush=True)) as client:
+        if args.command == "access":
+            a = client.access
+            if a is None:
+                print(f"identity {client.client_id}: the server did not say (no access answer)")
+            elif not a["enforced"]:
+                print(f"identity {client.client_id}: no access policy on the server (every identity may do everything)")
+            else:
+                print(f"identity {client.client_id}: role {a['role'] or '(none)'}, "
+                      f"actions {', '.join(a['actions']) or '(none)'}")
+            return 0
+        failed = 0
+        for name in args.names:
+            try:
+                reply = client.remove_stale(name)
+            except errors.AccessDeniedError:
+                raise  # nothing else will pass either: one line, exit 2
+            except errors.FrameError as exc:
+                print(f"rfm admin: {name}: {type(exc).__name__}: {plain(str(exc))}", file=sys.stderr)
+                failed += 1
+                continue
+            print(f"removed {reply['name']} (and the stale frames below it)")
+        return 2 if failed else 0
+
+
+def main(argv: list[str] | None = None) -> int:
+    return run_program("admin", run, build_parser().parse_args(argv))
+
+
+if __name__ == "__main__":
+    sys.exit(main())
