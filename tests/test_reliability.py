@@ -15,7 +15,7 @@ import pytest
 
 from rfm_server.frames import errors
 from rfm_server.protocol import codec
-from rfm_server.protocol.handlers import REQUEST_KINDS, FrameService, MemoryStore
+from rfm_server.protocol.handlers import REQUEST_KINDS, SCOPED_KINDS, FrameService, MemoryStore
 from rfm_server.service import load_frames_file
 
 from tests.test_protocol import FailingStore, FakeClock, call, define, make, refused, small_tree
@@ -58,11 +58,14 @@ def test_updates_that_do_not_decode_are_refused_to_their_sender(case):
                                                        "position": [[0.0, 0, 0]]}}),
         "schema-type": codec.encode({**base, "name": 42}),
     }[case]
-    r = svc.update("rfm/update/track", payload)
+    r = svc.update("rfm/update/veh/track", payload)
     assert not r.ok and r.reply["code"] != errors.InternalError.code, r.reply
     codec.schemas().check("error_reply", r.reply)
-    assert r.refused_to == "veh", r.reply
+    assert r.refused_to == "veh", r.reply  # the key's owner
     assert r.reply.get("field"), r.reply  # the refusal says which field
+    # on the unscoped key: refused whatever it holds, told to the client id read from the raw map
+    r = svc.update("rfm/update/track", payload)
+    assert r.reply["code"] == errors.AccessDeniedError.code and r.reply["field"] == "key" and r.refused_to == "veh"
     assert svc.tree.frame("track").motion.window == (0.0, 1.0)
 
 
@@ -72,9 +75,11 @@ def test_updates_that_do_not_decode_are_refused_to_their_sender(case):
     _map_bytes(("v", 1), ("samples", GOOD_SAMPLES))[:-3],  # broken before any client_id
 ])
 def test_a_refusal_without_a_readable_client_id_goes_nowhere(payload):
+    """On the unscoped key nothing names the sender (a scoped key always does: its owner)."""
     r = _sampled_svc().update("rfm/update/track", payload)
     assert not r.ok and r.refused_to is None
-    assert r.reply["code"] != errors.InternalError.code
+    assert r.reply["code"] == errors.AccessDeniedError.code
+    assert _sampled_svc().update("rfm/update/veh/track", payload).refused_to == "veh"
 
 
 def _hostile_update(rng: random.Random, cid: str) -> bytes:
@@ -122,7 +127,7 @@ def test_fuzz_of_hostile_updates_no_silent_refusal():
     for i in range(n):
         cid = rng.choice(["veh", "intruder", "c-" + str(rng.randrange(10**6))])
         payload = _hostile_update(rng, cid)
-        r = svc.update("rfm/update/track", payload)
+        r = svc.update(f"rfm/update/{cid}/track", payload)
         assert not r.ok, (i, payload)
         assert r.reply["code"] != errors.InternalError.code, (i, r.reply)
         if r.refused_to != cid:
@@ -162,7 +167,7 @@ def test_deep_nesting_is_a_limit_error_never_a_recursion_error(depth):
     svc = make()
     fd = b"\x84\xa4name\xa4deep\xa6parent\xa5earth\xa6motion\x81\xa4kind\xa5fixed\xa8metadata" + _deep_bytes(depth)
     payload = b"\x84\xa1v\x01\xa2op\xa6define\xa9client_id\xa5alice\xa5frame" + fd
-    r = svc.request("define", payload)
+    r = svc.request("define", payload, "alice")
     assert not r.ok and r.reply["code"] in (errors.LimitExceededError.code, errors.InvalidMessageError.code), r.reply
     assert "deep" not in svc.tree
     # a listener decoding a frame event that deep gets a refusal too, not a RecursionError
@@ -191,7 +196,7 @@ def test_samples_cap_defaults_slides_and_is_told_in_the_define_reply():
         "name": "track", "parent": "earth", "motion": {"kind": "sampled", "t": [0.0], "position": [[0.0, 0, 0]]}}})
     assert r.ok and r.reply["frame"]["motion"]["max_samples"] == 5  # the owner is told the cap
     for k in range(1, 10):
-        assert svc.update("rfm/update/track", codec.encode({"v": 1, "name": "track", "client_id": "veh", "samples": {
+        assert svc.update("rfm/update/veh/track", codec.encode({"v": 1, "name": "track", "client_id": "veh", "samples": {
             "t": [float(k)], "position": [[float(k), 0, 0]]}})).ok
     assert svc.tree.frame("track").motion.window == (5.0, 9.0)  # the window slid, as documented
     err = refused(call(svc, "define", {"v": 1, "op": "define", "client_id": "veh", "frame": {
@@ -200,7 +205,7 @@ def test_samples_cap_defaults_slides_and_is_told_in_the_define_reply():
                   errors.LimitExceededError, "frame.motion.max_samples")
     assert "--max-samples" in err["message"]
     # a motion update without a cap gets the server's
-    assert svc.update("rfm/update/track", codec.encode({"v": 1, "name": "track", "client_id": "veh", "motion": {
+    assert svc.update("rfm/update/veh/track", codec.encode({"v": 1, "name": "track", "client_id": "veh", "motion": {
         "kind": "sampled", "t": [20.0], "position": [[0.0, 0, 0]]}})).ok
     assert svc.tree.frame("track").motion.max_samples == 5
 
@@ -355,6 +360,13 @@ def _extreme_requests(rng: random.Random, names: list[str], n: int):
                     m.update(epoch=_vec(rng))
             else:
                 m["name"] = rng.choice(["fz/if0", "fz/if1", a])
+        elif kind == "access":
+            m = {"v": 1, "identity": rng.choice(["fuzz", a, "x y", ""])}
+        elif kind == "sync":
+            m = {"v": 1, "seq": rng.choice([0, 1, 5, -1, 2**40, 2**63 - 1])}
+        elif kind == "admin":
+            m = {"v": 1, "op": rng.choice(["remove_stale", "remove_stale", "remove"]), "client_id": "fuzz",
+                 "name": rng.choice(["fz1", a])}
         elif kind == "define":
             op = rng.choice(["define", "upsert", "redefine", "remove", "remove_stale"])
             name = rng.choice(["fz1", "fz2", "fz3", a])
@@ -382,6 +394,9 @@ def _extreme_requests(rng: random.Random, names: list[str], n: int):
         yield kind, None, codec.encode(m)
 
 
+REPLY_SCHEMAS = {"admin": "define_reply"}
+
+
 def _nonfinite(x) -> bool:
     try:
         codec.check_finite(x, "reply")
@@ -399,15 +414,15 @@ def _fuzz_extreme(n: int, seed: int) -> dict[int, int]:
     codes: dict[int, int] = {}
     for i, (kind, name, payload) in enumerate(_extreme_requests(rng, names, n)):
         if kind == "update":
-            r = svc.update(f"rfm/update/{name}", payload)
+            r = svc.update(f"rfm/update/fuzz/{name}", payload)
         else:
-            r = svc.request(kind, payload)
+            r = svc.request(kind, payload, "fuzz")  # writes on the fuzzer's own key
         if r.ok:
             codes[0] = codes.get(0, 0) + 1
             if r.reply is not None:
                 assert not _nonfinite(r.reply), (i, kind, r.reply)
                 # the project's own decoder takes every ok reply back
-                codec.decode(codec.encode(r.reply), f"{kind}_reply")
+                codec.decode(codec.encode(r.reply), REPLY_SCHEMAS.get(kind, f"{kind}_reply"))
             for ev in r.events:
                 assert not _nonfinite(ev), (i, kind, ev)
                 codec.decode(codec.encode(ev), "frame_definition")
@@ -522,15 +537,15 @@ def test_an_operator_removes_a_stale_frame_without_the_owners_id():
     store = MemoryStore()
     svc, clock = _stale_setup(store, expiry_s=None)
     req = {"v": 1, "op": "remove_stale", "client_id": "operator", "name": "probe"}
-    err = refused(call(svc, "define", req), errors.NotOwnerError, "name")
+    err = refused(call(svc, "admin", req), errors.NotOwnerError, "name")
     assert "not stale" in err["message"]
     svc.client_down("alice")
-    r = call(svc, "define", req)
+    r = call(svc, "admin", req)
     assert r.ok and r.persisted, r.reply
     codec.schemas().check("define_reply", codec.to_wire(r.reply))
     assert [(e["event"], e["name"]) for e in r.events] == [("removed", "probe/cam"), ("removed", "probe")]
     assert "probe" not in svc.tree and "probe" not in [d["name"] for d in store.last["frames"]]
-    refused(call(svc, "define", {**req, "name": "earth"}), errors.NotOwnerError, "name")  # the server's own
+    refused(call(svc, "admin", {**req, "name": "earth"}), errors.NotOwnerError, "name")  # the server's own
 
 
 def test_operator_removal_refused_over_live_frames_and_undone_on_a_full_disk():
@@ -540,12 +555,12 @@ def test_operator_removal_refused_over_live_frames_and_undone_on_a_full_disk():
     assert define(svc, "bob", "probe/bob_cam", parent="probe").ok
     svc.client_down("alice")
     req = {"v": 1, "op": "remove_stale", "client_id": "operator", "name": "probe"}
-    err = refused(call(svc, "define", req), errors.InvalidDefinitionError, "name")
+    err = refused(call(svc, "admin", req), errors.InvalidDefinitionError, "name")
     assert "probe/bob_cam" in err["message"]
     svc.client_down("bob")
     store.failing = True
     seq = svc.seq
-    refused(call(svc, "define", req), errors.InternalError)
+    refused(call(svc, "admin", req), errors.InternalError)
     assert "probe" in svc.tree and "probe/bob_cam" in svc.tree and svc.tree.frame("probe").stale and svc.seq == seq
 
 
@@ -566,7 +581,7 @@ def _wire_hostile(server, session_factory, n):
     from _wait import Collector
 
     s = session_factory(server.port)
-    ok, r = __import__("tests.test_service", fromlist=["query"]).query(s, "rfm/define", {
+    ok, r = __import__("tests.test_service", fromlist=["query"]).query(s, "rfm/define/veh", {
         "v": 1, "op": "define", "client_id": "veh", "frame": {
             "name": "track", "parent": "earth", "motion": {"kind": "sampled", "t": [0.0, 1.0],
                                                            "position": [[0.0, 0, 0], [1.0, 0, 0]]}}})
@@ -579,7 +594,7 @@ def _wire_hostile(server, session_factory, n):
         sent = []
         for i in range(n):
             cid = f"fz{i}"
-            s.put("rfm/update/track", _hostile_update(rng, cid))
+            s.put(f"rfm/update/{cid}/track", _hostile_update(rng, cid))
             sent.append(cid)
         got.wait_for(lambda items: len(items) >= len(sent), 20.0 + n / 100, "a refusal per hostile update")
         items = got.snapshot()
@@ -639,16 +654,16 @@ def _wire_fuzz(server, session_factory, client_factory, n, seed):
         assert tf.wait_synced(10.0)
         for i, (kind, name, payload) in enumerate(_extreme_requests(rng, before["names"], n)):
             if kind == "update":
-                s.put(f"rfm/update/{name}", payload)
+                s.put(f"rfm/update/fuzz/{name}", payload)
                 continue
-            ok, r = query(s, f"rfm/{kind}", payload)
+            ok, r = query(s, f"rfm/{kind}/fuzz" if kind in SCOPED_KINDS else f"rfm/{kind}", payload)
             if ok:
                 assert not _nonfinite(r), (i, kind, r)
                 codes[0] = codes.get(0, 0) + 1
             else:
                 assert r["code"] != errors.InternalError.code, (i, kind, codec.unpack(payload), r)
                 codes[r["code"]] = codes.get(r["code"], 0) + 1
-        ok, r = query(s, "rfm/define", {"v": 1, "op": "upsert", "client_id": "fz-end", "frame": {
+        ok, r = query(s, "rfm/define/fz-end", {"v": 1, "op": "upsert", "client_id": "fz-end", "frame": {
             "name": "fz_end", "parent": "earth", "motion": {"kind": "fixed", "position": [1.0, 2.0, 3.0]}}})
         assert ok, r
         assert tf.wait_for(lambda t: "fz_end" in t, 10.0)  # the listener survived every event
