@@ -32,8 +32,8 @@ Keys (``P`` is the prefix, default ``rfm``; ``<id>`` is :attr:`RfmClient.client_
 
 Every write key names the client id: where the deployment authenticates (zenoh user/password
 or mutual TLS) its access control lets a login send only on keys that name it, so the client id
-must be the login (the default when the zenoh configuration has ``transport/auth/usrpwd/user``;
-give ``client_id`` for a certificate's common name). Every write also carries ``session``, a
+must be the login: the default of :func:`connect` is the configuration's usrpwd user or the
+common name of its mutual-TLS client certificate (:func:`login_identity`). Every write also carries ``session``, a
 random id made once per client: the server binds a live client id to the first session that
 writes for it and refuses another (the embedded default, where nobody authenticates).
 
@@ -74,7 +74,7 @@ from rfm_server.frames.transforms import StateTransform
 from rfm_server.netconfig import DEFAULT_ENDPOINT, make_zenoh_config
 from rfm_server.protocol import codec
 
-__all__ = ["connect", "RfmClient", "DEFAULT_ENDPOINT", "check_locator", "zenoh_message", "login_user", "Interrupted"]
+__all__ = ["connect", "RfmClient", "DEFAULT_ENDPOINT", "check_locator", "zenoh_message", "login_identity", "Interrupted"]
 
 _LOG = logging.getLogger("rfm.client")
 #: most samples kept per owned sampled frame for re-announcement after a server restart.
@@ -96,14 +96,30 @@ def _client_id() -> str:
     return f"{host}-{os.getpid()}-{uuid.uuid4().hex[:6]}"
 
 
-def login_user(conf: zenoh.Config) -> str | None:
-    """The user name a zenoh configuration authenticates with (``transport/auth/usrpwd/user``),
-    None when it has none."""
-    try:
-        user = json.loads(conf.get_json("transport/auth/usrpwd/user"))
-    except (zenoh.ZError, ValueError):
+def login_identity(conf: zenoh.Config) -> str | None:
+    """The identity a zenoh configuration authenticates with: its ``transport/auth/usrpwd/user``,
+    else, with mutual TLS (``transport/link/tls/enable_mtls``), the common name of its
+    ``connect_certificate``; None when it has neither (or the certificate cannot be read)."""
+    def get(key: str) -> Any:
+        try:
+            return json.loads(conf.get_json(key))
+        except (zenoh.ZError, ValueError):
+            return None
+
+    user = get("transport/auth/usrpwd/user")
+    if isinstance(user, str) and user:
+        return user
+    cert = get("transport/link/tls/connect_certificate")
+    if get("transport/link/tls/enable_mtls") is not True or not isinstance(cert, str) or not cert:
         return None
-    return user if isinstance(user, str) and user else None
+    import ssl
+
+    try:  # the standard library's certificate decoder (no third-party dependency)
+        subject = ssl._ssl._test_decode_cert(cert)["subject"]  # type: ignore[attr-defined]
+    except (AttributeError, KeyError, OSError, ssl.SSLError):
+        return None
+    names = [v for rdn in subject for k, v in rdn if k == "commonName"]
+    return names[0] if names else None
 
 
 def _motion_dict(motion: Motion | dict[str, Any]) -> dict[str, Any]:
@@ -186,9 +202,9 @@ def connect(
     Ctrl-C is honoured at every moment; ``announce(text)``: told once, at the start, what is
     waited for and for how long, and once if the wait is longer than a moment.
     ``session``: use an existing session (the client does not close it).
-    ``client_id``: the identity the client writes as; default the configuration's
-    ``transport/auth/usrpwd/user`` when it has one (identity and login agree), else
-    ``<host>-<pid>-<random>``. Once the server answers, the client asks ``P/access`` for the
+    ``client_id``: the identity the client writes as; default the identity the configuration
+    authenticates with (:func:`login_identity`: its usrpwd user, or its mutual-TLS certificate's
+    common name), so identity and login agree, else ``<host>-<pid>-<random>``. Once the server answers, the client asks ``P/access`` for the
     identity's role (:attr:`RfmClient.access`).
 
     Raises
@@ -231,7 +247,7 @@ def connect(
                     raise Interrupted(f"interrupted while waiting for a zenoh router at {where}") from None
                 conf = _zenoh_config(endpoint, mode, zenoh_config)
         if client_id is None:
-            client_id = login_user(conf)
+            client_id = login_identity(conf)
     client = RfmClient(session, prefix=prefix, client_id=client_id, timeout_s=timeout_s, owns_session=owns)
     if wait_s > 0:
         try:

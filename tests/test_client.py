@@ -684,3 +684,32 @@ def test_rfm_admin_removes_stale_frames_for_an_operator_only(server_factory, cli
         assert tf.wait_for(lambda t: "left-frame" not in t, 5.0)
     who = procs("admin-who", "admin", *ep, "--client-id", "ops", "access")
     assert who.wait(60) == 0 and "identity ops: role operator, actions admin, read, write" in who.text()
+
+
+def test_the_login_identity_of_a_zenoh_config(tmp_path):
+    """The default client id: the usrpwd user, else the common name of the mutual-TLS client
+    certificate (deploy/tls/make-certs.sh issues CN = identity), else none."""
+    import json
+    import shutil
+    import subprocess
+
+    import zenoh
+
+    from clients.client import login_identity
+
+    conf = zenoh.Config()
+    assert login_identity(conf) is None
+    conf.insert_json5("transport/auth/usrpwd", json.dumps({"user": "vehicle-leo", "password": "pw"}))
+    assert login_identity(conf) == "vehicle-leo"
+    if shutil.which("openssl") is None:
+        pytest.skip("no openssl to issue a certificate")
+    subprocess.run(["bash", str(REPO / "deploy" / "tls" / "make-certs.sh"), str(tmp_path / "tls"), "display"],
+                   check=True, capture_output=True, timeout=60)
+    tls = {"root_ca_certificate": str(tmp_path / "tls" / "ca.pem"),
+           "connect_certificate": str(tmp_path / "tls" / "clients" / "display.pem"),
+           "connect_private_key": str(tmp_path / "tls" / "clients" / "display-key.pem")}
+    conf = zenoh.Config()
+    conf.insert_json5("transport/link/tls", json.dumps(tls))
+    assert login_identity(conf) is None  # a certificate without mutual TLS authenticates nobody
+    conf.insert_json5("transport/link/tls/enable_mtls", "true")
+    assert login_identity(conf) == "display"

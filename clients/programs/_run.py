@@ -75,23 +75,24 @@ def add_connection_args(p: argparse.ArgumentParser, wait_s: float = 20.0, client
     if client_id is not None:
         p.add_argument("--client-id", default=None, metavar="ID",
                        help="the identity this program writes as, the owner of its frames; in a deployment that "
-                            "authenticates, your login (user name or certificate common name). Default: the user "
-                            f"of --zenoh-config's transport/auth/usrpwd, else {client_id}")
+                            "authenticates, your login (user name or certificate common name). Default: the identity "
+                            "--zenoh-config authenticates with (usrpwd user or client certificate's common "
+                            f"name), else {client_id}")
 
 
 def client_id_of(args: argparse.Namespace, fallback: str) -> str | None:
     """The client id a program connects as: ``--client-id``; else None when ``--zenoh-config``
-    authenticates with a user name (the library then takes that name, so identity and login
-    agree); else ``fallback``."""
+    authenticates (a usrpwd user or a mutual-TLS certificate: the library then takes that
+    identity, so identity and login agree); else ``fallback``."""
     if getattr(args, "client_id", None):
         return args.client_id
     if getattr(args, "zenoh_config", None):
         import zenoh
 
-        from clients.client import login_user
+        from clients.client import login_identity
 
         try:
-            if login_user(zenoh.Config.from_file(args.zenoh_config)) is not None:
+            if login_identity(zenoh.Config.from_file(args.zenoh_config)) is not None:
                 return None
         except zenoh.ZError:
             pass  # connect() says what is wrong with the file
