@@ -143,17 +143,25 @@ def test_cli_writes_a_config(tmp_path):
     (["--roles", "NOSERVER", "--auth", "usrpwd"], "no identity has role 'server'"),
     (["--roles", "BADID", "--auth", "usrpwd"], "not one key chunk"),
 ])
-def test_cli_mistakes_are_one_line_and_exit_2(tmp_path, args, says):
+def test_cli_mistakes_are_one_line_and_exit_2(tmp_path, monkeypatch, capsys, args, says):
     files = {"ROLES": str(ROLES)}
     for name, text in [("BADROLE", '[roles]\nrfm-server = "server"\nx = "admin"\n'),
                        ("NOSERVER", '[roles]\nx = "writer"\n'),
                        ("BADID", '[roles]\nrfm-server = "server"\n"a/b" = "writer"\n')]:
         (tmp_path / f"{name}.toml").write_text(text)
         files[name] = str(tmp_path / f"{name}.toml")
-    r = _cli(*[files.get(a, a) for a in args])
-    assert r.returncode == 2 and r.stdout == ""
-    assert len(r.stderr.splitlines()) == 1 and "Traceback" not in r.stderr, r.stderr
-    assert says in r.stderr, r.stderr
+    monkeypatch.chdir(REPO)
+    with pytest.raises(SystemExit) as exc:
+        acl.main([files.get(a, a) for a in args])
+    out, err = capsys.readouterr()
+    assert exc.value.code == 2 and out == ""
+    assert len(err.splitlines()) == 1 and says in err, err
+
+
+def test_cli_mistake_in_a_real_process_has_no_traceback():
+    r = _cli("--roles", "missing.toml", "--auth", "mtls")
+    assert r.returncode == 2 and r.stdout == "" and len(r.stderr.splitlines()) == 1, r.stderr
+    assert r.stderr.startswith("python -m rfm_server.acl: error: --roles missing.toml: No such file")
 
 
 def test_make_certs(tmp_path):
@@ -498,3 +506,187 @@ def _client_as(dep: Deployment, login: str, client_id: str):
     c = connect(zenoh_config=str(path), client_id=client_id, wait_s=20.0)
     dep.clients.append(c)
     return c
+
+
+def _forged_event(dep: Deployment, client, event: str, name: str, frame: dict | None = None) -> bytes:
+    """A frame event as the server would publish it next (its server id, the next seq)."""
+    from rfm_server.protocol import codec
+
+    seq = client.frames()["seq"] + 1
+    ev = {"v": 1, "event": event, "name": name, "seq": seq, "server_id": dep.server_id}
+    if frame is not None:
+        ev["frame"] = frame
+    return codec.encode(ev)
+
+
+def test_reader_cannot_write_and_is_told_why(deployment):
+    """display (reader): define, update, remove, intermediate create, frame-event publication,
+    liveliness tokens on alive/** and server/**, all refused; everyone's mirror unchanged; the
+    library tells the reader why (AccessDeniedError, code 18), before sending or after zenoh
+    dropped the request."""
+    from rfm_server.frames import errors
+    from rfm_server.protocol import codec
+
+    dep = deployment
+    a = dep.auth
+    geo = dep.client("vehicle-geo")
+    victim = f"geo-track-{a}"
+    geo.define(victim, "earth", _sampled(8000.0))
+    reader = dep.client("display")
+    assert reader.role == "reader"
+    listeners = [geo.listener(), reader.listener()]
+    for lst in listeners:
+        synced(lst, geo)
+    before = server_tree(geo)
+    new = {"name": f"reader-f-{a}", "parent": "earth", "motion": {"kind": "fixed", "position": [1.0, 0.0, 0.0]}}
+    create = {"v": 1, "op": "create", "client_id": "display", "parent": "earth", "vehicle": victim, "t": 0.0,
+              "position": [7000.0, 0.0, 0.0]}
+    # through the library: refused before sending, with the reason
+    calls = [("define", lambda: reader.define(new["name"], "earth", new["motion"])),
+             ("redefine", lambda: reader.redefine(victim, {"kind": "fixed"})),
+             ("update", lambda: reader.update(victim, [9.0], [[0.0, 0.0, 0.0]])),
+             ("remove", lambda: reader.remove(victim)),
+             ("intermediate create", lambda: reader.intermediate(create)),
+             ("remove_stale", lambda: reader.remove_stale(victim))]
+    for what, call in calls:
+        with pytest.raises(errors.AccessDeniedError) as exc:
+            call()
+        assert exc.value.code == 18 and "reader" in str(exc.value), exc.value
+        dep.attempt(f"reader library {what}", True)
+    # the library not knowing its role: the request goes out, zenoh drops it, the client says why
+    reader.access = None
+    with pytest.raises(errors.AccessDeniedError) as exc:
+        reader.define(new["name"], "earth", new["motion"])
+    assert "access control" in str(exc.value)
+    dep.attempt("reader define sent (role not known to the library)", True)
+    # raw messages on the wire, from the reader's own login
+    s = dep.session("display")
+    queries = [("rfm/define/display", {"op": "define", "client_id": "display", "frame": new}),
+               ("rfm/define/display", {"op": "remove", "client_id": "display", "name": victim}),
+               ("rfm/define/vehicle-geo", {"op": "remove", "client_id": "vehicle-geo", "name": victim}),
+               ("rfm/define", {"op": "define", "client_id": "display", "frame": new}),
+               ("rfm/intermediate/display", create),
+               ("rfm/admin/display", {"op": "remove_stale", "client_id": "display", "name": victim})]
+    for key, msg in queries:
+        outcome = ask(s, key, {"v": 1, **msg})
+        dep.attempt(f"reader {msg['op']} on {key}: {outcome}", outcome == ("dropped", None))
+    upd = {"v": 1, "name": victim, "seq": 1, "client_id": "display", "samples": {"t": [9.0], "position": [[0.0] * 3]}}
+    s.put(f"rfm/update/display/{victim}", codec.encode(upd))
+    s.put(f"rfm/update/vehicle-geo/{victim}", codec.encode({**upd, "client_id": "vehicle-geo"}))
+    s.put(f"rfm/frames/{victim}", _forged_event(dep, geo, "removed", victim))
+    s.put(f"rfm/frames/{new['name']}", _forged_event(dep, geo, "defined", new["name"], {**new, "owner": "display"}))
+    tokens = [s.liveliness().declare_token(k) for k in
+              ("rfm/alive/display", "rfm/alive/vehicle-moon", f"rfm/server/forged{a}")]
+    barrier(s)
+    # the barrier for the server's update queue: geo's own update after everything above
+    geo.update(victim, [2.0], [[8002.0, 0.0, 0.0]])
+    for lst in listeners:
+        assert lst.wait_for(lambda tree: samples_of(tree, victim) == 3, 10.0)
+    after = server_tree(geo)
+    changed = {k for k in set(before) | set(after) if before.get(k) != after.get(k)}
+    assert changed == {victim}, changed  # geo's own update, nothing else
+    expected = {**before, victim: after[victim]}
+    for what in ("update on own key", "update on geo's key", "forged 'removed' event", "forged 'defined' event"):
+        dep.attempt(f"reader {what}", after == expected)
+    observer = dep.session("monitor")
+    assert visible_tokens(observer, "rfm/alive/display") == []
+    assert visible_tokens(observer, "rfm/alive/vehicle-moon") == []
+    assert visible_tokens(observer, "rfm/server/*") == [f"rfm/server/{dep.server_id}"]
+    for what in ("alive/display", "alive/vehicle-moon", "server/forged"):
+        dep.attempt(f"reader token {what}", True)
+    for t in tokens:
+        t.undeclare()
+    dep.mirrors_unchanged(expected, listeners, geo, "the reader's attempts")
+
+
+@pytest.mark.parametrize("forger", ["vehicle-leo", "ops", STRANGER])
+def test_forged_frame_events_are_applied_by_no_mirror(deployment, forger):
+    """A frame event from any session but the server's (a writer, an operator, an identity not
+    in the policy), made to look like the server's next one: no mirror applies it."""
+    dep = deployment
+    a = dep.auth
+    geo = dep.client("vehicle-geo")
+    victim = f"geo-fixed-{a}-{forger}"
+    geo.define(victim, "earth", {"kind": "fixed", "position": [7000.0, 0.0, 0.0]})
+    listeners = [geo.listener(), dep.client("display").listener()]
+    for lst in listeners:
+        synced(lst, geo)
+    before = server_tree(geo)
+    s = dep.session(forger)
+    fake = {"name": f"fake-{a}-{forger}", "parent": "sun", "motion": {"kind": "fixed"}, "owner": forger}
+    moved = {"name": victim, "parent": "earth", "motion": {"kind": "fixed", "position": [1.0, 2.0, 3.0]},
+             "owner": "vehicle-geo"}
+    for event, name, frame in [("removed", victim, None), ("defined", fake["name"], fake),
+                               ("redefined", victim, moved), ("stale", victim, None)]:
+        s.put(f"rfm/frames/{name}", _forged_event(dep, geo, event, name, frame))
+    # the barrier: a real event after the forged ones, seen by every mirror
+    mark = f"barrier-{a}-{forger}"
+    geo.define(mark, "earth", {"kind": "fixed"})
+    for lst in listeners:
+        assert lst.wait_for(lambda tree: mark in tree, 10.0)
+    geo.remove(mark)
+    for lst in listeners:
+        assert lst.wait_for(lambda tree: mark not in tree, 10.0)
+        synced(lst, geo)
+    for _ in range(4):
+        dep.attempt(f"forged event from {forger}", server_tree(geo) == before)
+    dep.mirrors_unchanged(before, listeners, geo, f"events forged by {forger}")
+
+
+def test_stale_frames_removed_by_an_operator_not_by_a_writer(deployment):
+    """vehicle-moon's session ends: its frames go stale. Nobody else can hold its liveliness
+    token to make them fresh; a writer's remove_stale is refused (by the library, by zenoh on
+    P/admin/<id>, by the server on the define key, code 18); the operator's is allowed."""
+    from rfm_server.frames import errors
+
+    dep = deployment
+    a = dep.auth
+    moon = dep.client("vehicle-moon")
+    base = f"moon-base-{a}"
+    moon.define(base, "moon", {"kind": "fixed", "position": [1737.0, 0.0, 0.0]})
+    moon.define(f"{base}-mast", base, {"kind": "fixed", "position": [0.0, 0.0, 0.01]})
+    ops = dep.client("ops")
+    leo = dep.client("vehicle-leo")
+    listeners = [ops.listener(), dep.client("display").listener()]
+    for lst in listeners:
+        synced(lst, ops)
+    dep.clients.remove(moon)
+    moon.close()  # its token goes: the server marks its frames stale
+    for lst in listeners:
+        assert lst.wait_for(lambda tree: base in tree and tree.frame(base).stale, 10.0)
+        synced(lst, ops)
+    before = server_tree(ops)
+    assert json.loads(before[base])["stale"] is True
+    # someone else holding the dead writer's token
+    held = []
+    for who in ("display", "vehicle-leo"):
+        s = dep.session(who)
+        held.append(s.liveliness().declare_token("rfm/alive/vehicle-moon"))
+        barrier(s)
+    assert visible_tokens(dep.session("monitor"), "rfm/alive/vehicle-moon") == []
+    for who in ("display", "vehicle-leo"):
+        dep.attempt(f"{who} holds vehicle-moon's token", server_tree(ops) == before)
+    for t in held:
+        t.undeclare()
+    # a writer's remove_stale
+    with pytest.raises(errors.AccessDeniedError):
+        leo.remove_stale(base)
+    dep.attempt("writer remove_stale through the library", True)
+    s = leo.session
+    msg = {"v": 1, "op": "remove_stale", "client_id": "vehicle-leo", "name": base, "session": leo.session_id}
+    for key, expect in [("rfm/admin/vehicle-leo", "dropped"), ("rfm/admin/ops", "dropped"),
+                        ("rfm/define/vehicle-leo", "error")]:
+        outcome = ask(s, key, msg if key != "rfm/admin/ops" else {**msg, "client_id": "ops"})
+        ok = outcome[0] == expect and (expect == "dropped" or outcome[1]["code"] == 18)
+        if expect == "error":
+            assert "rfm/admin/vehicle-leo" in outcome[1]["message"], outcome
+        dep.attempt(f"writer remove_stale on {key}: {outcome}", ok)
+    for lst in listeners:
+        synced(lst, ops)
+    dep.mirrors_unchanged(before, listeners, ops, "writers' remove_stale")
+    # the operator's
+    reply = ops.remove_stale(base)
+    assert set(reply.get("removed", [base, f"{base}-mast"])) == {base, f"{base}-mast"}, reply
+    for lst in listeners:
+        assert lst.wait_for(lambda tree: base not in tree and f"{base}-mast" not in tree, 10.0)
+    assert base not in ops.list_frames() and f"{base}-mast" not in ops.list_frames()
