@@ -57,7 +57,7 @@ def publish(endpoint: str, name: str, seconds: float, raw: bool, close_at_once: 
         sent, worst, err = 0, 0.0, None
         pub = None
         if raw:
-            pub = rfm.session.declare_publisher(f"{rfm.prefix}/update/{name}",
+            pub = rfm.session.declare_publisher(f"{rfm.prefix}/update/{rfm.client_id}/{name}",
                                                 congestion_control=zenoh.CongestionControl.BLOCK,
                                                 reliability=zenoh.Reliability.RELIABLE)
         t_end = time.monotonic() + seconds
@@ -68,7 +68,7 @@ def publish(endpoint: str, name: str, seconds: float, raw: bool, close_at_once: 
                     break
                 t0 = time.perf_counter()
                 if raw:
-                    msg = {"v": 1, "name": name, "client_id": rfm.client_id, "seq": sent + 1,
+                    msg = {"v": 1, "name": name, "client_id": rfm.client_id, "session": rfm.session_id, "seq": sent + 1,
                            "samples": {"t": np.array([float(sent + 1)]), "position": pos}}
                     pub.put(codec.encode(msg))
                 else:

@@ -91,10 +91,11 @@ def test_a_full_update_queue_refuses_and_tells_the_sender():
     try:
         with connect(_endpoint(srv), client_id="flow-raw", wait_s=5.0) as rfm:
             rfm.define("raw", "ssb", SAMPLED)
-            pub = rfm.session.declare_publisher("rfm/update/raw", congestion_control=zenoh.CongestionControl.BLOCK)
+            pub = rfm.session.declare_publisher(f"rfm/update/{rfm.client_id}/raw",
+                                                congestion_control=zenoh.CongestionControl.BLOCK)
             with srv.state.lock:  # the worker waits: the queue fills at once
                 for k in range(1, 101):
-                    msg = {"v": 1, "name": "raw", "client_id": rfm.client_id, "seq": k,
+                    msg = {"v": 1, "name": "raw", "client_id": rfm.client_id, "session": rfm.session_id, "seq": k,
                            "samples": {"t": np.array([float(k)]), "position": np.zeros((1, 3))}}
                     pub.put(codec.encode(msg))
                 # the worker holds at most one batch (<= 8) and waits for the lock; 8 more queue up
@@ -161,7 +162,7 @@ def test_a_server_that_never_acknowledges_turns_the_window_off(service, monkeypa
 _A3 = {"dtype": "<f8", "shape": [1, 3], "data": bytes(24)}
 _T1 = {"dtype": "<f8", "shape": [1], "data": bytes(8)}
 _TEMPLATES = {
-    "frame_update": {"v": 1, "name": "probe/cam", "client_id": "c-1", "seq": 3,
+    "frame_update": {"v": 1, "name": "probe/cam", "client_id": "c-1", "seq": 3, "session": "0f" * 16,
                      "samples": {"t": _T1, "position": _A3, "velocity": _A3, "orientation": None}},
     "frame_definition": {"v": 1, "event": "updated", "name": "probe", "seq": 7, "server_id": "s1",
                          "topology_version": 2, "stale": False, "samples": {"t": _T1, "position": _A3}},
@@ -172,7 +173,8 @@ _VALUES = [None, 1, 1.0, True, 0, -1, 2.5, float("nan"), float("inf"), "x", "a b
            {"dtype": "<f8", "shape": [1], "data": b"\x00" * 7 + b"\x7f" + b""},
            {"dtype": "<f8", "shape": [1], "data": bytes.fromhex("000000000000f87f")},  # NaN
            {"dtype": "<f8", "shape": [1.0], "data": bytes(8)}, {"dtype": "<f8", "shape": [True], "data": bytes(8)},
-           {"event": "updated"}, "updated", "snapshot", "bogus", {"kind": "fixed", "position": [0.0, 0.0, 0.0]}]
+           {"event": "updated"}, "updated", "snapshot", "bogus", {"kind": "fixed", "position": [0.0, 0.0, 0.0]},
+           "0f" * 16, "0F" * 16, "0f" * 15, "0f" * 16 + "\n", 0x0f]  # sessions: valid, upper case, short, newline
 
 
 def _outcome(schema_set, name, raw):
@@ -198,7 +200,7 @@ def test_fast_sample_decoders_agree_with_the_general_path():
         msg = copy.deepcopy(_TEMPLATES[name])
         for _ in range(rng.randint(0, 3)):
             holder = msg["samples"] if rng.random() < 0.4 and isinstance(msg.get("samples"), dict) else msg
-            key = rng.choice(sorted(holder) + ["extra", "seq", "motion", "angular_velocity", "frame"])
+            key = rng.choice(sorted(holder) + ["extra", "seq", "session", "motion", "angular_velocity", "frame"])
             if rng.random() < 0.25:
                 holder.pop(key, None)
             else:
