@@ -574,7 +574,8 @@ class RfmClient(FrameLookup):
                 left = target - self._handled()
                 raise errors.RequestTimeoutError(
                     f"{left} of the {target} updates published are not acknowledged by the server after {t:g} s "
-                    f"(applied {self._prior[0] + self._acked[0]}, refused {self._prior[1] + self._acked[1]})")
+                    f"(applied {self._prior[0] + self._acked[0]}, refused {self._prior[1] + self._acked[1]})"
+                    f"{self._silence_hint()}")
         return self.flow()
 
     def _admit(self) -> None:
@@ -603,7 +604,16 @@ class RfmClient(FrameLookup):
                 return
             raise errors.RequestTimeoutError(
                 f"{self._sent - self._handled()} updates published are not acknowledged by the server after "
-                f"{self.timeout_s:g} s; this update was not sent (server gone or overloaded)")
+                f"{self.timeout_s:g} s; this update was not sent (server gone or overloaded){self._silence_hint()}")
+
+    def _silence_hint(self) -> str:
+        """What to add to a missing acknowledgement's message when none ever came (caller holds
+        ``_flow``): zenoh's access control drops updates and acknowledgements of a client id that
+        is not the login without a word."""
+        if self._acks_seen:
+            return ""
+        return (f"; no acknowledgement ever came on {self.prefix}/ack/{self.client_id}: where the deployment "
+                f"authenticates, zenoh drops the updates of a client id that is not your login")
 
     def _server_acks(self) -> bool | None:
         """Whether the server acknowledges updates (its status lists the ``update_queue`` limit);

@@ -623,6 +623,10 @@ def test_the_login_is_the_client_id_and_a_silent_refusal_is_an_access_error(serv
         assert c.role == "writer"  # vehicle-geo may write, but this login is vehicle-leo
         with pytest.raises(errors.AccessDeniedError, match="no reply to rfm/define/vehicle-geo.*not your login"):
             c.define("geo-frame", "earth", FixedMotion())
+        c.update("leo-frame", [1.0], [[0.0, 0.0, 0.0]])  # dropped by zenoh, and so would its acknowledgement be
+        with pytest.raises(errors.RequestTimeoutError, match="no acknowledgement ever came.*not your login"):
+            c.flush(timeout_s=0.5)
+        c.window = None  # nothing to flush at close
     with connect(zenoh_config=client_conf("display", "pw-d"), wait_s=10) as c:
         assert c.client_id == "display" and c.role == "reader"
         with pytest.raises(errors.AccessDeniedError, match="'display' has role 'reader'"):
