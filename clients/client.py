@@ -33,9 +33,10 @@ Keys (``P`` is the prefix, default ``rfm``; ``<id>`` is :attr:`RfmClient.client_
 Every write key names the client id: where the deployment authenticates (zenoh user/password
 or mutual TLS) its access control lets a login send only on keys that name it, so the client id
 must be the login: the default of :func:`connect` is the configuration's usrpwd user or the
-common name of its mutual-TLS client certificate (:func:`login_identity`). Every write also carries ``session``, a
-random id made once per client: the server binds a live client id to the first session that
-writes for it and refuses another (the embedded default, where nobody authenticates).
+common name of its mutual-TLS client certificate (:func:`login_identity`). Every write also
+carries ``session``, a random id made once per client: the server binds a live client id to the
+first session that writes for it and refuses another (the embedded default, where nobody
+authenticates).
 
 At connect the client asks ``P/access`` which role its identity has. A write that role does not
 allow raises :class:`~rfm_server.frames.errors.AccessDeniedError` at once, without sending; a
@@ -45,8 +46,8 @@ access control drops a refused message without a word).
 A client holds a liveliness token ``P/alive/<client_id>``: when it dies, the server marks
 the frames it owns stale. When the server restarts (a new ``P/server/<id>`` token), the
 client re-announces the frames it owns (op ``upsert``, with the samples it has published;
-its role asked again before the first of them), and listeners resynchronise their mirror; until then listeners keep
-answering from the mirror.
+its role asked again before the first of them), and listeners resynchronise their mirror;
+until then listeners keep answering from the mirror.
 """
 
 from __future__ import annotations
@@ -204,8 +205,8 @@ def connect(
     ``session``: use an existing session (the client does not close it).
     ``client_id``: the identity the client writes as; default the identity the configuration
     authenticates with (:func:`login_identity`: its usrpwd user, or its mutual-TLS certificate's
-    common name), so identity and login agree, else ``<host>-<pid>-<random>``. Once the server answers, the client asks ``P/access`` for the
-    identity's role (:attr:`RfmClient.access`).
+    common name), so identity and login agree, else ``<host>-<pid>-<random>``. Once the server
+    answers, the client asks ``P/access`` for the identity's role (:attr:`RfmClient.access`).
 
     Raises
     ------

@@ -6,8 +6,9 @@
 ``remove-stale`` goes to ``P/admin/<client id>`` (:meth:`clients.client.RfmClient.remove_stale`):
 with an access policy only an operator may send it; a frame that is not stale is refused. The
 client id is ``--client-id``, else the identity ``--zenoh-config`` authenticates with (usrpwd
-user or client certificate's common name), else ``admin-<pid>``. Exit codes are those of :mod:`clients.programs._run` (an access refusal is
-one line and exit 2).
+user or client certificate's common name), else ``admin-<pid>``. Exit codes are those of
+:mod:`clients.programs._run` (an access refusal is one line and exit 2; a name refused, e.g.
+not stale, is one line each and exit 2 at the end).
 """
 
 from __future__ import annotations
