@@ -53,6 +53,9 @@ def test_shipped_config_is_what_the_generator_makes(name, monkeypatch):
     assert out == f"deploy/zenoh/{name}"
     assert text == path.read_text(), f"{name} differs from its generator's output: regenerate it with\n" \
                                      f"  python -m rfm_server.acl {shlex.join(argv)}"
+    import zenoh
+
+    zenoh.Config.from_file(str(path))  # a mistyped key raises
 
 
 def test_example_roles():
