@@ -6,7 +6,8 @@ by :mod:`rfm_server.acl`; the first tests regenerate each one and compare, so th
 The others start ``python -m rfm_server --zenoh-config <generated> --access roles.toml`` on a
 free loopback port (for user/password and for mutual TLS alike) and try, as each identity, what
 the contract forbids: every attempt is counted (made, refused, mirrors unchanged) and the counts
-are printed (``-s``) for docs/security.md.
+are printed (``-s``) for docs/security.md. The embedded default (no authentication) is checked
+for what it promises: a second session cannot write as a live client id.
 
 Waiting for a refusal is a query with a deadline (zenoh drops a denied query at once: the get
 returns no reply), never a sleep; a put or a token that zenoh drops is followed by an allowed
@@ -229,8 +230,9 @@ def _print_figures():
         print("\nsecurity figures (tests/test_security.py):")
         print(f"{'configuration':<28} {'attempts':>8} {'refused':>8} {'mirror checks':>14} {'unchanged':>10}")
         for auth, f in sorted(FIGURES.items()):
-            print(f"{'server-' + auth + '-acl.json5':<28} {f['attempts']:>8} {f['refused']:>8} "
-                  f"{f['mirror_checks']:>14} {f['mirrors_unchanged']:>10}")
+            label = "embedded default" if auth == "default" else f"server-{auth}-acl.json5"
+            print(f"{label:<28} {f['attempts']:>8} {f['refused']:>8} {f['mirror_checks']:>14} "
+                  f"{f['mirrors_unchanged']:>10}")
 
 
 @pytest.fixture(scope="module")
@@ -693,3 +695,102 @@ def test_stale_frames_removed_by_an_operator_not_by_a_writer(deployment):
     for lst in listeners:
         assert lst.wait_for(lambda tree: base not in tree and f"{base}-mast" not in tree, 10.0)
     assert base not in ops.list_frames() and f"{base}-mast" not in ops.list_frames()
+
+
+_WRITER_SCRIPT = """
+import sys
+from clients import connect
+with connect(zenoh_config=sys.argv[1], client_id=sys.argv[2], wait_s=20.0) as c:
+    c.define(sys.argv[3], "moon", {"kind": "fixed", "position": [1737.0, 0.0, 0.0]})
+    print("defined", flush=True)
+    sys.stdin.read()
+"""
+
+
+@pytest.mark.slow
+def test_sigkilled_writer_frames_stay_stale_until_an_operator_removes_them(deployment):
+    """A writer process SIGKILLed (no goodbye): its frames go stale, no other identity can hold
+    its token to make them fresh again, and only the operator removes them."""
+    from clients.processes import Child
+
+    dep = deployment
+    a = dep.auth
+    name = f"moon-lander-{a}"
+    path = dep.tmp / f"client-{a}-vehicle-moon.json5"
+    path.write_text(json.dumps(dep.zenoh_config("vehicle-moon")))
+    ops = dep.client("ops")
+    lst = ops.listener()
+    writer = Child(f"writer-{a}", [sys.executable, "-c", _WRITER_SCRIPT, str(path), "vehicle-moon", name],
+                   dep.tmp / f"writer-{a}.log", stdin=True)
+    try:
+        writer.wait_line("defined", 30.0)
+        assert lst.wait_for(lambda tree: name in tree and not tree.frame(name).stale, 10.0)
+    finally:
+        writer.kill()  # SIGKILL: the process says no goodbye, its session's token goes with it
+    assert lst.wait_for(lambda tree: name in tree and tree.frame(name).stale, 15.0)
+    synced(lst, ops)
+    before = server_tree(ops)
+    for who in ("display", "vehicle-leo", "vehicle-geo"):
+        s = dep.session(who)
+        token = s.liveliness().declare_token("rfm/alive/vehicle-moon")
+        barrier(s)
+        synced(lst, ops)
+        dep.attempt(f"{who} holds the SIGKILLed writer's token", server_tree(ops) == before and lst.is_stale(name))
+        token.undeclare()
+    dep.mirrors_unchanged(before, [lst], ops, "tokens of a SIGKILLed writer")
+    leo = dep.client("vehicle-leo")
+    outcome = ask(leo.session, "rfm/admin/vehicle-leo", {"v": 1, "op": "remove_stale", "client_id": "vehicle-leo",
+                                                           "name": name, "session": leo.session_id})
+    dep.attempt(f"writer remove_stale of a SIGKILLed writer's frame: {outcome}", outcome == ("dropped", None))
+    assert name in ops.list_frames()
+    ops.remove_stale(name)
+    assert lst.wait_for(lambda tree: name not in tree, 10.0)
+
+
+def test_embedded_default_refuses_a_second_session_on_a_live_client_id(server_factory):
+    """No authentication: a second session writing as a live client id (another session id, or
+    none) is refused with AccessDeniedError, field ``session``; the frames and the mirrors
+    unchanged. (The default trusts everyone on the machine otherwise: see docs/security.md.)"""
+    import zenoh
+
+    from clients import connect
+    from rfm_server.protocol import codec
+    from tests.conftest import zenoh_client_config
+
+    figures = _figures("default")
+    srv = server_factory()
+    owner = connect(srv.endpoint, client_id="vehicle-x")
+    other = zenoh.open(zenoh_client_config(srv.port))
+    try:
+        owner.define("x-sat", "earth", _sampled(7000.0))
+        lst = owner.listener()
+        synced(lst, owner)
+        before = server_tree(owner)
+        motion = {"kind": "fixed", "position": [1.0, 2.0, 3.0]}
+        intruder = "0123456789abcdef0123456789abcdef"
+        for extra in ({"session": intruder}, {}):
+            for msg in ({"op": "redefine", "name": "x-sat", "motion": motion}, {"op": "remove", "name": "x-sat"}):
+                outcome = ask(other, "rfm/define/vehicle-x", {"v": 1, "client_id": "vehicle-x", **msg, **extra})
+                refused = outcome[0] == "error" and outcome[1]["code"] == 18 and outcome[1].get("field") == "session"
+                figures["attempts"] += 1
+                figures["refused"] += refused
+                assert refused, outcome
+            other.put("rfm/update/vehicle-x/x-sat", codec.encode(
+                {"v": 1, "name": "x-sat", "client_id": "vehicle-x", "seq": 1, **extra,
+                 "samples": {"t": [5.0], "position": [[0.0, 0.0, 0.0]]}}))
+        owner.update("x-sat", [2.0], [[7002.0, 0.0, 0.0]])  # the barrier: after the intruder's updates
+        assert lst.wait_for(lambda tree: samples_of(tree, "x-sat") == 3, 10.0)
+        after = server_tree(owner)
+        expected = {**before, "x-sat": after["x-sat"]}
+        assert json.loads(after["x-sat"])["motion"]["t"] == [0.0, 1.0, 2.0]
+        for _ in range(2):
+            figures["attempts"] += 1
+            figures["refused"] += after == expected
+        assert owner.wait_refusals(2, 10.0) and all(e.code == 18 for e in owner.refusals), owner.refusals
+        synced(lst, owner)
+        figures["mirror_checks"] += 1
+        figures["mirrors_unchanged"] += mirror_tree(lst) == after and lst.divergences == 0
+        assert mirror_tree(lst) == after and lst.divergences == 0
+    finally:
+        other.close()
+        owner.close()
