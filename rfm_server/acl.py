@@ -47,6 +47,7 @@ __all__ = [
     "AUTH_KINDS",
     "DEFAULT_CREDENTIALS",
     "DEFAULT_TLS",
+    "DEFAULT_LISTEN",
     "access_control",
     "server_config",
     "render",
