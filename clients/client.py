@@ -226,6 +226,7 @@ def connect(
     wait_s = max(wait_s, 0.0)
     deadline = time.monotonic() + wait_s
     owns = session is None
+    login = None
     if session is None:
         try:
             conf = _zenoh_config(endpoint, mode, zenoh_config)
@@ -247,8 +248,9 @@ def connect(
                 if stop.wait(SESSION_RETRY_S):
                     raise Interrupted(f"interrupted while waiting for a zenoh router at {where}") from None
                 conf = _zenoh_config(endpoint, mode, zenoh_config)
+        login = login_identity(conf)
         if client_id is None:
-            client_id = login_identity(conf)
+            client_id = login
     client = RfmClient(session, prefix=prefix, client_id=client_id, timeout_s=timeout_s, owns_session=owns)
     if wait_s > 0:
         try:
@@ -257,7 +259,15 @@ def connect(
                 if not client._server_seen.is_set():
                     announce(f"waiting up to {max(deadline - time.monotonic(), 0.0):.0f} s for an RFM server "
                              f"(prefix {prefix!r}) at {where} (Ctrl-C to stop)")
-            client.wait_for_server(max(deadline - time.monotonic(), 0.5), stop=stop)
+            try:
+                client.wait_for_server(max(deadline - time.monotonic(), 0.5), stop=stop)
+            except errors.ServerUnavailableError as exc:
+                if login is None:
+                    raise
+                # zenoh's access control shows nothing, not even the server, to a login it does not name
+                raise errors.ServerUnavailableError(
+                    f"{exc.message} (you log in as {login!r}: where the deployment has access control, an identity "
+                    "its policy does not name sees no server)", exc.field) from None
             client.fetch_access()
         except BaseException:
             client.close()

@@ -601,7 +601,7 @@ def test_the_login_is_the_client_id_and_a_silent_refusal_is_an_access_error(serv
     policy = _write_policy(tmp_path / "roles.toml", {"rfm-server": "server", "vehicle-leo": "writer",
                                                      "vehicle-geo": "writer", "display": "reader"})
     creds = tmp_path / "credentials.txt"
-    creds.write_text("rfm-server:pw-s\nvehicle-leo:pw-l\nvehicle-geo:pw-g\ndisplay:pw-d\n")
+    creds.write_text("rfm-server:pw-s\nvehicle-leo:pw-l\nvehicle-geo:pw-g\ndisplay:pw-d\nstranger:pw-x\n")
     port = free_port()
     conf = acl.server_config(Policy.load(policy), "usrpwd", listen=f"tcp/127.0.0.1:{port}", credentials=str(creds))
     server_conf = tmp_path / "server.json5"
@@ -632,6 +632,9 @@ def test_the_login_is_the_client_id_and_a_silent_refusal_is_an_access_error(serv
         with pytest.raises(errors.AccessDeniedError, match="'display' has role 'reader'"):
             c.define("display-frame", "earth", FixedMotion())
         assert "leo-frame" in c.list_frames() and "geo-frame" not in c.list_frames()
+    # a login the policy does not name is shown nothing by zenoh, the server included
+    with pytest.raises(errors.ServerUnavailableError, match="you log in as 'stranger'.*policy does not name"):
+        connect(zenoh_config=client_conf("stranger", "pw-x"), wait_s=0.5)
 
 
 def test_every_write_names_its_client_and_carries_its_session(shared_server, client_factory, session_factory):
