@@ -428,9 +428,20 @@ SESSION_PATTERN = r"^[0-9a-f]{32}(?![\s\S])"
 _SESSION_RE = re.compile(SESSION_PATTERN)
 
 
+_SESSIONS_SEEN: set[str] = set()  # sessions that passed (each client sends its own, again and again)
+
+
 def is_session(x: Any) -> bool:
     """True if ``x`` is a session id (32 lowercase hex characters, as ``uuid.uuid4().hex``)."""
-    return type(x) is str and len(x) == 32 and _SESSION_RE.match(x) is not None
+    if type(x) is not str:
+        return False
+    if x in _SESSIONS_SEEN:
+        return True
+    if len(x) != 32 or _SESSION_RE.match(x) is None:
+        return False
+    if len(_SESSIONS_SEEN) < 4096:  # bounded: arbitrary input cannot grow it without limit
+        _SESSIONS_SEEN.add(x)
+    return True
 
 
 def is_client_id(x: Any) -> bool:

@@ -1263,7 +1263,7 @@ class FrameService:
         msg: dict[str, Any] | None = None
         try:
             base = self._update_base
-            if key.startswith(base) and "/" not in key[len(base):]:  # P/update/<name>: refused whatever it holds
+            if key.startswith(base) and key.find("/", len(base)) < 0:  # P/update/<name>: refused whatever it holds
                 cid = codec.peek_client_id(payload, self.limits)
                 raise errors.AccessDeniedError(
                     f"{key} takes no updates: updates go on the key that names their client; publish on "
@@ -1291,20 +1291,21 @@ class FrameService:
     def _apply_update(self, key: str, msg: dict[str, Any]) -> Result:
         name, cid = msg["name"], msg["client_id"]
         base = self._update_base
-        rest = key[len(base):] if key.startswith(base) else ""
-        owner, sep, in_key = rest.partition("/")
-        if rest == name or not sep:
-            raise errors.AccessDeniedError(
-                f"{key} takes no updates: updates go on the key that names their client; publish on "
-                f"{base}{cid}/{name}", "key")
-        if owner != cid:
-            raise errors.AccessDeniedError(
-                f"{key} is the key of client {owner!r}, but the update names client_id {cid!r}: a client "
-                f"publishes only on its own keys ({base}{cid}/{name} for {cid!r})", "client_id")
-        if in_key != name:
+        if key != f"{base}{cid}/{name}":  # not the client's own key for this frame: say why
+            rest = key[len(base):] if key.startswith(base) else ""
+            owner, sep, _ = rest.partition("/")
+            if rest == name or not sep:
+                raise errors.AccessDeniedError(
+                    f"{key} takes no updates: updates go on the key that names their client; publish on "
+                    f"{base}{cid}/{name}", "key")
+            if owner != cid:
+                raise errors.AccessDeniedError(
+                    f"{key} is the key of client {owner!r}, but the update names client_id {cid!r}: a client "
+                    f"publishes only on its own keys ({base}{cid}/{name} for {cid!r})", "client_id")
             raise errors.InvalidMessageError(
                 f"update for frame {name!r} published on {key!r}; expected {base}{cid}/{name}", "name")
-        self._check_role(owner, "write", key)
+        if self.policy is not None:
+            self._check_role(cid, "write", key)
         with self.lock:
             bound = self._check_session(cid, msg.get("session"))
             self._owned(name, cid, "update")
