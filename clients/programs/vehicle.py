@@ -660,8 +660,8 @@ class AircraftVehicle:
 
 
 def _connect(args: argparse.Namespace, stop: threading.Event, note: Any) -> Any:
-    """The vehicle's connection, client id ``--client-id`` (default the zenoh configuration's
-    user, else ``vehicle-<name>``): a second vehicle with the same client id while the first
+    """The vehicle's connection, client id ``--client-id`` (default the identity the zenoh
+    configuration authenticates with, else ``vehicle-<name>``): a second vehicle with the same client id while the first
     runs is refused here (the library refuses a live client id), before it touches anything,
     and the message says so in the vehicle's terms."""
     from clients.client import connect
