@@ -150,7 +150,7 @@ def run_monitor(endpoint: str, relay_port: int, samples: int, breakdown: bool) -
             # owner's update itself does, routed by the server's zenoh (zenoh alone on the RFM route)
             extra = [rfm.session.declare_subscriber(f"{rfm.prefix}/frames/{NAME}",
                                                     lambda s: event_at.append(time.monotonic())),
-                     rfm.session.declare_subscriber(f"{rfm.prefix}/update/{NAME}",
+                     rfm.session.declare_subscriber(f"{rfm.prefix}/update/*/{NAME}",
                                                     lambda s: raw_at.append(time.monotonic()))]
         try:
             if not lst.wait_for(lambda tree: NAME in tree, 20.0):
