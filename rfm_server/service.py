@@ -296,6 +296,9 @@ class RfmService:
         """The access policy of ``path``; a refusal's message names the file."""
         try:
             policy = Policy.load(path)
+        except UnicodeDecodeError as exc:
+            raise errors.InvalidDefinitionError(f"{path}: not a UTF-8 text file ({exc.reason} at byte {exc.start}); "
+                                                "an access policy is TOML", "roles") from None
         except errors.FrameError as exc:
             if path in exc.message:
                 raise

@@ -304,7 +304,7 @@ def test_zenoh_config_file_custom_prefix_and_empty_tree(server_factory, session_
 
 
 @pytest.mark.parametrize("what", ["frames", "snapshot", "access-not-toml", "access-role", "access-identity",
-                                  "access-missing"])
+                                  "access-missing", "access-binary", "access-no-server"])
 def test_bad_startup_files_exit_2_with_a_log_line(tmp_path, what):
     bad = tmp_path / "bad"
     if what == "frames":
@@ -316,7 +316,10 @@ def test_bad_startup_files_exit_2_with_a_log_line(tmp_path, what):
     else:
         bad.write_text({"access-not-toml": "[roles\n", "access-role": '[roles]\nrfm-server = "server"\nx = "king"\n',
                         "access-identity": '[roles]\nrfm-server = "server"\n"a b" = "reader"\n',
-                        "access-missing": ""}[what])
+                        "access-no-server": '[roles]\nveh = "writer"\n',
+                        "access-missing": "", "access-binary": ""}[what])
+        if what == "access-binary":
+            bad.write_bytes(b"\xff\xfe[roles]")
         if what == "access-missing":
             bad.unlink()
         args = ["--access", str(bad)]
