@@ -131,8 +131,8 @@ def run_monitor(endpoint: str, relay_port: int, samples: int, breakdown: bool) -
     class Timed(TreeListener):
         """The mirror, noting when each sample of the probe frame is applied (instrumentation only)."""
 
-        def _apply(self, ev):
-            super()._apply(ev)
+        def _apply(self, ev, *rest):  # rest: what the mirror passes beside the event (its fingerprint)
+            super()._apply(ev, *rest)
             if ev.get("name") == NAME and "samples" in ev:
                 now = time.monotonic()
                 for t in np.atleast_1d(ev["samples"]["t"]).tolist():
