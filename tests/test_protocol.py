@@ -13,7 +13,7 @@ from rfm_server.frames import errors
 from rfm_server.frames.motion import FixedMotion
 from rfm_server.frames.tree import FrameTree
 from rfm_server.protocol import codec
-from rfm_server.protocol.handlers import SCOPED_KINDS, FrameService, MemoryStore, Result, tree_from_snapshot
+from rfm_server.protocol.handlers import SCOPED_KINDS, UNENFORCED_ACTIONS, FrameService, MemoryStore, Result, tree_from_snapshot
 
 from tests.conftest import REPO, child_env
 
@@ -752,12 +752,16 @@ def test_a_policy_allows_each_role_its_actions_only():
 def test_access_replies():
     r = call(make(), "access", {"v": 1, "identity": "anyone"})
     assert r.reply == {"v": 1, "enforced": False, "identity": "anyone", "role": None,
-                       "actions": ["admin", "read", "write"]}
+                       "actions": list(UNENFORCED_ACTIONS)}
+    assert {"read", "write", "admin"} <= set(UNENFORCED_ACTIONS) and "serve" not in UNENFORCED_ACTIONS
     codec.schemas().check("access_reply", r.reply)
     svc = make(policy=_policy(veh="writer", display="reader", ops="operator"))
-    want = {"veh": ("writer", ["read", "write"]), "display": ("reader", ["read"]),
-            "ops": ("operator", ["admin", "read", "write"]), "rfm-server": ("server", ["admin", "read", "serve", "write"]),
-            "stranger": (None, [])}
+    from rfm_server.access import ROLE_ACTIONS
+
+    want = {"veh": ("writer", sorted(ROLE_ACTIONS["writer"])), "display": ("reader", ["read"]),
+            "ops": ("operator", sorted(ROLE_ACTIONS["operator"])),
+            "rfm-server": ("server", sorted(ROLE_ACTIONS["server"])), "stranger": (None, [])}
+    assert "admin" in want["ops"][1] and "write" in want["veh"][1] and "admin" not in want["veh"][1]
     for identity, (role, actions) in want.items():
         r = call(svc, "access", {"v": 1, "identity": identity})
         assert r.reply == {"v": 1, "enforced": True, "identity": identity, "role": role, "actions": actions}

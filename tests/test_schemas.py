@@ -135,3 +135,13 @@ def test_standalone_client_needs_only_zenoh_msgpack_and_schemas(shared_server):
     assert res["enforced"] is False and res["sync_seq"] >= 2
     assert res["path"] == ["lander", "moon"]
     np.testing.assert_allclose(res["states"], [[1737.4, 0, 0, 0, 0, 0], [1738.4, 0, 0, 0, 0.001, 0]])
+
+
+def test_the_access_reply_names_every_role_and_action():
+    """schemas/access_reply.json's enums hold rfm_server.access's roles and actions."""
+    from rfm_server import access
+
+    props = SCHEMAS.by_name["access_reply"]["properties"]
+    assert set(access.ROLES) <= set(props["role"]["anyOf"][0]["enum"])
+    actions = set().union(*access.ROLE_ACTIONS.values())
+    assert actions <= set(props["actions"]["items"]["enum"]) and props["actions"]["maxItems"] >= len(actions)

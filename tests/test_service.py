@@ -23,6 +23,7 @@ import zenoh
 
 from rfm_server.frames import errors
 from rfm_server.protocol import codec
+from rfm_server.protocol.handlers import UNENFORCED_ACTIONS
 from rfm_server.service import load_frames_file
 from clients.processes import ServerProcess, start_server
 from tests.conftest import REPO, child_env, free_port
@@ -467,7 +468,8 @@ def test_access_and_sync_over_the_wire(s):
 
     ok, r = query(s, "rfm/access", {"v": 1, "identity": "anyone"})
     assert ok and r == {"v": 1, "enforced": False, "identity": "anyone", "role": None,
-                        "actions": ["admin", "read", "write"]}
+                        "actions": list(UNENFORCED_ACTIONS)}
+    assert {"read", "write", "admin"} <= set(r["actions"]) and "serve" not in r["actions"]
     codec.schemas().check("access_reply", r)
     raw = Collector()
     sub = s.declare_subscriber("rfm/frames/sync_probe", lambda smp: raw.append(smp.payload.to_bytes()))

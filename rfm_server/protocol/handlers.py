@@ -72,6 +72,7 @@ __all__ = [
     "UNSCOPED_KINDS",
     "EVENT_KINDS",
     "SYNC_RING",
+    "UNENFORCED_ACTIONS",
     "SERVICE_VERSION",
     "STALE_POLICIES",
     "tree_from_snapshot",
@@ -96,7 +97,8 @@ REQUEST_SCHEMAS = {**{k: f"{k}_request" for k in REQUEST_KINDS}, "admin": "defin
 EVENT_KINDS = frozenset({"define", "intermediate", "admin"})
 #: events whose fingerprint the server keeps for ``P/sync`` (the newest ones)
 SYNC_RING = 4096
-_ANYONE_ACTIONS = sorted(ROLE_ACTIONS["operator"])  # what everyone may do without a policy
+#: what everyone may do on a server without an access policy: every action but the server's own
+UNENFORCED_ACTIONS = tuple(sorted(frozenset().union(*ROLE_ACTIONS.values()) - {"serve"}))
 STALE_POLICIES = ("answer", "refuse")
 
 
@@ -518,11 +520,11 @@ class FrameService:
 
     def access(self, msg: dict[str, Any]) -> Result:
         """``access_request``: the role and actions of ``identity`` under the access policy
-        (without one, ``enforced`` false and every action but ``serve``)."""
+        (without one, ``enforced`` false and :data:`UNENFORCED_ACTIONS`)."""
         identity = msg["identity"]
         if self.policy is None:
             return Result({"v": 1, "enforced": False, "identity": identity, "role": None,
-                           "actions": list(_ANYONE_ACTIONS)})
+                           "actions": list(UNENFORCED_ACTIONS)})
         role = self.policy.role(identity)
         return Result({"v": 1, "enforced": True, "identity": identity, "role": role,
                        "actions": sorted(ROLE_ACTIONS[role]) if role is not None else []})
