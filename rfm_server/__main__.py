@@ -12,6 +12,7 @@ import tomllib
 from pathlib import Path
 from typing import NoReturn
 
+from rfm_server.access import ROLES
 from rfm_server.protocol import codec
 from rfm_server.frames import errors
 
@@ -58,8 +59,8 @@ def build_parser() -> argparse.ArgumentParser:
                         "Checksummed; the previous one is kept as FILE.prev. A damaged FILE stops the server "
                         "with a message saying how to recover (e.g. mv FILE.prev FILE)")
     p.add_argument("--access", default=None, metavar="FILE.toml",
-                   help="access policy: a [roles] table of identity = role (reader, writer, operator, server; "
-                        "see rfm_server.access). Writes are then refused unless the key's owner has a role that "
+                   help=f"access policy: a [roles] table of identity = role ({', '.join(ROLES)}; see "
+                        "rfm_server.access). Writes are then refused unless the key's owner has a role that "
                         "allows them, and rfm/access reports roles. Default: none (everyone may do everything)")
     p.add_argument("--stale-policy", choices=["answer", "refuse"], default="answer",
                    help="queries through frames whose owner is gone: answer (flagged stale) or refuse")
