@@ -1,8 +1,8 @@
 """Vehicle states from the network, for programs that transform them (monitor, display).
 
 :class:`StateFeed` subscribes to every vehicle's state (``<prefix>/state/*``), optionally to
-their errors (``<prefix>/error/*``), to client liveliness and to the server's, knowing no
-vehicle in advance; zenoh callbacks only decode and queue, a worker thread takes the queue
+the monitors' errors (``<prefix>/error/*/*``), to client liveliness and to the server's, knowing
+no vehicle in advance; zenoh callbacks only decode and queue, a worker thread takes the queue
 (:meth:`StateFeed.pump`), so no query is ever made inside a callback. :class:`StateFrames`
 answers the transforms of one state from the local mirror once the mirror holds the state's
 frame as its publisher had it, and from the server otherwise; :class:`HeldStates` keeps, in
@@ -15,10 +15,19 @@ Nothing is lost in an outage: states and errors are published with
 :data:`STATE_CACHE` messages and a heartbeat) and received with an advanced subscriber that
 detects gaps and fetches the missed messages from the publisher's cache once the route is back
 (a restart of the router the clients connect to included).
+
+Every key names the identity that publishes on it, so that zenoh's access control can bind it to
+a login (:mod:`rfm_server.access`, action ``publish``): a vehicle puts its states on
+``<prefix>/state/<client_id>`` (one chunk), a monitor its errors on
+``<prefix>/error/<monitor client_id>/<vehicle>``. The feed refuses a state whose ``client_id``
+is not the key's owner chunk (counted in :attr:`StateFeed.malformed`, one warning line per
+owner and claimed id), so a writer cannot speak for another vehicle even where nothing
+authenticates.
 """
 
 from __future__ import annotations
 
+import logging
 import queue
 import threading
 import time
@@ -38,6 +47,7 @@ __all__ = ["StateFeed", "StateFrames", "HeldStates", "Presence", "mirror_holds_s
            "declare_state_publisher", "STATE_CACHE", "HEARTBEAT_S"]
 
 Handler = Callable[[str, dict[str, Any]], None]
+_LOG = logging.getLogger("rfm.client")
 #: messages each state (or error) publisher keeps for subscribers that missed them: 10,000 is
 #: more than 8 minutes at 20 states per second
 STATE_CACHE = 10_000
@@ -75,7 +85,8 @@ class StateFeed:
     prefix : str
         Key prefix of the RFM network.
     errors_too : bool
-        Also queue the monitor's errors (``<prefix>/error/*``, kind ``"error"``).
+        Also queue the monitors' errors (``<prefix>/error/<monitor id>/<vehicle>``, subscribed as
+        ``<prefix>/error/*/*``, kind ``"error"``).
     maxsize : int
         Queue bound (0: unbounded; a full queue blocks zenoh's network thread).
 
@@ -83,6 +94,10 @@ class StateFeed:
     (``schemas/vehicle_error.json``), ``"alive"`` / ``"gone"`` (``{"client_id": ...}``),
     ``"server_up"`` / ``"server_down"`` (``{"server_id": ...}``). :attr:`server_up` is whether a
     server's liveliness token is seen now, :attr:`server_since` the monotonic time it changed.
+
+    A state is published on ``<prefix>/state/<client_id>``: one whose message ``client_id`` is not
+    the key's last chunk is not queued but counted in :attr:`malformed`, with one warning log
+    line (logger ``rfm.client``) the first time each (key owner, claimed id) pair is seen.
     """
 
     def __init__(self, session: Any, prefix: str = "rfm", errors_too: bool = False, maxsize: int = 0):
@@ -92,11 +107,13 @@ class StateFeed:
         self.malformed = 0
         self.gone_clients: set[str] = set()
         self.servers: set[str] = set()
+        self._warned: set[tuple[str, str]] = set()  # (key owner, claimed client id) pairs logged
         self.server_up = False
         self.server_since = time.monotonic()
         self._decls = [_recovering_subscriber(session, f"{prefix}/state/*", self._decoded("state", "vehicle_state"))]
         if errors_too:
-            self._decls.append(_recovering_subscriber(session, f"{prefix}/error/*", self._decoded("error", "vehicle_error")))
+            self._decls.append(_recovering_subscriber(session, f"{prefix}/error/*/*",
+                                                      self._decoded("error", "vehicle_error")))
         self._decls.append(session.liveliness().declare_subscriber(f"{prefix}/alive/*", self._on_alive, history=True))
         self._decls.append(session.liveliness().declare_subscriber(f"{prefix}/server/*", self._on_server, history=True))
 
@@ -110,10 +127,23 @@ class StateFeed:
                 self.malformed += 1
                 return
             if kind == "state":
+                owner = str(sample.key_expr).rsplit("/", 1)[-1]
+                if msg.get("client_id") != owner:
+                    self._refuse_state(owner, msg.get("client_id"))
+                    return
                 self.received += 1
             self.queue.put((kind, msg))
 
         return on_sample
+
+    def _refuse_state(self, owner: str, claimed: Any) -> None:
+        """Count a state whose ``client_id`` is not its key's owner; one warning per pair."""
+        self.malformed += 1
+        pair = (owner, str(claimed))
+        if pair not in self._warned and len(self._warned) < 1024:
+            self._warned.add(pair)
+            _LOG.warning("vehicle state on %s/state/%s claims client id %r: refused (a client publishes "
+                         "states only on the key of its own client id)", self.prefix, owner, claimed)
 
     def _on_alive(self, sample: Any) -> None:
         cid = str(sample.key_expr)[len(self.prefix) + len("/alive/"):]

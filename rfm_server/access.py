@@ -48,6 +48,7 @@ from rfm_server.frames import errors
 __all__ = [
     "ROLES",
     "ROLE_ACTIONS",
+    "APP_KEYS",
     "REQUEST_ACTIONS",
     "READ_QUERIES",
     "IDENTITY_PATTERN",
@@ -56,13 +57,15 @@ __all__ = [
     "ingress_rules",
 ]
 
-ROLES = ("reader", "writer", "operator", "server")
-#: the actions each role may take (``read`` < ``write`` < ``admin`` < ``serve``)
+ROLES = ("reader", "monitor", "writer", "operator", "server")
+#: the actions each role may take (``read`` < ``publish`` < ``write`` < ``admin`` < ``serve``;
+#: ``publish`` is application data under one's own identity: ``P/state/<id>``, ``P/error/<id>/*``)
 ROLE_ACTIONS: Mapping[str, frozenset[str]] = {
     "reader": frozenset({"read"}),
-    "writer": frozenset({"read", "write"}),
-    "operator": frozenset({"read", "write", "admin"}),
-    "server": frozenset({"read", "write", "admin", "serve"}),
+    "monitor": frozenset({"read", "publish"}),
+    "writer": frozenset({"read", "publish", "write"}),
+    "operator": frozenset({"read", "publish", "write", "admin"}),
+    "server": frozenset({"read", "publish", "write", "admin", "serve"}),
 }
 #: the read-only query kinds, each served on ``P/<kind>``
 READ_QUERIES = ("transform", "path", "list", "status", "kinematics", "access", "sync")
@@ -104,13 +107,16 @@ def ingress_rules(role: str, identity: str, prefix: str = "rfm") -> list[tuple[t
     _check_identity(identity, "identity")
     p = prefix.rstrip("/")
     actions = ROLE_ACTIONS[role]
-    if "serve" in actions:
-        return [(ZENOH_MESSAGES, (f"{p}/**",))]
+    if "serve" in actions:  # P/** holds no verbatim @adv chunk: the application keys' recovery added
+        return [(ZENOH_MESSAGES, (f"{p}/**",)), *_app_read_rules(p), *_publish_rules(p, identity)]
     rules: list[tuple[tuple[str, ...], tuple[str, ...]]] = [
         (("query",), tuple(f"{p}/{k}" for k in READ_QUERIES) + (f"{p}/frames/**",)),
         (("declare_subscriber",), (f"{p}/frames/**", f"{p}/refused/{identity}", f"{p}/ack/{identity}")),
         (("declare_liveliness_subscriber", "liveliness_query"), (f"{p}/alive/**", f"{p}/server/**")),
+        *_app_read_rules(p),
     ]
+    if "publish" in actions:
+        rules += _publish_rules(p, identity)
     if "write" in actions:
         rules += [
             (("put",), (f"{p}/update/{identity}/**",)),
@@ -120,6 +126,38 @@ def ingress_rules(role: str, identity: str, prefix: str = "rfm") -> list[tuple[t
     if "admin" in actions:
         rules.append((("query",), (f"{p}/admin/{identity}",)))
     return rules
+
+
+#: the application keys, each as (subscribers' key expression, the key of identity ``{id}``):
+#: vehicle states ``P/state/<id>`` and the monitor's errors ``P/error/<id>/<vehicle>``
+APP_KEYS = (("state/*", "state/{id}"), ("error/*/*", "error/{id}/*"))
+
+
+def _app_read_rules(p: str) -> list[tuple[tuple[str, ...], tuple[str, ...]]]:
+    """Receiving states and errors with zenoh.ext's advanced subscriber (history of late
+    publishers, heartbeat-based recovery): the subscriptions, the recovery queries and
+    liveliness under the verbatim ``@adv`` chunk (which ``**`` never matches), and the
+    subscriber's own ``@adv/sub`` token."""
+    subs = [f"{p}/{s}" for s, _ in APP_KEYS]
+    return [
+        (("declare_subscriber",), (*subs, *(f"{k}/@adv/pub/**" for k in subs))),
+        (("query",), tuple(f"{k}/@adv/**" for k in subs)),
+        (("declare_liveliness_subscriber",), tuple(f"{k}/@adv/pub/**" for k in subs)),
+        (("liveliness_token",), tuple(f"{k}/@adv/sub/**" for k in subs)),
+    ]
+
+
+def _publish_rules(p: str, identity: str) -> list[tuple[tuple[str, ...], tuple[str, ...]]]:
+    """Publishing states and errors under ``identity`` with zenoh.ext's advanced publisher: the
+    puts and the heartbeat, the cache's queryable and the publisher's ``@adv/pub`` token, and the
+    cache's replies (which carry the samples' own keys)."""
+    own = tuple(f"{p}/{k.format(id=identity)}" for _, k in APP_KEYS)
+    adv = tuple(f"{k}/@adv/pub/**" for k in own)
+    return [
+        (("put",), (*own, *adv)),
+        (("declare_queryable", "liveliness_token"), adv),
+        (("reply",), own),
+    ]
 
 
 def _check_role(role: Any, field: str) -> str:

@@ -12,8 +12,9 @@ from one table:
   mutual TLS) and one *policy* whose rules are exactly that identity's ingress rules (the
   messages it may send, on the keys it may send them on: its own ``P/update/<id>/**``,
   ``P/define/<id>``, ``P/alive/<id>`` ...);
-- egress (what the server's zenoh sends to an identity): every message kind on ``P/**`` for every
-  identity of the policy. Integrity is protected, confidentiality is not: any authenticated
+- egress (what the server's zenoh sends to an identity): every message kind on ``P/**`` (and on
+  the ``@adv`` recovery keys of the vehicle states and errors, which ``**`` does not match) for
+  every identity of the policy. Integrity is protected, confidentiality is not: any authenticated
   identity may read everything under ``P``.
 
 The server is a zenoh peer listening on one endpoint, scouting off (no multicast, no gossip), with
@@ -49,6 +50,7 @@ __all__ = [
     "DEFAULT_TLS",
     "DEFAULT_LISTEN",
     "access_control",
+    "egress_key_exprs",
     "server_config",
     "render",
     "build_parser",
@@ -92,7 +94,8 @@ def access_control(policy: access.Policy, auth: str, prefix: str = "rfm") -> dic
         ``{"enabled": true, "default_permission": "deny", "rules": [...], "subjects": [...],
         "policies": [...]}``: per identity (sorted) one subject and one policy of ingress rules,
         ``access.ingress_rules(role, identity, prefix)`` one zenoh rule each; one egress rule
-        (every message kind on ``P/**``) for all of them.
+        (every message kind on :func:`egress_key_exprs`: ``P/**`` and the ``@adv`` recovery keys
+        of states and errors) for all of them.
 
     Raises
     ------
@@ -104,7 +107,7 @@ def access_control(policy: access.Policy, auth: str, prefix: str = "rfm") -> dic
     identities = sorted(policy.roles)
     rules: list[dict[str, Any]] = [
         {"id": "egress", "permission": "allow", "flows": ["egress"], "messages": list(access.ZENOH_MESSAGES),
-         "key_exprs": [f"{p}/**"]},
+         "key_exprs": egress_key_exprs(p)},
     ]
     subjects: list[dict[str, Any]] = []
     policies: list[dict[str, Any]] = []
@@ -121,6 +124,14 @@ def access_control(policy: access.Policy, auth: str, prefix: str = "rfm") -> dic
     policies.append({"id": "egress", "rules": ["egress"], "subjects": identities})
     return {"enabled": True, "default_permission": "deny", "rules": rules, "subjects": subjects,
             "policies": policies}
+
+
+def egress_key_exprs(prefix: str = "rfm") -> list[str]:
+    """What every identity of a policy may receive: ``P/**`` and, since ``**`` never matches the
+    verbatim ``@adv`` chunk, the advanced publishers' and subscribers' recovery keys of the
+    application keys (``P/state/*/@adv/**``, ``P/error/*/*/@adv/**``; :data:`access.APP_KEYS`)."""
+    p = prefix.rstrip("/")
+    return [f"{p}/**", *(f"{p}/{sub}/@adv/**" for sub, _ in access.APP_KEYS)]
 
 
 def server_config(policy: access.Policy, auth: str, prefix: str = "rfm", listen: str | None = None,

@@ -44,7 +44,7 @@ class Tap:
         self.errors: dict[str, list[dict[str, Any]]] = {}
         self.lock = threading.Condition()
         self.subs = [session.declare_subscriber(f"{prefix}/state/*", self._state),
-                     session.declare_subscriber(f"{prefix}/error/*", self._error)]
+                     session.declare_subscriber(f"{prefix}/error/*/*", self._error)]
 
     def _state(self, s: Any) -> None:
         m = codec.decode(s.payload.to_bytes(), "vehicle_state")

@@ -104,12 +104,13 @@ def test_kinematics_of_a_sampled_frame_and_the_error_replies(server, client_fact
 
 # ------------------------------------------------------------------------------ aircraft vehicle
 class _States:
-    """Collects ``<prefix>/state/<vehicle>`` messages; ``done`` is set by the last one."""
+    """Collects ``<prefix>/state/vehicle-<vehicle>`` messages (the vehicle's default client id);
+    ``done`` is set by the last one."""
 
     def __init__(self, session: Any, vehicle: str, prefix: str = "rfm"):
         self.msgs: list[dict[str, Any]] = []
         self.done = threading.Event()
-        self.sub = session.declare_subscriber(f"{prefix}/state/{vehicle}", self._on)
+        self.sub = session.declare_subscriber(f"{prefix}/state/vehicle-{vehicle}", self._on)
 
     def _on(self, sample: Any) -> None:
         msg = codec.decode(sample.payload.to_bytes(), "vehicle_state")

@@ -60,12 +60,17 @@ def test_shipped_config_is_what_the_generator_makes(name, monkeypatch):
 
 
 def test_example_roles():
-    """The shipped roles: the server, the demo's four vehicles (client id vehicle-<name>) as
-    writers, display and monitor as readers, ops as operator."""
+    """The shipped roles: the server, the vehicles of ``rfm demo`` (client id vehicle-<name>, the
+    optional aircraft included) and one started by hand as writers, the display as reader, the
+    monitor as monitor, ops as operator."""
+    from clients.programs.demo import OPTIONAL_VEHICLES, VEHICLES
+
     policy = access.Policy.load(ROLES)
     assert policy.identities("server") == ["rfm-server"]
-    assert policy.identities("writer") == ["vehicle-aircraft", "vehicle-geo", "vehicle-leo", "vehicle-moon"]
-    assert policy.identities("reader") == ["display", "monitor"]
+    demo = {f"vehicle-{name}" for name, _ in VEHICLES + OPTIONAL_VEHICLES}
+    assert set(policy.identities("writer")) == demo | {"vehicle-leo"}
+    assert policy.identities("reader") == ["display"]
+    assert policy.identities("monitor") == ["monitor"]
     assert policy.identities("operator") == ["ops"]
 
 
@@ -89,7 +94,8 @@ def test_access_control_section(auth, field):
     (egress,) = [p for p in ac["policies"] if p["id"] == "egress"]
     assert sorted(egress["subjects"]) == sorted(policy.roles)
     assert rules["egress"] == {"id": "egress", "permission": "allow", "flows": ["egress"],
-                               "messages": list(access.ZENOH_MESSAGES), "key_exprs": ["lab/rfm/**"]}
+                               "messages": list(access.ZENOH_MESSAGES),
+                               "key_exprs": ["lab/rfm/**", "lab/rfm/state/*/@adv/**", "lab/rfm/error/*/*/@adv/**"]}
 
 
 def test_server_config_loads_in_zenoh(tmp_path):
@@ -122,7 +128,7 @@ def test_cli_writes_a_config(tmp_path):
     assert body["listen"] == {"endpoints": ["tls/10.0.0.5:7448"]}
     assert body["transport"]["link"]["tls"] == {"root_ca_certificate": "/srv/ca.pem", "listen_certificate": "/srv/s.pem",
                                                 "listen_private_key": "/srv/s-key.pem", "enable_mtls": True}
-    assert body["access_control"]["rules"][0]["key_exprs"] == ["lab/**"]
+    assert body["access_control"]["rules"][0]["key_exprs"] == ["lab/**", "lab/state/*/@adv/**", "lab/error/*/*/@adv/**"]
     r = _cli("--roles", str(ROLES), "--auth", "usrpwd", "--credentials", "/srv/creds.txt")
     body = json.loads("\n".join(x for x in r.stdout.splitlines() if not x.startswith("//")))
     assert r.returncode == 0 and body["transport"] == {"auth": {"usrpwd": {"dictionary_file": "/srv/creds.txt"}}}
@@ -428,7 +434,7 @@ def test_roles_reported_and_strangers_refused(deployment):
     dep = deployment
     leo = dep.client("vehicle-leo")
     assert leo.access == {"v": 1, "enforced": True, "identity": "vehicle-leo", "role": "writer",
-                          "actions": ["read", "write"]}
+                          "actions": ["publish", "read", "write"]}
     for identity, role in dep.policy.roles.items():
         assert leo.request("access", {"v": 1, "identity": identity})["role"] == role
     s = dep.session(STRANGER)
@@ -441,7 +447,7 @@ def test_roles_reported_and_strangers_refused(deployment):
 
 
 def test_writer_claiming_another_writers_id_is_refused(deployment):
-    """vehicle-leo tries to update, redefine and remove vehicle-geo's frame, naming geo in the
+    """vehicle-leo tries to update, redefine and remove vehicle-earth-plain's frame, naming geo in the
     key (zenoh drops it) or in the message only (the server refuses it, code 18), and to change
     it under its own id (not the owner): every attempt refused, the frames unchanged."""
     from rfm_server.frames import errors
@@ -449,7 +455,7 @@ def test_writer_claiming_another_writers_id_is_refused(deployment):
 
     dep = deployment
     a = dep.auth
-    geo = dep.client("vehicle-geo")
+    geo = dep.client("vehicle-earth-plain")
     victim = f"geo-sat-{a}"
     geo.define(victim, "earth", _sampled(7000.0))
     leo = dep.client("vehicle-leo")
@@ -464,22 +470,22 @@ def test_writer_claiming_another_writers_id_is_refused(deployment):
     sid = leo.session_id
     motion = {"kind": "fixed", "position": [1.0, 2.0, 3.0]}
     queries = [
-        ("rfm/define/vehicle-geo", {"op": "redefine", "client_id": "vehicle-geo", "name": victim, "motion": motion}, None),
-        ("rfm/define/vehicle-geo", {"op": "remove", "client_id": "vehicle-geo", "name": victim}, None),
-        ("rfm/define/vehicle-geo", {"op": "upsert", "client_id": "vehicle-geo",
+        ("rfm/define/vehicle-earth-plain", {"op": "redefine", "client_id": "vehicle-earth-plain", "name": victim, "motion": motion}, None),
+        ("rfm/define/vehicle-earth-plain", {"op": "remove", "client_id": "vehicle-earth-plain", "name": victim}, None),
+        ("rfm/define/vehicle-earth-plain", {"op": "upsert", "client_id": "vehicle-earth-plain",
                                     "frame": {"name": victim, "parent": "earth", "motion": motion}}, None),
-        ("rfm/define/vehicle-leo", {"op": "redefine", "client_id": "vehicle-geo", "name": victim, "motion": motion}, 18),
-        ("rfm/define/vehicle-leo", {"op": "remove", "client_id": "vehicle-geo", "name": victim}, 18),
+        ("rfm/define/vehicle-leo", {"op": "redefine", "client_id": "vehicle-earth-plain", "name": victim, "motion": motion}, 18),
+        ("rfm/define/vehicle-leo", {"op": "remove", "client_id": "vehicle-earth-plain", "name": victim}, 18),
         ("rfm/define/vehicle-leo", {"op": "redefine", "client_id": "vehicle-leo", "name": victim, "motion": motion}, None),
         ("rfm/define/vehicle-leo", {"op": "remove", "client_id": "vehicle-leo", "name": victim}, None),
-        ("rfm/define", {"op": "remove", "client_id": "vehicle-geo", "name": victim}, None),
+        ("rfm/define", {"op": "remove", "client_id": "vehicle-earth-plain", "name": victim}, None),
     ]
     for key, msg, code in queries:
         outcome = ask(s, key, {"v": 1, "session": sid, **msg})
         dep.attempt(f"leo {msg['op']} on {key} as {msg['client_id']}: {outcome}", refused_reply(outcome, code))
     upd = {"v": 1, "name": victim, "seq": 1, "samples": {"t": [5.0], "position": [[0.0, 0.0, 0.0]]}}
-    puts = [(f"rfm/update/vehicle-geo/{victim}", "vehicle-geo"), (f"rfm/update/vehicle-leo/{victim}", "vehicle-geo"),
-            (f"rfm/update/vehicle-leo/{victim}", "vehicle-leo"), (f"rfm/update/{victim}", "vehicle-geo")]
+    puts = [(f"rfm/update/vehicle-earth-plain/{victim}", "vehicle-earth-plain"), (f"rfm/update/vehicle-leo/{victim}", "vehicle-earth-plain"),
+            (f"rfm/update/vehicle-leo/{victim}", "vehicle-leo"), (f"rfm/update/{victim}", "vehicle-earth-plain")]
     for key, cid in puts:
         s.put(key, codec.encode({**upd, "client_id": cid, "session": sid}))
     # the barrier: leo's own update, on the same session after the forged ones, applied in order
@@ -499,7 +505,7 @@ def test_writer_claiming_another_writers_id_is_refused(deployment):
     assert geo.refusals == []
     # the library refuses to start a client for an id a live session holds
     with pytest.raises(errors.FrameError):
-        _client_as(dep, "vehicle-leo", "vehicle-geo")
+        _client_as(dep, "vehicle-leo", "vehicle-earth-plain")
     dep.attempt("a client with leo's login and geo's client id", True)
 
 
@@ -534,7 +540,7 @@ def test_reader_cannot_write_and_is_told_why(deployment):
 
     dep = deployment
     a = dep.auth
-    geo = dep.client("vehicle-geo")
+    geo = dep.client("vehicle-earth-plain")
     victim = f"geo-track-{a}"
     geo.define(victim, "earth", _sampled(8000.0))
     reader = dep.client("display")
@@ -568,7 +574,7 @@ def test_reader_cannot_write_and_is_told_why(deployment):
     s = dep.session("display")
     queries = [("rfm/define/display", {"op": "define", "client_id": "display", "frame": new}),
                ("rfm/define/display", {"op": "remove", "client_id": "display", "name": victim}),
-               ("rfm/define/vehicle-geo", {"op": "remove", "client_id": "vehicle-geo", "name": victim}),
+               ("rfm/define/vehicle-earth-plain", {"op": "remove", "client_id": "vehicle-earth-plain", "name": victim}),
                ("rfm/define", {"op": "define", "client_id": "display", "frame": new}),
                ("rfm/intermediate/display", create),
                ("rfm/admin/display", {"op": "remove_stale", "client_id": "display", "name": victim})]
@@ -577,11 +583,11 @@ def test_reader_cannot_write_and_is_told_why(deployment):
         dep.attempt(f"reader {msg['op']} on {key}: {outcome}", outcome == ("dropped", None))
     upd = {"v": 1, "name": victim, "seq": 1, "client_id": "display", "samples": {"t": [9.0], "position": [[0.0] * 3]}}
     s.put(f"rfm/update/display/{victim}", codec.encode(upd))
-    s.put(f"rfm/update/vehicle-geo/{victim}", codec.encode({**upd, "client_id": "vehicle-geo"}))
+    s.put(f"rfm/update/vehicle-earth-plain/{victim}", codec.encode({**upd, "client_id": "vehicle-earth-plain"}))
     s.put(f"rfm/frames/{victim}", _forged_event(dep, geo, "removed", victim))
     s.put(f"rfm/frames/{new['name']}", _forged_event(dep, geo, "defined", new["name"], {**new, "owner": "display"}))
     tokens = [s.liveliness().declare_token(k) for k in
-              ("rfm/alive/display", "rfm/alive/vehicle-moon", f"rfm/server/forged{a}")]
+              ("rfm/alive/display", "rfm/alive/vehicle-helio-plain", f"rfm/server/forged{a}")]
     barrier(s)
     # the barrier for the server's update queue: geo's own update after everything above
     geo.update(victim, [2.0], [[8002.0, 0.0, 0.0]])
@@ -595,9 +601,9 @@ def test_reader_cannot_write_and_is_told_why(deployment):
         dep.attempt(f"reader {what}", after == expected)
     observer = dep.session("monitor")
     assert visible_tokens(observer, "rfm/alive/display") == []
-    assert visible_tokens(observer, "rfm/alive/vehicle-moon") == []
+    assert visible_tokens(observer, "rfm/alive/vehicle-helio-plain") == []
     assert visible_tokens(observer, "rfm/server/*") == [f"rfm/server/{dep.server_id}"]
-    for what in ("alive/display", "alive/vehicle-moon", "server/forged"):
+    for what in ("alive/display", "alive/vehicle-helio-plain", "server/forged"):
         dep.attempt(f"reader token {what}", True)
     for t in tokens:
         t.undeclare()
@@ -610,7 +616,7 @@ def test_forged_frame_events_are_applied_by_no_mirror(deployment, forger):
     in the policy), made to look like the server's next one: no mirror applies it."""
     dep = deployment
     a = dep.auth
-    geo = dep.client("vehicle-geo")
+    geo = dep.client("vehicle-earth-plain")
     victim = f"geo-fixed-{a}-{forger}"
     geo.define(victim, "earth", {"kind": "fixed", "position": [7000.0, 0.0, 0.0]})
     listeners = [geo.listener(), dep.client("display").listener()]
@@ -620,7 +626,7 @@ def test_forged_frame_events_are_applied_by_no_mirror(deployment, forger):
     s = dep.session(forger)
     fake = {"name": f"fake-{a}-{forger}", "parent": "sun", "motion": {"kind": "fixed"}, "owner": forger}
     moved = {"name": victim, "parent": "earth", "motion": {"kind": "fixed", "position": [1.0, 2.0, 3.0]},
-             "owner": "vehicle-geo"}
+             "owner": "vehicle-earth-plain"}
     for event, name, frame in [("removed", victim, None), ("defined", fake["name"], fake),
                                ("redefined", victim, moved), ("stale", victim, None)]:
         s.put(f"rfm/frames/{name}", _forged_event(dep, geo, event, name, frame))
@@ -639,14 +645,14 @@ def test_forged_frame_events_are_applied_by_no_mirror(deployment, forger):
 
 
 def test_stale_frames_removed_by_an_operator_not_by_a_writer(deployment):
-    """vehicle-moon's session ends: its frames go stale. Nobody else can hold its liveliness
+    """vehicle-helio-plain's session ends: its frames go stale. Nobody else can hold its liveliness
     token to make them fresh; a writer's remove_stale is refused (by the library, by zenoh on
     P/admin/<id>, by the server on the define key, code 18); the operator's is allowed."""
     from rfm_server.frames import errors
 
     dep = deployment
     a = dep.auth
-    moon = dep.client("vehicle-moon")
+    moon = dep.client("vehicle-helio-plain")
     base = f"moon-base-{a}"
     moon.define(base, "moon", {"kind": "fixed", "position": [1737.0, 0.0, 0.0]})
     moon.define(f"{base}-mast", base, {"kind": "fixed", "position": [0.0, 0.0, 0.01]})
@@ -666,11 +672,11 @@ def test_stale_frames_removed_by_an_operator_not_by_a_writer(deployment):
     held = []
     for who in ("display", "vehicle-leo"):
         s = dep.session(who)
-        held.append(s.liveliness().declare_token("rfm/alive/vehicle-moon"))
+        held.append(s.liveliness().declare_token("rfm/alive/vehicle-helio-plain"))
         barrier(s)
-    assert visible_tokens(dep.session("monitor"), "rfm/alive/vehicle-moon") == []
+    assert visible_tokens(dep.session("monitor"), "rfm/alive/vehicle-helio-plain") == []
     for who in ("display", "vehicle-leo"):
-        dep.attempt(f"{who} holds vehicle-moon's token", server_tree(ops) == before)
+        dep.attempt(f"{who} holds vehicle-helio-plain's token", server_tree(ops) == before)
     for t in held:
         t.undeclare()
     # a writer's remove_stale
@@ -716,11 +722,11 @@ def test_sigkilled_writer_frames_stay_stale_until_an_operator_removes_them(deplo
     dep = deployment
     a = dep.auth
     name = f"moon-lander-{a}"
-    path = dep.tmp / f"client-{a}-vehicle-moon.json5"
-    path.write_text(json.dumps(dep.zenoh_config("vehicle-moon")))
+    path = dep.tmp / f"client-{a}-vehicle-helio-plain.json5"
+    path.write_text(json.dumps(dep.zenoh_config("vehicle-helio-plain")))
     ops = dep.client("ops")
     lst = ops.listener()
-    writer = Child(f"writer-{a}", [sys.executable, "-c", _WRITER_SCRIPT, str(path), "vehicle-moon", name],
+    writer = Child(f"writer-{a}", [sys.executable, "-c", _WRITER_SCRIPT, str(path), "vehicle-helio-plain", name],
                    dep.tmp / f"writer-{a}.log", stdin=True)
     try:
         writer.wait_line("defined", 30.0)
@@ -730,9 +736,9 @@ def test_sigkilled_writer_frames_stay_stale_until_an_operator_removes_them(deplo
     assert lst.wait_for(lambda tree: name in tree and tree.frame(name).stale, 15.0)
     synced(lst, ops)
     before = server_tree(ops)
-    for who in ("display", "vehicle-leo", "vehicle-geo"):
+    for who in ("display", "vehicle-leo", "vehicle-earth-plain"):
         s = dep.session(who)
-        token = s.liveliness().declare_token("rfm/alive/vehicle-moon")
+        token = s.liveliness().declare_token("rfm/alive/vehicle-helio-plain")
         barrier(s)
         synced(lst, ops)
         dep.attempt(f"{who} holds the SIGKILLed writer's token", server_tree(ops) == before and lst.is_stale(name))

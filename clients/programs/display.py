@@ -1,6 +1,7 @@
 """``rfm display``: the rerun display of the RFM network.
 
-Subscribes to every vehicle's state and error (``<prefix>/state/*``, ``<prefix>/error/*``),
+Subscribes to every vehicle's state and error (``<prefix>/state/*``, ``<prefix>/error/*/*``: each
+on the key of its publisher, ``state/<client id>``, ``error/<monitor client id>/<vehicle>``),
 knowing no vehicle or frame name in advance, transforms them into its display frame(s) with
 the local mirror of the RFM tree (a server round trip only for what the mirror lacks), and
 logs to rerun on the ``sim_time`` timeline (duration, seconds of tree time):

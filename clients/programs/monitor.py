@@ -5,7 +5,7 @@ advance. Each state is expressed in the vehicle's own frame; the monitor asks th
 transform it into the frame where the vehicle's truth is known (the frame named by the
 ``initial`` block the vehicle publishes with every state), propagates the truth there
 analytically (float64 Kepler, :func:`rfm_server.frames.kepler.propagate`, from that initial state), and
-publishes the difference on ``<prefix>/error/<vehicle>`` (``schemas/vehicle_error.json``) with
+publishes the difference on ``<prefix>/error/<its client id>/<vehicle>`` (``schemas/vehicle_error.json``) with
 the estimated round-off bound (:mod:`rfm_server.precision.roundoff`: eqs. 26-30 for intermediate frames,
 eq. 11 summed over steps without).
 
@@ -216,7 +216,8 @@ class Monitor:
             return
         pub = self._pubs.get(vehicle)
         if pub is None:
-            pub = declare_state_publisher(self.client.session, f"{self.client.prefix}/error/{vehicle}")
+            pub = declare_state_publisher(self.client.session,
+                                          f"{self.client.prefix}/error/{self.client.client_id}/{vehicle}")
             self._pubs[vehicle] = pub
         pub.put(codec.encode(msg))
         self.errors_published += 1

@@ -9,7 +9,7 @@ integration chunk in which it jumped, so every other process can transform to an
 
 It integrates two-body motion around the navigation frame's origin with the fixed-step
 Cash-Karp RK5 of :mod:`rfm_server.precision.integrators` (float32 by default), and publishes its state in
-its own frame, stamped with simulation time (tree time unit), on ``<prefix>/state/<name>``
+its own frame, stamped with simulation time (tree time unit), on ``<prefix>/state/<client id>``
 (``schemas/vehicle_state.json``); every message carries its initial state (the monitor's
 truth).
 
@@ -280,7 +280,7 @@ class Vehicle:
                                    **({"crit_pos": self.cp, "crit_vel": self.cv} if self.use_if else {}))
         if self.use_if:
             self._create_if()
-        self.publisher = declare_state_publisher(self.client.session, f"{self.client.prefix}/state/{self.name}")
+        self.publisher = declare_state_publisher(self.client.session, f"{self.client.prefix}/state/{self.client.client_id}")
 
     def _segment(self) -> dict[str, Any]:
         L = self.lanes
@@ -611,7 +611,7 @@ class AircraftVehicle:
                                          max_extrapolation=max(8 * self.dt, 5.0), max_samples=2000),
                            metadata={"vehicle": self.name, "role": "body"})
         self._body_n = 0
-        self.publisher = declare_state_publisher(self.client.session, f"{self.client.prefix}/state/{self.name}")
+        self.publisher = declare_state_publisher(self.client.session, f"{self.client.prefix}/state/{self.client.client_id}")
 
     # ---------------------------------------------------------------- stepping
     def t_tree(self, n: int) -> float:
