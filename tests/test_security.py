@@ -128,7 +128,8 @@ def test_cli_writes_a_config(tmp_path):
     assert body["listen"] == {"endpoints": ["tls/10.0.0.5:7448"]}
     assert body["transport"]["link"]["tls"] == {"root_ca_certificate": "/srv/ca.pem", "listen_certificate": "/srv/s.pem",
                                                 "listen_private_key": "/srv/s-key.pem", "enable_mtls": True}
-    assert body["access_control"]["rules"][0]["key_exprs"] == ["lab/**", "lab/state/*/@adv/**", "lab/error/*/*/@adv/**"]
+    assert body["access_control"]["rules"][0]["key_exprs"] == ["lab/**", "lab/state/*/@adv/**",
+                                                               "lab/error/*/*/@adv/**"]
     r = _cli("--roles", str(ROLES), "--auth", "usrpwd", "--credentials", "/srv/creds.txt")
     body = json.loads("\n".join(x for x in r.stdout.splitlines() if not x.startswith("//")))
     assert r.returncode == 0 and body["transport"] == {"auth": {"usrpwd": {"dictionary_file": "/srv/creds.txt"}}}
@@ -800,3 +801,214 @@ def test_embedded_default_refuses_a_second_session_on_a_live_client_id(server_fa
     finally:
         other.close()
         owner.close()
+
+
+# --------------------------------------------------------------------------- application keys
+# Vehicle states and the monitor's errors: each key names its publisher (P/state/<client id>,
+# P/error/<monitor id>/<vehicle>), zenoh.ext's advanced publisher and subscriber carry them with
+# recovery (their @adv keys are allowed by rfm_server.access's read and publish actions).
+class Taken:
+    """The items of a :class:`~clients.feed.StateFeed` taken off its queue, waited on with deadlines."""
+
+    def __init__(self, feed) -> None:
+        self.feed = feed
+        self.items: list[tuple[str, dict]] = []
+
+    def until(self, predicate, timeout_s: float, what: str) -> None:
+        """Take items until ``predicate(items)`` holds; AssertionError naming ``what`` at the deadline."""
+        import queue
+        import time
+
+        deadline = time.monotonic() + timeout_s
+        while not predicate(self.items):
+            left = deadline - time.monotonic()
+            if left <= 0:
+                raise AssertionError(f"timed out after {timeout_s} s waiting for {what}; "
+                                     f"{len(self.items)} items, malformed {self.feed.malformed}")
+            try:
+                self.items.append(self.feed.queue.get(timeout=left))
+            except queue.Empty:
+                pass
+
+    def of(self, kind: str, vehicle: str | None = None) -> list[dict]:
+        return [m for k, m in self.items if k == kind and (vehicle is None or m.get("vehicle") == vehicle)]
+
+
+def _state(vehicle: str, client_id: str, seq: int) -> dict:
+    """A vehicle_state message (valid under the schema)."""
+    ini = {"t": 0.0, "frame": "earth", "position": [7000.0, 0.0, 0.0], "velocity": [0.0, 7.5, 0.0],
+           "mu": 398600.4418, "length_unit": "km", "time_unit": "s"}
+    return {"v": 1, "vehicle": vehicle, "client_id": client_id, "seq": seq, "t": float(seq), "frame": "earth",
+            "position": [7000.0, 0.0, 0.0], "velocity": [0.0, 7.5, 0.0], "length_unit": "km", "time_unit": "s",
+            "setting": "plain", "initial": ini}
+
+
+def _error(vehicle: str, seq: int) -> dict:
+    return {"v": 1, "vehicle": vehicle, "seq": seq, "t": float(seq), "truth_frame": "earth", "position_error": 0.0,
+            "velocity_error": 0.0, "length_unit": "km", "time_unit": "s", "setting": "plain", "status": "live"}
+
+
+def test_states_and_errors_recovered_through_the_access_control(deployment):
+    """Raw sessions with zenoh.ext's advanced publisher and subscriber (clients.feed): a writer's
+    states and a monitor's errors published before a reader's StateFeed exists reach it (history
+    of a late joiner), later ones live; a subscriber with heartbeat recovery only gets what was
+    published before it subscribed from the publisher's cache; a state whose client_id is not
+    its key's owner is refused by the feed."""
+    import zenoh.ext as zext
+
+    from clients.feed import StateFeed, declare_state_publisher
+    from rfm_server.protocol import codec
+
+    dep = deployment
+    a = dep.auth
+    leo = dep.session("vehicle-leo")
+    states = declare_state_publisher(leo, "rfm/state/vehicle-leo")
+    mon = dep.session("monitor")
+    errors_pub = declare_state_publisher(mon, f"rfm/error/monitor/leo-{a}")
+    for n in range(5):
+        states.put(codec.encode(_state(f"leo-{a}", "vehicle-leo", n)))
+        errors_pub.put(codec.encode(_error(f"leo-{a}", n)))
+    barrier(leo)
+    barrier(mon)
+    reader = dep.session("display")
+    feed = StateFeed(reader, errors_too=True)
+    got = Taken(feed)
+    try:
+        got.until(lambda _: len(got.of("state", f"leo-{a}")) >= 5 and len(got.of("error", f"leo-{a}")) >= 5, 15.0,
+                  "the history of the writer's states and the monitor's errors")
+        # a subscriber with heartbeat recovery only (no history): the states published before it
+        # subscribed come from the publisher's cache, asked for when a heartbeat shows them missed
+        import queue
+
+        heard: "queue.Queue[int]" = queue.Queue()
+        hb = zext.declare_advanced_subscriber(
+            reader, "rfm/state/vehicle-leo",
+            lambda s: heard.put(codec.decode(s.payload.to_bytes(), "vehicle_state")["seq"]),
+            recovery=zext.RecoveryConfig(heartbeat=True))
+        try:
+            seqs = {heard.get(timeout=15.0) for _ in range(5)}
+            assert seqs == set(range(5)), seqs
+            states.put(codec.encode(_state(f"leo-{a}", "vehicle-leo", 5)))
+            # on a state claiming another id, on the writer's own key: zenoh lets it through, the feed refuses it
+            states.put(codec.encode(_state(f"forged-{a}", "vehicle-earth-sat", 6)))
+            states.put(codec.encode(_state(f"leo-{a}", "vehicle-leo", 7)))
+            errors_pub.put(codec.encode(_error(f"leo-{a}", 5)))
+            got.until(lambda _: {m["seq"] for m in got.of("state", f"leo-{a}")} >= set(range(6)) | {7}
+                      and len(got.of("error", f"leo-{a}")) >= 6, 15.0, "the live states and errors")
+            assert got.of("state", f"forged-{a}") == [] and feed.malformed == 1
+            dep.attempt("a writer's state claiming another client id on its own key (the feed)", True)
+            assert {heard.get(timeout=15.0) for _ in range(3)} == {5, 6, 7}
+        finally:
+            hb.undeclare()
+    finally:
+        feed.close()
+        states.undeclare()
+        errors_pub.undeclare()
+
+
+def _vehicle_and_monitor(dep: Deployment) -> None:
+    """A real ``rfm monitor`` and a real ``rfm vehicle`` with their logins (monitor; the demo's
+    vehicle-earth-sat): the monitor receives the vehicle's states and publishes errors that a
+    reader's StateFeed receives; then the refusals: a reader publishing states and errors, a
+    writer on another's state key, a monitor publishing another's state or error, defining a
+    frame (raw and through the library)."""
+    import signal
+
+    from clients.feed import StateFeed, declare_state_publisher
+    from clients.processes import Child
+    from rfm_server.frames import errors
+    from rfm_server.protocol import codec
+
+    a = dep.auth
+    paths = {}
+    for identity in ("monitor", "vehicle-earth-sat"):
+        paths[identity] = dep.tmp / f"program-{a}-{identity}.json5"
+        paths[identity].write_text(json.dumps(dep.zenoh_config(identity)))
+    reader = dep.session("display")
+    feed = StateFeed(reader, errors_too=True)
+    got = Taken(feed)
+    summary = dep.tmp / f"monitor-{a}.json"
+    cli = [sys.executable, "-m", "clients.programs.cli"]
+    procs: list[Child] = []
+    try:
+        mon = Child(f"monitor-{a}", [*cli, "monitor", "--endpoint", dep.endpoint,
+                                     "--zenoh-config", str(paths["monitor"]), "--client-id", "monitor",
+                                     "--exit-when-done", "1", "--table-every", "0", "--summary", str(summary)],
+                    dep.tmp / f"monitor-{a}.log")
+        procs.append(mon)
+        mon.wait_line("[monitor] ready", 60)
+        veh = Child(f"vehicle-{a}", [*cli, "vehicle", "--name", "earth-sat", "--preset", "earth", "--frames", "plain",
+                                     "--endpoint", dep.endpoint, "--zenoh-config", str(paths["vehicle-earth-sat"]),
+                                     "--wall-duration", "2",
+                                     "--rate", "15", "--quiet"], dep.tmp / f"vehicle-{a}.log")
+        procs.append(veh)
+        got.until(lambda _: any(m.get("done") for m in got.of("state", "earth-sat"))
+                  and any(m["status"] == "done" for m in got.of("error", "earth-sat")), 90.0,
+                  "the vehicle's last state and the monitor's error for it")
+        assert veh.wait(60) == 0, veh.tail()
+        assert mon.wait(60) == 0, mon.tail()
+        states = got.of("state", "earth-sat")
+        assert {m["client_id"] for m in states} == {"vehicle-earth-sat"} and feed.malformed == 0
+        out = json.loads(summary.read_text())
+        assert out["vehicles"]["earth-sat"]["states"] >= len(states) > 0 and out["malformed"] == 0, out
+        assert out["errors_published"] >= len(got.of("error", "earth-sat")) > 0, out
+        last = next(m for m in states if m.get("done"))
+        # the refusals, each a message the feed would have queued had zenoh let it through
+        forged = [("display", "rfm/state/display", "state", _state(f"forged-r-{a}", "display", 0)),
+                  ("display", "rfm/error/display/earth-sat", "error", _error(f"forged-re-{a}", 0)),
+                  ("vehicle-leo", "rfm/state/vehicle-earth-sat", "state",
+                   {**last, "vehicle": f"forged-w-{a}", "client_id": "vehicle-earth-sat"}),
+                  ("monitor", "rfm/state/vehicle-earth-sat", "state",
+                   {**last, "vehicle": f"forged-m-{a}", "client_id": "vehicle-earth-sat"}),
+                  ("monitor", "rfm/error/display/earth-sat", "error", _error(f"forged-me-{a}", 0))]
+        senders = {who: dep.session(who) for who in ("display", "vehicle-leo", "monitor")}
+        for who, key, _, msg in forged:
+            senders[who].put(key, codec.encode(msg))
+        adv = declare_state_publisher(senders["display"], "rfm/state/display")  # the advanced publisher too
+        adv.put(codec.encode(_state(f"forged-ra-{a}", "display", 0)))
+        for s in senders.values():
+            barrier(s)
+        # what comes after them on every route: the monitor's and the writer's own messages
+        own_state = declare_state_publisher(senders["vehicle-leo"], "rfm/state/vehicle-leo")
+        own_error = declare_state_publisher(senders["monitor"], f"rfm/error/monitor/after-{a}")
+        own_state.put(codec.encode(_state(f"after-{a}", "vehicle-leo", 0)))
+        own_error.put(codec.encode(_error(f"after-{a}", 0)))
+        got.until(lambda _: got.of("state", f"after-{a}") and got.of("error", f"after-{a}"), 15.0,
+                  "the writer's and the monitor's own messages after the forged ones")
+        barrier(reader)
+        adv.undeclare()
+        own_state.undeclare()
+        own_error.undeclare()
+        for who, key, kind, msg in forged + [("display", "rfm/state/display (advanced publisher)", "state",
+                                             {"vehicle": f"forged-ra-{a}"})]:
+            dep.attempt(f"{who} {kind} on {key}", got.of(kind, msg["vehicle"]) == [])
+        # the monitor defines nothing: zenoh drops the query, the library refuses before sending
+        outcome = ask(senders["monitor"], "rfm/define/monitor",
+                      {"v": 1, "op": "define", "client_id": "monitor",
+                       "frame": {"name": f"monitor-f-{a}", "parent": "earth", "motion": {"kind": "fixed"}}})
+        dep.attempt(f"monitor define on rfm/define/monitor: {outcome}", outcome == ("dropped", None))
+        monitor = dep.client("monitor")
+        assert monitor.role == "monitor" and monitor.access["actions"] == ["publish", "read"]
+        with pytest.raises(errors.AccessDeniedError):
+            monitor.define(f"monitor-f-{a}", "earth", {"kind": "fixed"})
+        dep.attempt("monitor define through the library", True)
+        assert f"monitor-f-{a}" not in monitor.list_frames()
+    finally:
+        feed.close()
+        for p in reversed(procs):
+            p.stop(signal.SIGINT, 20.0)
+
+
+def test_vehicle_and_monitor_programs_under_usrpwd(deployment):
+    """The demo's programs under the user/password configuration (mutual TLS: the slow tier)."""
+    if deployment.auth != "usrpwd":
+        pytest.skip("mutual TLS: test_vehicle_and_monitor_programs_under_mtls (slow tier)")
+    _vehicle_and_monitor(deployment)
+
+
+@pytest.mark.slow
+def test_vehicle_and_monitor_programs_under_mtls(deployment):
+    """The demo's programs under the mutual TLS configuration, certificates from make-certs.sh."""
+    if deployment.auth != "mtls":
+        pytest.skip("user/password: test_vehicle_and_monitor_programs_under_usrpwd")
+    _vehicle_and_monitor(deployment)

@@ -280,7 +280,8 @@ class Vehicle:
                                    **({"crit_pos": self.cp, "crit_vel": self.cv} if self.use_if else {}))
         if self.use_if:
             self._create_if()
-        self.publisher = declare_state_publisher(self.client.session, f"{self.client.prefix}/state/{self.client.client_id}")
+        self.publisher = declare_state_publisher(self.client.session,
+                                                 f"{self.client.prefix}/state/{self.client.client_id}")
 
     def _segment(self) -> dict[str, Any]:
         L = self.lanes
@@ -611,7 +612,8 @@ class AircraftVehicle:
                                          max_extrapolation=max(8 * self.dt, 5.0), max_samples=2000),
                            metadata={"vehicle": self.name, "role": "body"})
         self._body_n = 0
-        self.publisher = declare_state_publisher(self.client.session, f"{self.client.prefix}/state/{self.client.client_id}")
+        self.publisher = declare_state_publisher(self.client.session,
+                                                 f"{self.client.prefix}/state/{self.client.client_id}")
 
     # ---------------------------------------------------------------- stepping
     def t_tree(self, n: int) -> float:
