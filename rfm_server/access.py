@@ -3,7 +3,8 @@
 An *identity* is what the deployment authenticates: a zenoh user name (``transport/auth/usrpwd``)
 or the common name of a client certificate (mutual TLS). In a secured deployment a client's
 ``client_id`` is its identity, and every key it may write names it: ``P/define/<id>``,
-``P/intermediate/<id>``, ``P/update/<id>/<frame>``, ``P/alive/<id>``, ``P/admin/<id>``. zenoh's
+``P/intermediate/<id>``, ``P/update/<id>/<frame>``, ``P/alive/<id>``, ``P/admin/<id>``, and the
+application data ``P/state/<id>`` and ``P/error/<id>/<vehicle>``. zenoh's
 access control (rules generated from the same policy by :mod:`rfm_server.acl`) lets an identity
 send only on its own keys, and the server refuses a message whose ``client_id`` is not the key's
 owner, so a writer can change only the frames its identity owns, whatever the message says.
@@ -15,10 +16,17 @@ Roles
 -----
 ``reader``
     Queries (transform, path, list, status, kinematics, access, sync, frame definitions) and
-    subscriptions (frame events, its own acknowledgements and refusals, liveliness).
+    subscriptions (frame events, its own acknowledgements and refusals, liveliness), and receives
+    the application data with recovery: vehicle states ``P/state/*`` and errors ``P/error/*/*``
+    through zenoh.ext's advanced subscriber (its subscriptions and recovery queries on the
+    verbatim ``@adv`` keys below them, the publishers' liveliness, its own ``@adv/sub`` token).
+``monitor``
+    A reader that also publishes application data under its own identity (action ``publish``):
+    error reports on ``P/error/<id>/<vehicle>``. It owns no frames and defines nothing.
 ``writer``
-    A reader that also defines, updates and removes its own frames, asks for intermediate frames
-    and holds its own liveliness token ``P/alive/<id>``.
+    A monitor that also defines, updates and removes its own frames, asks for intermediate frames
+    and holds its own liveliness token ``P/alive/<id>``; it publishes its vehicle's states on
+    ``P/state/<id>``.
 ``operator``
     A writer that also sends administration requests on ``P/admin/<id>`` (removal of stale
     frames whatever their owner).
@@ -26,12 +34,19 @@ Roles
     The RFM server: declares the queryables, publishes frame events, acknowledgements and
     refusals, holds ``P/server/<server_id>``.
 
+Action ``publish`` (:data:`APP_KEYS`): puts on ``P/state/<id>`` and ``P/error/<id>/*``, and
+zenoh.ext's advanced publisher's own keys below them: the heartbeat puts, the cache's queryable
+and the publisher's token on ``.../@adv/pub/**``, the cache's replies (which carry the samples'
+keys). ``**`` never matches a verbatim ``@adv`` chunk, so these keys are listed as such. The
+rules are those zenoh 1.10 was seen to need (docs/security.md, "zenoh facts").
+
 Policy file (TOML)::
 
     [roles]
     rfm-server = "server"
     vehicle-leo = "writer"
     display = "reader"
+    monitor = "monitor"
     ops = "operator"
 """
 
@@ -128,8 +143,8 @@ def ingress_rules(role: str, identity: str, prefix: str = "rfm") -> list[tuple[t
     return rules
 
 
-#: the application keys, each as (subscribers' key expression, the key of identity ``{id}``):
-#: vehicle states ``P/state/<id>`` and the monitor's errors ``P/error/<id>/<vehicle>``
+#: the application keys below ``P``, each as (what subscribers subscribe to, the keys identity
+#: ``{id}`` publishes on): vehicle states ``P/state/<id>``, a monitor's errors ``P/error/<id>/<vehicle>``
 APP_KEYS = (("state/*", "state/{id}"), ("error/*/*", "error/{id}/*"))
 
 
