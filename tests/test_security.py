@@ -1012,3 +1012,41 @@ def test_vehicle_and_monitor_programs_under_mtls(deployment):
     if deployment.auth != "mtls":
         pytest.skip("user/password: test_vehicle_and_monitor_programs_under_usrpwd")
     _vehicle_and_monitor(deployment)
+
+
+def test_embedded_default_feed_refuses_a_state_claiming_another_client_id(server_factory, caplog):
+    """No authentication: a session may put on any state key, but a StateFeed takes a state only
+    from the key of the client id it names (``P/state/<client_id>``): one claiming another id is
+    counted as malformed, with one warning line, and not queued."""
+    import logging
+
+    import zenoh
+
+    from clients.feed import StateFeed
+    from rfm_server.protocol import codec
+    from tests.conftest import zenoh_client_config
+
+    figures = _figures("default")
+    srv = server_factory()
+    reader = zenoh.open(zenoh_client_config(srv.port))
+    writer = zenoh.open(zenoh_client_config(srv.port))
+    feed = StateFeed(reader)
+    try:
+        got = Taken(feed)
+        barrier(reader)
+        writer.put("rfm/state/vehicle-x", codec.encode(_state("x", "vehicle-x", 0)))
+        for n in (1, 2):  # the same forged pair twice: counted twice, logged once
+            writer.put("rfm/state/vehicle-x", codec.encode(_state("y", "vehicle-y", n)))
+        writer.put("rfm/state/vehicle-y", codec.encode(_state("y", "vehicle-y", 3)))
+        got.until(lambda _: got.of("state", "y"), 10.0, "vehicle-y's own state")
+        got.until(lambda _: got.of("state", "x"), 10.0, "vehicle-x's own state")
+        assert [m["seq"] for m in got.of("state", "y")] == [3] and feed.malformed == 2
+        warned = [r for r in caplog.records if r.levelno == logging.WARNING and "claims client id" in r.getMessage()]
+        assert len(warned) == 1 and "rfm/state/vehicle-x" in warned[0].getMessage(), warned
+        for _ in range(2):
+            figures["attempts"] += 1
+            figures["refused"] += 1
+    finally:
+        feed.close()
+        writer.close()
+        reader.close()
