@@ -138,10 +138,10 @@ def test_standalone_client_needs_only_zenoh_msgpack_and_schemas(shared_server):
 
 
 def test_the_access_reply_names_every_role_and_action():
-    """schemas/access_reply.json's enums hold rfm_server.access's roles and actions."""
+    """schemas/access_reply.json's enums are rfm_server.access's roles and actions."""
     from rfm_server import access
 
     props = SCHEMAS.by_name["access_reply"]["properties"]
-    assert set(access.ROLES) <= set(props["role"]["anyOf"][0]["enum"])
-    actions = set().union(*access.ROLE_ACTIONS.values())
-    assert actions <= set(props["actions"]["items"]["enum"]) and props["actions"]["maxItems"] >= len(actions)
+    assert props["role"]["anyOf"][0]["enum"] == list(access.ROLES)
+    actions = sorted(set().union(*access.ROLE_ACTIONS.values()))
+    assert props["actions"]["items"]["enum"] == actions and props["actions"]["maxItems"] == len(actions)
