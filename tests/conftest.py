@@ -55,6 +55,52 @@ def zenoh_client_config(port: int, auth: tuple[str, str] | None = None) -> Any:
     return conf
 
 
+def _shared_fixture_keys(item: pytest.Item) -> list[tuple[str, ...]]:
+    """One key per instance of a module-, class-, package- or session-scoped fixture of this
+    suite (``tests/`` and its modules, not pytest's or a plugin's) that ``item`` uses."""
+    info = getattr(item, "_fixtureinfo", None)
+    if info is None:
+        return []
+    module = item.nodeid.split("::")[0]
+    keys = []
+    for name in item.fixturenames:
+        defs = info.name2fixturedefs.get(name)
+        if not defs or not str(defs[-1].baseid).startswith("tests"):
+            continue
+        scope = defs[-1].scope
+        if scope == "module":
+            keys.append((name, module))
+        elif scope == "class" and item.cls is not None:
+            keys.append((name, module, item.cls.__name__))
+        elif scope in ("package", "session"):
+            keys.append((name,))
+    return keys
+
+
+def pytest_collection_modifyitems(config: pytest.Config, items: list[pytest.Item]) -> None:
+    """The tests that share an instance of a module- or session-scoped fixture (a server, the
+    system run, the quick study) are one ``xdist_group``, so that ``--dist loadgroup`` (in
+    addopts) runs them on one worker and the fixture is set up once, not once per worker that
+    happens to get one of them. Groups are the connected sets of tests and fixture instances."""
+    parent: dict[Any, Any] = {}
+
+    def find(x: Any) -> Any:
+        parent.setdefault(x, x)
+        while parent[x] != x:
+            parent[x] = parent[parent[x]]
+            x = parent[x]
+        return x
+
+    item_keys = [_shared_fixture_keys(item) for item in items]
+    for keys in item_keys:
+        for k in keys[1:]:
+            parent[find(k)] = find(keys[0])
+    for item, keys in zip(items, item_keys):
+        if keys:
+            root = find(keys[0])
+            item.add_marker(pytest.mark.xdist_group("shared-" + "-".join(root).replace("/", ".")))
+
+
 @pytest.fixture
 def port() -> int:
     return free_port()
