@@ -1,7 +1,9 @@
 """Frame kinematics over the network: the ``kinematics`` queryable, and the aircraft vehicle flown with it.
 
-Every server is a separate process on a free loopback port (``tests/conftest.py``); the aircraft
-vehicle is a separate process too (``python -m clients.programs.cli vehicle --preset aircraft``). Nothing
+Every server is a separate process on a free loopback port (``tests/conftest.py``): the kinematics
+queries share the module's server (``shared_server``: they only read the default network, or define
+a frame of their own name, and count requests with lower bounds); the vehicles each get a fresh
+one. The aircraft vehicle is a separate process too (``python -m clients.programs.cli vehicle --preset aircraft``). Nothing
 sleeps to wait for the network: replies are waited for by the client, states by an event with a
 deadline.
 """
@@ -46,9 +48,9 @@ def _close(a: np.ndarray, b: np.ndarray, rel: float = 1e-12) -> bool:
     ("moon", "earth_fixed", -4.5e5),      # Kepler orbit seen from the rotating Earth
     ("mars", "earth", 8.0e6),             # across the tree (up then down), AU/day vs km/s
 ])
-def test_kinematics_query_equals_in_process_frame_kinematics(server, client_factory, nav, inertial, t):
+def test_kinematics_query_equals_in_process_frame_kinematics(shared_server, client_factory, nav, inertial, t):
     tree = load_frames_file(DEFAULT_FRAMES)  # the server's tree, built in-process from the same file
-    rfm = client_factory(server)
+    rfm = client_factory(shared_server)
     want = frame_kinematics(tree, nav, inertial, t)
     got = rfm.kinematics(nav, inertial, t)
     assert (got.nav, got.inertial, got.t) == (nav, inertial, t)
@@ -67,8 +69,8 @@ def test_kinematics_query_equals_in_process_frame_kinematics(server, client_fact
             assert _close(getattr(local, name), getattr(want, name)), name
 
 
-def test_kinematics_of_a_sampled_frame_and_the_error_replies(server, client_factory):
-    rfm = client_factory(server, client_id="kin-owner")
+def test_kinematics_of_a_sampled_frame_and_the_error_replies(shared_server, client_factory):
+    rfm = client_factory(shared_server, client_id="kin-owner")
     ts = [0.0, 10.0, 20.0, 30.0]
     pos = [[7000.0 + 3.0 * k * k, 50.0 * k, -4.0 * k] for k in range(4)]
     vel = [[6.0 * k, 50.0, -4.0] for k in range(4)]
