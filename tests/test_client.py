@@ -690,7 +690,7 @@ def test_rfm_admin_removes_stale_frames_for_an_operator_only(server_factory, cli
         assert ok.wait(60) == 0 and "removed left-frame" in ok.text()
         assert tf.wait_for(lambda t: "left-frame" not in t, 5.0)
     who = procs("admin-who", "admin", *ep, "--client-id", "ops", "access")
-    assert who.wait(60) == 0 and "identity ops: role operator, actions admin, read, write" in who.text()
+    assert who.wait(60) == 0 and "identity ops: role operator, actions admin, publish, read, write" in who.text()
 
 
 def test_the_login_identity_of_a_zenoh_config(tmp_path):
