@@ -57,12 +57,14 @@ def zenoh_client_config(port: int, auth: tuple[str, str] | None = None) -> Any:
 
 def _shared_fixture_keys(item: pytest.Item) -> list[tuple[str, ...]]:
     """One key per instance of a module-, class-, package- or session-scoped fixture of this
-    suite (``tests/`` and its modules, not pytest's or a plugin's) that ``item`` uses."""
+    suite (``tests/`` and its modules, not pytest's or a plugin's) that ``item`` uses, and one
+    per ``@pytest.mark.shares(name)`` (a per-process cost such as numba's import and kernel
+    loads, about 0.8 s, paid once per worker that runs such a test)."""
     info = getattr(item, "_fixtureinfo", None)
     if info is None:
         return []
     module = item.nodeid.split("::")[0]
-    keys = []
+    keys: list[tuple[str, ...]] = [("shares", str(m.args[0])) for m in item.iter_markers("shares")]
     for name in item.fixturenames:
         defs = info.name2fixturedefs.get(name)
         if not defs or not str(defs[-1].baseid).startswith("tests"):
@@ -81,7 +83,8 @@ def pytest_collection_modifyitems(config: pytest.Config, items: list[pytest.Item
     """The tests that share an instance of a module- or session-scoped fixture (a server, the
     system run, the quick study) are one ``xdist_group``, so that ``--dist loadgroup`` (in
     addopts) runs them on one worker and the fixture is set up once, not once per worker that
-    happens to get one of them. Groups are the connected sets of tests and fixture instances."""
+    happens to get one of them; the same for the tests marked ``shares`` with one name. Groups are
+    the connected sets of tests and fixture instances (or names)."""
     parent: dict[Any, Any] = {}
 
     def find(x: Any) -> Any:

@@ -10,6 +10,10 @@ from rfm_server.precision import integrators as I
 from rfm_server.precision import levels as IM
 from rfm_server.frames import kepler
 
+#: the compiled kernels: on the xdist worker of the other numba users, so that numba's import and
+#: kernel loads (about 0.8 s) are paid once per run
+pytestmark = pytest.mark.shares("numba")
+
 MU = 1.0
 
 

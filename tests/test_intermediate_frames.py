@@ -56,6 +56,7 @@ def test_history_window_and_round_trip_through_schema():
         IntermediateMotion.start(0.0, [0.0] * 3, [0.0] * 3, critical_position=[0.3] * 3)
 
 
+@pytest.mark.shares("numba")  # the compiled kernels, on the worker of the other numba users
 def test_integrator_state_in_the_if_transforms_to_the_nav_state():
     """The vehicle's IF-relative float32 state, transformed by the tree, equals the integrator's
     own float64 read-out at every reported time (jumps reported once per chunk)."""

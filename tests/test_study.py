@@ -18,6 +18,10 @@ import pytest
 from clients.programs import study
 from rfm_server.precision import study as core
 
+#: the compiled kernels: on the xdist worker of the other numba users, so that numba's import and
+#: kernel loads (about 0.8 s) are paid once per run
+pytestmark = pytest.mark.shares("numba")
+
 
 @pytest.fixture(scope="module")
 def quick(tmp_path_factory):
