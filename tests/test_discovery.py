@@ -10,9 +10,11 @@ from __future__ import annotations
 
 import json
 
+import pytest
 from test_e2e import read_rrd
 
 
+@pytest.mark.shares("rerun")  # rerun imported in-process (~0.4 s): on one worker with its other users
 def test_monitor_and_display_discover_unknown_vehicle(system_run):
     run, name = system_run, system_run.probe
     assert not any(n.startswith(name) for n in run.frames_before)

@@ -50,6 +50,7 @@ def rrd_points(batches: list[Any]) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
     return np.asarray(seqs)[order], np.asarray(ts)[order], np.asarray(ps, dtype=np.float64)[order]
 
 
+@pytest.mark.shares("rerun")  # rerun imported in-process (~0.4 s): on one worker with its other users
 def test_distributed_simulation_end_to_end(system_run):
     """The monitor's errors, the display's recording and every exit code of the shared run
     (``system_run`` in ``tests/conftest.py``), checked against the tap and the server."""
@@ -146,6 +147,7 @@ class _Recording:
         return getattr(self._rec, name) if name in ("log", "set_time", "send_blueprint") else getattr(rr, name)
 
 
+@pytest.mark.shares("rerun")  # rerun imported in-process (~0.4 s): on one worker with its other users
 def test_display_stream_is_linear_in_the_states(shared_server, client_factory, tmp_path):
     """Each state adds a bounded number of bytes to the recording (one trajectory segment, not
     the whole line again): the file after 2N states is less than 2.2 times the file after N,
