@@ -29,9 +29,6 @@ import math
 
 import numpy as np
 import pytest
-import spiceypy as sp
-from scipy.integrate import solve_ivp
-from scipy.spatial.transform import Rotation, Slerp
 
 from rfm_server import FixedMotion, FrameTree, KeplerMotion, SampledMotion, UniformMotion
 from rfm_server.frames.rotations import (
@@ -43,6 +40,10 @@ from rfm_server.frames.rotations import (
     slerp,
 )
 from rfm_server.frames.units import AU_M, MU_SUN_M3_PER_S2, TU_S
+
+#: SciPy and SPICE are imported in the tests that use them (about 0.6 s per process, not paid at every
+#: worker's collection), and these tests run on one xdist worker with the other SciPy user
+pytestmark = pytest.mark.shares("scipy")
 
 EPS = np.finfo(float).eps
 
@@ -68,6 +69,9 @@ ROTATING_CASES = [
 
 @pytest.mark.parametrize("rv0, omega, t", ROTATING_CASES)
 def test_rotating_frame_state_transform_equals_spice_rav2xf(rv0, omega, t):
+    import spiceypy as sp
+    from scipy.spatial.transform import Rotation
+
     q0 = rotvec_to_quat(np.array(rv0))
     tree = FrameTree("inertial")
     tree.add("rot", "inertial", UniformMotion(orientation=q0, angular_velocity=omega))
@@ -90,6 +94,9 @@ def test_rotating_frame_state_transform_equals_spice_rav2xf(rv0, omega, t):
 def test_rotating_and_translating_frame_equals_spice_state_then_rotate():
     """SPICE composes an origin shift and a rotation like spkezr: subtract the origin's state,
     then apply the 6x6 ``sxform`` matrix."""
+    import spiceypy as sp
+    from scipy.spatial.transform import Rotation
+
     p0 = np.array([1.0e6, -2.0e5, 3.0e4])
     v = np.array([10.0, 20.0, -5.0])
     omega = np.array([1e-3, -2e-3, 5e-4])
@@ -112,6 +119,8 @@ def test_rotating_and_translating_frame_equals_spice_state_then_rotate():
 def test_chain_of_rotating_frames_equals_spice_eul2xf(t):
     """A 3-1-3 Euler chain, each link rotating at a constant rate about its own axis,
     against SPICE's eul2xf (angles and rates) for the base -> rotating frame state transform."""
+    import spiceypy as sp
+
     a1_0, a2_0, a3_0 = 0.3, -0.8, 1.9  # rad at t = 0
     r1, r2, r3 = 0.02, -0.05, 0.11  # rad/s
     z, x = np.array([0.0, 0.0, 1.0]), np.array([1.0, 0.0, 0.0])
@@ -130,6 +139,8 @@ def test_chain_of_rotating_frames_equals_spice_eul2xf(t):
 
 
 def test_quaternion_conventions_equal_spice():
+    import spiceypy as sp
+
     rng = np.random.default_rng(1)
     for _ in range(50):
         q = rng.normal(size=4)
@@ -142,6 +153,8 @@ def test_quaternion_conventions_equal_spice():
 
 # ---------------------------------------------------------------------- SciPy Rotation
 def test_quaternion_helpers_equal_scipy_rotation():
+    from scipy.spatial.transform import Rotation
+
     rots = Rotation.random(200, random_state=2)
     q = _scalar_first(rots.as_quat())
     np.testing.assert_allclose(quat_to_matrix(q), rots.as_matrix(), atol=4 * EPS)
@@ -162,6 +175,8 @@ def test_quaternion_helpers_equal_scipy_rotation():
 
 
 def test_slerp_equals_scipy_slerp():
+    from scipy.spatial.transform import Rotation, Slerp
+
     rots = Rotation.random(2, random_state=3)
     q0, q1 = _scalar_first(rots.as_quat())
     ref = Slerp([0.0, 1.0], rots)
@@ -171,6 +186,8 @@ def test_slerp_equals_scipy_slerp():
 
 
 def test_fixed_chain_rotation_equals_scipy_composition():
+    from scipy.spatial.transform import Rotation
+
     rots = Rotation.random(6, random_state=4)
     offsets = np.random.default_rng(4).normal(size=(6, 3))
     tree = FrameTree("f0")
@@ -190,6 +207,8 @@ def test_fixed_chain_rotation_equals_scipy_composition():
 
 def test_uniform_rotation_equals_scipy_and_slerp_samples():
     """A uniform rotation sampled at its own rate is reproduced exactly by slerp between samples."""
+    from scipy.spatial.transform import Rotation, Slerp
+
     rv0 = np.array([0.2, 0.4, -0.1])
     omega = np.array([0.3, -0.1, 0.2])  # rad/s, parent axes; |omega| * 1 s < pi
     tree = FrameTree("p")
@@ -226,6 +245,8 @@ def _two_body_rhs(mu):
 )
 def test_kepler_motion_equals_numerical_two_body_integration(elements):
     """Canonical units (DU, TU, mu = 1) against solve_ivp DOP853, rtol 1e-12, over one orbit."""
+    from scipy.integrate import solve_ivp
+
     tree = FrameTree("sun", "AU", "TU")
     tree.add("body", "sun", KeplerMotion(mu=1.0, epoch=0.0, **elements))
     y0 = tree.transform_states("sun", "body", 0.0, np.zeros(6))
@@ -246,6 +267,8 @@ def test_kepler_motion_equals_numerical_two_body_integration(elements):
 def test_kepler_in_canonical_units_seen_from_an_si_tree():
     """Earth on an AU/TU orbit around a Sun frame in AU/TU, queried from an m/s tree in seconds,
     against an SI integration with GM_sun in m^3/s^2."""
+    from scipy.integrate import solve_ivp
+
     tree = FrameTree("icrf", "m", "s")
     tree.add("sun", "icrf", FixedMotion([0.0, 0.0, 0.0]), "AU", "TU")
     tree.add("earth", "sun", KeplerMotion(mu=1.0, a=1.0000010, e=0.0167086, i=0.00005, raan=-0.196, argp=1.993, mean_anomaly=6.259))

@@ -2,7 +2,6 @@
 
 import numpy as np
 import pytest
-from scipy.integrate import solve_ivp
 
 from rfm_server.frames import kepler
 
@@ -71,7 +70,10 @@ def test_propagate_period_closure_and_conservation():
     assert np.max(np.linalg.norm(r3 - r, axis=-1) / np.linalg.norm(r, axis=-1)) < 1e-11
 
 
+@pytest.mark.shares("scipy")  # imported here, on one worker with test_core_reference (~0.45 s per process)
 def test_propagate_against_scipy_dop853():
+    from scipy.integrate import solve_ivp
+
     r, v = kepler.elements_to_state(40.0, 0.2583, 0.2, 0.4, 1.3, 0.7, MU)
 
     def rhs(t, y):
