@@ -6,6 +6,8 @@
 ``rfm monitor``  the error monitor
 ``rfm display``  the rerun display
 ``rfm admin``    an operator's requests (remove stale frames) and an identity's role
+``rfm frames``   the live frame tree: text, JSON or a picture
+``rfm echo``     one transform, continuously
 ``rfm study``    the paper's round-off study
 """
 
@@ -22,6 +24,8 @@ _COMMANDS = {
     "display": ("clients.programs.display", "the rerun display"),
     "admin": ("clients.programs.admin", "operator requests: remove-stale, and access (an identity's role)"),
     "study": ("clients.programs.study", "the paper's round-off study"),
+    "frames": ("clients.programs.frames", "the live frame tree: text, --json, --graph FILE (.svg/.png), --watch"),
+    "echo": ("clients.programs.echo", "the transform TARGET <- SOURCE, continuously (--rate, --count, --json)"),
 }
 
 

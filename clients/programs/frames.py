@@ -316,7 +316,7 @@ def render_png(doc: dict[str, Any], path: Path) -> None:
                                     linestyle="--" if stale else "-", linewidth=2 if stale else 1))
         for i, text in enumerate(_labels(f)):
             ax.text(cx, cy - _BOX_H / 2 + 12 + 14 * i, text, ha="center", va="center", family="monospace",
-                    fontsize=9, fontweight="bold" if i == 0 else "normal")
+                    fontsize=8, fontweight="bold" if i == 0 else "normal")
     fig.savefig(path, dpi=dpi)
     plt.close(fig)
 
