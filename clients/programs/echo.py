@@ -179,6 +179,15 @@ def current_time(listener: Any, target: str, source: str) -> tuple[float, str]:
     return out[0]
 
 
+def safe_name(name: str, what: str) -> str:
+    """``name`` if it is a safe frame name (:func:`~rfm_server.frames.names.validate_frame_name`),
+    else ``InvalidNameError`` whose message starts with ``what`` (the argument at fault)."""
+    try:
+        return validate_frame_name(name, what)
+    except errors.InvalidNameError as exc:
+        raise errors.InvalidNameError(f"{what}: {exc.message}", what) from None
+
+
 def check_frame(listener: Any, name: str, what: str) -> None:
     """Refuse a name the mirror does not hold, naming the closest known ones."""
     if name in listener:
@@ -214,7 +223,7 @@ def run(args: argparse.Namespace, stop: threading.Event) -> int:
     from clients.client import connect
 
     for name, what in ((args.target, "TARGET"), (args.source, "SOURCE")):
-        validate_frame_name(name, what)
+        safe_name(name, what)
     try:
         client = connect(args.endpoint, prefix=args.prefix, client_id=client_id_of(args, f"echo-{os.getpid()}"),
                          zenoh_config=args.zenoh_config, wait_s=args.wait, stop=stop,

@@ -165,9 +165,17 @@ def _snapshot(listener: Any, root: str | None) -> dict[str, Any]:
     return out
 
 
+def safe_name(name: str, what: str) -> str:
+    """``name`` if it is a safe frame name (:func:`~rfm_server.frames.names.validate_frame_name`),
+    else ``InvalidNameError`` whose message starts with ``what`` (the argument at fault)."""
+    try:
+        return validate_frame_name(name, what)
+    except errors.InvalidNameError as exc:
+        raise errors.InvalidNameError(f"{what}: {exc.message}", what) from None
+
+
 def check_frame(listener: Any, name: str, what: str) -> None:
-    """Refuse an unsafe name or one the mirror does not hold, naming the closest known ones."""
-    validate_frame_name(name, what)
+    """Refuse a name the mirror does not hold, naming the closest known ones."""
     if name in listener:
         return
     known = listener.frames()
@@ -361,7 +369,7 @@ def run(args: argparse.Namespace, stop: threading.Event) -> int:
 
     graph = _graph_path(args.graph)
     if args.root is not None:
-        validate_frame_name(args.root, "--root")
+        safe_name(args.root, "--root")
     try:
         client = connect(args.endpoint, prefix=args.prefix, client_id=client_id_of(args, f"frames-{os.getpid()}"),
                          zenoh_config=args.zenoh_config, wait_s=args.wait, stop=stop,
