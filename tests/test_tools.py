@@ -339,12 +339,20 @@ def test_bad_input_is_refused_in_one_line(args, option, said, tmp_path):
 
 @pytest.mark.parametrize("module", ["clients.programs.frames", "clients.programs.echo"])
 def test_every_option_states_its_default(module):
+    """Each option of the program's own states its default in its help as shown (the parser's
+    formatter included); the connection options are clients/programs/_run.py's."""
+    import argparse
     import importlib
 
+    from clients.programs._run import add_connection_args
+
+    shared = argparse.ArgumentParser()
+    add_connection_args(shared, client_id="x")
+    connection = {a.dest for a in shared._actions}
     parser = importlib.import_module(module).build_parser()
+    formatter = parser._get_formatter()
     for action in parser._actions:
-        if not action.option_strings or action.dest == "help":
+        if not action.option_strings or action.dest in connection or action.dest in ("help", "version"):
             continue
-        if action.dest == "zenoh_config":  # clients/programs/_run.py's, whose help states no default yet
-            continue
-        assert "default" in (action.help or "").lower(), (action.option_strings, action.help)
+        shown = formatter._get_help_string(action) or ""
+        assert "(default: " in shown, (action.option_strings, shown)

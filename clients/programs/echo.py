@@ -38,6 +38,7 @@ from typing import Any
 
 import numpy as np
 
+from clients.programs import _run
 from clients.programs._run import add_connection_args, client_id_of, plain, run_program, stopped_code
 from rfm_server.frames import errors
 from rfm_server.frames.names import validate_frame_name
@@ -78,16 +79,25 @@ def _time(text: str) -> float:
     return t
 
 
+def _parser(prog: str, description: str) -> argparse.ArgumentParser:
+    """The program's parser: :func:`clients.programs._run.program_parser` where ``_run`` has it
+    (each option's default appended to its help, ``--version``), else argparse's own."""
+    make = getattr(_run, "program_parser", None)
+    if make is not None:
+        return make(prog, description)
+    return argparse.ArgumentParser(prog=prog, description=description)
+
+
 def build_parser() -> argparse.ArgumentParser:
-    p = argparse.ArgumentParser(
-        prog="rfm echo", description="Print the transform that maps coordinates given in SOURCE into TARGET, "
+    p = _parser(
+        "rfm echo", description="Print the transform that maps coordinates given in SOURCE into TARGET, "
         "continuously: position, orientation (quaternion and roll/pitch/yaw in degrees), velocity, angular "
         "velocity, and the path.")
     p.add_argument("target", metavar="TARGET", help="the frame the states are expressed in")
     p.add_argument("source", metavar="SOURCE", help="the frame whose origin and axes are shown in TARGET")
     add_connection_args(p, wait_s=10.0, client_id="echo-<pid>")
     p.add_argument("--rate", type=_rate, default=RATE_HZ, metavar="HZ",
-                   help=f"lines per second (default {RATE_HZ:g})")
+                   help=f"lines per second (default: {RATE_HZ:g})")
     p.add_argument("--count", type=_count, default=None, metavar="N",
                    help="stop after N lines, exit 0 (default: until Ctrl-C, exit 130)")
     p.add_argument("--time", type=_time, default=None, metavar="T",
@@ -96,12 +106,12 @@ def build_parser() -> argparse.ArgumentParser:
                         "none on the path the newest sample of the tree; 0 when the tree holds none)")
     p.add_argument("--order", type=int, choices=(1, 2, 3), default=2,
                    help="kinematic order: 1 position and orientation, 2 + velocity and angular velocity, "
-                        "3 + acceleration (default 2)")
+                        "3 + acceleration (default: 2)")
     p.add_argument("--json", action="store_true",
                    help="one JSON object per line, with the matrix and offset of the transform (default: text)")
     p.add_argument("--via", choices=("mirror", "server"), default="mirror",
                    help="who computes each transform: the local mirror of the tree, in-process, or the server, a "
-                        "round trip each (default mirror)")
+                        "round trip each (default: mirror)")
     return p
 
 
@@ -226,7 +236,8 @@ def run(args: argparse.Namespace, stop: threading.Event) -> int:
         safe_name(name, what)
     try:
         client = connect(args.endpoint, prefix=args.prefix, client_id=client_id_of(args, f"echo-{os.getpid()}"),
-                         zenoh_config=args.zenoh_config, wait_s=args.wait, stop=stop,
+                         zenoh_config=args.zenoh_config, mode=getattr(args, "mode", None),
+                         wait_s=args.wait, stop=stop,
                          announce=lambda text: print(f"rfm echo: {text}", file=sys.stderr, flush=True))
     except errors.ServerUnavailableError as exc:
         if args.endpoint in exc.message:

@@ -33,6 +33,7 @@ from pathlib import Path
 from typing import Any
 from xml.sax.saxutils import escape
 
+from clients.programs import _run
 from clients.programs._run import (EXIT_USAGE, add_connection_args, client_id_of, plain, run_program,
                                    stopped_code)
 from rfm_server.frames import errors
@@ -65,16 +66,25 @@ def _non_negative(text: str) -> float:
     return x
 
 
+def _parser(prog: str, description: str) -> argparse.ArgumentParser:
+    """The program's parser: :func:`clients.programs._run.program_parser` where ``_run`` has it
+    (each option's default appended to its help, ``--version``), else argparse's own."""
+    make = getattr(_run, "program_parser", None)
+    if make is not None:
+        return make(prog, description)
+    return argparse.ArgumentParser(prog=prog, description=description)
+
+
 def build_parser() -> argparse.ArgumentParser:
-    p = argparse.ArgumentParser(
-        prog="rfm frames", description="The live frame tree of the RFM server: as an indented tree (default), "
+    p = _parser(
+        "rfm frames", description="The live frame tree of the RFM server: as an indented tree (default), "
         "JSON or a picture. Update counts, ages and rates are those of the frame events this program receives "
         "during --window (the server reports no per-frame timing).")
     add_connection_args(p, wait_s=10.0, client_id="frames-<pid>")
     p.add_argument("--root", default=None, metavar="NAME", help="show only the subtree under NAME (default: the "
                    "whole tree)")
     p.add_argument("--window", type=_non_negative, default=WINDOW_S, metavar="S",
-                   help=f"seconds of frame events counted for update counts, ages and rates (default {WINDOW_S:g}; "
+                   help=f"seconds of frame events counted for update counts, ages and rates (default: {WINDOW_S:g}; "
                         "0: print at once, without them); with --watch the sliding window of each screen")
     out = p.add_mutually_exclusive_group()
     out.add_argument("--json", action="store_true", help="one JSON document (every frame with its fields) "
@@ -86,7 +96,7 @@ def build_parser() -> argparse.ArgumentParser:
                    "screen in place on a terminal, one screen (or JSON line) after another otherwise, the --graph "
                    "file rewritten (default: once)")
     p.add_argument("--interval", type=_positive, default=INTERVAL_S, metavar="S",
-                   help=f"seconds between two refreshes of --watch (default {INTERVAL_S:g})")
+                   help=f"seconds between two refreshes of --watch (default: {INTERVAL_S:g})")
     return p
 
 
@@ -372,7 +382,8 @@ def run(args: argparse.Namespace, stop: threading.Event) -> int:
         safe_name(args.root, "--root")
     try:
         client = connect(args.endpoint, prefix=args.prefix, client_id=client_id_of(args, f"frames-{os.getpid()}"),
-                         zenoh_config=args.zenoh_config, wait_s=args.wait, stop=stop,
+                         zenoh_config=args.zenoh_config, mode=getattr(args, "mode", None),
+                         wait_s=args.wait, stop=stop,
                          announce=lambda text: print(f"rfm frames: {text}", file=sys.stderr, flush=True))
     except errors.ServerUnavailableError as exc:
         if args.endpoint in exc.message:
