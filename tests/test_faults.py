@@ -413,7 +413,7 @@ def test_the_server_refuses_a_damaged_snapshot_in_one_line_and_keeps_it(tmp_path
     assert FileStore(store.prev).load()[1] == data  # the last good state is kept
 
 
-# ------------------------------------------------------------------------------ --frames with a snapshot
+# ------------------------------------------------------------------------------ --network with a snapshot
 
 
 def test_frames_file_with_an_existing_snapshot_is_not_applied_and_says_so(server_factory, session_factory, tmp_path):
@@ -426,7 +426,7 @@ def test_frames_file_with_an_existing_snapshot_is_not_applied_and_says_so(server
     assert srv.terminate() == 0
     other = tmp_path / "other.toml"
     other.write_text('[tree]\nroot = "ssb"\n[[frames]]\nname = "extra"\nparent = "ssb"\nmotion = { kind = "fixed" }\n')
-    srv2 = server_factory("--snapshot", str(snap), "--frames", str(other), port=srv.port)
+    srv2 = server_factory("--snapshot", str(snap), "--network", str(other), port=srv.port)
     from tests.test_service import query_after_server
 
     ok, r = query_after_server(s, "rfm/list", {"v": 1, "names_only": True})

@@ -162,7 +162,7 @@ def test_aircraft_vehicle_defines_its_earth_frames_and_matches_simulate_in_eci(s
     tiny (1.4e-11 m over 10 s, dt halved), so the bound is set on rounding, not on truncation: a
     wrong sign or a missing apparent term would be decimetres to metres off in 10 s.
     """
-    server = server_factory("--frames", "none")
+    server = server_factory("--network", "none")
     rfm = client_factory(server)
     duration, dt = 10.0, 0.05
     msgs, text = _fly(server, rfm, tmp_path, "plane", [*FLIGHT_ARGS, "--duration", str(duration),

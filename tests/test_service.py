@@ -254,7 +254,7 @@ def test_snapshot_signals_and_refusal_log(server_factory, session_factory, tmp_p
     assert refused and refused[0]["code"] == errors.InvalidMessageError.code
     assert refused[0]["field"] == "frame.name" and refused[0]["request"] == "define"
     assert any(e["event"] == "closed" for e in log)
-    srv2 = server_factory("--snapshot", str(snap), "--frames", "none", port=srv.port)
+    srv2 = server_factory("--snapshot", str(snap), "--network", "none", port=srv.port)
     ok, r = query_after_server(s, "rfm/path", {"v": 1, "target": "sun", "source": "pad"})
     assert ok and r["path"] == ["pad", "earth_fixed", "earth", "sun"]
     assert srv2.terminate() == 0
@@ -296,7 +296,7 @@ def test_deploy_configs_load(name):
 
 def test_zenoh_config_file_custom_prefix_and_empty_tree(server_factory, session_factory):
     srv = server_factory("--zenoh-config", str(REPO / "deploy" / "zenoh" / "peer.json5"),  # --listen overrides
-                         "--frames", "none", "--root", "world", "--length-unit", "m", prefix="lab/rfm")
+                         "--network", "none", "--root", "world", "--length-unit", "m", prefix="lab/rfm")
     s = session_factory(srv.port)
     ok, r = query(s, "lab/rfm/list", {"v": 1, "names_only": True})
     assert ok and r["names"] == ["world"] and r["length_unit"] == "m"
@@ -310,7 +310,7 @@ def test_bad_startup_files_exit_2_with_a_log_line(tmp_path, what):
     bad = tmp_path / "bad"
     if what == "frames":
         bad.write_text('[[frames]]\nname = "x*"\nparent = "ssb"\nmotion = { kind = "fixed" }\n')
-        args = ["--frames", str(bad)]
+        args = ["--network", str(bad)]
     elif what == "snapshot":
         bad.write_bytes(b"\xc1 not a snapshot")
         args = ["--snapshot", str(bad)]
