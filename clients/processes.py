@@ -14,7 +14,6 @@ by the reader thread: nothing here sleeps to wait for the network.
 
 from __future__ import annotations
 
-import json
 import os
 import signal
 import socket
@@ -25,7 +24,9 @@ import time
 from pathlib import Path
 from typing import IO, Any, Callable
 
-__all__ = ["port_taken", "free_port", "child_env", "log_event", "Child", "ServerProcess", "start_server", "REPO"]
+from rfm_server.logs import parse_line as parse_log_line
+
+__all__ = ["port_taken", "free_port", "child_env", "log_event", "parse_log_line", "Child", "ServerProcess", "start_server", "REPO"]
 
 #: the repository's root (the folder holding ``clients`` and ``rfm_server``)
 REPO = Path(__file__).resolve().parent.parent
@@ -232,13 +233,9 @@ class Child:
 
 
 def log_event(line: str) -> str | None:
-    """The ``event`` of a structured (JSON) log line, or None."""
-    if not line.startswith("{"):
-        return None
-    try:
-        return json.loads(line).get("event")
-    except (json.JSONDecodeError, AttributeError):
-        return None
+    """The ``event`` of a server log line, JSON or text (``rfm-server --log-format``), or None."""
+    rec = parse_log_line(line)
+    return None if rec is None else rec.get("event")
 
 
 class ServerProcess(Child):
@@ -257,17 +254,20 @@ class ServerProcess(Child):
     def wait_ready(self, timeout_s: float = 20.0) -> dict[str, Any]:
         """The server's ``ready`` log event (JSON), waiting up to ``timeout_s`` seconds: it is
         logged once every queryable is declared and the server's liveliness token is up."""
-        return json.loads(self.wait_line(lambda line: log_event(line) == "ready", timeout_s, "the 'ready' log event"))
+        rec = parse_log_line(self.wait_line(lambda line: log_event(line) == "ready", timeout_s, "the 'ready' log event"))
+        assert rec is not None
+        return rec
 
     def log_text(self) -> str:
         return self.text()
 
     def log_events(self) -> list[dict[str, Any]]:
-        """The structured (JSON) log lines so far."""
+        """The structured log lines so far (JSON or text), each as the JSON format's dict."""
         out = []
         for line in list(self.lines):
-            if log_event(line) is not None:
-                out.append(json.loads(line))
+            rec = parse_log_line(line)
+            if rec is not None:
+                out.append(rec)
         return out
 
     def terminate(self, sig: int = signal.SIGTERM, timeout_s: float = 15.0) -> int:

@@ -16,7 +16,56 @@ from rfm_server.access import ROLES
 from rfm_server.protocol import codec
 from rfm_server.frames import errors
 
-__all__ = ["main", "build_parser", "default_frames_file"]
+__all__ = ["main", "build_parser", "default_frames_file", "package_version", "HelpFormatter", "add_version_arg"]
+
+
+def package_version() -> str:
+    """The installed ``rfm`` distribution's version (:mod:`importlib.metadata`), else
+    ``rfm_server.__version__`` (a source tree that is not installed)."""
+    from importlib import metadata
+
+    try:
+        return metadata.version("rfm")
+    except metadata.PackageNotFoundError:
+        from rfm_server import __version__
+
+        return __version__
+
+
+class HelpFormatter(argparse.HelpFormatter):
+    """Every program's help formatter: an option with a default other than None (and not a flag)
+    gets `` (default: VALUE)`` appended to its help, unless its help already says
+    ``%(default)s`` or ``(default: ...)`` in words (a default that is None is told in words)."""
+
+    def _get_help_string(self, action: argparse.Action) -> str | None:
+        text = action.help or ""
+        if text == argparse.SUPPRESS or not action.option_strings or action.nargs == 0:
+            return action.help
+        if action.default is None or action.default is argparse.SUPPRESS:
+            return action.help
+        if "%(default)" in text or "(default:" in text:
+            return action.help
+        return f"{text} (default: %(default)s)" if text else "(default: %(default)s)"
+
+
+def add_version_arg(p: argparse.ArgumentParser) -> None:
+    """``--version``: print ``PROG VERSION`` (:func:`package_version`) and exit 0."""
+    p.add_argument("--version", action="version", version=f"{p.prog} {package_version()}",
+                   help="print the program's version and exit")
+
+
+class _DeprecatedAlias(argparse.Action):
+    """An old option name still accepted: stores into the new option's dest and prints one line
+    saying which name to use."""
+
+    def __init__(self, option_strings: list[str], dest: str, new: str = "", **kw: object) -> None:
+        self.new = new
+        super().__init__(option_strings, dest, **kw)  # type: ignore[arg-type]
+
+    def __call__(self, parser: argparse.ArgumentParser, namespace: argparse.Namespace, values: object,
+                 option_string: str | None = None) -> None:
+        print(f"{parser.prog}: {option_string} is deprecated, use {self.new} (same meaning)", file=sys.stderr)
+        setattr(namespace, self.dest, values)
 
 
 def default_frames_file() -> str | None:
@@ -37,59 +86,71 @@ class _Parser(argparse.ArgumentParser):
 
 def build_parser() -> argparse.ArgumentParser:
     """The ``rfm-server`` command line (each option fills one :class:`~rfm_server.service.ServiceConfig` field)."""
+    from rfm_server.logs import FORMATS
+
     p = _Parser(
         prog="rfm-server",
         description="The RFM server: one authoritative frame tree served over zenoh.",
+        formatter_class=HelpFormatter,
     )
-    p.add_argument("--prefix", default="rfm", help="key expression prefix (default: rfm)")
+    add_version_arg(p)
+    p.add_argument("--prefix", default="rfm", help="key expression prefix of the RFM network")
     p.add_argument("--mode", choices=["peer", "router", "client"], default=None,
-                   help="zenoh mode (default: peer, or the config file's)")
+                   help="zenoh mode (default: peer, or the --zenoh-config file's)")
     p.add_argument("--listen", action="append", default=None, metavar="ENDPOINT",
-                   help="zenoh endpoint to listen on, repeatable (default: tcp/127.0.0.1:7447)")
+                   help="zenoh endpoint to listen on, PROTOCOL/HOST:PORT, repeatable "
+                        "(default: tcp/127.0.0.1:7447, or the --zenoh-config file's)")
     p.add_argument("--connect", action="append", default=None, metavar="ENDPOINT",
-                   help="zenoh endpoint to connect to, repeatable")
+                   help="zenoh endpoint to connect to, PROTOCOL/HOST:PORT, repeatable "
+                        "(default: none, or the --zenoh-config file's)")
     p.add_argument("--zenoh-config", default=None, metavar="FILE.json5",
-                   help="zenoh JSON5 configuration (see deploy/); --mode/--listen/--connect override it")
-    p.add_argument("--frames", default="default", metavar="FILE.toml",
-                   help="initial frame network (default: deploy/frames/solar_system.toml; 'none': empty tree). "
-                        "With an existing --snapshot the snapshot wins and this file is not applied (a log line "
-                        "says so); move the snapshot away to start from the frames file")
+                   help="zenoh JSON5 configuration (see deploy/zenoh/); --mode/--listen/--connect override it "
+                        "(default: none)")
+    p.add_argument("--network", default=None, metavar="FILE.toml",
+                   help="initial frame network, a TOML file ('none': an empty tree; default: "
+                        "deploy/frames/solar_system.toml). With an existing --snapshot the snapshot wins and this "
+                        "file is not applied (a log line says so); move the snapshot away to start from the "
+                        "network file")
+    p.add_argument("--frames", dest="network", action=_DeprecatedAlias, new="--network", metavar="FILE.toml",
+                   help=argparse.SUPPRESS)
     p.add_argument("--snapshot", default=None, metavar="FILE",
                    help="snapshot file: every acknowledged definition is written here first; reloaded at start. "
                         "Checksummed; the previous one is kept as FILE.prev. A damaged FILE stops the server "
-                        "with a message saying how to recover (e.g. mv FILE.prev FILE)")
+                        "with a message saying how to recover, e.g. mv FILE.prev FILE (default: none, the tree "
+                        "is not kept across restarts)")
     p.add_argument("--access", default=None, metavar="FILE.toml",
                    help=f"access policy: a [roles] table of identity = role ({', '.join(ROLES)}; see "
                         "rfm_server.access). Writes are then refused unless the key's owner has a role that "
-                        "allows them, and rfm/access reports roles. Default: none (everyone may do everything)")
+                        "allows them, and rfm/access reports roles (default: none, everyone may do everything)")
     p.add_argument("--stale-policy", choices=["answer", "refuse"], default="answer",
                    help="queries through frames whose owner is gone: answer (flagged stale) or refuse")
-    p.add_argument("--max-batch", type=_positive_int, default=codec.Limits.max_batch,
-                   help=f"most states or samples in one message, and the largest array dimension "
-                        f"(default {codec.Limits.max_batch})")
+    p.add_argument("--max-batch", type=_positive_int, default=codec.Limits.max_batch, metavar="N",
+                   help="most states or samples in one message, and the largest array dimension")
     p.add_argument("--max-message-bytes", type=_positive_int, default=codec.Limits.max_message_bytes,
-                   help=f"largest message in bytes (default {codec.Limits.max_message_bytes})")
-    p.add_argument("--max-samples", type=_positive_int, default=codec.Limits.max_samples,
-                   help=f"samples a sampled frame holds (default {codec.Limits.max_samples}): frames defined "
-                        "without max_samples get this cap, larger ones are refused; at the cap the window "
-                        "slides (the oldest sample goes for each new one), and the define reply's "
-                        "frame.motion.max_samples tells the owner")
+                   metavar="BYTES", help="largest message in bytes")
+    p.add_argument("--max-samples", type=_positive_int, default=codec.Limits.max_samples, metavar="N",
+                   help="samples a sampled frame holds: frames defined without max_samples get this cap, larger "
+                        "ones are refused; at the cap the window slides (the oldest sample goes for each new "
+                        "one), and the define reply's frame.motion.max_samples tells the owner")
     p.add_argument("--max-frames-per-client", type=_positive_int, default=codec.Limits.max_frames_per_client,
-                   help=f"frames one client may own (default {codec.Limits.max_frames_per_client}); "
-                        "more are refused with LimitExceededError")
+                   metavar="N", help="frames one client may own; more are refused with LimitExceededError")
     p.add_argument("--max-metadata-depth", type=_positive_int, default=codec.Limits.max_metadata_depth,
-                   help=f"deepest nesting of a frame's metadata (default {codec.Limits.max_metadata_depth})")
+                   metavar="N", help="deepest nesting of a frame's metadata")
     p.add_argument("--max-metadata-bytes", type=_positive_int, default=codec.Limits.max_metadata_bytes,
-                   help=f"largest metadata of a frame, msgpack bytes (default {codec.Limits.max_metadata_bytes})")
+                   metavar="BYTES", help="largest metadata of a frame, msgpack bytes")
     p.add_argument("--stale-expiry-s", type=_positive_float, default=None, metavar="SECONDS",
                    help="remove frames stale (owner gone) for this many seconds, with 'removed' events "
-                        "(default: never; operators remove a stale frame with define op remove_stale)")
-    p.add_argument("--root", default="ssb", help="root frame of an empty tree")
-    p.add_argument("--length-unit", default="AU", help="root length unit of an empty tree")
-    p.add_argument("--time-unit", default="s", help="root time unit (query time) of an empty tree")
-    p.add_argument("--server-id", default=None, help="server instance id (default: random)")
-    p.add_argument("--log-level", type=_log_level, default=os.environ.get("RFM_LOG_LEVEL", "INFO"),
-                   help=f"one of {', '.join(_LEVELS)} (default: $RFM_LOG_LEVEL or INFO)")
+                        "(default: never; operators remove a stale frame with rfm admin remove-stale)")
+    p.add_argument("--root", default="ssb", metavar="NAME", help="root frame of an empty tree")
+    p.add_argument("--length-unit", default="AU", metavar="UNIT", help="root length unit of an empty tree")
+    p.add_argument("--time-unit", default="s", metavar="UNIT", help="root time unit (query time) of an empty tree")
+    p.add_argument("--server-id", default=None, metavar="ID", help="server instance id (default: random)")
+    p.add_argument("--log-level", type=_log_level, default=None, metavar="LEVEL",
+                   help=f"least severe log level written: {', '.join(_LEVELS)} (default: $RFM_LOG_LEVEL, else INFO)")
+    p.add_argument("--log-format", choices=FORMATS, default=None,
+                   help="log lines as text (one readable line per event: time, level, event, key=value) or "
+                        "json (one object per line) (default: $RFM_LOG_FORMAT, else text when stderr is a "
+                        "terminal and json otherwise)")
     return p
 
 
@@ -138,13 +199,19 @@ def main(argv: list[str] | None = None) -> int:
         snapshot or access policy file cannot be loaded (damaged, not a snapshot: the line says how to
         recover) or the session cannot be opened (a ``startup_failed`` log line says why).
     """
-    args = build_parser().parse_args(argv)
+    parser = build_parser()
+    args = parser.parse_args(argv)
+    if args.log_level is None:
+        try:
+            args.log_level = _log_level(os.environ.get("RFM_LOG_LEVEL") or "INFO")
+        except argparse.ArgumentTypeError as exc:
+            parser.error(f"$RFM_LOG_LEVEL: {exc}")
     from rfm_server.service import RfmService, ServiceConfig, log, setup_logging
     from rfm_server.store import SnapshotError
 
-    setup_logging(args.log_level)
-    frames = args.frames
-    if frames == "default":
+    setup_logging(args.log_level, args.log_format)
+    frames = args.network
+    if frames in (None, "default"):
         frames = default_frames_file()
     elif frames in ("none", ""):
         frames = None

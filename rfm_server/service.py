@@ -42,11 +42,9 @@ their fingerprints), and replies with the reply or the error returned. The snaps
 
 from __future__ import annotations
 
-import json
 import logging
 import math
 import os
-import sys
 import threading
 import time
 import uuid
@@ -72,7 +70,7 @@ from rfm_server.protocol.handlers import (
 )
 from rfm_server.store import FileStore
 
-__all__ = ["ServiceConfig", "RfmService", "load_frames_file", "JsonFormatter", "log", "setup_logging",
+__all__ = ["ServiceConfig", "RfmService", "load_frames_file", "JsonFormatter", "TextFormatter", "log", "setup_logging",
            "SERVICE_VERSION"]
 _LOG = logging.getLogger("rfm.server")
 
@@ -81,22 +79,8 @@ _LOG = logging.getLogger("rfm.server")
 # logging
 
 
-class JsonFormatter(logging.Formatter):
-    """One JSON object per line: ts, level, event and the record's structured fields."""
-
-    def format(self, record: logging.LogRecord) -> str:
-        out: dict[str, Any] = {
-            "ts": round(record.created, 6),
-            "level": record.levelname.lower(),
-            "logger": record.name,
-            "event": record.getMessage(),
-        }
-        extra = getattr(record, "fields", None)
-        if extra:
-            out.update(extra)
-        if record.exc_info:
-            out["traceback"] = self.formatException(record.exc_info)
-        return json.dumps(out, default=str)
+# the formatters (JSON lines, or text for a terminal) and their setup: rfm_server.logs, re-exported here
+from rfm_server.logs import JsonFormatter, TextFormatter, setup_logging  # noqa: E402
 
 
 def log(event: str, level: int = logging.INFO, **fields: Any) -> None:
@@ -232,7 +216,7 @@ class RfmService:
         The tree to serve; by default the snapshot (if ``cfg.snapshot`` exists), else the frames
         file, else an empty tree.
 
-    Startup rule for ``--frames`` with ``--snapshot``: an existing snapshot wins (it holds every
+    Startup rule for ``--network`` (the frames file) with ``--snapshot``: an existing snapshot wins (it holds every
     acknowledged change); the frames file is then not applied, and one ``frames_not_applied``
     log line says so and how to apply it (move the snapshot away and restart). Without a
     snapshot file the frames file builds the tree, which is written as the first snapshot.
@@ -729,13 +713,3 @@ class RfmService:
                         pass
             self._publish_all(result.events)
         self._log(result, "liveliness")
-
-
-def setup_logging(level: str = "INFO") -> None:
-    """Send the ``rfm`` loggers' records to stderr as JSON lines at ``level`` (e.g. ``"INFO"``)."""
-    handler = logging.StreamHandler(sys.stderr)
-    handler.setFormatter(JsonFormatter())
-    root = logging.getLogger("rfm")
-    root.handlers[:] = [handler]
-    root.setLevel(level.upper())
-    root.propagate = False

@@ -22,10 +22,21 @@ import sys
 import threading
 from typing import Any, Callable
 
+from rfm_server.__main__ import HelpFormatter, add_version_arg, package_version
 from rfm_server.frames import errors
 
 __all__ = ["run_program", "add_connection_args", "client_id_of", "endpoint_arg", "EXIT_USAGE", "EXIT_NO_SERVER",
-           "EXIT_INTERRUPTED", "EXIT_FAILED", "stopped_code", "plain"]
+           "EXIT_INTERRUPTED", "EXIT_FAILED", "stopped_code", "plain", "program_parser", "HelpFormatter",
+           "add_version_arg", "package_version", "connect_kwargs"]
+
+
+def program_parser(prog: str, description: str | None = None, **kw: Any) -> argparse.ArgumentParser:
+    """An ``rfm PROG`` argument parser as every program has it: each option's default told in
+    its help (:class:`HelpFormatter`) and ``--version``."""
+    kw.setdefault("formatter_class", HelpFormatter)
+    p = argparse.ArgumentParser(prog=prog, description=description, **kw)
+    add_version_arg(p)
+    return p
 
 #: the run finished without doing what was asked
 EXIT_FAILED = 1
@@ -63,21 +74,34 @@ def endpoint_arg(text: str) -> str:
 
 
 def add_connection_args(p: argparse.ArgumentParser, wait_s: float = 20.0, client_id: str | None = None) -> None:
-    """``--endpoint`` (checked at once), ``--prefix``, ``--zenoh-config`` and ``--wait``; with
-    ``client_id`` (the program's own default, as told in the help, e.g. ``display-<pid>``) also
-    ``--client-id`` (read it with :func:`client_id_of`)."""
-    p.add_argument("--endpoint", default="tcp/127.0.0.1:7447", type=endpoint_arg,
-                   help="zenoh locator of the RFM server, PROTOCOL/HOST:PORT (default tcp/127.0.0.1:7447)")
-    p.add_argument("--prefix", default="rfm", help="key prefix of the RFM network (default rfm)")
-    p.add_argument("--zenoh-config", default=None, help="a zenoh JSON5 configuration file")
-    p.add_argument("--wait", type=float, default=wait_s, metavar="S",
-                   help=f"seconds to wait for the RFM server at start (default {wait_s:g}; announced at once)")
+    """The connection options every program shares: ``--endpoint`` (checked at once), ``--mode``,
+    ``--prefix``, ``--zenoh-config`` and ``--wait``; with ``client_id`` (the program's own
+    default, as told in the help, e.g. ``display-<pid>``) also ``--client-id`` (read it with
+    :func:`client_id_of`). Pass them to :func:`clients.client.connect` with :func:`connect_kwargs`."""
+    g = p.add_argument_group("connection")
+    g.add_argument("--endpoint", default="tcp/127.0.0.1:7447", type=endpoint_arg, metavar="ENDPOINT",
+                   help="zenoh endpoint of the RFM server (its router), PROTOCOL/HOST:PORT")
+    g.add_argument("--mode", choices=["client", "peer"], default=None,
+                   help="zenoh mode of this program (default: client, or the --zenoh-config file's)")
+    g.add_argument("--prefix", default="rfm", help="key expression prefix of the RFM network")
+    g.add_argument("--zenoh-config", default=None, metavar="FILE.json5",
+                   help="zenoh JSON5 configuration (see deploy/zenoh/); --endpoint and --mode override it "
+                        "(default: none)")
+    g.add_argument("--wait", type=float, default=wait_s, metavar="SECONDS",
+                   help="seconds to wait for the RFM server at start (announced at once)")
     if client_id is not None:
-        p.add_argument("--client-id", default=None, metavar="ID",
+        g.add_argument("--client-id", default=None, metavar="ID",
                        help="the identity this program writes as, the owner of its frames; in a deployment that "
-                            "authenticates, your login (user name or certificate common name). Default: the identity "
-                            "--zenoh-config authenticates with (usrpwd user or client certificate's common "
-                            f"name), else {client_id}")
+                            "authenticates, your login (user name or certificate common name) (default: the "
+                            "identity --zenoh-config authenticates with (usrpwd user or client certificate's "
+                            f"common name), else {client_id})")
+
+
+def connect_kwargs(args: argparse.Namespace) -> dict[str, Any]:
+    """The :func:`clients.client.connect` keywords of the connection options (endpoint, mode,
+    prefix, zenoh config, wait); the caller adds ``client_id``, ``stop`` and ``announce``."""
+    return {"endpoint": args.endpoint, "mode": getattr(args, "mode", None), "prefix": args.prefix,
+            "zenoh_config": args.zenoh_config, "wait_s": args.wait}
 
 
 def client_id_of(args: argparse.Namespace, fallback: str) -> str | None:

@@ -18,17 +18,19 @@ import os
 import sys
 import threading
 
-from clients.programs._run import add_connection_args, client_id_of, plain, run_program
+from clients.programs._run import HelpFormatter, add_connection_args, client_id_of, plain, program_parser, run_program
 from rfm_server.frames import errors
 
 
 def build_parser() -> argparse.ArgumentParser:
-    p = argparse.ArgumentParser(prog="rfm admin", description="Operator requests to the RFM server.")
+    p = program_parser("rfm admin", "Operator requests to the RFM server.")
     add_connection_args(p, wait_s=10.0, client_id="admin-<pid>")
     sub = p.add_subparsers(dest="command", required=True)
-    sub.add_parser("access", help="print this identity's role and the actions it may take")
-    rs = sub.add_parser("remove-stale", help="remove stale frames (and the stale frames below them), whatever their owner")
-    rs.add_argument("names", nargs="+", metavar="NAME")
+    sub.add_parser("access", help="print this identity's role and the actions it may take",
+                   formatter_class=HelpFormatter)
+    rs = sub.add_parser("remove-stale", help="remove stale frames (and the stale frames below them), whatever their owner",
+                        formatter_class=HelpFormatter)
+    rs.add_argument("names", nargs="+", metavar="NAME", help="a stale frame to remove")
     return p
 
 
@@ -36,7 +38,7 @@ def run(args: argparse.Namespace, stop: threading.Event) -> int:
     from clients.client import connect
 
     with connect(args.endpoint, prefix=args.prefix, client_id=client_id_of(args, f"admin-{os.getpid()}"),
-                 zenoh_config=args.zenoh_config, wait_s=args.wait, stop=stop,
+                 zenoh_config=args.zenoh_config, mode=args.mode, wait_s=args.wait, stop=stop,
                  announce=lambda text: print(f"rfm admin: {text}", file=sys.stderr, flush=True)) as client:
         if args.command == "access":
             a = client.access

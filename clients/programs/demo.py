@@ -40,6 +40,7 @@ from pathlib import Path
 from typing import Any
 
 from clients.processes import Child, child_env, free_port, log_event
+from clients.programs._run import program_parser
 
 __all__ = ["main", "build_parser", "final_table", "VEHICLES", "OPTIONAL_VEHICLES"]
 
@@ -60,17 +61,22 @@ AIRCRAFT_VIEW = "ground=earth_fixed:km:6500"
 
 
 def build_parser() -> argparse.ArgumentParser:
-    p = argparse.ArgumentParser(prog="rfm demo", description="Server, vehicles, error monitor and rerun display.")
-    p.add_argument("--duration", type=float, default=25.0, help="wall seconds of simulation (default 25)")
-    p.add_argument("--port", type=int, default=None, help="server port on 127.0.0.1 (default: a free one)")
-    p.add_argument("--recording", default="recordings/demo.rrd", help="rerun recording written by the display")
-    p.add_argument("--results", default="results/demo", help="folder of the summary and the process logs")
+    p = program_parser("rfm demo", "Server, vehicles, error monitor and rerun display.")
+    p.add_argument("--duration", type=float, default=25.0, metavar="SECONDS", help="wall seconds of simulation")
+    p.add_argument("--port", type=int, default=None, metavar="PORT",
+                   help="server port on 127.0.0.1 (default: a free one)")
+    p.add_argument("--recording", default="recordings/demo.rrd", metavar="OUT.rrd",
+                   help="rerun recording written by the display")
+    p.add_argument("--results", default="results/demo", metavar="DIR", help="folder of the summary and the process logs")
     p.add_argument("--serve", action="store_true", help="also serve the rerun web viewer on 127.0.0.1 (URL printed)")
-    p.add_argument("--grpc-port", type=int, default=9876, help="--serve: the viewer's gRPC port (default 9876)")
-    p.add_argument("--web-port", type=int, default=9090, help="--serve: the web viewer's HTTP port (default 9090)")
-    p.add_argument("--connect", default=None, metavar="URL", help="also stream to a running rerun viewer")
-    p.add_argument("--rate", type=float, default=20.0, help="state publications per second per vehicle")
-    p.add_argument("--vehicles", default=",".join(n for n, _ in VEHICLES),
+    p.add_argument("--grpc-port", type=int, default=9876, metavar="PORT", help="with --serve: the viewer's gRPC port")
+    p.add_argument("--web-port", type=int, default=9090, metavar="PORT",
+                   help="with --serve: the web viewer's HTTP port")
+    p.add_argument("--connect", default=None, metavar="URL",
+                   help="also stream to a running rerun viewer (default: none)")
+    p.add_argument("--rate", type=float, default=20.0, metavar="HZ",
+                   help="state publications per wall second, of each vehicle")
+    p.add_argument("--vehicles", default=",".join(n for n, _ in VEHICLES), metavar="NAMES",
                    help="comma-separated subset of: " + ", ".join(n for n, _ in VEHICLES + OPTIONAL_VEHICLES)
                    + " (default: all but " + ", ".join(n for n, _ in OPTIONAL_VEHICLES) + ")")
     p.add_argument("--with-aircraft", action="store_true", help="add the aircraft to the chosen vehicles")

@@ -50,7 +50,8 @@ import numpy as np
 
 from clients.feed import HeldStates, Presence, StateFeed, StateFrames
 from clients.processes import Child, child_env, port_taken
-from clients.programs._run import EXIT_USAGE, add_connection_args, client_id_of, plain, run_program, stopped_code
+from clients.programs._run import (EXIT_USAGE, add_connection_args, client_id_of, plain, program_parser, run_program,
+                                   stopped_code)
 from rfm_server.frames import errors
 from rfm_server.frames.units import length_unit_m
 
@@ -355,30 +356,38 @@ class Display:
 
 
 def build_parser() -> argparse.ArgumentParser:
-    p = argparse.ArgumentParser(prog="rfm display", description="Rerun display of the RFM network.")
+    p = program_parser("rfm display", "Rerun display of the RFM network.")
     add_connection_args(p, client_id="display-<pid>")
-    p.add_argument("--view", action="append", type=parse_view, default=None,
-                   help="NAME=FRAME[:UNIT[:RANGE]], repeatable (default helio=sun:AU)")
-    p.add_argument("--view-wait", type=float, default=Display.VIEW_FRAME_WAIT_S, metavar="S",
-                   help=f"seconds to wait for a view's frame to appear (default {Display.VIEW_FRAME_WAIT_S:g}; "
-                        "never past --duration)")
+    p.add_argument("--view", action="append", type=parse_view, default=None, metavar="NAME=FRAME[:UNIT[:RANGE]]",
+                   help="a view: its name, the frame it is drawn in, its length unit and range; repeatable "
+                        "(default: helio=sun:AU)")
+    p.add_argument("--view-wait", type=float, default=Display.VIEW_FRAME_WAIT_S, metavar="SECONDS",
+                   help="seconds to wait for a view's frame to appear (never past --duration)")
     p.add_argument("--centre", default=None, metavar="VEHICLE",
-                   help="add a view centred on this vehicle's navigation frame (<VEHICLE>/nav)")
-    p.add_argument("--save", default=None, metavar="OUT.rrd", help="write the recording to this file")
+                   help="add a view centred on this vehicle's navigation frame (<VEHICLE>/nav) (default: none)")
+    p.add_argument("--save", default=None, metavar="OUT.rrd", help="write the recording to this file (default: none)")
     p.add_argument("--connect", default=None, metavar="URL",
-                   help="stream to a running viewer (e.g. rerun+http://127.0.0.1:9876/proxy); refused if nothing listens")
+                   help="stream to a running viewer (e.g. rerun+http://127.0.0.1:9876/proxy); refused if nothing "
+                        "listens (default: none)")
     p.add_argument("--serve", action="store_true", help="start a rerun web viewer on 127.0.0.1 and print its URL")
-    p.add_argument("--grpc-port", type=int, default=9876, help="--serve: the viewer's gRPC port (default 9876)")
-    p.add_argument("--web-port", type=int, default=9090, help="--serve: the web viewer's HTTP port (default 9090)")
+    p.add_argument("--grpc-port", type=int, default=9876, metavar="PORT", help="with --serve: the viewer's gRPC port")
+    p.add_argument("--web-port", type=int, default=9090, metavar="PORT",
+                   help="with --serve: the web viewer's HTTP port")
     p.add_argument("--viewer-log", default=None, metavar="FILE",
-                   help="--serve: the viewer's output (default rfm-viewer-<pid>.log in the temporary folder)")
-    p.add_argument("--duration", type=float, default=None, help="stop after this many wall seconds")
-    p.add_argument("--exit-when-done", type=int, default=None, metavar="N")
-    p.add_argument("--frames-every", type=int, default=5, help="log every vehicle frame every N states")
-    p.add_argument("--stale-after", type=float, default=2.0)
-    p.add_argument("--summary", default=None, help="write what was logged as JSON here")
-    p.add_argument("--drain-timeout", type=float, default=15.0)
-    p.add_argument("--application-id", default="rfm")
+                   help="with --serve: the viewer's output (default: rfm-viewer-<pid>.log in the temporary folder)")
+    p.add_argument("--duration", type=float, default=None, metavar="SECONDS",
+                   help="stop after this many wall seconds (default: run until Ctrl-C or --exit-when-done)")
+    p.add_argument("--exit-when-done", type=int, default=None, metavar="N",
+                   help="stop once N vehicles have said they are done (default: never)")
+    p.add_argument("--frames-every", type=int, default=5, metavar="N",
+                   help="log every frame of a vehicle (its axes) once every N of its states")
+    p.add_argument("--stale-after", type=float, default=2.0, metavar="SECONDS",
+                   help="seconds without a state before a vehicle is shown stale")
+    p.add_argument("--summary", default=None, metavar="FILE.json",
+                   help="write what was logged as JSON to this file (default: none)")
+    p.add_argument("--drain-timeout", type=float, default=15.0, metavar="SECONDS",
+                   help="at exit, seconds at most to process the states still queued")
+    p.add_argument("--application-id", default="rfm", metavar="ID", help="the rerun application id of the recording")
     return p
 
 
@@ -483,7 +492,7 @@ def run(args: argparse.Namespace, stop: threading.Event) -> int:
     rc = 0
     try:
         with connect(args.endpoint, prefix=args.prefix, client_id=client_id_of(args, f"display-{os.getpid()}"),
-                     zenoh_config=args.zenoh_config,
+                     zenoh_config=args.zenoh_config, mode=args.mode,
                      wait_s=args.wait, stop=stop, announce=lambda text: say(f"[display] {text}")) as client, \
                 client.listener() as mirror:
             feed = StateFeed(client.session, args.prefix, errors_too=True)

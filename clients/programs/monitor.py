@@ -39,7 +39,7 @@ from typing import Any, Callable
 import numpy as np
 
 from clients.feed import HeldStates, Presence, StateFeed, StateFrames, declare_state_publisher
-from clients.programs._run import add_connection_args, client_id_of, plain, run_program, stopped_code
+from clients.programs._run import add_connection_args, client_id_of, plain, program_parser, run_program, stopped_code
 from rfm_server.protocol import codec
 from rfm_server.frames import errors
 from rfm_server.frames import kepler
@@ -408,15 +408,20 @@ class Monitor:
 
 
 def build_parser() -> argparse.ArgumentParser:
-    p = argparse.ArgumentParser(prog="rfm monitor", description="Error monitor: vehicle states vs analytic truth.")
+    p = program_parser("rfm monitor", "Error monitor: vehicle states vs analytic truth.")
     add_connection_args(p, client_id="monitor-<pid>")
-    p.add_argument("--duration", type=float, default=None, help="stop after this many wall seconds")
+    p.add_argument("--duration", type=float, default=None, metavar="SECONDS",
+                   help="stop after this many wall seconds (default: run until Ctrl-C or --exit-when-done)")
     p.add_argument("--exit-when-done", type=int, default=None, metavar="N",
-                   help="stop once N vehicles have said they are done")
-    p.add_argument("--stale-after", type=float, default=2.0, help="seconds without a state before a vehicle is stale")
-    p.add_argument("--table-every", type=float, default=2.0, help="seconds between live tables (0: none)")
-    p.add_argument("--summary", default=None, help="write the final summary as JSON here")
-    p.add_argument("--drain-timeout", type=float, default=10.0, help="seconds to process queued states at exit")
+                   help="stop once N vehicles have said they are done (default: never)")
+    p.add_argument("--stale-after", type=float, default=2.0, metavar="SECONDS",
+                   help="seconds without a state before a vehicle is shown stale")
+    p.add_argument("--table-every", type=float, default=2.0, metavar="SECONDS",
+                   help="seconds between live tables (0: none)")
+    p.add_argument("--summary", default=None, metavar="FILE.json",
+                   help="write the final summary as JSON to this file (default: none)")
+    p.add_argument("--drain-timeout", type=float, default=10.0, metavar="SECONDS",
+                   help="at exit, seconds at most to process the states still queued")
     return p
 
 
@@ -424,7 +429,7 @@ def run(args: argparse.Namespace, stop: threading.Event) -> int:
     from clients.client import connect
 
     with connect(args.endpoint, prefix=args.prefix, client_id=client_id_of(args, f"monitor-{os.getpid()}"),
-                 zenoh_config=args.zenoh_config,
+                 zenoh_config=args.zenoh_config, mode=args.mode,
                  wait_s=args.wait, stop=stop, announce=lambda text: print(f"[monitor] {text}", flush=True)) as client, \
             client.listener() as mirror:
         feed = StateFeed(client.session, args.prefix)

@@ -286,20 +286,27 @@ def make_figures(study: dict, out_dir: str) -> list[str]:
 
 
 def build_parser() -> argparse.ArgumentParser:
-    p = argparse.ArgumentParser(
-        prog="rfm study",
-        description="The paper's round-off study: float32 RK5 plain, with the paper's intermediate frames, "
+    from clients.programs._run import program_parser
+
+    p = program_parser(
+        "rfm study",
+        "The paper's round-off study: float32 RK5 plain, with the paper's intermediate frames, "
                     "with a float32-only intermediate frame, with this project's float64 re-anchoring, each with "
                     "and without compensated summation, beside float64 and a floor reference.")
     p.add_argument("--quick", action="store_true", help="smaller run (4 steps, 40 runs, 3 eccentricities)")
-    p.add_argument("--out", default=None, help="results folder (default results/study, or results/study-quick)")
-    p.add_argument("--runs", type=int, default=None, help="runs per time step and setting (default 400)")
-    p.add_argument("--steps", type=int, nargs="+", default=None, help="steps per orbit, e.g. 400 1600 6400")
+    p.add_argument("--out", default=None, metavar="DIR",
+                   help="results folder (default: results/study, or results/study-quick)")
+    p.add_argument("--runs", type=int, default=None, metavar="N",
+                   help="runs per time step and setting (default: 400; --quick 40)")
+    p.add_argument("--steps", type=int, nargs="+", default=None, metavar="N",
+                   help="steps per orbit, e.g. 400 1600 6400 (default: 400 1600 6400 25600 102400; --quick 300 1200 4800 19200)")
     p.add_argument("--seed", type=int, default=None,
-                   help="seed of the random initial conditions (default 20240517; the level sweep uses seed + 1)")
+                   metavar="N",
+                   help="seed of the random initial conditions; the level sweep uses seed + 1 (default: 20240517)")
     p.add_argument("--settings", nargs="+", default=None, choices=list(SETTINGS), metavar="NAME",
                    help="settings to run (default: all): " + ", ".join(SETTINGS))
-    p.add_argument("--workers", type=int, default=None, help="processes (default: 2, capped at the CPU count)")
+    p.add_argument("--workers", type=int, default=None, metavar="N",
+                   help="processes (default: 2, capped at the CPU count)")
     p.add_argument("--no-sweep", action="store_true", help="skip the eccentricity sweep (Fig. 7)")
     p.add_argument("--no-metric", action="store_true", help="skip the metric-units run (observation 6)")
     p.add_argument("--no-figures", action="store_true", help="do not write PNG figures")

@@ -56,7 +56,8 @@ from typing import Any
 import numpy as np
 
 from clients.feed import declare_state_publisher
-from clients.programs._run import EXIT_FAILED, EXIT_INTERRUPTED, add_connection_args, client_id_of, plain, run_program
+from clients.programs._run import (EXIT_FAILED, EXIT_INTERRUPTED, add_connection_args, client_id_of, plain,
+                                   program_parser, run_program)
 from rfm_server.frames import errors
 from rfm_server.frames import kepler
 from rfm_server.frames.motion import FixedMotion, SampledMotion, UniformMotion
@@ -86,46 +87,50 @@ PRESETS: dict[str, dict[str, Any]] = {
 
 
 def build_parser() -> argparse.ArgumentParser:
-    p = argparse.ArgumentParser(prog="rfm vehicle", description="One vehicle simulator on the RFM network.")
+    p = program_parser("rfm vehicle", "One vehicle simulator on the RFM network.")
     p.add_argument("--name", required=True, help="vehicle name (one key chunk); its frames are <name>/...")
     p.add_argument("--preset", choices=sorted(PRESETS), default="helio",
-                   help="orbit and units (default helio); aircraft: an aircraft over the rotating Earth")
+                   help="orbit and units; aircraft: an aircraft over the rotating Earth")
     p.add_argument("--parent", default=None, help="frame under which the navigation frame is defined "
-                   "(the attracting body's frame; default from the preset: sun / earth)")
+                   "(the attracting body's frame) (default: the preset's, sun or earth)")
     p.add_argument("--frames", choices=["plain", "intermediate"], default="plain",
-                   help="integrate in the navigation frame (plain) or in an intermediate frame")
-    p.add_argument("--a", type=float, default=None, help="semi-major axis (nav length unit)")
-    p.add_argument("--e", type=float, default=None, help="eccentricity")
-    p.add_argument("--i", type=float, default=None, help="inclination, deg")
-    p.add_argument("--raan", type=float, default=None, help="ascending node, deg")
-    p.add_argument("--argp", type=float, default=None, help="argument of periapsis, deg")
-    p.add_argument("--M", type=float, default=None, help="mean anomaly at start, deg")
-    p.add_argument("--mu", type=float, default=None, help="gravitational parameter (nav units)")
-    p.add_argument("--dt", type=float, default=None, help="time step (nav time unit; rounded to float32)")
-    p.add_argument("--duration", type=float, default=None, help="simulated duration (nav time unit; default one period)")
+                   help="the frames the vehicle integrates in: its navigation frame (plain) or an intermediate frame "
+                        "the server creates under it (intermediate)")
+    p.add_argument("--a", type=float, default=None, help="semi-major axis (nav length unit) (default: the preset's)")
+    p.add_argument("--e", type=float, default=None, help="eccentricity (default: the preset's)")
+    p.add_argument("--i", type=float, default=None, help="inclination, deg (default: the preset's)")
+    p.add_argument("--raan", type=float, default=None, help="ascending node, deg (default: the preset's)")
+    p.add_argument("--argp", type=float, default=None, help="argument of periapsis, deg (default: the preset's)")
+    p.add_argument("--M", type=float, default=None, help="mean anomaly at start, deg (default: the preset's)")
+    p.add_argument("--mu", type=float, default=None, help="gravitational parameter (nav units) (default: the preset's)")
+    p.add_argument("--dt", type=float, default=None, help="time step (nav time unit; rounded to float32) (default: the preset's)")
+    p.add_argument("--duration", type=float, default=None, help="simulated duration, nav time unit (default: one period)")
     p.add_argument("--time-scale", type=float, default=None,
-                   help="simulated time units per wall second (0: as fast as possible)")
+                   help="simulated time units per wall second, 0: as fast as possible (default: from "
+                        "--wall-duration, else the simulated duration in 20 wall seconds)")
     p.add_argument("--wall-duration", type=float, default=None,
-                   help="finish the simulated duration in this many wall seconds (sets the time scale)")
-    p.add_argument("--rate", type=float, default=20.0, help="state publications per wall second (default 20)")
+                   help="finish the simulated duration in this many wall seconds (sets the time scale) "
+                        "(default: none)")
+    p.add_argument("--rate", type=float, default=20.0, metavar="HZ", help="state publications per wall second")
     p.add_argument("--steps-per-publish", type=int, default=None,
-                   help="with time scale 0: integration steps between publications (default 2000; aircraft 20)")
+                   help="with time scale 0: integration steps between publications (default: 2000; aircraft 20)")
     p.add_argument("--nav-rotation", type=float, default=0.0,
                    help="rotation of the navigation frame about the parent's z axis, deg")
     p.add_argument("--nav-tilt", type=float, default=None,
-                   help="tilt of the navigation frame about the parent's x axis, deg (earth preset: obliquity)")
+                   help="tilt of the navigation frame about the parent's x axis, deg (default: the preset's: 0; "
+                        "earth: the obliquity)")
     p.add_argument("--t0", type=float, default=0.0, help="start time (tree time unit)")
     p.add_argument("--dtype", choices=["float32", "float64"], default=None,
-                   help="state dtype (default float32; the aircraft preset is float64 only)")
+                   help="state dtype; the aircraft preset is float64 only (default: float32; aircraft float64)")
     g = p.add_argument_group("aircraft preset")
-    g.add_argument("--inertial", default=None, help="Earth-centred inertial frame (default earth)")
-    g.add_argument("--lat", type=float, default=None, help="geodetic latitude of the NED frame, deg (default 45)")
-    g.add_argument("--lon", type=float, default=None, help="longitude of the NED frame, deg (default 7)")
-    g.add_argument("--altitude", type=float, default=None, help="initial height above the NED origin, m (default 1000)")
-    g.add_argument("--airspeed", type=float, default=None, help="trimmed airspeed, m/s (default 60)")
-    g.add_argument("--heading", type=float, default=None, help="heading from north, deg (default 0)")
+    g.add_argument("--inertial", default=None, help="Earth-centred inertial frame (default: earth)")
+    g.add_argument("--lat", type=float, default=None, help="geodetic latitude of the NED frame, deg (default: 45)")
+    g.add_argument("--lon", type=float, default=None, help="longitude of the NED frame, deg (default: 7)")
+    g.add_argument("--altitude", type=float, default=None, help="initial height above the NED origin, m (default: 1000)")
+    g.add_argument("--airspeed", type=float, default=None, help="trimmed airspeed, m/s (default: 60)")
+    g.add_argument("--heading", type=float, default=None, help="heading from north, deg (default: 0)")
     add_connection_args(p, client_id="vehicle-NAME (NAME: --name)")
-    p.add_argument("--quiet", action="store_true")
+    p.add_argument("--quiet", action="store_true", help="no progress lines on stdout")
     return p
 
 
@@ -671,7 +676,7 @@ def _connect(args: argparse.Namespace, stop: threading.Event, note: Any) -> Any:
     cid = client_id_of(args, f"vehicle-{args.name}")
     try:
         return connect(args.endpoint, prefix=args.prefix, client_id=cid,
-                       zenoh_config=args.zenoh_config, wait_s=args.wait, stop=stop, announce=note)
+                       zenoh_config=args.zenoh_config, mode=args.mode, wait_s=args.wait, stop=stop, announce=note)
     except errors.InvalidNameError as exc:
         if exc.field != "client_id" or "in use" not in str(exc):
             raise
