@@ -111,7 +111,7 @@ def build_parser() -> argparse.ArgumentParser:
                    help="one JSON object per line, with the matrix and offset of the transform (default: text)")
     p.add_argument("--via", choices=("mirror", "server"), default="mirror",
                    help="who computes each transform: the local mirror of the tree, in-process, or the server, a "
-                        "round trip each (default: mirror)")
+                        "round trip each; the current time is the mirror's either way (default: mirror)")
     return p
 
 

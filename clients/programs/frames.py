@@ -12,7 +12,8 @@ units, owner (none: defined by the server's own frame file), stale flag, and fro
 seconds: how many came, seconds since the newest, and the update rate ((n - 1) updates over the
 time between the first and the last of the n seen, n >= 2). The server reports no per-frame
 timing, so these are what this listener saw; a frame with no update in the window shows ``-``
-(JSON ``null``). For sampled frames also the newest sample time held (tree time unit).
+(JSON ``null``). For sampled frames the JSON also gives the newest sample time the mirror holds
+(``newest_sample_t``, tree time unit).
 
 Exit codes are those of :mod:`clients.programs._run`: 0 done, 2 a bad argument or frame name
 (one line), 3 no server answered within ``--wait``, 130 interrupted (``--watch`` ends so).
