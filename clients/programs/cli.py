@@ -30,7 +30,7 @@ _COMMANDS = {
 
 
 def _usage() -> str:
-    lines = ["usage: rfm COMMAND [options]   (rfm COMMAND --help for its options)", "", "commands:"]
+    lines = ["usage: rfm COMMAND [options]   (rfm COMMAND --help for its options; rfm --version)", "", "commands:"]
     lines += [f"  {name:<9} {desc}" for name, (_, desc) in _COMMANDS.items()]
     return "\n".join(lines)
 
@@ -39,6 +39,11 @@ def main(argv: list[str] | None = None) -> int:
     args = sys.argv[1:] if argv is None else list(argv)
     if not args or args[0] in ("-h", "--help", "help"):
         print(_usage())
+        return 0
+    if args[0] in ("-V", "--version"):
+        from rfm_server.__main__ import package_version
+
+        print(f"rfm {package_version()}")
         return 0
     name, rest = args[0], args[1:]
     if name not in _COMMANDS:
