@@ -296,6 +296,9 @@ def test_unknown_frames_are_named_with_the_closest(net, tmp_path):
     rc, out = _run(tmp_path, "echo-unknown", "echo", "sun", "tools/veh/bodx", *net.ep, "--count", "1")
     line = _one_line_error(out)
     assert rc == 2 and "unknown frame 'tools/veh/bodx'" in line and f"closest: {BODY}" in line, out
+    rc, out = _run(tmp_path, "echo-prefix", "echo", "tools", "sun", *net.ep, "--count", "1")
+    line = _one_line_error(out)
+    assert rc == 2 and "unknown frame 'tools' (TARGET; closest:" in line and VEH in line and GHOST in line, out
     rc, out = _run(tmp_path, "frames-unknown", "frames", *net.ep, "--root", "eartj")
     line = _one_line_error(out)
     assert rc == 2 and "unknown frame 'eartj'" in line and "closest: earth" in line, out

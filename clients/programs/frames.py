@@ -186,11 +186,14 @@ def safe_name(name: str, what: str) -> str:
 
 
 def check_frame(listener: Any, name: str, what: str) -> None:
-    """Refuse a name the mirror does not hold, naming the closest known ones."""
+    """Refuse a name the mirror does not hold (``UnknownFrameError``), naming the closest known
+    ones (:func:`difflib.get_close_matches`) and those under ``name/``."""
     if name in listener:
         return
     known = listener.frames()
-    close = difflib.get_close_matches(name, known, n=3, cutoff=0.6)
+    # the most similar names, and the frames under NAME/ (a vehicle's "v1/nav" for "v1")
+    close = list(dict.fromkeys(difflib.get_close_matches(name, known, n=3, cutoff=0.6)
+                               + [k for k in known if k.startswith(name + "/")]))[:5]
     hint = f"closest: {', '.join(close)}" if close else f"{len(known)} frames known, e.g. {', '.join(known[:5])}"
     raise errors.UnknownFrameError(f"unknown frame {name!r} ({what}; {hint})", what)
 
