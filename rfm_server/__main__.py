@@ -16,7 +16,8 @@ from rfm_server.access import ROLES
 from rfm_server.protocol import codec
 from rfm_server.frames import errors
 
-__all__ = ["main", "build_parser", "default_frames_file", "package_version", "HelpFormatter", "add_version_arg"]
+__all__ = ["main", "build_parser", "default_frames_file", "package_version", "HelpFormatter", "add_version_arg",
+           "DeprecatedAlias"]
 
 
 def package_version() -> str:
@@ -54,7 +55,7 @@ def add_version_arg(p: argparse.ArgumentParser) -> None:
                    help="print the program's version and exit")
 
 
-class _DeprecatedAlias(argparse.Action):
+class DeprecatedAlias(argparse.Action):
     """An old option name still accepted: stores into the new option's dest and prints one line
     saying which name to use."""
 
@@ -111,7 +112,7 @@ def build_parser() -> argparse.ArgumentParser:
                         "deploy/frames/solar_system.toml). With an existing --snapshot the snapshot wins and this "
                         "file is not applied (a log line says so); move the snapshot away to start from the "
                         "network file")
-    p.add_argument("--frames", dest="network", action=_DeprecatedAlias, new="--network", metavar="FILE.toml",
+    p.add_argument("--frames", dest="network", action=DeprecatedAlias, new="--network", metavar="FILE.toml",
                    help=argparse.SUPPRESS)
     p.add_argument("--snapshot", default=None, metavar="FILE",
                    help="snapshot file: every acknowledged definition is written here first; reloaded at start. "

@@ -112,10 +112,10 @@ def test_display_serve_port_in_use_is_named(tmp_path, listening):
 
 def test_display_connect_to_nothing_is_refused_at_start(tmp_path):
     port = free_port()
-    rc, out = _run(tmp_path, "display", "display", "--connect", f"rerun+http://127.0.0.1:{port}/proxy",
+    rc, out = _run(tmp_path, "display", "display", "--viewer", f"rerun+http://127.0.0.1:{port}/proxy",
                    "--endpoint", f"tcp/127.0.0.1:{free_port()}")
     line = _one_line_error(out)
-    assert rc == 2 and "--connect" in line and f"no viewer listens at 127.0.0.1:{port}" in line and "--save" in line
+    assert rc == 2 and "--viewer" in line and f"no viewer listens at 127.0.0.1:{port}" in line and "--save" in line
 
 
 # ------------------------------------------------------------------ waits: announced, bounded, interruptible

@@ -22,12 +22,12 @@ import sys
 import threading
 from typing import Any, Callable
 
-from rfm_server.__main__ import HelpFormatter, add_version_arg, package_version
+from rfm_server.__main__ import DeprecatedAlias, HelpFormatter, add_version_arg, package_version
 from rfm_server.frames import errors
 
 __all__ = ["run_program", "add_connection_args", "client_id_of", "endpoint_arg", "EXIT_USAGE", "EXIT_NO_SERVER",
            "EXIT_INTERRUPTED", "EXIT_FAILED", "stopped_code", "plain", "program_parser", "HelpFormatter",
-           "add_version_arg", "package_version", "connect_kwargs"]
+           "add_version_arg", "package_version", "connect_kwargs", "DeprecatedAlias"]
 
 
 def program_parser(prog: str, description: str | None = None, **kw: Any) -> argparse.ArgumentParser:

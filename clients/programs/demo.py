@@ -40,7 +40,7 @@ from pathlib import Path
 from typing import Any
 
 from clients.processes import Child, child_env, free_port, log_event
-from clients.programs._run import program_parser
+from clients.programs._run import DeprecatedAlias, program_parser
 
 __all__ = ["main", "build_parser", "final_table", "VEHICLES", "OPTIONAL_VEHICLES"]
 
@@ -72,8 +72,10 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--grpc-port", type=int, default=9876, metavar="PORT", help="with --serve: the viewer's gRPC port")
     p.add_argument("--web-port", type=int, default=9090, metavar="PORT",
                    help="with --serve: the web viewer's HTTP port")
-    p.add_argument("--connect", default=None, metavar="URL",
-                   help="also stream to a running rerun viewer (default: none)")
+    p.add_argument("--viewer", dest="connect", default=None, metavar="URL",
+                   help="also stream to a running rerun viewer at URL (default: none)")
+    p.add_argument("--connect", dest="connect", action=DeprecatedAlias, new="--viewer", metavar="URL",
+                   help=argparse.SUPPRESS)
     p.add_argument("--rate", type=float, default=20.0, metavar="HZ",
                    help="state publications per wall second, of each vehicle")
     p.add_argument("--vehicles", default=",".join(n for n, _ in VEHICLES), metavar="NAMES",
@@ -167,7 +169,7 @@ def main(argv: list[str] | None = None) -> int:
             disp += ["--serve", "--grpc-port", str(args.grpc_port), "--web-port", str(args.web_port),
                      "--viewer-log", str(logs / "rerun-viewer.log")]
         if args.connect:
-            disp += ["--connect", args.connect]
+            disp += ["--viewer", args.connect]
         start("display", disp)
         for name in ("monitor", "display"):
             _wait_line(procs[name], f"[{name}] ready", 60, f"the {name} did not start", lambda: interrupted)

@@ -21,12 +21,12 @@ A view is ``NAME=FRAME[:UNIT[:RANGE]]`` (``--view``, repeatable): positions in F
 (default the frame's own), vehicles farther than RANGE from its origin are left out. Default:
 ``helio=sun:AU``. Frame names in ``/`` become ``.`` in entity paths.
 
-Sinks: ``--save out.rrd`` (file), ``--connect URL`` (a running viewer, ``rr.connect_grpc``),
+Sinks: ``--save out.rrd`` (file), ``--viewer URL`` (a running viewer, ``rr.connect_grpc``),
 ``--serve`` (starts the ``rerun`` binary bound to 127.0.0.1 with its web viewer, prints the
 URL, and also saves when ``--save`` is given). With none of these it refuses to start: data
 is never silently dropped (no ``rr.spawn`` without a display). ``--serve`` refuses ports that
 are taken (naming them) and checks that the viewer started (its output goes to
-``--viewer-log``); ``--connect`` refuses a URL where nothing listens.
+``--viewer-log``); ``--viewer`` refuses a URL where nothing listens.
 
 A ``--view`` frame the server does not hold is waited for at most ``--view-wait`` seconds
 (never past ``--duration``), announced in one line; then the display exits 2.
@@ -50,8 +50,8 @@ import numpy as np
 
 from clients.feed import HeldStates, Presence, StateFeed, StateFrames
 from clients.processes import Child, child_env, port_taken
-from clients.programs._run import (EXIT_USAGE, add_connection_args, client_id_of, plain, program_parser, run_program,
-                                   stopped_code)
+from clients.programs._run import (EXIT_USAGE, DeprecatedAlias, add_connection_args, client_id_of, plain,
+                                   program_parser, run_program, stopped_code)
 from rfm_server.frames import errors
 from rfm_server.frames.units import length_unit_m
 
@@ -366,9 +366,11 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--centre", default=None, metavar="VEHICLE",
                    help="add a view centred on this vehicle's navigation frame (<VEHICLE>/nav) (default: none)")
     p.add_argument("--save", default=None, metavar="OUT.rrd", help="write the recording to this file (default: none)")
-    p.add_argument("--connect", default=None, metavar="URL",
-                   help="stream to a running viewer (e.g. rerun+http://127.0.0.1:9876/proxy); refused if nothing "
-                        "listens (default: none)")
+    p.add_argument("--viewer", dest="connect", default=None, metavar="URL",
+                   help="stream to a running rerun viewer at URL (e.g. rerun+http://127.0.0.1:9876/proxy); refused "
+                        "if nothing listens (default: none)")
+    p.add_argument("--connect", dest="connect", action=DeprecatedAlias, new="--viewer", metavar="URL",
+                   help=argparse.SUPPRESS)
     p.add_argument("--serve", action="store_true", help="start a rerun web viewer on 127.0.0.1 and print its URL")
     p.add_argument("--grpc-port", type=int, default=9876, metavar="PORT", help="with --serve: the viewer's gRPC port")
     p.add_argument("--web-port", type=int, default=9090, metavar="PORT",
@@ -396,7 +398,7 @@ VIEWER_START_S = 20.0
 
 
 def check_viewer_url(url: str, timeout_s: float = 2.0) -> None:
-    """``InvalidMessageError`` (field ``connect``) unless a TCP connection to ``url``'s host and
+    """``InvalidMessageError`` (field ``viewer``) unless a TCP connection to ``url``'s host and
     port succeeds: streaming to nothing would lose the data."""
     import socket
     from urllib.parse import urlsplit
@@ -408,14 +410,14 @@ def check_viewer_url(url: str, timeout_s: float = 2.0) -> None:
         host = port = None
     if not host or not port:
         raise errors.InvalidMessageError(
-            f"--connect {url!r}: expected a viewer URL like rerun+http://127.0.0.1:9876/proxy", "connect")
+            f"--viewer {url!r}: expected a viewer URL like rerun+http://127.0.0.1:9876/proxy", "viewer")
     try:
         with socket.create_connection((host, port), timeout=timeout_s):
             pass
     except OSError as exc:
         raise errors.InvalidMessageError(
-            f"--connect {url!r}: no viewer listens at {host}:{port} ({exc.strerror or exc}); start one "
-            f"(rerun --serve-web --bind 127.0.0.1 --port {port}) or use --save FILE", "connect") from None
+            f"--viewer {url!r}: no viewer listens at {host}:{port} ({exc.strerror or exc}); start one "
+            f"(rerun --serve-web --bind 127.0.0.1 --port {port}) or use --save FILE", "viewer") from None
 
 
 def _start_viewer(args: argparse.Namespace) -> Child:
@@ -464,7 +466,7 @@ def run(args: argparse.Namespace, stop: threading.Event) -> int:
     from clients.client import connect
 
     if not (args.save or args.connect or args.serve):
-        print("rfm display: choose --save FILE, --connect URL or --serve (data is never silently dropped)",
+        print("rfm display: choose --save FILE, --viewer URL or --serve (data is never silently dropped)",
               file=sys.stderr)
         return EXIT_USAGE
     if args.connect:
