@@ -221,7 +221,7 @@ E2E_VEHICLES = {
 }
 #: a vehicle nobody was told about: under Mars, in an intermediate frame, with a fresh name
 PROBE_ARGS = ["--preset", "helio", "--parent", "mars", "--a", "0.05", "--e", "0.1", "--mu", "3.2e-7",
-              "--duration", "200", "--dt", "0.0078125", "--frames", "intermediate"]
+              "--sim-duration", "200", "--dt", "0.0078125", "--frames", "intermediate"]
 
 
 class SystemRun:

@@ -165,7 +165,7 @@ def test_aircraft_vehicle_defines_its_earth_frames_and_matches_simulate_in_eci(s
     server = server_factory("--network", "none")
     rfm = client_factory(server)
     duration, dt = 10.0, 0.05
-    msgs, text = _fly(server, rfm, tmp_path, "plane", [*FLIGHT_ARGS, "--duration", str(duration),
+    msgs, text = _fly(server, rfm, tmp_path, "plane", [*FLIGHT_ARGS, "--sim-duration", str(duration),
                                                         "--inertial", "eci", "--parent", "ecef"])
     assert "defined the inertial frame 'eci'" in text and "defined the Earth-fixed frame 'ecef'" in text
     assert msgs[-1]["done"] and msgs[-1]["step"] == round(duration / dt)
@@ -197,7 +197,7 @@ def test_aircraft_vehicle_on_the_servers_earth_frames_and_its_monitor_truth(serv
     the monitor's in-process truth for it (AircraftTruth) sees the same tiny difference."""
     rfm = client_factory(server)
     duration, dt = 6.0, 0.05
-    msgs, text = _fly(server, rfm, tmp_path, "plane2", [*FLIGHT_ARGS, "--duration", str(duration)])
+    msgs, text = _fly(server, rfm, tmp_path, "plane2", [*FLIGHT_ARGS, "--sim-duration", str(duration)])
     assert "defined the" not in text  # used the server's frames
     assert rfm.path("earth", "plane2/nav") == ["plane2/nav", "earth_fixed", "earth"]
     ref = simulate(**FLIGHT, duration_s=duration, dt_s=dt)

@@ -22,7 +22,7 @@ from _wait import Tap
 VEHICLES = {
     "o-plain": ["--preset", "helio", "--frames", "plain"],
     "o-if": ["--preset", "helio", "--frames", "intermediate", "--M", "90"],
-    "o-air": ["--preset", "aircraft", "--dt", "0.1", "--duration", "60"],
+    "o-air": ["--preset", "aircraft", "--dt", "0.1", "--sim-duration", "60"],
 }
 
 

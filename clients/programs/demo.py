@@ -54,7 +54,7 @@ VEHICLES: list[tuple[str, list[str]]] = [
 #: vehicles available with --vehicles but not started by default
 OPTIONAL_VEHICLES: list[tuple[str, list[str]]] = [
     ("aircraft", ["--preset", "aircraft", "--lat", "45", "--lon", "7", "--heading", "60", "--dt", "0.1",
-                  "--duration", "240"]),
+                  "--sim-duration", "240"]),
 ]
 #: the display's view of the aircraft: Earth-fixed, km, only what is within 6500 km of the centre
 AIRCRAFT_VIEW = "ground=earth_fixed:km:6500"

@@ -40,7 +40,7 @@ one that it is back. Exit codes: ``clients/programs/_run.py``.
 
 Example::
 
-    rfm vehicle --name probe --preset helio --frames intermediate --time-scale 80 --duration 1600
+    rfm vehicle --name probe --preset helio --frames intermediate --time-scale 80 --sim-duration 1600
 """
 
 from __future__ import annotations
@@ -56,8 +56,8 @@ from typing import Any
 import numpy as np
 
 from clients.feed import declare_state_publisher
-from clients.programs._run import (EXIT_FAILED, EXIT_INTERRUPTED, add_connection_args, client_id_of, plain,
-                                   program_parser, run_program)
+from clients.programs._run import (EXIT_FAILED, EXIT_INTERRUPTED, DeprecatedAlias, add_connection_args, client_id_of,
+                                   plain, program_parser, run_program)
 from rfm_server.frames import errors
 from rfm_server.frames import kepler
 from rfm_server.frames.motion import FixedMotion, SampledMotion, UniformMotion
@@ -104,7 +104,11 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--M", type=float, default=None, help="mean anomaly at start, deg (default: the preset's)")
     p.add_argument("--mu", type=float, default=None, help="gravitational parameter (nav units) (default: the preset's)")
     p.add_argument("--dt", type=float, default=None, help="time step (nav time unit; rounded to float32) (default: the preset's)")
-    p.add_argument("--duration", type=float, default=None, help="simulated duration, nav time unit (default: one period)")
+    p.add_argument("--sim-duration", dest="duration", type=float, default=None, metavar="TIME",
+                   help="simulated duration, nav time unit; --wall-duration sets the wall seconds (default: one "
+                        "period)")
+    p.add_argument("--duration", dest="duration", type=float, action=DeprecatedAlias, new="--sim-duration",
+                   metavar="TIME", help=argparse.SUPPRESS)
     p.add_argument("--time-scale", type=float, default=None,
                    help="simulated time units per wall second, 0: as fast as possible (default: from "
                         "--wall-duration, else the simulated duration in 20 wall seconds)")
