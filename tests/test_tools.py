@@ -291,6 +291,17 @@ def test_echo_text_block(net, tmp_path):
     assert "- Angular velocity: [0, 0, 0] rad/s" in out
 
 
+def test_echo_without_count_runs_until_ctrl_c(net, tmp_path):
+    p = Child("echo-run", [*CLI, "echo", "earth", VEH, *net.ep, "--rate", "10"], tmp_path / "echo-run.log")
+    try:
+        p.wait_line(lambda ln: sum(1 for x in p.lines if x.startswith("- Path:")) >= 2, 30, "two transforms")
+        p.send_signal(signal.SIGINT)
+        rc = p.wait(15)
+    finally:
+        p.stop(signal.SIGKILL, 5.0)
+    assert rc == 130 and "Traceback" not in p.text(), p.text()
+
+
 # ------------------------------------------------------------------ refusals: one line, non-zero exit
 def test_unknown_frames_are_named_with_the_closest(net, tmp_path):
     rc, out = _run(tmp_path, "echo-unknown", "echo", "sun", "tools/veh/bodx", *net.ep, "--count", "1")
