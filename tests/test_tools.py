@@ -353,20 +353,13 @@ def test_bad_input_is_refused_in_one_line(args, option, said, tmp_path):
 
 @pytest.mark.parametrize("module", ["clients.programs.frames", "clients.programs.echo"])
 def test_every_option_states_its_default(module):
-    """Each option of the program's own states its default in its help as shown (the parser's
-    formatter included); the connection options are clients/programs/_run.py's."""
-    import argparse
+    """Each option's help, as shown (the parser's formatter included), states its default."""
     import importlib
 
-    from clients.programs._run import add_connection_args
-
-    shared = argparse.ArgumentParser()
-    add_connection_args(shared, client_id="x")
-    connection = {a.dest for a in shared._actions}
     parser = importlib.import_module(module).build_parser()
     formatter = parser._get_formatter()
     for action in parser._actions:
-        if not action.option_strings or action.dest in connection or action.dest in ("help", "version"):
+        if not action.option_strings or action.dest in ("help", "version"):
             continue
         shown = formatter._get_help_string(action) or ""
         assert "(default: " in shown, (action.option_strings, shown)

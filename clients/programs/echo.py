@@ -38,8 +38,8 @@ from typing import Any
 
 import numpy as np
 
-from clients.programs import _run
-from clients.programs._run import add_connection_args, client_id_of, plain, run_program, stopped_code
+from clients.programs._run import (add_connection_args, client_id_of, connect_kwargs, plain, program_parser,
+                                   run_program, stopped_code)
 from rfm_server.frames import errors
 from rfm_server.frames.names import validate_frame_name
 from rfm_server.frames.rotations import matrix_to_quat, vee
@@ -79,18 +79,9 @@ def _time(text: str) -> float:
     return t
 
 
-def _parser(prog: str, description: str) -> argparse.ArgumentParser:
-    """The program's parser: :func:`clients.programs._run.program_parser` where ``_run`` has it
-    (each option's default appended to its help, ``--version``), else argparse's own."""
-    make = getattr(_run, "program_parser", None)
-    if make is not None:
-        return make(prog, description)
-    return argparse.ArgumentParser(prog=prog, description=description)
-
-
 def build_parser() -> argparse.ArgumentParser:
-    p = _parser(
-        "rfm echo", description="Print the transform that maps coordinates given in SOURCE into TARGET, "
+    p = program_parser(
+        "rfm echo", "Print the transform that maps coordinates given in SOURCE into TARGET, "
         "continuously: position, orientation (quaternion and roll/pitch/yaw in degrees), velocity, angular "
         "velocity, and the path.")
     p.add_argument("target", metavar="TARGET", help="the frame the states are expressed in")
@@ -238,9 +229,7 @@ def run(args: argparse.Namespace, stop: threading.Event) -> int:
     for name, what in ((args.target, "TARGET"), (args.source, "SOURCE")):
         safe_name(name, what)
     try:
-        client = connect(args.endpoint, prefix=args.prefix, client_id=client_id_of(args, f"echo-{os.getpid()}"),
-                         zenoh_config=args.zenoh_config, mode=getattr(args, "mode", None),
-                         wait_s=args.wait, stop=stop,
+        client = connect(**connect_kwargs(args), client_id=client_id_of(args, f"echo-{os.getpid()}"), stop=stop,
                          announce=lambda text: print(f"rfm echo: {text}", file=sys.stderr, flush=True))
     except errors.ServerUnavailableError as exc:
         if args.endpoint in exc.message:

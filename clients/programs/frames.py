@@ -34,9 +34,8 @@ from pathlib import Path
 from typing import Any
 from xml.sax.saxutils import escape
 
-from clients.programs import _run
-from clients.programs._run import (EXIT_USAGE, add_connection_args, client_id_of, plain, run_program,
-                                   stopped_code)
+from clients.programs._run import (EXIT_USAGE, add_connection_args, client_id_of, connect_kwargs, plain,
+                                   program_parser, run_program, stopped_code)
 from rfm_server.frames import errors
 from rfm_server.frames.names import validate_frame_name
 from rfm_server.frames.units import time_unit_s
@@ -67,18 +66,9 @@ def _non_negative(text: str) -> float:
     return x
 
 
-def _parser(prog: str, description: str) -> argparse.ArgumentParser:
-    """The program's parser: :func:`clients.programs._run.program_parser` where ``_run`` has it
-    (each option's default appended to its help, ``--version``), else argparse's own."""
-    make = getattr(_run, "program_parser", None)
-    if make is not None:
-        return make(prog, description)
-    return argparse.ArgumentParser(prog=prog, description=description)
-
-
 def build_parser() -> argparse.ArgumentParser:
-    p = _parser(
-        "rfm frames", description="The live frame tree of the RFM server: as an indented tree (default), "
+    p = program_parser(
+        "rfm frames", "The live frame tree of the RFM server: as an indented tree (default), "
         "JSON or a picture. Update counts, ages and rates are those of the frame events this program receives "
         "during --window (the server reports no per-frame timing).")
     add_connection_args(p, wait_s=10.0, client_id="frames-<pid>")
@@ -385,9 +375,7 @@ def run(args: argparse.Namespace, stop: threading.Event) -> int:
     if args.root is not None:
         safe_name(args.root, "--root")
     try:
-        client = connect(args.endpoint, prefix=args.prefix, client_id=client_id_of(args, f"frames-{os.getpid()}"),
-                         zenoh_config=args.zenoh_config, mode=getattr(args, "mode", None),
-                         wait_s=args.wait, stop=stop,
+        client = connect(**connect_kwargs(args), client_id=client_id_of(args, f"frames-{os.getpid()}"), stop=stop,
                          announce=lambda text: print(f"rfm frames: {text}", file=sys.stderr, flush=True))
     except errors.ServerUnavailableError as exc:
         if args.endpoint in exc.message:
