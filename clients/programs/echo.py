@@ -249,7 +249,7 @@ def run(args: argparse.Namespace, stop: threading.Event) -> int:
         while args.count is None or done < args.count:
             if stop.wait(max(next_s - time.monotonic(), 0.0)):
                 return stopped_code(stop)
-            next_s += period_s
+            next_s = max(next_s + period_s, time.monotonic())  # behind (a slow lookup): no burst to catch up
             try:
                 if args.time is not None:
                     t, why = args.time, "given"
