@@ -80,7 +80,7 @@ def build_parser() -> argparse.ArgumentParser:
                    help="state publications per wall second, of each vehicle")
     p.add_argument("--vehicles", default=",".join(n for n, _ in VEHICLES), metavar="NAMES",
                    help="comma-separated subset of: " + ", ".join(n for n, _ in VEHICLES + OPTIONAL_VEHICLES)
-                   + " (default: all but " + ", ".join(n for n, _ in OPTIONAL_VEHICLES) + ")")
+                   + " (default: %(default)s, all but " + ", ".join(n for n, _ in OPTIONAL_VEHICLES) + ")")
     p.add_argument("--with-aircraft", action="store_true", help="add the aircraft to the chosen vehicles")
     p.add_argument("--quiet", action="store_true", help="no live table")
     return p
