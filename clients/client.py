@@ -20,7 +20,8 @@ Keys (``P`` is the prefix, default ``rfm``; ``<id>`` is :attr:`RfmClient.client_
 ==================================  ======================================================
 ``P/define/<id>``                   query: define, upsert, redefine, remove own frames
 ``P/intermediate/<id>``             query: intermediate-frame requests
-``P/admin/<id>``                    query: operators' requests (:meth:`RfmClient.remove_stale`)
+``P/admin/<id>``                    query: operators' requests (:meth:`RfmClient.remove_stale`,
+                                    :meth:`RfmClient.define_static`, :meth:`RfmClient.remove_static`)
 ``P/update/<id>/<frame>``           put: samples and motion parameters of an own frame
 ``P/alive/<id>``                    liveliness token of the client
 ``P/ack/<id>``, ``P/refused/<id>``  subscriptions: the server's acknowledgements and refusals
@@ -317,6 +318,9 @@ class RfmClient(FrameLookup):
         self._kept: dict[str, dict[str, deque[Any]]] = {}  # samples published since, per sampled frame
         self._publishers: dict[str, Any] = {}
         self._seq = 0
+        #: updates carry ``sent`` (the publication's wall time, schemas revision 5); turned off for
+        #: a server that refuses the field (an older one: ``InvalidMessageError``, field ``sent``)
+        self.send_time = True
         self._listeners: list[TreeListener] = []
         self._closed = False
         self.server_id: str | None = None
@@ -515,6 +519,9 @@ class RfmClient(FrameLookup):
 
     def _on_refused(self, sample: zenoh.Sample) -> None:
         exc = codec.error_from_wire(sample.payload.to_bytes())
+        if self.send_time and isinstance(exc, errors.InvalidMessageError) and exc.field == "sent":
+            self.send_time = False  # a server older than revision 5: the next updates go without it
+            _LOG.warning("the server does not take the updates' send time ('sent'): updates are sent without it")
         with self._refused:
             self.refusals.append(exc)
             self._refused.notify_all()
@@ -786,6 +793,43 @@ class RfmClient(FrameLookup):
         """
         return self.request("admin", {"v": 1, "op": "remove_stale", "client_id": self.client_id, "name": name})
 
+    def define_static(
+        self,
+        name: str,
+        parent: str,
+        position: Any = (0.0, 0.0, 0.0),
+        orientation: Any = (1.0, 0.0, 0.0, 0.0),
+        length_unit: str | None = None,
+        time_unit: str | None = None,
+        metadata: dict[str, Any] | None = None,
+    ) -> dict[str, Any]:
+        """Operators: define (or replace) the static frame ``name`` under ``parent``, owned by the
+        server itself (owner None, like the configuration's frames): persisted in the server's
+        snapshot, never stale, so it stays when this client goes (``rfm static``). ``position``
+        in the parent's length unit, ``orientation`` ``q_child2parent`` ``[w, x, y, z]``; units
+        default to the parent's. Returns the definition the server holds.
+
+        Sent on ``<prefix>/admin/<client_id>`` (op ``define_static``); a role without ``admin``
+        raises :class:`~rfm_server.frames.errors.AccessDeniedError` before sending when the policy
+        is known. The client does not own the frame: nothing is re-announced after a restart (the
+        server's snapshot holds it).
+        """
+        fd: dict[str, Any] = {"name": name, "parent": parent, "motion": {
+            "kind": "fixed", "position": [float(x) for x in position], "orientation": [float(x) for x in orientation]}}
+        if length_unit is not None:
+            fd["length_unit"] = length_unit
+        if time_unit is not None:
+            fd["time_unit"] = time_unit
+        if metadata is not None:
+            fd["metadata"] = metadata
+        reply = self.request("admin", {"v": 1, "op": "define_static", "client_id": self.client_id, "frame": fd})
+        return reply["frame"]
+
+    def remove_static(self, name: str) -> dict[str, Any]:
+        """Operators: remove the static frame ``name`` (one defined with :meth:`define_static`,
+        with no frames below it); the server's reply. On ``<prefix>/admin/<client_id>``."""
+        return self.request("admin", {"v": 1, "op": "remove_static", "client_id": self.client_id, "name": name})
+
     @property
     def owned(self) -> list[str]:
         """Names of the frames this client owns, in definition order."""
@@ -814,6 +858,11 @@ class RfmClient(FrameLookup):
     ) -> None:
         """Publish samples of an owned sampled frame (times in its parent's time unit).
 
+        The message carries ``sent``, this machine's wall clock (``time.time()``) at publication,
+        from which the server measures the owner->server delay (``rfm stat``; across machines
+        only as good as the clocks' synchronisation); a server that refuses the field (older than
+        schemas revision 5) turns it off (:attr:`send_time`).
+
         Asynchronous with a window: the server applies and re-publishes them, and acknowledges
         on ``<prefix>/ack/<client_id>``; a refusal arrives on ``<prefix>/refused/<client_id>`` and
         is kept in :attr:`refusals`. With :attr:`window` updates unacknowledged this call waits
@@ -838,6 +887,8 @@ class RfmClient(FrameLookup):
             self._seq += 1
             msg = {"v": 1, "name": name, "client_id": self.client_id, "session": self.session_id, "seq": self._seq,
                    "samples": samples}
+            if self.send_time:
+                msg["sent"] = time.time()
             self._put_update(name, msg)
             self._keep_samples(name, samples)
 
@@ -873,7 +924,8 @@ class RfmClient(FrameLookup):
         return fd
 
     def update_motion(self, name: str, motion: Motion | dict[str, Any]) -> None:
-        """Publish new motion parameters of an owned frame (same parent)."""
+        """Publish new motion parameters of an owned frame (same parent); with ``sent`` like
+        :meth:`update`."""
         md = _motion_dict(motion)
         self.check_allowed("write", f"motion update of {name!r}")
         self._admit()
@@ -881,6 +933,8 @@ class RfmClient(FrameLookup):
             self._seq += 1
             msg = {"v": 1, "name": name, "client_id": self.client_id, "session": self.session_id, "seq": self._seq,
                    "motion": md}
+            if self.send_time:
+                msg["sent"] = time.time()
             self._put_update(name, msg)
             if name in self._owned:
                 self._owned[name]["motion"] = md
@@ -932,9 +986,13 @@ class RfmClient(FrameLookup):
         codec.schemas().check("path_request", {"v": 1, "target": name, "source": name})
         return self._query(f"{self.prefix}/frames/{name}", "frame_definition", None, None)["frame"]
 
-    def status(self, timeout_s: float | None = None) -> dict[str, Any]:
-        """Server status: frame count, clients alive, requests served, errors, latencies (us)."""
-        return self.request("status", {"v": 1}, timeout_s=timeout_s)
+    def status(self, timeout_s: float | None = None, updates: bool = False) -> dict[str, Any]:
+        """Server status: frame count, clients alive, requests served, errors, latencies (us),
+        the server's wall clock (``server_time``); with ``updates`` also ``frame_updates``: per
+        frame, the owners' updates the server received (count, rate, newest receive time,
+        owner->server delays over its recent window, ``update_window_s``)."""
+        msg: dict[str, Any] = {"v": 1, "updates": True} if updates else {"v": 1}
+        return self.request("status", msg, timeout_s=timeout_s)
 
     def kinematics(self, nav: str, inertial: str, t: float, expressed_in: str = "nav",
                    timeout_s: float | None = None) -> Any:

@@ -843,8 +843,8 @@ _FAST_SCHEMA_PARTS = (("transform_request", None), ("transform_reply", None),
                       ("common", "version"), ("common", "frame_name"), ("common", "time"),
                       ("common", "ndarray"),
                       ("frame_update", None), ("frame_definition", None), ("common", "client_id"),
-                      ("common", "series"), ("common", "session"))
-_FAST_FINGERPRINT = "14c592888eddccb3336d5e2ee53cccbffae809372f28aac2c6c1372aa9e8b4c7"
+                      ("common", "series"), ("common", "session"), ("common", "wall_time"))
+_FAST_FINGERPRINT = "8530f11dacd7f79f426c21d12129ccd0e8c3b6ac713e14780c0b4e6ff11636d2"
 
 
 def _strip_annotations(x: Any) -> Any:
@@ -1039,17 +1039,23 @@ def _fast_transform_reply(m: Any, limits: Limits) -> Any:
 # the publish-to-monitor path (docs/BENCHMARKS.md, "Publish-to-monitor latency"). Only their
 # common form takes the fast path: samples as array maps (or null for the optional ones), no
 # ``motion`` / ``frame`` / ``owner`` / ``global_frame``; anything else goes the general way.
+# Revision 5 adds the wall times: ``sent`` (owner's publication) on both, ``received`` (server's)
+# on events; each a number >= 0 (not a bool), finite (checked with the other top-level floats).
 _SAMPLE_KEYS = frozenset(("t", "position", "velocity", "orientation", "angular_velocity"))
 _SAMPLE_REQUIRED = frozenset(("t", "position"))
 _UPD_REQUIRED = frozenset(("v", "name", "client_id", "samples"))
-_UPD_ALLOWED = _UPD_REQUIRED | {"seq", "session"}
+_UPD_ALLOWED = _UPD_REQUIRED | {"seq", "session", "sent"}
 _EV_REQUIRED = frozenset(("v", "event", "name", "seq", "server_id"))
-_EV_ALLOWED = _EV_REQUIRED | {"topology_version", "stale", "samples"}
+_EV_ALLOWED = _EV_REQUIRED | {"topology_version", "stale", "samples", "received", "sent"}
 _EV_KINDS = frozenset(("snapshot", "defined", "redefined", "updated", "removed", "stale", "fresh"))
 
 
 def _is_version(v: Any) -> bool:
     return (type(v) is int or type(v) is float) and v == 1
+
+
+def _is_wall_time(x: Any) -> bool:  # common.json's wall_time: a number >= 0 (NaN fails, inf later)
+    return (type(x) is float or type(x) is int) and x >= 0
 
 
 def _has_keys(m: Any, required: frozenset[str], allowed: frozenset[str]) -> bool:
@@ -1079,6 +1085,8 @@ def _valid_frame_update(m: Any) -> bool:
                 return False
         if "session" in m and not is_session(m["session"]):
             return False
+        if "sent" in m and not _is_wall_time(m["sent"]):
+            return False
     return (_is_version(m["v"]) and _is_frame_name(m["name"]) and is_client_id(m["client_id"])
             and _valid_samples(m["samples"]))
 
@@ -1096,6 +1104,10 @@ def _valid_frame_event(m: Any) -> bool:
     if "stale" in m and type(m["stale"]) is not bool:
         return False
     if "samples" in m and not _valid_samples(m["samples"]):
+        return False
+    if "received" in m and not _is_wall_time(m["received"]):
+        return False
+    if "sent" in m and not _is_wall_time(m["sent"]):
         return False
     return _is_version(m["v"]) and _is_frame_name(m["name"]) and type(m["server_id"]) is str
 

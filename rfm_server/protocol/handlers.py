@@ -35,6 +35,7 @@ makes them durable in the background.
 
 from __future__ import annotations
 
+import difflib
 import hashlib
 import logging
 import math
@@ -75,6 +76,12 @@ __all__ = [
     "UNENFORCED_ACTIONS",
     "SERVICE_VERSION",
     "STALE_POLICIES",
+    "ADMIN_OPS",
+    "STATIC_KINDS",
+    "UPDATE_WINDOW_S",
+    "UPDATE_RECORD_MAX",
+    "UpdateRecord",
+    "is_static",
     "tree_from_snapshot",
     "apply_journal_record",
 ]
@@ -84,7 +91,8 @@ SERVICE_VERSION = "0.1.0"
 #: the read-only query kinds, each served on ``P/<kind>`` to anyone (``rfm_server.access.READ_QUERIES``)
 READ_KINDS: tuple[str, ...] = tuple(READ_QUERIES)
 #: the write kinds, each served on ``P/<kind>/<client_id>``: the key names its owner, who must be
-#: the message's ``client_id`` (``admin`` takes ``define_request`` messages with op ``remove_stale``)
+#: the message's ``client_id`` (``admin`` takes ``define_request`` messages with the ops of
+#: :data:`ADMIN_OPS`)
 SCOPED_KINDS = ("define", "intermediate", "admin")
 #: the unscoped write keys ``P/<kind>`` still answered, with an ``AccessDeniedError`` naming the
 #: scoped key to use
@@ -100,6 +108,67 @@ SYNC_RING = 4096
 #: what everyone may do on a server without an access policy: every action but the server's own
 UNENFORCED_ACTIONS = tuple(sorted(frozenset().union(*ROLE_ACTIONS.values()) - {"serve"}))
 STALE_POLICIES = ("answer", "refuse")
+#: the operators' ops of ``define_request``, served on ``P/admin/<client_id>`` (action ``admin``)
+ADMIN_OPS = ("remove_stale", "define_static", "remove_static")
+#: the motion kinds of a static frame (op ``define_static``): one that needs nobody to publish it
+STATIC_KINDS = ("fixed",)
+#: the metadata key marking a static frame (``{"static": true, "by": <client id>}``); the
+#: server's own frames (owner None) without it are the configuration's
+STATIC_MARK = "rfm"
+#: seconds of owners' updates over which a frame's rate and delays are given (status ``updates``)
+UPDATE_WINDOW_S = 10.0
+#: most updates kept per frame for its rate and delays (the newest ones)
+UPDATE_RECORD_MAX = 1024
+
+
+def is_static(frame: Any) -> bool:
+    """Whether ``frame`` (a :class:`~rfm_server.frames.tree.Frame`) is a static frame an operator
+    defined (op ``define_static``): owned by the server, marked in its metadata."""
+    mark = frame.metadata.get(STATIC_MARK) if frame.owner is None and frame.metadata else None
+    return isinstance(mark, dict) and mark.get("static") is True
+
+
+class UpdateRecord:
+    """The owners' updates of one frame as the server received them: a total, the newest receive
+    time and owner->server delay, and the newest :data:`UPDATE_RECORD_MAX` (receive time, delay)
+    pairs for the rate and delay percentiles over :data:`UPDATE_WINDOW_S` (delay None: the update
+    carried no ``sent``). Appended under :attr:`FrameService.lock`."""
+
+    __slots__ = ("updates", "last_received", "last_delay", "recent")
+
+    def __init__(self) -> None:
+        self.updates = 0
+        self.last_received = 0.0
+        self.last_delay: float | None = None
+        self.recent: deque[tuple[float, float | None]] = deque(maxlen=UPDATE_RECORD_MAX)
+
+    def add(self, received: float, delay: float | None) -> None:
+        """One update received at ``received`` (server wall seconds), ``delay`` after it was sent."""
+        self.updates += 1
+        self.last_received = received
+        self.last_delay = delay
+        self.recent.append((received, delay))
+
+    def summary(self, now: float, window_s: float = UPDATE_WINDOW_S) -> dict[str, Any]:
+        """The ``frame_updates`` entry of the status reply: totals, and over the updates received
+        in ``[now - window_s, now]``: their count, rate ((n - 1) / span, None for n < 2) and
+        owner->server delay p50 and max (None: none carried ``sent``)."""
+        lo = now - window_s
+        times, delays = [], []
+        for t, d in reversed(self.recent):
+            if t < lo:
+                break
+            times.append(t)
+            if d is not None:
+                delays.append(d)
+        span = times[0] - times[-1] if len(times) >= 2 else 0.0
+        out: dict[str, Any] = {"updates": self.updates, "last_received": self.last_received, "recent": len(times),
+                               "rate_hz": (len(times) - 1) / span if span > 0 else None,
+                               "delay_s": self.last_delay, "delay_p50_s": None, "delay_max_s": None}
+        if delays:
+            out["delay_p50_s"] = float(np.median(delays))
+            out["delay_max_s"] = float(max(delays))
+        return out
 
 
 class SnapshotStore(Protocol):
@@ -372,6 +441,8 @@ class FrameService:
         self._published: list[tuple[int, bytes] | None] = [None] * SYNC_RING
         self._update_base = f"{self.prefix}/update/"
         self.stats = RequestStats()
+        #: frame name -> the owners' updates received for it (:class:`UpdateRecord`)
+        self.update_records: dict[str, UpdateRecord] = {}
         self.started_s = clock()
         #: held across a handler call and the publication of its events (seq order)
         self.lock = threading.RLock()
@@ -469,7 +540,7 @@ class FrameService:
                 op = codec.decode(payload, REQUEST_SCHEMAS[kind], self.limits).get("op")
             except Exception:  # noqa: BLE001 -- only for a better message: the key is wrong anyway
                 pass
-        to = "admin" if op == "remove_stale" else kind
+        to = "admin" if op in ADMIN_OPS else kind
         scoped = f"{self.prefix}/{to}/{cid if codec.is_client_id(cid) else '<client_id>'}"
         return errors.AccessDeniedError(
             f"{self.prefix}/{kind} takes no requests: writes go on the key that names their client; "
@@ -573,6 +644,8 @@ class FrameService:
         msg: dict[str, Any] = {"v": 1, "event": event, "name": name, "seq": self.seq, "server_id": self.server_id,
                                "topology_version": self.tree.topology_version}
         msg.update(extra)
+        if event == "removed" or event == "defined":  # a new frame of that name starts a new record
+            self.update_records.pop(name, None)
         return msg
 
     def frame_dict(self, name: str) -> dict[str, Any]:
@@ -769,33 +842,160 @@ class FrameService:
 
     # ------------------------------------------------------------------ requests
     def admin(self, msg: dict[str, Any]) -> Result:
-        """An operator request on ``P/admin/<client_id>`` (a ``define_request``): op
-        ``remove_stale`` removes a stale frame, and the stale frames below it, whatever its
-        owner: the way to clear frames whose owner is gone for good.
+        """An operator request on ``P/admin/<client_id>`` (a ``define_request``; with an access
+        policy only roles with the ``admin`` action), one of :data:`ADMIN_OPS`:
+
+        - ``remove_stale`` removes a stale frame, and the stale frames below it, whatever its
+          owner: the way to clear frames whose owner is gone for good;
+        - ``define_static`` defines a static frame owned by the server itself (owner None, like
+          the configuration's frames; :meth:`define_static`): persisted, never stale;
+        - ``remove_static`` removes such a frame (:meth:`remove_static`).
 
         Raises
         ------
         InvalidMessageError
             Another op (field ``op``): those go on ``P/define/<client_id>``.
         NotOwnerError
-            The frame is not stale (field ``name``).
+            ``remove_stale`` of a frame that is not stale, ``remove_static`` of a frame that is
+            not a static frame (field ``name``).
         InvalidDefinitionError
-            Frames below it are not stale (field ``name``).
+            Frames below it are not stale (``remove_stale``) or exist (``remove_static``).
+        InternalError
+            The snapshot could not be written (the change was undone).
+        """
+        op, cid = msg["op"], msg["client_id"]
+        if op not in ADMIN_OPS:
+            raise errors.InvalidMessageError(
+                f"{self.prefix}/admin/{cid} takes operator requests (ops {', '.join(map(repr, ADMIN_OPS))}); "
+                f"op {op!r} goes on {self.prefix}/define/{cid}", "op")
+        with self.lock:
+            if op == "define_static":
+                return self.define_static(msg["frame"], cid)
+            if op == "remove_static":
+                return self.remove_static(msg["name"], cid)
+            return self._remove_stale_request(msg["name"], cid)
+
+    def _unknown_frame(self, name: str, field: str, what: str = "frame") -> errors.UnknownFrameError:
+        """An ``UnknownFrameError`` for ``name`` naming the closest known names."""
+        close = difflib.get_close_matches(name, self.tree.frames(), n=3, cutoff=0.6)
+        hint = f"; did you mean {', '.join(map(repr, close))}?" if close else f" ({len(self.tree)} frames known)"
+        return errors.UnknownFrameError(f"unknown {what} {name!r}{hint}", field)
+
+    def define_static(self, fd: dict[str, Any], cid: str) -> Result:
+        """Op ``define_static`` (caller holds the lock, the request authorised): the static frame
+        ``fd`` (a ``frame`` map with a motion of :data:`STATIC_KINDS`), owned by the server
+        (owner None) and marked in its metadata (``{"rfm": {"static": true, "by": cid}}``, so it
+        is told apart from the configuration's frames and survives in the snapshot and journal
+        like any definition). A static frame of the same name is replaced (``redefined``); the
+        same definition again changes nothing (no event). Never stale: only frames with an owner
+        become stale.
+
+        Raises
+        ------
+        InvalidDefinitionError
+            No parent or motion, a motion kind outside :data:`STATIC_KINDS` (``frame.motion``),
+            a motion or unit the tree refuses.
+        UnknownFrameError
+            An unknown parent (field ``frame.parent``, with the closest names).
+        DuplicateFrameError
+            The name is a frame owned by a client, or one of the configuration's frames
+            (``frame.name``).
+        LimitExceededError
+            Metadata beyond the limits (``frame.metadata``).
+        InternalError
+            The snapshot could not be written (the change was undone).
+        """
+        tree = self.tree
+        name = fd["name"]
+        parent, md = fd.get("parent"), fd.get("motion")
+        if parent is None:
+            raise errors.InvalidDefinitionError(
+                f"static frame {name!r} needs a definition frame (parent)", "frame.parent")
+        if md is None:
+            raise errors.InvalidDefinitionError(f"static frame {name!r} needs a motion", "frame.motion")
+        if md.get("kind") not in STATIC_KINDS:
+            raise errors.InvalidDefinitionError(
+                f"a static frame has a {' or '.join(map(repr, STATIC_KINDS))} motion; {name!r} was given kind "
+                f"{md.get('kind')!r}: a moving frame needs an owner that publishes it (op 'define' on "
+                f"{self.prefix}/define/<client_id>)", "frame.motion")
+        if parent not in tree:
+            raise self._unknown_frame(parent, "frame.parent", "definition frame (parent)")
+        meta = {**(fd.get("metadata") or {}), STATIC_MARK: {"static": True, "by": cid}}
+        self._check_metadata(meta, "frame.metadata")
+        fd = {**fd, "metadata": meta}
+        if name in tree:
+            f = tree.frame(name)
+            if not is_static(f):
+                whose = "one of the server configuration's frames" if f.owner is None else f"owned by {f.owner!r}"
+                raise errors.DuplicateFrameError(
+                    f"frame {name!r} already exists ({whose}, parent {f.parent!r}); a static frame needs a name of "
+                    "its own", "frame.name")
+            if _same_definition(tree, name, fd):
+                reply = {"v": 1, "ok": True, "op": "define_static", "name": name,
+                         "topology_version": tree.topology_version, "frame": self.frame_dict(name),
+                         "persisted": self.store is not None}
+                return Result(reply)
+            event = "redefined"
+
+            def apply() -> None:
+                tree.redefine(name, motion=motion_from_dict(md), parent=parent,
+                              length_unit=fd.get("length_unit"), time_unit=fd.get("time_unit"))
+                f.metadata = dict(meta)
+        else:
+            event = "defined"
+
+            def apply() -> None:
+                tree.add(name, parent, motion_from_dict(md), fd.get("length_unit"), fd.get("time_unit"),
+                         owner=None, metadata=meta)
+        self._transaction("define_static", name, [name], apply)
+        frame = self.frame_dict(name)
+        ev = self._event(event, name, frame=frame, stale=False, global_frame=tree.global_frame)
+        reply = {"v": 1, "ok": True, "op": "define_static", "name": name, "topology_version": tree.topology_version,
+                 "frame": frame, "persisted": self.store is not None}
+        return Result(reply, [ev], persisted=self.store is not None,
+                      log=[(logging.INFO, "static_" + event, {"by": cid, "name": name, "parent": parent})])
+
+    def remove_static(self, name: str, cid: str) -> Result:
+        """Op ``remove_static`` (caller holds the lock, the request authorised): remove the static
+        frame ``name`` (defined with ``define_static``; it must have no frames below it).
+
+        Raises
+        ------
+        UnknownFrameError
+            No such frame (field ``name``, with the closest names).
+        NotOwnerError
+            A frame owned by a client (its owner removes it, op ``remove`` on
+            ``P/define/<owner>``), or one of the configuration's frames (field ``name``).
+        InvalidDefinitionError
+            Frames are defined below it (field ``name``).
         InternalError
             The snapshot could not be written (the removal was undone).
         """
-        op, cid = msg["op"], msg["client_id"]
-        if op != "remove_stale":
-            raise errors.InvalidMessageError(
-                f"{self.prefix}/admin/{cid} takes operator requests (op 'remove_stale'); op {op!r} goes on "
-                f"{self.prefix}/define/{cid}", "op")
-        with self.lock:
-            return self._remove_stale_request(msg["name"], cid)
+        tree = self.tree
+        if name not in tree:
+            raise self._unknown_frame(name, "name")
+        f = tree.frame(name)
+        if not is_static(f):
+            why = (f"it is owned by {f.owner!r}, who removes it (op 'remove' on {self.prefix}/define/{f.owner})"
+                   if f.owner is not None else "it is one of the server configuration's frames")
+            raise errors.NotOwnerError(
+                f"frame {name!r} is not a static frame (op 'define_static'): {why}", "name")
+        below = tree.subtree(name)[1:]
+        if below:
+            raise errors.InvalidDefinitionError(
+                f"static frame {name!r} has {len(below)} frames defined below it ({', '.join(below[:6])}"
+                f"{'...' if len(below) > 6 else ''}); remove them first", "name")
+        self._transaction("remove_static", name, [name], lambda: tree.remove(name))
+        ev = self._event("removed", name, frame=None, stale=False, global_frame=tree.global_frame)
+        reply = {"v": 1, "ok": True, "op": "remove_static", "name": name, "topology_version": tree.topology_version,
+                 "frame": None, "persisted": self.store is not None}
+        return Result(reply, [ev], persisted=self.store is not None,
+                      log=[(logging.INFO, "static_removed", {"by": cid, "name": name})])
 
     def define(self, msg: dict[str, Any]) -> Result:
         """``define_request`` on ``P/define/<client_id>``: define, upsert, redefine or remove a
-        frame owned by ``client_id`` (op ``remove_stale`` is refused: it goes on
-        ``P/admin/<client_id>``, :meth:`admin`).
+        frame owned by ``client_id`` (the operators' ops of :data:`ADMIN_OPS` are refused: they
+        go on ``P/admin/<client_id>``, :meth:`admin`).
 
         A sampled motion without ``max_samples`` gets the server's cap
         (:attr:`codec.Limits.max_samples`); the window then slides (the oldest sample goes for
@@ -806,7 +1006,7 @@ class FrameService:
         DuplicateFrameError
             ``define`` of a name already taken by another definition.
         AccessDeniedError
-            Op ``remove_stale`` (field ``key``, naming ``P/admin/<client_id>``).
+            An op of :data:`ADMIN_OPS` (field ``key``, naming ``P/admin/<client_id>``).
         NotOwnerError
             A change of a frame the client does not own (field ``client_id``).
         InvalidDefinitionError, InvalidMessageError
@@ -819,9 +1019,9 @@ class FrameService:
             The snapshot could not be written (the change was undone).
         """
         op, cid = msg["op"], msg["client_id"]
-        if op == "remove_stale":
+        if op in ADMIN_OPS:
             raise errors.AccessDeniedError(
-                f"op 'remove_stale' is an operator request: send it on {self.prefix}/admin/{cid} "
+                f"op {op!r} is an operator request: send it on {self.prefix}/admin/{cid} "
                 f"({self.prefix}/define/{cid} takes define, upsert, redefine and remove)", "key")
         with self.lock:
             tree = self.tree
@@ -976,7 +1176,8 @@ class FrameService:
         if live:
             raise errors.InvalidDefinitionError(
                 f"frame {name!r} has frames below it that are not stale ({', '.join(live[:6])}"
-                f"{'...' if len(live) > 6 else ''}); their owners must remove them first", "name")
+                f"{'...' if len(live) > 6 else ''}); their owners must remove them first (a static frame: an "
+                "operator, op 'remove_static')", "name")
         return doomed
 
     def _remove_frames(self, op: str, name: str, doomed: list[str]) -> list[dict[str, Any]]:
@@ -1129,12 +1330,15 @@ class FrameService:
         return Result(out)
 
     def status(self, msg: dict[str, Any]) -> Result:
-        """``status_request``: counters, stale frames, live clients, policy and limits."""
+        """``status_request``: counters, stale frames, live clients, policy, limits and the
+        server's wall clock (``server_time``); with ``updates`` also ``frame_updates``, each
+        frame's :meth:`UpdateRecord.summary` over the last :data:`UPDATE_WINDOW_S` seconds."""
         with self.lock:
+            now = self.clock()
             stale = [n for n in self.tree.frames() if self.tree.frame(n).stale]
             out = {
-                "v": 1, "server_id": self.server_id, "version": SERVICE_VERSION,
-                "uptime_s": max(0.0, self.clock() - self.started_s), "global_frame": self.tree.global_frame,
+                "v": 1, "server_id": self.server_id, "version": SERVICE_VERSION, "server_time": now,
+                "uptime_s": max(0.0, now - self.started_s), "global_frame": self.tree.global_frame,
                 "frame_count": len(self.tree), "stale_frames": stale, "clients_alive": sorted(self.alive),
                 "topology_version": self.tree.topology_version,
                 "updates_applied": self.stats.updates_applied, "stale_policy": self.stale_policy,
@@ -1147,6 +1351,9 @@ class FrameService:
             }
             if self.update_queue is not None:  # the adapter queues updates and acknowledges them
                 out["limits"]["update_queue"] = self.update_queue
+            if msg.get("updates"):
+                out["update_window_s"] = UPDATE_WINDOW_S
+                out["frame_updates"] = {n: r.summary(now) for n, r in self.update_records.items() if n in self.tree}
         out["requests_served"], out["errors"] = self.stats.counts()
         out["latency_us"] = self.stats.percentiles()
         return Result(out)
@@ -1321,6 +1528,17 @@ class FrameService:
                 self.tree.update_motion(name, self._motion(msg["motion"], "motion"))
                 ev = self._event("updated", name, motion=msg["motion"], stale=self.tree.frame(name).stale)
                 self._touch([name])
+            # when it was applied (server wall clock), and the owner's publication time if given
+            now = ev["received"] = self.clock()
+            sent = msg.get("sent")
+            rec = self.update_records.get(name)
+            if rec is None:
+                rec = self.update_records[name] = UpdateRecord()
+            if sent is None:
+                rec.add(now, None)
+            else:
+                ev["sent"] = sent
+                rec.add(now, now - sent)
             self.dirty = True
             self.stats.updates_applied += 1
         out = Result(None, [ev], request=msg, dirty=True)
