@@ -664,9 +664,13 @@ class FrameService:
     def _owned(self, name: str, cid: str | None, what: str) -> Any:
         f = self.tree.frame(name)
         if f.owner != cid:
-            raise errors.NotOwnerError(
-                f"client {cid!r} cannot {what} frame {name!r}: it is owned by "
-                f"{'the server configuration' if f.owner is None else repr(f.owner)}", "client_id")
+            if is_static(f):
+                whose = (f"the server: a static frame, which an operator changes with op 'define_static' and "
+                         f"removes with op 'remove_static' on {self.prefix}/admin/<client_id>")
+            else:
+                whose = "the server configuration" if f.owner is None else repr(f.owner)
+            raise errors.NotOwnerError(f"client {cid!r} cannot {what} frame {name!r}: it is owned by {whose}",
+                                       "client_id")
         return f
 
     # ------------------------------------------------------------------ persistence
