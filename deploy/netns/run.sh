@@ -282,7 +282,7 @@ CLIENT=(--zenoh-config "$REPO/deploy/zenoh/client.json5" --endpoint "$CORE_EP")
 say "run $ID: server (zenoh router) on $CORE_EP in $(ns core); $N_VEH vehicles on ${VEH_HOSTS} hosts; monitor + display in $(ns view); results in $RESULTS"
 
 start server core "$PY" -m rfm_server --zenoh-config "$REPO/deploy/zenoh/router.json5" --listen "$CORE_EP" \
-  --snapshot "$RESULTS/server-snapshot.msgpack"
+  --snapshot "$RESULTS/server-snapshot.msgpack" --log-format json   # its ready line is read as JSON
 wait_log server '"event": "ready"' 40
 
 start monitor view "$PY" -m clients.programs.cli monitor "${CLIENT[@]}" --exit-when-done "$N_VEH" \
