@@ -263,11 +263,12 @@ def connect(
             try:
                 client.wait_for_server(max(deadline - time.monotonic(), 0.5), stop=stop)
             except errors.ServerUnavailableError as exc:
+                text = f"no RFM server with prefix {prefix!r} answered at {where} within {wait_s:g} s"
                 if login is None:
-                    raise
+                    raise errors.ServerUnavailableError(text, exc.field) from None
                 # zenoh's access control shows nothing, not even the server, to a login it does not name
                 raise errors.ServerUnavailableError(
-                    f"{exc.message} (you log in as {login!r}: where the deployment has access control, an identity "
+                    f"{text} (you log in as {login!r}: where the deployment has access control, an identity "
                     "its policy does not name sees no server)", exc.field) from None
             client.fetch_access()
         except BaseException:

@@ -8,6 +8,9 @@
 ``rfm admin``    an operator's requests (remove stale frames) and an identity's role
 ``rfm frames``   the live frame tree: text, JSON or a picture
 ``rfm echo``     one transform, continuously
+``rfm stat``     per frame: update rate, delays, age, stale; the server's requests and latencies
+``rfm static``   a static frame owned by the server (persisted, never stale)
+``rfm remove``   remove an own frame, or (operators) a static frame
 ``rfm study``    the paper's round-off study
 """
 
@@ -26,6 +29,10 @@ _COMMANDS = {
     "study": ("clients.programs.study", "the paper's round-off study"),
     "frames": ("clients.programs.frames", "the live frame tree: text, --json, --graph FILE (.svg/.png), --watch"),
     "echo": ("clients.programs.echo", "the transform TARGET <- SOURCE, continuously (--rate, --count, --json)"),
+    "stat": ("clients.programs.stat", "per frame: update rate, owner->server and server->listener delays, age, stale "
+                                      "(--window S, --json, --watch); the server's requests and latencies"),
+    "static": ("clients.programs.static", "a static frame NAME PARENT owned by the server: persisted, never stale"),
+    "remove": ("clients.programs.remove", "remove frames: your own (as their owner), static ones (operators)"),
 }
 
 
