@@ -34,8 +34,15 @@ from clients.programs._run import EXIT_USAGE, add_connection_args, client_id_of,
 from rfm_server.frames import errors
 
 
+class _Parser(argparse.ArgumentParser):
+    """A bad argument is one line (``rfm remove: <what was wrong> (see --help)``) and exit 2."""
+
+    def error(self, message: str) -> None:  # type: ignore[override]
+        self.exit(EXIT_USAGE, f"{self.prog}: {message} (see {self.prog} --help)\n")
+
+
 def build_parser() -> argparse.ArgumentParser:
-    p = argparse.ArgumentParser(
+    p = _Parser(
         prog="rfm remove",
         description="Remove frames: the owner's own frames (run as the owner: --client-id), and static frames "
                     "(rfm static) as an operator (the 'admin' action where the server has an access policy).")

@@ -45,7 +45,7 @@ import time
 from collections import deque
 from typing import Any
 
-from clients.programs._run import add_connection_args, client_id_of, run_program, stopped_code
+from clients.programs._run import EXIT_USAGE, add_connection_args, client_id_of, run_program, stopped_code
 from rfm_server.frames import errors
 
 #: default seconds of frame events measured before the table is printed
@@ -67,8 +67,15 @@ def _window(text: str) -> float:
     return x
 
 
+class _Parser(argparse.ArgumentParser):
+    """A bad argument is one line (``rfm stat: <what was wrong> (see --help)``) and exit 2."""
+
+    def error(self, message: str) -> None:  # type: ignore[override]
+        self.exit(EXIT_USAGE, f"{self.prog}: {message} (see {self.prog} --help)\n")
+
+
 def build_parser() -> argparse.ArgumentParser:
-    p = argparse.ArgumentParser(
+    p = _Parser(
         prog="rfm stat",
         description="Per frame: update rate, delay from the owner's publication to the server and from the "
                     "server to this listener (p50 and max over the window), seconds since the last update, stale "

@@ -53,8 +53,15 @@ def _number(text: str) -> float:
     return x
 
 
+class _Parser(argparse.ArgumentParser):
+    """A bad argument is one line (``rfm static: <what was wrong> (see --help)``) and exit 2."""
+
+    def error(self, message: str) -> None:  # type: ignore[override]
+        self.exit(EXIT_USAGE, f"{self.prog}: {message} (see {self.prog} --help)\n")
+
+
 def build_parser() -> argparse.ArgumentParser:
-    p = argparse.ArgumentParser(
+    p = _Parser(
         prog="rfm static",
         description="Define (or replace) a static frame NAME under PARENT, owned by the RFM server: kept in its "
                     "snapshot across restarts and never stale, so nothing has to keep running. An operator request "
