@@ -30,25 +30,28 @@ import threading
 from types import SimpleNamespace
 from typing import Any
 
-from clients.programs._run import EXIT_USAGE, add_connection_args, client_id_of, plain, run_program
+from clients.programs._run import (EXIT_USAGE, add_connection_args, client_id_of, connect_kwargs, program_parser,
+                                   plain, run_program)
 from rfm_server.frames import errors
 
 
-class _Parser(argparse.ArgumentParser):
-    """A bad argument is one line (``rfm remove: <what was wrong> (see --help)``) and exit 2."""
+def _one_line_errors(p: argparse.ArgumentParser) -> argparse.ArgumentParser:
+    """A bad argument is one line (``rfm remove: <what was wrong> (see rfm remove --help)``) and exit 2."""
+    def error(message: str) -> None:
+        p.exit(EXIT_USAGE, f"{p.prog}: {message} (see {p.prog} --help)\n")
 
-    def error(self, message: str) -> None:  # type: ignore[override]
-        self.exit(EXIT_USAGE, f"{self.prog}: {message} (see {self.prog} --help)\n")
+    p.error = error  # type: ignore[method-assign]
+    return p
 
 
 def build_parser() -> argparse.ArgumentParser:
-    p = _Parser(
-        prog="rfm remove",
+    p = program_parser(
+        "rfm remove",
         description="Remove frames: the owner's own frames (run as the owner: --client-id), and static frames "
                     "(rfm static) as an operator (the 'admin' action where the server has an access policy).")
     p.add_argument("names", nargs="+", metavar="NAME", help="the frames to remove")
     add_connection_args(p, wait_s=10.0, client_id="remove-<pid>")
-    return p
+    return _one_line_errors(p)
 
 
 def refusal(name: str, fd: dict[str, Any] | None, names: list[str], client_id: str, prefix: str) -> str | None:
@@ -65,7 +68,7 @@ def refusal(name: str, fd: dict[str, Any] | None, names: list[str], client_id: s
     if owner is None:
         if is_static(SimpleNamespace(owner=None, metadata=fd.get("metadata") or {})):
             return None
-        return (f"frame {name!r} is not static: it is one of the server configuration's frames (its --frames file); "
+        return (f"frame {name!r} is not static: it is one of the server configuration's frames (its --network file); "
                 "only frames made with rfm static are removed this way")
     return (f"frame {name!r} is not yours: it is owned by {owner!r} (you are {client_id!r}); its owner removes it "
             f"(rfm remove --client-id {owner} {name}, once that client has stopped), or, if {owner!r} is gone for good, "
@@ -82,8 +85,7 @@ def run(args: argparse.Namespace, stop: threading.Event) -> int:
         except errors.InvalidNameError as exc:
             raise errors.InvalidNameError(f"NAME {name!r}: {plain(str(exc))}", "NAME") from None
     failed = 0
-    with connect(args.endpoint, prefix=args.prefix, client_id=client_id_of(args, f"remove-{os.getpid()}"),
-                 zenoh_config=args.zenoh_config, wait_s=args.wait, stop=stop,
+    with connect(**connect_kwargs(args), client_id=client_id_of(args, f"remove-{os.getpid()}"), stop=stop,
                  announce=lambda text: print(f"rfm remove: {text}", file=sys.stderr, flush=True)) as client:
         for name in args.names:
             listing = client.frames()

@@ -45,7 +45,8 @@ import time
 from collections import deque
 from typing import Any
 
-from clients.programs._run import EXIT_USAGE, add_connection_args, client_id_of, run_program, stopped_code
+from clients.programs._run import (EXIT_USAGE, add_connection_args, client_id_of, connect_kwargs, program_parser,
+                                   run_program, stopped_code)
 from rfm_server.frames import errors
 
 #: default seconds of frame events measured before the table is printed
@@ -67,16 +68,18 @@ def _window(text: str) -> float:
     return x
 
 
-class _Parser(argparse.ArgumentParser):
-    """A bad argument is one line (``rfm stat: <what was wrong> (see --help)``) and exit 2."""
+def _one_line_errors(p: argparse.ArgumentParser) -> argparse.ArgumentParser:
+    """A bad argument is one line (``rfm stat: <what was wrong> (see rfm stat --help)``) and exit 2."""
+    def error(message: str) -> None:
+        p.exit(EXIT_USAGE, f"{p.prog}: {message} (see {p.prog} --help)\n")
 
-    def error(self, message: str) -> None:  # type: ignore[override]
-        self.exit(EXIT_USAGE, f"{self.prog}: {message} (see {self.prog} --help)\n")
+    p.error = error  # type: ignore[method-assign]
+    return p
 
 
 def build_parser() -> argparse.ArgumentParser:
-    p = _Parser(
-        prog="rfm stat",
+    p = program_parser(
+        "rfm stat",
         description="Per frame: update rate, delay from the owner's publication to the server and from the "
                     "server to this listener (p50 and max over the window), seconds since the last update, stale "
                     "and static flags; and the server's request counts and latency percentiles. Delays across "
@@ -84,15 +87,15 @@ def build_parser() -> argparse.ArgumentParser:
                     "server's and this machine's clocks.")
     add_connection_args(p, wait_s=10.0, client_id="stat-<pid>")
     p.add_argument("--window", type=_window, default=WINDOW_S, metavar="S",
-                   help=f"seconds of frame events measured before printing (default {WINDOW_S:g}); the rate needs "
-                        "two updates of a frame in the window")
+                   help="seconds of frame events measured before printing; the rate needs two updates of a frame "
+                        "in the window")
     p.add_argument("--json", action="store_true",
-                   help="one JSON document (every frame, the server's figures) instead of the table (default: "
-                        "table); with --watch one JSON line per window")
+                   help="one JSON document (every frame, the server's figures) instead of the table; with --watch "
+                        "one JSON line per window")
     p.add_argument("--watch", action="store_true",
                    help="measure window after window and print each until Ctrl-C (exit 130), the table in place on "
-                        "a terminal (default: one window)")
-    return p
+                        "a terminal (without it: one window)")
+    return _one_line_errors(p)
 
 
 class EventTimes:
@@ -230,8 +233,7 @@ def run(args: argparse.Namespace, stop: threading.Event) -> int:
 
     from clients.client import connect
 
-    client = connect(args.endpoint, prefix=args.prefix, client_id=client_id_of(args, f"stat-{os.getpid()}"),
-                     zenoh_config=args.zenoh_config, wait_s=args.wait, stop=stop,
+    client = connect(**connect_kwargs(args), client_id=client_id_of(args, f"stat-{os.getpid()}"), stop=stop,
                      announce=lambda text: print(f"rfm stat: {text}", file=sys.stderr, flush=True))
     with client:
         times = EventTimes()

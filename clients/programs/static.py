@@ -35,7 +35,8 @@ import threading
 
 import numpy as np
 
-from clients.programs._run import EXIT_USAGE, add_connection_args, client_id_of, plain, run_program
+from clients.programs._run import (EXIT_USAGE, add_connection_args, client_id_of, connect_kwargs, program_parser,
+                                   plain, run_program)
 from rfm_server.frames import errors
 from rfm_server.frames.units import LENGTH_UNITS_M, TIME_UNITS_S
 
@@ -53,16 +54,18 @@ def _number(text: str) -> float:
     return x
 
 
-class _Parser(argparse.ArgumentParser):
-    """A bad argument is one line (``rfm static: <what was wrong> (see --help)``) and exit 2."""
+def _one_line_errors(p: argparse.ArgumentParser) -> argparse.ArgumentParser:
+    """A bad argument is one line (``rfm static: <what was wrong> (see rfm static --help)``) and exit 2."""
+    def error(message: str) -> None:
+        p.exit(EXIT_USAGE, f"{p.prog}: {message} (see {p.prog} --help)\n")
 
-    def error(self, message: str) -> None:  # type: ignore[override]
-        self.exit(EXIT_USAGE, f"{self.prog}: {message} (see {self.prog} --help)\n")
+    p.error = error  # type: ignore[method-assign]
+    return p
 
 
 def build_parser() -> argparse.ArgumentParser:
-    p = _Parser(
-        prog="rfm static",
+    p = program_parser(
+        "rfm static",
         description="Define (or replace) a static frame NAME under PARENT, owned by the RFM server: kept in its "
                     "snapshot across restarts and never stale, so nothing has to keep running. An operator request "
                     "(the 'admin' action where the server has an access policy).")
@@ -70,19 +73,19 @@ def build_parser() -> argparse.ArgumentParser:
                    "separated by /)")
     p.add_argument("parent", metavar="PARENT", help="the frame it is defined in (an existing frame)")
     add_connection_args(p, wait_s=10.0, client_id="static-<pid>")
-    p.add_argument("--position", nargs=3, type=_number, default=[0.0, 0.0, 0.0], metavar=("X", "Y", "Z"),
-                   help="the origin of NAME in PARENT, in PARENT's length unit (default 0 0 0)")
+    p.add_argument("--position", nargs=3, type=_number, default=None, metavar=("X", "Y", "Z"),
+                   help="the origin of NAME in PARENT, in PARENT's length unit (default: 0 0 0, PARENT's origin)")
     rot = p.add_mutually_exclusive_group()
     rot.add_argument("--quaternion", nargs=4, type=_number, default=None, metavar=("W", "X", "Y", "Z"),
-                     help="orientation q_child2parent, scalar first (default 1 0 0 0: PARENT's axes)")
+                     help="orientation q_child2parent, scalar first (default: 1 0 0 0, PARENT's axes)")
     rot.add_argument("--rpy", nargs=3, type=_number, default=None, metavar=("ROLL", "PITCH", "YAW"),
                      help="orientation as roll, pitch, yaw in degrees, Z-Y-X: R = Rz(yaw) Ry(pitch) Rx(roll) "
-                          "(default 0 0 0)")
-    p.add_argument("--length-unit", choices=sorted(LENGTH_UNITS_M), default=None,
-                   help="length unit of coordinates in NAME (default: PARENT's)")
-    p.add_argument("--time-unit", choices=sorted(TIME_UNITS_S), default=None,
-                   help="time unit of NAME (default: PARENT's)")
-    return p
+                          "(default: 0 0 0)")
+    p.add_argument("--length-unit", default=None, metavar="UNIT",
+                   help=f"length unit of coordinates in NAME, one of {', '.join(LENGTH_UNITS_M)} (default: PARENT's)")
+    p.add_argument("--time-unit", default=None, metavar="UNIT",
+                   help=f"time unit of NAME, one of {', '.join(TIME_UNITS_S)} (default: PARENT's)")
+    return _one_line_errors(p)
 
 
 def rpy_quaternion(roll_deg: float, pitch_deg: float, yaw_deg: float) -> list[float]:
@@ -120,6 +123,10 @@ def run(args: argparse.Namespace, stop: threading.Event) -> int:
     from clients.client import connect
 
     check_names(args)
+    for opt, unit, known in (("--length-unit", args.length_unit, LENGTH_UNITS_M),
+                             ("--time-unit", args.time_unit, TIME_UNITS_S)):
+        if unit is not None and unit not in known:
+            raise errors.InvalidDefinitionError(f"{opt} {unit!r} is not a unit; use one of {', '.join(known)}", opt)
     if args.rpy is not None:
         q = rpy_quaternion(*args.rpy)
     elif args.quaternion is not None:
@@ -129,11 +136,11 @@ def run(args: argparse.Namespace, stop: threading.Event) -> int:
                   file=sys.stderr)
     else:
         q = [1.0, 0.0, 0.0, 0.0]
-    with connect(args.endpoint, prefix=args.prefix, client_id=client_id_of(args, f"static-{os.getpid()}"),
-                 zenoh_config=args.zenoh_config, wait_s=args.wait, stop=stop,
+    with connect(**connect_kwargs(args), client_id=client_id_of(args, f"static-{os.getpid()}"), stop=stop,
                  announce=lambda text: print(f"rfm static: {text}", file=sys.stderr, flush=True)) as client:
         try:
-            frame = client.define_static(args.name, args.parent, args.position, q, args.length_unit, args.time_unit)
+            frame = client.define_static(args.name, args.parent, args.position or (0.0, 0.0, 0.0), q,
+                                         args.length_unit, args.time_unit)
         except errors.UnknownFrameError as exc:
             if exc.field == "frame.parent":
                 print(f"rfm static: PARENT: {plain(str(exc))}", file=sys.stderr)
