@@ -196,6 +196,8 @@ def test_refusals_are_one_line_and_a_non_zero_exit(server, cli):
                        ["not a unit quaternion"]),
         "parent": (cli("bad-parent", "static", "cam", "eartj", *ep), 2, ["'eartj'", "did you mean 'earth'"]),
         "taken": (cli("taken", "static", "moon", "earth", *ep), 2, ["'moon' already exists"]),
+        "unit": (cli("bad-unit", "static", "cam", "earth", *ep, "--length-unit", "furlong"), 2,
+                 ["--length-unit", "'furlong'"]),
         "window": (cli("bad-window", "stat", *ep, "--window", "0"), 2, ["--window"]),
         "no-server": (cli("no-server", "stat", "--endpoint", nowhere, "--wait", "1"), 3, [nowhere, "1 s"]),
     }
@@ -206,3 +208,36 @@ def test_refusals_are_one_line_and_a_non_zero_exit(server, cli):
         for w in words:
             assert w in lines[0], (key, out)
     assert "waiting up to 1 s" in runs["no-server"][0].text()
+
+
+def test_updates_carry_the_send_time_and_stop_for_a_server_that_refuses_it(server, client_factory, session_factory):
+    """The events of a client's updates carry the server's receive time and the owner's send time;
+    told by a server that the field is unknown (what an older server says), the client sends its
+    next updates without it, and they are applied."""
+    from types import SimpleNamespace
+
+    import msgpack
+    from _wait import Collector
+
+    from rfm_server.frames import errors
+    from rfm_server.protocol import codec
+
+    events = Collector()
+    s = session_factory(server.port)
+    sub = s.declare_subscriber("rfm/frames/timed", lambda smp: events.append(msgpack.unpackb(smp.payload.to_bytes())))
+    c = client_factory(server, client_id="timed-owner")
+    c.define("timed", "earth", {"kind": "sampled", "t": [0.0], "position": [[0.0, 0.0, 0.0]]})
+    before = time.time()
+    c.update("timed", [1.0], [[1.0, 0.0, 0.0]])
+    events.wait_for(lambda evs: any(e["event"] == "updated" for e in evs), 20, "the first update's event")
+    ev = next(e for e in events.snapshot() if e["event"] == "updated")
+    assert before <= ev["sent"] <= ev["received"] <= time.time()
+    old = codec.error_to_wire(errors.InvalidMessageError("frame_update: sent: unknown field 'sent'", "sent"))
+    c._on_refused(SimpleNamespace(payload=SimpleNamespace(to_bytes=lambda: codec.encode(old))))
+    assert c.send_time is False
+    c.update("timed", [2.0], [[2.0, 0.0, 0.0]])
+    events.wait_for(lambda evs: sum(e["event"] == "updated" for e in evs) >= 2, 20, "the second update's event")
+    ev2 = [e for e in events.snapshot() if e["event"] == "updated"][1]
+    assert "sent" not in ev2 and ev2["received"] >= ev["received"]
+    assert c.flush()["refused"] == 0
+    sub.undeclare()
