@@ -117,8 +117,9 @@ STATIC_KINDS = ("fixed",)
 STATIC_MARK = "rfm"
 #: seconds of owners' updates over which a frame's rate and delays are given (status ``updates``)
 UPDATE_WINDOW_S = 10.0
-#: most updates kept per frame for its rate and delays (the newest ones)
-UPDATE_RECORD_MAX = 1024
+#: most updates kept per frame for its rate and delays (the newest ones): a status with updates
+#: copies them under the lock (1,000 frames x 256: about 12 ms on 2 cores, 40 ms for the whole reply)
+UPDATE_RECORD_MAX = 256
 
 
 def is_static(frame: Any) -> bool:
@@ -149,25 +150,38 @@ class UpdateRecord:
         self.last_delay = delay
         self.recent.append((received, delay))
 
+    def snapshot(self) -> tuple[int, float, float | None, list[tuple[float, float | None]]]:
+        """A copy of the record (taken under the lock; :meth:`summarise` it outside)."""
+        return self.updates, self.last_received, self.last_delay, list(self.recent)
+
     def summary(self, now: float, window_s: float = UPDATE_WINDOW_S) -> dict[str, Any]:
-        """The ``frame_updates`` entry of the status reply: totals, and over the updates received
-        in ``[now - window_s, now]``: their count, rate ((n - 1) / span, None for n < 2) and
-        owner->server delay p50 and max (None: none carried ``sent``)."""
+        """:meth:`summarise` of this record now."""
+        return self.summarise(self.snapshot(), now, window_s)
+
+    @staticmethod
+    def summarise(snap: tuple[int, float, float | None, list[tuple[float, float | None]]], now: float,
+                  window_s: float = UPDATE_WINDOW_S) -> dict[str, Any]:
+        """The ``frame_updates`` entry of the status reply from a :meth:`snapshot`: totals, and
+        over the updates received in ``[now - window_s, now]``: their count, rate ((n - 1) /
+        span, None for n < 2) and owner->server delay p50 and max (None: none carried ``sent``)."""
+        updates, last_received, last_delay, recent = snap
         lo = now - window_s
         times, delays = [], []
-        for t, d in reversed(self.recent):
+        for t, d in reversed(recent):
             if t < lo:
                 break
             times.append(t)
             if d is not None:
                 delays.append(d)
         span = times[0] - times[-1] if len(times) >= 2 else 0.0
-        out: dict[str, Any] = {"updates": self.updates, "last_received": self.last_received, "recent": len(times),
+        out: dict[str, Any] = {"updates": updates, "last_received": last_received, "recent": len(times),
                                "rate_hz": (len(times) - 1) / span if span > 0 else None,
-                               "delay_s": self.last_delay, "delay_p50_s": None, "delay_max_s": None}
+                               "delay_s": last_delay, "delay_p50_s": None, "delay_max_s": None}
         if delays:
-            out["delay_p50_s"] = float(np.median(delays))
-            out["delay_max_s"] = float(max(delays))
+            delays.sort()
+            k = len(delays)
+            out["delay_p50_s"] = float(delays[k // 2] if k % 2 else 0.5 * (delays[k // 2 - 1] + delays[k // 2]))
+            out["delay_max_s"] = float(delays[-1])
         return out
 
 
@@ -1355,9 +1369,12 @@ class FrameService:
             }
             if self.update_queue is not None:  # the adapter queues updates and acknowledges them
                 out["limits"]["update_queue"] = self.update_queue
-            if msg.get("updates"):
-                out["update_window_s"] = UPDATE_WINDOW_S
-                out["frame_updates"] = {n: r.summary(now) for n, r in self.update_records.items() if n in self.tree}
+            # copies under the lock (C speed), their figures computed after it: updates go on meanwhile
+            records = [(n, r.snapshot()) for n, r in self.update_records.items() if n in self.tree] \
+                if msg.get("updates") else None
+        if records is not None:
+            out["update_window_s"] = UPDATE_WINDOW_S
+            out["frame_updates"] = {n: UpdateRecord.summarise(snap, now) for n, snap in records}
         out["requests_served"], out["errors"] = self.stats.counts()
         out["latency_us"] = self.stats.percentiles()
         return Result(out)
