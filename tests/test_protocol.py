@@ -531,6 +531,36 @@ def test_intermediate_create_jump_release():
                                        "position": [0.0] * 3, "velocity": [0.0] * 3}), errors.NotOwnerError)
 
 
+@pytest.mark.parametrize("other", ["v2", "static", "config"])
+def test_intermediate_release_never_removes_frames_of_other_owners(other):
+    """A recursive release refuses (NotOwnerError naming the frames, tree unchanged) when frames
+    of another client, a static frame or a configuration frame hang below the IF, as a direct
+    remove of those frames would be refused."""
+    store = MemoryStore()
+    svc = make(store)
+    name = _create(svc).reply["name"]
+    define(svc, "v1", "mine", parent=name)
+    if other == "v2":
+        assert define(svc, "v2", "theirs", parent=name).ok
+    elif other == "static":
+        r = call(svc, "admin", {"v": 1, "op": "define_static", "client_id": "ops",
+                                "frame": {"name": "theirs", "parent": name,
+                                          "motion": {"kind": "fixed", "position": [1.0, 0.0, 0.0]}}})
+        assert r.ok, r.reply
+    else:
+        svc.tree.add("theirs", name, FixedMotion([1.0, 0.0, 0.0]))
+    before, saves = _tree_state(svc), len(store.saved)
+    err = refused(call(svc, "intermediate", {"v": 1, "op": "release", "client_id": "v1", "name": name}),
+                  errors.NotOwnerError, "name")
+    assert "'theirs'" in err["message"] and "'mine'" not in err["message"]
+    assert _tree_state(svc) == before and len(store.saved) == saves
+    assert svc.intermediate.release_owner("v1") == [] and name in svc.tree
+    if other == "v2":  # once the other owner has removed its frame, the release goes through
+        assert call(svc, "define", {"v": 1, "op": "remove", "client_id": "v2", "name": "theirs"}).ok
+        r = call(svc, "intermediate", {"v": 1, "op": "release", "client_id": "v1", "name": name})
+        assert r.ok and [e["name"] for e in r.events] == ["mine", name]
+
+
 def test_intermediate_persist_failure_is_undone():
     store = FailingStore()
     svc = make(store)

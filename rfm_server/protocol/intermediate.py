@@ -176,15 +176,34 @@ class IntermediateFrameManager:
             f = self.tree.frame(name)
             self._check_owner(f, owner, "release")
             self.motion(name)
+            self._check_subtree(name, owner)
             return self.tree.remove(name, recursive=True)
 
     def release_owner(self, owner: str) -> list[str]:
-        """Remove every IF of ``owner`` (e.g. when it left for good)."""
+        """Remove every IF of ``owner`` (e.g. when it left for good); an IF with frames of
+        other owners (or the server's) below it is kept."""
         out: list[str] = []
         for n in self.frames(owner):
             if n in self.tree:
+                try:
+                    self._check_subtree(n, owner)
+                except NotOwnerError:
+                    continue
                 out += self.tree.remove(n, recursive=True)
         return out
+
+    def _check_subtree(self, name: str, owner: str | None) -> None:
+        """Refuse a recursive removal of ``name`` that would take frames ``owner`` does not own
+        (other clients' frames, static frames, the configuration's): NotOwnerError naming them,
+        the tree unchanged. Their owners remove them first."""
+        others = [(n, self.tree.frame(n).owner) for n in self.tree.subtree(name)[1:]
+                  if self.tree.frame(n).owner != owner]
+        if others:
+            names = ", ".join(f"{n!r} (owner {'the server' if o is None else repr(o)})" for n, o in others[:6])
+            raise NotOwnerError(
+                f"client {owner!r} cannot release intermediate frame {name!r}: frames of other owners are "
+                f"defined below it ({names}{'...' if len(others) > 6 else ''}); their owners must remove "
+                "or move them first", "name")
 
     @staticmethod
     def _check_owner(f: Any, owner: str | None, what: str) -> None:
