@@ -363,3 +363,46 @@ def test_every_option_states_its_default(module):
             continue
         shown = formatter._get_help_string(action) or ""
         assert "(default: " in shown, (action.option_strings, shown)
+
+
+# ------------------------------------------------------------------ --zenoh-config's endpoints
+def _client_file(tmp_path: Path, endpoint: str) -> Path:
+    """A zenoh client configuration naming only ``endpoint`` (no scouting)."""
+    path = tmp_path / "client.json5"
+    path.write_text(json.dumps({"mode": "client", "connect": {"endpoints": [endpoint]},
+                                "scouting": {"multicast": {"enabled": False}}}))
+    return path
+
+
+@pytest.mark.parametrize("prog", [["frames", "--json"], ["stat", "--window", "0.5", "--json"]])
+def test_a_config_file_alone_names_the_endpoint(net, prog, tmp_path):
+    """Without --endpoint a program connects where its --zenoh-config file says (the server's
+    port is named nowhere else), not to tcp/127.0.0.1:7447."""
+    cfg = _client_file(tmp_path, net.server.endpoint)
+    rc, out = _run(tmp_path, prog[0], *prog, "--zenoh-config", str(cfg), "--wait", "10")
+    assert rc == 0, out
+    assert json.loads(out[out.index("{"):])["server_id"] == net.client.server_id, out
+
+
+def test_an_explicit_endpoint_overrides_the_config_files(net, tmp_path):
+    cfg = _client_file(tmp_path, f"tcp/127.0.0.1:{free_port()}")  # nothing listens there
+    rc, out = _run(tmp_path, "frames", "frames", "--json", "--zenoh-config", str(cfg), "--endpoint",
+                   net.server.endpoint, "--wait", "10")
+    assert rc == 0 and json.loads(out[out.index("{"):])["server_id"] == net.client.server_id, out
+    rc, out = _run(tmp_path, "frames-file", "frames", "--json", "--zenoh-config", str(cfg), "--wait", "1")
+    line = _one_line_error(out)
+    assert rc == 3 and str(cfg) in line and "7447" not in line, out
+
+
+def test_the_endpoint_default_is_the_config_files():
+    from clients.client import _zenoh_config
+    from clients.programs import frames
+    from clients.programs._run import connect_kwargs
+
+    args = frames.build_parser().parse_args(["--zenoh-config", str(REPO / "deploy/zenoh/client.json5")])
+    assert args.endpoint is None
+    kw = connect_kwargs(args)
+    conf = _zenoh_config(kw["endpoint"], kw["mode"], kw["zenoh_config"])
+    file_conf = _zenoh_config(None, None, kw["zenoh_config"])
+    assert conf.get_json("connect/endpoints") == file_conf.get_json("connect/endpoints")
+    assert _zenoh_config(kw["endpoint"], kw["mode"], None).get_json("connect/endpoints") == '["tcp/127.0.0.1:7447"]'

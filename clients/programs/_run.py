@@ -27,7 +27,7 @@ from rfm_server.frames import errors
 
 __all__ = ["run_program", "add_connection_args", "client_id_of", "endpoint_arg", "EXIT_USAGE", "EXIT_NO_SERVER",
            "EXIT_INTERRUPTED", "EXIT_FAILED", "stopped_code", "plain", "program_parser", "HelpFormatter",
-           "add_version_arg", "package_version", "connect_kwargs", "DeprecatedAlias"]
+           "add_version_arg", "package_version", "connect_kwargs", "DeprecatedAlias", "connect_program"]
 
 
 def program_parser(prog: str, description: str | None = None, **kw: Any) -> argparse.ArgumentParser:
@@ -79,14 +79,16 @@ def add_connection_args(p: argparse.ArgumentParser, wait_s: float = 20.0, client
     default, as told in the help, e.g. ``display-<pid>``) also ``--client-id`` (read it with
     :func:`client_id_of`). Pass them to :func:`clients.client.connect` with :func:`connect_kwargs`."""
     g = p.add_argument_group("connection")
-    g.add_argument("--endpoint", default="tcp/127.0.0.1:7447", type=endpoint_arg, metavar="ENDPOINT",
-                   help="zenoh endpoint of the RFM server (its router), PROTOCOL/HOST:PORT")
+    g.add_argument("--endpoint", default=None, type=endpoint_arg, metavar="ENDPOINT",
+                   help="zenoh endpoint of the RFM server (its router), PROTOCOL/HOST:PORT; overrides the "
+                        "--zenoh-config file's endpoints (default: the --zenoh-config file's connect endpoints if a "
+                        "file is given, else tcp/127.0.0.1:7447)")
     g.add_argument("--mode", choices=["client", "peer"], default=None,
                    help="zenoh mode of this program (default: client, or the --zenoh-config file's)")
     g.add_argument("--prefix", default="rfm", help="key expression prefix of the RFM network")
     g.add_argument("--zenoh-config", default=None, metavar="FILE.json5",
-                   help="zenoh JSON5 configuration (see deploy/zenoh/); --endpoint and --mode override it "
-                        "(default: none)")
+                   help="zenoh JSON5 configuration (see deploy/zenoh/): its endpoints, TLS and login are used; an "
+                        "explicit --endpoint or --mode overrides it (default: none)")
     g.add_argument("--wait", type=float, default=wait_s, metavar="SECONDS",
                    help="seconds to wait for the RFM server at start (announced at once)")
     if client_id is not None:
@@ -102,6 +104,23 @@ def connect_kwargs(args: argparse.Namespace) -> dict[str, Any]:
     prefix, zenoh config, wait); the caller adds ``client_id``, ``stop`` and ``announce``."""
     return {"endpoint": args.endpoint, "mode": getattr(args, "mode", None), "prefix": args.prefix,
             "zenoh_config": args.zenoh_config, "wait_s": args.wait}
+
+
+def connect_program(args: argparse.Namespace, prog: str, stop: threading.Event) -> Any:
+    """The client of a one-shot ``rfm PROG`` (:func:`clients.client.connect` with the connection
+    options, client id :func:`client_id_of` (fallback ``PROG-<pid>``), waits told on stderr as
+    ``rfm PROG: ...``); a server not found names the endpoint tried."""
+    import os
+
+    from clients.client import connect
+
+    try:
+        return connect(**connect_kwargs(args), client_id=client_id_of(args, f"{prog}-{os.getpid()}"), stop=stop,
+                       announce=lambda text: print(f"rfm {prog}: {text}", file=sys.stderr, flush=True))
+    except errors.ServerUnavailableError as exc:
+        if args.endpoint is None or args.endpoint in exc.message:
+            raise  # connect names the endpoint, or the file whose endpoints it tried
+        raise errors.ServerUnavailableError(f"{exc.message} (endpoint tried: {args.endpoint})", exc.field) from None
 
 
 def client_id_of(args: argparse.Namespace, fallback: str) -> str | None:

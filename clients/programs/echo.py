@@ -30,7 +30,6 @@ import argparse
 import difflib
 import json
 import math
-import os
 import sys
 import threading
 import time
@@ -38,8 +37,8 @@ from typing import Any
 
 import numpy as np
 
-from clients.programs._run import (add_connection_args, client_id_of, connect_kwargs, plain, program_parser,
-                                   run_program, stopped_code)
+from clients.programs._run import (add_connection_args, connect_program, plain, program_parser, run_program,
+                                   stopped_code)
 from rfm_server.frames import errors
 from rfm_server.frames.names import validate_frame_name
 from rfm_server.frames.rotations import matrix_to_quat, vee
@@ -224,17 +223,9 @@ def render_text(rec: dict[str, Any]) -> str:
 
 # ------------------------------------------------------------------ the program
 def run(args: argparse.Namespace, stop: threading.Event) -> int:
-    from clients.client import connect
-
     for name, what in ((args.target, "TARGET"), (args.source, "SOURCE")):
         safe_name(name, what)
-    try:
-        client = connect(**connect_kwargs(args), client_id=client_id_of(args, f"echo-{os.getpid()}"), stop=stop,
-                         announce=lambda text: print(f"rfm echo: {text}", file=sys.stderr, flush=True))
-    except errors.ServerUnavailableError as exc:
-        if args.endpoint in exc.message:
-            raise
-        raise errors.ServerUnavailableError(f"{exc.message} (endpoint tried: {args.endpoint})", exc.field) from None
+    client = connect_program(args, "echo", stop)
     with client:
         listener = client.listener()
         for name, what in ((args.target, "TARGET"), (args.source, "SOURCE")):

@@ -34,8 +34,8 @@ from pathlib import Path
 from typing import Any
 from xml.sax.saxutils import escape
 
-from clients.programs._run import (EXIT_USAGE, add_connection_args, client_id_of, connect_kwargs, plain,
-                                   program_parser, run_program, stopped_code)
+from clients.programs._run import (EXIT_USAGE, add_connection_args, connect_program, plain, program_parser,
+                                   run_program, stopped_code)
 from rfm_server.frames import errors
 from rfm_server.frames.names import validate_frame_name
 from rfm_server.frames.units import time_unit_s
@@ -369,18 +369,10 @@ def _graph_path(text: str | None) -> Path | None:
 def run(args: argparse.Namespace, stop: threading.Event) -> int:
     import zenoh
 
-    from clients.client import connect
-
     graph = _graph_path(args.graph)
     if args.root is not None:
         safe_name(args.root, "--root")
-    try:
-        client = connect(**connect_kwargs(args), client_id=client_id_of(args, f"frames-{os.getpid()}"), stop=stop,
-                         announce=lambda text: print(f"rfm frames: {text}", file=sys.stderr, flush=True))
-    except errors.ServerUnavailableError as exc:
-        if args.endpoint in exc.message:
-            raise
-        raise errors.ServerUnavailableError(f"{exc.message} (endpoint tried: {args.endpoint})", exc.field) from None
+    client = connect_program(args, "frames", stop)
     with client:
         counter = UpdateCounter(args.window)
         sub = client.session.declare_subscriber(f"{client.prefix}/frames/**", counter.on_sample)

@@ -24,14 +24,13 @@ from __future__ import annotations
 
 import argparse
 import difflib
-import os
 import sys
 import threading
 from types import SimpleNamespace
 from typing import Any
 
-from clients.programs._run import (EXIT_USAGE, add_connection_args, client_id_of, connect_kwargs, program_parser,
-                                   plain, run_program)
+from clients.programs._run import (EXIT_USAGE, add_connection_args, connect_program, plain, program_parser,
+                                   run_program)
 from rfm_server.frames import errors
 
 
@@ -76,7 +75,6 @@ def refusal(name: str, fd: dict[str, Any] | None, names: list[str], client_id: s
 
 
 def run(args: argparse.Namespace, stop: threading.Event) -> int:
-    from clients.client import connect
     from rfm_server.frames.names import validate_frame_name
 
     for name in args.names:  # unsafe names: refused before connecting
@@ -85,8 +83,7 @@ def run(args: argparse.Namespace, stop: threading.Event) -> int:
         except errors.InvalidNameError as exc:
             raise errors.InvalidNameError(f"NAME {name!r}: {plain(str(exc))}", "NAME") from None
     failed = 0
-    with connect(**connect_kwargs(args), client_id=client_id_of(args, f"remove-{os.getpid()}"), stop=stop,
-                 announce=lambda text: print(f"rfm remove: {text}", file=sys.stderr, flush=True)) as client:
+    with connect_program(args, "remove", stop) as client:
         for name in args.names:
             listing = client.frames()
             by_name = {fd["name"]: fd for fd in listing["frames"]}

@@ -38,15 +38,14 @@ from __future__ import annotations
 import argparse
 import json
 import math
-import os
 import sys
 import threading
 import time
 from collections import deque
 from typing import Any
 
-from clients.programs._run import (EXIT_USAGE, add_connection_args, client_id_of, connect_kwargs, program_parser,
-                                   run_program, stopped_code)
+from clients.programs._run import (EXIT_USAGE, add_connection_args, connect_program, program_parser, run_program,
+                                   stopped_code)
 from rfm_server.frames import errors
 
 #: default seconds of frame events measured before the table is printed
@@ -231,10 +230,7 @@ def render_text(doc: dict[str, Any]) -> str:
 def run(args: argparse.Namespace, stop: threading.Event) -> int:
     import zenoh
 
-    from clients.client import connect
-
-    client = connect(**connect_kwargs(args), client_id=client_id_of(args, f"stat-{os.getpid()}"), stop=stop,
-                     announce=lambda text: print(f"rfm stat: {text}", file=sys.stderr, flush=True))
+    client = connect_program(args, "stat", stop)
     with client:
         times = EventTimes()
         sub = client.session.declare_subscriber(f"{client.prefix}/frames/**", times.on_sample)

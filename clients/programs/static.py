@@ -29,14 +29,13 @@ from __future__ import annotations
 
 import argparse
 import math
-import os
 import sys
 import threading
 
 import numpy as np
 
-from clients.programs._run import (EXIT_USAGE, add_connection_args, client_id_of, connect_kwargs, program_parser,
-                                   plain, run_program)
+from clients.programs._run import (EXIT_USAGE, add_connection_args, connect_program, plain, program_parser,
+                                   run_program)
 from rfm_server.frames import errors
 from rfm_server.frames.units import LENGTH_UNITS_M, TIME_UNITS_S
 
@@ -120,8 +119,6 @@ def check_names(args: argparse.Namespace) -> None:
 
 
 def run(args: argparse.Namespace, stop: threading.Event) -> int:
-    from clients.client import connect
-
     check_names(args)
     for opt, unit, known in (("--length-unit", args.length_unit, LENGTH_UNITS_M),
                              ("--time-unit", args.time_unit, TIME_UNITS_S)):
@@ -136,8 +133,7 @@ def run(args: argparse.Namespace, stop: threading.Event) -> int:
                   file=sys.stderr)
     else:
         q = [1.0, 0.0, 0.0, 0.0]
-    with connect(**connect_kwargs(args), client_id=client_id_of(args, f"static-{os.getpid()}"), stop=stop,
-                 announce=lambda text: print(f"rfm static: {text}", file=sys.stderr, flush=True)) as client:
+    with connect_program(args, "static", stop) as client:
         try:
             frame = client.define_static(args.name, args.parent, args.position or (0.0, 0.0, 0.0), q,
                                          args.length_unit, args.time_unit)
