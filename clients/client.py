@@ -86,6 +86,12 @@ REANNOUNCE_PATIENCE_S = 10.0
 #: most updates published and not yet acknowledged by the server (``P/ack/<client_id>``):
 #: :meth:`RfmClient.update` waits beyond it (back-pressure instead of zenoh's queue filling)
 UPDATE_WINDOW = 256
+#: refusals of updates kept in :attr:`RfmClient.refusals` (the newest); all are counted
+REFUSALS_KEPT = 1024
+#: refusals of updates logged one line each; after them one summary line at most every
+#: :data:`REFUSAL_SUMMARY_S` seconds (a flood of refusals must not flood the log)
+REFUSALS_LOGGED = 10
+REFUSAL_SUMMARY_S = 10.0
 #: pause between attempts to open a zenoh session while the router is not listening yet
 SESSION_RETRY_S = 0.1
 #: the reply schema of each write query kind (served on ``P/<kind>/<client_id>``)
@@ -329,8 +335,12 @@ class RfmClient(FrameLookup):
         #: set while a server's liveliness token is seen (cleared when it goes: restart, outage)
         self.server_alive = threading.Event()
         self.reannounced = threading.Event()
+        #: the newest refusals of this client's updates (at most :data:`REFUSALS_KEPT`, oldest first)
         self.refusals: list[errors.FrameError] = []
+        #: every refusal received, those no longer kept in :attr:`refusals` included
+        self.refusal_count = 0
         self._refused = threading.Condition()
+        self._refusal_log = (0.0, 0)  # (monotonic time of the last summary line, refusals counted then)
         # flow control of updates (see flush and docs/design.md, "Updates")
         #: most updates unacknowledged before update() waits; None: no flow control (a server
         #: that never acknowledges)
@@ -525,8 +535,23 @@ class RfmClient(FrameLookup):
             _LOG.warning("the server does not take the updates' send time ('sent'): updates are sent without it")
         with self._refused:
             self.refusals.append(exc)
+            if len(self.refusals) > REFUSALS_KEPT:
+                del self.refusals[0]
+            self.refusal_count += 1
+            count = self.refusal_count
             self._refused.notify_all()
-        _LOG.warning("update refused by the server: %s", exc)
+            if count <= REFUSALS_LOGGED:
+                _LOG.warning("update refused by the server: %s%s", exc, " (further refusals: a summary line at "
+                             f"most every {REFUSAL_SUMMARY_S:g} s)" if count == REFUSALS_LOGGED else "")
+                self._refusal_log = (time.monotonic(), count)
+                return
+            now = time.monotonic()
+            t_last, n_last = self._refusal_log
+            if now - t_last < REFUSAL_SUMMARY_S:
+                return
+            self._refusal_log = (now, count)
+        _LOG.warning("%d more updates refused by the server in %.0f s (%d in all; last: %s)", count - n_last,
+                     now - t_last, count, exc)
 
     # ------------------------------------------------------------------ flow control of updates
     def _on_ack(self, sample: zenoh.Sample) -> None:
@@ -654,9 +679,10 @@ class RfmClient(FrameLookup):
             raise
 
     def wait_refusals(self, count: int = 1, timeout_s: float = 5.0) -> bool:
-        """Wait until :attr:`refusals` holds at least ``count`` refusals; False at the deadline."""
+        """Wait until at least ``count`` refusals were received in all (:attr:`refusal_count`;
+        :attr:`refusals` keeps only the newest); False at the deadline."""
         with self._refused:
-            return self._refused.wait_for(lambda: len(self.refusals) >= count, timeout_s)
+            return self._refused.wait_for(lambda: self.refusal_count >= count, timeout_s)
 
     def _on_server(self, sample: zenoh.Sample) -> None:
         if sample.kind != zenoh.SampleKind.PUT:

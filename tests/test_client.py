@@ -176,6 +176,42 @@ def test_update_by_non_owner_is_refused(shared_server, client_factory):
     assert owner.frame("loot")["motion"]["t"] == before
 
 
+def test_a_refusal_flood_is_bounded_in_memory_and_in_the_log(shared_server, client_factory, monkeypatch):
+    """Refusals are kept up to REFUSALS_KEPT (the newest) and all counted; the first REFUSALS_LOGGED
+    are logged one line each, then one summary line at most every REFUSAL_SUMMARY_S."""
+    import logging
+
+    import clients.client as client_mod
+
+    monkeypatch.setattr(client_mod, "REFUSALS_KEPT", 40)
+    monkeypatch.setattr(client_mod, "REFUSALS_LOGGED", 5)
+    monkeypatch.setattr(client_mod, "REFUSAL_SUMMARY_S", 3600.0)
+    lines: list[str] = []
+    handler = logging.Handler(logging.WARNING)
+    handler.emit = lambda record: lines.append(record.getMessage())  # type: ignore[method-assign]
+    log = logging.getLogger("rfm.client")
+    log.addHandler(handler)
+    try:
+        owner = client_factory(shared_server, client_id="flood-owner")
+        thief = client_factory(shared_server, client_id="flood-thief")
+        owner.define("flooded", "sun", {"kind": "sampled", "t": [0.0], "position": [[1.0, 0, 0]]})
+        for k in range(120):
+            thief.update("flooded", [float(k + 1)], [[9.0, 9.0, 9.0]])
+        assert thief.wait_refusals(120, 20.0), thief.refusal_count
+        assert thief.refusal_count == 120 and len(thief.refusals) == 40
+        assert all(isinstance(e, errors.NotOwnerError) for e in thief.refusals)
+        refused = [ln for ln in lines if "refused" in ln]
+        assert len(refused) == 5 and "summary line" in refused[-1], refused
+        monkeypatch.setattr(client_mod, "REFUSAL_SUMMARY_S", 0.0)
+        thief.update("flooded", [500.0], [[9.0, 9.0, 9.0]])
+        assert thief.wait_refusals(121, 10.0)
+        summary = [ln for ln in lines if "refused" in ln][5:]
+        assert len(summary) == 1 and "116 more updates refused" in summary[0] and "121 in all" in summary[0], summary
+        assert thief.flush(10.0)["refused"] == 121
+    finally:
+        log.removeHandler(handler)
+
+
 def test_clients_in_own_subtrees_transform_into_each_other(shared_server, agent_factory):
     """Three client processes, each with its own subtree, each asking about another's frames."""
     server = shared_server
@@ -542,7 +578,7 @@ def test_a_write_the_role_forbids_is_refused_before_sending(server_factory, clie
     identity, its role and the operation, with nothing sent; an operator removes a stale frame."""
     policy = _write_policy(tmp_path / "roles.toml", {"rfm-server": "server", "ro-display": "reader",
                                                      "rw-vehicle": "writer", "rw-gone": "writer", "ops": "operator"})
-    srv = server_factory("--access", str(policy))
+    srv = server_factory("--access", str(policy), "--snapshot", str(tmp_path / "snapshot.json"))
     reader = client_factory(srv, client_id="ro-display")
     assert reader.access == {"v": 1, "enforced": True, "identity": "ro-display", "role": "reader", "actions": ["read"]}
     assert reader.role == "reader"
@@ -606,7 +642,8 @@ def test_the_login_is_the_client_id_and_a_silent_refusal_is_an_access_error(serv
     conf = acl.server_config(Policy.load(policy), "usrpwd", listen=f"tcp/127.0.0.1:{port}", credentials=str(creds))
     server_conf = tmp_path / "server.json5"
     server_conf.write_text(acl.render(conf))
-    srv = server_factory("--zenoh-config", str(server_conf), "--access", str(policy), port=port)
+    srv = server_factory("--zenoh-config", str(server_conf), "--access", str(policy), "--snapshot",
+                         str(tmp_path / "snapshot.json"), port=port)
 
     def client_conf(user: str, password: str):
         path = tmp_path / f"client-{user}.json5"
@@ -661,7 +698,7 @@ def test_a_program_refused_access_says_so_in_one_line(server_factory, procs, tmp
     """``rfm vehicle`` as a reader identity (``--client-id``): one line naming the refusal and
     exit code 2, no traceback."""
     policy = _write_policy(tmp_path / "roles.toml", {"rfm-server": "server", "display": "reader"})
-    srv = server_factory("--access", str(policy))
+    srv = server_factory("--access", str(policy), "--snapshot", str(tmp_path / "snapshot.json"))
     p = procs("veh", "vehicle", "--name", "ro", "--client-id", "display", "--endpoint", srv.endpoint,
               "--wall-duration", "1", "--quiet")
     assert p.wait(60) == 2
@@ -675,7 +712,7 @@ def test_rfm_admin_removes_stale_frames_for_an_operator_only(server_factory, cli
     """``rfm admin remove-stale``: an operator removes a gone writer's stale frame; a writer is
     refused in one line (exit 2); ``rfm admin access`` prints the identity's role."""
     policy = _write_policy(tmp_path / "roles.toml", {"rfm-server": "server", "w-left": "writer", "ops": "operator"})
-    srv = server_factory("--access", str(policy))
+    srv = server_factory("--access", str(policy), "--snapshot", str(tmp_path / "snapshot.json"))
     ep = ["--endpoint", srv.endpoint]
     watcher = client_factory(srv, client_id="ops-watch")
     with watcher.listener() as tf:

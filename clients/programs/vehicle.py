@@ -765,9 +765,9 @@ def refusal_verdict(name: str, updates: int, client: Any, settle_s: float = 1.0)
     line. Refusals arrive asynchronously: up to ``settle_s`` is given for the last ones."""
     if updates == 0:
         return 0
-    if client.refusals:
+    if client.refusal_count:
         client.wait_refusals(updates, settle_s)
-    refused = len(client.refusals)
+    refused = client.refusal_count
     if refused == 0:
         return 0
     last = client.refusals[-1]
