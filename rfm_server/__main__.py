@@ -122,7 +122,8 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--access", default=None, metavar="FILE.toml",
                    help=f"access policy: a [roles] table of identity = role ({', '.join(ROLES)}; see "
                         "rfm_server.access). Writes are then refused unless the key's owner has a role that "
-                        "allows them, and rfm/access reports roles (default: none, everyone may do everything)")
+                        "allows them, and rfm/access reports roles; needs --snapshot, so that frame names keep their owners "
+                        "across restarts (default: none, everyone may do everything)")
     p.add_argument("--stale-policy", choices=["answer", "refuse"], default="answer",
                    help="queries through frames whose owner is gone: answer (flagged stale) or refuse")
     p.add_argument("--max-batch", type=_positive_int, default=codec.Limits.max_batch, metavar="N",
@@ -202,6 +203,9 @@ def main(argv: list[str] | None = None) -> int:
     """
     parser = build_parser()
     args = parser.parse_args(argv)
+    if args.access is not None and args.snapshot is None:
+        parser.error("--access needs --snapshot FILE: after a restart without a snapshot any writer could claim "
+                     "the names of other owners' frames first")
     if args.log_level is None:
         try:
             args.log_level = _log_level(os.environ.get("RFM_LOG_LEVEL") or "INFO")

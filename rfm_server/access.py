@@ -67,6 +67,7 @@ __all__ = [
     "REQUEST_ACTIONS",
     "READ_QUERIES",
     "IDENTITY_PATTERN",
+    "CLIENT_ID_PATTERN",
     "ZENOH_MESSAGES",
     "Policy",
     "ingress_rules",
@@ -88,8 +89,13 @@ READ_QUERIES = ("transform", "path", "list", "status", "kinematics", "access", "
 REQUEST_ACTIONS: Mapping[str, str] = {**{k: "read" for k in READ_QUERIES},
                                       "define": "write", "intermediate": "write", "update": "write",
                                       "admin": "admin"}
-#: an identity is one key chunk: the characters of a client id
-IDENTITY_PATTERN = r"[A-Za-z0-9_.:-]{1,128}"
+#: an identity is one key chunk: the characters of a client id but ``:`` (zenoh's usrpwd dictionary
+#: splits each ``identity:password`` line at its first ``:``, so an identity with one would set another
+#: identity's password; client ids in general may hold ``:``)
+IDENTITY_PATTERN = r"[A-Za-z0-9_.-]{1,128}"
+#: a client id (schemas/common.json ``client_id``): one key chunk, ``:`` allowed (an identity of a
+#: policy is one without ``:``)
+CLIENT_ID_PATTERN = r"[A-Za-z0-9_.:-]{1,128}"
 #: every message kind of zenoh's access control (zenoh 1.x ``access_control.rules[].messages``)
 ZENOH_MESSAGES = ("put", "delete", "declare_subscriber", "query", "declare_queryable", "reply",
                   "liveliness_token", "declare_liveliness_subscriber", "liveliness_query")
@@ -176,15 +182,32 @@ def _publish_rules(p: str, identity: str) -> list[tuple[tuple[str, ...], tuple[s
 
 
 def _check_role(role: Any, field: str) -> str:
+    if not isinstance(role, str):
+        key, value = field, role
+        while isinstance(value, Mapping) and value:  # a dotted key: roles.vehicle.leo = "writer"
+            k, value = next(iter(value.items()))
+            key = f"{key}.{k}"
+        if isinstance(role, Mapping):
+            ident = key.removeprefix("roles.")
+            why = (f"a table, not a role: TOML reads the dotted key {ident} as nested tables; quote an identity "
+                   f"with a '.' (\"{ident}\" = ...)")
+        else:
+            why = f"not a role string (TOML type {type(role).__name__})"
+        raise errors.InvalidDefinitionError(f"{field} is {why}; the roles are {', '.join(ROLES)}", field)
     if role not in ROLE_ACTIONS:
         raise errors.InvalidDefinitionError(f"unknown role {role!r}; the roles are {', '.join(ROLES)}", field)
     return role
 
 
 def _check_identity(identity: Any, field: str) -> str:
+    if isinstance(identity, str) and ":" in identity:
+        raise errors.InvalidDefinitionError(
+            f"identity {identity!r} contains ':', which zenoh's usrpwd dictionary file takes as the end of the user "
+            "name (an 'identity:password' line would set the password of another identity): use 1-128 of "
+            "A-Z a-z 0-9 _ . -", field)
     if not isinstance(identity, str) or not re.fullmatch(IDENTITY_PATTERN, identity):
         raise errors.InvalidDefinitionError(
-            f"identity {identity!r} is not one key chunk: use 1-128 of A-Z a-z 0-9 _ . : -", field)
+            f"identity {identity!r} is not one key chunk: use 1-128 of A-Z a-z 0-9 _ . -", field)
     return identity
 
 

@@ -153,12 +153,18 @@ def test_cli_writes_a_config(tmp_path):
     (["--roles", "BADROLE", "--auth", "usrpwd"], "unknown role 'admin'"),
     (["--roles", "NOSERVER", "--auth", "usrpwd"], "no identity has role 'server'"),
     (["--roles", "BADID", "--auth", "usrpwd"], "not one key chunk"),
+    (["--roles", "COLON", "--auth", "usrpwd"], "identity 'ops:x' contains ':'"),
+    (["--roles", "DOTTED", "--auth", "usrpwd"], "roles.vehicle is a table, not a role"),
+    (["--roles", "NUMBER", "--auth", "mtls"], "roles.x is not a role string"),
 ])
 def test_cli_mistakes_are_one_line_and_exit_2(tmp_path, monkeypatch, capsys, args, says):
     files = {"ROLES": str(ROLES)}
     for name, text in [("BADROLE", '[roles]\nrfm-server = "server"\nx = "admin"\n'),
                        ("NOSERVER", '[roles]\nx = "writer"\n'),
-                       ("BADID", '[roles]\nrfm-server = "server"\n"a/b" = "writer"\n')]:
+                       ("BADID", '[roles]\nrfm-server = "server"\n"a/b" = "writer"\n'),
+                       ("COLON", '[roles]\nrfm-server = "server"\nops = "operator"\n"ops:x" = "reader"\n'),
+                       ("DOTTED", '[roles]\nrfm-server = "server"\nvehicle.leo = "writer"\n'),
+                       ("NUMBER", '[roles]\nrfm-server = "server"\nx = 3\n')]:
         (tmp_path / f"{name}.toml").write_text(text)
         files[name] = str(tmp_path / f"{name}.toml")
     monkeypatch.chdir(REPO)
@@ -173,6 +179,36 @@ def test_cli_mistake_in_a_real_process_has_no_traceback():
     r = _cli("--roles", "missing.toml", "--auth", "mtls")
     assert r.returncode == 2 and r.stdout == "" and len(r.stderr.splitlines()) == 1, r.stderr
     assert r.stderr.startswith("python -m rfm_server.acl: error: --roles missing.toml: No such file")
+
+
+def _server_start(*args: str) -> subprocess.CompletedProcess:
+    from clients.processes import free_port
+    return subprocess.run([sys.executable, "-m", "rfm_server", "--listen", f"tcp/127.0.0.1:{free_port()}", *args],
+                          capture_output=True, text=True, timeout=60, env=child_env(), cwd=str(REPO))
+
+
+def test_server_with_access_refuses_to_start_without_a_snapshot():
+    """Without a snapshot a restarted server has forgotten who owns which name, so any writer could
+    claim the names of other owners' frames first (and their children's re-announcements would hang
+    under them): one line naming why, exit 2."""
+    r = _server_start("--access", str(ROLES))
+    assert r.returncode == 2 and r.stdout == "" and "Traceback" not in r.stderr
+    assert len(r.stderr.splitlines()) == 1, r.stderr
+    assert "--access needs --snapshot" in r.stderr and "other owners' frames" in r.stderr
+
+
+@pytest.mark.parametrize("text, says", [
+    ('[roles]\nrfm-server = "server"\nvehicle.leo = "writer"\n', "roles.vehicle is a table, not a role"),
+    ('[roles]\nrfm-server = "server"\n"ops:x" = "reader"\n', "identity 'ops:x' contains ':'"),
+])
+def test_server_refuses_a_bad_policy_in_one_line(tmp_path, text, says):
+    roles = tmp_path / "roles.toml"
+    roles.write_text(text)
+    r = _server_start("--access", str(roles), "--snapshot", str(tmp_path / "snapshot.json"))
+    assert r.returncode == 2 and "Traceback" not in r.stderr, r.stderr
+    [line] = [ln for ln in r.stderr.splitlines() if "startup_failed" in ln]
+    assert says in line and str(roles) in line
+    assert not (tmp_path / "snapshot.json").exists()
 
 
 def test_make_certs(tmp_path):
@@ -279,7 +315,8 @@ class Deployment:
         self.sessions: list = []
         self.clients: list = []
         self.server = Child(f"rfm-server-{auth}", [sys.executable, "-m", "rfm_server", "--zenoh-config", str(conf),
-                                                    "--access", str(ROLES)], tmp / f"server-{auth}.log")
+                                                    "--access", str(ROLES), "--snapshot", str(tmp / f"snapshot-{auth}.json")],
+                            tmp / f"server-{auth}.log")
         try:
             self.ready = json.loads(self.server.wait_line(lambda line: log_event(line) == "ready", 30.0, "ready"))
         except BaseException:

@@ -323,7 +323,7 @@ def test_bad_startup_files_exit_2_with_a_log_line(tmp_path, what):
             bad.write_bytes(b"\xff\xfe[roles]")
         if what == "access-missing":
             bad.unlink()
-        args = ["--access", str(bad)]
+        args = ["--access", str(bad), "--snapshot", str(tmp_path / "snapshot.json")]
     out = subprocess.run([sys.executable, "-m", "rfm_server", "--listen", f"tcp/127.0.0.1:{free_port()}", *args],
                          capture_output=True, timeout=60, env=child_env(), cwd=str(REPO))
     assert out.returncode == 2
@@ -350,7 +350,7 @@ def test_usrpwd_and_access_control(server_factory, tmp_path):
     text = (REPO / "deploy" / "zenoh" / "server-usrpwd-acl.json5").read_text()
     conf_path = tmp_path / "server.json5"
     conf_path.write_text(text.replace("/etc/rfm/credentials.txt", str(creds)))
-    srv = server_factory("--zenoh-config", str(conf_path), "--access", str(roles))
+    srv = server_factory("--zenoh-config", str(conf_path), "--access", str(roles), "--snapshot", str(tmp_path / "snapshot.json"))
 
     def session(user, password):
         c = zenoh.Config()
@@ -530,7 +530,7 @@ def test_a_live_client_id_is_held_by_its_session(s):
 def test_a_policy_refuses_what_a_role_may_not_do(server_factory, session_factory, tmp_path):
     roles = tmp_path / "roles.toml"
     roles.write_text('[roles]\nrfm-server = "server"\nveh = "writer"\ndisplay = "reader"\nops = "operator"\n')
-    srv = server_factory("--access", str(roles))
+    srv = server_factory("--access", str(roles), "--snapshot", str(tmp_path / "snapshot.json"))
     s = session_factory(srv.port)
     ok, r = query(s, "rfm/access", {"v": 1, "identity": "display"})
     assert ok and r == {"v": 1, "enforced": True, "identity": "display", "role": "reader", "actions": ["read"]}

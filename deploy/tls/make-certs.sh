@@ -45,8 +45,8 @@ print("\n".join(sorted(i for i, r in roles.items() if r != "server")))' "$roles"
 fi
 [ ${#ids[@]} -ge 1 ] || { echo "make-certs.sh: error: no identity given (arguments or -r ROLES.toml)" >&2; exit 2; }
 for id in "${ids[@]}"; do
-  [[ "$id" =~ ^[A-Za-z0-9_.:-]{1,128}$ ]] || {
-    echo "make-certs.sh: error: identity '$id' is not one key chunk (1-128 of A-Z a-z 0-9 _ . : -)" >&2; exit 2; }
+  [[ "$id" =~ ^[A-Za-z0-9_.-]{1,128}$ ]] || {
+    echo "make-certs.sh: error: identity '$id' is not one key chunk without ':' (1-128 of A-Z a-z 0-9 _ . -)" >&2; exit 2; }
 done
 command -v openssl >/dev/null || { echo "make-certs.sh: error: openssl not found" >&2; exit 2; }
 
