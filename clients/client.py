@@ -335,6 +335,14 @@ class RfmClient(FrameLookup):
         #: set while a server's liveliness token is seen (cleared when it goes: restart, outage)
         self.server_alive = threading.Event()
         self.reannounced = threading.Event()
+        #: frames whose re-announcement to a restarted server was refused, by name: the refusal
+        #: (e.g. ``NotOwnerError``: another client defined the name first). Such a frame is not
+        #: this client's on that server: its updates are refused. Its own frames below it are not
+        #: re-announced either (they would hang under the other client's frame), and are listed
+        #: here too. A later re-announcement that succeeds removes a name.
+        self.reannounce_refused: dict[str, errors.FrameError] = {}
+        #: how many re-announcements were refused in all (every restart counted)
+        self.reannounce_refusals = 0
         #: the newest refusals of this client's updates (at most :data:`REFUSALS_KEPT`, oldest first)
         self.refusals: list[errors.FrameError] = []
         #: every refusal received, those no longer kept in :attr:`refusals` included
@@ -729,14 +737,22 @@ class RfmClient(FrameLookup):
                         if name not in self._owned:
                             continue
                         fd = self._announcement(name)
+                        parent = fd.get("parent")
+                        if parent in self.reannounce_refused and parent in self._owned:
+                            self._refuse_reannouncement(name, errors.NotOwnerError(
+                                f"not re-announced: its parent {parent!r} (a frame of this client) was refused "
+                                f"({self.reannounce_refused[parent]})", "parent"))
+                            continue
                         try:
                             self.request("define", {"v": 1, "op": "upsert", "client_id": self.client_id, "frame": fd})
                         except (errors.ServerUnavailableError, errors.UnknownFrameError):
                             waiting.append(name)
                         except errors.FrameError as exc:
-                            _LOG.warning("re-announcement of %r refused: %s", name, exc)
+                            self._refuse_reannouncement(name, exc)
                         except zenoh.ZError:  # the session is closing under us
                             return
+                        else:
+                            self.reannounce_refused.pop(name, None)
                 pending = waiting
                 if not pending:
                     break
@@ -757,6 +773,13 @@ class RfmClient(FrameLookup):
                 except zenoh.ZError:
                     pass
         self.reannounced.set()
+
+    def _refuse_reannouncement(self, name: str, exc: errors.FrameError) -> None:
+        """Keep a refused re-announcement (:attr:`reannounce_refused`) and say it: one error line."""
+        self.reannounce_refused[name] = exc
+        self.reannounce_refusals += 1
+        _LOG.error("re-announcement of %r to the restarted server %s refused: %s: %s (the frame is not this "
+                   "client's there; its updates will be refused)", name, self.server_id, type(exc).__name__, exc)
 
     # ------------------------------------------------------------------ definitions
     def define(

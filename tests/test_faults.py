@@ -723,3 +723,47 @@ def test_read_only_folder_undoes_changes_and_sigterm_says_so(server_factory, ses
     subprocess.run(["mount", "-o", "remount,rw", str(small_disk)], capture_output=True)
     tree, _ = FileStore(snap).load()
     assert "track" in tree and "late" not in tree
+
+
+def test_a_reannouncement_refused_after_a_restart_is_kept_and_said(server_factory, client_factory):
+    """No snapshot: another client defines an owner's frame name on the restarted server before
+    the owner's re-announcement. The refusal is kept (``reannounce_refused``, counted), said in
+    one error line, and the owner's frame below it is not re-announced under the other's frame."""
+    import logging
+    import threading
+
+    srv = server_factory()
+    owner = client_factory(srv, client_id="reann-owner")
+    owner.define("berth", "earth", {"kind": "fixed", "position": [42164.0, 0, 0]})
+    owner.define("crane", "berth", {"kind": "fixed", "position": [0.001, 0, 0]})
+    squatted = threading.Event()
+    reannounce = owner._reannounce
+
+    def after_the_squat() -> None:  # the other client wins the race to the restarted server
+        squatted.wait(20.0)
+        reannounce()
+
+    owner._reannounce = after_the_squat
+    lines: list[tuple[int, str]] = []
+    handler = logging.Handler(logging.WARNING)
+    handler.emit = lambda record: lines.append((record.levelno, record.getMessage()))  # type: ignore[method-assign]
+    log = logging.getLogger("rfm.client")
+    log.addHandler(handler)
+    try:
+        srv.kill()
+        srv2 = server_factory(port=srv.port)
+        squatter = client_factory(srv2, client_id="reann-squatter")
+        squatter.define("berth", "earth", {"kind": "fixed", "position": [-1.0, 0, 0]})
+        squatted.set()
+        assert owner.reannounced.wait(15.0)
+    finally:
+        log.removeHandler(handler)
+    assert set(owner.reannounce_refused) == {"berth", "crane"} and owner.reannounce_refusals == 2
+    assert isinstance(owner.reannounce_refused["crane"], errors.NotOwnerError)
+    assert "berth" in str(owner.reannounce_refused["crane"])
+    said = [text for level, text in lines if "re-announcement of 'berth'" in text]
+    assert len(said) == 1 and all(level == logging.ERROR for level, text in lines if "re-announcement" in text), lines
+    assert "refused" in said[0] and type(owner.reannounce_refused["berth"]).__name__ in said[0], said
+    frames = {f["name"]: f for f in squatter.frames()["frames"]}
+    assert frames["berth"]["owner"] == "reann-squatter" and "crane" not in frames
+    assert srv2.terminate() == 0

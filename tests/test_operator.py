@@ -267,3 +267,33 @@ def test_ctrl_c_while_the_display_waits_for_its_view_frame_exits_130(shared_serv
                           "--view", "v=later"], tmp_path / "display.log")
     rc = _interrupt_when(p, "waiting up to 30 s for it", 30, exit_within_s=5)
     assert rc == 130 and "interrupted while waiting for frame 'later'" in _one_line_error(p.text()), p.text()
+
+
+def test_vehicle_whose_reannouncement_is_refused_after_a_restart_fails(server_factory, tmp_path):
+    """The server restarts (no snapshot) with a network file that holds the vehicle's frame name
+    (another owner's): its re-announcement is refused, said in one error line at once and in a
+    failure line at the end, exit 1."""
+    from clients.processes import REPO
+
+    srv = server_factory()
+    network = tmp_path / "network.toml"
+    network.write_text((REPO / "deploy/frames/solar_system.toml").read_text() + '\n[[frames]]\nname = "op-reann/nav"\n'
+                       'parent = "earth"\nmotion = { kind = "fixed", position = [0.0, 0.0, 0.0] }\n')
+    veh = Child("veh", [*CLI, "vehicle", "--name", "op-reann", "--endpoint", srv.endpoint, "--wall-duration", "8",
+                        "--rate", "10"], tmp_path / "veh.log")
+    try:
+        veh.wait_line("[op-reann] ready", 30)
+        srv.kill()
+        srv2 = server_factory("--network", str(network), port=srv.port)
+        rc = veh.wait(40)
+    finally:
+        veh.stop(signal.SIGKILL, 5.0)
+    out = veh.text()
+    assert rc == 1, out
+    said = [ln for ln in out.splitlines() if "re-announcement of 'op-reann/nav'" in ln]
+    assert len(said) == 1 and "refused" in said[0], out
+    line = [ln for ln in out.splitlines() if "FAILED" in ln]
+    assert len(line) == 1 and line[0].startswith("rfm vehicle: op-reann: FAILED") and "op-reann/nav" in line[0], out
+    assert "op-reann/body" in line[0], out  # below the refused frame: not re-announced under the other's
+    assert "Traceback" not in out
+    assert srv2.terminate() == 0

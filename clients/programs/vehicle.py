@@ -752,7 +752,7 @@ def run(args: argparse.Namespace, stop: threading.Event) -> int:
                 f"(t = {veh.t_nav(veh.n):.6g} {veh.time_unit}), {veh.seq} states published")
         finally:
             veh.close()
-        rc = refusal_verdict(veh.name, veh.updates, client)
+        rc = max(refusal_verdict(veh.name, veh.updates, client), reannounce_verdict(veh.name, client))
         if not veh.finished:
             print(f"rfm vehicle: {veh.name} interrupted at step {veh.n} of {veh.n_total}", file=sys.stderr)
             return EXIT_INTERRUPTED
@@ -778,6 +778,18 @@ def refusal_verdict(name: str, updates: int, client: Any, settle_s: float = 1.0)
     print(f"rfm vehicle: {name}: {refused} of {updates} updates were refused by the server "
           f"(last: {type(last).__name__}: {plain(str(last))})", file=sys.stderr)
     return 0
+
+
+def reannounce_verdict(name: str, client: Any) -> int:
+    """0, or ``EXIT_FAILED`` with one line naming the frames whose re-announcement to a restarted
+    server was refused (another client took the name: the vehicle's updates of them are refused)."""
+    refused = dict(client.reannounce_refused)
+    if not refused:
+        return 0
+    what = "; ".join(f"{frame} ({type(exc).__name__}: {plain(str(exc))})" for frame, exc in refused.items())
+    print(f"rfm vehicle: {name}: FAILED: the restarted server refused the re-announcement of {len(refused)} "
+          f"frame(s): {what}", file=sys.stderr)
+    return EXIT_FAILED
 
 
 def main(argv: list[str] | None = None) -> int:
