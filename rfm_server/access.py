@@ -140,7 +140,8 @@ def ingress_rules(role: str, identity: str, prefix: str = "rfm") -> list[tuple[t
         rules += _publish_rules(p, identity)
     if "write" in actions:
         rules += [
-            (("put",), (f"{p}/update/{identity}/**",)),
+            # */**: at least one frame chunk (``**`` alone matches zero chunks, so P/update/<id> itself)
+            (("put",), (f"{p}/update/{identity}/*/**",)),
             (("query",), (f"{p}/define/{identity}", f"{p}/intermediate/{identity}")),
             (("liveliness_token",), (f"{p}/alive/{identity}",)),
         ]

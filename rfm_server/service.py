@@ -596,7 +596,7 @@ class RfmService:
                 if len(self._uq) == 1:
                     self._uq_cond.notify()
                 return
-        cid = self.state.key_owner(key) or codec.peek_client_id(raw, self.cfg.limits)
+        cid = self.state.key_owner(key)  # the key's owner only: never a client id the payload names
         self.state.stats.error("LimitExceededError")
         with self._uq_cond:
             if cid is not None:
@@ -638,7 +638,7 @@ class RfmService:
                 self._publish_all(result.events)
                 results.append(result)
                 cid = result.refused_to if not result.ok else (result.request or {}).get("client_id")
-                if cid is not None:
+                if cid is not None and result.counted:  # a key without a frame chunk counts for nobody
                     f = self._flow.get(cid)
                     if f is None:
                         if len(self._flow) >= 10_000:  # bounded: forget the counts of clients not alive

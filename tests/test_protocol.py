@@ -474,7 +474,10 @@ def test_refused_updates_go_back_to_their_sender(monkeypatch):
     assert r.refused_to == "veh"  # the key's owner
     r = svc.update("rfm/update/track", b"\xc1")
     refused(r, errors.AccessDeniedError, "key")
-    assert r.refused_to is None  # an unscoped key and no client id: nobody to tell; the daemon logs it
+    assert r.refused_to == "track" and not r.counted  # no frame chunk: told to the key's chunk, counted for nobody
+    r = svc.update("rfm/update", b"\xc1")
+    refused(r, errors.AccessDeniedError, "key")
+    assert r.refused_to is None and not r.counted  # no chunk at all: nobody to tell; the daemon logs it
     r = upd(svc, {"v": 1, "name": "track", "client_id": "veh", "samples": {"t": [0.5], "position": [[9.0, 0, 0]]}})
     refused(r, errors.InvalidDefinitionError)  # a sample before the last one
     assert r.refused_to == "veh"
@@ -720,16 +723,33 @@ def test_unscoped_write_keys_are_refused_naming_the_scoped_key():
     assert svc.handle("define", d).error.field == "key"  # handle without an owner: the same refusal
     samples = {"t": [2.0], "position": [[2.0, 0, 0]]}
     r = upd(svc, {"v": 1, "name": "track", "client_id": "alice", "samples": samples}, "rfm/update/track")
-    denied(r, "key", "rfm/update/track takes no updates", "rfm/update/alice/track")
-    assert r.refused_to == "alice"  # the client the message names
-    # a frame name of two chunks on the old key P/update/<name>: refused as unscoped, to its client
+    denied(r, "key", "rfm/update/track takes no updates", "rfm/update/alice/<frame name>")
+    assert r.refused_to == "track" and not r.counted  # the key's chunk, never the client the payload names
+    # a frame name of two chunks on the old key P/update/<name>: refused, to the key's owner chunk
     assert define(svc, "alice", "sat/cam").ok
     before, seq = _tree_state(svc), svc.seq
     r = upd(svc, {"v": 1, "name": "sat/cam", "client_id": "alice", "motion": {"kind": "fixed"}}, "rfm/update/sat/cam")
     denied(r, "key", "rfm/update/alice/sat/cam")
-    assert r.refused_to == "alice"
+    assert r.refused_to == "sat"
     assert upd(svc, {"v": 1, "name": "sat/cam", "client_id": "alice", "motion": {"kind": "fixed"}}).ok  # its own key
     assert svc.seq == seq + 1
+
+
+@pytest.mark.parametrize("key, told", [("rfm/update/mallory", "mallory"), ("rfm/update/alice", "alice"),
+                                       ("rfm/update", None), ("rfm/update/bad*chunk", None)])
+def test_an_update_without_a_frame_chunk_is_counted_for_nobody_and_told_to_the_key_only(key, told):
+    """zenoh's ``P/update/**`` matches ``P/update/<id>`` (``**`` is zero chunks too): such a put,
+    whatever client its payload names, is refused, counted in no client's acknowledgements, and its
+    refusal goes to the key's chunk (the publisher itself under the access rules) or only to the log."""
+    svc = make()
+    _owned_setup(svc)
+    before, seq = _tree_state(svc), svc.seq
+    for payload in (codec.encode({"v": 1, "name": "track", "client_id": "alice",
+                                  "samples": {"t": [2.0], "position": [[2.0, 0, 0]]}}), b"\xc1", b""):
+        r = svc.update(key, payload)
+        denied(r, "key", "takes no updates")
+        assert r.refused_to == told and not r.counted
+    assert _tree_state(svc) == before and svc.seq == seq
 
 
 def test_remove_stale_only_on_the_admin_key():

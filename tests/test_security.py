@@ -187,6 +187,19 @@ def _server_start(*args: str) -> subprocess.CompletedProcess:
                           capture_output=True, text=True, timeout=60, env=child_env(), cwd=str(REPO))
 
 
+def test_updates_need_a_frame_chunk():
+    """zenoh's ``**`` matches zero chunks: the update rule is ``P/update/<id>/*/**`` (canonical as
+    zenoh writes it), which allows the frame keys, names with '/', and not the bare ``P/update/<id>``."""
+    import zenoh
+
+    [(_, (rule,))] = [r for r in access.ingress_rules("writer", "vehicle-leo") if r[0] == ("put",) and "update" in r[1][0]]
+    assert rule == "rfm/update/vehicle-leo/*/**" == str(zenoh.KeyExpr.autocanonize(rule))
+    ke = zenoh.KeyExpr(rule)
+    for key, allowed in [("rfm/update/vehicle-leo/leo-a", True), ("rfm/update/vehicle-leo/sat/cam/ir", True),
+                         ("rfm/update/vehicle-leo", False), ("rfm/update/vehicle-geo/x", False)]:
+        assert ke.includes(zenoh.KeyExpr(key)) is allowed and ke.intersects(zenoh.KeyExpr(key)) is allowed, key
+
+
 def test_server_with_access_refuses_to_start_without_a_snapshot():
     """Without a snapshot a restarted server has forgotten who owns which name, so any writer could
     claim the names of other owners' frames first (and their children's re-announcements would hang
@@ -523,7 +536,11 @@ def test_writer_claiming_another_writers_id_is_refused(deployment):
         dep.attempt(f"leo {msg['op']} on {key} as {msg['client_id']}: {outcome}", refused_reply(outcome, code))
     upd = {"v": 1, "name": victim, "seq": 1, "samples": {"t": [5.0], "position": [[0.0, 0.0, 0.0]]}}
     puts = [(f"rfm/update/vehicle-earth-plain/{victim}", "vehicle-earth-plain"), (f"rfm/update/vehicle-leo/{victim}", "vehicle-earth-plain"),
-            (f"rfm/update/vehicle-leo/{victim}", "vehicle-leo"), (f"rfm/update/{victim}", "vehicle-earth-plain")]
+            (f"rfm/update/vehicle-leo/{victim}", "vehicle-leo"), (f"rfm/update/{victim}", "vehicle-earth-plain"),
+            # leo's own key without a frame chunk (P/update/<id>/** would match it): dropped by zenoh
+            # (P/update/<id>/*/**), and the server would count it for nobody and tell only leo
+            ("rfm/update/vehicle-leo", "vehicle-earth-plain")]
+    geo_flow = geo.flow()
     for key, cid in puts:
         s.put(key, codec.encode({**upd, "client_id": cid, "session": sid}))
     # the barrier: leo's own update, on the same session after the forged ones, applied in order
@@ -540,7 +557,7 @@ def test_writer_claiming_another_writers_id_is_refused(deployment):
     # geo's id claimed on leo's key (AccessDeniedError) and geo's frame updated as leo (NotOwnerError)
     assert leo.wait_refusals(2, 10.0), leo.refusals
     assert sorted(e.code for e in leo.refusals) == [errors.NotOwnerError.code, errors.AccessDeniedError.code]
-    assert geo.refusals == []
+    assert geo.refusals == [] and geo.flow()["refused"] == geo_flow["refused"]  # nothing injected into geo's counts
     # the library refuses to start a client for an id a live session holds
     with pytest.raises(errors.FrameError):
         _client_as(dep, "vehicle-leo", "vehicle-earth-plain")

@@ -269,7 +269,11 @@ class Result:
         The tree changed without a snapshot being written (motion updates, jumps).
     refused_to : str or None
         For a refused update: the client to send the ``error_reply`` to (``P/refused/<id>``):
-        the key's owner, or for an unscoped key the message's ``client_id``.
+        the key's owner chunk; for a key without a frame chunk (``P/update/<chunk>``) that chunk
+        if it is a client id, else None (the log only). Never a client id read from the payload.
+    counted : bool
+        For an update: whether it counts in its client's acknowledgement counts (``P/ack/<id>``);
+        False for a key without a frame chunk, which names no client's update.
     replies : list of (str, dict)
         For the late-joiners' frames query: ``(frame name, frame_definition)`` per match.
     log : list of (int, str, dict)
@@ -283,6 +287,7 @@ class Result:
     persisted: bool = False
     dirty: bool = False
     refused_to: str | None = None
+    counted: bool = True
     replies: list[tuple[str, dict[str, Any]]] = field(default_factory=list)
     log: list[tuple[int, str, dict[str, Any]]] = field(default_factory=list)
 
@@ -1485,29 +1490,31 @@ class FrameService:
             ``reply`` None when applied. Refused (not decodable, an unscoped key, a key owner
             that is not the message's client, key and name disagree, a role or session refused,
             not the owner, not applicable): ``error`` and the ``error_reply`` map, to be sent to
-            ``P/refused/<refused_to>``: the key's owner, or the message's ``client_id`` for an
-            unscoped key. An update that does not decode or validate on an unscoped key still
-            names its client if the outer msgpack map holds a valid ``client_id`` before the
-            damage (:func:`~rfm_server.protocol.codec.peek_client_id`).
+            ``P/refused/<refused_to>``: the key's owner. A key without a frame chunk
+            (``P/update/<chunk>`` or ``P/update`` itself, which zenoh's ``P/update/**`` matches)
+            is refused whatever it holds, counted in no client's acknowledgements
+            (``counted`` False), its refusal sent to ``<chunk>`` only (the publisher's own key
+            under the access rules), or to nobody but the log without a chunk: never to a client
+            the payload names, which anyone could write.
         """
         msg: dict[str, Any] | None = None
+        base = self._update_base
+        rest = key[len(base):] if key.startswith(base) else None
+        if rest is None or "/" not in rest:  # no frame chunk: refused whatever it holds
+            cid = codec.peek_client_id(payload, self.limits)
+            exc = errors.AccessDeniedError(
+                f"{key} takes no updates: updates go on the key that names their client and frame; publish on "
+                f"{base}{cid if cid is not None else '<client_id>'}/<frame name>", "key")
+            out = self._refused("update", exc, None)
+            out.counted = False
+            out.refused_to = rest if rest and codec.is_client_id(rest) else None
+            return out
         try:
-            base = self._update_base
-            if key.startswith(base) and key.find("/", len(base)) < 0:  # P/update/<name>: refused whatever it holds
-                cid = codec.peek_client_id(payload, self.limits)
-                raise errors.AccessDeniedError(
-                    f"{key} takes no updates: updates go on the key that names their client; publish on "
-                    f"{base}{cid if cid is not None else '<client_id>'}/{key[len(base):]}", "key")
             msg = codec.decode(payload, "frame_update", self.limits)
             return self._apply_update(key, msg)
         except Exception as exc:  # noqa: BLE001 -- every failure becomes the one error reply
             out = self._refused("update", exc, msg)
-            cid = None
-            if not (isinstance(exc, errors.AccessDeniedError) and exc.field == "key"):
-                cid = self.key_owner(key)
-            if cid is None:  # an unscoped key: the client the message names (read from the raw map
-                # if it did not decode or validate)
-                cid = msg.get("client_id") if msg else codec.peek_client_id(payload, self.limits)
+            cid = self.key_owner(key)
             out.refused_to = cid if codec.is_client_id(cid) else None
             return out
 
