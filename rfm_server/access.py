@@ -21,12 +21,12 @@ Roles
     through zenoh.ext's advanced subscriber (its subscriptions and recovery queries on the
     verbatim ``@adv`` keys below them, the publishers' liveliness, its own ``@adv/sub`` token).
 ``monitor``
-    A reader that also publishes application data under its own identity (action ``publish``):
-    error reports on ``P/error/<id>/<vehicle>``. It owns no frames and defines nothing.
+    A reader that also reports errors under its own identity (action ``report``): error reports
+    on ``P/error/<id>/<vehicle>``. It owns no frames, defines nothing and publishes no states.
 ``writer``
-    A monitor that also defines, updates and removes its own frames, asks for intermediate frames
-    and holds its own liveliness token ``P/alive/<id>``; it publishes its vehicle's states on
-    ``P/state/<id>``.
+    A reader that also defines, updates and removes its own frames, asks for intermediate frames
+    and holds its own liveliness token ``P/alive/<id>`` (action ``write``), and publishes its
+    vehicle's states on ``P/state/<id>`` (action ``publish``). It reports no errors.
 ``operator``
     A writer that also sends administration requests on ``P/admin/<id>`` (removal of stale
     frames whatever their owner).
@@ -34,8 +34,9 @@ Roles
     The RFM server: declares the queryables, publishes frame events, acknowledgements and
     refusals, holds ``P/server/<server_id>``.
 
-Action ``publish`` (:data:`APP_KEYS`): puts on ``P/state/<id>`` and ``P/error/<id>/*``, and
-zenoh.ext's advanced publisher's own keys below them: the heartbeat puts, the cache's queryable
+Actions ``publish`` (states) and ``report`` (errors) (:data:`APP_KEYS`): puts on
+``P/state/<id>``, respectively ``P/error/<id>/*``, and zenoh.ext's advanced publisher's own keys
+below them: the heartbeat puts, the cache's queryable
 and the publisher's token on ``.../@adv/pub/**``, the cache's replies (which carry the samples'
 keys). ``**`` never matches a verbatim ``@adv`` chunk, so these keys are listed as such. The
 rules are those zenoh 1.10 was seen to need (docs/security.md, "zenoh facts").
@@ -64,6 +65,7 @@ __all__ = [
     "ROLES",
     "ROLE_ACTIONS",
     "APP_KEYS",
+    "APP_ACTIONS",
     "REQUEST_ACTIONS",
     "READ_QUERIES",
     "IDENTITY_PATTERN",
@@ -74,15 +76,17 @@ __all__ = [
 ]
 
 ROLES = ("reader", "monitor", "writer", "operator", "server")
-#: the actions each role may take (``read`` < ``publish`` < ``write`` < ``admin`` < ``serve``;
-#: ``publish`` is application data under one's own identity: ``P/state/<id>``, ``P/error/<id>/*``)
+#: the actions each role may take: ``read``; ``publish``: states ``P/state/<id>`` (writers);
+#: ``report``: error reports ``P/error/<id>/*`` (monitors); ``write``: own frames; ``admin``; ``serve``
 ROLE_ACTIONS: Mapping[str, frozenset[str]] = {
     "reader": frozenset({"read"}),
-    "monitor": frozenset({"read", "publish"}),
+    "monitor": frozenset({"read", "report"}),
     "writer": frozenset({"read", "publish", "write"}),
     "operator": frozenset({"read", "publish", "write", "admin"}),
-    "server": frozenset({"read", "publish", "write", "admin", "serve"}),
+    "server": frozenset({"read", "publish", "report", "write", "admin", "serve"}),
 }
+#: the application keys each publishing action sends on (:data:`APP_KEYS` by index)
+APP_ACTIONS = ("publish", "report")
 #: the read-only query kinds, each served on ``P/<kind>``
 READ_QUERIES = ("transform", "path", "list", "status", "kinematics", "access", "sync")
 #: the action of each request kind (writes are served on ``P/<kind>/<client_id>``)
@@ -129,15 +133,16 @@ def ingress_rules(role: str, identity: str, prefix: str = "rfm") -> list[tuple[t
     p = prefix.rstrip("/")
     actions = ROLE_ACTIONS[role]
     if "serve" in actions:  # P/** holds no verbatim @adv chunk: the application keys' recovery added
-        return [(ZENOH_MESSAGES, (f"{p}/**",)), *_app_read_rules(p), *_publish_rules(p, identity)]
+        return [(ZENOH_MESSAGES, (f"{p}/**",)), *_app_read_rules(p), *_publish_rules(p, identity, APP_KEYS)]
     rules: list[tuple[tuple[str, ...], tuple[str, ...]]] = [
         (("query",), tuple(f"{p}/{k}" for k in READ_QUERIES) + (f"{p}/frames/**",)),
         (("declare_subscriber",), (f"{p}/frames/**", f"{p}/refused/{identity}", f"{p}/ack/{identity}")),
         (("declare_liveliness_subscriber", "liveliness_query"), (f"{p}/alive/**", f"{p}/server/**")),
         *_app_read_rules(p),
     ]
-    if "publish" in actions:
-        rules += _publish_rules(p, identity)
+    mine = tuple(k for k, a in zip(APP_KEYS, APP_ACTIONS) if a in actions)
+    if mine:
+        rules += _publish_rules(p, identity, mine)
     if "write" in actions:
         rules += [
             # */**: at least one frame chunk (``**`` alone matches zero chunks, so P/update/<id> itself)
@@ -151,7 +156,8 @@ def ingress_rules(role: str, identity: str, prefix: str = "rfm") -> list[tuple[t
 
 
 #: the application keys below ``P``, each as (what subscribers subscribe to, the keys identity
-#: ``{id}`` publishes on): vehicle states ``P/state/<id>``, a monitor's errors ``P/error/<id>/<vehicle>``
+#: ``{id}`` publishes on): vehicle states ``P/state/<id>`` (action ``publish``), a monitor's errors
+#: ``P/error/<id>/<vehicle>`` (action ``report``; :data:`APP_ACTIONS`)
 APP_KEYS = (("state/*", "state/{id}"), ("error/*/*", "error/{id}/*"))
 
 
@@ -169,11 +175,12 @@ def _app_read_rules(p: str) -> list[tuple[tuple[str, ...], tuple[str, ...]]]:
     ]
 
 
-def _publish_rules(p: str, identity: str) -> list[tuple[tuple[str, ...], tuple[str, ...]]]:
-    """Publishing states and errors under ``identity`` with zenoh.ext's advanced publisher: the
-    puts and the heartbeat, the cache's queryable and the publisher's ``@adv/pub`` token, and the
-    cache's replies (which carry the samples' own keys)."""
-    own = tuple(f"{p}/{k.format(id=identity)}" for _, k in APP_KEYS)
+def _publish_rules(p: str, identity: str, app_keys: tuple[tuple[str, str], ...]
+                   ) -> list[tuple[tuple[str, ...], tuple[str, ...]]]:
+    """Publishing on ``app_keys`` (states, errors: :data:`APP_KEYS`) under ``identity`` with
+    zenoh.ext's advanced publisher: the puts and the heartbeat, the cache's queryable and the
+    publisher's ``@adv/pub`` token, and the cache's replies (which carry the samples' own keys)."""
+    own = tuple(f"{p}/{k.format(id=identity)}" for _, k in app_keys)
     adv = tuple(f"{k}/@adv/pub/**" for k in own)
     return [
         (("put",), (*own, *adv)),
@@ -279,7 +286,7 @@ class Policy:
         return self.roles.get(identity)
 
     def allows(self, identity: str, action: str) -> bool:
-        """Whether ``identity`` may take ``action`` (``read``, ``write``, ``admin`` or ``serve``)."""
+        """Whether ``identity`` may take ``action`` (one of :data:`ROLE_ACTIONS`' values)."""
         role = self.roles.get(identity)
         return role is not None and action in ROLE_ACTIONS[role]
 

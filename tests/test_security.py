@@ -1014,7 +1014,10 @@ def _vehicle_and_monitor(dep: Deployment) -> None:
                    {**last, "vehicle": f"forged-w-{a}", "client_id": "vehicle-earth-sat"}),
                   ("monitor", "rfm/state/vehicle-earth-sat", "state",
                    {**last, "vehicle": f"forged-m-{a}", "client_id": "vehicle-earth-sat"}),
-                  ("monitor", "rfm/error/display/earth-sat", "error", _error(f"forged-me-{a}", 0))]
+                  ("monitor", "rfm/error/display/earth-sat", "error", _error(f"forged-me-{a}", 0)),
+                  # action publish (states) is a writer's, report (errors) a monitor's: neither has the other
+                  ("monitor", "rfm/state/monitor", "state", _state(f"forged-ms-{a}", "monitor", 0)),
+                  ("vehicle-leo", "rfm/error/vehicle-leo/earth-sat", "error", _error(f"forged-we-{a}", 0))]
         senders = {who: dep.session(who) for who in ("display", "vehicle-leo", "monitor")}
         for who, key, _, msg in forged:
             senders[who].put(key, codec.encode(msg))
@@ -1042,7 +1045,7 @@ def _vehicle_and_monitor(dep: Deployment) -> None:
                        "frame": {"name": f"monitor-f-{a}", "parent": "earth", "motion": {"kind": "fixed"}}})
         dep.attempt(f"monitor define on rfm/define/monitor: {outcome}", outcome == ("dropped", None))
         monitor = dep.client("monitor")
-        assert monitor.role == "monitor" and monitor.access["actions"] == ["publish", "read"]
+        assert monitor.role == "monitor" and monitor.access["actions"] == ["read", "report"]
         with pytest.raises(errors.AccessDeniedError):
             monitor.define(f"monitor-f-{a}", "earth", {"kind": "fixed"})
         dep.attempt("monitor define through the library", True)
