@@ -36,7 +36,23 @@ from rfm_server.frames.motion import motion_from_dict
 from rfm_server.frames.tree import FrameTree
 from rfm_server.protocol import codec
 
-__all__ = ["TreeListener"]
+__all__ = ["TreeListener", "closest_frames"]
+
+
+def closest_frames(name: str, known: list[str], most: int = 5) -> list[str]:
+    """The known frame names closest to an unknown ``name``, for the message that refuses it:
+    the three most similar (:func:`difflib.get_close_matches`, cutoff 0.6), then those under
+    ``name/`` (a vehicle's ``v1/nav`` for ``v1``); at most ``most``.
+
+    >>> closest_frames("v1", ["earth", "v1/nav", "v1/body", "v2/nav"])
+    ['v1/nav', 'v1/body']
+    >>> closest_frames("eartj", ["earth", "moon"])
+    ['earth']
+    """
+    import difflib
+
+    return list(dict.fromkeys(difflib.get_close_matches(name, known, n=3, cutoff=0.6)
+                              + [k for k in known if k.startswith(name + "/")]))[:most]
 
 
 class _ServerLink(Protocol):

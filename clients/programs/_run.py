@@ -16,6 +16,7 @@ from __future__ import annotations
 
 import argparse
 import logging
+import math
 import re
 import signal
 import sys
@@ -27,7 +28,8 @@ from rfm_server.frames import errors
 
 __all__ = ["run_program", "add_connection_args", "client_id_of", "endpoint_arg", "EXIT_USAGE", "EXIT_NO_SERVER",
            "EXIT_INTERRUPTED", "EXIT_FAILED", "stopped_code", "plain", "program_parser", "HelpFormatter",
-           "add_version_arg", "package_version", "connect_kwargs", "DeprecatedAlias", "connect_program"]
+           "add_version_arg", "package_version", "connect_kwargs", "DeprecatedAlias", "connect_program",
+           "one_line_errors", "number_arg", "safe_name", "check_frame"]
 
 
 def program_parser(prog: str, description: str | None = None, **kw: Any) -> argparse.ArgumentParser:
@@ -37,6 +39,60 @@ def program_parser(prog: str, description: str | None = None, **kw: Any) -> argp
     p = argparse.ArgumentParser(prog=prog, description=description, **kw)
     add_version_arg(p)
     return p
+
+def one_line_errors(p: argparse.ArgumentParser) -> argparse.ArgumentParser:
+    """``p`` with a bad argument as one line (``rfm PROG: <what was wrong> (see rfm PROG
+    --help)``) and exit :data:`EXIT_USAGE`, no usage block."""
+    def error(message: str) -> None:
+        p.exit(EXIT_USAGE, f"{p.prog}: {message} (see {p.prog} --help)\n")
+
+    p.error = error  # type: ignore[method-assign]
+    return p
+
+
+def number_arg(what: str, ok: Callable[[float], bool] = lambda x: True,
+               parse: Callable[[str], float] = float) -> Callable[[str], float]:
+    """An argparse type: ``parse(text)`` if it is a finite number for which ``ok`` holds, else
+    the error ``must be <what>, got '<text>'``.
+
+    >>> number_arg("a positive number of seconds", lambda x: x > 0)("2.5")
+    2.5
+    """
+    def check(text: str) -> float:
+        try:
+            x = parse(text)
+        except ValueError:
+            x = math.nan
+        if not math.isfinite(x) or not ok(x):
+            raise argparse.ArgumentTypeError(f"must be {what}, got {text!r}")
+        return x
+
+    return check
+
+
+def safe_name(name: str, what: str) -> str:
+    """``name`` if it is a safe frame name (:func:`~rfm_server.frames.names.validate_frame_name`),
+    else ``InvalidNameError`` whose message starts with ``what`` (the argument at fault)."""
+    from rfm_server.frames.names import validate_frame_name
+
+    try:
+        return validate_frame_name(name, what)
+    except errors.InvalidNameError as exc:
+        raise errors.InvalidNameError(f"{what}: {exc.message}", what) from None
+
+
+def check_frame(listener: Any, name: str, what: str) -> None:
+    """Refuse a name the mirror does not hold (``UnknownFrameError``), naming the closest known
+    ones (:func:`clients.mirror.closest_frames`)."""
+    from clients.mirror import closest_frames
+
+    if name in listener:
+        return
+    known = listener.frames()
+    close = closest_frames(name, known)
+    hint = f"closest: {', '.join(close)}" if close else f"{len(known)} frames known, e.g. {', '.join(known[:5])}"
+    raise errors.UnknownFrameError(f"unknown frame {name!r} ({what}; {hint})", what)
+
 
 #: the run finished without doing what was asked
 EXIT_FAILED = 1

@@ -27,7 +27,6 @@ unknown frame name or a first lookup refused (one line), 3 no server answered wi
 from __future__ import annotations
 
 import argparse
-import difflib
 import json
 import math
 import sys
@@ -37,45 +36,14 @@ from typing import Any
 
 import numpy as np
 
-from clients.programs._run import (add_connection_args, connect_program, plain, program_parser, run_program,
-                                   stopped_code)
+from clients.programs._run import (add_connection_args, check_frame, connect_program, number_arg, plain,
+                                   program_parser, run_program, safe_name, stopped_code)
 from rfm_server.frames import errors
-from rfm_server.frames.names import validate_frame_name
 from rfm_server.frames.rotations import matrix_to_quat, vee
 from rfm_server.frames.units import time_unit_s
 
 #: default lines per second
 RATE_HZ = 1.0
-
-
-def _rate(text: str) -> float:
-    try:
-        x = float(text)
-    except ValueError:
-        x = math.nan
-    if not math.isfinite(x) or x <= 0:
-        raise argparse.ArgumentTypeError(f"must be a positive number of Hz, got {text!r}")
-    return x
-
-
-def _count(text: str) -> int:
-    try:
-        n = int(text)
-    except ValueError:
-        n = 0
-    if n < 1:
-        raise argparse.ArgumentTypeError(f"must be a whole number >= 1, got {text!r}")
-    return n
-
-
-def _time(text: str) -> float:
-    try:
-        t = float(text)
-    except ValueError:
-        t = math.nan
-    if not math.isfinite(t):
-        raise argparse.ArgumentTypeError(f"must be a finite number (tree time unit), got {text!r}")
-    return t
 
 
 def build_parser() -> argparse.ArgumentParser:
@@ -86,11 +54,11 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("target", metavar="TARGET", help="the frame the states are expressed in")
     p.add_argument("source", metavar="SOURCE", help="the frame whose origin and axes are shown in TARGET")
     add_connection_args(p, wait_s=10.0, client_id="echo-<pid>")
-    p.add_argument("--rate", type=_rate, default=RATE_HZ, metavar="HZ",
+    p.add_argument("--rate", type=number_arg("a positive number of Hz", lambda x: x > 0), default=RATE_HZ, metavar="HZ",
                    help=f"lines per second (default: {RATE_HZ:g})")
-    p.add_argument("--count", type=_count, default=None, metavar="N",
+    p.add_argument("--count", type=number_arg("a whole number >= 1", lambda n: n >= 1, int), default=None, metavar="N",
                    help="stop after N lines, exit 0 (default: until Ctrl-C, exit 130)")
-    p.add_argument("--time", type=_time, default=None, metavar="T",
+    p.add_argument("--time", type=number_arg("a finite number (tree time unit)"), default=None, metavar="T",
                    help="tree time of every line, in the tree's time unit (default: the current tree time, chosen "
                         "again for each line: the newest sample time every sampled frame on the path holds; with "
                         "none on the path the newest sample of the tree; 0 when the tree holds none)")
@@ -177,28 +145,6 @@ def current_time(listener: Any, target: str, source: str) -> tuple[float, str]:
 
     listener.wait_for(take, 0.0)
     return out[0]
-
-
-def safe_name(name: str, what: str) -> str:
-    """``name`` if it is a safe frame name (:func:`~rfm_server.frames.names.validate_frame_name`),
-    else ``InvalidNameError`` whose message starts with ``what`` (the argument at fault)."""
-    try:
-        return validate_frame_name(name, what)
-    except errors.InvalidNameError as exc:
-        raise errors.InvalidNameError(f"{what}: {exc.message}", what) from None
-
-
-def check_frame(listener: Any, name: str, what: str) -> None:
-    """Refuse a name the mirror does not hold (``UnknownFrameError``), naming the closest known
-    ones (:func:`difflib.get_close_matches`) and those under ``name/``."""
-    if name in listener:
-        return
-    known = listener.frames()
-    # the most similar names, and the frames under NAME/ (a vehicle's "v1/nav" for "v1")
-    close = list(dict.fromkeys(difflib.get_close_matches(name, known, n=3, cutoff=0.6)
-                               + [k for k in known if k.startswith(name + "/")]))[:5]
-    hint = f"closest: {', '.join(close)}" if close else f"{len(known)} frames known, e.g. {', '.join(known[:5])}"
-    raise errors.UnknownFrameError(f"unknown frame {name!r} ({what}; {hint})", what)
 
 
 def _vec(x: list[float]) -> str:

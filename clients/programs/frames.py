@@ -22,9 +22,7 @@ Exit codes are those of :mod:`clients.programs._run`: 0 done, 2 a bad argument o
 from __future__ import annotations
 
 import argparse
-import difflib
 import json
-import math
 import os
 import sys
 import threading
@@ -34,36 +32,15 @@ from pathlib import Path
 from typing import Any
 from xml.sax.saxutils import escape
 
-from clients.programs._run import (EXIT_USAGE, add_connection_args, connect_program, plain, program_parser,
-                                   run_program, stopped_code)
+from clients.programs._run import (EXIT_USAGE, add_connection_args, check_frame, connect_program, number_arg, plain,
+                                   program_parser, run_program, safe_name, stopped_code)
 from rfm_server.frames import errors
-from rfm_server.frames.names import validate_frame_name
 from rfm_server.frames.units import time_unit_s
 
 #: default seconds of frame events counted for rates and ages
 WINDOW_S = 1.0
 #: default seconds between two screens of ``--watch``
 INTERVAL_S = 1.0
-
-
-def _positive(text: str) -> float:
-    try:
-        x = float(text)
-    except ValueError:
-        x = math.nan
-    if not math.isfinite(x) or x <= 0:
-        raise argparse.ArgumentTypeError(f"must be a positive number of seconds, got {text!r}")
-    return x
-
-
-def _non_negative(text: str) -> float:
-    try:
-        x = float(text)
-    except ValueError:
-        x = math.nan
-    if not math.isfinite(x) or x < 0:
-        raise argparse.ArgumentTypeError(f"must be a number of seconds >= 0, got {text!r}")
-    return x
 
 
 def build_parser() -> argparse.ArgumentParser:
@@ -74,7 +51,7 @@ def build_parser() -> argparse.ArgumentParser:
     add_connection_args(p, wait_s=10.0, client_id="frames-<pid>")
     p.add_argument("--root", default=None, metavar="NAME", help="show only the subtree under NAME (default: the "
                    "whole tree)")
-    p.add_argument("--window", type=_non_negative, default=WINDOW_S, metavar="S",
+    p.add_argument("--window", type=number_arg("a number of seconds >= 0", lambda x: x >= 0), default=WINDOW_S, metavar="S",
                    help=f"seconds of frame events counted for update counts, ages and rates (default: {WINDOW_S:g}; "
                         "0: print at once, without them); with --watch the sliding window of each screen")
     out = p.add_mutually_exclusive_group()
@@ -86,7 +63,7 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--watch", action="store_true", help="refresh at every --interval until Ctrl-C (exit 130): the "
                    "screen in place on a terminal, one screen (or JSON line) after another otherwise, the --graph "
                    "file rewritten (default: once)")
-    p.add_argument("--interval", type=_positive, default=INTERVAL_S, metavar="S",
+    p.add_argument("--interval", type=number_arg("a positive number of seconds", lambda x: x > 0), default=INTERVAL_S, metavar="S",
                    help=f"seconds between two refreshes of --watch (default: {INTERVAL_S:g})")
     return p
 
@@ -164,28 +141,6 @@ def _snapshot(listener: Any, root: str | None) -> dict[str, Any]:
 
     listener.wait_for(take, 0.0)
     return out
-
-
-def safe_name(name: str, what: str) -> str:
-    """``name`` if it is a safe frame name (:func:`~rfm_server.frames.names.validate_frame_name`),
-    else ``InvalidNameError`` whose message starts with ``what`` (the argument at fault)."""
-    try:
-        return validate_frame_name(name, what)
-    except errors.InvalidNameError as exc:
-        raise errors.InvalidNameError(f"{what}: {exc.message}", what) from None
-
-
-def check_frame(listener: Any, name: str, what: str) -> None:
-    """Refuse a name the mirror does not hold (``UnknownFrameError``), naming the closest known
-    ones (:func:`difflib.get_close_matches`) and those under ``name/``."""
-    if name in listener:
-        return
-    known = listener.frames()
-    # the most similar names, and the frames under NAME/ (a vehicle's "v1/nav" for "v1")
-    close = list(dict.fromkeys(difflib.get_close_matches(name, known, n=3, cutoff=0.6)
-                               + [k for k in known if k.startswith(name + "/")]))[:5]
-    hint = f"closest: {', '.join(close)}" if close else f"{len(known)} frames known, e.g. {', '.join(known[:5])}"
-    raise errors.UnknownFrameError(f"unknown frame {name!r} ({what}; {hint})", what)
 
 
 def collect(listener: Any, counter: UpdateCounter, root: str | None, server_id: str | None) -> dict[str, Any]:

@@ -23,24 +23,15 @@ the others still removed), 3 no server answered within ``--wait`` (naming the en
 from __future__ import annotations
 
 import argparse
-import difflib
 import sys
 import threading
 from types import SimpleNamespace
 from typing import Any
 
-from clients.programs._run import (EXIT_USAGE, add_connection_args, connect_program, plain, program_parser,
-                                   run_program)
+from clients.mirror import closest_frames
+from clients.programs._run import (EXIT_USAGE, add_connection_args, connect_program, one_line_errors, plain,
+                                   program_parser, run_program)
 from rfm_server.frames import errors
-
-
-def _one_line_errors(p: argparse.ArgumentParser) -> argparse.ArgumentParser:
-    """A bad argument is one line (``rfm remove: <what was wrong> (see rfm remove --help)``) and exit 2."""
-    def error(message: str) -> None:
-        p.exit(EXIT_USAGE, f"{p.prog}: {message} (see {p.prog} --help)\n")
-
-    p.error = error  # type: ignore[method-assign]
-    return p
 
 
 def build_parser() -> argparse.ArgumentParser:
@@ -50,7 +41,7 @@ def build_parser() -> argparse.ArgumentParser:
                     "(rfm static) as an operator (the 'admin' action where the server has an access policy).")
     p.add_argument("names", nargs="+", metavar="NAME", help="the frames to remove")
     add_connection_args(p, wait_s=10.0, client_id="remove-<pid>")
-    return _one_line_errors(p)
+    return one_line_errors(p)
 
 
 def refusal(name: str, fd: dict[str, Any] | None, names: list[str], client_id: str, prefix: str) -> str | None:
@@ -58,7 +49,7 @@ def refusal(name: str, fd: dict[str, Any] | None, names: list[str], client_id: s
     from rfm_server.protocol.handlers import is_static
 
     if fd is None:
-        close = difflib.get_close_matches(name, names, n=3, cutoff=0.6)
+        close = closest_frames(name, names)
         hint = f"; did you mean {', '.join(close)}?" if close else f" ({len(names)} frames known)"
         return f"unknown frame {name!r}{hint}"
     owner = fd.get("owner")

@@ -37,15 +37,14 @@ from __future__ import annotations
 
 import argparse
 import json
-import math
 import sys
 import threading
 import time
 from collections import deque
 from typing import Any
 
-from clients.programs._run import (EXIT_USAGE, add_connection_args, connect_program, program_parser, run_program,
-                                   stopped_code)
+from clients.programs._run import (add_connection_args, connect_program, number_arg, one_line_errors, program_parser,
+                                   run_program, stopped_code)
 from rfm_server.frames import errors
 
 #: default seconds of frame events measured before the table is printed
@@ -57,25 +56,6 @@ _CLOCK_NOTE = ("delays subtract wall clocks: owner->server uses the owner's and 
                "server's and this machine's; across machines they are only as good as the clocks' synchronisation")
 
 
-def _window(text: str) -> float:
-    try:
-        x = float(text)
-    except ValueError:
-        x = math.nan
-    if not math.isfinite(x) or x <= 0:
-        raise argparse.ArgumentTypeError(f"must be a positive number of seconds, got {text!r}")
-    return x
-
-
-def _one_line_errors(p: argparse.ArgumentParser) -> argparse.ArgumentParser:
-    """A bad argument is one line (``rfm stat: <what was wrong> (see rfm stat --help)``) and exit 2."""
-    def error(message: str) -> None:
-        p.exit(EXIT_USAGE, f"{p.prog}: {message} (see {p.prog} --help)\n")
-
-    p.error = error  # type: ignore[method-assign]
-    return p
-
-
 def build_parser() -> argparse.ArgumentParser:
     p = program_parser(
         "rfm stat",
@@ -85,7 +65,7 @@ def build_parser() -> argparse.ArgumentParser:
                     "machines rely on synchronised wall clocks (NTP or PTP): they subtract the owner's, the "
                     "server's and this machine's clocks.")
     add_connection_args(p, wait_s=10.0, client_id="stat-<pid>")
-    p.add_argument("--window", type=_window, default=WINDOW_S, metavar="S",
+    p.add_argument("--window", type=number_arg("a positive number of seconds", lambda x: x > 0), default=WINDOW_S, metavar="S",
                    help="seconds of frame events measured before printing; the rate needs two updates of a frame "
                         "in the window")
     p.add_argument("--json", action="store_true",
@@ -94,7 +74,7 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--watch", action="store_true",
                    help="measure window after window and print each until Ctrl-C (exit 130), the table in place on "
                         "a terminal (without it: one window)")
-    return _one_line_errors(p)
+    return one_line_errors(p)
 
 
 class EventTimes:

@@ -34,8 +34,8 @@ import threading
 
 import numpy as np
 
-from clients.programs._run import (EXIT_USAGE, add_connection_args, connect_program, plain, program_parser,
-                                   run_program)
+from clients.programs._run import (EXIT_USAGE, add_connection_args, connect_program, one_line_errors, plain,
+                                   program_parser, run_program)
 from rfm_server.frames import errors
 from rfm_server.frames.units import LENGTH_UNITS_M, TIME_UNITS_S
 
@@ -51,15 +51,6 @@ def _number(text: str) -> float:
     if not math.isfinite(x):
         raise argparse.ArgumentTypeError(f"must be a finite number, got {text!r}")
     return x
-
-
-def _one_line_errors(p: argparse.ArgumentParser) -> argparse.ArgumentParser:
-    """A bad argument is one line (``rfm static: <what was wrong> (see rfm static --help)``) and exit 2."""
-    def error(message: str) -> None:
-        p.exit(EXIT_USAGE, f"{p.prog}: {message} (see {p.prog} --help)\n")
-
-    p.error = error  # type: ignore[method-assign]
-    return p
 
 
 def build_parser() -> argparse.ArgumentParser:
@@ -84,7 +75,7 @@ def build_parser() -> argparse.ArgumentParser:
                    help=f"length unit of coordinates in NAME, one of {', '.join(LENGTH_UNITS_M)} (default: PARENT's)")
     p.add_argument("--time-unit", default=None, metavar="UNIT",
                    help=f"time unit of NAME, one of {', '.join(TIME_UNITS_S)} (default: PARENT's)")
-    return _one_line_errors(p)
+    return one_line_errors(p)
 
 
 def rpy_quaternion(roll_deg: float, pitch_deg: float, yaw_deg: float) -> list[float]:
