@@ -305,12 +305,22 @@ def generate(argv: Sequence[str]) -> tuple[str, str | None]:
     except errors.FrameError as exc:
         parser.error(f"--{exc.field}: {exc.message}")
     roles = ", ".join(f"{i} ({policy.roles[i]})" for i in sorted(policy.roles))
+    servers = ", ".join(policy.identities("server"))
     if args.auth == "usrpwd":
-        how = [f"Passwords: {credentials}, one line identity:password per identity (readable by the server only)."]
+        how = textwrap.wrap(
+            f"Passwords: {credentials}, one line identity:password per client identity (readable by the server "
+            f"only). The RFM server is this listening zenoh instance and its session is local (not filtered): "
+            f"give {servers} no password line; a client logged in as {servers} would be a superuser.", 100,
+            break_on_hyphens=False)
     else:
         how = textwrap.wrap(f"Certificates: {paths['ca']} signs every client's certificate, whose common name is "
                             f"its identity (deploy/tls/make-certs.sh); the server's own certificate and key are "
-                            f"{paths['cert']} and {paths['key']}.", 100, break_on_hyphens=False)
+                            f"{paths['cert']} and {paths['key']} (serverAuth only). The RFM server is this listening "
+                            f"zenoh instance and its session is local (not filtered): issue no client certificate "
+                            f"for {servers}; a client presenting one would be a superuser.", 100,
+                            break_on_hyphens=False)
+    how += textwrap.wrap(f"(The rules of {servers} matter only where the server's session connects to a separate "
+                         "zenoh router running these rules.)", 100, break_on_hyphens=False)
     header = [
         f"RFM server, {args.mode}, {'user/password' if args.auth == 'usrpwd' else 'mutual TLS'} authentication, "
         f"access control from {args.roles}.",

@@ -244,6 +244,17 @@ def test_make_certs(tmp_path):
 
     assert "CN = rfm-server" in x509(out / "server.pem", "-subject")
     assert "DNS:rfm.example, IP Address:127.0.0.1" in x509(out / "server.pem", "-ext", "subjectAltName")
+    # the listening server needs no client certificate: serverAuth only, unless asked for router mode (-R)
+    eku = x509(out / "server.pem", "-ext", "extendedKeyUsage")
+    assert "TLS Web Server Authentication" in eku and "Client Authentication" not in eku, eku
+    r = subprocess.run(["bash", str(script), "-R", str(tmp_path / "router"), "extra"], capture_output=True, text=True,
+                       timeout=120)
+    assert r.returncode == 0, r.stderr
+    eku = x509(tmp_path / "router" / "server.pem", "-ext", "extendedKeyUsage")
+    assert "TLS Web Server Authentication" in eku and "TLS Web Client Authentication" in eku, eku
+    r = subprocess.run(["bash", str(script), str(tmp_path / "colon"), "ops:x"], capture_output=True, text=True,
+                       timeout=120)
+    assert r.returncode == 2 and "without ':'" in r.stderr, r.stderr
     for i in ids:
         assert x509(out / "clients" / f"{i}.pem", "-subject").strip() == f"subject=CN = {i}"
         v = subprocess.run(["openssl", "verify", "-CAfile", str(out / "ca.pem"), str(out / "clients" / f"{i}.pem")],
@@ -319,7 +330,9 @@ class Deployment:
         argv = ["--roles", str(ROLES), "--auth", auth, "--listen", self.endpoint, "--out", str(conf)]
         if auth == "usrpwd":
             creds = tmp / "credentials.txt"
-            creds.write_text("".join(f"{i}:{p}\n" for i, p in self.passwords.items()))
+            # the server is the listening instance (its session local): no password line for it
+            creds.write_text("".join(f"{i}:{p}\n" for i, p in self.passwords.items()
+                                     if self.policy.role(i) != "server"))
             argv += ["--credentials", str(creds)]
         else:
             argv += ["--ca", str(certs / "ca.pem"), "--cert", str(certs / "server.pem"),
@@ -663,6 +676,31 @@ def test_reader_cannot_write_and_is_told_why(deployment):
     for t in tokens:
         t.undeclare()
     dep.mirrors_unchanged(expected, listeners, geo, "the reader's attempts")
+
+
+def test_nobody_logs_in_as_the_server(deployment):
+    """The server's own session is local to the zenoh instance that applies the rules: it needs no
+    password line and no client certificate, so a client cannot log in as the server (whose rules
+    allow everything): usrpwd has no password for it, and the server's certificate is serverAuth
+    only, which TLS refuses as a client certificate."""
+    import zenoh
+
+    dep = deployment
+    conf = dep.zenoh_config("rfm-server")
+    if dep.auth == "usrpwd":
+        conf["transport"]["auth"]["usrpwd"]["password"] = dep.passwords["rfm-server"]
+    else:
+        conf["transport"]["link"]["tls"].update(connect_certificate=str(dep.certs / "server.pem"),
+                                                connect_private_key=str(dep.certs / "server-key.pem"))
+    try:
+        s = zenoh.open(zenoh.Config.from_json5(json.dumps(conf)))
+    except zenoh.ZError:
+        refused = True
+    else:
+        dep.sessions.append(s)
+        refused = ask(s, "rfm/status", {"v": 1}) == ("dropped", None)
+    dep.attempt("a client logged in as the server's identity", refused)
+    assert refused
 
 
 @pytest.mark.parametrize("forger", ["vehicle-leo", "ops", STRANGER])

@@ -3,13 +3,19 @@
 # a CA, the server's certificate, and one client certificate per identity whose common name (CN)
 # is the identity (the client_id it may use; zenoh's access control matches cert_common_names).
 #
-#   deploy/tls/make-certs.sh [-d DAYS] [-n SERVER_NAMES] [-r ROLES.toml] OUT_DIR [IDENTITY ...]
+#   deploy/tls/make-certs.sh [-d DAYS] [-n SERVER_NAMES] [-r ROLES.toml] [-R] OUT_DIR [IDENTITY ...]
 #
 #   -d DAYS          validity of the new certificates (default 825)
 #   -n SERVER_NAMES  subjectAltName of the server's certificate: the names clients connect to
 #                    (default "DNS:localhost,IP:127.0.0.1"; e.g. "DNS:rfm.lab.example,IP:10.0.0.5")
 #   -r ROLES.toml    also issue a certificate for every identity of this roles file except the
 #                    server's (deploy/access/roles.example.toml; needs python3 >= 3.11)
+#   -R               router mode: the server's certificate may also authenticate the RFM server
+#                    as a client (extendedKeyUsage serverAuth,clientAuth), for a server whose session
+#                    connects to a separate zenoh router running the generated rules. Without it the
+#                    server's certificate is serverAuth only: in server-*-acl.json5 and
+#                    router-secure.json5 the server is the listening instance (its session local),
+#                    and a client presenting a clientAuth server certificate would be a superuser.
 #
 # Writes OUT_DIR/ca.pem, ca-key.pem, server.pem, server-key.pem and, per identity,
 # OUT_DIR/clients/<identity>.pem and <identity>-key.pem (EC P-256 keys, PKCS#8). An existing CA
@@ -22,12 +28,14 @@ set -euo pipefail
 days=825
 server_names="DNS:localhost,IP:127.0.0.1"
 roles=""
-usage() { sed -n '2,20p' "$0" | sed 's/^# \{0,1\}//'; exit 2; }
-while getopts "d:n:r:h" opt; do
+server_eku="serverAuth"
+usage() { sed -n '2,25p' "$0" | sed 's/^# \{0,1\}//'; exit 2; }
+while getopts "d:n:r:Rh" opt; do
   case "$opt" in
     d) days="$OPTARG" ;;
     n) server_names="$OPTARG" ;;
     r) roles="$OPTARG" ;;
+    R) server_eku="serverAuth,clientAuth" ;;
     *) usage ;;
   esac
 done
@@ -79,7 +87,7 @@ issue() {
 
 issue "$out/server" "rfm-server" "basicConstraints=critical,CA:FALSE
 keyUsage=critical,digitalSignature
-extendedKeyUsage=serverAuth,clientAuth
+extendedKeyUsage=$server_eku
 subjectAltName=$server_names"
 for id in "${ids[@]}"; do
   issue "$out/clients/$id" "$id" "basicConstraints=critical,CA:FALSE
