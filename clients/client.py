@@ -134,6 +134,16 @@ def _motion_dict(motion: Motion | dict[str, Any]) -> dict[str, Any]:
     return motion.to_dict() if isinstance(motion, Motion) else dict(motion)
 
 
+def _definition(name: str, parent: str, motion: dict[str, Any], length_unit: str | None, time_unit: str | None,
+                metadata: dict[str, Any] | None) -> dict[str, Any]:
+    """A frame definition of the wire: the optional fields only when given (the parent's units)."""
+    fd: dict[str, Any] = {"name": name, "parent": parent, "motion": motion}
+    for key, value in (("length_unit", length_unit), ("time_unit", time_unit), ("metadata", metadata)):
+        if value is not None:
+            fd[key] = value
+    return fd
+
+
 def _zenoh_config(endpoint: str | Iterable[str] | None, mode: str | None, zenoh_config: str | None) -> zenoh.Config:
     """From ``zenoh_config`` if given (then only explicit ``endpoint``/``mode`` override it);
     else mode ``client`` to ``DEFAULT_ENDPOINT`` (a peer listens on an ephemeral loopback port)."""
@@ -795,13 +805,7 @@ class RfmClient(FrameLookup):
 
         Motion parameters are in the parent's units and axes; units default to the parent's.
         """
-        fd: dict[str, Any] = {"name": name, "parent": parent, "motion": _motion_dict(motion)}
-        if length_unit is not None:
-            fd["length_unit"] = length_unit
-        if time_unit is not None:
-            fd["time_unit"] = time_unit
-        if metadata is not None:
-            fd["metadata"] = metadata
+        fd = _definition(name, parent, _motion_dict(motion), length_unit, time_unit, metadata)
         reply = self.request("define", {"v": 1, "op": "define", "client_id": self.client_id, "frame": fd})
         self._remember(reply["frame"])
         return reply["frame"]
@@ -864,14 +868,8 @@ class RfmClient(FrameLookup):
         is known. The client does not own the frame: nothing is re-announced after a restart (the
         server's snapshot holds it).
         """
-        fd: dict[str, Any] = {"name": name, "parent": parent, "motion": {
-            "kind": "fixed", "position": [float(x) for x in position], "orientation": [float(x) for x in orientation]}}
-        if length_unit is not None:
-            fd["length_unit"] = length_unit
-        if time_unit is not None:
-            fd["time_unit"] = time_unit
-        if metadata is not None:
-            fd["metadata"] = metadata
+        fd = _definition(name, parent, {"kind": "fixed", "position": [float(x) for x in position],
+                                        "orientation": [float(x) for x in orientation]}, length_unit, time_unit, metadata)
         reply = self.request("admin", {"v": 1, "op": "define_static", "client_id": self.client_id, "frame": fd})
         return reply["frame"]
 
@@ -931,16 +929,24 @@ class RfmClient(FrameLookup):
         for key, val in (("velocity", velocity), ("orientation", orientation), ("angular_velocity", angular_velocity)):
             if val is not None:
                 samples[key] = np.atleast_2d(np.asarray(val, dtype=np.float64))
-        self.check_allowed("write", f"update of {name!r}")
+        self._publish_update(f"update of {name!r}", name, "samples", samples, self._keep_samples)
+
+    def _publish_update(self, what: str, name: str, key: str, value: Any,
+                        then: Callable[[str, Any], None]) -> None:
+        """One update message of ``name`` carrying ``key: value`` (``samples`` or ``motion``), with
+        the next ``seq`` and ``sent``: checked against the role, admitted by the window, then
+        published and ``then(name, value)`` called under the client lock (what re-announcement
+        keeps of it)."""
+        self.check_allowed("write", what)
         self._admit()
         with self._lock:
             self._seq += 1
             msg = {"v": 1, "name": name, "client_id": self.client_id, "session": self.session_id, "seq": self._seq,
-                   "samples": samples}
+                   key: value}
             if self.send_time:
                 msg["sent"] = time.time()
             self._put_update(name, msg)
-            self._keep_samples(name, samples)
+            then(name, value)
 
     def _keep_samples(self, name: str, samples: dict[str, Any]) -> None:
         """Append published samples to the owned definition kept for re-announcement (bounded)."""
@@ -976,18 +982,12 @@ class RfmClient(FrameLookup):
     def update_motion(self, name: str, motion: Motion | dict[str, Any]) -> None:
         """Publish new motion parameters of an owned frame (same parent); with ``sent`` like
         :meth:`update`."""
-        md = _motion_dict(motion)
-        self.check_allowed("write", f"motion update of {name!r}")
-        self._admit()
-        with self._lock:
-            self._seq += 1
-            msg = {"v": 1, "name": name, "client_id": self.client_id, "session": self.session_id, "seq": self._seq,
-                   "motion": md}
-            if self.send_time:
-                msg["sent"] = time.time()
-            self._put_update(name, msg)
-            if name in self._owned:
-                self._owned[name]["motion"] = md
+        self._publish_update(f"motion update of {name!r}", name, "motion", _motion_dict(motion), self._keep_motion)
+
+    def _keep_motion(self, name: str, motion: dict[str, Any]) -> None:
+        """The owned definition kept for re-announcement takes the new motion parameters."""
+        if name in self._owned:
+            self._owned[name]["motion"] = motion
 
     # ------------------------------------------------------------------ queries
     def lookup(self, target: str, source: str, t: float, order: int = 2) -> TransformResult:

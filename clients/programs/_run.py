@@ -21,7 +21,7 @@ import re
 import signal
 import sys
 import threading
-from typing import Any, Callable
+from typing import Any, Callable, Iterable
 
 from rfm_server.__main__ import DeprecatedAlias, HelpFormatter, add_version_arg, package_version
 from rfm_server.frames import errors
@@ -29,7 +29,8 @@ from rfm_server.frames import errors
 __all__ = ["run_program", "add_connection_args", "client_id_of", "endpoint_arg", "EXIT_USAGE", "EXIT_NO_SERVER",
            "EXIT_INTERRUPTED", "EXIT_FAILED", "stopped_code", "plain", "program_parser", "HelpFormatter",
            "add_version_arg", "package_version", "connect_kwargs", "DeprecatedAlias", "connect_program",
-           "one_line_errors", "number_arg", "safe_name", "check_frame"]
+           "one_line_errors", "number_arg", "safe_name", "check_frame", "undeclare", "refused_each",
+           "add_vehicle_watch_args"]
 
 
 def program_parser(prog: str, description: str | None = None, **kw: Any) -> argparse.ArgumentParser:
@@ -155,6 +156,22 @@ def add_connection_args(p: argparse.ArgumentParser, wait_s: float = 20.0, client
                             f"common name), else {client_id})")
 
 
+def add_vehicle_watch_args(p: argparse.ArgumentParser, summary: str, drain_s: float) -> None:
+    """The options of a program that follows the vehicles' states (``rfm monitor``, ``rfm
+    display``): ``--duration``, ``--exit-when-done``, ``--stale-after``, ``--summary`` (``summary``:
+    what the file holds) and ``--drain-timeout`` (default ``drain_s``)."""
+    p.add_argument("--duration", type=float, default=None, metavar="SECONDS",
+                   help="stop after this many wall seconds (default: run until Ctrl-C or --exit-when-done)")
+    p.add_argument("--exit-when-done", type=int, default=None, metavar="N",
+                   help="stop once N vehicles have said they are done (default: never)")
+    p.add_argument("--stale-after", type=float, default=2.0, metavar="SECONDS",
+                   help="seconds without a state before a vehicle is shown stale")
+    p.add_argument("--summary", default=None, metavar="FILE.json",
+                   help=f"write {summary} as JSON to this file (default: none)")
+    p.add_argument("--drain-timeout", type=float, default=drain_s, metavar="SECONDS",
+                   help="at exit, seconds at most to process the states still queued")
+
+
 def connect_kwargs(args: argparse.Namespace) -> dict[str, Any]:
     """The :func:`clients.client.connect` keywords of the connection options (endpoint, mode,
     prefix, zenoh config, wait); the caller adds ``client_id``, ``stop`` and ``announce``."""
@@ -225,6 +242,36 @@ class _OneLineLog(logging.Handler):
             self.handleError(record)
 
 
+def undeclare(*entities: Any) -> None:
+    """Undeclare zenoh subscribers, publishers or queryables; one whose session is closing
+    already (nothing left to undeclare) is passed over."""
+    import zenoh
+
+    for entity in entities:
+        try:
+            entity.undeclare()
+        except zenoh.ZError:
+            pass
+
+
+def refused_each(prog: str, items: Iterable[str], act: Callable[[str], bool | None]) -> int:
+    """``act(item)`` for each item, in order; how many failed: returned False (it said why), or
+    refused with a :class:`~rfm_server.frames.errors.FrameError` (said here in one line, ``rfm
+    PROG: ITEM: <error>: <message>``, and the next item tried). An access refusal is raised
+    (nothing else would pass either)."""
+    failed = 0
+    for item in items:
+        try:
+            ok = act(item)
+        except errors.AccessDeniedError:
+            raise
+        except errors.FrameError as exc:
+            print(f"rfm {prog}: {item}: {type(exc).__name__}: {plain(str(exc))}", file=sys.stderr)
+            ok = False
+        failed += ok is False
+    return failed
+
+
 def stopped_code(stop: threading.Event) -> int:
     """``EXIT_INTERRUPTED`` if ``stop`` was set (a signal), else 0."""
     return EXIT_INTERRUPTED if stop.is_set() else 0
@@ -252,20 +299,17 @@ def run_program(prog: str, run: Callable[[argparse.Namespace, threading.Event], 
 
     signal.signal(signal.SIGINT, on_signal)
     signal.signal(signal.SIGTERM, on_signal)
+    # what cannot be recovered from: (error, exit code, the line's text after "rfm PROG: "), first match
+    endings: list[tuple[type[BaseException] | tuple[type[BaseException], ...], int, Callable[[Any], str]]] = [
+        ((Interrupted, KeyboardInterrupt), EXIT_INTERRUPTED, lambda e: plain(str(e)) or "interrupted"),
+        (errors.ServerUnavailableError, EXIT_NO_SERVER, lambda e: plain(str(e))),
+        (errors.AccessDeniedError, EXIT_USAGE, lambda e: f"access denied: {plain(str(e))}"),
+        (errors.FrameError, EXIT_USAGE, lambda e: f"{type(e).__name__}: {plain(str(e))}"),
+        (zenoh.ZError, EXIT_USAGE, lambda e: f"zenoh: {zenoh_message(e)}"),
+    ]
     try:
         return run(args, stop)
-    except (Interrupted, KeyboardInterrupt) as exc:
-        print(f"rfm {prog}: {plain(str(exc)) or 'interrupted'}", file=sys.stderr)
-        return EXIT_INTERRUPTED
-    except errors.ServerUnavailableError as exc:
-        print(f"rfm {prog}: {plain(str(exc))}", file=sys.stderr)
-        return EXIT_NO_SERVER
-    except errors.AccessDeniedError as exc:
-        print(f"rfm {prog}: access denied: {plain(str(exc))}", file=sys.stderr)
-        return EXIT_USAGE
-    except errors.FrameError as exc:
-        print(f"rfm {prog}: {type(exc).__name__}: {plain(str(exc))}", file=sys.stderr)
-        return EXIT_USAGE
-    except zenoh.ZError as exc:
-        print(f"rfm {prog}: zenoh: {zenoh_message(exc)}", file=sys.stderr)
-        return EXIT_USAGE
+    except (Interrupted, KeyboardInterrupt, errors.FrameError, zenoh.ZError) as exc:
+        code, say = next((code, say) for kinds, code, say in endings if isinstance(exc, kinds))
+        print(f"rfm {prog}: {say(exc)}", file=sys.stderr)
+        return code

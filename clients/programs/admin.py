@@ -14,12 +14,11 @@ not stale, is one line each and exit 2 at the end).
 from __future__ import annotations
 
 import argparse
-import os
 import sys
 import threading
 
-from clients.programs._run import HelpFormatter, add_connection_args, client_id_of, plain, program_parser, run_program
-from rfm_server.frames import errors
+from clients.programs._run import (HelpFormatter, add_connection_args, connect_program, program_parser, refused_each,
+                                   run_program)
 
 
 def build_parser() -> argparse.ArgumentParser:
@@ -35,11 +34,7 @@ def build_parser() -> argparse.ArgumentParser:
 
 
 def run(args: argparse.Namespace, stop: threading.Event) -> int:
-    from clients.client import connect
-
-    with connect(args.endpoint, prefix=args.prefix, client_id=client_id_of(args, f"admin-{os.getpid()}"),
-                 zenoh_config=args.zenoh_config, mode=args.mode, wait_s=args.wait, stop=stop,
-                 announce=lambda text: print(f"rfm admin: {text}", file=sys.stderr, flush=True)) as client:
+    with connect_program(args, "admin", stop) as client:
         if args.command == "access":
             a = client.access
             if a is None:
@@ -50,18 +45,11 @@ def run(args: argparse.Namespace, stop: threading.Event) -> int:
                 print(f"identity {client.client_id}: role {a['role'] or '(none)'}, "
                       f"actions {', '.join(a['actions']) or '(none)'}")
             return 0
-        failed = 0
-        for name in args.names:
-            try:
-                reply = client.remove_stale(name)
-            except errors.AccessDeniedError:
-                raise  # nothing else will pass either: one line, exit 2
-            except errors.FrameError as exc:
-                print(f"rfm admin: {name}: {type(exc).__name__}: {plain(str(exc))}", file=sys.stderr)
-                failed += 1
-                continue
-            print(f"removed {reply['name']} (and the stale frames below it)")
-        return 2 if failed else 0
+
+        def remove_stale(name: str) -> None:
+            print(f"removed {client.remove_stale(name)['name']} (and the stale frames below it)")
+
+        return 2 if refused_each("admin", args.names, remove_stale) else 0
 
 
 def main(argv: list[str] | None = None) -> int:

@@ -50,8 +50,8 @@ import numpy as np
 
 from clients.feed import HeldStates, Presence, StateFeed, StateFrames
 from clients.processes import Child, child_env, port_taken
-from clients.programs._run import (EXIT_USAGE, DeprecatedAlias, add_connection_args, client_id_of, plain,
-                                   program_parser, run_program, stopped_code)
+from clients.programs._run import (EXIT_USAGE, add_connection_args, add_vehicle_watch_args, client_id_of,
+                                   DeprecatedAlias, plain, program_parser, run_program, stopped_code)
 from rfm_server.frames import errors
 from rfm_server.frames.units import length_unit_m
 
@@ -377,18 +377,9 @@ def build_parser() -> argparse.ArgumentParser:
                    help="with --serve: the web viewer's HTTP port")
     p.add_argument("--viewer-log", default=None, metavar="FILE",
                    help="with --serve: the viewer's output (default: rfm-viewer-<pid>.log in the temporary folder)")
-    p.add_argument("--duration", type=float, default=None, metavar="SECONDS",
-                   help="stop after this many wall seconds (default: run until Ctrl-C or --exit-when-done)")
-    p.add_argument("--exit-when-done", type=int, default=None, metavar="N",
-                   help="stop once N vehicles have said they are done (default: never)")
+    add_vehicle_watch_args(p, summary="what was logged", drain_s=15.0)
     p.add_argument("--frames-every", type=int, default=5, metavar="N",
                    help="log every frame of a vehicle (its axes) once every N of its states")
-    p.add_argument("--stale-after", type=float, default=2.0, metavar="SECONDS",
-                   help="seconds without a state before a vehicle is shown stale")
-    p.add_argument("--summary", default=None, metavar="FILE.json",
-                   help="write what was logged as JSON to this file (default: none)")
-    p.add_argument("--drain-timeout", type=float, default=15.0, metavar="SECONDS",
-                   help="at exit, seconds at most to process the states still queued")
     p.add_argument("--application-id", default="rfm", metavar="ID", help="the rerun application id of the recording")
     return p
 

@@ -33,7 +33,7 @@ from typing import Any
 from xml.sax.saxutils import escape
 
 from clients.programs._run import (EXIT_USAGE, add_connection_args, check_frame, connect_program, number_arg, plain,
-                                   program_parser, run_program, safe_name, stopped_code)
+                                   program_parser, run_program, safe_name, stopped_code, undeclare)
 from rfm_server.frames import errors
 from rfm_server.frames.units import time_unit_s
 
@@ -361,10 +361,7 @@ def run(args: argparse.Namespace, stop: threading.Event) -> int:
                     return 0
                 next_s += args.interval
         finally:
-            try:
-                sub.undeclare()
-            except zenoh.ZError:  # the session is closing: nothing left to undeclare
-                pass
+            undeclare(sub)
 
 
 def main(argv: list[str] | None = None) -> int:

@@ -39,7 +39,8 @@ from typing import Any, Callable
 import numpy as np
 
 from clients.feed import HeldStates, Presence, StateFeed, StateFrames, declare_state_publisher
-from clients.programs._run import add_connection_args, client_id_of, plain, program_parser, run_program, stopped_code
+from clients.programs._run import (add_connection_args, add_vehicle_watch_args, client_id_of, plain, program_parser,
+                                   run_program, stopped_code)
 from rfm_server.protocol import codec
 from rfm_server.frames import errors
 from rfm_server.frames import kepler
@@ -410,18 +411,9 @@ class Monitor:
 def build_parser() -> argparse.ArgumentParser:
     p = program_parser("rfm monitor", "Error monitor: vehicle states vs analytic truth.")
     add_connection_args(p, client_id="monitor-<pid>")
-    p.add_argument("--duration", type=float, default=None, metavar="SECONDS",
-                   help="stop after this many wall seconds (default: run until Ctrl-C or --exit-when-done)")
-    p.add_argument("--exit-when-done", type=int, default=None, metavar="N",
-                   help="stop once N vehicles have said they are done (default: never)")
-    p.add_argument("--stale-after", type=float, default=2.0, metavar="SECONDS",
-                   help="seconds without a state before a vehicle is shown stale")
+    add_vehicle_watch_args(p, summary="the final summary", drain_s=10.0)
     p.add_argument("--table-every", type=float, default=2.0, metavar="SECONDS",
                    help="seconds between live tables (0: none)")
-    p.add_argument("--summary", default=None, metavar="FILE.json",
-                   help="write the final summary as JSON to this file (default: none)")
-    p.add_argument("--drain-timeout", type=float, default=10.0, metavar="SECONDS",
-                   help="at exit, seconds at most to process the states still queued")
     return p
 
 

@@ -30,7 +30,7 @@ from typing import Any
 
 from clients.mirror import closest_frames
 from clients.programs._run import (EXIT_USAGE, add_connection_args, connect_program, one_line_errors, plain,
-                                   program_parser, run_program)
+                                   program_parser, refused_each, run_program)
 from rfm_server.frames import errors
 
 
@@ -73,31 +73,22 @@ def run(args: argparse.Namespace, stop: threading.Event) -> int:
             validate_frame_name(name)
         except errors.InvalidNameError as exc:
             raise errors.InvalidNameError(f"NAME {name!r}: {plain(str(exc))}", "NAME") from None
-    failed = 0
     with connect_program(args, "remove", stop) as client:
-        for name in args.names:
-            listing = client.frames()
-            by_name = {fd["name"]: fd for fd in listing["frames"]}
+        def remove_one(name: str) -> bool:
+            by_name = {fd["name"]: fd for fd in client.frames()["frames"]}
             why = refusal(name, by_name.get(name), list(by_name), client.client_id, client.prefix)
             if why is not None:
                 print(f"rfm remove: {why}", file=sys.stderr)
-                failed += 1
-                continue
-            fd = by_name[name]
-            try:
-                if fd.get("owner") == client.client_id:
-                    client.remove(name)
-                    how = f"removed {name} (owner {client.client_id})"
-                else:
-                    client.remove_static(name)
-                    how = f"removed static frame {name}"
-            except errors.AccessDeniedError:
-                raise  # nothing else will pass either: one line, exit 2
-            except errors.FrameError as exc:
-                print(f"rfm remove: {name}: {type(exc).__name__}: {plain(str(exc))}", file=sys.stderr)
-                failed += 1
-                continue
-            print(how)
+                return False
+            if by_name[name].get("owner") == client.client_id:
+                client.remove(name)
+                print(f"removed {name} (owner {client.client_id})")
+            else:
+                client.remove_static(name)
+                print(f"removed static frame {name}")
+            return True
+
+        failed = refused_each("remove", args.names, remove_one)
     return EXIT_USAGE if failed else 0
 
 

@@ -44,7 +44,7 @@ from collections import deque
 from typing import Any
 
 from clients.programs._run import (add_connection_args, connect_program, number_arg, one_line_errors, program_parser,
-                                   run_program, stopped_code)
+                                   run_program, stopped_code, undeclare)
 from rfm_server.frames import errors
 
 #: default seconds of frame events measured before the table is printed
@@ -235,10 +235,7 @@ def run(args: argparse.Namespace, stop: threading.Event) -> int:
                 if not args.watch:
                     return 0
         finally:
-            try:
-                sub.undeclare()
-            except zenoh.ZError:  # the session is closing: nothing left to undeclare
-                pass
+            undeclare(sub)
 
 
 def main(argv: list[str] | None = None) -> int:
