@@ -564,6 +564,30 @@ def test_intermediate_release_never_removes_frames_of_other_owners(other):
         assert r.ok and [e["name"] for e in r.events] == ["mine", name]
 
 
+@pytest.mark.parametrize("other", ["bob", "config"])
+def test_stale_removals_never_take_live_or_server_frames_below(other):
+    """remove_stale and stale expiry, the other recursive removals, refuse (naming them) or keep
+    the frame when a live client's frame or a configuration frame hangs below the stale one."""
+    clock = FakeClock()
+    svc = make(clock=clock, stale_expiry_s=10.0)
+    svc.client_up("alice")
+    define(svc, "alice", "rover")
+    if other == "bob":
+        svc.client_up("bob")
+        assert define(svc, "bob", "theirs", parent="rover").ok
+    else:
+        svc.tree.add("theirs", "rover", FixedMotion([1.0, 0.0, 0.0]))
+    svc.client_down("alice")
+    before = _tree_state(svc)
+    err = refused(call(svc, "admin", {"v": 1, "op": "remove_stale", "client_id": "ops", "name": "rover"}),
+                  errors.InvalidDefinitionError, "name")
+    assert "theirs" in err["message"] and _tree_state(svc) == before
+    clock.t_s += 60.0
+    r = svc.expire_stale()
+    assert r.events == [] and r.error is not None and "theirs" in r.error.message
+    assert _tree_state(svc) == before
+
+
 def test_intermediate_persist_failure_is_undone():
     store = FailingStore()
     svc = make(store)
