@@ -77,6 +77,17 @@ def forge(session: Any, tf: TreeListener, event: str, name: str, seq: int | None
     return seq
 
 
+def _define_applied(client: Any, tf: TreeListener, name: str) -> tuple[int, bytes]:
+    """Define ``name`` (fixed, in earth) and wait for the mirror to hold it; the mirror's last
+    seq, applied from its event (fingerprinted), and that fingerprint."""
+    client.define(name, "earth", FixedMotion([1.0, 0.0, 0.0]))
+    assert tf.wait_for(lambda t: name in t, 5.0)
+    with tf._lock:
+        seq = tf.last_seq
+        assert tf._ring_seq[seq % FINGERPRINT_RING] == seq
+        return seq, tf._ring_fp[seq % FINGERPRINT_RING]
+
+
 def _forged_fields(event: str, name: str) -> dict[str, Any]:
     if event == "defined":
         return {"frame": {"name": name, "parent": "earth", "motion": {"kind": "fixed", "position": [9.0, 9.0, 9.0]},
@@ -118,11 +129,7 @@ def test_the_periodic_check_finds_a_mirror_ahead_of_the_server(server_factory, c
     c = client_factory(srv, client_id="integ-ahead")
     forger = session_factory(srv.port)
     with c.listener() as tf:
-        c.define("ahead-a", "earth", FixedMotion([1.0, 0.0, 0.0]))
-        assert tf.wait_for(lambda t: "ahead-a" in t, 5.0)
-        with tf._lock:
-            seq, fp = tf.last_seq, tf._ring_fp[tf.last_seq % FINGERPRINT_RING]
-            assert tf._ring_seq[seq % FINGERPRINT_RING] == seq
+        seq, fp = _define_applied(c, tf, "ahead-a")
         # the server fingerprints the bytes it published exactly as the mirror does
         assert c.request("sync", {"v": 1, "seq": seq})["fingerprint"] == fp.hex()
         assert tf.verify() and tf.divergences == 0
@@ -139,12 +146,8 @@ def test_a_forged_event_with_an_applied_seq_is_a_divergence(shared_server, clien
     c = client_factory(shared_server, client_id="integ-replay")
     forger = session_factory(shared_server.port)
     with c.listener() as tf:
-        c.define("replay-a", "earth", FixedMotion([1.0, 0.0, 0.0]))
-        assert tf.wait_for(lambda t: "replay-a" in t, 5.0)
-        with tf._lock:
-            seq = tf.last_seq
-            assert tf._ring_seq[seq % FINGERPRINT_RING] == seq  # applied from its event (fingerprinted)
-            d0, r0 = tf.divergences, tf.resyncs
+        seq, _ = _define_applied(c, tf, "replay-a")
+        d0, r0 = tf.divergences, tf.resyncs
         forge(forger, tf, "removed", "replay-a", seq=seq)
         assert tf.wait_for(lambda t: tf.divergences > d0, 10.0), "no divergence detected"
         wait_equal_to_server(tf, c)
@@ -171,8 +174,7 @@ def test_the_periodic_check_finds_a_last_event_that_is_not_the_servers(server_fa
     srv = server_factory()
     c = client_factory(srv, client_id="integ-print")
     with c.listener() as tf:
-        c.define("print-a", "earth", FixedMotion([1.0, 0.0, 0.0]))
-        assert tf.wait_for(lambda t: "print-a" in t, 5.0)
+        _define_applied(c, tf, "print-a")
         assert tf.verify()
         with tf._lock:
             tf._ring_fp[tf.last_seq % FINGERPRINT_RING] = bytes(8)

@@ -13,32 +13,16 @@ import signal
 import socket
 import sys
 import time
-from pathlib import Path
 from typing import Iterator
 
 import pytest
 
 from clients.processes import Child, free_port
+from test_tools import _one_line_error, _run  # the programs run as processes, their refusals read alike
 
 CLI = [sys.executable, "-m", "clients.programs.cli"]
 
 
-def _run(tmp_path: Path, name: str, *args: str, timeout_s: float = 30.0) -> tuple[int, str]:
-    """Run ``rfm *args`` to its end; (exit code, output)."""
-    p = Child(name, [*CLI, *args], tmp_path / f"{name}.log")
-    try:
-        rc = p.wait(timeout_s)
-    finally:
-        p.stop(signal.SIGKILL, 5.0)
-    return rc, p.text()
-
-
-def _one_line_error(text: str) -> str:
-    assert "Traceback" not in text, text
-    assert ".rs:" not in text and "np.float64(" not in text, text
-    lines = [ln for ln in text.splitlines() if ln.strip() and not ln.startswith(("usage:", " "))]
-    assert lines, text
-    return lines[-1]
 
 
 @pytest.fixture

@@ -49,11 +49,27 @@ def _run(tmp_path: Path, name: str, *args: str, timeout_s: float = 40.0, env: di
 
 
 def _one_line_error(text: str) -> str:
-    """The last line of a refusal, which must come without a traceback."""
+    """The last line of a refusal, which must come without a traceback, zenoh's Rust source
+    places or numpy scalar reprs."""
     assert "Traceback" not in text, text
+    assert ".rs:" not in text and "np.float64(" not in text, text
     lines = [ln for ln in text.splitlines() if ln.strip() and not ln.startswith(("usage:", " "))]
     assert lines, text
     return lines[-1]
+
+
+def _until_ctrl_c(tmp_path: Path, name: str, args: list[str], start: str, count: int) -> tuple[int, str]:
+    """Run ``rfm *args`` until ``count`` lines starting with ``start`` are out, then SIGINT it;
+    (exit code, output)."""
+    p = Child(name, [*CLI, *args], tmp_path / f"{name}.log")
+    try:
+        p.wait_line(lambda ln: sum(1 for x in p.lines if x.startswith(start)) >= count, 30,
+                    f"{count} lines starting {start!r}")
+        p.send_signal(signal.SIGINT)
+        rc = p.wait(15)
+    finally:
+        p.stop(signal.SIGKILL, 5.0)
+    return rc, p.text()
 
 
 def _json_lines(text: str) -> list[dict[str, Any]]:
@@ -114,13 +130,17 @@ class Network:
         self.client.close()
 
 
+    def __enter__(self) -> "Network":
+        return self
+
+    def __exit__(self, *exc: Any) -> None:
+        self.close()
+
+
 @pytest.fixture(scope="module")
 def net(shared_server: Any) -> Iterator[Network]:
-    n = Network(shared_server)
-    try:
+    with Network(shared_server) as n:
         yield n
-    finally:
-        n.close()
 
 
 def _server_tree(net: Network) -> dict[str, dict[str, Any]]:
@@ -224,16 +244,10 @@ def test_frames_graph_png_or_one_line_without_matplotlib(net, tmp_path):
 
 
 def test_frames_watch_refreshes_until_ctrl_c(net, tmp_path):
-    p = Child("frames-watch", [*CLI, "frames", *net.ep, "--watch", "--json", "--interval", "0.3", "--window", "1"],
-              tmp_path / "frames-watch.log")
-    try:
-        p.wait_line(lambda ln: sum(1 for x in p.lines if x.startswith("{")) >= 3, 30, "three refreshes")
-        p.send_signal(signal.SIGINT)
-        rc = p.wait(15)
-    finally:
-        p.stop(signal.SIGKILL, 5.0)
-    docs = _json_lines(p.text())
-    assert rc == 130, p.text()
+    rc, text = _until_ctrl_c(tmp_path, "frames-watch", ["frames", *net.ep, "--watch", "--json", "--interval", "0.3",
+                                                        "--window", "1"], "{", 3)
+    docs = _json_lines(text)
+    assert rc == 130, text
     assert len(docs) >= 3 and all(GHOST in {f["name"] for f in d["frames"]} for d in docs)
     newest = [next(f for f in d["frames"] if f["name"] == VEH)["newest_sample_t"] for d in docs]
     assert newest == sorted(newest) and newest[-1] > newest[0], newest  # each screen is the tree of its moment
@@ -292,14 +306,8 @@ def test_echo_text_block(net, tmp_path):
 
 
 def test_echo_without_count_runs_until_ctrl_c(net, tmp_path):
-    p = Child("echo-run", [*CLI, "echo", "earth", VEH, *net.ep, "--rate", "10"], tmp_path / "echo-run.log")
-    try:
-        p.wait_line(lambda ln: sum(1 for x in p.lines if x.startswith("- Path:")) >= 2, 30, "two transforms")
-        p.send_signal(signal.SIGINT)
-        rc = p.wait(15)
-    finally:
-        p.stop(signal.SIGKILL, 5.0)
-    assert rc == 130 and "Traceback" not in p.text(), p.text()
+    rc, text = _until_ctrl_c(tmp_path, "echo-run", ["echo", "earth", VEH, *net.ep, "--rate", "10"], "- Path:", 2)
+    assert rc == 130 and "Traceback" not in text, text
 
 
 # ------------------------------------------------------------------ refusals: one line, non-zero exit
