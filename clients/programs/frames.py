@@ -10,8 +10,9 @@ then the server's frame events on ``P/frames/**``). Per frame: name, parent, dep
 units, owner (none: defined by the server's own frame file), stale flag, and from the
 ``updated`` events this program receives on ``P/frames/**`` during the last ``--window``
 seconds: how many came, seconds since the newest, and the update rate ((n - 1) updates over the
-time between the first and the last of the n seen, n >= 2). The server reports no per-frame
-timing, so these are what this listener saw; a frame with no update in the window shows ``-``
+time between the first and the last of the n seen, n >= 2). These are what this listener saw;
+the server's own per-frame figures (its update rate and the owner->server delays, from a status
+request with ``updates``) are ``rfm stat``'s. A frame with no update in the window shows ``-``
 (JSON ``null``). For sampled frames the JSON also gives the newest sample time the mirror holds
 (``newest_sample_t``, tree time unit).
 
@@ -47,7 +48,7 @@ def build_parser() -> argparse.ArgumentParser:
     p = program_parser(
         "rfm frames", "The live frame tree of the RFM server: as an indented tree (default), "
         "JSON or a picture. Update counts, ages and rates are those of the frame events this program receives "
-        "during --window (the server reports no per-frame timing).")
+        "during --window (the server's own per-frame rates and delays: rfm stat).")
     add_connection_args(p, wait_s=10.0, client_id="frames-<pid>")
     p.add_argument("--root", default=None, metavar="NAME", help="show only the subtree under NAME (default: the "
                    "whole tree)")
