@@ -64,12 +64,12 @@ def _value(v: Any) -> str:
     return json.dumps(v, default=str, ensure_ascii=False, separators=(",", ":"))
 
 
+#: what Python's float() reads as a number (a bare value like it is quoted, so that it stays text)
+_NUMBER = re.compile(r"[-+]?((\d[\d_]*\.?[\d_]*|\.\d[\d_]*)([eE][-+]?\d[\d_]*)?|inf(inity)?|nan)", re.IGNORECASE)
+
+
 def _is_number(text: str) -> bool:
-    try:
-        float(text)
-    except ValueError:
-        return False
-    return True
+    return _NUMBER.fullmatch(text) is not None
 
 
 class TextFormatter(logging.Formatter):

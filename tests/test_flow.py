@@ -18,6 +18,7 @@ import zenoh
 from clients.client import RfmClient, connect
 from clients.processes import free_port
 from rfm_server.frames import errors
+from tests._decode import outcome
 from rfm_server.protocol import codec
 from rfm_server.service import RfmService, ServiceConfig
 
@@ -177,13 +178,6 @@ _VALUES = [None, 1, 1.0, True, 0, -1, 2.5, float("nan"), float("inf"), "x", "a b
            "0f" * 16, "0F" * 16, "0f" * 15, "0f" * 16 + "\n", 0x0f]  # sessions: valid, upper case, short, newline
 
 
-def _outcome(schema_set, name, raw):
-    try:
-        out = codec.decode(raw, name, schema_set=schema_set)
-    except errors.FrameError as exc:
-        return ("error", type(exc).__name__, exc.field, str(exc))
-    return ("ok", repr(codec.to_wire(out)))
-
 
 def test_fast_sample_decoders_agree_with_the_general_path():
     """frame_update and frame_definition (the messages of every sample) take a fast decoder;
@@ -209,7 +203,7 @@ def test_fast_sample_decoders_agree_with_the_general_path():
             raw = codec.encode(msg)
         except (TypeError, ValueError):
             continue
-        assert _outcome(fast, name, raw) == _outcome(general, name, raw), (i, name, msg)
+        assert outcome(fast, name, raw) == outcome(general, name, raw), (i, name, msg)
 
 
 @pytest.mark.slow

@@ -13,6 +13,7 @@ import pytest
 from jsonschema import Draft202012Validator
 
 from rfm_server.frames import errors
+from tests._decode import outcome
 from rfm_server.protocol import codec
 from rfm_server.protocol.handlers import (STATIC_KINDS, UPDATE_RECORD_MAX, UPDATE_WINDOW_S, FrameService,
                                           MemoryStore, is_static, tree_from_snapshot)
@@ -160,13 +161,6 @@ _VALUES = [None, 0, 1, 1.0, 0.0, -0.0, -1, -1e-300, 1e300, 2**62, True, False, f
            float("-inf"), "1.0", [], {}, [1.0], _T1]
 
 
-def _outcome(schema_set, name, raw):
-    try:
-        out = codec.decode(raw, name, schema_set=schema_set)
-    except errors.FrameError as exc:
-        return ("error", type(exc).__name__, exc.field, str(exc))
-    return ("ok", repr(codec.to_wire(out)))
-
 
 def test_the_fast_decoders_take_the_times_and_agree_with_the_general_path():
     """The sample messages with their wall times stay on the fast path, and on damaged times
@@ -187,7 +181,7 @@ def test_the_fast_decoders_take_the_times_and_agree_with_the_general_path():
             else:
                 msg[key] = copy.deepcopy(rng.choice(_VALUES))
         raw = codec.encode(msg)
-        assert _outcome(fast, name, raw) == _outcome(general, name, raw), (i, name, msg)
+        assert outcome(fast, name, raw) == outcome(general, name, raw), (i, name, msg)
 
 
 # ------------------------------------------------------------------------------ static frames

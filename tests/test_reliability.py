@@ -63,9 +63,10 @@ def test_updates_that_do_not_decode_are_refused_to_their_sender(case):
     codec.schemas().check("error_reply", r.reply)
     assert r.refused_to == "veh", r.reply  # the key's owner
     assert r.reply.get("field"), r.reply  # the refusal says which field
-    # on the unscoped key: refused whatever it holds, told to the client id read from the raw map
+    # on a key without a frame chunk: refused whatever it holds, told to the key's chunk only
+    # (never to a client id read from the payload, which anyone could name)
     r = svc.update("rfm/update/track", payload)
-    assert r.reply["code"] == errors.AccessDeniedError.code and r.reply["field"] == "key" and r.refused_to == "veh"
+    assert r.reply["code"] == errors.AccessDeniedError.code and r.reply["field"] == "key" and r.refused_to == "track"
     assert svc.tree.frame("track").motion.window == (0.0, 1.0)
 
 
@@ -74,11 +75,13 @@ def test_updates_that_do_not_decode_are_refused_to_their_sender(case):
     codec.encode({"v": 1, "client_id": "x/*"}), codec.encode({"v": 1, "client_id": 7}),
     _map_bytes(("v", 1), ("samples", GOOD_SAMPLES))[:-3],  # broken before any client_id
 ])
-def test_a_refusal_without_a_readable_client_id_goes_nowhere(payload):
-    """On the unscoped key nothing names the sender (a scoped key always does: its owner)."""
-    r = _sampled_svc().update("rfm/update/track", payload)
+def test_a_refusal_goes_to_the_key_never_to_the_payload(payload):
+    """A refusal is told to the key's owner chunk whatever the payload names; on ``P/update``
+    itself nothing names the sender, and it goes nowhere (the log has it)."""
+    r = _sampled_svc().update("rfm/update", payload)
     assert not r.ok and r.refused_to is None
     assert r.reply["code"] == errors.AccessDeniedError.code
+    assert _sampled_svc().update("rfm/update/track", payload).refused_to == "track"
     assert _sampled_svc().update("rfm/update/veh/track", payload).refused_to == "veh"
 
 

@@ -510,6 +510,13 @@ def test_roles_reported_and_strangers_refused(deployment):
     assert "stranger-f" not in leo.list_frames()
 
 
+def _victim(dep, name: str, x: float):
+    """vehicle-earth-plain's client and a sampled frame ``name`` it defines under earth at ``x`` km."""
+    geo = dep.client("vehicle-earth-plain")
+    geo.define(name, "earth", _sampled(x))
+    return geo, name
+
+
 def test_writer_claiming_another_writers_id_is_refused(deployment):
     """vehicle-leo tries to update, redefine and remove vehicle-earth-plain's frame, naming geo in the
     key (zenoh drops it) or in the message only (the server refuses it, code 18), and to change
@@ -519,9 +526,7 @@ def test_writer_claiming_another_writers_id_is_refused(deployment):
 
     dep = deployment
     a = dep.auth
-    geo = dep.client("vehicle-earth-plain")
-    victim = f"geo-sat-{a}"
-    geo.define(victim, "earth", _sampled(7000.0))
+    geo, victim = _victim(dep, f"geo-sat-{a}", 7000.0)
     leo = dep.client("vehicle-leo")
     probe = f"barrier-leo-{a}"
     leo.define(probe, "earth", _sampled(1.0))
@@ -608,9 +613,7 @@ def test_reader_cannot_write_and_is_told_why(deployment):
 
     dep = deployment
     a = dep.auth
-    geo = dep.client("vehicle-earth-plain")
-    victim = f"geo-track-{a}"
-    geo.define(victim, "earth", _sampled(8000.0))
+    geo, victim = _victim(dep, f"geo-track-{a}", 8000.0)
     reader = dep.client("display")
     assert reader.role == "reader"
     listeners = [geo.listener(), reader.listener()]
