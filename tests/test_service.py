@@ -422,11 +422,12 @@ def test_scoped_keys_are_served_and_refusals_reach_the_sender(s):
     ok, r = query(s, "rfm/define/carol", d)
     assert ok and r["frame"]["owner"] == "carol"
     defined = _frame(s, "own_scoped")
-    mine, theirs = Events(s, "rfm/refused/carol"), Events(s, "rfm/refused/dave")
+    mine, theirs = Events(s, "rfm/refused/own_scoped"), Events(s, "rfm/refused/dave")
     try:
         moved = {"v": 1, "name": "own_scoped", "client_id": "carol", "motion": {"kind": "fixed", "position": [9.0, 0, 0]}}
-        s.put("rfm/update/own_scoped", codec.encode(moved))  # the unscoped key: told to the client it names
-        _denied(mine.wait(lambda e: True), "key", "rfm/update/carol/own_scoped")
+        # a key without a frame chunk: told to the key's chunk, never to the client the payload names
+        s.put("rfm/update/own_scoped", codec.encode(moved))
+        _denied(mine.wait(lambda e: True), "key", "rfm/update/own_scoped takes no updates", "rfm/update/carol/<frame name>")
         s.put("rfm/update/dave/own_scoped", codec.encode(moved))  # carol's id on dave's key: told to dave
         _denied(theirs.wait(lambda e: True), "client_id", "rfm/update/dave/own_scoped", "'carol'")
         assert _frame(s, "own_scoped") == defined
