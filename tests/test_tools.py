@@ -318,7 +318,7 @@ def test_unknown_frames_are_named_with_the_closest(net, tmp_path):
     rc, out = _run(tmp_path, "echo-prefix", "echo", "tools", "sun", *net.ep, "--count", "1")
     line = _one_line_error(out)
     assert rc == 2 and "unknown frame 'tools' (TARGET; closest:" in line and VEH in line and GHOST in line, out
-    rc, out = _run(tmp_path, "frames-unknown", "frames", *net.ep, "--root", "eartj")
+    rc, out = _run(tmp_path, "frames-unknown", "frames", *net.ep, "--subtree", "eartj")
     line = _one_line_error(out)
     assert rc == 2 and "unknown frame 'eartj'" in line and "closest: earth" in line, out
 
@@ -342,7 +342,7 @@ def test_no_server_is_named_after_the_stated_wait(prog, tmp_path):
 @pytest.mark.parametrize("args, option, said", [
     (["echo", "sun", "a*b"], "SOURCE", "not a safe zenoh key"),
     (["echo", "sun earth", "sun"], "TARGET", "not a safe zenoh key"),
-    (["frames", "--root", "a//b"], "--root", "not a safe zenoh key"),
+    (["frames", "--subtree", "a//b"], "--subtree", "not a safe zenoh key"),
     (["echo", "sun", "earth", "--rate", "0"], "--rate", "positive number of Hz"),
     (["echo", "sun", "earth", "--rate", "nan"], "--rate", "positive number of Hz"),
     (["echo", "sun", "earth", "--count", "0"], "--count", "whole number >= 1"),

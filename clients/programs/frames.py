@@ -50,7 +50,7 @@ def build_parser() -> argparse.ArgumentParser:
         "JSON or a picture. Update counts, ages and rates are those of the frame events this program receives "
         "during --window (the server's own per-frame rates and delays: rfm stat).")
     add_connection_args(p, wait_s=10.0, client_id="frames-<pid>")
-    p.add_argument("--root", default=None, metavar="NAME", help="show only the subtree under NAME (default: the "
+    p.add_argument("--subtree", default=None, metavar="NAME", help="show only the subtree under NAME (default: the "
                    "whole tree)")
     p.add_argument("--window", type=number_arg("a number of seconds >= 0", lambda x: x >= 0), default=WINDOW_S, metavar="S",
                    help=f"seconds of frame events counted for update counts, ages and rates (default: {WINDOW_S:g}; "
@@ -122,7 +122,7 @@ def _snapshot(listener: Any, root: str | None) -> dict[str, Any]:
 
     def take(tree: Any) -> bool:
         top = root if root is not None else tree.root
-        tree.frame(top)  # UnknownFrameError if --root went away
+        tree.frame(top)  # UnknownFrameError if --subtree went away
         frames = []
         todo = [(top, 0)]
         while todo:  # depth first, children sorted: each frame right below its parent
@@ -326,24 +326,24 @@ def run(args: argparse.Namespace, stop: threading.Event) -> int:
     import zenoh
 
     graph = _graph_path(args.graph)
-    if args.root is not None:
-        safe_name(args.root, "--root")
+    if args.subtree is not None:
+        safe_name(args.subtree, "--subtree")
     client = connect_program(args, "frames", stop)
     with client:
         counter = UpdateCounter(args.window)
         sub = client.session.declare_subscriber(f"{client.prefix}/frames/**", counter.on_sample)
         try:
             listener = client.listener()
-            if args.root is not None:
-                check_frame(listener, args.root, "--root")
+            if args.subtree is not None:
+                check_frame(listener, args.subtree, "--subtree")
             tty = sys.stdout.isatty()
             next_s = time.monotonic() + (args.window if not args.watch else min(args.window, args.interval))
             while True:
                 if stop.wait(max(next_s - time.monotonic(), 0.0)):
                     return stopped_code(stop)
                 try:
-                    doc = collect(listener, counter, args.root, listener.server_id)
-                except errors.UnknownFrameError:  # --root removed meanwhile
+                    doc = collect(listener, counter, args.subtree, listener.server_id)
+                except errors.UnknownFrameError:  # --subtree removed meanwhile
                     if not args.watch:
                         raise
                     doc = None
