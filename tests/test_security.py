@@ -295,10 +295,11 @@ def _print_figures():
     yield
     if FIGURES:
         print("\nsecurity figures (tests/test_security.py):")
-        print(f"{'configuration':<28} {'attempts':>8} {'refused':>8} {'mirror checks':>14} {'unchanged':>10}")
+        print(f"{'configuration':<36} {'attempts':>8} {'refused':>8} {'mirror checks':>14} {'unchanged':>10}")
         for auth, f in sorted(FIGURES.items()):
-            label = "embedded default" if auth == "default" else f"server-{auth}-acl.json5"
-            print(f"{label:<28} {f['attempts']:>8} {f['refused']:>8} {f['mirror_checks']:>14} "
+            label = {"default": "embedded default", "mtls-router": "router-secure.json5 (mtls, router)"}.get(
+                auth, f"server-{auth}-acl.json5")
+            print(f"{label:<36} {f['attempts']:>8} {f['refused']:>8} {f['mirror_checks']:>14} "
                   f"{f['mirrors_unchanged']:>10}")
 
 
@@ -316,18 +317,23 @@ class Deployment:
     and the sessions and clients of the identities of the example roles (all ended by
     :meth:`close`)."""
 
-    def __init__(self, auth: str, tmp: Path, certs: Path) -> None:
+    def __init__(self, kind: str, tmp: Path, certs: Path) -> None:
         from clients.processes import Child, free_port, log_event
 
+        # "usrpwd", "mtls" (the server a zenoh peer) or "mtls-router" (router-secure.json5's mode)
+        auth, _, mode = kind.partition("-")
         self.auth = auth
+        self.kind = kind
         self.tmp = tmp
         self.certs = certs
-        self.figures = _figures(auth)
+        self.figures = _figures(kind)
         self.endpoint = f"{'tcp' if auth == 'usrpwd' else 'tls'}/127.0.0.1:{free_port()}"
         self.policy = access.Policy.load(ROLES)
         self.passwords = {i: f"pw-{i}-{n}" for n, i in enumerate([*self.policy.roles, STRANGER])}
-        conf = tmp / f"server-{auth}.json5"
+        conf = tmp / f"server-{kind}.json5"
         argv = ["--roles", str(ROLES), "--auth", auth, "--listen", self.endpoint, "--out", str(conf)]
+        if mode:
+            argv += ["--mode", mode]
         if auth == "usrpwd":
             creds = tmp / "credentials.txt"
             # the server is the listening instance (its session local): no password line for it
@@ -340,9 +346,9 @@ class Deployment:
         assert acl.main(argv) == 0
         self.sessions: list = []
         self.clients: list = []
-        self.server = Child(f"rfm-server-{auth}", [sys.executable, "-m", "rfm_server", "--zenoh-config", str(conf),
-                                                    "--access", str(ROLES), "--snapshot", str(tmp / f"snapshot-{auth}.json")],
-                            tmp / f"server-{auth}.log")
+        self.server = Child(f"rfm-server-{kind}", [sys.executable, "-m", "rfm_server", "--zenoh-config", str(conf),
+                                                    "--access", str(ROLES), "--snapshot", str(tmp / f"snapshot-{kind}.json")],
+                            tmp / f"server-{kind}.log")
         try:
             self.ready = json.loads(self.server.wait_line(lambda line: log_event(line) == "ready", 30.0, "ready"))
         except BaseException:
@@ -469,7 +475,7 @@ def visible_tokens(session, key: str) -> list[str]:
     return sorted(str(r.ok.key_expr) for r in session.liveliness().get(key, timeout=5.0) if r.ok is not None)
 
 
-@pytest.fixture(scope="module", params=["usrpwd", "mtls"])
+@pytest.fixture(scope="module", params=["usrpwd", "mtls", "mtls-router"])
 def secured(request, tmp_path_factory, certs) -> Deployment:
     """One server per configuration for the module (tests use frame names of their own)."""
     dep = Deployment(request.param, tmp_path_factory.mktemp(f"secured-{request.param}"), certs)
