@@ -150,8 +150,10 @@ class _Recording:
 @pytest.mark.shares("rerun")  # rerun imported in-process (~0.4 s): on one worker with its other users
 def test_display_stream_is_linear_in_the_states(shared_server, client_factory, tmp_path):
     """Each state adds a bounded number of bytes to the recording (one trajectory segment, not
-    the whole line again): the file after 2N states is less than 2.2 times the file after N,
-    and every trajectory row read back holds one segment (2 points)."""
+    the whole line again): states N+1..2N add less than 1.6 times the bytes states 1..N made
+    (about 1 when each state adds a segment, 3 when each re-logs the whole line; how rerun
+    happens to batch its chunks under load moves it by about 0.25), and every trajectory row
+    read back holds one segment (2 points)."""
     import rerun as rr
     from rerun.chunk import RrdReader
 
@@ -177,7 +179,7 @@ def test_display_stream_is_linear_in_the_states(shared_server, client_factory, t
     rec.disconnect()
     assert disp.logged_states == 2 * n and disp.unresolved == 0
     print(f"recording: {sizes[n]} B after {n} states, {sizes[2 * n]} B after {2 * n}")
-    assert sizes[2 * n] < 2.2 * sizes[n]
+    assert sizes[2 * n] - sizes[n] < 1.6 * sizes[n]
     assert sizes[2 * n] / (2 * n) < 3000  # bytes per state, both views
     rows = 0
     for ch in RrdReader(str(path)).stream():
