@@ -707,7 +707,7 @@ class RfmClient(FrameLookup):
             if str(sample.key_expr).rsplit("/", 1)[-1] != self.server_id:
                 return  # an old server's token, gone after its successor's came
             self.server_alive.clear()
-            with self._flow:  # update() no longer waits for acknowledgements (see _admit)
+            with self._flow:  # with the server gone, update() stops waiting for acknowledgements (see _admit)
                 self._flow.notify_all()
             return
         sid = str(sample.key_expr).rsplit("/", 1)[-1]

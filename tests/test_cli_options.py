@@ -1,4 +1,4 @@
-"""The command lines themselves (issue 13): ``--version`` everywhere, every option with help that
+"""The command lines themselves: ``--version`` everywhere, every option with help that
 tells its default, one meaning per option name across commands, and the server's log format
 (``--log-format text|json``, text on a terminal by default) with readiness read in both formats.
 

@@ -383,11 +383,12 @@ def test_child_processes_always_end_with_their_group(tmp_path):
 
     from clients.processes import Child
 
-    code = ("import signal, subprocess, sys, time\n"
+    # a child that ignores SIGINT/SIGTERM and a grandchild, both blocked until a signal ends them
+    code = ("import signal, subprocess, sys\n"
             "signal.signal(signal.SIGINT, signal.SIG_IGN); signal.signal(signal.SIGTERM, signal.SIG_IGN)\n"
-            "g = subprocess.Popen([sys.executable, '-c', 'import time; time.sleep(600)'])\n"
+            "g = subprocess.Popen([sys.executable, '-c', 'import signal; signal.pause()'])\n"
             "print('grandchild', g.pid, flush=True)\n"
-            "time.sleep(600)\n")
+            "signal.pause()\n")
     p = Child("stubborn", [sys.executable, "-c", code], tmp_path / "stubborn.log")
     grandchild = int(p.wait_line("grandchild", 30).split()[1])
     gone = os.pidfd_open(grandchild)  # readable once the grandchild has ended

@@ -1,4 +1,4 @@
-"""The operator tools' protocol, in-process (issue 13): the owner's send time on updates and the
+"""The operator tools' protocol, in-process: the owner's send time on updates and the
 server's receive time on their events, the per-frame update records of the status reply, and the
 operators' static frames (ops ``define_static`` / ``remove_static`` on ``P/admin/<id>``),
 persisted through a restart with the memory and the file store. No network, no threads."""

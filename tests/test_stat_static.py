@@ -1,4 +1,4 @@
-"""``rfm stat``, ``rfm static`` and ``rfm remove`` end to end (issue 13): the programs as processes
+"""``rfm stat``, ``rfm static`` and ``rfm remove`` end to end: the programs as processes
 against real server processes on free loopback ports; publishers at known rates in the test; no
 sleeps (waits on replies and output lines, with deadlines); every process ended at teardown."""
 
