@@ -69,7 +69,7 @@ import zenoh
 
 from clients.lookup import FrameLookup, TransformResult, check_order, states_order
 from clients.mirror import TreeListener
-from rfm_server.access import CLIENT_ID_PATTERN, REQUEST_ACTIONS
+from rfm_server.access import REQUEST_ACTIONS
 from rfm_server.frames import errors
 from rfm_server.frames.motion import Motion
 from rfm_server.frames.transforms import StateTransform
@@ -320,7 +320,7 @@ class RfmClient(FrameLookup):
         self.prefix = prefix.rstrip("/")
         self._request_names: dict[str, tuple[str, str]] = {}
         self.client_id = client_id or _client_id()
-        if not re.fullmatch(CLIENT_ID_PATTERN, self.client_id):
+        if not codec.is_client_id(self.client_id):
             if owns_session:
                 session.close()
             raise errors.InvalidNameError(f"client id {self.client_id!r}: use 1-128 of A-Z a-z 0-9 _ . : -",

@@ -69,7 +69,6 @@ __all__ = [
     "REQUEST_ACTIONS",
     "READ_QUERIES",
     "IDENTITY_PATTERN",
-    "CLIENT_ID_PATTERN",
     "ZENOH_MESSAGES",
     "Policy",
     "ingress_rules",
@@ -97,9 +96,6 @@ REQUEST_ACTIONS: Mapping[str, str] = {**{k: "read" for k in READ_QUERIES},
 #: splits each ``identity:password`` line at its first ``:``, so an identity with one would set another
 #: identity's password; client ids in general may hold ``:``)
 IDENTITY_PATTERN = r"[A-Za-z0-9_.-]{1,128}"
-#: a client id (schemas/common.json ``client_id``): one key chunk, ``:`` allowed (an identity of a
-#: policy is one without ``:``)
-CLIENT_ID_PATTERN = r"[A-Za-z0-9_.:-]{1,128}"
 #: every message kind of zenoh's access control (zenoh 1.x ``access_control.rules[].messages``)
 ZENOH_MESSAGES = ("put", "delete", "declare_subscriber", "query", "declare_queryable", "reply",
                   "liveliness_token", "declare_liveliness_subscriber", "liveliness_query")

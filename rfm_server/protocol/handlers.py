@@ -1531,7 +1531,7 @@ class FrameService:
         if key != f"{base}{cid}/{name}":  # not the client's own key for this frame: say why
             rest = key[len(base):] if key.startswith(base) else ""
             owner, sep, _ = rest.partition("/")
-            if rest == name or not sep:
+            if rest == name:  # (a key without any frame chunk was refused by update())
                 raise errors.AccessDeniedError(
                     f"{key} takes no updates: updates go on the key that names their client; publish on "
                     f"{base}{cid}/{name}", "key")
