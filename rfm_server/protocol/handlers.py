@@ -135,24 +135,22 @@ class UpdateRecord:
     pairs for the rate and delay percentiles over :data:`UPDATE_WINDOW_S` (delay None: the update
     carried no ``sent``). Appended under :attr:`FrameService.lock`."""
 
-    __slots__ = ("updates", "last_received", "last_delay", "recent")
+    __slots__ = ("updates", "recent")
 
     def __init__(self) -> None:
         self.updates = 0
-        self.last_received = 0.0
-        self.last_delay: float | None = None
         self.recent: deque[tuple[float, float | None]] = deque(maxlen=UPDATE_RECORD_MAX)
 
     def add(self, received: float, delay: float | None) -> None:
         """One update received at ``received`` (server wall seconds), ``delay`` after it was sent."""
         self.updates += 1
-        self.last_received = received
-        self.last_delay = delay
         self.recent.append((received, delay))
 
     def snapshot(self) -> tuple[int, float, float | None, list[tuple[float, float | None]]]:
-        """A copy of the record (taken under the lock; :meth:`summarise` it outside)."""
-        return self.updates, self.last_received, self.last_delay, list(self.recent)
+        """A copy of the record (taken under the lock; :meth:`summarise` it outside): the total,
+        the newest receive time and delay (those of the newest pair), the recent pairs."""
+        last_received, last_delay = self.recent[-1] if self.recent else (0.0, None)
+        return self.updates, last_received, last_delay, list(self.recent)
 
     def summary(self, now: float, window_s: float = UPDATE_WINDOW_S) -> dict[str, Any]:
         """:meth:`summarise` of this record now."""
