@@ -202,6 +202,7 @@ def measure(args: argparse.Namespace) -> dict:
         echo = Child("echo", [sys.executable, __file__, "--echo", str(echo_port)], logs / "echo.log", stdin=True,
                      split_stderr=True)
         srv = start_server("--network", str(small), log_path=logs / "server-small.log")
+        small_rss = rss_kib(srv.pid)  # at ready, before any query, as the big tree's below
         try:
             if echo.read_line(30).strip() != "ready":
                 raise RuntimeError("echo peer not ready")
@@ -216,7 +217,6 @@ def measure(args: argparse.Namespace) -> dict:
                              "ratio": rfm["per_s"] / bare["per_s"], "rfm_errors": rfm["errors"],
                              "bare_errors": bare["errors"]})
             out["queries"] = {"request_bytes": len(req), "reply_bytes": reply_bytes, "rows": rows}
-            small_rss = rss_kib(srv.pid)
             small_mirror = mirror_figures(srv.endpoint, args.lookups, logs / "mirror-small.log")
         finally:
             echo.send("bye")
