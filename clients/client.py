@@ -86,6 +86,8 @@ REANNOUNCE_PATIENCE_S = 10.0
 #: most updates published and not yet acknowledged by the server (``P/ack/<client_id>``):
 #: :meth:`RfmClient.update` waits beyond it (back-pressure instead of zenoh's queue filling)
 UPDATE_WINDOW = 256
+#: most entries in one message of :meth:`RfmClient.update_many` (a call with more sends several)
+UPDATE_BATCH_MAX = 64
 #: refusals of updates kept in :attr:`RfmClient.refusals` (the newest); all are counted
 REFUSALS_KEPT = 1024
 #: refusals of updates logged one line each; after them one summary line at most every
@@ -334,6 +336,9 @@ class RfmClient(FrameLookup):
         self._owned: dict[str, dict[str, Any]] = {}  # last acknowledged definitions, in definition order
         self._kept: dict[str, dict[str, deque[Any]]] = {}  # samples published since, per sampled frame
         self._publishers: dict[str, Any] = {}
+        self._batch_pub: Any = None  # the publisher of P/updates/<client_id>, declared on first use
+        #: most entries in one batch message of :meth:`update_many` (larger calls are split)
+        self.batch_max = UPDATE_BATCH_MAX
         self._seq = 0
         #: updates carry ``sent`` (the publication's wall time, schemas revision 5); turned off for
         #: a server that refuses the field (an older one: ``InvalidMessageError``, field ``sent``)
@@ -410,6 +415,9 @@ class RfmClient(FrameLookup):
             self._flow.notify_all()
         for lst in list(self._listeners):
             lst.close()
+        if self._batch_pub is not None:
+            self._decls.append(self._batch_pub)
+            self._batch_pub = None
         for d in list(self._publishers.values()) + self._decls:
             try:
                 d.undeclare()
@@ -640,8 +648,15 @@ class RfmClient(FrameLookup):
                     f"{self._silence_hint()}")
         return self.flow()
 
-    def _admit(self) -> None:
-        """Wait while :attr:`window` updates are unacknowledged (back-pressure from the server).
+    def _room(self, n: int) -> bool:
+        """Whether ``n`` more updates fit the window (caller holds ``_flow``): ``n`` more than
+        unacknowledged stay within it, or nothing is unacknowledged (a batch larger than the
+        window goes alone)."""
+        pending = self._sent - self._handled()
+        return self.window is None or pending + n <= self.window or pending <= 0
+
+    def _admit(self, n: int = 1) -> None:
+        """Wait while the window cannot take ``n`` more updates (back-pressure from the server).
 
         While no server is up (its token gone) nothing waits: the samples are kept for the
         re-announcement to the next server (bounded, :data:`REANNOUNCE_MAX_SAMPLES` per frame),
@@ -649,10 +664,10 @@ class RfmClient(FrameLookup):
         if self.window is None or not self.server_alive.is_set():
             return
         with self._flow:
-            if self._sent - self._handled() < self.window:
+            if self._room(n):
                 return
-            if self._flow.wait_for(lambda: self._closed or not self.server_alive.is_set()
-                                   or self._sent - self._handled() < (self.window or 1 << 62), self.timeout_s):
+            if self._flow.wait_for(lambda: self._closed or not self.server_alive.is_set() or self._room(n),
+                                   self.timeout_s):
                 if self._closed:
                     raise errors.ServerUnavailableError("the client is closed")
                 return
@@ -662,7 +677,7 @@ class RfmClient(FrameLookup):
             self.window = None
             return
         with self._flow:
-            if self._sent - self._handled() < (self.window or 1 << 62):
+            if self._room(n):
                 return
             raise errors.RequestTimeoutError(
                 f"{self._sent - self._handled()} updates published are not acknowledged by the server after "
@@ -685,15 +700,18 @@ class RfmClient(FrameLookup):
         except errors.FrameError:
             return None
 
-    def _put_update(self, name: str, msg: dict[str, Any]) -> None:
-        """Publish one update (caller holds ``_lock``, after :meth:`_admit`)."""
+    def _put_update(self, name: str | None, msg: dict[str, Any], n: int = 1) -> None:
+        """Publish one update message counting for ``n`` updates (caller holds ``_lock``, after
+        :meth:`_admit`): on the frame's key, or (``name`` None) a batch on ``P/updates/<id>``."""
+        raw = codec.encode(msg)
+        pub = self._publisher(name) if name is not None else self._batch_publisher()
         with self._flow:
-            self._sent += 1
+            self._sent += n
         try:
-            self._publisher(name).put(codec.encode(msg))
+            pub.put(raw)
         except BaseException:
             with self._flow:
-                self._sent -= 1
+                self._sent -= n
             raise
 
     def wait_refusals(self, count: int = 1, timeout_s: float = 5.0) -> bool:
@@ -884,6 +902,14 @@ class RfmClient(FrameLookup):
         with self._lock:
             return list(self._owned)
 
+    def _batch_publisher(self) -> Any:
+        pub = self._batch_pub
+        if pub is None:
+            pub = self._batch_pub = self.session.declare_publisher(
+                f"{self.prefix}/updates/{self.client_id}", congestion_control=zenoh.CongestionControl.BLOCK,
+                reliability=zenoh.Reliability.RELIABLE)
+        return pub
+
     def _publisher(self, name: str) -> Any:
         pub = self._publishers.get(name)
         if pub is None:
@@ -930,6 +956,63 @@ class RfmClient(FrameLookup):
             if val is not None:
                 samples[key] = np.atleast_2d(np.asarray(val, dtype=np.float64))
         self._publish_update(f"update of {name!r}", name, "samples", samples, self._keep_samples)
+
+    def update_many(self, updates: Iterable[tuple[Any, ...]]) -> int:
+        """Publish samples of many owned sampled frames in few messages (``frame_update_batch``
+        on ``<prefix>/updates/<client_id>``, at most :attr:`batch_max` entries each).
+
+        Each item is ``(name, t, position)`` or ``(name, t, position, velocity, orientation,
+        angular_velocity)`` (None for the ones not given), as the arguments of :meth:`update`;
+        one frame may appear many times (its entries are applied in order). Each entry is one
+        update for flow control (:meth:`flow`, :meth:`flush`, the window) and one ``updated``
+        event; a refused entry is refused alone (its refusal, in :attr:`refusals`, names it:
+        field ``updates[<index>]...``, the index within its message, and the frame in the
+        message), the others are applied. The messages carry ``sent`` like :meth:`update`.
+
+        Returns
+        -------
+        int
+            The number of entries published.
+
+        Raises
+        ------
+        RequestTimeoutError
+            The window stayed full for ``timeout_s``: the entries of that message and the ones
+            after it were not sent (those before were).
+        AccessDeniedError
+            The client's role does not allow writes (nothing was sent).
+        InvalidMessageError
+            An item that is not a tuple of 3 or 6 values (field ``updates[<index>]``; nothing sent).
+        """
+        self.check_allowed("write", "batch of updates")
+        entries: list[dict[str, Any]] = []
+        for i, item in enumerate(updates):
+            if not isinstance(item, (tuple, list)) or len(item) not in (3, 6):
+                raise errors.InvalidMessageError(
+                    f"update_many: item {i} must be (name, t, position) or (name, t, position, velocity, "
+                    f"orientation, angular_velocity), got {type(item).__name__} of "
+                    f"{len(item) if hasattr(item, '__len__') else '?'} values", f"updates[{i}]")
+            samples: dict[str, Any] = {"t": np.atleast_1d(np.asarray(item[1], dtype=np.float64)),
+                                       "position": np.atleast_2d(np.asarray(item[2], dtype=np.float64))}
+            if len(item) == 6:
+                for key, val in zip(("velocity", "orientation", "angular_velocity"), item[3:]):
+                    if val is not None:
+                        samples[key] = np.atleast_2d(np.asarray(val, dtype=np.float64))
+            entries.append({"name": item[0], "samples": samples})
+        step = max(1, int(self.batch_max))
+        for k in range(0, len(entries), step):
+            chunk = entries[k:k + step]
+            self._admit(len(chunk))
+            with self._lock:
+                self._seq += 1
+                msg = {"v": 1, "client_id": self.client_id, "session": self.session_id, "seq": self._seq,
+                       "updates": chunk}
+                if self.send_time:
+                    msg["sent"] = time.time()
+                self._put_update(None, msg, len(chunk))
+                for e in chunk:
+                    self._keep_samples(e["name"], e["samples"])
+        return len(entries)
 
     def _publish_update(self, what: str, name: str, key: str, value: Any,
                         then: Callable[[str, Any], None]) -> None:

@@ -3,7 +3,7 @@
 An *identity* is what the deployment authenticates: a zenoh user name (``transport/auth/usrpwd``)
 or the common name of a client certificate (mutual TLS). In a secured deployment a client's
 ``client_id`` is its identity, and every key it may write names it: ``P/define/<id>``,
-``P/intermediate/<id>``, ``P/update/<id>/<frame>``, ``P/alive/<id>``, ``P/admin/<id>``, and the
+``P/intermediate/<id>``, ``P/update/<id>/<frame>``, ``P/updates/<id>``, ``P/alive/<id>``, ``P/admin/<id>``, and the
 application data ``P/state/<id>`` and ``P/error/<id>/<vehicle>``. zenoh's
 access control (rules generated from the same policy by :mod:`rfm_server.acl`) lets an identity
 send only on its own keys, and the server refuses a message whose ``client_id`` is not the key's
@@ -141,8 +141,9 @@ def ingress_rules(role: str, identity: str, prefix: str = "rfm") -> list[tuple[t
         rules += _publish_rules(p, identity, mine)
     if "write" in actions:
         rules += [
-            # */**: at least one frame chunk (``**`` alone matches zero chunks, so P/update/<id> itself)
-            (("put",), (f"{p}/update/{identity}/*/**",)),
+            # */**: at least one frame chunk (``**`` alone matches zero chunks, so P/update/<id> itself);
+            # P/updates/<id>: its batches of updates (many frames in one message)
+            (("put",), (f"{p}/update/{identity}/*/**", f"{p}/updates/{identity}")),
             (("query",), (f"{p}/define/{identity}", f"{p}/intermediate/{identity}")),
             (("liveliness_token",), (f"{p}/alive/{identity}",)),
         ]

@@ -17,6 +17,7 @@ key                                 kind         message (``schemas/``)
 ``P/intermediate/<client_id>``      queryable    intermediate_request -> intermediate_reply
 ``P/admin/<client_id>``             queryable    define_request op remove_stale -> define_reply
 ``P/update/<client_id>/<name>``     subscriber   frame_update (owners' samples and parameters)
+``P/updates/<client_id>``           subscriber   frame_update_batch (many frames' updates, one message)
 ``P/define``, ``P/intermediate``    queryable    refused: AccessDeniedError naming the scoped key
 ``P/frames/<name>``                 publication  frame_definition (every accepted change, by the server)
 ``P/refused/<client_id>``           publication  error_reply for a refused update (no reply channel)
@@ -257,7 +258,8 @@ class RfmService:
         self._snap_thread: threading.Thread | None = None
         # owners' updates: queued by the subscriber callback (never blocking zenoh's thread),
         # applied in batches by one worker; see docs/design.md, "Updates"
-        self._uq: deque[tuple[str, bytes]] = deque()
+        self._uq: deque[tuple[str, bytes, int]] = deque()  # (key, payload, updates it counts for)
+        self._uq_count = 0  # updates queued (a batch counts its entries)
         self._uq_bytes = 0
         self._uq_cond = threading.Condition()
         self._uq_stop = False
@@ -267,6 +269,7 @@ class RfmService:
         self._flow: dict[str, list[int]] = {}  # client id -> [applied, refused, handled since the last ack]
         self._ack_pubs: dict[str, Any] = {}
         self._update_sub: Any = None
+        self._batch_sub: Any = None
         self._update_thread: threading.Thread | None = None
 
     @property
@@ -361,6 +364,7 @@ class RfmService:
             self._update_thread = threading.Thread(target=self._update_loop, name="rfm-updates", daemon=True)
             self._update_thread.start()
             self._update_sub = s.declare_subscriber(f"{p}/update/**", self._on_update)
+            self._batch_sub = s.declare_subscriber(f"{p}/updates/**", self._on_update)
             if self.store is not None and self.loaded_from != "snapshot":
                 self.state.persist()
             self._decls.append(live.declare_token(f"{p}/server/{self.server_id}"))
@@ -384,12 +388,14 @@ class RfmService:
         """
         self._stop.set()
         # no more updates; those queued are applied (and acknowledged) before the last snapshot
-        if self._update_sub is not None:
+        for sub in (self._update_sub, self._batch_sub):
+            if sub is None:
+                continue
             try:
-                self._update_sub.undeclare()
+                sub.undeclare()
             except zenoh.ZError as exc:
                 log("undeclare_failed", logging.DEBUG, error=str(exc))
-            self._update_sub = None
+        self._update_sub = self._batch_sub = None
         with self._uq_cond:
             self._uq_stop = True
             self._uq_cond.notify_all()
@@ -563,9 +569,10 @@ class RfmService:
 
     # ---------------------------------------------------------------- subscribers
     def _on_update(self, sample: zenoh.Sample) -> None:
-        """Queue an owner's update (zenoh's thread is never held by the tree). A full queue
-        refuses it: the worker tells its client (one ``LimitExceededError`` per batch on
-        ``P/refused/<client_id>``, and in the ``refused`` count of ``P/ack/<client_id>``)."""
+        """Queue an owner's update or batch of updates (zenoh's thread is never held by the tree).
+        A full queue refuses it: the worker tells its client (one ``LimitExceededError`` per batch
+        on ``P/refused/<client_id>``, and in the ``refused`` count of ``P/ack/<client_id>``: a
+        batch counts its entries)."""
         raw = sample.payload.to_bytes()
         key = str(sample.key_expr)
         with self._uq_cond:
@@ -578,7 +585,7 @@ class RfmService:
                 self._busy = True
         if inline:
             try:
-                self._apply_batch([(key, raw)], {})
+                self._apply_batch([(key, raw, 1)], {})
             except Exception as exc:  # noqa: BLE001 -- zenoh's thread must survive anything
                 log("internal_error", logging.ERROR, request="update", error=repr(exc))
             finally:
@@ -589,9 +596,12 @@ class RfmService:
                     if self._uq or self._overflow or self._uq_stop:  # the worker waits while busy
                         self._uq_cond.notify()
             return
+        n = codec.peek_entry_count(raw, self.state.limits) if self.state.is_batch_key(key) else 1
         with self._uq_cond:
-            if len(self._uq) < self.cfg.update_queue and self._uq_bytes + len(raw) <= self.cfg.update_queue_bytes:
-                self._uq.append((key, raw))
+            if self._uq_count + n <= max(self.cfg.update_queue, n if not self._uq else 0) \
+                    and self._uq_bytes + len(raw) <= self.cfg.update_queue_bytes:
+                self._uq.append((key, raw, n))
+                self._uq_count += n
                 self._uq_bytes += len(raw)
                 if len(self._uq) == 1:
                     self._uq_cond.notify()
@@ -600,14 +610,15 @@ class RfmService:
         self.state.stats.error("LimitExceededError")
         with self._uq_cond:
             if cid is not None:
-                self._overflow[cid] = self._overflow.get(cid, 0) + 1
+                self._overflow[cid] = self._overflow.get(cid, 0) + n
                 self._uq_cond.notify()
             else:
-                self._overflow[""] = self._overflow.get("", 0) + 1
+                self._overflow[""] = self._overflow.get("", 0) + n
 
     def _update_loop(self) -> None:
-        """Apply queued updates in batches (one state-lock acquisition each), publish their events,
-        send refusals and acknowledgements. At close, the queue is drained first."""
+        """Apply queued updates in batches of about ``update_batch`` updates (a message's entries
+        counted; one state-lock acquisition each), publish their events, send refusals and
+        acknowledgements. At close, the queue is drained first."""
         batch_max = max(1, self.cfg.update_batch)
         while True:
             with self._uq_cond:
@@ -616,9 +627,14 @@ class RfmService:
                 if not self._uq and not self._overflow and self._uq_stop:
                     return
                 self._busy = True
-                n = min(len(self._uq), batch_max)
-                batch = [self._uq.popleft() for _ in range(n)]
-                self._uq_bytes -= sum(len(raw) for _, raw in batch)
+                batch: list[tuple[str, bytes, int]] = []
+                count = 0
+                while self._uq and (not batch or count + self._uq[0][2] <= batch_max):
+                    item = self._uq.popleft()
+                    batch.append(item)
+                    count += item[2]
+                self._uq_count -= count
+                self._uq_bytes -= sum(len(raw) for _, raw, _ in batch)
                 overflow, self._overflow = self._overflow, {}
             try:
                 self._apply_batch(batch, overflow)
@@ -629,34 +645,37 @@ class RfmService:
                     self._busy = False
                     self._idle_since = time.monotonic()
 
-    def _apply_batch(self, batch: list[tuple[str, bytes]], overflow: dict[str, int]) -> None:
-        results: list[Result] = []
+    def _apply_batch(self, batch: list[tuple[str, bytes, int]], overflow: dict[str, int]) -> None:
+        results: list[tuple[str, Result]] = []
         touched: set[str] = set()
-        with self.state.lock:
-            for key, raw in batch:
-                result = self.state.update(key, raw)
-                self._publish_all(result.events)
-                results.append(result)
-                cid = result.refused_to if not result.ok else (result.request or {}).get("client_id")
-                if cid is not None and result.counted:  # a key without a frame chunk counts for nobody
-                    f = self._flow.get(cid)
-                    if f is None:
-                        if len(self._flow) >= 10_000:  # bounded: forget the counts of clients not alive
-                            for gone in [c for c in self._flow if c not in self.state.alive]:
-                                del self._flow[gone]
-                        f = self._flow[cid] = [0, 0, 0]
-                    f[0 if result.ok else 1] += 1
-                    f[2] += 1
-                    touched.add(cid)
+        state = self.state
+        with state.lock:
+            for key, raw, _ in batch:
+                for result in (state.update_batch(key, raw) if state.is_batch_key(key) else (state.update(key, raw),)):
+                    if result.events:
+                        self._publish_all(result.events)
+                    results.append((key, result))
+                    cid = result.refused_to if result.error is not None else (result.request or {}).get("client_id")
+                    if cid is not None and result.counted:  # a key naming no client counts for nobody
+                        f = self._flow.get(cid)
+                        if f is None:
+                            if len(self._flow) >= 10_000:  # bounded: forget the counts of clients not alive
+                                for gone in [c for c in self._flow if c not in state.alive]:
+                                    del self._flow[gone]
+                            f = self._flow[cid] = [0, 0, 0]
+                        f[0 if result.error is None else 1] += result.count
+                        f[2] += result.count
+                        touched.add(cid)
             for cid, count in overflow.items():
                 if cid:
                     f = self._flow.setdefault(cid, [0, 0, 0])
                     f[1] += count
                     f[2] += count
                     touched.add(cid)
-        for (key, _), result in zip(batch, results):
-            self._log(result, "update", None if result.ok else key)
-            if not result.ok and result.refused_to:
+        for key, result in results:
+            if result.log or result.error is not None:
+                self._log(result, "update", None if result.error is None else key)
+            if result.error is not None and result.refused_to:
                 self._send_refusal(result.refused_to, result.reply)
         for cid, count in overflow.items():
             lim = self.cfg.update_queue

@@ -212,7 +212,8 @@ def test_fast_path_is_installed_for_the_shipped_schemas():
     # with the fast path's checks reviewed against the new schema
     assert sorted(SCHEMAS.fast_valid) == ["transform_reply", "transform_request"]
     # the sample messages' fast decoders (tests/test_flow.py checks them against the general path)
-    assert sorted(SCHEMAS.fast) == ["frame_definition", "frame_update", "transform_reply", "transform_request"]
+    assert sorted(SCHEMAS.fast) == ["frame_definition", "frame_update", "frame_update_batch", "transform_reply",
+                                   "transform_request"]
 
 
 _REPLY_ARR = {"dtype": "<f8", "shape": [1, 6], "data": b"\0" * 48}

@@ -189,14 +189,21 @@ def _server_start(*args: str) -> subprocess.CompletedProcess:
 
 def test_updates_need_a_frame_chunk():
     """zenoh's ``**`` matches zero chunks: the update rule is ``P/update/<id>/*/**`` (canonical as
-    zenoh writes it), which allows the frame keys, names with '/', and not the bare ``P/update/<id>``."""
+    zenoh writes it), which allows the frame keys, names with '/', and not the bare ``P/update/<id>``;
+    batches of updates go on ``P/updates/<id>`` exactly (no other client's, nothing below it)."""
     import zenoh
 
-    [(_, (rule,))] = [r for r in access.ingress_rules("writer", "vehicle-leo") if r[0] == ("put",) and "update" in r[1][0]]
+    [(_, (rule, batch))] = [r for r in access.ingress_rules("writer", "vehicle-leo")
+                            if r[0] == ("put",) and "update" in r[1][0]]
     assert rule == "rfm/update/vehicle-leo/*/**" == str(zenoh.KeyExpr.autocanonize(rule))
-    ke = zenoh.KeyExpr(rule)
-    for key, allowed in [("rfm/update/vehicle-leo/leo-a", True), ("rfm/update/vehicle-leo/sat/cam/ir", True),
-                         ("rfm/update/vehicle-leo", False), ("rfm/update/vehicle-geo/x", False)]:
+    assert batch == "rfm/updates/vehicle-leo" == str(zenoh.KeyExpr.autocanonize(batch))
+    for allow, key, allowed in [(rule, "rfm/update/vehicle-leo/leo-a", True),
+                                (rule, "rfm/update/vehicle-leo/sat/cam/ir", True),
+                                (rule, "rfm/update/vehicle-leo", False), (rule, "rfm/update/vehicle-geo/x", False),
+                                (batch, "rfm/updates/vehicle-leo", True), (batch, "rfm/updates/vehicle-geo", False),
+                                (batch, "rfm/updates/vehicle-leo/x", False), (batch, "rfm/updates", False),
+                                (rule, "rfm/updates/vehicle-leo", False)]:
+        ke = zenoh.KeyExpr(allow)
         assert ke.includes(zenoh.KeyExpr(key)) is allowed and ke.intersects(zenoh.KeyExpr(key)) is allowed, key
 
 

@@ -61,6 +61,9 @@ __all__ = [
     "SESSION_PATTERN",
     "is_session",
     "peek_client_id",
+    "peek_entry_count",
+    "BatchEntry",
+    "decode_update_batch",
     "metadata_depth",
     "check_finite",
 ]
@@ -73,6 +76,7 @@ MESSAGE_NAMES = (
     "define_request",
     "define_reply",
     "frame_update",
+    "frame_update_batch",
     "transform_request",
     "transform_reply",
     "path_request",
@@ -476,6 +480,103 @@ def peek_client_id(payload: bytes | bytearray | None, limits: Limits = DEFAULT_L
     return None
 
 
+def peek_entry_count(payload: bytes | bytearray | None, limits: Limits = DEFAULT_LIMITS) -> int:
+    """How many updates a ``frame_update_batch`` payload stands for in the acknowledgement counts,
+    read defensively like :func:`peek_client_id`: the length of its outer map's ``updates`` list
+    (1 if there is none, or the payload is damaged before it; at most ``limits.max_container_len``)."""
+    if not payload or len(payload) > limits.max_message_bytes:
+        return 1
+    u = msgpack.Unpacker(raw=False, strict_map_key=False, max_buffer_size=len(payload),
+                         max_str_len=limits.max_string_bytes, max_bin_len=limits.max_message_bytes,
+                         max_array_len=limits.max_container_len, max_map_len=limits.max_container_len,
+                         max_ext_len=0)
+    try:
+        u.feed(payload)
+        n = u.read_map_header()
+        for _ in range(min(n, 64)):
+            if u.unpack() == "updates":
+                return max(1, u.read_array_header())
+            u.skip()
+    except (ValueError, TypeError, msgpack.UnpackException, msgpack.StackError):
+        return 1
+    return 1
+
+
+@dataclass
+class BatchEntry:
+    """One entry of a decoded ``frame_update_batch``: its index in ``updates``, the entry (arrays
+    converted) or None, and the refusal of that entry alone (field ``updates[<index>]...``) or None."""
+
+    index: int
+    entry: dict[str, Any] | None
+    error: errors.FrameError | None = None
+
+
+def decode_update_batch(payload: bytes | bytearray | None, limits: Limits = DEFAULT_LIMITS,
+                        schema_set: "SchemaSet | None" = None) -> tuple[dict[str, Any], list[BatchEntry]]:
+    """Decode a ``frame_update_batch``: the envelope, and each entry checked on its own.
+
+    An entry that fails its schema (``frame_update_batch.json#/$defs/entry``) or holds a
+    non-finite value is refused alone (its :class:`BatchEntry` carries the error, whose field
+    starts with ``updates[<index>]``); the others are returned converted. The message is refused
+    as a whole (the exception raised) if it does not unpack, is not a map with an ``updates``
+    list, or its envelope (everything but the refused entries) fails the schema or holds a
+    non-finite value.
+
+    Returns
+    -------
+    (dict, list of BatchEntry)
+        The message (its ``updates`` left as received) and one entry per item of ``updates``,
+        in order.
+
+    Raises
+    ------
+    InvalidMessageError, LimitExceededError
+        The message as a whole is refused.
+    """
+    msg: Any = unpack(payload, limits) if payload else {"v": PROTOCOL_VERSION}
+    ss = schema_set or schemas()
+    fast = ss.fast.get("frame_update_batch")
+    if fast is not None:
+        out = fast(msg, limits)
+        if out is not None:
+            return out, [BatchEntry(i, e) for i, e in enumerate(out["updates"])]
+    ups = msg.get("updates") if type(msg) is dict else None
+    if type(ups) is not list or len(ups) > limits.max_batch:
+        ss.check("frame_update_batch", msg)  # names what is wrong
+        raise _limit(f"updates has {len(ups)} items; the server's limit is {limits.max_batch} (--max-batch)",
+                     "updates")
+    entry_check = ss.part("frame_update_batch", "/$defs/entry")
+    entries: list[BatchEntry] = []
+    good = []
+    for i, e in enumerate(ups):
+        at = f"updates[{i}]"
+        err = entry_check(e)
+        if err is not None:
+            field = f"{at}.{_path_str(err[0])}" if err[0] else at
+            name = e.get("name") if type(e) is dict and type(e.get("name")) is str else None
+            what = f" (frame {name!r:.80})" if name is not None else ""
+            entries.append(BatchEntry(i, None, _invalid(f"frame_update_batch: {field}{what}: {err[1]}", field)))
+            continue
+        entries.append(BatchEntry(i, e))
+        good.append(e)
+    if good:
+        ss.check("frame_update_batch", {**msg, "updates": good})  # the envelope
+    for k, x in msg.items():
+        if k != "updates" and type(x) is float and not math.isfinite(x):
+            raise _invalid(f"{k} is {x}; NaN and infinities are refused", k)
+    for be in entries:
+        if be.entry is None:
+            continue
+        try:
+            be.entry = _arrays_and_finite(be.entry, f"updates[{be.index}]", limits)
+        except errors.FrameError as exc:
+            name = be.entry.get("name")
+            be.error = type(exc)(f"{exc.message} (frame {name!r:.80})", exc.field)
+            be.entry = None
+    return msg, entries
+
+
 def decode(
     payload: bytes | bytearray | None,
     schema: str,
@@ -609,6 +710,11 @@ class SchemaSet:
 
     def is_valid(self, name: str, msg: Any) -> bool:
         return self._top[name](msg) is None
+
+    def part(self, name: str, pointer: str) -> _Check:
+        """The compiled check of a part of schema ``name`` (``pointer``, e.g. ``/$defs/entry``):
+        ``fn(value)`` returns None (valid) or ``(path, message)``, path innermost first."""
+        return self._compile_ref(self.by_name[name]["$id"], pointer)
 
     def registry(self) -> Any:
         """A ``referencing.Registry`` of the documents (for the ``jsonschema`` cross-check)."""
@@ -843,8 +949,9 @@ _FAST_SCHEMA_PARTS = (("transform_request", None), ("transform_reply", None),
                       ("common", "version"), ("common", "frame_name"), ("common", "time"),
                       ("common", "ndarray"),
                       ("frame_update", None), ("frame_definition", None), ("common", "client_id"),
-                      ("common", "series"), ("common", "session"), ("common", "wall_time"))
-_FAST_FINGERPRINT = "8530f11dacd7f79f426c21d12129ccd0e8c3b6ac713e14780c0b4e6ff11636d2"
+                      ("common", "series"), ("common", "session"), ("common", "wall_time"),
+                      ("frame_update_batch", None))
+_FAST_FINGERPRINT = "0df9a29e5c8cfedb8acafab2d73edd2c13de800a61af48428ee16a6f6caa25c1"
 
 
 def _strip_annotations(x: Any) -> Any:
@@ -1140,10 +1247,59 @@ def _fast_frame_event(m: Any, limits: Limits) -> Any:
     return _fast_samples(m, limits) if _valid_frame_event(m) else None
 
 
+_BATCH_REQUIRED = frozenset(("v", "client_id", "updates"))
+_BATCH_ALLOWED = _BATCH_REQUIRED | {"seq", "session", "sent"}
+_ENTRY_KEYS = frozenset(("name", "samples"))
+_BATCH_MAX_ITEMS = 65536  # frame_update_batch.json's updates.maxItems
+
+
+def _fast_frame_update_batch(m: Any, limits: Limits) -> Any:
+    """A batch whose every entry is a frame name with sample arrays (the common form); None for
+    anything else, which the general path (:func:`decode_update_batch`) takes entry by entry."""
+    if not _has_keys(m, _BATCH_REQUIRED, _BATCH_ALLOWED):
+        return None
+    ups = m["updates"]
+    if type(ups) is not list or not 1 <= len(ups) <= min(_BATCH_MAX_ITEMS, limits.max_batch):
+        return None
+    if len(m) > 3:
+        if "seq" in m:
+            q = m["seq"]
+            if not _is_json_int(q) or q < 0:
+                return None
+        if "session" in m and not is_session(m["session"]):
+            return None
+        if "sent" in m:
+            x = m["sent"]
+            if not _is_wall_time(x) or (type(x) is float and not math.isfinite(x)):
+                return None
+    if not (_is_version(m["v"]) and is_client_id(m["client_id"])):
+        return None
+    converted = []
+    for e in ups:
+        if type(e) is not dict or e.keys() != _ENTRY_KEYS or not _is_frame_name(e["name"]):
+            return None
+        s = e["samples"]
+        if not _valid_samples(s):
+            return None
+        arrays = []
+        for k, a in s.items():
+            if a is not None:
+                arr = _fast_array(a, limits)
+                if arr is None:
+                    return None
+                arrays.append((k, arr))
+        converted.append((s, arrays))
+    for s, arrays in converted:
+        for k, arr in arrays:
+            s[k] = arr
+    return m
+
+
 _FAST_DECODERS: dict[str, Callable[[Any, Limits], Any]] = {
     "transform_request": _fast_transform_request,
     "transform_reply": _fast_transform_reply,
     "frame_update": _fast_frame_update,
+    "frame_update_batch": _fast_frame_update_batch,
     "frame_definition": _fast_frame_event,
 }
 _FAST_VALID: dict[str, Callable[[Any], bool]] = {

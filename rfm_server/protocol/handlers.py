@@ -272,6 +272,9 @@ class Result:
     counted : bool
         For an update: whether it counts in its client's acknowledgement counts (``P/ack/<id>``);
         False for a key without a frame chunk, which names no client's update.
+    count : int
+        For an update: how many updates it counts for (1; a batch refused as a whole counts
+        every entry it holds).
     replies : list of (str, dict)
         For the late-joiners' frames query: ``(frame name, frame_definition)`` per match.
     log : list of (int, str, dict)
@@ -286,6 +289,9 @@ class Result:
     dirty: bool = False
     refused_to: str | None = None
     counted: bool = True
+    #: for an update: how many updates it stands for in the acknowledgement counts (a batch
+    #: refused as a whole: all of its entries)
+    count: int = 1
     replies: list[tuple[str, dict[str, Any]]] = field(default_factory=list)
     log: list[tuple[int, str, dict[str, Any]]] = field(default_factory=list)
 
@@ -457,6 +463,7 @@ class FrameService:
         #: ``seq % SYNC_RING`` -> (seq, blake2b-8 digest of the bytes published for it)
         self._published: list[tuple[int, bytes] | None] = [None] * SYNC_RING
         self._update_base = f"{self.prefix}/update/"
+        self._batch_base = f"{self.prefix}/updates/"
         self.stats = RequestStats()
         #: frame name -> the owners' updates received for it (:class:`UpdateRecord`)
         self.update_records: dict[str, UpdateRecord] = {}
@@ -1517,11 +1524,19 @@ class FrameService:
             return out
 
     def key_owner(self, key: str) -> str | None:
-        """The owner chunk of an update key ``P/update/<owner>/<name>``, None for another key."""
+        """The owner chunk of an update key (``P/update/<owner>/<name>`` or ``P/updates/<owner>``),
+        None for another key."""
+        if key.startswith(self._batch_base):
+            owner = key[len(self._batch_base):]
+            return owner if codec.is_client_id(owner) else None
         if not key.startswith(self._update_base):
             return None
         owner, sep, _ = key[len(self._update_base):].partition("/")
         return owner if sep and codec.is_client_id(owner) else None
+
+    def is_batch_key(self, key: str) -> bool:
+        """Whether ``key`` is under ``P/updates`` (batches) rather than ``P/update`` (one frame)."""
+        return key.startswith(self._batch_base) or key == self._batch_base[:-1]
 
     def _apply_update(self, key: str, msg: dict[str, Any]) -> Result:
         name, cid = msg["name"], msg["client_id"]
@@ -1543,33 +1558,126 @@ class FrameService:
             self._check_role(cid, "write", key)
         with self.lock:
             bound = self._check_session(cid, msg.get("session"))
-            self._owned(name, cid, "update")
-            if "samples" in msg:
-                s = msg["samples"]
-                self.tree.add_samples(name, s["t"], s["position"], s.get("velocity"), s.get("orientation"),
-                                      s.get("angular_velocity"))
-                ev = self._event("updated", name, samples=s, stale=self.tree.frame(name).stale)
-                self._pending(name, s)
-            else:
-                self.tree.update_motion(name, self._motion(msg["motion"], "motion"))
-                ev = self._event("updated", name, motion=msg["motion"], stale=self.tree.frame(name).stale)
-                self._touch([name])
-            # when it was applied (server wall clock), and the owner's publication time if given
-            now = ev["received"] = self.clock()
-            sent = msg.get("sent")
-            rec = self.update_records.get(name)
-            if rec is None:
-                rec = self.update_records[name] = UpdateRecord()
-            if sent is None:
-                rec.add(now, None)
-            else:
-                ev["sent"] = sent
-                rec.add(now, now - sent)
-            self.dirty = True
-            self.stats.updates_applied += 1
+            ev = self._apply_entry(msg, cid, msg.get("sent"))
         out = Result(None, [ev], request=msg, dirty=True)
         if bound is not None:
             out.log.append(bound)
+        return out
+
+    def _apply_entry(self, entry: dict[str, Any], cid: str, sent: float | None) -> dict[str, Any]:
+        """Apply one frame's samples or motion (``entry``: ``name`` and ``samples`` or ``motion``)
+        for its owner ``cid`` (caller holds the lock, the message's checks done); its event."""
+        name = entry["name"]
+        self._owned(name, cid, "update")
+        if "samples" in entry:
+            s = entry["samples"]
+            self.tree.add_samples(name, s["t"], s["position"], s.get("velocity"), s.get("orientation"),
+                                  s.get("angular_velocity"))
+            ev = self._event("updated", name, samples=s, stale=self.tree.frame(name).stale)
+            self._pending(name, s)
+        else:
+            self.tree.update_motion(name, self._motion(entry["motion"], "motion"))
+            ev = self._event("updated", name, motion=entry["motion"], stale=self.tree.frame(name).stale)
+            self._touch([name])
+        # when it was applied (server wall clock), and the owner's publication time if given
+        now = ev["received"] = self.clock()
+        rec = self.update_records.get(name)
+        if rec is None:
+            rec = self.update_records[name] = UpdateRecord()
+        if sent is None:
+            rec.add(now, None)
+        else:
+            ev["sent"] = sent
+            rec.add(now, now - sent)
+        self.dirty = True
+        self.stats.updates_applied += 1
+        return ev
+
+    def update_batch(self, key: str, payload: bytes | None) -> list[Result]:
+        """A ``frame_update_batch`` published by an owner on ``key`` (``P/updates/<client_id>``):
+        many frames' samples or motions, applied in list order under one acquisition of the
+        lock, each published as its own ``updated`` event.
+
+        Returns
+        -------
+        list of Result
+            One per entry, in order: applied (its event), or refused alone (``error``, the
+            ``error_reply`` whose field starts with ``updates[<index>]`` and whose message names
+            the frame: not the owner, an unknown frame, samples refused, an entry that fails its
+            schema or holds a non-finite value). Or one result for the whole message, refused
+            with :attr:`Result.count` the number of its entries: it does not decode, its envelope
+            fails the schema, the key's owner is not its ``client_id``, a role or session refused.
+            A key that names no client (``P/updates``, ``P/updates/<a>/<b>``) is refused whatever
+            it holds, counted for nobody (``counted`` False) and told to its first chunk only if
+            that is a client id, as for :meth:`update`. ``refused_to`` is the key's owner.
+        """
+        base = self._batch_base
+        rest = key[len(base):] if key.startswith(base) else ""
+        owner = rest if codec.is_client_id(rest) else None
+        if owner is None:
+            cid = codec.peek_client_id(payload, self.limits)
+            exc = errors.AccessDeniedError(
+                f"{key} takes no updates: a batch of updates goes on the key that names its client; publish on "
+                f"{base}{cid if cid is not None else '<client_id>'}", "key")
+            out = self._refused("update", exc, None)
+            out.counted = False
+            first = rest.partition("/")[0]
+            out.refused_to = first if codec.is_client_id(first) else None
+            return [out]
+        msg: dict[str, Any] | None = None
+        try:
+            msg, entries = codec.decode_update_batch(payload, self.limits)
+            cid = msg["client_id"]
+            if cid != owner:
+                raise errors.AccessDeniedError(
+                    f"{key} is the key of client {owner!r}, but the batch names client_id {cid!r}: a client "
+                    f"publishes only on its own keys ({base}{cid} for {cid!r})", "client_id")
+            if self.policy is not None:
+                self._check_role(cid, "write", key)
+            sent = msg.get("sent")
+            results: list[Result] = []
+            with self.lock:
+                bound = self._check_session(cid, msg.get("session"))
+                for be in entries:
+                    if be.error is not None:
+                        results.append(self._entry_refused(be.index, None, be.error, cid))
+                        continue
+                    try:
+                        ev = self._apply_entry(be.entry, cid, sent)  # type: ignore[arg-type]
+                    except Exception as exc:  # noqa: BLE001 -- one entry refused, the others go on
+                        results.append(self._entry_refused(be.index, be.entry, exc, cid))  # type: ignore[arg-type]
+                        continue
+                    results.append(Result(None, [ev], request={"client_id": cid, "name": ev["name"],
+                                                               "entry": be.index}, dirty=True))
+            if bound is not None and results:
+                results[0].log.append(bound)
+            return results
+        except Exception as exc:  # noqa: BLE001 -- every failure becomes the one error reply
+            out = self._refused("update", exc, msg)
+            out.refused_to = owner
+            out.count = codec.peek_entry_count(payload, self.limits)
+            return [out]
+
+    def _entry_refused(self, index: int, entry: dict[str, Any] | None, exc: BaseException, cid: str) -> Result:
+        """The refusal of entry ``index`` of a batch alone: its field under ``updates[<index>]``
+        (a refusal of the frame itself, such as not the owner or unknown, names ``.name``;
+        a refusal of the samples names ``.samples.<what>``), its message naming the frame."""
+        if entry is None:  # refused while decoding: the field and message already name the entry
+            out = self._refused("update", exc, None)
+            out.refused_to = cid
+            return out
+        name = entry.get("name")
+        err = errors.as_frame_error(exc, "update")
+        at = f"updates[{index}]"
+        f = err.field
+        if isinstance(err, (errors.NotOwnerError, errors.UnknownFrameError)):
+            f = "name"
+        elif f is not None and f.startswith("sampled."):
+            f = "samples." + f[len("sampled."):]
+        wrapped = type(err)(f"{at} (frame {name!r}): {err.message}", f"{at}.{f}" if f else at)
+        out = self._refused("update", exc, {"client_id": cid, "name": name, "entry": index})  # logs an internal one
+        out.error, out.reply = wrapped, codec.error_to_wire(wrapped)
+        out.refused_to = cid
         return out
 
     # ------------------------------------------------------------------ liveliness
