@@ -17,7 +17,8 @@ key                                 kind         message (``schemas/``)
 ``P/intermediate/<client_id>``      queryable    intermediate_request -> intermediate_reply
 ``P/admin/<client_id>``             queryable    define_request op remove_stale -> define_reply
 ``P/update/<client_id>/<name>``     subscriber   frame_update (owners' samples and parameters)
-``P/updates/<client_id>``           subscriber   frame_update_batch (many frames' updates, one message)
+``P/updates/<client_id>``           subscriber   frame_update_batch (many frames' updates, one message;
+                                                 the same subscriber as P/update, ``P/update$*/**``)
 ``P/define``, ``P/intermediate``    queryable    refused: AccessDeniedError naming the scoped key
 ``P/frames/<name>``                 publication  frame_definition (every accepted change, by the server)
 ``P/refused/<client_id>``           publication  error_reply for a refused update (no reply channel)
@@ -269,7 +270,6 @@ class RfmService:
         self._flow: dict[str, list[int]] = {}  # client id -> [applied, refused, handled since the last ack]
         self._ack_pubs: dict[str, Any] = {}
         self._update_sub: Any = None
-        self._batch_sub: Any = None
         self._update_thread: threading.Thread | None = None
 
     @property
@@ -363,8 +363,10 @@ class RfmService:
             self._decls.append(s.declare_queryable(f"{p}/frames/**", self._on_frames_query))
             self._update_thread = threading.Thread(target=self._update_loop, name="rfm-updates", daemon=True)
             self._update_thread.start()
-            self._update_sub = s.declare_subscriber(f"{p}/update/**", self._on_update)
-            self._batch_sub = s.declare_subscriber(f"{p}/updates/**", self._on_update)
+            # one subscriber for P/update/** and P/updates/** (and, refused, any other P/update*
+            # key): zenoh runs each subscriber's callbacks on its own thread, so two subscribers
+            # would not keep the order of one owner's updates across the two keys
+            self._update_sub = s.declare_subscriber(f"{p}/update$*/**", self._on_update)
             if self.store is not None and self.loaded_from != "snapshot":
                 self.state.persist()
             self._decls.append(live.declare_token(f"{p}/server/{self.server_id}"))
@@ -388,14 +390,12 @@ class RfmService:
         """
         self._stop.set()
         # no more updates; those queued are applied (and acknowledged) before the last snapshot
-        for sub in (self._update_sub, self._batch_sub):
-            if sub is None:
-                continue
+        if self._update_sub is not None:
             try:
-                sub.undeclare()
+                self._update_sub.undeclare()
             except zenoh.ZError as exc:
                 log("undeclare_failed", logging.DEBUG, error=str(exc))
-        self._update_sub = self._batch_sub = None
+            self._update_sub = None
         with self._uq_cond:
             self._uq_stop = True
             self._uq_cond.notify_all()

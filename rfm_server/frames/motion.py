@@ -60,6 +60,11 @@ __all__ = [
 
 _ZERO3 = np.zeros(3)
 _ZERO3.setflags(write=False)
+_QUAT_ID = np.array([1.0, 0.0, 0.0, 0.0])
+_QUAT_ID.setflags(write=False)
+_F8 = np.dtype(np.float64)
+#: at most this many samples per call take SampledMotion's small-batch path
+_SMALL_SAMPLES = 16
 
 
 class FrameState:
@@ -345,6 +350,9 @@ class SampledMotion(Motion):
     # ------------------------------------------------------------------ samples
     def add_samples(self, t, position, velocity=None, orientation=None, angular_velocity=None) -> int:
         """Append samples (all checked before any is kept). Returns the number of samples held."""
+        held = self._add_small(t, position, velocity, orientation, angular_velocity)
+        if held is not None:
+            return held
         ts = np.atleast_1d(_float_array(t, "sampled.t", "a list of times"))
         n = ts.shape[0]
         if ts.ndim != 1 or n == 0:
@@ -390,6 +398,40 @@ class SampledMotion(Motion):
         self._v.extend(v)
         self._q.extend(q)
         self._w.extend(w)
+        if self.max_samples is not None and len(self._t) > self.max_samples:
+            cut = len(self._t) - self.max_samples
+            for buf in (self._t, self._p, self._v, self._q, self._w):
+                del buf[:cut]
+        return len(self._t)
+
+    def _add_small(self, t, position, velocity, orientation, angular_velocity) -> int | None:
+        """:meth:`add_samples` of a few samples given as float64 arrays of the right shapes (as
+        decoded from the wire), without orientations, all finite, times increasing: appended
+        with Python floats and rows, no numpy calls on arrays of one row. None for anything else
+        (the general path then checks, and refuses, the same input)."""
+        if type(t) is not np.ndarray or t.dtype is not _F8 or t.ndim != 1 or orientation is not None:
+            return None
+        n = t.shape[0]
+        if not 0 < n <= _SMALL_SAMPLES:
+            return None
+        shape = (n, 3)
+        for a in (position, velocity, angular_velocity):
+            if a is not None and (type(a) is not np.ndarray or a.dtype is not _F8 or a.shape != shape):
+                return None
+        ts = t.tolist()
+        last = self._t[-1] if self._t else -math.inf
+        for x in ts:
+            if not (x > last) or x == math.inf:  # NaN fails x > last
+                return None
+            last = x
+        for a in (position, velocity, angular_velocity):
+            if a is not None and not all(map(math.isfinite, a.ravel().tolist())):
+                return None
+        self._t.extend(ts)
+        self._p.extend(position)
+        self._v.extend(velocity if velocity is not None else [_ZERO3] * n)
+        self._q.extend([_QUAT_ID] * n)
+        self._w.extend(angular_velocity if angular_velocity is not None else [_ZERO3] * n)
         if self.max_samples is not None and len(self._t) > self.max_samples:
             cut = len(self._t) - self.max_samples
             for buf in (self._t, self._p, self._v, self._q, self._w):

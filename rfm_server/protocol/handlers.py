@@ -747,7 +747,9 @@ class FrameService:
         frame's cap of rows the whole frame is smaller, so it is written instead."""
         if name in self.unsaved:
             return
-        rows = self._pending_rows.get(name, 0) + int(np.shape(samples["t"])[0] if np.ndim(samples["t"]) else 1)
+        t = samples["t"]
+        n = (t.shape[0] if t.ndim else 1) if type(t) is np.ndarray else (int(np.shape(t)[0]) if np.ndim(t) else 1)
+        rows = self._pending_rows.get(name, 0) + n
         if rows > self.limits.max_samples:
             self._touch([name])
             return
