@@ -13,9 +13,10 @@ one sample of one frame (a frame's state at one time); ``--samples`` of them of 
 together (one entry of a batch, one ``update`` call, one event), so a round has
 ``updates / samples`` entries per publisher:
 
-- ``rfm-batch``: ``RfmClient.update_many`` with ``--batch`` entries per call (one
-  ``frame_update_batch`` message each), then ``flush``; the server applies them and publishes one
-  ``updated`` event per entry on ``P/frames/<name>``;
+- ``rfm-batch``: ``RfmClient.update_many`` with ``--batch`` items per call (one
+  ``frame_update_batch`` message each; the items of one frame in a call merged into one entry
+  unless ``--no-merge``), then ``flush``; the server applies them and publishes one ``updated``
+  event per entry on ``P/frames/<name>``;
 - ``rfm-single``: ``RfmClient.update``, one message per frame update;
 - ``bare-batch``: the same ``frame_update_batch`` bytes (encoded by the publisher exactly as the
   library would) put on ``bench/upd/in/<publisher>``; the relay re-puts each message on
@@ -27,8 +28,9 @@ The subscriber receives everything (``P/frames/**``, or ``bench/upd/out/**``) an
 frame, that every update arrived once and in order (RFM: the sample times of each frame's
 events; bare: a per-publisher sequence number); the rate is the frame updates received divided
 by the time from the first to the last one. Puts are reliable with blocking congestion control
-everywhere (as the server's events), so nothing is dropped by design on any route; the
-subscriber counts it if something is. Modes alternate round by round, so all see the same
+everywhere (as the server's events), and every publisher keeps its session open until the
+subscriber has everything (a closing zenoh session drops what it has not sent), so nothing is
+dropped by design on any route; the subscriber counts it if something is. Modes alternate round by round, so all see the same
 machine state; report the ratios and their range across rounds.
 """
 
@@ -99,12 +101,13 @@ def _times(i: int, frames: int, per: int) -> np.ndarray:
     return np.arange(j * per + 1, j * per + per + 1, dtype=np.float64)
 
 
-def run_publisher(mode: str, endpoint: str, tag: str, updates: int, frames: int, batch: int, per: int) -> None:
+def run_publisher(mode: str, endpoint: str, tag: str, updates: int, frames: int, batch: int, per: int,
+                  merge: bool) -> None:
     """Send ``updates`` frame updates (``updates // per`` entries of ``per`` samples) over
     ``frames`` frames; print the time it took."""
     import zenoh
 
-    from clients.client import connect
+    from clients.client import batch_entries, connect
     from rfm_server.protocol import codec
 
     names = _names(tag, frames)
@@ -123,7 +126,8 @@ def run_publisher(mode: str, endpoint: str, tag: str, updates: int, frames: int,
                 k = 0
                 while k < entries:
                     m = min(batch, entries - k)
-                    rfm.update_many([(names[(k + i) % frames], _times(k + i, frames, per), pos) for i in range(m)])
+                    rfm.update_many([(names[(k + i) % frames], _times(k + i, frames, per), pos) for i in range(m)],
+                                    merge=merge)
                     k += m
             else:
                 for k in range(entries):
@@ -133,6 +137,7 @@ def run_publisher(mode: str, endpoint: str, tag: str, updates: int, frames: int,
             t1 = time.monotonic()
             print(json.dumps({"sent_s": t_sent - t0, "flushed_s": t1 - t0, "flow": flow,
                               "refusals": rfm.refusal_count}), flush=True)
+            sys.stdin.readline()  # "end": the subscriber has everything
         return
     port = int(endpoint.rsplit(":", 1)[1])
     with zenoh.open(_zconf(port, listen=False)) as s:
@@ -147,13 +152,12 @@ def run_publisher(mode: str, endpoint: str, tag: str, updates: int, frames: int,
             k, seq = 0, 0
             while k < entries:
                 m = min(batch, entries - k)
-                seq += 1
-                ups = [{"name": names[(k + i) % frames],
-                        "samples": {"t": np.atleast_1d(np.asarray(_times(k + i, frames, per), dtype=np.float64)),
-                                    "position": np.atleast_2d(np.asarray(pos, dtype=np.float64))}}
-                       for i in range(m)]
-                pub.put(codec.encode({"v": 1, "client_id": tag, "session": session, "seq": seq, "updates": ups,
-                                      "sent": time.time()}))
+                ups = batch_entries([(names[(k + i) % frames], _times(k + i, frames, per), pos) for i in range(m)],
+                                    merge)
+                for j in range(0, len(ups), batch):
+                    seq += 1
+                    pub.put(codec.encode({"v": 1, "client_id": tag, "session": session, "seq": seq,
+                                          "updates": ups[j:j + batch], "sent": time.time()}))
                 k += m
         else:
             # one message per frame update, of the size of RFM's updated event
@@ -167,8 +171,10 @@ def run_publisher(mode: str, endpoint: str, tag: str, updates: int, frames: int,
             for k in range(entries):
                 pub.put(struct.pack("<q", k) + pad)
         t_sent = time.monotonic()
-        pub.undeclare()
         print(json.dumps({"sent_s": t_sent - t0, "flushed_s": t_sent - t0}), flush=True)
+        # a closing session drops what it has not sent yet: closed only once the subscriber has all
+        sys.stdin.readline()
+        pub.undeclare()
 
 
 def run_subscriber(mode: str, endpoint: str, tags: list[str], updates: int, frames: int, per: int) -> None:
@@ -179,7 +185,7 @@ def run_subscriber(mode: str, endpoint: str, tags: list[str], updates: int, fram
     expected = len(tags) * updates
     frames_of = {n: tag for tag in tags for n in _names(tag, frames)}
     last: dict[str, float] = {}
-    count = [0, 0, 0]  # received, out of order or repeated, foreign
+    count = [0, 0, 0, 0]  # frame updates received, out of order or repeated, foreign, messages
     times = [0.0, 0.0]
     done = threading.Event()
     lock = threading.Lock()
@@ -200,6 +206,7 @@ def run_subscriber(mode: str, endpoint: str, tags: list[str], updates: int, fram
             if count[0] == 0:
                 times[0] = now
             count[0] += len(ts)
+            count[3] += 1
             times[1] = now
             if count[0] >= expected:
                 done.set()
@@ -215,7 +222,8 @@ def run_subscriber(mode: str, endpoint: str, tags: list[str], updates: int, fram
             last[tag] = msg["seq"]
             if count[0] == 0:
                 times[0] = now
-            count[0] += len(msg["updates"]) * per
+            count[0] += sum(np.frombuffer(u["samples"]["t"]["data"], dtype="<f8").size for u in msg["updates"])
+            count[3] += 1
             times[1] = now
             if count[0] >= expected:
                 done.set()
@@ -232,6 +240,7 @@ def run_subscriber(mode: str, endpoint: str, tags: list[str], updates: int, fram
             if count[0] == 0:
                 times[0] = now
             count[0] += per
+            count[3] += 1
             times[1] = now
             if count[0] >= expected:
                 done.set()
@@ -248,6 +257,7 @@ def run_subscriber(mode: str, endpoint: str, tags: list[str], updates: int, fram
         sub.undeclare()
         with lock:
             out = {"received": count[0], "expected": expected, "out_of_order": count[1], "finished": finished,
+                   "messages": count[3],
                    "span_s": times[1] - times[0]}
             if mode.startswith("rfm"):
                 # every frame's last sample time: its entries times the samples per entry
@@ -284,7 +294,7 @@ def one_round(mode: str, rnd: int, a: argparse.Namespace, logs: Path) -> dict:
         pubs = []
         for tag in tags:
             p = Child(tag, me + ["--publisher", mode, endpoint, tag, str(a.updates), str(a.frames), str(a.batch),
-                                 str(a.samples)],
+                                 str(a.samples), str(int(a.merge))],
                       logs / f"{tag}-{mode}.log", env=env, stdin=True, split_stderr=True)
             kids.append(p)
             pubs.append(p)
@@ -297,6 +307,8 @@ def one_round(mode: str, rnd: int, a: argparse.Namespace, logs: Path) -> dict:
             p.send("go")
         sent = [json.loads(p.read_line(a.timeout + 60.0)) for p in pubs]
         seen = json.loads(sub.read_line(a.timeout + 30.0))
+        for p in pubs:
+            p.send("end")
         if mode.startswith("bare"):
             kids[0].send("end")
         for k in kids:
@@ -323,20 +335,23 @@ def main() -> int:
     ap.add_argument("--frames", type=int, default=20, help="frames per publisher")
     ap.add_argument("--batch", type=int, default=64, help="entries per batch message")
     ap.add_argument("--samples", type=int, default=1, help="samples of one frame per entry (per update() call)")
+    ap.add_argument("--no-merge", dest="merge", action="store_false",
+                    help="batch modes: one entry per item (update_many(..., merge=False)); by default the items "
+                         "of one frame in a call are one entry")
     ap.add_argument("--rounds", type=int, default=3)
     ap.add_argument("--modes", default=",".join(MODES))
-    ap.add_argument("--timeout", type=float, default=120.0, help="most seconds a round's subscriber waits")
+    ap.add_argument("--timeout", type=float, default=60.0, help="most seconds a round's subscriber waits")
     ap.add_argument("--json", type=Path, default=None)
     ap.add_argument("--relay", type=int, default=None, help=argparse.SUPPRESS)
-    ap.add_argument("--publisher", nargs=7, default=None, help=argparse.SUPPRESS)
+    ap.add_argument("--publisher", nargs=8, default=None, help=argparse.SUPPRESS)
     ap.add_argument("--subscriber", nargs=6, default=None, help=argparse.SUPPRESS)
     a = ap.parse_args()
     if a.relay is not None:
         run_relay(a.relay)
         return 0
     if a.publisher is not None:
-        m, ep, tag, n, f, b, per = a.publisher
-        run_publisher(m, ep, tag, int(n), int(f), int(b), int(per))
+        m, ep, tag, n, f, b, per, merge = a.publisher
+        run_publisher(m, ep, tag, int(n), int(f), int(b), int(per), merge == "1")
         return 0
     if a.subscriber is not None:
         m, ep, tags, n, f, per = a.subscriber
@@ -357,14 +372,15 @@ def main() -> int:
                 rows.append(r)
                 extra = f", applied {r['applied']}, refused {r['refused']}" if "applied" in r else ""
                 print(f"round {rnd + 1} {mode:11s}: {r['rate_per_s']} frame updates/s received "
-                      f"({r['received']}/{r['expected']}, lost {r['lost']}, out of order {r['out_of_order']}"
+                      f"({r['received']}/{r['expected']} in {r['messages']} messages, lost {r['lost']}, "
+                      f"out of order {r['out_of_order']}"
                       f"{extra}; publishers done in {r['publisher_s']} s)", flush=True)
             load.append(os.getloadavg()[0])
     summary: dict = {
         "date": time.strftime("%Y-%m-%d %H:%M UTC", time.gmtime()), "machine": f"{platform.machine()}, "
         f"{os.cpu_count()} cores, {platform.platform()}", "python": platform.python_version(),
         "publishers": a.publishers, "updates": a.updates, "frames": a.frames, "batch": a.batch,
-        "samples_per_entry": a.samples,
+        "samples_per_entry": a.samples, "merge": a.merge,
         "load_1min": [round(x, 2) for x in load], "rounds": rows,
     }
     for m in modes:

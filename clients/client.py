@@ -76,7 +76,7 @@ from rfm_server.frames.transforms import StateTransform
 from rfm_server.netconfig import DEFAULT_ENDPOINT, make_zenoh_config
 from rfm_server.protocol import codec
 
-__all__ = ["connect", "RfmClient", "DEFAULT_ENDPOINT", "check_locator", "zenoh_message", "login_identity", "Interrupted"]
+__all__ = ["connect", "RfmClient", "batch_entries", "DEFAULT_ENDPOINT", "check_locator", "zenoh_message", "login_identity", "Interrupted"]
 
 _LOG = logging.getLogger("rfm.client")
 #: most samples kept per owned sampled frame for re-announcement after a server restart.
@@ -293,6 +293,50 @@ def connect(
             client.close()
             raise
     return client
+
+
+_OPTIONAL_SAMPLES = ("velocity", "orientation", "angular_velocity")
+
+
+def batch_entries(updates: Iterable[tuple[Any, ...]], merge: bool = True) -> list[dict[str, Any]]:
+    """The ``frame_update_batch`` entries of :meth:`RfmClient.update_many`'s items: ``{"name",
+    "samples"}`` maps with float64 arrays. With ``merge``, the consecutive items of one frame
+    that give the same optional fields are one entry (their samples concatenated in order);
+    entries are grouped by frame in the order the frames first appear. Without ``merge``, one
+    entry per item, in the items' order.
+
+    Raises
+    ------
+    InvalidMessageError
+        An item that is not a tuple of 3 or 6 values (field ``updates[<index>]``).
+    """
+    runs: list[tuple[str, tuple[str, ...], dict[str, list[Any]]]] = []  # (name, fields, arrays)
+    last_run: dict[str, int] = {}  # frame name -> index of its newest run in runs
+    order: dict[str, list[int]] = {}  # frame name -> its runs, in order
+    for i, item in enumerate(updates):
+        if not isinstance(item, (tuple, list)) or len(item) not in (3, 6):
+            raise errors.InvalidMessageError(
+                f"update_many: item {i} must be (name, t, position) or (name, t, position, velocity, "
+                f"orientation, angular_velocity), got {type(item).__name__} of "
+                f"{len(item) if hasattr(item, '__len__') else '?'} values", f"updates[{i}]")
+        arrays = {"t": np.atleast_1d(np.asarray(item[1], dtype=np.float64)),
+                  "position": np.atleast_2d(np.asarray(item[2], dtype=np.float64))}
+        if len(item) == 6:
+            for key, val in zip(_OPTIONAL_SAMPLES, item[3:]):
+                if val is not None:
+                    arrays[key] = np.atleast_2d(np.asarray(val, dtype=np.float64))
+        name, keys = item[0], tuple(arrays)
+        k = last_run.get(name) if merge else None
+        if k is not None and runs[k][1] == keys:
+            for key, arr in arrays.items():
+                runs[k][2][key].append(arr)
+            continue
+        last_run[name] = len(runs)
+        order.setdefault(name, []).append(len(runs))
+        runs.append((name, keys, {key: [arr] for key, arr in arrays.items()}))
+    sequence = [k for ks in order.values() for k in ks] if merge else range(len(runs))
+    return [{"name": runs[k][0], "samples": {key: a[0] if len(a) == 1 else np.concatenate(a)
+                                             for key, a in runs[k][2].items()}} for k in sequence]
 
 
 class RfmClient(FrameLookup):
@@ -957,22 +1001,26 @@ class RfmClient(FrameLookup):
                 samples[key] = np.atleast_2d(np.asarray(val, dtype=np.float64))
         self._publish_update(f"update of {name!r}", name, "samples", samples, self._keep_samples)
 
-    def update_many(self, updates: Iterable[tuple[Any, ...]]) -> int:
+    def update_many(self, updates: Iterable[tuple[Any, ...]], merge: bool = True) -> int:
         """Publish samples of many owned sampled frames in few messages (``frame_update_batch``
         on ``<prefix>/updates/<client_id>``, at most :attr:`batch_max` entries each).
 
         Each item is ``(name, t, position)`` or ``(name, t, position, velocity, orientation,
         angular_velocity)`` (None for the ones not given), as the arguments of :meth:`update`;
-        one frame may appear many times (its entries are applied in order). Each entry is one
+        one frame may appear many times. With ``merge`` (the default) the items of one frame
+        become one entry holding all their samples in order (:func:`batch_entries`; items giving
+        different optional fields start a new entry), so the server publishes one event per
+        frame per call; the entries of one frame keep the order of the items. Each entry is one
         update for flow control (:meth:`flow`, :meth:`flush`, the window) and one ``updated``
         event; a refused entry is refused alone (its refusal, in :attr:`refusals`, names it:
         field ``updates[<index>]...``, the index within its message, and the frame in the
-        message), the others are applied. The messages carry ``sent`` like :meth:`update`.
+        message), the others are applied; the samples merged into one entry are refused together.
+        The messages carry ``sent`` like :meth:`update`.
 
         Returns
         -------
         int
-            The number of entries published.
+            The number of entries published (the updates counted by :meth:`flow`).
 
         Raises
         ------
@@ -985,20 +1033,7 @@ class RfmClient(FrameLookup):
             An item that is not a tuple of 3 or 6 values (field ``updates[<index>]``; nothing sent).
         """
         self.check_allowed("write", "batch of updates")
-        entries: list[dict[str, Any]] = []
-        for i, item in enumerate(updates):
-            if not isinstance(item, (tuple, list)) or len(item) not in (3, 6):
-                raise errors.InvalidMessageError(
-                    f"update_many: item {i} must be (name, t, position) or (name, t, position, velocity, "
-                    f"orientation, angular_velocity), got {type(item).__name__} of "
-                    f"{len(item) if hasattr(item, '__len__') else '?'} values", f"updates[{i}]")
-            samples: dict[str, Any] = {"t": np.atleast_1d(np.asarray(item[1], dtype=np.float64)),
-                                       "position": np.atleast_2d(np.asarray(item[2], dtype=np.float64))}
-            if len(item) == 6:
-                for key, val in zip(("velocity", "orientation", "angular_velocity"), item[3:]):
-                    if val is not None:
-                        samples[key] = np.atleast_2d(np.asarray(val, dtype=np.float64))
-            entries.append({"name": item[0], "samples": samples})
+        entries = batch_entries(updates, merge)
         step = max(1, int(self.batch_max))
         for k in range(0, len(entries), step):
             chunk = entries[k:k + step]

@@ -91,7 +91,7 @@ def test_batches_are_applied_in_order_per_frame_and_none_is_lost(service):
                         else:
                             items.append((n, float(k), [[float(k), 0.0, 0.0]]))
                 for j in range(0, len(items), 50):  # several calls, each split in messages
-                    rfm.update_many(items[j:j + 50])
+                    rfm.update_many(items[j:j + 50], merge=False)
 
             threads = [threading.Thread(target=send, args=(names[i::2],)) for i in range(2)]
             for th in threads:
@@ -124,7 +124,7 @@ def test_a_bad_entry_is_refused_alone_with_a_field_naming_it(service):
         rfm.define("mine", "ssb", SAMPLED)
         rfm.update("mine", 5.0, [[5.0, 0.0, 0.0]])
         rfm.flush(5.0)
-        n = rfm.update_many([
+        n = rfm.update_many(merge=False, updates=[
             ("mine", 6.0, [[6.0, 0.0, 0.0]]),
             ("nosuch", 1.0, [[0.0, 0.0, 0.0]]),
             ("theirs", 1.0, [[0.0, 0.0, 0.0]]),
@@ -180,6 +180,27 @@ def test_a_batch_refused_as_a_whole_counts_every_entry(service):
     assert ("InvalidMessageError", "colour") in fields and ("InvalidMessageError", "<payload>") in fields, fields
     assert service.tree.frame("w").motion.window[1] == 0.0
     assert service.state.stats.updates_applied == 0
+
+
+def test_items_of_one_frame_merge_into_one_entry_and_event(service):
+    """update_many's default: the items of one frame in a call are one entry (its samples in
+    order), one event per frame per call; flow control counts the entries."""
+    with connect(_endpoint(service), client_id="batch-merge", wait_s=5.0) as rfm:
+        for n in ("m0", "m1"):
+            rfm.define(n, "ssb", SAMPLED)
+        events = Events(rfm.session)
+        try:
+            for call in range(10):
+                items = [(f"m{i % 2}", float(call * 10 + i // 2 + 1), [[float(i), 0.0, 0.0]]) for i in range(20)]
+                assert rfm.update_many(items) == 2
+            counts = rfm.flush(5.0)
+            assert events.wait_count(200)
+        finally:
+            events.close()
+    assert (counts["sent"], counts["applied"]) == (20, 20)
+    for n in ("m0", "m1"):
+        assert events.events[n] == 10 and events.times[n] == [float(x) for x in range(1, 101)]
+        assert len(service.tree.frame(n).motion) == 101
 
 
 def test_one_frame_updates_still_work_beside_batches(service):
