@@ -595,6 +595,44 @@ def test_writer_claiming_another_writers_id_is_refused(deployment):
     dep.attempt("a client with leo's login and geo's client id", True)
 
 
+def test_batches_of_updates_go_only_on_the_writers_own_key(deployment):
+    """Under the generated access control a writer's update_many (``rfm/updates/<id>``) is
+    applied; leo's batch on geo's key is dropped by zenoh; on leo's own key naming geo it is
+    refused as a whole (code 18), and leo's entry for geo's frame alone (code 11), the entry for
+    its own frame beside it applied."""
+    from rfm_server.frames import errors
+    from rfm_server.protocol import codec
+
+    dep = deployment
+    a = dep.auth
+    geo, victim = _victim(dep, f"geo-batch-{a}", 7100.0)
+    leo = dep.client("vehicle-leo")
+    mine = f"leo-batch-{a}"
+    leo.define(mine, "earth", _sampled(2.0))
+    assert leo.update_many([(mine, 2.0, [[3.0, 0.0, 0.0]]), (mine, 3.0, [[4.0, 0.0, 0.0]])]) == 1
+    assert leo.flush(10.0)["applied"] >= 1
+    lst = geo.listener()
+    synced(lst, geo)
+    before = server_tree(geo)[victim]
+    s, sid = leo.session, leo.session_id
+    entry = {"name": victim, "samples": {"t": [9.0], "position": [[0.0, 0.0, 0.0]]}}
+    own = {"name": mine, "samples": {"t": [4.0], "position": [[5.0, 0.0, 0.0]]}}
+    s.put("rfm/updates/vehicle-earth-plain", codec.encode(
+        {"v": 1, "client_id": "vehicle-earth-plain", "session": sid, "updates": [entry]}))  # dropped by zenoh
+    s.put("rfm/updates/vehicle-leo", codec.encode(
+        {"v": 1, "client_id": "vehicle-earth-plain", "session": sid, "updates": [entry]}))  # refused: code 18
+    s.put("rfm/updates/vehicle-leo", codec.encode(
+        {"v": 1, "client_id": "vehicle-leo", "session": sid, "updates": [entry, own]}))  # entry 0: code 11
+    leo.update(mine, [5.0], [[6.0, 0.0, 0.0]])  # the barrier, after the batches on the same session
+    assert lst.wait_for(lambda tree: samples_of(tree, mine) == 6, 10.0)
+    dep.attempt("leo batch on geo's key", server_tree(geo)[victim] == before)
+    dep.attempt("leo batch as geo on its own key", server_tree(geo)[victim] == before)
+    assert leo.wait_refusals(2, 10.0), leo.refusals
+    got = sorted((e.code, e.field) for e in leo.refusals[-2:])
+    assert got == [(errors.NotOwnerError.code, "updates[0].name"), (errors.AccessDeniedError.code, "client_id")], got
+    assert geo.refusals == []
+
+
 def _client_as(dep: Deployment, login: str, client_id: str):
     from clients import connect
 
