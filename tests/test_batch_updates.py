@@ -255,6 +255,20 @@ def test_keys_naming_no_client_are_refused_and_counted_for_nobody():
     assert svc.tree.frame("p").motion.window[1] == 0.0
 
 
+def test_a_bad_envelope_is_refused_even_when_every_entry_is_bad():
+    """No client id, or a session that is not one, beside entries that all fail: the message is
+    refused as a whole naming the envelope's field (never an internal error), nothing bound."""
+    svc = _svc()
+    for msg, field, says in [({"v": 1, "updates": [{"name": "p"}]}, "<message>", "missing required field 'client_id'"),
+                             ({"v": 1, "client_id": "c1", "session": 5, "updates": [{"name": "p"}, {}]}, "session",
+                              "session")]:
+        [r] = svc.update_batch("rfm/updates/c1", codec.encode(msg))
+        assert isinstance(r.error, errors.InvalidMessageError) and r.error.field == field, r.reply
+        assert says in r.error.message
+        assert r.count == len(msg["updates"]) and r.refused_to == "c1"
+    assert "c1" not in svc.sessions
+
+
 def test_the_session_binding_holds_for_batches():
     """The first write binds the client id to its session; a batch from another session is
     refused as a whole (field session), whatever its entries."""

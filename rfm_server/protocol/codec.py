@@ -502,6 +502,9 @@ def peek_entry_count(payload: bytes | bytearray | None, limits: Limits = DEFAULT
     return 1
 
 
+_ENTRY_PLACEHOLDER = {"name": "x", "samples": {"t": [0.0], "position": [[0.0, 0.0, 0.0]]}}
+
+
 @dataclass
 class BatchEntry:
     """One entry of a decoded ``frame_update_batch``: its index in ``updates``, the entry (arrays
@@ -560,8 +563,9 @@ def decode_update_batch(payload: bytes | bytearray | None, limits: Limits = DEFA
             continue
         entries.append(BatchEntry(i, e))
         good.append(e)
-    if good:
-        ss.check("frame_update_batch", {**msg, "updates": good})  # the envelope
+    # the envelope, with the entries that passed (or, if none did, one that always passes: an
+    # envelope is checked whatever its entries, so nothing is bound or applied from a bad one)
+    ss.check("frame_update_batch", {**msg, "updates": good or [_ENTRY_PLACEHOLDER]})
     for k, x in msg.items():
         if k != "updates" and type(x) is float and not math.isfinite(x):
             raise _invalid(f"{k} is {x}; NaN and infinities are refused", k)
