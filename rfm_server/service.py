@@ -12,7 +12,8 @@ key                                 kind         message (``schemas/``)
 ``P/kinematics``                    queryable    kinematics_request -> kinematics_reply
 ``P/access``                        queryable    access_request -> access_reply (roles)
 ``P/sync``                          queryable    sync_request -> sync_reply (event fingerprints)
-``P/frames/**``                     queryable    frame_definition per frame (late joiners)
+``P/frames/**``                     queryable    frame_definition per frame (late joiners); ``?ancestors``:
+                                                 a frame and its ancestors (partial mirrors)
 ``P/define/<client_id>``            queryable    define_request -> define_reply (the client's frames)
 ``P/intermediate/<client_id>``      queryable    intermediate_request -> intermediate_reply
 ``P/admin/<client_id>``             queryable    define_request op remove_stale -> define_reply
@@ -552,8 +553,12 @@ class RfmService:
             ke = query.key_expr
             base = f"{self.prefix}/frames/"
             sel = str(ke)
+            # ``?ancestors``: the frame's ancestors too, replied on their own keys, so only to a
+            # querier that accepts replies on any key (zenoh's ``_anyke`` parameter)
+            ancestors = ("ancestors" in query.parameters
+                         and query.accepts_replies() == zenoh.ReplyKeyExpr.ANY)
             result = self.state.frames_query(sel[len(base):] if sel.startswith(base) else sel,
-                                             lambda name: ke.intersects(zenoh.KeyExpr(base + name)))
+                                             lambda name: ke.intersects(zenoh.KeyExpr(base + name)), ancestors)
             self._log(result, "frames")
             for name, msg in result.replies:
                 query.reply(zenoh.KeyExpr(base + name), codec.encode(msg))

@@ -844,7 +844,7 @@ _FAST_SCHEMA_PARTS = (("transform_request", None), ("transform_reply", None),
                       ("common", "ndarray"),
                       ("frame_update", None), ("frame_definition", None), ("common", "client_id"),
                       ("common", "series"), ("common", "session"), ("common", "wall_time"))
-_FAST_FINGERPRINT = "8530f11dacd7f79f426c21d12129ccd0e8c3b6ac713e14780c0b4e6ff11636d2"
+_FAST_FINGERPRINT = "9cdc84df80f9b570ca4998659c5c64de091e82b0e8520367f878dba30c7d36c7"
 
 
 def _strip_annotations(x: Any) -> Any:
@@ -1046,7 +1046,7 @@ _SAMPLE_REQUIRED = frozenset(("t", "position"))
 _UPD_REQUIRED = frozenset(("v", "name", "client_id", "samples"))
 _UPD_ALLOWED = _UPD_REQUIRED | {"seq", "session", "sent"}
 _EV_REQUIRED = frozenset(("v", "event", "name", "seq", "server_id"))
-_EV_ALLOWED = _EV_REQUIRED | {"topology_version", "stale", "samples", "received", "sent"}
+_EV_ALLOWED = _EV_REQUIRED | {"topology_version", "stale", "samples", "received", "sent", "prev", "last"}
 _EV_KINDS = frozenset(("snapshot", "defined", "redefined", "updated", "removed", "stale", "fresh"))
 
 
@@ -1097,10 +1097,11 @@ def _valid_frame_event(m: Any) -> bool:
     q, e = m["seq"], m["event"]
     if not _is_json_int(q) or q < 0 or type(e) is not str or e not in _EV_KINDS:
         return False
-    if "topology_version" in m:
-        tv = m["topology_version"]
-        if not _is_json_int(tv) or tv < 0:
-            return False
+    for k in ("topology_version", "prev", "last"):
+        if k in m:
+            x = m[k]
+            if not _is_json_int(x) or x < 0:
+                return False
     if "stale" in m and type(m["stale"]) is not bool:
         return False
     if "samples" in m and not _valid_samples(m["samples"]):

@@ -105,6 +105,10 @@ REQUEST_SCHEMAS = {**{k: f"{k}_request" for k in REQUEST_KINDS}, "admin": "defin
 EVENT_KINDS = frozenset({"define", "intermediate", "admin"})
 #: events whose fingerprint the server keeps for ``P/sync`` (the newest ones)
 SYNC_RING = 4096
+#: removed frame names whose last event seq the server keeps for the events' ``prev`` (the
+#: newest removals; a name defined again after its entry went starts a chain at ``prev`` 0, which
+#: a partial mirror that held it sees as a break and answers with a refetch of that frame)
+REMOVED_CHAINS = 65_536
 #: what everyone may do on a server without an access policy: every action but the server's own
 UNENFORCED_ACTIONS = tuple(sorted(frozenset().union(*ROLE_ACTIONS.values()) - {"serve"}))
 STALE_POLICIES = ("answer", "refuse")
@@ -465,6 +469,11 @@ class FrameService:
         self.lock = threading.RLock()
         self.alive: set[str] = set()
         self.seq = 0
+        #: frame name -> the seq of the last event published for a frame of that name (the
+        #: events' ``prev``, the snapshots' ``last``); kept after a removal for the newest
+        #: :data:`REMOVED_CHAINS` removed names (:attr:`_removed_chains`, oldest first)
+        self.frame_seq: dict[str, int] = {}
+        self._removed_chains: dict[str, None] = {}
         #: the tree changed since the last snapshot
         self.dirty = False
         #: the frames changed since the last snapshot (for the message when it cannot be saved)
@@ -658,12 +667,28 @@ class FrameService:
     def _event(self, event: str, name: str, **extra: Any) -> dict[str, Any]:
         """One ``frame_definition`` event with the next ``seq`` (caller holds the lock)."""
         self.seq += 1
-        msg: dict[str, Any] = {"v": 1, "event": event, "name": name, "seq": self.seq, "server_id": self.server_id,
-                               "topology_version": self.tree.topology_version}
+        seq = self.seq
+        msg: dict[str, Any] = {"v": 1, "event": event, "name": name, "seq": seq, "server_id": self.server_id,
+                               "topology_version": self.tree.topology_version,
+                               "prev": self.frame_seq.get(name, 0)}
         msg.update(extra)
+        self.frame_seq[name] = seq
         if event == "removed" or event == "defined":  # a new frame of that name starts a new record
             self.update_records.pop(name, None)
+            self._chain_kept(name, event == "removed")
         return msg
+
+    def _chain_kept(self, name: str, removed: bool) -> None:
+        """Keep the per-name chain of a removed frame among the newest :data:`REMOVED_CHAINS`
+        removed names (bounded memory); a defined name is no longer among them."""
+        rc = self._removed_chains
+        rc.pop(name, None)
+        if removed:
+            rc[name] = None
+            if len(rc) > REMOVED_CHAINS:
+                oldest = next(iter(rc))
+                del rc[oldest]
+                self.frame_seq.pop(oldest, None)
 
     def frame_dict(self, name: str) -> dict[str, Any]:
         """The ``frame`` map of ``name`` with its ``stale`` flag and ``depth``."""
@@ -1623,8 +1648,12 @@ class FrameService:
         return events
 
     # ------------------------------------------------------------------ late joiners
-    def frames_query(self, selector: str, matches: Callable[[str], bool]) -> Result:
+    def frames_query(self, selector: str, matches: Callable[[str], bool], ancestors: bool = False) -> Result:
         """The late joiners' query on ``P/frames/<selector>``: one ``snapshot`` event per frame.
+
+        Each snapshot carries ``last``, the ``seq`` of the frame's last published event (0 if
+        none since this server started): a partial mirror applies the events of that frame
+        whose ``prev`` continues from it.
 
         Parameters
         ----------
@@ -1632,23 +1661,39 @@ class FrameService:
             The key expression after ``P/frames/`` (a frame name or a pattern such as ``**``).
         matches : callable
             ``matches(name)``: the query's key expression intersects ``P/frames/<name>``.
+        ancestors : bool
+            With a plain frame name: also one snapshot of each of its ancestors, its parent
+            first, up to the root of the definitions; all taken under one hold of the lock
+            (one consistent cut). The adapter replies them on their own keys (the querier must
+            accept replies on any key).
 
         Returns
         -------
         Result
-            ``replies``: ``(name, frame_definition)`` per matching frame; refused with
-            ``UnknownFrameError`` if ``selector`` is a plain name that matches no frame.
+            ``replies``: ``(name, frame_definition)`` per matching frame (then its ancestors);
+            refused with ``UnknownFrameError`` if ``selector`` is a plain name that matches no frame.
         """
         out = Result()
         with self.lock:
-            for name in self.tree.frames():
+            tree = self.tree
+            for name in tree.frames():
                 if matches(name):
-                    out.replies.append((name, {
-                        "v": 1, "event": "snapshot", "name": name, "seq": self.seq, "server_id": self.server_id,
-                        "topology_version": self.tree.topology_version, "frame": self.frame_dict(name),
-                        "stale": self.tree.frame(name).stale, "global_frame": self.tree.global_frame}))
-            n_known = len(self.tree)
+                    out.replies.append((name, self._snapshot(name)))
+            if ancestors and len(out.replies) == 1:
+                parent = tree.frame(out.replies[0][0]).parent
+                while parent is not None:
+                    out.replies.append((parent, self._snapshot(parent)))
+                    parent = tree.frame(parent).parent
+            n_known = len(tree)
         if not out.replies and "*" not in selector and "$" not in selector:
             return self._refused("frames", errors.UnknownFrameError(
                 f"unknown frame {selector!r} ({n_known} frames known)"), None)
         return out
+
+    def _snapshot(self, name: str) -> dict[str, Any]:
+        """The ``snapshot`` event of frame ``name`` (caller holds the lock)."""
+        tree = self.tree
+        return {"v": 1, "event": "snapshot", "name": name, "seq": self.seq, "server_id": self.server_id,
+                "topology_version": tree.topology_version, "frame": self.frame_dict(name),
+                "stale": tree.frame(name).stale, "global_frame": tree.global_frame,
+                "last": self.frame_seq.get(name, 0)}
