@@ -1069,10 +1069,19 @@ class RfmClient(FrameLookup):
         full = {"v": 1, "client_id": self.client_id, **msg}
         return self.request("intermediate", full)
 
-    def listener(self) -> TreeListener:
-        """A local mirror of the tree kept current by subscription
-        (:class:`~clients.mirror.TreeListener`, closed with this client)."""
-        lst = TreeListener(self)
+    def listener(self, frames: Any = None, **kw: Any) -> TreeListener:
+        """A local mirror of the tree kept current by subscription, closed with this client:
+        the whole tree (:class:`~clients.mirror.TreeListener`), or with ``frames`` (names) only
+        those frames and their ancestors (:class:`~clients.mirror.PartialMirror`, which widens
+        itself to a frame a lookup names; ``kw``: its ``max_frames``)."""
+        if frames is not None:
+            from clients.mirror import PartialMirror
+
+            lst: TreeListener = PartialMirror(self, frames, **kw)
+        elif kw:
+            raise TypeError(f"listener() without frames takes no {', '.join(kw)}")
+        else:
+            lst = TreeListener(self)
         self._listeners.append(lst)
         return lst
 

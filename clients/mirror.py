@@ -36,7 +36,7 @@ from rfm_server.frames.motion import motion_from_dict
 from rfm_server.frames.tree import FrameTree
 from rfm_server.protocol import codec
 
-__all__ = ["TreeListener", "closest_frames"]
+__all__ = ["TreeListener", "PartialMirror", "closest_frames"]
 
 
 def closest_frames(name: str, known: list[str], most: int = 5) -> list[str]:
@@ -126,14 +126,14 @@ class TreeListener(FrameLookup):
         self._stop = threading.Event()
         self._resync_lock = threading.Lock()
         self._wake = threading.Event()
+        #: frame events received on the mirror's subscriptions (every sample, applied or not)
+        #: and their payload bytes: the mirror's update traffic, counted at the subscriber
+        self.received_events = 0
+        self.received_bytes = 0
         #: called (without the lock, from zenoh's or the resync thread) after each change of the
         #: mirror; must be quick and must not block (e.g. put a wake-up on a queue)
         self.on_change: list[Callable[[], None]] = []
-        s = client.session
-        self._decls = [
-            s.declare_subscriber(f"{self.prefix}/frames/**", self._on_event),
-            s.liveliness().declare_subscriber(f"{self.prefix}/server/*", self._on_server, history=False),
-        ]
+        self._decls = self._declarations(client.session)
         self._worker = threading.Thread(target=self._run, name="rfm-listener", daemon=True)
         try:
             self.resync()
@@ -141,6 +141,13 @@ class TreeListener(FrameLookup):
             self.close()
             raise
         self._worker.start()
+
+    def _declarations(self, s: zenoh.Session) -> list[Any]:
+        """The subscriptions of a full mirror: every frame's events and the server's token."""
+        return [
+            s.declare_subscriber(f"{self.prefix}/frames/**", self._on_event),
+            s.liveliness().declare_subscriber(f"{self.prefix}/server/*", self._on_server, history=False),
+        ]
 
     # ------------------------------------------------------------------ lifecycle
     def close(self) -> None:
@@ -277,6 +284,9 @@ class TreeListener(FrameLookup):
 
     def _on_event(self, sample: zenoh.Sample) -> None:
         raw = sample.payload.to_bytes()
+        with self._lock:
+            self.received_events += 1
+            self.received_bytes += len(raw)
         try:
             ev = codec.decode(raw, "frame_definition")
         except errors.FrameError as exc:
@@ -358,6 +368,10 @@ class TreeListener(FrameLookup):
             ) and not self._closed
 
     # ------------------------------------------------------------------ lookups (in-process)
+    def _hold(self, *named: tuple[str, Any]) -> None:
+        """Make sure the mirror holds the frames a lookup names (``(field, name)`` pairs): a
+        full mirror holds every frame; a :class:`PartialMirror` widens itself."""
+
     def _current(self) -> FrameTree:
         if self.tree is None:
             raise errors.ServerUnavailableError("the mirror holds no tree yet (no server answered)")
@@ -367,6 +381,7 @@ class TreeListener(FrameLookup):
         """Like :meth:`RfmClient.lookup <clients.client.RfmClient.lookup>`, answered from the
         mirror (see :meth:`clients.lookup.FrameLookup.lookup`)."""
         order = check_order(order)
+        self._hold(("target", target), ("source", source))
         with self._lock:
             tree = self._current()
             frames = tree.path_frames(target, source)
@@ -378,11 +393,13 @@ class TreeListener(FrameLookup):
         """Like :meth:`RfmClient.transform <clients.client.RfmClient.transform>`, answered from
         the mirror (see :meth:`clients.lookup.FrameLookup.transform`)."""
         x, order = states_order(states)
+        self._hold(("target", target), ("source", source))
         with self._lock:
             return self._current().transform(target, source, t, order).apply(x, keep_dtype=keep_dtype)
 
     def path(self, target: str, source: str) -> list[str]:
         """Frame names from ``source`` to ``target`` through their shared node."""
+        self._hold(("target", target), ("source", source))
         with self._lock:
             return self._current().path(target, source)
 
@@ -392,6 +409,7 @@ class TreeListener(FrameLookup):
         in their own frame's units)."""
         from rfm_server.dynamics import frame_kinematics
 
+        self._hold(("nav", nav), ("inertial", inertial))
         with self._lock:
             return frame_kinematics(self._current(), nav, inertial, t)
 
@@ -402,6 +420,7 @@ class TreeListener(FrameLookup):
         as the server's answer on the same tree."""
         from rfm_server.protocol.kinematics import handle_kinematics_request, kinematics_from_reply
 
+        self._hold(("nav", nav), ("inertial", inertial))
         with self._lock:
             reply = handle_kinematics_request(self._current(), {"v": 1, "nav": nav, "inertial": inertial, "t": float(t)})
         return kinematics_from_reply(reply)
@@ -414,14 +433,606 @@ class TreeListener(FrameLookup):
     def definition(self, name: str) -> dict[str, Any]:
         """The mirrored definition of ``name`` (``name``, ``parent``, ``motion``, units,
         ``metadata``...), as the server lists it; ``UnknownFrameError`` if the mirror lacks it."""
+        self._hold(("name", name))
         with self._lock:
             return self._current().frame_to_dict(name)
 
     def is_stale(self, name: str) -> bool:
         """Whether the mirror holds ``name`` as stale (its owner has gone)."""
+        self._hold(("name", name))
         with self._lock:
             return bool(self._current().frame(name).stale)
 
     def __contains__(self, name: object) -> bool:
         with self._lock:
             return self.tree is not None and name in self.tree
+
+
+#: most frames a :class:`PartialMirror` holds (its named frames, their ancestors and the global
+#: frame's), so most subscriptions it declares: one per frame held; a follow or a widening
+#: beyond it is refused (``LimitExceededError``, field ``follow``)
+PARTIAL_MAX_FRAMES = 1000
+
+
+class PartialMirror(TreeListener):
+    """A local mirror of the frames it names and their ancestors only (usually made by
+    :meth:`RfmClient.listener(frames=[...]) <clients.client.RfmClient.listener>`).
+
+    It subscribes to ``P/frames/<name>`` exactly, one subscription per frame held, so the
+    events of other frames never reach it (a frame named ``v1/nav`` below a followed ``v1``
+    is not received: the key is not a wildcard). It loads them with one query
+    ``P/frames/<name>?ancestors`` per named frame (the frame and its ancestors, one consistent
+    cut, each snapshot with ``last``: the seq of the frame's last event), subscribing before it
+    asks. Lookups are the full mirror's code on the same definitions, so the answers are the
+    same bits.
+
+    Per-frame chains: every event carries ``prev``, the seq of the server's previous event for
+    that name. An event is applied only if ``prev`` is the seq of the last event the mirror
+    holds for the frame; otherwise (an event lost, or a forged one applied before) the mirror
+    fetches that frame again (its events buffered meanwhile, then replayed), counted in
+    :attr:`refetches`. An event with a seq already held is ignored, or a divergence if its bytes
+    differ from those applied (the fingerprints of the full mirror, per seq). The periodic
+    ``P/sync`` check of the full mirror runs on the newest event applied (a mirror ahead of the
+    server, or another fingerprint: divergence, then the followed set is loaded again).
+
+    Structure: a followed frame re-parented under a frame not held, or defined again under one,
+    widens the mirror to the new ancestors (the frame fetched again with them); frames no longer
+    an ancestor of a followed frame (or of the global frame) are dropped with their
+    subscriptions. A followed frame that is removed stays followed (its key subscribed): the
+    mirror lacks it (``UnknownFrameError``) until it is defined again. A new server id (a
+    restarted server) loads the followed set again.
+
+    Widening: :meth:`follow` adds names; a lookup naming a frame the mirror does not hold
+    follows it first (one query round trip; when it brings a branch not held, the new
+    ancestors' subscriptions are confirmed by the worker with one more fetch, their events
+    buffered meanwhile), then answers locally. A name the server does not know is refused with
+    ``UnknownFrameError`` (nothing followed): a mirror does not wait for frames that do not
+    exist; follow them once they do.
+
+    Parameters
+    ----------
+    client : RfmClient
+        The connection whose session and queries the mirror uses.
+    follow : iterable of str
+        The frames to follow (may be empty: the mirror then holds the global frame's ancestry
+        and widens on demand).
+    max_frames : int
+        Most frames held (:data:`PARTIAL_MAX_FRAMES`).
+
+    Attributes
+    ----------
+    followed : list of str
+        The names followed (given or widened to), in order.
+    refetches : int
+        Frames fetched again because their chain broke or an event did not fit.
+    widenings : int
+        Follows after the first load (explicit or by a lookup).
+    """
+
+    def __init__(self, client: _ServerLink, follow: Any = (), max_frames: int = PARTIAL_MAX_FRAMES) -> None:
+        from rfm_server.frames.names import validate_frame_name
+
+        if isinstance(follow, str):
+            follow = [follow]
+        names = [validate_frame_name(n, "follow") for n in follow]
+        if isinstance(max_frames, bool) or not isinstance(max_frames, int) or max_frames < 1:
+            raise errors.InvalidMessageError(f"max_frames must be a positive integer, got {max_frames!r}", "max_frames")
+        self.max_frames = max_frames
+        self._followed: dict[str, None] = dict.fromkeys(names)
+        self._subs: dict[str, Any] = {}  # name -> its subscriber (None while being declared)
+        self._loading: dict[str, list[tuple[dict[str, Any], bytes]]] = {}  # name -> events buffered
+        self._refetch: set[str] = set()
+        self._undeclare: list[Any] = []
+        self._want_resync = False
+        self._fetch_lock = threading.RLock()
+        #: name -> seq of the last event the mirror holds for it (a snapshot's ``last`` or an event's seq)
+        self.frame_seq: dict[str, int] = {}
+        self.global_frame: str | None = None
+        self.refetches = 0
+        self.widenings = 0
+        self._warned_no_prev = False
+        super().__init__(client)
+
+    @property
+    def followed(self) -> list[str]:
+        with self._lock:
+            return list(self._followed)
+
+    @property
+    def subscriptions(self) -> int:
+        """Frame keys subscribed now (one per frame held, and per followed frame absent)."""
+        with self._lock:
+            return len(self._subs)
+
+    def _declarations(self, s: zenoh.Session) -> list[Any]:
+        return [s.liveliness().declare_subscriber(f"{self.prefix}/server/*", self._on_server, history=False)]
+
+    def close(self) -> None:
+        if self._closed:
+            return
+        super().close()
+        with self._lock:
+            subs = [d for d in self._subs.values() if d is not None] + self._undeclare
+            self._subs, self._undeclare = {}, []
+        for d in subs:
+            try:
+                d.undeclare()
+            except zenoh.ZError:
+                pass
+
+    # ------------------------------------------------------------------ following
+    def follow(self, names: Any) -> list[str]:
+        """Follow ``names`` too (with their ancestors); returns the names newly followed.
+
+        Raises
+        ------
+        InvalidNameError
+            A name that is not a frame name (field ``follow``).
+        UnknownFrameError
+            The server knows no frame of a name (nothing of this call is followed).
+        LimitExceededError
+            The mirror would hold more than :attr:`max_frames` frames (field ``follow``).
+        ServerUnavailableError, RequestTimeoutError
+            No answer (nothing of this call is followed).
+        """
+        from rfm_server.frames.names import validate_frame_name
+
+        if isinstance(names, str):
+            names = [names]
+        names = [validate_frame_name(n, "follow") for n in names]
+        self._follow(names, confirm=True)
+        return names
+
+    def _follow(self, names: list[str], confirm: bool) -> None:
+        with self._fetch_lock:
+            with self._lock:
+                new = [n for n in dict.fromkeys(names) if n not in self._followed]
+                if not new:
+                    return
+                for n in new:
+                    self._followed[n] = None
+            try:
+                self._load(new, confirm=confirm, fresh=new)
+            except BaseException:
+                with self._changed:
+                    for n in new:
+                        self._followed.pop(n, None)
+                    self._prune()
+                self._flush_undeclare()
+                raise
+            self.widenings += 1
+
+    def unfollow(self, names: Any) -> None:
+        """Stop following ``names``: frames no longer needed are dropped with their subscriptions."""
+        if isinstance(names, str):
+            names = [names]
+        with self._changed:
+            for n in names:
+                self._followed.pop(n, None)
+            self._prune()
+            self._changed.notify_all()
+        self._flush_undeclare()
+
+    def _hold(self, *named: tuple[str, Any]) -> None:
+        missing = []
+        with self._lock:
+            tree = self.tree
+            for field, n in named:
+                if tree is not None and n not in tree and n not in self._followed and isinstance(n, str):
+                    missing.append((field, n))
+        if not missing:
+            return
+        from rfm_server.frames.names import is_frame_name
+
+        for field, n in missing:
+            if not is_frame_name(n):
+                return  # the lookup refuses it as the full mirror does
+        try:
+            self._follow([n for _, n in missing], confirm=False)
+        except errors.UnknownFrameError as exc:
+            field = next((f for f, n in missing if repr(n) in exc.message), missing[0][0])
+            raise errors.UnknownFrameError(exc.message, field) from None
+
+    # ------------------------------------------------------------------ loading
+    def resync(self) -> None:
+        """Load the followed frames, their ancestors and the global frame's again (a new tree)."""
+        with self._fetch_lock:
+            with self._lock:
+                self._want_resync = False
+                self._syncing = True
+                self._refetch.clear()
+                first = self.tree is None
+                names = list(self._followed)
+                if self.global_frame is not None:
+                    names.append(self.global_frame)
+            try:
+                if not names:  # nothing named yet: the global frame's ancestry, named by the server
+                    g = self.client.request("status", {"v": 1})["global_frame"]
+                    names = [g]
+                self._load(names, confirm=True, resync=True, fresh=names if first else ())
+            except BaseException:
+                with self._lock:
+                    self._syncing = False
+                raise
+
+    def _subscribe(self, names: list[str]) -> None:
+        """Declare the subscriptions of ``names`` not subscribed yet (their events buffered
+        until their snapshots are merged)."""
+        s = self.client.session
+        for n in names:
+            with self._lock:
+                if n in self._subs:
+                    continue
+                self._subs[n] = None
+                self._loading.setdefault(n, [])
+            sub = s.declare_subscriber(f"{self.prefix}/frames/{n}", lambda sample, n=n: self._on_frame_event(n, sample))
+            with self._lock:
+                if n in self._subs and self._subs[n] is None:
+                    self._subs[n] = sub
+                    sub = None
+            if sub is not None:  # dropped meanwhile
+                sub.undeclare()
+
+    def _fetch(self, names: list[str]) -> tuple[dict[str, dict[str, Any]], dict[str, errors.FrameError]]:
+        """Snapshots of ``names`` and their ancestors (the newest per name), and the names the
+        server does not know. Raises what a query raises (no server, a timeout)."""
+        base = f"{self.prefix}/frames/"
+        timeout = getattr(self.client, "timeout_s", 5.0)
+        try:
+            handles = [(n, self.client.session.get(f"{base}{n}?ancestors", accept_replies=zenoh.ReplyKeyExpr.ANY,
+                                                   timeout=timeout)) for n in names]
+        except zenoh.ZError as exc:
+            raise errors.ServerUnavailableError(f"cannot query {base}<name>: {exc}") from None
+        snaps: dict[str, dict[str, Any]] = {}
+        unknown: dict[str, errors.FrameError] = {}
+        for n, h in handles:
+            got = False
+            for reply in h:
+                got = True
+                if reply.ok is None:
+                    err = codec.error_from_wire(reply.err.payload.to_bytes())
+                    if not isinstance(err, errors.UnknownFrameError):
+                        raise err
+                    unknown[n] = err
+                    continue
+                snap = codec.decode(reply.ok.payload.to_bytes(), "frame_definition")
+                if snap["event"] != "snapshot" or "last" not in snap or "frame" not in snap:
+                    raise errors.InvalidMessageError(
+                        f"the server's answer to {base}{n}?ancestors is not a snapshot with 'last': a server older "
+                        "than partial mirrors (schemas revision 6); use a full mirror (listener() without frames)",
+                        "last")
+                old = snaps.get(snap["name"])
+                if old is None or snap["last"] > old["last"] or snap["seq"] > old["seq"]:
+                    snaps[snap["name"]] = snap
+            if not got:
+                raise errors.ServerUnavailableError(
+                    f"no RFM server answered {base}{n} (is rfm-server running with prefix {self.prefix!r}?)")
+        sids = {sn["server_id"] for sn in snaps.values()}
+        if len(sids) > 1:
+            raise errors.ServerUnavailableError(f"answers from several servers ({sorted(sids)}): the server changed")
+        return snaps, unknown
+
+    def _load(self, names: list[str], confirm: bool, resync: bool = False, fresh: list[str] = ()) -> None:
+        """Fetch ``names`` with their ancestors and merge them (subscriptions declared first).
+
+        ``confirm``: fetch again the ancestors that were not subscribed when their snapshot was
+        taken (an event between the two would be missed), now; else the worker does.
+        ``fresh``: names being followed by this call (their unknown names raise).
+        """
+        with self._fetch_lock:
+            if resync:
+                with self._lock:
+                    for n in self._subs:
+                        self._loading.setdefault(n, [])
+            self._subscribe(names)
+            with self._lock:
+                subscribed = set(self._subs)
+            snaps, unknown = self._fetch(names)
+            bad = [unknown[n] for n in fresh if n in unknown]
+            if bad:
+                raise bad[0]
+            if not resync:
+                with self._lock:
+                    held = set(self._subs) | set(snaps)
+                if len(held) > self.max_frames:
+                    raise errors.LimitExceededError(
+                        f"following {', '.join(map(repr, fresh or names))} would make this partial mirror hold "
+                        f"{len(held)} frames (subscriptions), more than its max_frames={self.max_frames}; unfollow "
+                        "frames, raise max_frames or use a full mirror (listener() without frames)", "follow")
+            g = next(iter(snaps.values()))["global_frame"] if snaps else None
+            if g is not None and g not in snaps and (resync or self.tree is None or g not in self.tree):
+                self._subscribe([g])
+                more, _ = self._fetch([g])
+                snaps.update({k: v for k, v in more.items() if k not in snaps})
+            later: set[str] = set()
+            while True:
+                new = [n for n in snaps if n not in subscribed]
+                if not new:
+                    break
+                self._subscribe(new)
+                subscribed.update(new)
+                if not confirm:
+                    later.update(new)
+                    break
+                more, _ = self._fetch(new)
+                for k, v in more.items():
+                    if k not in snaps or v["last"] >= snaps[k]["last"]:
+                        snaps[k] = v
+            with self._changed:
+                self._merge(snaps, unknown, resync, later)
+                self._changed.notify_all()
+            if later:
+                with self._lock:
+                    self._refetch.update(later)
+                self._wake.set()
+        self._flush_undeclare()
+        self._notify()
+
+    def _merge(self, snaps: dict[str, dict[str, Any]], unknown: dict[str, Any], resync: bool,
+               later: set[str]) -> None:
+        """Merge fetched snapshots into the mirror (lock held), replay the buffered events of
+        the frames fetched, drop the frames no longer needed."""
+        if snaps:
+            sid = next(iter(snaps.values()))["server_id"]
+            if not resync and sid != self.server_id:
+                self._want_resync = True  # another server answered: load everything from it
+                self._request_resync()
+                return
+        tree = self.tree
+        if resync or tree is None:
+            root = next((sn for sn in snaps.values() if sn["frame"]["parent"] is None), None)
+            if root is None:
+                raise errors.ServerUnavailableError("no snapshot of the root frame came: the tree changed meanwhile")
+            rf = root["frame"]
+            tree = FrameTree(rf["name"], rf["length_unit"], rf["time_unit"])
+            self.frame_seq = {}
+            self.server_id = root["server_id"]
+            self.global_frame = root["global_frame"]
+            self.last_seq = 0
+            self._ring_seq = [0] * FINGERPRINT_RING
+        pending = [sn for sn in snaps.values() if sn["frame"]["parent"] is not None
+                   and sn["last"] >= self.frame_seq.get(sn["name"], -1) and not (
+                       sn["name"] in tree and sn["last"] == self.frame_seq.get(sn["name"], -1))]
+        try:
+            while pending:
+                ready = [sn for sn in pending if sn["frame"]["parent"] in tree]
+                if not ready:
+                    raise errors.NotConnectedError(
+                        f"snapshots whose parents are missing: {[sn['name'] for sn in pending][:5]}")
+                for sn in ready:
+                    self._put(tree, sn)
+                    self.frame_seq[sn["name"]] = sn["last"]
+                pending = [sn for sn in pending if sn not in ready]
+            for sn in snaps.values():  # the root's chain, and frames whose snapshot was not newer
+                self.frame_seq[sn["name"]] = max(self.frame_seq.get(sn["name"], 0), sn["last"])
+            for n in unknown:
+                if n in tree:  # removed on the server (its chain broke before its removal came)
+                    tree.remove(n, recursive=True)
+            if resync or self.tree is None:
+                if self.global_frame != tree.global_frame:
+                    tree.set_global(self.global_frame)
+                self.tree = tree
+        except errors.FrameError as exc:
+            self._diverged(f"the frames fetched do not fit the mirror: {exc}")
+            return
+        if resync:
+            self.resyncs += 1
+            self._syncing = False
+        for n in list(self._loading):
+            if n in later or n in self._refetch or not (resync or n in snaps or n in unknown):
+                continue
+            buf = sorted((x for x in self._loading.pop(n) if x[0]["server_id"] == self.server_id),
+                         key=lambda x: x[0]["seq"])  # a previous server's events: superseded by the load
+            if n in unknown and n not in snaps:
+                # the frame is gone: its removal (if buffered) is the chain's last link; only a
+                # definition can follow it, anything else is older than the answer
+                gone = max([ev["seq"] for ev, _ in buf if ev["event"] == "removed"], default=0)
+                self.frame_seq[n] = max(self.frame_seq.get(n, 0), gone)
+                buf = [x for x in buf if x[0]["event"] == "defined" and x[0]["seq"] > gone]
+            for ev, fp in buf:
+                self._chain(n, ev, fp)
+        self._prune()
+        if not self._want_resync:
+            self.synced.set()
+
+    def _put(self, tree: FrameTree, snap: dict[str, Any]) -> None:
+        """Make ``tree``'s frame what ``snap`` says (lock held; its parent is in ``tree``)."""
+        fd = snap["frame"]
+        name = snap["name"]
+        if name in tree:
+            f = tree.frame(name)
+            tree.redefine(name, motion=motion_from_dict(fd["motion"]), parent=fd["parent"],
+                          length_unit=fd.get("length_unit"), time_unit=fd.get("time_unit"))
+            f.metadata = dict(fd.get("metadata") or {})
+            f.owner = fd.get("owner")
+        else:
+            tree.add_from_dict(fd)
+        tree.set_stale(name, bool(snap.get("stale", fd.get("stale", False))))
+
+    def _needed(self) -> set[str]:
+        """The frames to hold: the followed frames the tree has, the global frame, and every
+        ancestor of those (lock held)."""
+        tree = self.tree
+        need: set[str] = set()
+        if tree is None:
+            return need
+        for n in [*self._followed, self.global_frame]:
+            while n is not None and n in tree and n not in need:
+                need.add(n)
+                n = tree.frame(n).parent
+        return need
+
+    def _prune(self) -> None:
+        """Drop the frames no longer needed, and their subscriptions (lock held; the
+        subscribers are undeclared by :meth:`_flush_undeclare`, outside the lock)."""
+        tree = self.tree
+        if tree is None or self._syncing:
+            return
+        need = self._needed()
+        for n in reversed(tree.frames()):
+            if n not in need and n != tree.root:
+                tree.remove(n, recursive=True)
+        for n in [n for n in self._subs if n not in need and n not in self._followed]:
+            sub = self._subs.pop(n)
+            if sub is not None:
+                self._undeclare.append(sub)
+            self._loading.pop(n, None)
+            self._refetch.discard(n)
+            self.frame_seq.pop(n, None)
+
+    def _flush_undeclare(self) -> None:
+        with self._lock:
+            subs, self._undeclare = self._undeclare, []
+        for d in subs:
+            try:
+                d.undeclare()
+            except zenoh.ZError:
+                pass
+
+    # ------------------------------------------------------------------ events
+    def _on_frame_event(self, name: str, sample: zenoh.Sample) -> None:
+        raw = sample.payload.to_bytes()
+        with self._lock:
+            self.received_events += 1
+            self.received_bytes += len(raw)
+        try:
+            ev = codec.decode(raw, "frame_definition")
+        except errors.FrameError as exc:
+            _LOG.warning("ignored a malformed frame event on %s: %s", sample.key_expr, exc)
+            return
+        if ev["event"] == "snapshot":
+            return
+        if ev["name"] != name:
+            _LOG.warning("ignored a frame event naming %r on the key of %r", ev["name"], name)
+            return
+        fp = _blake2b(raw, digest_size=8).digest()
+        with self._changed:
+            if name not in self._subs:
+                return  # dropped meanwhile
+            buf = self._loading.get(name)
+            if buf is not None:
+                buf.append((ev, fp))
+                return
+            self._chain(name, ev, fp)
+            self._changed.notify_all()
+        if self._undeclare or self._refetch:
+            self._wake.set()
+        self._notify()
+
+    def _refetch_later(self, name: str, ev: dict[str, Any] | None = None, fp: bytes = b"") -> None:
+        """Fetch ``name`` again (worker); its events are buffered until then (lock held)."""
+        buf = self._loading.setdefault(name, [])
+        if ev is not None:
+            buf.append((ev, fp))
+        if name not in self._refetch:
+            self._refetch.add(name)
+            self.refetches += 1
+        self._wake.set()
+
+    def _chain(self, name: str, ev: dict[str, Any], fp: bytes) -> None:
+        """Apply one event of ``name`` if it continues the frame's chain (lock held)."""
+        if ev["server_id"] != self.server_id:
+            self._want_resync = True
+            self._request_resync()
+            return
+        seq = ev["seq"]
+        slot = seq % FINGERPRINT_RING
+        last = self.frame_seq.get(name, 0)
+        if seq <= last:  # held already: the same bytes, or one of the two is not the server's
+            if self._ring_seq[slot] == seq and self._ring_fp[slot] != fp:
+                self._diverged(f"two different events {seq}")
+            return
+        prev = ev.get("prev")
+        if prev != last:
+            if prev is None and not self._warned_no_prev:
+                self._warned_no_prev = True
+                _LOG.warning("frame events carry no 'prev' (a server older than partial mirrors): every event "
+                             "of a followed frame is fetched again; use a full mirror with this server")
+            self._refetch_later(name, ev, fp)
+            return
+        tree = self.tree
+        assert tree is not None
+        kind = ev["event"]
+        try:
+            if kind == "defined" or kind == "redefined":
+                fd = ev["frame"]
+                if fd["parent"] not in tree or (kind == "redefined") != (name in tree):
+                    self._refetch_later(name, ev, fp)  # a parent not held: widen to it
+                    return
+                if kind == "defined":
+                    tree.add_from_dict(fd)
+                else:
+                    tree.redefine(name, motion=motion_from_dict(fd["motion"]), parent=fd["parent"],
+                                  length_unit=fd.get("length_unit"), time_unit=fd.get("time_unit"))
+                    tree.frame(name).metadata = dict(fd.get("metadata") or {})
+                tree.set_stale(name, bool(fd.get("stale", False)))
+            elif name not in tree:
+                if kind != "removed":
+                    self._refetch_later(name, ev, fp)
+                    return
+            elif kind == "updated":
+                if "samples" in ev:
+                    s = ev["samples"]
+                    tree.add_samples(name, s["t"], s["position"], s.get("velocity"), s.get("orientation"),
+                                     s.get("angular_velocity"))
+                else:
+                    tree.update_motion(name, motion_from_dict(ev["motion"]))
+            elif kind == "removed":
+                if tree.frame(name).children:
+                    self._refetch_later(name, ev, fp)  # its children's removals have not come yet
+                    return
+                tree.remove(name)
+            elif kind in ("stale", "fresh"):
+                tree.set_stale(name, kind == "stale")
+        except errors.FrameError as exc:
+            self.divergences += 1
+            _LOG.warning("mirror diverged from the server (event %s (%s %r) does not fit: %s): fetching %r again",
+                         seq, kind, name, exc, name)
+            self._refetch_later(name, ev, fp)
+            return
+        self.frame_seq[name] = seq
+        self._ring_seq[slot] = seq
+        self._ring_fp[slot] = fp
+        if seq > self.last_seq:
+            self.last_seq = seq
+        if kind in ("defined", "redefined", "removed"):
+            self._prune()
+
+    # ------------------------------------------------------------------ worker
+    def _request_resync(self) -> None:
+        self._want_resync = True
+        super()._request_resync()
+
+    def _run(self) -> None:
+        next_check = time.monotonic() + self.VERIFY_INTERVAL_S
+        while not self._closed:
+            if not self._wake.wait(max(next_check - time.monotonic(), 0.0)):
+                next_check = time.monotonic() + self.VERIFY_INTERVAL_S
+                try:
+                    self.verify()
+                except errors.FrameError as exc:
+                    _LOG.debug("mirror check skipped: %s", exc)
+                except zenoh.ZError:
+                    return
+                continue
+            self._wake.clear()
+            self._flush_undeclare()
+            try:
+                if self._want_resync:
+                    self.resync()
+                    continue
+                with self._lock:
+                    names, self._refetch = sorted(self._refetch), set()
+                if names:
+                    try:
+                        self._load(names, confirm=True)
+                    except BaseException:
+                        with self._lock:
+                            self._refetch.update(n for n in names if n in self._subs)
+                        raise
+            except errors.FrameError as exc:  # no server now: try again (its token asks for a resync too)
+                _LOG.debug("partial mirror fetch failed: %s", exc)
+                self._stop.wait(RESYNC_RETRY_S)
+                self._wake.set()
+            except zenoh.ZError:
+                return
