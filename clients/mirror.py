@@ -823,14 +823,17 @@ class PartialMirror(TreeListener):
                 continue
             buf = sorted((x for x in self._loading.pop(n) if x[0]["server_id"] == self.server_id),
                          key=lambda x: x[0]["seq"])  # a previous server's events: superseded by the load
-            if n in unknown and n not in snaps:
+            if n in snaps:  # the events up to the snapshot's cut are in it
+                cut = snaps[n]["seq"]
+                buf = [x for x in buf if x[0]["seq"] > cut]
+            elif n in unknown:
                 # the frame is gone: its removal (if buffered) is the chain's last link; only a
                 # definition can follow it, anything else is older than the answer
                 gone = max([ev["seq"] for ev, _ in buf if ev["event"] == "removed"], default=0)
                 self.frame_seq[n] = max(self.frame_seq.get(n, 0), gone)
                 buf = [x for x in buf if x[0]["event"] == "defined" and x[0]["seq"] > gone]
             for ev, fp in buf:
-                self._chain(n, ev, fp)
+                self._chain(n, ev, fp, replay=True)
         self._prune()
         if not self._want_resync:
             self.synced.set()
@@ -929,8 +932,12 @@ class PartialMirror(TreeListener):
             self.refetches += 1
         self._wake.set()
 
-    def _chain(self, name: str, ev: dict[str, Any], fp: bytes) -> None:
-        """Apply one event of ``name`` if it continues the frame's chain (lock held)."""
+    def _chain(self, name: str, ev: dict[str, Any], fp: bytes, replay: bool = False) -> None:
+        """Apply one event of ``name`` if it continues the frame's chain (lock held).
+
+        ``replay``: a buffered event after the frame's snapshot: it was published after the
+        snapshot's cut, to a subscription that existed then, so one that does not continue the
+        chain is not the server's (forged, or another publisher's): a divergence, dropped."""
         if ev["server_id"] != self.server_id:
             self._want_resync = True
             self._request_resync()
@@ -948,6 +955,11 @@ class PartialMirror(TreeListener):
                 self._warned_no_prev = True
                 _LOG.warning("frame events carry no 'prev' (a server older than partial mirrors): every event "
                              "of a followed frame is fetched again; use a full mirror with this server")
+            if replay and prev is not None:
+                self.divergences += 1
+                _LOG.warning("mirror diverged from the server (event %s of %r continues no chain after its snapshot, "
+                             "prev %s, last %s): dropped", seq, name, prev, last)
+                return
             self._refetch_later(name, ev, fp)
             return
         tree = self.tree

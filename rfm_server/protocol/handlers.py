@@ -1662,8 +1662,8 @@ class FrameService:
         matches : callable
             ``matches(name)``: the query's key expression intersects ``P/frames/<name>``.
         ancestors : bool
-            With a plain frame name: also one snapshot of each of its ancestors, its parent
-            first, up to the root of the definitions; all taken under one hold of the lock
+            With a plain frame name: also one snapshot of each of its ancestors, up to the
+            root of the definitions (its parent first here; zenoh may deliver them in any order); all taken under one hold of the lock
             (one consistent cut). The adapter replies them on their own keys (the querier must
             accept replies on any key).
 
