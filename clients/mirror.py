@@ -1016,7 +1016,12 @@ class PartialMirror(TreeListener):
         super()._request_resync()
 
     def _run(self) -> None:
+        """The worker: loads again on request (a new server, a divergence), fetches the frames
+        whose chain broke, undeclares dropped subscriptions, checks the mirror every
+        :attr:`VERIFY_INTERVAL_S`. Without a server it tries :data:`RESYNC_ATTEMPTS` times,
+        :data:`RESYNC_RETRY_S` apart, then waits for the next wake-up (a server's token)."""
         next_check = time.monotonic() + self.VERIFY_INTERVAL_S
+        failures = 0
         while not self._closed:
             if not self._wake.wait(max(next_check - time.monotonic(), 0.0)):
                 next_check = time.monotonic() + self.VERIFY_INTERVAL_S
@@ -1032,19 +1037,24 @@ class PartialMirror(TreeListener):
             try:
                 if self._want_resync:
                     self.resync()
-                    continue
-                with self._lock:
-                    names, self._refetch = sorted(self._refetch), set()
-                if names:
-                    try:
-                        self._load(names, confirm=True)
-                    except BaseException:
-                        with self._lock:
-                            self._refetch.update(n for n in names if n in self._subs)
-                        raise
-            except errors.FrameError as exc:  # no server now: try again (its token asks for a resync too)
-                _LOG.debug("partial mirror fetch failed: %s", exc)
-                self._stop.wait(RESYNC_RETRY_S)
-                self._wake.set()
+                else:
+                    with self._lock:
+                        names, self._refetch = sorted(self._refetch), set()
+                    if names:
+                        try:
+                            self._load(names, confirm=True)
+                        except BaseException:
+                            with self._lock:
+                                self._refetch.update(n for n in names if n in self._subs)
+                            raise
+                failures = 0
+            except errors.FrameError as exc:  # no server now: try again, then wait for its token
+                failures += 1
+                _LOG.debug("partial mirror fetch failed (%d): %s", failures, exc)
+                if failures < RESYNC_ATTEMPTS:
+                    self._stop.wait(RESYNC_RETRY_S)
+                    self._wake.set()
+                else:
+                    failures = 0
             except zenoh.ZError:
                 return

@@ -364,3 +364,39 @@ def test_a_partial_mirror_receives_under_one_percent_of_a_full_mirrors_traffic(s
             want = c.lookup("ssb", "m007", t).transform
             assert _same_bits(pm.lookup("ssb", "m007", t).transform, want)
             assert _same_bits(full.lookup("ssb", "m007", t).transform, want)
+
+
+class _Link:
+    """What a mirror needs of its connection, over a plain session (for a server that is not
+    an RFM server of this revision, which RfmClient would not connect to)."""
+
+    def __init__(self, session: Any, prefix: str) -> None:
+        self.session, self.prefix, self.timeout_s = session, prefix, 5.0
+
+    def request(self, kind: str, msg: dict[str, Any], timeout_s: float | None = None) -> dict[str, Any]:
+        raise errors.ServerUnavailableError(f"no {kind} here")
+
+    def _forget_listener(self, lst: Any) -> None:
+        pass
+
+
+def test_a_server_older_than_partial_mirrors_is_refused_with_a_clear_error(shared_server, session_factory):
+    """A server whose snapshots carry no ``last`` (older than schemas revision 6, played by a
+    queryable answering as it would): the partial mirror refuses to start, naming the field."""
+    older = session_factory(shared_server.port)
+
+    def answer(query: Any) -> None:
+        with query:
+            name = str(query.key_expr).split("/frames/", 1)[1]
+            query.reply(query.key_expr, codec.encode({
+                "v": 1, "event": "snapshot", "name": name, "seq": 3, "server_id": "older",
+                "frame": {"name": name, "parent": None, "motion": None, "length_unit": "m", "time_unit": "s"}}))
+
+    q = older.declare_queryable("older/frames/**", answer)
+    try:
+        link = _Link(session_factory(shared_server.port), "older")
+        with pytest.raises(errors.InvalidMessageError, match="older than partial mirrors") as ei:
+            PartialMirror(link, ["root"])
+        assert ei.value.field == "last"
+    finally:
+        q.undeclare()
