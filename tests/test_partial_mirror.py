@@ -174,9 +174,16 @@ def test_widening_on_demand_and_its_refusals(server, client_factory):
     c.define("wb", "jupiter", _sampled(2.0))
     c.define("wc", "moon", FixedMotion([0.0, 0.0, 1.0]))
     with c.listener(frames=["wa"]) as pm:
+        fetches: list[list[str]] = []
+        fetch = pm._fetch
+        pm._fetch = lambda names: fetches.append(list(names)) or fetch(names)  # counts the round trips
+        c.define("wa2", "earth", FixedMotion([0.0, 1.0, 0.0]))
+        assert _same_bits(pm.lookup("wa2", "wa", 1.0).transform, c.lookup("wa2", "wa", 1.0).transform)
+        assert fetches == [["wa2"]]  # its ancestors held: one round trip, then local
+        pm.unfollow("wa2")
         r = pm.lookup("wb", "wa", 1.5)
         assert _same_bits(r.transform, c.lookup("wb", "wa", 1.5).transform)
-        assert r.path == c.path("wb", "wa") and pm.widenings == 1
+        assert r.path == c.path("wb", "wa") and pm.widenings == 2
         assert _held(pm) == {"wa", "wb", "jupiter", *EARTH_UP} and pm.followed == ["wa", "wb"]
         assert pm.wait_for(lambda t: not pm._loading and not pm._refetch, 5.0)  # the new branch confirmed
         n = pm.widenings
@@ -222,6 +229,23 @@ def test_a_followed_frame_reparented_into_a_branch_not_held(server, client_facto
         c.flush()
         _caught_up(pm, c, "rv")
         assert len(pm.tree.frame("rv").motion) == 4
+
+
+def test_an_ancestor_reparented_into_a_branch_not_held(server, client_factory):
+    """A held ancestor (not followed) moved under a frame not held: the followed frame below it
+    keeps its place, the mirror widens to the ancestor's new ancestry and drops the old one."""
+    c = client_factory(server, client_id="anc-reparent")
+    c.define("abase", "neptune", FixedMotion([0.0, 0.02, 0.0]))
+    c.define("amid", "earth", FixedMotion([0.01, 0.0, 0.0]))
+    c.define("aleaf", "amid", _sampled())
+    with c.listener(frames=["aleaf"]) as pm:
+        assert _held(pm) == {"aleaf", "amid", *EARTH_UP}
+        c.redefine("amid", FixedMotion([0.0, 0.0, 0.03]), parent="abase")
+        assert pm.wait_for(lambda t: "amid" in t and t.frame("amid").parent == "abase", 10.0)
+        assert pm.wait_for(lambda t: not pm._loading and not pm._refetch, 5.0)
+        assert _held(pm) == {"aleaf", "amid", "abase", "neptune", "sun", "ssb"} and pm.subscriptions == 6
+        _caught_up(pm, c, "amid")
+        assert _same_bits(pm.lookup("ssb", "aleaf", 1.0).transform, c.lookup("ssb", "aleaf", 1.0).transform)
 
 
 def test_removal_definition_again_and_an_ancestor_removed(server, client_factory):
