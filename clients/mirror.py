@@ -1,13 +1,17 @@
-"""The local mirror of the server's tree: :class:`TreeListener` (like a tf2 listener).
+"""The local mirrors of the server's tree: :class:`TreeListener` (the whole tree, like a tf2
+listener) and :class:`PartialMirror` (named frames and their ancestors only; see its docstring).
 
-It answers :class:`~clients.lookup.FrameLookup` in-process, with the same arguments, results and
-errors as the server client, so callers switch between the two without edits.
+Both answer :class:`~clients.lookup.FrameLookup` in-process, with the same arguments, results
+and errors as the server client, so callers switch between them without edits.
 
-Keys it uses (``P`` is the prefix): one ``P/list`` query for the whole tree, the subscription
-``P/frames/**`` for the server's frame events, ``P/sync`` to check the mirror, and the
-liveliness of ``P/server/*``.
+Keys the full mirror uses (``P`` is the prefix): one ``P/list`` query for the whole tree, the
+subscription ``P/frames/**`` for the server's frame events, ``P/sync`` to check the mirror, and
+the liveliness of ``P/server/*``. A partial mirror uses ``P/frames/<name>?ancestors`` queries
+and one subscription ``P/frames/<name>`` per frame it holds instead of ``list`` and
+``P/frames/**``.
 
-Integrity: frame events carry the server's id and a server-wide sequence number. The mirror
+Integrity (the full mirror; the partial mirror's per-frame version is in its docstring): frame
+events carry the server's id and a server-wide sequence number. The mirror
 applies an event only if it has the current server's id and the next sequence number (a gap or
 another server id -> resync), and it keeps the fingerprint (blake2b, 8 bytes, of the event's
 exact bytes) of the last :data:`FINGERPRINT_RING` events it applied. A second event with an
@@ -100,6 +104,9 @@ class TreeListener(FrameLookup):
         Whole-tree loads so far (the first included).
     divergences : int
         Divergences from the server detected (each followed by a resync).
+    received_events, received_bytes : int
+        Frame events received on the mirror's subscriptions and their payload bytes (its
+        update traffic, counted at the subscriber).
     VERIFY_INTERVAL_S : float
         Seconds between two ``P/sync`` checks while synced (settable per listener).
     """
