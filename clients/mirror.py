@@ -621,12 +621,15 @@ class PartialMirror(TreeListener):
         self._flush_undeclare()
 
     def _hold(self, *named: tuple[str, Any]) -> None:
-        missing = []
         with self._lock:
             tree = self.tree
-            for field, n in named:
-                if tree is not None and n not in tree and n not in self._followed and isinstance(n, str):
-                    missing.append((field, n))
+            if tree is None or all(n in tree for _, n in named):
+                return
+        with self._fetch_lock:  # a widening or fetch under way (maybe of these names) ends first
+            with self._lock:
+                tree = self.tree
+                missing = [(field, n) for field, n in named if tree is not None and isinstance(n, str)
+                           and n not in tree and n not in self._followed]
         if not missing:
             return
         from rfm_server.frames.names import is_frame_name

@@ -424,3 +424,57 @@ def test_a_server_older_than_partial_mirrors_is_refused_with_a_clear_error(share
         assert ei.value.field == "last"
     finally:
         q.undeclare()
+
+
+def test_events_during_a_refetch_are_buffered_and_none_is_lost(shared_server, client_factory, session_factory):
+    """A stream of 1,000 updates of a followed frame with chain breaks forged into it twice:
+    each break fetches the frame again while the stream goes on; the events buffered meanwhile
+    are replayed after the snapshot, so the mirror ends with exactly the server's samples."""
+    c = client_factory(shared_server, client_id="flood-partial")
+    c.define("fl", "earth", {**_sampled(n=1), "max_samples": 5000})
+    forger = session_factory(shared_server.port)
+    with c.listener(frames=["fl"]) as pm:
+        r0 = pm.refetches
+        for k in range(1, 1001):
+            c.update("fl", [float(k)], [[1.0 + 1e-4 * k, 0.0, 0.0]])
+            if k in (300, 700):
+                forger.put("rfm/frames/fl", codec.encode({
+                    "v": 1, "event": "stale", "name": "fl", "server_id": pm.server_id, "stale": True,
+                    "seq": 10_000_000 + k, "prev": 9_999_999}))
+        c.flush()
+        _caught_up(pm, c, "fl", 20.0)
+        assert pm.wait_for(lambda t: not pm._refetch and not pm._loading, 10.0)
+        assert pm.refetches >= r0 + 2
+        want = np.asarray(c.frame("fl")["motion"]["t"])
+        with pm._lock:
+            got = np.asarray(pm.tree.frame("fl").motion.to_dict()["t"])
+            assert not pm.tree.frame("fl").stale
+        assert got.tobytes() == want.tobytes() and len(got) == 1001
+
+
+def test_concurrent_lookups_of_a_frame_not_held_widen_once(shared_server, client_factory):
+    """Eight threads asking at once for a frame the mirror does not hold: all get the server's
+    answer, and the mirror follows the frame once."""
+    c = client_factory(shared_server, client_id="concurrent")
+    c.define("cc-a", "earth", FixedMotion([1.0, 0.0, 0.0]))
+    c.define("cc-b", "uranus", FixedMotion([0.0, 1.0, 0.0]))
+    want = c.lookup("cc-b", "cc-a", 2.0).transform
+    with c.listener(frames=["cc-a"]) as pm:
+        w0 = pm.widenings
+        start = threading.Barrier(8)
+        results: list[Any] = []
+
+        def ask() -> None:
+            start.wait(10.0)
+            try:
+                results.append(pm.lookup("cc-b", "cc-a", 2.0).transform)
+            except Exception as exc:  # noqa: BLE001 -- collected, asserted below
+                results.append(exc)
+
+        threads = [threading.Thread(target=ask) for _ in range(8)]
+        for th in threads:
+            th.start()
+        for th in threads:
+            th.join(20.0)
+        assert len(results) == 8 and all(not isinstance(r, Exception) and _same_bits(r, want) for r in results), results
+        assert pm.widenings == w0 + 1 and pm.followed == ["cc-a", "cc-b"]
