@@ -428,13 +428,14 @@ def test_a_server_older_than_partial_mirrors_is_refused_with_a_clear_error(share
 
 def test_events_during_a_refetch_are_buffered_and_none_is_lost(shared_server, client_factory, session_factory):
     """A stream of 1,000 updates of a followed frame with chain breaks forged into it twice:
-    each break fetches the frame again while the stream goes on; the events buffered meanwhile
-    are replayed after the snapshot, so the mirror ends with exactly the server's samples."""
+    a break fetches the frame again while the stream goes on; the events buffered meanwhile are
+    replayed after the snapshot (the forged ones dropped), so the mirror ends with exactly the
+    server's samples."""
     c = client_factory(shared_server, client_id="flood-partial")
     c.define("fl", "earth", {**_sampled(n=1), "max_samples": 5000})
     forger = session_factory(shared_server.port)
     with c.listener(frames=["fl"]) as pm:
-        r0 = pm.refetches
+        r0, d0 = pm.refetches, pm.divergences
         for k in range(1, 1001):
             c.update("fl", [float(k)], [[1.0 + 1e-4 * k, 0.0, 0.0]])
             if k in (300, 700):
@@ -444,7 +445,9 @@ def test_events_during_a_refetch_are_buffered_and_none_is_lost(shared_server, cl
         c.flush()
         _caught_up(pm, c, "fl", 20.0)
         assert pm.wait_for(lambda t: not pm._refetch and not pm._loading, 10.0)
-        assert pm.refetches >= r0 + 2
+        # one fetch per break, or one for both when the second came while the first was fetched;
+        # each forged event, replayed after the snapshot, continues no chain: dropped
+        assert r0 + 1 <= pm.refetches <= r0 + 2 and pm.divergences == d0 + 2
         want = np.asarray(c.frame("fl")["motion"]["t"])
         with pm._lock:
             got = np.asarray(pm.tree.frame("fl").motion.to_dict()["t"])
