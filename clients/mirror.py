@@ -59,6 +59,33 @@ def closest_frames(name: str, known: list[str], most: int = 5) -> list[str]:
                               + [k for k in known if k.startswith(name + "/")]))[:most]
 
 
+def apply_event(tree: FrameTree, ev: dict[str, Any]) -> None:
+    """Apply one frame event (``defined``, ``redefined``, ``updated``, ``removed``, ``stale``,
+    ``fresh``) to ``tree``; the tree's ``FrameError`` if it does not fit (its sequence is the
+    caller's to check)."""
+    name = ev["name"]
+    kind = ev["event"]
+    if kind == "defined":
+        tree.add_from_dict(ev["frame"])
+    elif kind == "redefined":
+        fd = ev["frame"]
+        tree.redefine(name, motion=motion_from_dict(fd["motion"]), parent=fd["parent"],
+                      length_unit=fd.get("length_unit"), time_unit=fd.get("time_unit"))
+        tree.frame(name).metadata = dict(fd.get("metadata") or {})
+        tree.set_stale(name, bool(fd.get("stale", False)))
+    elif kind == "updated":
+        if "samples" in ev:
+            s = ev["samples"]
+            tree.add_samples(name, s["t"], s["position"], s.get("velocity"), s.get("orientation"),
+                             s.get("angular_velocity"))
+        else:
+            tree.update_motion(name, motion_from_dict(ev["motion"]))
+    elif kind == "removed":
+        tree.remove(name)
+    elif kind in ("stale", "fresh"):
+        tree.set_stale(name, kind == "stale")
+
+
 class _ServerLink(Protocol):
     """What the mirror needs of its connection (an :class:`~clients.client.RfmClient`): the
     session it subscribes on, the key prefix, the request path, and the notice that it closed."""
@@ -334,30 +361,10 @@ class TreeListener(FrameLookup):
         self._ring_fp[slot] = fp
         tree = self.tree
         assert tree is not None
-        name = ev["name"]
-        kind = ev["event"]
         try:
-            if kind == "defined":
-                tree.add_from_dict(ev["frame"])
-            elif kind == "redefined":
-                fd = ev["frame"]
-                tree.redefine(name, motion=motion_from_dict(fd["motion"]), parent=fd["parent"],
-                              length_unit=fd.get("length_unit"), time_unit=fd.get("time_unit"))
-                tree.frame(name).metadata = dict(fd.get("metadata") or {})
-                tree.set_stale(name, bool(fd.get("stale", False)))
-            elif kind == "updated":
-                if "samples" in ev:
-                    s = ev["samples"]
-                    tree.add_samples(name, s["t"], s["position"], s.get("velocity"), s.get("orientation"),
-                                     s.get("angular_velocity"))
-                else:
-                    tree.update_motion(name, motion_from_dict(ev["motion"]))
-            elif kind == "removed":
-                tree.remove(name)
-            elif kind in ("stale", "fresh"):
-                tree.set_stale(name, kind == "stale")
+            apply_event(tree, ev)
         except errors.FrameError as exc:
-            self._diverged(f"event {seq} ({kind} {name!r}) does not fit the mirror: {exc}")
+            self._diverged(f"event {seq} ({ev['event']} {ev['name']!r}) does not fit the mirror: {exc}")
 
     def wait_synced(self, timeout_s: float = 10.0) -> bool:
         """Wait until the mirror follows a live server; False at the deadline."""
@@ -470,8 +477,11 @@ class PartialMirror(TreeListener):
     is not received: the key is not a wildcard). It loads them with one query
     ``P/frames/<name>?ancestors`` per named frame (the frame and its ancestors, one consistent
     cut, each snapshot with ``last``: the seq of the frame's last event), subscribing before it
-    asks. Lookups are the full mirror's code on the same definitions, so the answers are the
-    same bits.
+    asks: zenoh carries a session's declaration ahead of its later query on the same route, so
+    every event published after the snapshot's cut reaches the subscription (an ancestor learnt
+    from the answer is subscribed after it, then fetched once more). The global frame's ancestry
+    is held too: it orients every path, so lookups are the full mirror's code on the same
+    definitions and the same orientation, and the answers are the same bits.
 
     Per-frame chains: every event carries ``prev``, the seq of the server's previous event for
     that name. An event is applied only if ``prev`` is the seq of the last event the mirror
@@ -975,37 +985,20 @@ class PartialMirror(TreeListener):
         tree = self.tree
         assert tree is not None
         kind = ev["event"]
+        if kind == "defined" or kind == "redefined":
+            if ev["frame"]["parent"] not in tree or (kind == "redefined") != (name in tree):
+                self._refetch_later(name, ev, fp)  # a parent not held: widen to it
+                return
+        elif name not in tree:
+            if kind != "removed":  # a frame the mirror lacks: fetch it
+                self._refetch_later(name, ev, fp)
+                return
+        elif kind == "removed" and tree.frame(name).children:
+            self._refetch_later(name, ev, fp)  # its children's removals have not come yet
+            return
         try:
-            if kind == "defined" or kind == "redefined":
-                fd = ev["frame"]
-                if fd["parent"] not in tree or (kind == "redefined") != (name in tree):
-                    self._refetch_later(name, ev, fp)  # a parent not held: widen to it
-                    return
-                if kind == "defined":
-                    tree.add_from_dict(fd)
-                else:
-                    tree.redefine(name, motion=motion_from_dict(fd["motion"]), parent=fd["parent"],
-                                  length_unit=fd.get("length_unit"), time_unit=fd.get("time_unit"))
-                    tree.frame(name).metadata = dict(fd.get("metadata") or {})
-                tree.set_stale(name, bool(fd.get("stale", False)))
-            elif name not in tree:
-                if kind != "removed":
-                    self._refetch_later(name, ev, fp)
-                    return
-            elif kind == "updated":
-                if "samples" in ev:
-                    s = ev["samples"]
-                    tree.add_samples(name, s["t"], s["position"], s.get("velocity"), s.get("orientation"),
-                                     s.get("angular_velocity"))
-                else:
-                    tree.update_motion(name, motion_from_dict(ev["motion"]))
-            elif kind == "removed":
-                if tree.frame(name).children:
-                    self._refetch_later(name, ev, fp)  # its children's removals have not come yet
-                    return
-                tree.remove(name)
-            elif kind in ("stale", "fresh"):
-                tree.set_stale(name, kind == "stale")
+            if name in tree or kind != "removed":
+                apply_event(tree, ev)
         except errors.FrameError as exc:
             self.divergences += 1
             _LOG.warning("mirror diverged from the server (event %s (%s %r) does not fit: %s): fetching %r again",
