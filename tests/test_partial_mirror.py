@@ -481,3 +481,22 @@ def test_concurrent_lookups_of_a_frame_not_held_widen_once(shared_server, client
             th.join(20.0)
         assert len(results) == 8 and all(not isinstance(r, Exception) and _same_bits(r, want) for r in results), results
         assert pm.widenings == w0 + 1 and pm.followed == ["cc-a", "cc-b"]
+
+
+def test_a_global_frame_below_the_root_is_held_and_orients_the_answers(server_factory, client_factory, tmp_path):
+    """With the server's global frame below the root (here the Earth), the partial mirror holds
+    its ancestry too and orients its tree the same way: the answers are the server's bits."""
+    from clients.processes import REPO
+
+    net = tmp_path / "earth-global.toml"
+    net.write_text((REPO / "deploy/frames/solar_system.toml").read_text().replace(
+        'time_unit = "s"\n', 'time_unit = "s"\nglobal_frame = "earth"\n', 1))
+    srv = server_factory("--network", str(net))
+    c = client_factory(srv, client_id="global")
+    c.define("gm", "mars", _sampled(0.3, n=5))
+    with c.listener(frames=["gm"]) as pm:
+        assert pm.global_frame == "earth" and pm.tree.global_frame == "earth"
+        assert _held(pm) == {"gm", "mars", "earth", "sun", "ssb"}
+        for t in (0.5, 2.25):
+            for target in ("ssb", "sun", "earth"):
+                assert _same_bits(pm.lookup(target, "gm", t, 3).transform, c.lookup(target, "gm", t, 3).transform)
