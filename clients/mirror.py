@@ -316,7 +316,9 @@ class TreeListener(FrameLookup):
         else:
             self.synced.clear()
 
-    def _on_event(self, sample: zenoh.Sample) -> None:
+    def _received(self, sample: zenoh.Sample) -> tuple[dict[str, Any], bytes] | None:
+        """A frame event received: counted, decoded, with its fingerprint; None for a malformed
+        one (a warning) or a snapshot (another querier's answer)."""
         raw = sample.payload.to_bytes()
         with self._lock:
             self.received_events += 1
@@ -325,10 +327,16 @@ class TreeListener(FrameLookup):
             ev = codec.decode(raw, "frame_definition")
         except errors.FrameError as exc:
             _LOG.warning("ignored a malformed frame event on %s: %s", sample.key_expr, exc)
-            return
+            return None
         if ev["event"] == "snapshot":
+            return None
+        return ev, _blake2b(raw, digest_size=8).digest()
+
+    def _on_event(self, sample: zenoh.Sample) -> None:
+        got = self._received(sample)
+        if got is None:
             return
-        fp = _blake2b(raw, digest_size=8).digest()
+        ev, fp = got
         with self._changed:
             if self._syncing:
                 self._pending.append((ev, fp))
@@ -914,21 +922,13 @@ class PartialMirror(TreeListener):
 
     # ------------------------------------------------------------------ events
     def _on_frame_event(self, name: str, sample: zenoh.Sample) -> None:
-        raw = sample.payload.to_bytes()
-        with self._lock:
-            self.received_events += 1
-            self.received_bytes += len(raw)
-        try:
-            ev = codec.decode(raw, "frame_definition")
-        except errors.FrameError as exc:
-            _LOG.warning("ignored a malformed frame event on %s: %s", sample.key_expr, exc)
+        got = self._received(sample)
+        if got is None:
             return
-        if ev["event"] == "snapshot":
-            return
+        ev, fp = got
         if ev["name"] != name:
             _LOG.warning("ignored a frame event naming %r on the key of %r", ev["name"], name)
             return
-        fp = _blake2b(raw, digest_size=8).digest()
         with self._changed:
             if name not in self._subs:
                 return  # dropped meanwhile
