@@ -70,6 +70,9 @@ class _Events:
         self.items: list[dict[str, Any]] = []
         self.cond = threading.Condition()
         self.sub = session.declare_subscriber("rfm/frames/**", self._on)
+        # a query on the same session after the declaration: once answered, the server has the
+        # subscription (another session's writes are not ordered with this declaration)
+        assert any(r.ok is not None for r in session.get("rfm/frames/ssb", timeout=5.0))
 
     def _on(self, sample: Any) -> None:
         ev = codec.decode(sample.payload.to_bytes(), "frame_definition")
@@ -500,3 +503,19 @@ def test_a_global_frame_below_the_root_is_held_and_orients_the_answers(server_fa
         for t in (0.5, 2.25):
             for target in ("ssb", "sun", "earth"):
                 assert _same_bits(pm.lookup(target, "gm", t, 3).transform, c.lookup(target, "gm", t, 3).transform)
+
+
+def test_frames_query_ancestors_in_process():
+    """``frames_query`` with ``ancestors``: a plain name gets its ancestry (parent first, each
+    with ``last``); a pattern gets its matches only; an unknown name is refused."""
+    svc = FrameService(FrameTree("root"), server_id="s")
+    svc.tree.add_from_dict({"name": "a", "parent": "root", "motion": {"kind": "fixed", "position": [1.0, 0.0, 0.0]}})
+    svc.tree.add_from_dict({"name": "a/b", "parent": "a", "motion": {"kind": "fixed", "position": [0.0, 1.0, 0.0]}})
+    with svc.lock:
+        svc._event("updated", "a")
+    r = svc.frames_query("a/b", lambda n: n == "a/b", ancestors=True)
+    assert [n for n, _ in r.replies] == ["a/b", "a", "root"]
+    assert [m["last"] for _, m in r.replies] == [0, 1, 0]
+    r = svc.frames_query("a/*", lambda n: n == "a/b", ancestors=True)
+    assert [n for n, _ in r.replies] == ["a/b"]
+    assert not svc.frames_query("zz", lambda n: False, ancestors=True).ok

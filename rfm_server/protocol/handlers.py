@@ -1662,10 +1662,10 @@ class FrameService:
         matches : callable
             ``matches(name)``: the query's key expression intersects ``P/frames/<name>``.
         ancestors : bool
-            With a plain frame name: also one snapshot of each of its ancestors, up to the
-            root of the definitions (its parent first here; zenoh may deliver them in any order); all taken under one hold of the lock
-            (one consistent cut). The adapter replies them on their own keys (the querier must
-            accept replies on any key).
+            With a plain frame name: also one snapshot of each of its ancestors up to the root
+            of the definitions, parent first (zenoh may deliver them in another order), all
+            taken under one hold of the lock (one consistent cut). The adapter replies them on
+            their own keys (the querier must accept replies on any key).
 
         Returns
         -------
@@ -1679,13 +1679,14 @@ class FrameService:
             for name in tree.frames():
                 if matches(name):
                     out.replies.append((name, self._snapshot(name)))
-            if ancestors and len(out.replies) == 1:
+            plain = "*" not in selector and "$" not in selector
+            if ancestors and plain and len(out.replies) == 1:
                 parent = tree.frame(out.replies[0][0]).parent
                 while parent is not None:
                     out.replies.append((parent, self._snapshot(parent)))
                     parent = tree.frame(parent).parent
             n_known = len(tree)
-        if not out.replies and "*" not in selector and "$" not in selector:
+        if not out.replies and plain:
             return self._refused("frames", errors.UnknownFrameError(
                 f"unknown frame {selector!r} ({n_known} frames known)"), None)
         return out
