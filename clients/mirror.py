@@ -847,7 +847,11 @@ class PartialMirror(TreeListener):
             self.resyncs += 1
             self._syncing = False
         for n in list(self._loading):
-            if n in later or n in self._refetch or not (resync or n in snaps or n in unknown):
+            if n in later or n in self._refetch:
+                continue
+            if n not in snaps and n not in unknown:
+                if resync:  # not held after the load: the prune below drops it
+                    del self._loading[n]
                 continue
             buf = sorted((x for x in self._loading.pop(n) if x[0]["server_id"] == self.server_id),
                          key=lambda x: x[0]["seq"])  # a previous server's events: superseded by the load
