@@ -639,10 +639,14 @@ class PartialMirror(TreeListener):
         self._flush_undeclare()
 
     def _hold(self, *named: tuple[str, Any]) -> None:
-        with self._lock:
-            tree = self.tree
-            if tree is None or all(n in tree for _, n in named):
-                return
+        tree = self.tree  # the common case without the lock: every name held
+        if tree is None:
+            return
+        for _, n in named:
+            if n not in tree:
+                break
+        else:
+            return
         with self._fetch_lock:  # a widening or fetch under way (maybe of these names) ends first
             with self._lock:
                 tree = self.tree
