@@ -955,7 +955,7 @@ _FAST_SCHEMA_PARTS = (("transform_request", None), ("transform_reply", None),
                       ("frame_update", None), ("frame_definition", None), ("common", "client_id"),
                       ("common", "series"), ("common", "session"), ("common", "wall_time"),
                       ("frame_update_batch", None))
-_FAST_FINGERPRINT = "0df9a29e5c8cfedb8acafab2d73edd2c13de800a61af48428ee16a6f6caa25c1"
+_FAST_FINGERPRINT = "2623c6d875240bf6a1874dd1b27c6864c75ac2ed5572496630dd4c2e3c0b4d7b"
 
 
 def _strip_annotations(x: Any) -> Any:
@@ -1157,7 +1157,7 @@ _SAMPLE_REQUIRED = frozenset(("t", "position"))
 _UPD_REQUIRED = frozenset(("v", "name", "client_id", "samples"))
 _UPD_ALLOWED = _UPD_REQUIRED | {"seq", "session", "sent"}
 _EV_REQUIRED = frozenset(("v", "event", "name", "seq", "server_id"))
-_EV_ALLOWED = _EV_REQUIRED | {"topology_version", "stale", "samples", "received", "sent"}
+_EV_ALLOWED = _EV_REQUIRED | {"topology_version", "stale", "samples", "received", "sent", "prev", "last"}
 _EV_KINDS = frozenset(("snapshot", "defined", "redefined", "updated", "removed", "stale", "fresh"))
 
 
@@ -1208,10 +1208,11 @@ def _valid_frame_event(m: Any) -> bool:
     q, e = m["seq"], m["event"]
     if not _is_json_int(q) or q < 0 or type(e) is not str or e not in _EV_KINDS:
         return False
-    if "topology_version" in m:
-        tv = m["topology_version"]
-        if not _is_json_int(tv) or tv < 0:
-            return False
+    for k in ("topology_version", "prev", "last"):
+        if k in m:
+            x = m[k]
+            if not _is_json_int(x) or x < 0:
+                return False
     if "stale" in m and type(m["stale"]) is not bool:
         return False
     if "samples" in m and not _valid_samples(m["samples"]):
