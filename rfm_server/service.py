@@ -181,12 +181,22 @@ def load_frames_file(path: str | os.PathLike[str]) -> FrameTree:
         "global_frame": head.get("global_frame"),
     }
     frames = []
+    tables = [t for t in doc.get("frames", []) if isinstance(t, dict)]
     for i, d in enumerate(doc.get("frames", [])):
         d = dict(d)
         m = dict(d.get("motion", {"kind": "fixed"}))
         for k in ("i", "raan", "argp", "mean_anomaly"):
             if k + "_deg" in m:
                 m[k] = float(m.pop(k + "_deg")) * _DEG
+        if isinstance(m.get("epoch"), str):  # a calendar time: TDB past J2000 in the parent's time unit
+            from rfm_server.frames import timescales
+            from rfm_server.frames.units import time_unit_s
+
+            try:
+                secs = timescales.parse_time(m["epoch"], f"frames[{i}].motion.epoch")
+                m["epoch"] = secs / time_unit_s(_parent_time_unit(tables, root, d), f"frames[{i}].time_unit")
+            except errors.FrameError as exc:
+                raise errors.InvalidDefinitionError(f"{path}: frames[{i}]: {exc.message}", exc.field) from None
         d["motion"] = m
         d.setdefault("owner", None)
         try:
@@ -196,6 +206,19 @@ def load_frames_file(path: str | os.PathLike[str]) -> FrameTree:
             raise errors.InvalidDefinitionError(f"{path}: frames[{i}]: {exc.message}") from None
         frames.append(d)
     return FrameTree.from_dicts(root, frames)
+
+
+def _parent_time_unit(tables: list[dict[str, Any]], root: dict[str, Any], d: dict[str, Any]) -> str:
+    """The time unit of ``d``'s parent in a frames file (units default to the parent's)."""
+    by_name = {t.get("name"): t for t in tables}
+    name, seen = d.get("parent"), set()
+    while name in by_name and name not in seen:
+        seen.add(name)
+        t = by_name[name]
+        if t.get("time_unit"):
+            return str(t["time_unit"])
+        name = t.get("parent")
+    return str(root["time_unit"])
 
 
 # --------------------------------------------------------------------------------------------

@@ -30,7 +30,7 @@ __all__ = ["run_program", "add_connection_args", "client_id_of", "endpoint_arg",
            "EXIT_INTERRUPTED", "EXIT_FAILED", "stopped_code", "plain", "program_parser", "HelpFormatter",
            "add_version_arg", "package_version", "connect_kwargs", "DeprecatedAlias", "connect_program",
            "one_line_errors", "number_arg", "safe_name", "check_frame", "undeclare", "refused_each",
-           "add_vehicle_watch_args"]
+           "add_vehicle_watch_args", "CalendarTime", "time_arg"]
 
 
 def program_parser(prog: str, description: str | None = None, **kw: Any) -> argparse.ArgumentParser:
@@ -69,6 +69,45 @@ def number_arg(what: str, ok: Callable[[float], bool] = lambda x: True,
         return x
 
     return check
+
+
+class CalendarTime(float):
+    """A time given as a calendar date or with a scale prefix: TDB seconds past J2000, which a
+    program divides by the tree's time unit (a plain number is already in that unit)."""
+
+    text: str = ""
+
+
+def time_arg(text: str) -> float:
+    """An argparse type for a time option: a finite number (tree time unit, returned as a
+    float), or a calendar time, ``2026-12-15T12:00:00Z`` (UTC) or with a scale prefix
+    ``utc:``, ``tai:``, ``tt:``, ``tdb:`` (:func:`rfm_server.frames.timescales.parse_time`),
+    returned as a :class:`CalendarTime` of TDB seconds past J2000.
+
+    >>> time_arg("2.5")
+    2.5
+    >>> round(time_arg("tdb:2000-01-01T12:00:10"), 6)
+    10.0
+    """
+    from rfm_server.frames import timescales
+
+    try:
+        x = float(text)
+    except ValueError:
+        pass
+    else:
+        if not math.isfinite(x):
+            raise argparse.ArgumentTypeError(f"must be a finite number (tree time unit) or a calendar time, got {text!r}")
+        return x
+    try:
+        secs = timescales.parse_time(text)
+    except errors.FrameError as exc:
+        raise argparse.ArgumentTypeError(
+            f"must be a finite number (tree time unit) or a calendar time such as 2026-12-15T12:00:00Z or "
+            f"tdb:2026-12-15T12:00:00: {exc.message}") from None
+    out = CalendarTime(secs)
+    out.text = text
+    return out
 
 
 def safe_name(name: str, what: str) -> str:

@@ -11,7 +11,9 @@ velocity in the target frame and the source's angular velocity relative to the t
 target's axes (rad per target time unit), with ``--order 3`` the acceleration too; the path from
 source to target and its stale frames.
 
-Time: ``--time T`` (tree time unit), else the *current* tree time, chosen again for each line:
+Time: ``--time T`` (tree time unit, or a calendar time: ``2026-12-15T12:00:00Z`` is UTC, a
+prefix ``utc:``, ``tai:``, ``tt:`` or ``tdb:`` names the scale, and it becomes TDB seconds past
+J2000 in the tree's time unit, :mod:`rfm_server.frames.timescales`), else the *current* tree time, chosen again for each line:
 the newest sample time that every sampled frame on the path holds (the smallest of their newest
 sample times), or, with no sampled frame on the path, the newest sample time of any sampled
 frame of the tree, or 0 when the tree holds none.
@@ -36,8 +38,8 @@ from typing import Any
 
 import numpy as np
 
-from clients.programs._run import (add_connection_args, check_frame, connect_program, number_arg, plain,
-                                   program_parser, run_program, safe_name, stopped_code)
+from clients.programs._run import (CalendarTime, add_connection_args, check_frame, connect_program, number_arg,
+                                   plain, program_parser, run_program, safe_name, stopped_code, time_arg)
 from rfm_server.frames import errors
 from rfm_server.frames.rotations import matrix_to_quat, vee
 from rfm_server.frames.units import time_unit_s
@@ -58,8 +60,10 @@ def build_parser() -> argparse.ArgumentParser:
                    help=f"lines per second (default: {RATE_HZ:g})")
     p.add_argument("--count", type=number_arg("a whole number >= 1", lambda n: n >= 1, int), default=None, metavar="N",
                    help="stop after N lines, exit 0 (default: until Ctrl-C, exit 130)")
-    p.add_argument("--time", type=number_arg("a finite number (tree time unit)"), default=None, metavar="T",
-                   help="tree time of every line, in the tree's time unit (default: the current tree time, chosen "
+    p.add_argument("--time", type=time_arg, default=None, metavar="T",
+                   help="tree time of every line, in the tree's time unit, or a calendar time: 2026-12-15T12:00:00Z "
+                        "(UTC, leap seconds included), tdb:2026-12-15T12:00:00, tt:..., tai:... (TDB seconds past "
+                        "J2000 in the tree's time unit) (default: the current tree time, chosen "
                         "again for each line: the newest sample time every sampled frame on the path holds; with "
                         "none on the path the newest sample of the tree; 0 when the tree holds none)")
     p.add_argument("--order", type=int, choices=(1, 2, 3), default=2,
@@ -180,6 +184,9 @@ def run(args: argparse.Namespace, stop: threading.Event) -> int:
         unit = listener.definition(args.target)
         tree_unit: list[str] = []
         listener.wait_for(lambda tree: tree_unit.append(tree.time_unit) or True, 0.0)
+        given = args.time
+        if isinstance(given, CalendarTime):  # TDB seconds past J2000, in the tree's time unit
+            given = float(given) / time_unit_s(tree_unit[0])
         period_s = 1.0 / args.rate
         next_s = time.monotonic()
         done, last_error = 0, None
@@ -188,8 +195,8 @@ def run(args: argparse.Namespace, stop: threading.Event) -> int:
                 return stopped_code(stop)
             next_s = max(next_s + period_s, time.monotonic())  # behind (a slow lookup): no burst to catch up
             try:
-                if args.time is not None:
-                    t, why = args.time, "given"
+                if given is not None:
+                    t, why = given, "given"
                 else:
                     t, why = current_time(listener, args.target, args.source)
                 r = frames.lookup(args.target, args.source, t, args.order)
