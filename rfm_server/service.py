@@ -188,13 +188,21 @@ def load_frames_file(path: str | os.PathLike[str]) -> FrameTree:
         for k in ("i", "raan", "argp", "mean_anomaly"):
             if k + "_deg" in m:
                 m[k] = float(m.pop(k + "_deg")) * _DEG
+        if m.get("kind") in ("spk", "pck"):  # cut from the kernels now: the tree holds the numbers
+            from rfm_server.frames import ephemeris_kernels
+
+            lu, tu = _parent_units(tables, root, d)
+            try:
+                m = ephemeris_kernels.resolve_file_motion(m, doc.get("ephemeris", {}), lu, tu, f"frames[{i}].motion")
+            except errors.FrameError as exc:
+                raise type(exc)(f"{path}: frames[{i}] ({d.get('name', '?')}): {exc.message}", exc.field) from None
         if isinstance(m.get("epoch"), str):  # a calendar time: TDB past J2000 in the parent's time unit
             from rfm_server.frames import timescales
             from rfm_server.frames.units import time_unit_s
 
             try:
                 secs = timescales.parse_time(m["epoch"], f"frames[{i}].motion.epoch")
-                m["epoch"] = secs / time_unit_s(_parent_time_unit(tables, root, d), f"frames[{i}].time_unit")
+                m["epoch"] = secs / time_unit_s(_parent_units(tables, root, d)[1], f"frames[{i}].time_unit")
             except errors.FrameError as exc:
                 raise errors.InvalidDefinitionError(f"{path}: frames[{i}]: {exc.message}", exc.field) from None
         d["motion"] = m
@@ -208,17 +216,19 @@ def load_frames_file(path: str | os.PathLike[str]) -> FrameTree:
     return FrameTree.from_dicts(root, frames)
 
 
-def _parent_time_unit(tables: list[dict[str, Any]], root: dict[str, Any], d: dict[str, Any]) -> str:
-    """The time unit of ``d``'s parent in a frames file (units default to the parent's)."""
+def _parent_units(tables: list[dict[str, Any]], root: dict[str, Any], d: dict[str, Any]) -> tuple[str, str]:
+    """The length and time units of ``d``'s parent in a frames file (units default to the parent's)."""
     by_name = {t.get("name"): t for t in tables}
+    out: dict[str, str] = {}
     name, seen = d.get("parent"), set()
-    while name in by_name and name not in seen:
+    while name in by_name and name not in seen and len(out) < 2:
         seen.add(name)
         t = by_name[name]
-        if t.get("time_unit"):
-            return str(t["time_unit"])
+        for k in ("length_unit", "time_unit"):
+            if t.get(k) and k not in out:
+                out[k] = str(t[k])
         name = t.get("parent")
-    return str(root["time_unit"])
+    return out.get("length_unit", str(root["length_unit"])), out.get("time_unit", str(root["time_unit"]))
 
 
 # --------------------------------------------------------------------------------------------

@@ -822,6 +822,10 @@ _KINDS = {
 }
 
 
+#: the ephemeris models (``rfm_server.frames.ephemeris``, which builds on this module), by kind
+_EPHEMERIS_KINDS = {"chebyshev": "ChebyshevMotion", "rotation_model": "RotationModelMotion"}
+
+
 def motion_from_dict(d: dict[str, Any]) -> Motion:
     """Rebuild a motion model from its :meth:`Motion.to_dict` form; refuses unknown kinds
     and unknown or missing fields with an :class:`InvalidDefinitionError` naming them."""
@@ -839,9 +843,14 @@ def motion_from_dict(d: dict[str, Any]) -> Motion:
                 "motion",
             ) from None
     cls = _KINDS.get(kind) if isinstance(kind, str) else None
+    if cls is None and kind in _EPHEMERIS_KINDS:
+        from rfm_server.frames import ephemeris  # imports this module: registered on first use
+
+        cls = getattr(ephemeris, _EPHEMERIS_KINDS[kind])
     if cls is None:
         raise errors.InvalidDefinitionError(
-            f"unknown motion kind {kind!r}; known: {', '.join(list(_KINDS) + ['composed'])}", "motion.kind"
+            f"unknown motion kind {kind!r}; known: {', '.join(list(_KINDS) + list(_EPHEMERIS_KINDS) + ['composed'])}",
+            "motion.kind",
         )
     params = {k: v for k, v in d.items() if k != "kind"}
     try:
