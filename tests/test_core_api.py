@@ -17,7 +17,8 @@ import rfm_server
 import rfm_server.frames
 from rfm_server.frames import errors
 
-CORE_MODULES = ["frames.errors", "frames.units", "frames.rotations", "frames.transforms", "frames.motion", "frames.tree", "frames.kepler", "frames.names", "frames.checks"]
+CORE_MODULES = ["frames.errors", "frames.units", "frames.rotations", "frames.transforms", "frames.motion", "frames.tree", "frames.kepler", "frames.names", "frames.checks",
+                "frames.timescales", "frames.ephemeris", "frames.ephemeris_kernels", "frames.geodesy"]
 
 #: names a core module re-exports on purpose, from another core module
 REEXPORTS = {"rfm_server.frames.tree": {"validate_frame_name"}}

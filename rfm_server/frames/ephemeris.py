@@ -30,11 +30,12 @@ import numpy as np
 from rfm_server.frames import errors
 from rfm_server.frames.checks import finite as _finite
 from rfm_server.frames.checks import integer as _integer
-from rfm_server.frames.motion import FrameState, Motion
+from rfm_server.frames.motion import FrameState as _FrameState
+from rfm_server.frames.motion import Motion as _Motion
 from rfm_server.frames.rotations import as_unit_quaternion as _as_unit_quaternion
 from rfm_server.frames.rotations import quat_to_matrix as _quat_to_matrix
 
-__all__ = ["ChebyshevMotion", "RotationModelMotion", "chebyshev_terms", "euler313"]
+__all__ = ["ChebyshevMotion", "RotationModelMotion", "chebyshev_terms", "euler313", "QUANTITIES", "MODELS"]
 
 _ZERO3 = np.zeros(3)
 _ZERO3.setflags(write=False)
@@ -101,7 +102,7 @@ def _span_error(t: float, lo: float, hi: float, label: str, what: str) -> errors
     )
 
 
-class ChebyshevMotion(Motion):
+class ChebyshevMotion(_Motion):
     """Chebyshev records of a span of an SPK or PCK type 2 segment.
 
     Parameters
@@ -180,14 +181,14 @@ class ChebyshevMotion(Motion):
         C = self._c[k]
         return C @ T, (C @ D) * self._scale, (C @ DD) * (self._scale * self._scale)
 
-    def state(self, t: float) -> FrameState:
+    def state(self, t: float) -> _FrameState:
         x, dx, ddx = self.series(t)
         if self.quantity == "position":
-            return FrameState(_EYE3, x, dx, ddx, _ZERO3, _ZERO3)
+            return _FrameState(_EYE3, x, dx, ddx, _ZERO3, _ZERO3)
         R, omega, alpha = euler313(x, dx, ddx)
         if not self._identity_ref:
             R, omega, alpha = self._Rref @ R, self._Rref @ omega, self._Rref @ alpha
-        return FrameState(R, _ZERO3, _ZERO3, _ZERO3, omega, alpha)
+        return _FrameState(R, _ZERO3, _ZERO3, _ZERO3, omega, alpha)
 
     def to_dict(self) -> dict[str, Any]:
         return {
@@ -222,7 +223,7 @@ _MOON_W = (38.3213, 13.17635815, -1.4e-12,
 MODELS = ("moon",)
 
 
-class RotationModelMotion(Motion):
+class RotationModelMotion(_Motion):
     """The IAU rotation model of ``body`` (only ``"moon"``: IAU_MOON), relative to ICRF axes.
 
     ``seconds_per_unit`` converts the parent's time to TDB seconds past J2000 (1 for a parent in
@@ -273,9 +274,9 @@ class RotationModelMotion(Motion):
         acc = np.array([ddra, -dddec, ddw]) * (_DEG * per_day * per_day)
         return ang, rate, acc
 
-    def state(self, t: float) -> FrameState:
+    def state(self, t: float) -> _FrameState:
         R, omega, alpha = euler313(*self.angles(t))
-        return FrameState(R, _ZERO3, _ZERO3, _ZERO3, omega, alpha)
+        return _FrameState(R, _ZERO3, _ZERO3, _ZERO3, omega, alpha)
 
     def to_dict(self) -> dict[str, Any]:
         return {"kind": "rotation_model", "body": self.body, "seconds_per_unit": self.seconds_per_unit}

@@ -37,11 +37,12 @@ from typing import Any
 import numpy as np
 
 from rfm_server.frames import errors, timescales
-from rfm_server.frames.ephemeris import ChebyshevMotion
-from rfm_server.frames.units import length_unit_m, time_unit_s
+from rfm_server.frames.ephemeris import ChebyshevMotion as _ChebyshevMotion
+from rfm_server.frames.units import length_unit_m as _length_unit_m
+from rfm_server.frames.units import time_unit_s as _time_unit_s
 
 __all__ = ["BODIES", "OBLIQUITY_J2000_ARCSEC", "ecliptic_quaternion", "spk_path", "pck_path", "spk_motion",
-           "itrf93_motion", "pairs", "span_seconds"]
+           "itrf93_motion", "pairs", "span_seconds", "FILE_KINDS", "resolve_file_motion"]
 
 #: NAIF ids of the bodies of DE440, by the names the frames files use.
 BODIES: dict[str, int] = {
@@ -161,7 +162,7 @@ def _records(seg: Any, t0: float, t1: float, span_lo: float, span_hi: float, wha
 
 
 def spk_motion(center: str | int, target: str | int, start: str | float, end: str | float,
-               length_unit: str = "km", time_unit: str = "s", path: str | None = None) -> ChebyshevMotion:
+               length_unit: str = "km", time_unit: str = "s", path: str | None = None) -> _ChebyshevMotion:
     """The motion of ``target`` relative to ``center`` over ``[start, end]`` (times as
     :func:`timescales.parse_time` reads them), in the parent's ``length_unit`` and ``time_unit``."""
     path = path or spk_path()
@@ -177,16 +178,16 @@ def spk_motion(center: str | int, target: str | int, start: str | float, end: st
     seg = next((s for s in segs if s.start_second <= t0 and t1 <= s.end_second), segs[0])
     what = f"{_NAMES.get(t, t)} relative to {_NAMES.get(c, c)}"
     init, intlen, ncoef, coef = _records(seg, t0, t1, seg.start_second, seg.end_second, what, path)
-    lu, tu = 1000.0 / length_unit_m(length_unit, "length_unit"), time_unit_s(time_unit, "time_unit")
+    lu, tu = 1000.0 / _length_unit_m(length_unit, "length_unit"), _time_unit_s(time_unit, "time_unit")
     if lu != 1.0:
         coef = coef * lu
-    return ChebyshevMotion(init / tu, intlen / tu, ncoef, coef.ravel(), "position",
+    return _ChebyshevMotion(init / tu, intlen / tu, ncoef, coef.ravel(), "position",
                            span=f"{_iso(init)}..{_iso(init + coef.shape[0] * intlen)} TDB",
                            source=f"{os.path.basename(path)} {what}")
 
 
 def itrf93_motion(start: str | float, end: str | float, time_unit: str = "s", path: str | None = None
-                  ) -> ChebyshevMotion:
+                  ) -> _ChebyshevMotion:
     """The orientation of ITRF93 relative to ICRF axes (a frame whose parent has ICRF axes, e.g.
     the Earth), over ``[start, end]``, from the Earth orientation PCK."""
     path = path or pck_path()
@@ -220,9 +221,9 @@ def itrf93_motion(start: str | float, end: str | float, time_unit: str = "s", pa
                     "ephemeris.kernel")
         parts.append(coef)
     coef = np.concatenate(parts)
-    tu = time_unit_s(time_unit, "time_unit")
+    tu = _time_unit_s(time_unit, "time_unit")
     ref = ecliptic_quaternion() if used[0].frame == _FRAME_ECLIPJ2000 else [1.0, 0.0, 0.0, 0.0]
-    return ChebyshevMotion(first / tu, interval / tu, ncoef, coef.ravel(), "euler313", reference=ref,
+    return _ChebyshevMotion(first / tu, interval / tu, ncoef, coef.ravel(), "euler313", reference=ref,
                            span=f"{_iso(first)}..{_iso(first + coef.shape[0] * interval)} TDB",
                            source=f"{os.path.basename(path)} ITRF93")
 

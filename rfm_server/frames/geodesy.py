@@ -16,9 +16,9 @@ import numpy as np
 
 from rfm_server.frames import errors
 from rfm_server.frames.checks import finite as _finite
-from rfm_server.frames.motion import FixedMotion
-from rfm_server.frames.rotations import matrix_to_quat
-from rfm_server.frames.units import length_unit_m
+from rfm_server.frames.motion import FixedMotion as _FixedMotion
+from rfm_server.frames.rotations import matrix_to_quat as _matrix_to_quat
+from rfm_server.frames.units import length_unit_m as _length_unit_m
 
 __all__ = ["WGS84_A_M", "WGS84_INV_F", "geodetic_to_ecef", "topocentric_rotation", "topocentric_motion",
            "topocentric_definition"]
@@ -67,10 +67,10 @@ def topocentric_rotation(lat_deg: float, lon_deg: float, axes: str = "enu") -> n
 
 
 def topocentric_motion(lat_deg: float, lon_deg: float, height_m: float = 0.0, axes: str = "enu",
-                       length_unit: str = "km") -> FixedMotion:
+                       length_unit: str = "km") -> _FixedMotion:
     """The fixed motion of a site frame in an Earth-fixed parent whose length unit is ``length_unit``."""
-    p = geodetic_to_ecef(lat_deg, lon_deg, height_m) / length_unit_m(length_unit, "length_unit")
-    return FixedMotion(p, matrix_to_quat(topocentric_rotation(lat_deg, lon_deg, axes)))
+    p = geodetic_to_ecef(lat_deg, lon_deg, height_m) / _length_unit_m(length_unit, "length_unit")
+    return _FixedMotion(p, _matrix_to_quat(topocentric_rotation(lat_deg, lon_deg, axes)))
 
 
 def topocentric_definition(name: str, parent: str, lat_deg: float, lon_deg: float, height_m: float = 0.0,
