@@ -34,6 +34,8 @@ from rfm_server.frames.motion import FrameState as _FrameState
 from rfm_server.frames.motion import Motion as _Motion
 from rfm_server.frames.rotations import as_unit_quaternion as _as_unit_quaternion
 from rfm_server.frames.rotations import quat_to_matrix as _quat_to_matrix
+from rfm_server.frames.transforms import StateTransform as _StateTransform
+from rfm_server.frames.transforms import Translation as _Translation
 
 __all__ = ["ChebyshevMotion", "RotationModelMotion", "chebyshev_terms", "euler313", "QUANTITIES", "MODELS"]
 
@@ -41,35 +43,24 @@ _ZERO3 = np.zeros(3)
 _ZERO3.setflags(write=False)
 _EYE3 = np.eye(3)
 _EYE3.setflags(write=False)
-_EX = np.array([1.0, 0.0, 0.0])
-_EZ = np.array([0.0, 0.0, 1.0])
 QUANTITIES = ("position", "euler313")
 
 
-def chebyshev_terms(s: float, n: int) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
-    """``T_k(s)``, ``T_k'(s)``, ``T_k''(s)`` for k < n (three-term recurrences)."""
-    T = np.empty(n)
-    D = np.empty(n)
-    DD = np.empty(n)
-    T[0], D[0], DD[0] = 1.0, 0.0, 0.0
-    if n > 1:
-        T[1], D[1], DD[1] = s, 1.0, 0.0
+def chebyshev_terms(s: float, n: int) -> np.ndarray:
+    """``(n, 3)``: ``T_k(s)``, ``T_k'(s)``, ``T_k''(s)`` for k < n (three-term recurrences, on
+    Python floats: for the 10 to 25 terms of a record this is several times faster than numpy)."""
+    t0, t1 = 1.0, s
+    d0, d1 = 0.0, 1.0
+    e0, e1 = 0.0, 0.0
+    out = [(1.0, 0.0, 0.0), (s, 1.0, 0.0)]
     s2 = 2.0 * s
-    for k in range(2, n):
-        T[k] = s2 * T[k - 1] - T[k - 2]
-        D[k] = 2.0 * T[k - 1] + s2 * D[k - 1] - D[k - 2]
-        DD[k] = 4.0 * D[k - 1] + s2 * DD[k - 1] - DD[k - 2]
-    return T, D, DD
-
-
-def _r1(a: float) -> np.ndarray:
-    c, s = math.cos(a), math.sin(a)
-    return np.array([[1.0, 0.0, 0.0], [0.0, c, s], [0.0, -s, c]])
-
-
-def _r3(a: float) -> np.ndarray:
-    c, s = math.cos(a), math.sin(a)
-    return np.array([[c, s, 0.0], [-s, c, 0.0], [0.0, 0.0, 1.0]])
+    for _ in range(2, n):
+        t2 = s2 * t1 - t0
+        d2 = 2.0 * t1 + s2 * d1 - d0
+        e2 = 4.0 * d1 + s2 * e1 - e0
+        out.append((t2, d2, e2))
+        t0, t1, d0, d1, e0, e1 = t1, t2, d1, d2, e1, e2
+    return np.array(out[:n])
 
 
 def euler313(angles: Sequence[float], rates: Sequence[float], accels: Sequence[float]
@@ -77,20 +68,39 @@ def euler313(angles: Sequence[float], rates: Sequence[float], accels: Sequence[f
     """Body->reference rotation, angular velocity and angular acceleration (reference axes) of the
     SPICE PCK Euler angles ``(phi, delta, w)``: the reference->body matrix is
     ``R3(w) R1(delta) R3(phi)`` (frame rotations), so the body-fixed frame is reached by turning
-    ``phi`` about the reference z axis, ``delta`` about the new x axis, ``w`` about the new z."""
+    ``phi`` about the reference z axis, ``delta`` about the new x axis, ``w`` about the new z.
+
+    Written out on floats: the node axis ``n = (cos phi, sin phi, 0)``, the pole
+    ``k = (sin delta sin phi, -sin delta cos phi, cos delta)``, and
+    ``omega = phi' z + delta' n + w' k``; ``alpha`` adds the turning of ``n`` and ``k``."""
     phi, delta, w = float(angles[0]), float(angles[1]), float(angles[2])
-    M1 = _r3(phi)
-    M2 = _r1(delta) @ M1
-    M = _r3(w) @ M2
-    ex1 = M1[0]  # the node axis (row 0 of M1 is the new x axis in reference axes)
-    ez2 = M2[2]  # the body pole
-    d_phi, d_delta, d_w = float(rates[0]), float(rates[1]), float(rates[2])
-    w1 = d_phi * _EZ
-    w2 = w1 + d_delta * ex1
-    omega = w2 + d_w * ez2
-    alpha = (float(accels[0]) * _EZ + float(accels[1]) * ex1 + d_delta * np.cross(w1, ex1)
-             + float(accels[2]) * ez2 + d_w * np.cross(w2, ez2))
-    return M.T, omega, alpha
+    cp, sp_ = math.cos(phi), math.sin(phi)
+    cd, sd = math.cos(delta), math.sin(delta)
+    cw, sw = math.cos(w), math.sin(w)
+    # rows of M = R3(w) R1(delta) R3(phi) (reference -> body); R = M^T
+    m00 = cw * cp - sw * cd * sp_
+    m01 = cw * sp_ + sw * cd * cp
+    m02 = sw * sd
+    m10 = -sw * cp - cw * cd * sp_
+    m11 = -sw * sp_ + cw * cd * cp
+    m12 = cw * sd
+    m20 = sd * sp_
+    m21 = -sd * cp
+    m22 = cd
+    R = np.array([[m00, m10, m20], [m01, m11, m21], [m02, m12, m22]])
+    dp, dd, dw = float(rates[0]), float(rates[1]), float(rates[2])
+    ap, ad, aw = float(accels[0]), float(accels[1]), float(accels[2])
+    # n = (cp, sp, 0), k = (m20, m21, m22); omega2 = dp z + dd n (the frame k turns with)
+    ox, oy, oz = dd * cp + dw * m20, dd * sp_ + dw * m21, dp + dw * m22
+    # dn/dt = dp z x n = dp (-sp, cp, 0); dk/dt = omega2 x k
+    w2x, w2y, w2z = dd * cp, dd * sp_, dp
+    kx = w2y * m22 - w2z * m21
+    ky = w2z * m20 - w2x * m22
+    kz = w2x * m21 - w2y * m20
+    alpha = np.array([ad * cp + aw * m20 - dd * dp * sp_ + dw * kx,
+                      ad * sp_ + aw * m21 + dd * dp * cp + dw * ky,
+                      ap + aw * m22 + dw * kz])
+    return R, np.array([ox, oy, oz]), alpha
 
 
 def _span_error(t: float, lo: float, hi: float, label: str, what: str) -> errors.ExtrapolationError:
@@ -164,6 +174,7 @@ class ChebyshevMotion(_Motion):
             raise errors.InvalidDefinitionError("chebyshev.span and chebyshev.source must be text", "chebyshev.span")
         self.span, self.source = span, source
         self._scale = 2.0 / self.interval
+        self._mats: dict[tuple[int, float, float, float], tuple[Any, ...]] = {}
 
     @property
     def window(self) -> tuple[float, float]:
@@ -177,9 +188,8 @@ class ChebyshevMotion(_Motion):
         if k >= self.n_records:  # t == t_end: the last record's end
             k = self.n_records - 1
         s = (t - (self.t_start + k * self.interval)) * self._scale - 1.0
-        T, D, DD = chebyshev_terms(s, self.n_coef)
-        C = self._c[k]
-        return C @ T, (C @ D) * self._scale, (C @ DD) * (self._scale * self._scale)
+        V = self._c[k] @ chebyshev_terms(s, self.n_coef)  # (3, 3): value, first, second derivative (in s)
+        return V[:, 0], V[:, 1] * self._scale, V[:, 2] * (self._scale * self._scale)
 
     def state(self, t: float) -> _FrameState:
         x, dx, ddx = self.series(t)
@@ -189,6 +199,31 @@ class ChebyshevMotion(_Motion):
         if not self._identity_ref:
             R, omega, alpha = self._Rref @ R, self._Rref @ omega, self._Rref @ alpha
         return _FrameState(R, _ZERO3, _ZERO3, _ZERO3, omega, alpha)
+
+    def _translation(self, order: int, sx: float, sv: float, sa: float) -> tuple[np.ndarray, np.ndarray, np.ndarray, type]:
+        """Matrices of a pure translation link, forward and inverse, the inverse's offset factors
+        and the transform class: the values ``from_kinematics`` and ``inverse`` give for R = I."""
+        key = (order, sx, sv, sa)
+        hit = self._mats.get(key)
+        if hit is None:
+            scales = (sx, sv, sa)[:order]
+            inv_diag = [x / ((x * x + x * x + x * x) / 3.0) for x in scales]
+            cls = _Translation if all(x == 1.0 for x in scales) else _StateTransform
+            hit = self._mats[key] = (np.diag(np.repeat(scales, 3)), np.diag(np.repeat(inv_diag, 3)),
+                                     -np.repeat(inv_diag, 3), cls)
+        return hit
+
+    def transform(self, t: float, order: int, sx: float, sv: float, sa: float) -> _StateTransform:
+        if self.quantity != "position":
+            return super().transform(t, order, sx, sv, sa)
+        fwd, _, _, cls = self._translation(order, sx, sv, sa)
+        return cls(fwd.copy(), np.concatenate(self.series(t)[:order]))
+
+    def inverse_transform(self, t: float, order: int, sx: float, sv: float, sa: float) -> _StateTransform:
+        if self.quantity != "position":
+            return super().inverse_transform(t, order, sx, sv, sa)
+        _, inv, neg, cls = self._translation(order, sx, sv, sa)
+        return cls(inv.copy(), neg * np.concatenate(self.series(t)[:order]))
 
     def to_dict(self) -> dict[str, Any]:
         return {
