@@ -85,3 +85,26 @@ def test_refusals_reach_the_client_and_nothing_defined_changes(ephemeris_server)
         now = {f["name"]: f for f in c.frames()["frames"]}
         assert set(now) == set(defs) | {"eph/moon-copy"}
         assert all(now[n]["motion"] == defs[n]["motion"] for n in defs)
+
+
+def test_echo_takes_a_utc_time_and_prints_what_the_tree_gives(ephemeris_server, tmp_path):
+    import json
+    import signal
+    import sys
+
+    from clients.processes import Child
+    from rfm_server.service import load_frames_file
+
+    p = Child("echo-utc", [sys.executable, "-m", "clients.programs.cli", "echo", "earth/itrf93", "moon",
+                           "--endpoint", ephemeris_server.endpoint, "--time", "2026-12-15T12:00:00Z", "--count", "1",
+                           "--json", "--wait", "20"], tmp_path / "echo.log")
+    try:
+        rc = p.wait(60)
+    finally:
+        p.stop(signal.SIGKILL, 5.0)
+    recs = [json.loads(ln) for ln in p.text().splitlines() if ln.startswith("{")]
+    assert rc == 0 and len(recs) == 1, p.text()
+    t = tree_time("2026-12-15T12:00:00Z")
+    assert recs[0]["t"] == t and recs[0]["time_from"] == "given"
+    want = load_frames_file(NETWORK).transform("earth/itrf93", "moon", t)
+    assert recs[0]["offset"] == want.offset.tolist()  # the same numbers, through JSON's repr of floats
