@@ -194,3 +194,13 @@ def test_echo_refuses_a_bad_time_in_one_line(value, said, tmp_path):
     assert "Traceback" not in text, text
     lines = [ln for ln in text.splitlines() if ln.strip() and not ln.startswith(("usage:", " "))]
     assert rc == 2 and "--time" in lines[-1] and said in lines[-1], text
+
+
+def test_text_rounding_carries_into_the_next_minute_day_or_leap_second():
+    assert ts.seconds_to_iso(ts.parse_time("2016-12-31T23:59:59.9999996Z")) == "2016-12-31T23:59:60.000000Z"
+    assert ts.seconds_to_iso(ts.parse_time("2016-12-31T23:59:60.9999996Z")) == "2017-01-01T00:00:00.000000Z"
+    assert ts.seconds_to_iso(ts.parse_time("2026-12-31T23:59:59.9999996Z")) == "2027-01-01T00:00:00.000000Z"
+    assert ts.seconds_to_iso(ts.parse_time("tdb:2026-06-30T10:59:59.9999999"), "tdb") == "2026-06-30T11:00:00.000000"
+    assert ts.seconds_to_iso(0.0, "tdb", 0) == "2000-01-01T12:00:00"
+    with pytest.raises(errors.InvalidDefinitionError, match="not finite"):
+        ts.seconds_to_iso(float("nan"), "tt")

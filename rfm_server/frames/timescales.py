@@ -385,9 +385,16 @@ def _to_tdb(secs: float, scale: str) -> float:
 
 
 def seconds_to_iso(tdb_s: float, scale: str = "utc", digits: int = 6, field: str = "time") -> str:
-    """ISO 8601 text of TDB seconds past J2000 in ``scale`` (UTC ends in ``Z``)."""
+    """ISO 8601 text of TDB seconds past J2000 in ``scale`` (UTC ends in ``Z``), rounded to
+    ``digits`` decimals of the second (a carry moves into the next minute, hour or day; in a
+    UTC leap second the seconds read 60)."""
+    digits = int(digits)
+    if not 0 <= digits <= 9:
+        raise errors.InvalidDefinitionError(f"digits must be 0 to 9, got {digits}", "digits")
     if scale == "utc":
         y, mo, d, h, mi, s = tdb_to_utc(tdb_s, field)
+        mjd = _mjd(y, mo, d)
+        day_s = _day_length_s(mjd, field)
         suffix = "Z"
     else:
         if scale == "tdb":
@@ -398,19 +405,27 @@ def seconds_to_iso(tdb_s: float, scale: str = "utc", digits: int = 6, field: str
             secs = tdb_to_tt(tdb_s) - TT_MINUS_TAI_S
         else:
             raise errors.InvalidDefinitionError(f"unknown time scale {scale!r}; known: {', '.join(SCALES)}", field)
+        if not math.isfinite(secs):
+            raise errors.InvalidDefinitionError(f"time {tdb_s!r} is not finite", field)
         days = math.floor((secs + 43200.0) / _DAY_S)
-        sod = secs + 43200.0 - days * _DAY_S
-        y, mo, d = _ymd(_MJD_2000 + days)
-        h = int(sod // 3600)
-        mi = int((sod - h * 3600) // 60)
-        s = sod - h * 3600 - mi * 60
+        mjd = _MJD_2000 + days
+        h, mi, s = 0, 0, secs + 43200.0 - days * _DAY_S
+        day_s = _DAY_S
         suffix = ""
-    s = round(s, digits)
-    if s >= 60.0 and not (scale == "utc" and h == 23 and mi == 59 and s < 61.0):
-        # rounding carried into the next minute: format from the rounded time instead
-        return seconds_to_iso(tdb_s + 10.0 ** (-digits - 1), scale, digits, field)
-    width = 3 + digits if digits > 0 else 2
-    return f"{y:04d}-{mo:02d}-{d:02d}T{h:02d}:{mi:02d}:{s:0{width}.{digits}f}{suffix}"
+    unit = 10 ** digits
+    q = round((h * 3600 + mi * 60 + s) * unit)  # an integer count of the rounding unit
+    if q >= round(day_s * unit):  # rounded up into the next day
+        q -= round(day_s * unit)
+        mjd += 1
+    y, mo, d = _ymd(mjd)
+    whole, frac = divmod(q, unit)
+    if whole >= 86400:  # inside the leap second
+        h, mi, sec = 23, 59, whole - 86340
+    else:
+        h, rem = divmod(whole, 3600)
+        mi, sec = divmod(rem, 60)
+    tail = f".{frac:0{digits}d}" if digits else ""
+    return f"{y:04d}-{mo:02d}-{d:02d}T{h:02d}:{mi:02d}:{sec:02d}{tail}{suffix}"
 
 
 def parse_time(text: str | float | int, field: str = "time") -> float:
