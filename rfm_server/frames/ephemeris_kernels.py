@@ -20,7 +20,9 @@ package (kernel)              what it gives, and its span
 
 No lunar PCK (``MOON_PA``) is published as a package, so the Moon's body frame is ``IAU_MOON``
 (:class:`~rfm_server.frames.ephemeris.RotationModelMotion`), which differs from ``MOON_PA`` by
-up to about 150 arcseconds (the IAU model is a mean-Earth/polar-axis approximation).
+of order 100 arcseconds (the fixed offset between the principal-axes and mean-Earth frames, about
+68 and 79 arcseconds about two axes for DE421 in NAIF's lunar frames kernel, plus the IAU model's
+own error; not measured here).
 
 Every refusal names what was wrong: a body or frame not in the kernel (with the ones it has), a
 kernel that is not installed (with the package to install), a span outside the segment's (with
