@@ -843,7 +843,7 @@ def motion_from_dict(d: dict[str, Any]) -> Motion:
                 "motion",
             ) from None
     cls = _KINDS.get(kind) if isinstance(kind, str) else None
-    if cls is None and kind in _EPHEMERIS_KINDS:
+    if cls is None and isinstance(kind, str) and kind in _EPHEMERIS_KINDS:
         from rfm_server.frames import ephemeris  # imports this module: registered on first use
 
         cls = getattr(ephemeris, _EPHEMERIS_KINDS[kind])
