@@ -21,7 +21,8 @@ same question at the same 200 TDB times (2024-2027, seeded), asked one at a time
   and **RFM server** (``RfmClient.lookup``: a zenoh round trip to a server on 127.0.0.1).
 
 Answers are compared with CSPICE's before timing (position difference printed, in metres).
-Median and the 10th-90th percentiles of per-call times over ``--repeat`` passes of 200 calls.
+Median and the 10th-90th percentiles of per-call times over ``--repeat`` passes of 200 calls,
+the rows taking turns within each pass.
 """
 
 from __future__ import annotations
@@ -49,17 +50,24 @@ def _times(n: int, seed: int = 15) -> list[float]:
     return [float(x) for x in rng.uniform(lo, hi, n)]
 
 
-def _per_call_us(fn, times: list[float], repeat: int) -> tuple[float, float, float]:
-    per = []
+def _interleaved_us(rows: list[tuple[str, object]], times: list[float], repeat: int
+                    ) -> list[tuple[str, tuple[float, float, float]]]:
+    """Per-call microseconds of each row: median and 10th-90th percentiles of ``repeat`` passes,
+    the rows taking turns within each pass (a burst of load on the machine hits every row)."""
+    per: dict[str, list[float]] = {name: [] for name, _ in rows}
     for _ in range(repeat):
-        t0 = time.perf_counter()
-        for t in times:
-            fn(t)
-        per.append((time.perf_counter() - t0) / len(times) * 1e6)
-    per.sort()
-    lo = per[max(0, int(0.1 * (len(per) - 1)))]
-    hi = per[min(len(per) - 1, int(round(0.9 * (len(per) - 1))))]
-    return statistics.median(per), lo, hi
+        for name, fn in rows:
+            t0 = time.perf_counter()
+            for t in times:
+                fn(t)  # type: ignore[operator]
+            per[name].append((time.perf_counter() - t0) / len(times) * 1e6)
+    out = []
+    for name, _ in rows:
+        v = sorted(per[name])
+        lo = v[max(0, int(0.1 * (len(v) - 1)))]
+        hi = v[min(len(v) - 1, int(round(0.9 * (len(v) - 1))))]
+        out.append((name, (statistics.median(v), lo, hi)))
+    return out
 
 
 def main(argv: list[str] | None = None) -> int:
@@ -111,7 +119,7 @@ def main(argv: list[str] | None = None) -> int:
             ("jplephem compute_and_differentiate, two segments", jpl),
             ("RFM tree: earth <- moon (2 links)", rfm_tree),
             ("RFM tree: earth/itrf93 <- moon (3 links, one a rotation)", rfm_tree_itrf)]
-    results = [(name, _per_call_us(fn, times, repeat)) for name, fn in rows]
+    results = _interleaved_us(rows, times, repeat) if args.quick else []
 
     srv = None
     if not args.quick:
@@ -134,9 +142,9 @@ def main(argv: list[str] | None = None) -> int:
                 diffs["RFM mirror"] = max(float(np.max(np.abs(rfm_mirror(t)[:3] - spice_spkezr(t)[:3]))) * 1e3
                                           for t in times[:50])
                 same = all(np.array_equal(rfm_mirror(t), rfm_server(t)) for t in times[:50])
-                results.append(("RFM mirror (TreeListener.lookup): earth <- moon", _per_call_us(rfm_mirror, times, repeat)))
-                results.append(("RFM server (RfmClient.lookup, zenoh round trip): earth <- moon",
-                                _per_call_us(rfm_server, times, max(3, repeat // 3))))
+                rows += [("RFM mirror (TreeListener.lookup): earth <- moon", rfm_mirror),
+                         ("RFM server (RfmClient.lookup, zenoh round trip): earth <- moon", rfm_server)]
+                results = _interleaved_us(rows, times, repeat)
                 print(f"mirror == server, bit for bit, at 50 times: {same}")
         finally:
             srv.kill()
