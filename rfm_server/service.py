@@ -169,10 +169,7 @@ def load_frames_file(path: str | os.PathLike[str]) -> FrameTree:
     FrameError
         Frames that do not form a tree (unknown parents, cycles).
     """
-    import tomllib
-
-    with open(path, "rb") as fh:
-        doc = tomllib.load(fh)
+    doc = _read_network(path)
     head = doc.get("tree", {})
     root = {
         "name": head.get("root", "ssb"),
@@ -214,6 +211,44 @@ def load_frames_file(path: str | os.PathLike[str]) -> FrameTree:
             raise errors.InvalidDefinitionError(f"{path}: frames[{i}]: {exc.message}") from None
         frames.append(d)
     return FrameTree.from_dicts(root, frames)
+
+
+def _read_network(path: str | os.PathLike[str]) -> dict[str, Any]:
+    """The TOML document of a frames file; with a top-level ``base = "OTHER.toml"`` (a file in
+    the same folder, itself without a base), OTHER's document with this file's frames replacing
+    OTHER's frames of the same name (in place) or added after them, and this file's ``[tree]``
+    and ``[ephemeris]`` keys over OTHER's."""
+    import tomllib
+
+    with open(path, "rb") as fh:
+        doc = tomllib.load(fh)
+    base = doc.pop("base", None)
+    if base is None:
+        return doc
+    if not isinstance(base, str) or not base or os.path.basename(base) != base:
+        raise errors.InvalidDefinitionError(f"{path}: base must be the name of a frames file in the same folder, "
+                                            f"got {base!r}", "base")
+    bpath = os.path.join(os.path.dirname(os.fspath(path)), base)
+    try:
+        with open(bpath, "rb") as fh:
+            bdoc = tomllib.load(fh)
+    except FileNotFoundError:
+        raise errors.InvalidDefinitionError(f"{path}: base {base!r}: no such file next to it", "base") from None
+    if "base" in bdoc:
+        raise errors.InvalidDefinitionError(f"{path}: base {base!r} has a base itself (one level only)", "base")
+    frames = [dict(f) for f in bdoc.get("frames", [])]
+    index = {f.get("name"): i for i, f in enumerate(frames)}
+    for f in doc.get("frames", []):
+        if isinstance(f, dict) and f.get("name") in index:
+            frames[index[f["name"]]] = f
+        else:
+            frames.append(f)
+    out = {**bdoc, **{k: v for k, v in doc.items() if k not in ("tree", "ephemeris", "frames")}}
+    for k in ("tree", "ephemeris"):
+        if k in bdoc or k in doc:
+            out[k] = {**bdoc.get(k, {}), **doc.get(k, {})}
+    out["frames"] = frames
+    return out
 
 
 def _parent_units(tables: list[dict[str, Any]], root: dict[str, Any], d: dict[str, Any]) -> tuple[str, str]:

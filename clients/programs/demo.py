@@ -42,7 +42,7 @@ from typing import Any
 from clients.processes import Child, child_env, free_port, log_event
 from clients.programs._run import DeprecatedAlias, program_parser
 
-__all__ = ["main", "build_parser", "final_table", "VEHICLES", "OPTIONAL_VEHICLES"]
+__all__ = ["main", "build_parser", "final_table", "demo_network", "VEHICLES", "OPTIONAL_VEHICLES"]
 
 VEHICLES: list[tuple[str, list[str]]] = [
     ("helio-plain", ["--preset", "helio", "--frames", "plain", "--nav-rotation", "20", "--nav-tilt", "10"]),
@@ -58,6 +58,32 @@ OPTIONAL_VEHICLES: list[tuple[str, list[str]]] = [
 ]
 #: the display's view of the aircraft: Earth-fixed, km, only what is within 6500 km of the centre
 AIRCRAFT_VIEW = "ground=earth_fixed:km:6500"
+#: vehicles that start at the demo network's epoch (the others keep their own, t = 0)
+EARTH_VEHICLES = ("earth-sat", "earth-plain", "aircraft")
+#: the demo's network: the example one with the Earth-fixed frame on ITRF93 over the demo's hours
+DEMO_NETWORK = "demo.toml"
+
+
+def demo_network() -> tuple[str | None, str | None, str]:
+    """(path of the demo's network file, its epoch as UTC text, a line saying which Earth
+    orientation the demo runs on). Without the file (an install that lacks it): (None, None,
+    the line saying the demo falls back to the example network's uniform rotation)."""
+    import importlib.util
+    import tomllib
+
+    spec = importlib.util.find_spec("rfm_server")
+    here = Path(spec.origin).resolve().parent if spec and spec.origin else Path(".")
+    for cand in (here.parent / "deploy" / "frames" / DEMO_NETWORK, here / "data" / DEMO_NETWORK):
+        if cand.is_file():
+            doc = tomllib.loads(cand.read_text())
+            ef = next((f for f in doc.get("frames", []) if f.get("name") == "earth_fixed"), {})
+            epoch = (ef.get("metadata") or {}).get("demo_epoch_utc")
+            span = (ef.get("motion") or {}).get("span", "?")
+            if epoch:
+                return str(cand), str(epoch), (f"Earth orientation ITRF93 (Earth orientation PCK records over {span}, "
+                                               f"from {cand.name}); Earth-relative vehicles start at {epoch}")
+    return None, None, (f"{DEMO_NETWORK} not found: Earth-fixed frame is the example network's uniform rotation, "
+                        "every vehicle starts at t = 0")
 
 
 def build_parser() -> argparse.ArgumentParser:
@@ -133,6 +159,7 @@ def main(argv: list[str] | None = None) -> int:
     if snapshot.exists():
         snapshot.unlink()
     procs: dict[str, Child] = {}
+    network, epoch, earth_line = demo_network()
 
     def start(name: str, cmd: list[str]) -> Child:
         log = logs / f"{name}.log"
@@ -154,7 +181,9 @@ def main(argv: list[str] | None = None) -> int:
     early = False
     try:
         print(f"[demo] server on {endpoint} (logs in {logs})", flush=True)
-        start("server", [py, "-m", "rfm_server", "--listen", endpoint, "--snapshot", str(snapshot)])
+        print(f"[demo] {earth_line}", flush=True)
+        start("server", [py, "-m", "rfm_server", "--listen", endpoint, "--snapshot", str(snapshot)]
+              + (["--network", network] if network else []))
         _wait_line(procs["server"], lambda line: log_event(line) == "ready", 30, "the server did not start",
                    lambda: interrupted)
         common = ["--endpoint", endpoint]
@@ -179,7 +208,8 @@ def main(argv: list[str] | None = None) -> int:
                     print(line, flush=True)
         wall = max(args.duration - 3.0, 2.0)
         for name, extra in chosen:
-            start(name, [py, "-m", "clients.programs.cli", "vehicle", "--name", name, *common, *extra,
+            t0 = ["--t0", epoch] if epoch and name in EARTH_VEHICLES else []
+            start(name, [py, "-m", "clients.programs.cli", "vehicle", "--name", name, *common, *extra, *t0,
                          "--wall-duration", f"{wall:g}", "--rate", str(args.rate)])
         print(f"[demo] {n_veh} vehicles started: {', '.join(n for n, _ in chosen)}; running {args.duration:g} s "
               f"(Ctrl-C stops early)", flush=True)

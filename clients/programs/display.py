@@ -18,7 +18,9 @@ logs to rerun on the ``sim_time`` timeline (duration, seconds of tree time):
 - ``status/<v>``                      TextLog: discovered / stale / live / done
 
 A view is ``NAME=FRAME[:UNIT[:RANGE]]`` (``--view``, repeatable): positions in FRAME, in UNIT
-(default the frame's own), vehicles farther than RANGE from its origin are left out. Default:
+(default the frame's own), vehicles farther than RANGE from its origin are left out, and so is a
+vehicle, from then on, whose state a frame on the way has no motion for (a time outside an
+ephemeris frame's span: one line says so; ``outside`` in the summary counts them). Default:
 ``helio=sun:AU``. Frame names in ``/`` become ``.`` in entity paths.
 
 Sinks: ``--save out.rrd`` (file), ``--viewer URL`` (a running viewer, ``rr.connect_grpc``),
@@ -115,6 +117,7 @@ class Track:
     missed: int = 0
     states: int = 0
     logged: dict[str, int] = field(default_factory=dict)
+    outside: dict[str, int] = field(default_factory=dict)  # per view: states left out (no motion at their time)
     status: str = "live"
     client_id: str | None = None
     last_wall: float = 0.0
@@ -272,10 +275,16 @@ class Display:
         x = np.asarray(msg["position"] + msg["velocity"], dtype=np.float64)
         answers = []
         for v in self.views:  # every lookup first: a state is drawn whole or held whole
+            if v.name in tr.outside:
+                tr.outside[v.name] += 1
+                continue
             try:
                 answers.append((v, frames.lookup(v.frame, msg["frame"], t, 2).transform))
             except errors.ServerUnavailableError:
                 raise
+            except errors.ExtrapolationError as exc:  # a frame on the way has no motion then (e.g. an ephemeris span)
+                tr.outside[v.name] = 1
+                print(f"[display] {name}: left out of view {v.name!r} from here on: {plain(str(exc))}", flush=True)
             except errors.FrameError as exc:
                 self._unresolved(msg, exc)
         rr.set_time("sim_time", duration=t)
@@ -347,8 +356,8 @@ class Display:
             rr.log(f"errors/roundoff_bound/{name}", rr.Scalars(msg["roundoff_bound_position"]))
 
     def summary(self) -> dict[str, Any]:
-        return {"vehicles": {n: {"states": t.states, "missed": t.missed, "logged": t.logged, "status": t.status,
-                                 "frames": t.frames}
+        return {"vehicles": {n: {"states": t.states, "missed": t.missed, "logged": t.logged, "outside": t.outside,
+                                 "status": t.status, "frames": t.frames}
                              for n, t in sorted(self.tracks.items())},
                 "logged_states": self.logged_states, "unresolved": self.unresolved,
                 "server_lookups": self.frames.fallbacks,

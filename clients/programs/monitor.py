@@ -62,20 +62,30 @@ def truth_state(initial: dict[str, Any], t_tree: float, tree_time_unit: str) -> 
 class AircraftTruth:
     """Float64 in-process truth of an aircraft vehicle (a state's ``model`` block, kind
     ``aircraft``): :func:`rfm_server.dynamics.aircraft.earth_frames` + :func:`~rfm_server.dynamics.aircraft.make_aircraft`
-    stepped with the vehicle's ``dt`` (what :func:`rfm_server.dynamics.aircraft.simulate` runs), state
-    relative to its NED frame, m and m/s. :meth:`at` steps forward on demand (a step asked twice
-    is not recomputed; an earlier step restarts from the beginning)."""
+    from tree time ``t0`` (the vehicle's initial state's), stepped with the vehicle's ``dt`` (what
+    :func:`rfm_server.dynamics.aircraft.simulate` runs), state relative to its NED frame, m and
+    m/s. ``earth_motion``: the Earth-fixed frame's motion relative to the inertial frame as the
+    network defines it (a rotation about the common origin, e.g. ITRF93's Chebyshev records),
+    else ``earth_frames``' uniform rotation. :meth:`at` steps forward on demand (a step asked
+    twice is not recomputed; an earlier step restarts from the beginning)."""
 
-    def __init__(self, model: dict[str, Any]):
+    def __init__(self, model: dict[str, Any], t0: float = 0.0, earth_motion: Any = None):
         self.model = dict(model)
+        self.t0 = float(t0)
+        self.earth_motion = earth_motion
         self._start()
 
     def _start(self) -> None:
         from rfm_server.dynamics.aircraft import earth_frames, make_aircraft
+        from rfm_server.frames.tree import FrameTree
 
         m = self.model
-        tree = earth_frames(m["lat_deg"], m["lon_deg"])
-        self.body = make_aircraft(tree, m["airspeed_m_s"], m["altitude_m"], m["heading_deg"], m["lat_deg"])
+        tree = FrameTree("eci", "m", "s")
+        if self.earth_motion is not None:
+            tree.add("ecef", "eci", self.earth_motion)
+        tree = earth_frames(m["lat_deg"], m["lon_deg"], tree)
+        self.body = make_aircraft(tree, m["airspeed_m_s"], m["altitude_m"], m["heading_deg"], m["lat_deg"],
+                                  t0_s=self.t0)
         self.n = 0
 
     def at(self, step: int) -> tuple[np.ndarray, np.ndarray]:
@@ -294,6 +304,34 @@ class Monitor:
             out["latency_s"] = latency_s
         return out
 
+    def _earth_motion(self, name: str, model: dict[str, Any], t0: float) -> Any:
+        """The motion of an aircraft's Earth-fixed frame relative to its inertial frame, as the
+        RFM defines it, for the truth; ``None`` (the truth uses ``earth_frames``' uniform
+        rotation, said in one line) when the network's cannot be reproduced in the truth's tree:
+        not a child of the inertial frame, a time unit other than s, or a moving origin."""
+        from rfm_server.frames.motion import motion_from_dict
+
+        ecef, eci = model.get("earth_fixed"), model.get("inertial")
+        why = None
+        try:
+            fd = self.client.frame(ecef)
+            if fd.get("parent") != eci:
+                why = f"its parent is {fd.get('parent')!r}, not the inertial frame {eci!r}"
+            elif self.client.frame(eci)["time_unit"] != "s":
+                why = "the inertial frame's time unit is not s"
+            else:
+                motion = motion_from_dict(fd["motion"])
+                st = motion.state(t0)
+                if any(np.any(np.asarray(x) != 0.0) for x in (st.p, st.v, st.a)):
+                    why = "its origin moves relative to the inertial frame's"
+                else:
+                    return motion
+        except (errors.FrameError, KeyError, TypeError) as exc:
+            why = f"its definition could not be read ({type(exc).__name__}: {plain(str(exc))})"
+        print(f"[monitor] {name}: the Earth-fixed frame {ecef!r} is not reproduced in the truth ({why}); "
+              "the truth turns the Earth uniformly", flush=True)
+        return None
+
     def on_state(self, msg: dict[str, Any]) -> None:
         name = msg["vehicle"]
         tr = self.tracks.get(name)
@@ -318,7 +356,8 @@ class Monitor:
         if model is not None and tr.model_truth is None and tr.truth != "none":
             if model.get("kind") == "aircraft" and all(
                     k in model for k in ("lat_deg", "lon_deg", "altitude_m", "airspeed_m_s", "heading_deg", "dt")):
-                tr.truth, tr.model_truth = "aircraft", AircraftTruth(model)
+                t0 = float(msg["initial"]["t"])
+                tr.truth, tr.model_truth = "aircraft", AircraftTruth(model, t0, self._earth_motion(name, model, t0))
             else:
                 tr.truth = "none"
                 print(f"[monitor] {name}: model {model.get('kind')!r} has no truth here; no error computed", flush=True)

@@ -56,8 +56,8 @@ from typing import Any
 import numpy as np
 
 from clients.feed import declare_state_publisher
-from clients.programs._run import (EXIT_FAILED, EXIT_INTERRUPTED, DeprecatedAlias, add_connection_args, client_id_of,
-                                   plain, program_parser, run_program)
+from clients.programs._run import (EXIT_FAILED, EXIT_INTERRUPTED, CalendarTime, DeprecatedAlias, add_connection_args,
+                                   client_id_of, plain, program_parser, run_program, time_arg)
 from rfm_server.frames import errors
 from rfm_server.frames import kepler
 from rfm_server.frames.motion import FixedMotion, SampledMotion, UniformMotion
@@ -123,7 +123,9 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--nav-tilt", type=float, default=None,
                    help="tilt of the navigation frame about the parent's x axis, deg (default: the preset's: 0; "
                         "earth: the obliquity)")
-    p.add_argument("--t0", type=float, default=0.0, help="start time (tree time unit)")
+    p.add_argument("--t0", type=time_arg, default=0.0, metavar="T",
+                   help="start time: tree time unit, or a calendar time, 2026-06-21T10:00:00Z (UTC) or with a scale "
+                        "prefix utc:, tai:, tt:, tdb: (TDB seconds past J2000 in the tree) (default: 0)")
     p.add_argument("--dtype", choices=["float32", "float64"], default=None,
                    help="state dtype; the aircraft preset is float64 only (default: float32; aircraft float64)")
     g = p.add_argument_group("aircraft preset")
@@ -153,6 +155,14 @@ def _body_quat(r: np.ndarray, v: np.ndarray) -> np.ndarray:
     z = z / np.linalg.norm(z)
     y = np.cross(z, x)
     return matrix_to_quat(np.column_stack([x, y, z]))
+
+
+def start_time(t0: float, tree_time_unit: str) -> float:
+    """The start time in the tree's time unit: ``--t0`` as given (a number is already in it), or
+    a calendar time's TDB seconds past J2000 divided by the unit."""
+    if isinstance(t0, CalendarTime):
+        return float(t0) / time_unit_s(tree_time_unit)
+    return float(t0)
 
 
 def _remove_leftovers(client: Any, name: str, nav: str, log: Any) -> None:
@@ -238,7 +248,7 @@ class Vehicle:
         self.tree_time_unit = listing["time_unit"]
         #: nav time unit -> tree time unit
         self.k_tree = time_unit_s(self.time_unit) / time_unit_s(self.tree_time_unit)
-        self.t0_tree = float(args.t0)
+        self.t0_tree = start_time(args.t0, self.tree_time_unit)
         self.t0_nav = self.t0_tree / self.k_tree
 
     # ---------------------------------------------------------------- time
@@ -548,7 +558,7 @@ class AircraftVehicle:
         self.remote = RemoteTree(client, mirror=self.mirror)
         self.tree_time_unit = self.remote.time_unit
         self.k_tree = time_unit_s(self.time_unit) / time_unit_s(self.tree_time_unit)  # nav s -> tree units
-        self.t0_tree = float(args.t0)
+        self.t0_tree = start_time(args.t0, self.tree_time_unit)
         self.t0_nav = self.t0_tree / self.k_tree
         self.model: Any = None
         self.publisher: Any = None

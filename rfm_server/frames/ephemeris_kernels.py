@@ -188,10 +188,15 @@ def spk_motion(center: str | int, target: str | int, start: str | float, end: st
                            source=f"{os.path.basename(path)} {what}")
 
 
-def itrf93_motion(start: str | float, end: str | float, time_unit: str = "s", path: str | None = None
-                  ) -> _ChebyshevMotion:
-    """The orientation of ITRF93 relative to ICRF axes (a frame whose parent has ICRF axes, e.g.
-    the Earth), over ``[start, end]``, from the Earth orientation PCK."""
+def itrf93_motion(start: str | float, end: str | float, time_unit: str = "s", path: str | None = None,
+                  parent_axes: str = "icrf") -> _ChebyshevMotion:
+    """The orientation of ITRF93 relative to the parent's axes, over ``[start, end]``, from the
+    Earth orientation PCK: ``parent_axes`` ``"icrf"`` (a parent with ICRF axes, e.g. the Earth of
+    ``deploy/frames/ephemeris.toml``) or ``"ecliptic"`` (ECLIPJ2000 axes, e.g. the Earth of
+    ``deploy/frames/solar_system.toml``)."""
+    if parent_axes not in ("icrf", "ecliptic"):
+        raise errors.InvalidDefinitionError(f"parent_axes must be 'icrf' or 'ecliptic', got {parent_axes!r}",
+                                            "ephemeris.parent_axes")
     path = path or pck_path()
     t0, t1 = span_seconds(start, end)
     p = _open(path, "pck")
@@ -224,7 +229,12 @@ def itrf93_motion(start: str | float, end: str | float, time_unit: str = "s", pa
         parts.append(coef)
     coef = np.concatenate(parts)
     tu = _time_unit_s(time_unit, "time_unit")
-    ref = ecliptic_quaternion() if used[0].frame == _FRAME_ECLIPJ2000 else [1.0, 0.0, 0.0, 0.0]
+    ecl = used[0].frame == _FRAME_ECLIPJ2000
+    if parent_axes == "icrf":
+        ref = ecliptic_quaternion() if ecl else [1.0, 0.0, 0.0, 0.0]
+    else:  # the angles' frame seen from ECLIPJ2000 axes
+        q = ecliptic_quaternion()
+        ref = [1.0, 0.0, 0.0, 0.0] if ecl else [q[0], -q[1], -q[2], -q[3]]
     return _ChebyshevMotion(first / tu, interval / tu, ncoef, coef.ravel(), "euler313", reference=ref,
                            span=f"{_iso(first)}..{_iso(first + coef.shape[0] * interval)} TDB",
                            source=f"{os.path.basename(path)} ITRF93")
