@@ -115,24 +115,49 @@ def test_distributed_simulation_end_to_end(system_run):
 
 @pytest.mark.slow
 def test_rfm_demo_command(tmp_path):
-    """The README's first command, shortened: every process exits 0, recording and summary left."""
+    """The README's first command, shortened, with the aircraft: every process exits 0, recording
+    and summary left; the demo runs on its real-frame network (``deploy/frames/demo.toml``): the
+    Earth-relative vehicles start at its epoch, the heliocentric ones at t = 0, the aircraft flies
+    on the ITRF93 Earth-fixed frame and the monitor's truth turns the Earth the same way (a
+    uniform rotation instead would leave it ~1e-4 m off after the 240 s)."""
+    from rfm_server.frames import timescales
+
     rec, res = tmp_path / "demo.rrd", tmp_path / "results"
     demo = Child("demo", [sys.executable, "-m", "clients.programs.cli", "demo", "--duration", "10", "--recording",
-                          str(rec), "--results", str(res), "--quiet"], tmp_path / "demo.log")
+                          str(rec), "--results", str(res), "--quiet", "--with-aircraft"], tmp_path / "demo.log")
     try:
         rc = demo.wait(180)
     finally:
         demo.stop(signal.SIGINT, 30)
     assert rc == 0, demo.tail()
+    epoch = "2026-06-21T10:00:00Z"
+    assert "[demo] Earth orientation ITRF93" in demo.text() and f"start at {epoch}" in demo.text()
     summary = json.loads((res / "summary.json").read_text())
-    assert set(summary["exit_codes"].values()) == {0} and len(summary["exit_codes"]) == 7
+    assert set(summary["exit_codes"].values()) == {0} and len(summary["exit_codes"]) == 8
     v = summary["vehicles"]
-    assert set(v) == {"helio-plain", "helio-if", "earth-sat", "earth-plain"}
+    assert set(v) == {"helio-plain", "helio-if", "earth-sat", "earth-plain", "aircraft"}
     assert all(x["status"] == "done" and x["missed"] == 0 and x["unresolved"] == 0 for x in v.values())
     assert v["helio-if"]["position_error_final"] * 100 < v["helio-plain"]["position_error_final"]
     assert v["earth-sat"]["position_error_final"] * 10 < v["earth-plain"]["position_error_final"]
+    assert v["aircraft"]["position_error_max"] < 1e-6  # m: what the network adds, not the Earth model's 1e-4
+    monitor_log = (res / "logs" / "monitor.log").read_text()
+    assert "not reproduced in the truth" not in monitor_log
     ent = read_rrd(rec)
     assert all(f"/helio/vehicles/{n}/position" in ent for n in v)
+    t0 = timescales.parse_time(epoch)
+    for n in ("earth-sat", "earth-plain", "aircraft"):
+        _, ts, _ = rrd_points(ent[f"/earth/vehicles/{n}/position"])
+        assert abs(ts[0] - t0) < 1e-6 and ts[-1] > t0  # rerun keeps ns
+    _, ts, _ = rrd_points(ent["/helio/vehicles/helio-if/position"])
+    assert ts[0] == 0.0
+    # the Earth-fixed view: the aircraft in it; the heliocentric vehicles left out (their times are
+    # outside the ITRF93 records), each said once in the display's log
+    disp = json.loads((res / "display.json").read_text())["vehicles"]
+    assert disp["aircraft"]["logged"]["ground"] == disp["aircraft"]["states"] and not disp["aircraft"]["outside"]
+    display_log = (res / "logs" / "display.log").read_text()
+    for n in ("helio-plain", "helio-if"):
+        assert disp[n]["outside"] == {"ground": disp[n]["states"]} and "ground" not in disp[n]["logged"]
+        assert display_log.count(f"[display] {n}: left out of view 'ground'") == 1
 
 
 class _Recording:

@@ -57,7 +57,7 @@ import numpy as np
 
 from clients.feed import declare_state_publisher
 from clients.programs._run import (EXIT_FAILED, EXIT_INTERRUPTED, CalendarTime, DeprecatedAlias, add_connection_args,
-                                   client_id_of, plain, program_parser, run_program, time_arg)
+                                   client_id_of, one_line_errors, plain, program_parser, run_program, time_arg)
 from rfm_server.frames import errors
 from rfm_server.frames import kepler
 from rfm_server.frames.motion import FixedMotion, SampledMotion, UniformMotion
@@ -137,7 +137,7 @@ def build_parser() -> argparse.ArgumentParser:
     g.add_argument("--heading", type=float, default=None, help="heading from north, deg (default: 0)")
     add_connection_args(p, client_id="vehicle-NAME (NAME: --name)")
     p.add_argument("--quiet", action="store_true", help="no progress lines on stdout")
-    return p
+    return one_line_errors(p)
 
 
 def _quat_zx(rot_z_deg: float, tilt_x_deg: float) -> np.ndarray:
