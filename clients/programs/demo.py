@@ -2,7 +2,11 @@
 
 Starts, on the embedded local default (zenoh over 127.0.0.1, a free port unless ``--port``):
 
-1. the RFM server (``python -m rfm_server``, the solar-system example network, a snapshot file);
+1. the RFM server (``python -m rfm_server``, a snapshot file, the demo's network
+   ``deploy/frames/demo.toml``: the solar-system example with ``earth_fixed`` on the real
+   ITRF93 orientation, the Earth orientation PCK's records over the demo's day, shipped cut so
+   the base install needs no kernel; :func:`demo_network` finds it and its epoch, and one line
+   says which Earth orientation the run has);
 2. the error monitor and the rerun display (saving ``recordings/demo.rrd``);
 3. the vehicles, each in its own local frames:
 
@@ -15,11 +19,15 @@ Starts, on the embedded local default (zenoh over 127.0.0.1, a free port unless 
    earth-plain   earth   plain float32   the same LEO, M0 = 180 deg
    ============  ======  ==============  ====================================================
 
+   The Earth-relative vehicles (:data:`EARTH_VEHICLES`) start at the network's epoch
+   (``--t0 2026-06-21T10:00:00Z``), the heliocentric ones at t = 0 (their own elements).
+
 Opt-in (``--vehicles ...,aircraft`` or ``--with-aircraft``): ``aircraft``, ``rfm vehicle --preset
 aircraft``: a trimmed aircraft over the rotating Earth at 45 N 7 E, integrated in its
-NED frame under the server's ``earth_fixed`` on kinematics queried from the server; shown in an
+NED frame under the server's ``earth_fixed`` (ITRF93) on kinematics from the tree; shown in an
 extra Earth-fixed view (``ground=earth_fixed:km:6500``: the LEO vehicles, at 7000 km, are left
-out of it), its monitor truth the same model in-process. Not in the default set.
+out of it; the heliocentric ones, at times outside the ITRF93 records, too), its monitor truth
+the same model in-process on the same Earth rotation. Not in the default set.
 
 Every process is a :class:`~clients.processes.Child` (own process group, output in
 ``results/demo/logs/<name>.log``, readiness a line waited for with a deadline). It prints the

@@ -12,8 +12,10 @@ eq. 11 summed over steps without).
 A vehicle whose state carries a ``model`` block is not a two-body orbit. For ``kind:
 "aircraft"`` (``rfm vehicle --preset aircraft``) the truth is
 :mod:`rfm_server.dynamics.aircraft`'s model run in-process in float64 (:class:`AircraftTruth`: the frames
-of ``earth_frames`` and the trimmed aircraft of ``make_aircraft``, stepped with the vehicle's
-dt, as ``simulate`` runs them), in the vehicle's NED navigation frame; the error is then what
+of ``earth_frames``, the Earth-fixed one turning as the network's does (its definition, asked of
+the server once), and the trimmed aircraft of ``make_aircraft`` from the vehicle's start time,
+stepped with the vehicle's dt, as ``simulate`` runs them), in the vehicle's NED navigation
+frame; the error is then what
 the network adds (the kinematics and transforms asked of the server) plus the vehicle frames'
 round-off, not a truncation error. A model of another kind gets no truth: the monitor counts
 its states, says so once and publishes no error for it.

@@ -38,9 +38,13 @@ publishers keep a cache for the subscribers that missed them), body samples and 
 are kept and sent, in order, when a server answers again; one line says the server went away,
 one that it is back. Exit codes: ``clients/programs/_run.py``.
 
+``--t0`` is the start: tree time, or a calendar time as ``rfm echo --time`` takes it
+(``2026-06-21T10:00:00Z`` UTC, or ``tt:``/``tdb:``/``tai:``), TDB seconds past J2000 in the tree.
+
 Example::
 
     rfm vehicle --name probe --preset helio --frames intermediate --time-scale 80 --sim-duration 1600
+    rfm vehicle --name plane --preset aircraft --t0 2026-06-21T10:00:00Z   # on deploy/frames/demo.toml
 """
 
 from __future__ import annotations
