@@ -137,3 +137,33 @@ def test_frames_file_base_is_checked(tmp_path):
         with pytest.raises(errors.InvalidDefinitionError, match=what) as exc:
             load_frames_file(tmp_path / "c.toml")
         assert exc.value.field == "base"
+
+
+class _Definitions:
+    """A client that answers ``frame(name)`` from a tree's definitions (what the server sends)."""
+
+    def __init__(self, tree):
+        self.tree = tree
+
+    def frame(self, name):
+        return self.tree.frame_to_dict(name)
+
+
+@pytest.mark.parametrize("ecef, inertial, reproduced", [
+    ("earth_fixed", "earth", "chebyshev"),  # the demo's: a rotation about the Earth's centre
+    ("earth_fixed", "sun", None),  # not a child of the inertial frame
+    ("moon", "earth", None),  # a moving origin (Kepler)
+])
+def test_monitor_aircraft_truth_takes_the_networks_earth(capsys, ecef, inertial, reproduced):
+    from types import SimpleNamespace
+
+    from clients.programs.monitor import Monitor
+
+    me = SimpleNamespace(client=_Definitions(load_frames_file(DEMO_TOML)))
+    t0 = timescales.parse_time("2026-06-21T10:00:00Z")
+    m = Monitor._earth_motion(me, "plane", {"earth_fixed": ecef, "inertial": inertial}, t0)
+    out = capsys.readouterr().out
+    if reproduced:
+        assert m.kind == reproduced and out == ""
+    else:
+        assert m is None and out.count("\n") == 1 and f"the Earth-fixed frame {ecef!r} is not reproduced" in out

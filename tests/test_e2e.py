@@ -173,6 +173,41 @@ class _Recording:
 
 
 @pytest.mark.shares("rerun")  # rerun imported in-process (~0.4 s): on one worker with its other users
+def test_display_leaves_a_vehicle_out_of_a_view_without_motion_at_its_time(shared_server, client_factory, tmp_path,
+                                                                          capsys):
+    """A view whose frame has no motion at a state's time (here a Chebyshev frame's span ends at
+    t = 100) leaves the vehicle out of that view from then on, said in one line and counted; the
+    other views go on drawing it; nothing is counted unresolved."""
+    import uuid
+
+    import rerun as rr
+
+    from clients.programs.display import Display, parse_view
+    from rfm_server.frames.ephemeris import ChebyshevMotion
+
+    rfm = client_factory(shared_server)
+    span = f"span-{uuid.uuid4().hex[:8]}"
+    rfm.define(span, "earth", ChebyshevMotion(0.0, 100.0, 1, [0.0, 0.0, 0.0], "euler313", span="0..100 s"), "km", "s")
+    rec = rr.RecordingStream("rfm-span-test")
+    rec.save(str(tmp_path / "span.rrd"))
+    try:
+        with rfm.listener() as mirror:
+            disp = Display(rfm, mirror, _Recording(rec), [parse_view("near=earth:km"), parse_view(f"span={span}:km")])
+            for k in range(8):  # t = 0, 30, 60, 90 inside the span; 120 ... 210 outside
+                disp.on_state({"v": 1, "vehicle": "ring", "client_id": "ring-1", "seq": k, "t": 30.0 * k,
+                               "frame": "earth", "position": [7000.0, 0.0, 0.0], "velocity": [0.0, 7.5, 0.0],
+                               "setting": "plain", "done": False, "frames": ["earth"]})
+        tr = disp.summary()["vehicles"]["ring"]
+    finally:
+        rec.disconnect()
+        rfm.remove(span)
+    assert tr["logged"] == {"near": 8, "span": 4} and tr["outside"] == {"span": 4}
+    assert disp.unresolved == 0
+    out = capsys.readouterr().out
+    assert out.count("[display] ring: left out of view 'span' from here on") == 1 and "0..100 s" in out
+
+
+@pytest.mark.shares("rerun")  # rerun imported in-process (~0.4 s): on one worker with its other users
 def test_display_stream_is_linear_in_the_states(shared_server, client_factory, tmp_path):
     """Each state adds a bounded number of bytes to the recording (one trajectory segment, not
     the whole line again): states N+1..2N add less than 1.6 times the bytes states 1..N made
