@@ -259,18 +259,20 @@ show_network >"$RESULTS/network.txt"
 for h in "${HOSTS[@]}"; do { echo "== $(ns "$h")"; ip -n "$(ns "$h")" -br addr; ip -n "$(ns "$h")" route; } >>"$RESULTS/network.txt"; done
 ((DEFAULT_RESULTS == 0)) || ln -sfn "$ID" "$REPO/results/netns/latest"
 
-# vehicles: the demo's list (clients/programs/demo.py), spread over the vehicle hosts in turn
+# vehicles: the demo's list (clients/programs/demo.py), spread over the vehicle hosts in turn, the
+# Earth-relative ones at the demo network's epoch
 mapfile -t VLINES < <("$PY" - "$VEHICLES" <<'EOF'
 import sys
-from clients.programs.demo import VEHICLES
+from clients.programs.demo import EARTH_VEHICLES, VEHICLES, demo_network
 want = [v for v in sys.argv[1].split(",") if v]
 known = {n for n, _ in VEHICLES}
 bad = [v for v in want if v not in known]
 if bad:
     sys.exit(f"unknown vehicle(s) {bad}; known: {sorted(known)}")
+epoch = demo_network()[1]
 for n, a in VEHICLES:
     if not want or n in want:
-        print(" ".join([n, *a]))
+        print(" ".join([n, *a, *(["--t0", epoch] if epoch and n in EARTH_VEHICLES else [])]))
 EOF
 ) || die "cannot read the vehicle list from clients/programs/demo.py" 2
 N_VEH=${#VLINES[@]}
@@ -281,8 +283,11 @@ CORE_EP="tcp/$(addr core):$PORT"
 CLIENT=(--zenoh-config "$REPO/deploy/zenoh/client.json5" --endpoint "$CORE_EP")
 say "run $ID: server (zenoh router) on $CORE_EP in $(ns core); $N_VEH vehicles on ${VEH_HOSTS} hosts; monitor + display in $(ns view); results in $RESULTS"
 
+# the demo's network (the real ITRF93 Earth-fixed frame over its day), as rfm demo runs it
+NET="$("$PY" -c "from clients.programs.demo import demo_network; print(demo_network()[0] or '')")"
+if [[ -n "$NET" ]]; then say "$("$PY" -c "from clients.programs.demo import demo_network; print(demo_network()[2])")"; fi
 start server core "$PY" -m rfm_server --zenoh-config "$REPO/deploy/zenoh/router.json5" --listen "$CORE_EP" \
-  --snapshot "$RESULTS/server-snapshot.msgpack" --log-format json   # its ready line is read as JSON
+  --snapshot "$RESULTS/server-snapshot.msgpack" --log-format json ${NET:+--network "$NET"}   # ready line read as JSON
 wait_log server '"event": "ready"' 40
 
 start monitor view "$PY" -m clients.programs.cli monitor "${CLIENT[@]}" --exit-when-done "$N_VEH" \
