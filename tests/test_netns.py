@@ -160,6 +160,11 @@ def test_system_across_network_namespaces(tmp_path):
     assert v["earth-sat"]["position_error_final"] < 1e-3  # km, about 8e-5
     assert 1e-3 < v["earth-plain"]["position_error_final"] < 1.0  # km, about 7.7e-2
     assert v["earth-sat"]["position_error_final"] * 10 < v["earth-plain"]["position_error_final"]
+    # on the demo's network: the Earth-relative vehicles end one LEO period (5828 s) after its epoch
+    from rfm_server.frames import timescales
+
+    t0 = timescales.parse_time("2026-06-21T10:00:00Z")
+    assert all(abs(v[n]["t_final"] - (t0 + 46628 * 0.125)) < 1e-3 for n in ("earth-sat", "earth-plain"))
 
     # the recording (display, view host) holds every vehicle's whole trajectory
     ent = read_rrd(res / "recording.rrd")
