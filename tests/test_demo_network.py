@@ -167,3 +167,33 @@ def test_monitor_aircraft_truth_takes_the_networks_earth(capsys, ecef, inertial,
         assert m.kind == reproduced and out == ""
     else:
         assert m is None and out.count("\n") == 1 and f"the Earth-fixed frame {ecef!r} is not reproduced" in out
+
+
+def test_aircraft_on_the_demo_network_starts_at_a_utc_t0_and_refuses_t0_outside_the_records(tmp_path):
+    """``rfm vehicle --preset aircraft`` against a server on the demo's network: from ``--t0
+    2026-06-21T10:00:00Z`` it flies (exit 0, its states stamped from the epoch's TDB seconds); from
+    the default t0 = 0 it stops with one line naming the Earth-fixed frame's span, exit 2."""
+    import signal
+
+    from clients.processes import start_server
+
+    srv = start_server("--network", str(DEMO_TOML), log_path=tmp_path / "server.log")
+    try:
+        base = [sys.executable, "-m", "clients.programs.cli", "vehicle", "--preset", "aircraft", "--endpoint",
+                srv.endpoint, "--sim-duration", "1", "--time-scale", "0", "--quiet"]
+        ok = subprocess.run(base + ["--name", "p1", "--t0", "2026-06-21T10:00:00Z"], capture_output=True, text=True,
+                            timeout=90, env=child_env())
+        assert ok.returncode == 0, ok.stderr
+        bad = subprocess.run(base + ["--name", "p2"], capture_output=True, text=True, timeout=90, env=child_env())
+        assert bad.returncode == 2
+        lines = bad.stderr.strip().splitlines()
+        assert len(lines) == 1 and "Traceback" not in bad.stderr
+        assert "PastExtrapolationError" in lines[0] and "earth_fixed" in lines[0]
+        assert "2026-06-21T00:32:28..2026-06-22T00:32:20 TDB" in lines[0]
+        from clients.client import connect
+
+        with connect(srv.endpoint) as c:  # the flown aircraft's body samples start at the epoch
+            t = c.frame("p1/body")["motion"]["t"]
+        assert t[0] == timescales.parse_time("2026-06-21T10:00:00Z") and t[-1] > t[0]
+    finally:
+        assert srv.terminate(signal.SIGINT) == 0
