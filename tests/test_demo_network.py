@@ -159,7 +159,8 @@ def test_monitor_aircraft_truth_takes_the_networks_earth(capsys, ecef, inertial,
 
     from clients.programs.monitor import Monitor
 
-    me = SimpleNamespace(client=_Definitions(load_frames_file(DEMO_TOML)))
+    me = SimpleNamespace(client=_Definitions(load_frames_file(DEMO_TOML)), frames=None)
+    me._definition = lambda name: Monitor._definition(me, name)
     t0 = timescales.parse_time("2026-06-21T10:00:00Z")
     m = Monitor._earth_motion(me, "plane", {"earth_fixed": ecef, "inertial": inertial}, t0)
     out = capsys.readouterr().out

@@ -12,12 +12,11 @@ eq. 11 summed over steps without).
 A vehicle whose state carries a ``model`` block is not a two-body orbit. For ``kind:
 "aircraft"`` (``rfm vehicle --preset aircraft``) the truth is
 :mod:`rfm_server.dynamics.aircraft`'s model run in-process in float64 (:class:`AircraftTruth`: the frames
-of ``earth_frames``, the Earth-fixed one turning as the network's does (its definition, asked of
-the server once), and the trimmed aircraft of ``make_aircraft`` from the vehicle's start time,
-stepped with the vehicle's dt, as ``simulate`` runs them), in the vehicle's NED navigation
-frame; the error is then what
-the network adds (the kinematics and transforms asked of the server) plus the vehicle frames'
-round-off, not a truncation error. A model of another kind gets no truth: the monitor counts
+of ``earth_frames``, the Earth-fixed one turning as the network's does (its definition, read
+once from the mirror or the server), and the trimmed aircraft of ``make_aircraft`` from the
+vehicle's start time, stepped with the vehicle's dt, as ``simulate`` runs them), in the
+vehicle's NED navigation frame; the error is then what the network adds (the kinematics and
+transforms asked of the server) plus the vehicle frames' round-off, not a truncation error. A model of another kind gets no truth: the monitor counts
 its states, says so once and publishes no error for it.
 
 A vehicle is *stale* when its client's liveliness token disappears or no state came for
@@ -306,6 +305,17 @@ class Monitor:
             out["latency_s"] = latency_s
         return out
 
+    def _definition(self, name: str) -> dict[str, Any]:
+        """A frame's definition: the local mirror's (it holds the network's frames through a
+        server outage), else the server's."""
+        mirror = getattr(self.frames, "mirror", None)
+        if mirror is not None:
+            try:
+                return mirror.definition(name)
+            except errors.FrameError:
+                pass
+        return self.client.frame(name)
+
     def _earth_motion(self, name: str, model: dict[str, Any], t0: float) -> Any:
         """The motion of an aircraft's Earth-fixed frame relative to its inertial frame, as the
         RFM defines it, for the truth; ``None`` (the truth uses ``earth_frames``' uniform
@@ -316,10 +326,10 @@ class Monitor:
         ecef, eci = model.get("earth_fixed"), model.get("inertial")
         why = None
         try:
-            fd = self.client.frame(ecef)
+            fd = self._definition(ecef)
             if fd.get("parent") != eci:
                 why = f"its parent is {fd.get('parent')!r}, not the inertial frame {eci!r}"
-            elif self.client.frame(eci)["time_unit"] != "s":
+            elif self._definition(eci)["time_unit"] != "s":
                 why = "the inertial frame's time unit is not s"
             else:
                 motion = motion_from_dict(fd["motion"])
