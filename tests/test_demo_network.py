@@ -198,3 +198,11 @@ def test_aircraft_on_the_demo_network_starts_at_a_utc_t0_and_refuses_t0_outside_
         assert t[0] == timescales.parse_time("2026-06-21T10:00:00Z") and t[-1] > t[0]
     finally:
         assert srv.terminate(signal.SIGINT) == 0
+
+
+def test_itrf93_parent_axes_are_named():
+    from rfm_server.frames import ephemeris_kernels as ek
+
+    with pytest.raises(errors.InvalidDefinitionError, match="'icrf' or 'ecliptic', got 'galactic'") as exc:
+        ek.itrf93_motion("2026-06-21T00:00:00Z", "2026-06-22T00:00:00Z", parent_axes="galactic")
+    assert exc.value.field == "ephemeris.parent_axes"
