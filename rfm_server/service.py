@@ -172,10 +172,7 @@ def load_frames_file(path: str | os.PathLike[str]) -> FrameTree:
     FrameError
         Frames that do not form a tree (unknown parents, cycles).
     """
-    import tomllib
-
-    with open(path, "rb") as fh:
-        doc = tomllib.load(fh)
+    doc = _read_network(path)
     head = doc.get("tree", {})
     root = {
         "name": head.get("root", "ssb"),
@@ -184,12 +181,30 @@ def load_frames_file(path: str | os.PathLike[str]) -> FrameTree:
         "global_frame": head.get("global_frame"),
     }
     frames = []
+    tables = [t for t in doc.get("frames", []) if isinstance(t, dict)]
     for i, d in enumerate(doc.get("frames", [])):
         d = dict(d)
         m = dict(d.get("motion", {"kind": "fixed"}))
         for k in ("i", "raan", "argp", "mean_anomaly"):
             if k + "_deg" in m:
                 m[k] = float(m.pop(k + "_deg")) * _DEG
+        if m.get("kind") in ("spk", "pck"):  # cut from the kernels now: the tree holds the numbers
+            from rfm_server.frames import ephemeris_kernels
+
+            lu, tu = _parent_units(tables, root, d)
+            try:
+                m = ephemeris_kernels.resolve_file_motion(m, doc.get("ephemeris", {}), lu, tu, f"frames[{i}].motion")
+            except errors.FrameError as exc:
+                raise type(exc)(f"{path}: frames[{i}] ({d.get('name', '?')}): {exc.message}", exc.field) from None
+        if isinstance(m.get("epoch"), str):  # a calendar time: TDB past J2000 in the parent's time unit
+            from rfm_server.frames import timescales
+            from rfm_server.frames.units import time_unit_s
+
+            try:
+                secs = timescales.parse_time(m["epoch"], f"frames[{i}].motion.epoch")
+                m["epoch"] = secs / time_unit_s(_parent_units(tables, root, d)[1], f"frames[{i}].time_unit")
+            except errors.FrameError as exc:
+                raise errors.InvalidDefinitionError(f"{path}: frames[{i}]: {exc.message}", exc.field) from None
         d["motion"] = m
         d.setdefault("owner", None)
         try:
@@ -199,6 +214,59 @@ def load_frames_file(path: str | os.PathLike[str]) -> FrameTree:
             raise errors.InvalidDefinitionError(f"{path}: frames[{i}]: {exc.message}") from None
         frames.append(d)
     return FrameTree.from_dicts(root, frames)
+
+
+def _read_network(path: str | os.PathLike[str]) -> dict[str, Any]:
+    """The TOML document of a frames file; with a top-level ``base = "OTHER.toml"`` (a file in
+    the same folder, itself without a base), OTHER's document with this file's frames replacing
+    OTHER's frames of the same name (in place) or added after them, and this file's ``[tree]``
+    and ``[ephemeris]`` keys over OTHER's."""
+    import tomllib
+
+    with open(path, "rb") as fh:
+        doc = tomllib.load(fh)
+    base = doc.pop("base", None)
+    if base is None:
+        return doc
+    if not isinstance(base, str) or not base or os.path.basename(base) != base:
+        raise errors.InvalidDefinitionError(f"{path}: base must be the name of a frames file in the same folder, "
+                                            f"got {base!r}", "base")
+    bpath = os.path.join(os.path.dirname(os.fspath(path)), base)
+    try:
+        with open(bpath, "rb") as fh:
+            bdoc = tomllib.load(fh)
+    except FileNotFoundError:
+        raise errors.InvalidDefinitionError(f"{path}: base {base!r}: no such file next to it", "base") from None
+    if "base" in bdoc:
+        raise errors.InvalidDefinitionError(f"{path}: base {base!r} has a base itself (one level only)", "base")
+    frames = [dict(f) for f in bdoc.get("frames", [])]
+    index = {f.get("name"): i for i, f in enumerate(frames)}
+    for f in doc.get("frames", []):
+        if isinstance(f, dict) and f.get("name") in index:
+            frames[index[f["name"]]] = f
+        else:
+            frames.append(f)
+    out = {**bdoc, **{k: v for k, v in doc.items() if k not in ("tree", "ephemeris", "frames")}}
+    for k in ("tree", "ephemeris"):
+        if k in bdoc or k in doc:
+            out[k] = {**bdoc.get(k, {}), **doc.get(k, {})}
+    out["frames"] = frames
+    return out
+
+
+def _parent_units(tables: list[dict[str, Any]], root: dict[str, Any], d: dict[str, Any]) -> tuple[str, str]:
+    """The length and time units of ``d``'s parent in a frames file (units default to the parent's)."""
+    by_name = {t.get("name"): t for t in tables}
+    out: dict[str, str] = {}
+    name, seen = d.get("parent"), set()
+    while name in by_name and name not in seen and len(out) < 2:
+        seen.add(name)
+        t = by_name[name]
+        for k in ("length_unit", "time_unit"):
+            if t.get(k) and k not in out:
+                out[k] = str(t[k])
+        name = t.get("parent")
+    return out.get("length_unit", str(root["length_unit"])), out.get("time_unit", str(root["time_unit"]))
 
 
 # --------------------------------------------------------------------------------------------
