@@ -147,6 +147,14 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--length-unit", default="AU", metavar="UNIT", help="root length unit of an empty tree")
     p.add_argument("--time-unit", default="s", metavar="UNIT", help="root time unit (query time) of an empty tree")
     p.add_argument("--server-id", default=None, metavar="ID", help="server instance id (default: random)")
+    p.add_argument("--standby", action="store_true",
+                   help="start as a standby: follow the primary's state (into --snapshot, if given), serve nothing "
+                        "clients use, and take over when the primary's liveliness token goes (a server started "
+                        "without it is a standby too when it finds a live primary)")
+    p.add_argument("--replica-timeout-s", type=_positive_float, default=None, metavar="SECONDS",
+                   help="how long a primary waits for a standby's confirmation of a change before acknowledging "
+                        "writes without it (logged: standby_dropped; status replication.replicated false) "
+                        "(default: 0.5)")
     p.add_argument("--log-level", type=_log_level, default=None, metavar="LEVEL",
                    help=f"least severe log level written: {', '.join(_LEVELS)} (default: $RFM_LOG_LEVEL, else INFO)")
     p.add_argument("--log-format", choices=FORMATS, default=None,
@@ -228,7 +236,10 @@ def main(argv: list[str] | None = None) -> int:
                             max_samples=args.max_samples, max_frames_per_client=args.max_frames_per_client,
                             max_metadata_depth=args.max_metadata_depth, max_metadata_bytes=args.max_metadata_bytes),
         stale_expiry_s=args.stale_expiry_s, server_id=args.server_id, root=args.root, length_unit=args.length_unit, time_unit=args.time_unit,
+        standby=args.standby,
     )
+    if args.replica_timeout_s is not None:
+        cfg.replica_timeout_s = args.replica_timeout_s
     stop = threading.Event()
 
     def on_signal(signum: int, _frame: object) -> None:

@@ -23,7 +23,16 @@ key                                 kind         message (``schemas/``)
 ``P/ack/<client_id>``               publication  update_ack: how many of a client's updates were handled
 ``P/alive/<client_id>``             liveliness   clients' tokens (owner gone -> its frames stale)
 ``P/server/<server_id>``            liveliness   the server's token (a new id = a restarted server)
+``P/term/<term>/<server_id>``       liveliness   the primary's term (replication: rfm_server.replica)
+``P/replica/**``, ``P/standby/*``   (several)    replication to standbys (rfm_server.replica)
 ==================================  ===========  ===============================================
+
+Roles. A server starts as primary (the above) unless it is started with ``standby`` or finds a
+live primary (a ``P/term/*/*`` token); then it serves nothing clients use and follows the
+primary (:class:`rfm_server.replica.Follower`) until it takes over. A primary replicates every
+change to its standbys and acknowledges a write once a standby in sync has it
+(:class:`rfm_server.replica.Replicator`); replies, events and acknowledgements carry its
+``term``. See docs/design.md, "Standby servers".
 
 Writes are owner-scoped: the key names the client, and the server refuses a message whose
 ``client_id`` is not the key's owner (``AccessDeniedError``); see
@@ -68,6 +77,8 @@ from rfm_server.protocol.handlers import (
     FrameService,
     Result,
 )
+from rfm_server.protocol.handlers import tree_from_snapshot
+from rfm_server.replica import REPLICA_TIMEOUT_S, Follower, Replicator
 from rfm_server.store import FileStore
 
 __all__ = ["ServiceConfig", "RfmService", "load_frames_file", "JsonFormatter", "TextFormatter", "log", "setup_logging",
@@ -130,6 +141,12 @@ class ServiceConfig:
     time_unit: str = "s"
     #: access policy file (TOML, :class:`rfm_server.access.Policy`); None: everyone may do everything
     access: str | None = None
+    #: start as a standby: follow the primary, serve nothing clients use, take over when it goes
+    #: (a server started without it is a standby too when it finds a live primary)
+    standby: bool = False
+    #: how long a primary waits for a standby's confirmation of a change before it drops the
+    #: standby from the wait (and runs unreplicated until it catches up)
+    replica_timeout_s: float = REPLICA_TIMEOUT_S
 
 
 DEFAULT_LISTEN = [DEFAULT_ENDPOINT]
@@ -240,16 +257,21 @@ class RfmService:
         self.loaded_from = "argument"
         self._stale_since: dict[str, float] = {}
         self._journal_seq = 0
+        self._term = 0
         #: why the last snapshot at :meth:`close` could not be written (None: saved or nothing to save)
         self.unsaved: str | None = None
         self.policy = self._load_policy(cfg.access) if cfg.access else None
         if tree is None:
             tree = self._load_tree()
-        self.state = FrameService(tree, self.server_id, prefix=self.prefix, stale_policy=cfg.stale_policy,
-                                  limits=cfg.limits, store=self.store, stale_expiry_s=cfg.stale_expiry_s,
-                                  policy=self.policy)
+        self.state = self._new_state(tree)
         self.state.journal_seq = self._journal_seq  # new journal records follow the ones loaded
-        self.state.update_queue = cfg.update_queue
+        self.state.term = self._term
+        #: "primary" or "standby" once open; None before and after
+        self.role: str | None = None
+        self._role_lock = threading.RLock()
+        self._repl: Replicator | None = None
+        self._follower: Follower | None = None
+        self._primary_decls: list[Any] = []
         self.session: zenoh.Session | None = None
         self._stop = threading.Event()
         self._decls: list[Any] = []
@@ -268,6 +290,14 @@ class RfmService:
         self._ack_pubs: dict[str, Any] = {}
         self._update_sub: Any = None
         self._update_thread: threading.Thread | None = None
+
+    def _new_state(self, tree: FrameTree) -> FrameService:
+        cfg = self.cfg
+        state = FrameService(tree, self.server_id, prefix=self.prefix, stale_policy=cfg.stale_policy,
+                             limits=cfg.limits, store=self.store, stale_expiry_s=cfg.stale_expiry_s,
+                             policy=self.policy)
+        state.update_queue = cfg.update_queue
+        return state
 
     @property
     def tree(self) -> FrameTree:
@@ -300,6 +330,7 @@ class RfmService:
             self.loaded_from = "snapshot"
             self._stale_since = data.get("stale_since") or {}
             self._journal_seq = int(data.get("journal_seq", 0))
+            self._term = int(data.get("term") or 0)
             log("snapshot_loaded", path=self.store.path, frames=len(tree), saved_by=data.get("server_id"),
                 format_version=self.store.loaded_version, journal_records_replayed=self.store.replayed,
                 journal_seq=self._journal_seq)
@@ -342,39 +373,194 @@ class RfmService:
         conf = make_zenoh_config(self.cfg.mode, self.cfg.listen, self.cfg.connect, self.cfg.zenoh_config,
                                  default_listen=DEFAULT_LISTEN)
         self.session = zenoh.open(conf)
-        s = self.session
         p = self.prefix
         try:
-            live = s.liveliness()
-            self._decls.append(live.declare_subscriber(f"{p}/alive/*", self._on_liveliness, history=True))
-            # the set of live clients before deciding which restored frames are stale
-            seen = [self._client_of(str(r.ok.key_expr)) for r in live.get(f"{p}/alive/*", timeout=0.3)
-                    if r.ok is not None]
-            self.state.start(seen, self._stale_since)
-            for kind in READ_KINDS:
-                self._decls.append(s.declare_queryable(f"{p}/{kind}", self._server_of(kind, False)))
-            for kind in SCOPED_KINDS:  # the owner is the key's last chunk
-                self._decls.append(s.declare_queryable(f"{p}/{kind}/*", self._server_of(kind, True)))
-            for kind in UNSCOPED_KINDS:  # answered with a refusal naming the scoped key
-                self._decls.append(s.declare_queryable(f"{p}/{kind}", self._server_of(kind, False)))
-            self._decls.append(s.declare_queryable(f"{p}/frames/**", self._on_frames_query))
             self._update_thread = threading.Thread(target=self._update_loop, name="rfm-updates", daemon=True)
             self._update_thread.start()
-            self._update_sub = s.declare_subscriber(f"{p}/update/**", self._on_update)
-            if self.store is not None and self.loaded_from != "snapshot":
-                self.state.persist()
-            self._decls.append(live.declare_token(f"{p}/server/{self.server_id}"))
+            primaries = [str(r.ok.key_expr) for r in self.session.liveliness().get(f"{p}/term/*/*", timeout=0.5)
+                         if r.ok is not None]
+            with self._role_lock:
+                if self.cfg.standby or primaries:
+                    self._start_standby(primaries)
+                else:
+                    self._start_primary(self._term + 1)
         except BaseException:
             self.close()
             raise
         if self.store is not None or self.cfg.stale_expiry_s is not None:
             self._snap_thread = threading.Thread(target=self._snapshot_loop, name="rfm-housekeeping", daemon=True)
             self._snap_thread.start()
+        return self
+
+    def _start_primary(self, term: int, took_over: dict[str, Any] | None = None) -> None:
+        """Declare everything a primary serves, its term token and its server token (caller
+        holds the role lock). ``took_over``: the fields of the ``took_over`` line."""
+        s = self.session
+        assert s is not None
+        p = self.prefix
+        decls = self._primary_decls
+        self.state.term = term
+        live = s.liveliness()
+        decls.append(live.declare_subscriber(f"{p}/alive/*", self._on_liveliness, history=True))
+        # the set of live clients before deciding which restored frames are stale
+        seen = [self._client_of(str(r.ok.key_expr)) for r in live.get(f"{p}/alive/*", timeout=0.3)
+                if r.ok is not None]
+        self.state.start(seen, self._stale_since)
+        for kind in READ_KINDS:
+            decls.append(s.declare_queryable(f"{p}/{kind}", self._server_of(kind, False)))
+        for kind in SCOPED_KINDS:  # the owner is the key's last chunk
+            decls.append(s.declare_queryable(f"{p}/{kind}/*", self._server_of(kind, True)))
+        for kind in UNSCOPED_KINDS:  # answered with a refusal naming the scoped key
+            decls.append(s.declare_queryable(f"{p}/{kind}", self._server_of(kind, False)))
+        decls.append(s.declare_queryable(f"{p}/frames/**", self._on_frames_query))
+        self._repl = Replicator(self, self.cfg.replica_timeout_s)
+        self._repl.open()
+        self.state.replica = self._repl.record
+        self._update_sub = s.declare_subscriber(f"{p}/update/**", self._on_update)
+        if self.store is not None and (self.loaded_from != "snapshot" or took_over is not None):
+            self.state.persist()  # the first snapshot, or the new term's
+        decls.append(live.declare_subscriber(f"{p}/term/*/*", self._on_term_token, history=True))
+        decls.append(live.declare_token(f"{p}/term/{term}/{self.server_id}"))
+        decls.append(live.declare_token(f"{p}/server/{self.server_id}"))
+        self.role = "primary"
+        if took_over is not None:
+            log("took_over", logging.WARNING, server_id=self.server_id, term=term, frames=len(self.tree), **took_over)
         log("ready", prefix=p, server_id=self.server_id, frames=len(self.tree), loaded_from=self.loaded_from,
             stale_policy=self.cfg.stale_policy, snapshot=self.cfg.snapshot, stale_expiry_s=self.cfg.stale_expiry_s,
-            access=self.cfg.access,
+            access=self.cfg.access, term=term,
             listen=self.cfg.listen or (None if self.cfg.zenoh_config else DEFAULT_LISTEN))
-        return self
+
+    def _stop_primary(self, run_pending: bool) -> None:
+        """Undeclare what a primary serves (caller holds the role lock). ``run_pending``: send
+        the replies and acknowledgements still waiting for a standby (a stop), else drop them
+        (a step-down: those writes go again to the new primary)."""
+        if self._update_sub is not None:
+            try:
+                self._update_sub.undeclare()
+            except zenoh.ZError as exc:
+                log("undeclare_failed", logging.DEBUG, error=str(exc))
+            self._update_sub = None
+        if run_pending:  # the updates queued are applied (and acknowledged) before the last snapshot
+            with self._uq_cond:
+                self._uq_stop = True
+                self._uq_cond.notify_all()
+            if self._update_thread is not None:
+                self._update_thread.join(timeout=30)
+                self._update_thread = None
+        self.role = "stopping"
+        if self._repl is not None:
+            self._repl.close(run_pending)
+            self.state.replica = None
+            self._repl = None
+        with self.state.lock:
+            pubs, self._event_pubs = list(self._event_pubs.values()), {}
+            pubs += list(self._ack_pubs.values())
+            self._ack_pubs = {}
+            self._flow.clear()
+        for d in pubs + list(reversed(self._primary_decls)):
+            try:
+                d.undeclare()
+            except zenoh.ZError as exc:  # already gone with a closing session
+                log("undeclare_failed", logging.DEBUG, error=str(exc))
+        self._primary_decls.clear()
+
+    def _start_standby(self, primaries: list[str] | None = None) -> None:
+        """Follow the primary (caller holds the role lock)."""
+        self.role = "standby"
+        self._follower = Follower(self)
+        self._follower.open()
+        log("standby", prefix=self.prefix, server_id=self.server_id, snapshot=self.cfg.snapshot,
+            primaries=primaries or [], standby_option=self.cfg.standby,
+            message="serving nothing clients use: following the primary, taking over when it goes")
+
+    def _on_term_token(self, sample: zenoh.Sample) -> None:
+        """A primary's term token: one of a higher (term, id) than this primary's makes it step down."""
+        if sample.kind != zenoh.SampleKind.PUT:
+            return
+        try:
+            term, sid = str(sample.key_expr).rsplit("/", 2)[-2:]
+            other = (int(term), sid)
+        except ValueError:
+            return
+        if sid != self.server_id and other > (self.state.term, self.server_id):
+            self.step_down(f"primary {sid} of term {other[0]} is live (this one: term {self.state.term})")
+
+    def step_down(self, reason: str) -> None:
+        """Stop acting as primary and follow the other one (in a thread of its own: never
+        on zenoh's)."""
+        def run() -> None:
+            with self._role_lock:
+                if self.role != "primary" or self._stop.is_set():
+                    return
+                log("stepped_down", logging.WARNING, server_id=self.server_id, term=self.state.term, reason=reason)
+                self._stop_primary(run_pending=False)
+                self._start_standby()
+
+        threading.Thread(target=run, name="rfm-step-down", daemon=True).start()
+
+    def install_state(self, snapshot: dict[str, Any], term: int, seq: int) -> None:
+        """A standby's state transfer: the primary's snapshot becomes this server's state (and
+        its snapshot file). Raises FrameError for a snapshot that does not rebuild a tree."""
+        new = self._new_state(tree_from_snapshot(snapshot))
+        new.stale_since = {n: float(t) for n, t in (snapshot.get("stale_since") or {}).items() if n in new.tree}
+        new.term, new.seq, new.journal_seq = term, seq, self.state.journal_seq
+        with self._role_lock:
+            self.state = new
+        if self.store is not None:
+            try:
+                new.persist()
+            except OSError as exc:
+                log("snapshot_failed", logging.ERROR, path=self.cfg.snapshot, error=str(exc))
+
+    def take_over(self, term: int, primary: str, lost_at: float, in_sync: bool) -> None:
+        """The standby becomes the primary of ``term`` (from its follower's thread): its state
+        rebuilt from what it replicated, written as the snapshot, then served."""
+        with self._role_lock:
+            if self._stop.is_set() or self.role != "standby":
+                return
+            if self._follower is not None:
+                self._follower.close()
+                self._follower = None
+            data = self.state.snapshot_data()
+            new = self._new_state(tree_from_snapshot(data))
+            new.stale_since, new.seq, new.journal_seq = dict(data["stale_since"]), self.state.seq, self.state.journal_seq
+            self._stale_since = dict(data["stale_since"])
+            self.state = new
+            self.loaded_from = "standby"
+            if not in_sync:
+                log("took_over_unsynced", logging.WARNING, primary=primary,
+                    message=f"primary {primary} went while it counted this standby out of sync: changes it "
+                            "acknowledged after dropping this standby may be missing")
+            self._start_primary(term, {"from_primary": primary, "after_ms": round((time.monotonic() - lost_at) * 1e3, 1),
+                                       "in_sync": in_sync})
+
+    def replication_status(self) -> dict[str, Any]:
+        """The status reply's ``replication`` map."""
+        repl = self._repl
+        if repl is not None:
+            return repl.status()
+        return {"role": "primary", "term": self.state.term, "replicated": False}
+
+    def _ack_gate(self, pub: Any, msg: dict[str, Any]) -> None:
+        """Send the update acknowledgement ``msg`` on ``pub`` once the standbys in sync hold
+        every change it counts (at once without one); never from a server that is not primary."""
+        if self.role != "primary":
+            return
+        if self.state.term:
+            msg["term"] = self.state.term
+        raw = codec.encode(msg)
+
+        def send() -> None:
+            try:
+                pub.put(raw)
+            except zenoh.ZError as exc:
+                log("ack_not_sent", logging.ERROR, client_id=msg.get("client_id"), error=str(exc))
+
+        repl = self._repl
+        if repl is None:
+            send()
+        else:
+            repl.after(send)
 
     def close(self) -> None:
         """Undeclare every zenoh object, write a last snapshot, close the session (idempotent).
@@ -383,6 +569,13 @@ class RfmService:
         :attr:`unsaved` (what was not saved, where, and why) for the caller's exit message.
         """
         self._stop.set()
+        with self._role_lock:
+            if self._follower is not None:
+                self._follower.close()
+                self._follower = None
+            if self.role == "primary":
+                self._stop_primary(run_pending=True)
+            self.role = None
         # no more updates; those queued are applied (and acknowledged) before the last snapshot
         if self._update_sub is not None:
             try:
@@ -435,7 +628,7 @@ class RfmService:
         snapshot if the tree changed."""
         failing = False
         while not self._stop.wait(self.cfg.snapshot_interval_s):
-            if self.cfg.stale_expiry_s is not None:
+            if self.cfg.stale_expiry_s is not None and self.role == "primary":
                 with self.state.lock:
                     result = self.state.expire_stale()
                     self._publish_all(result.events)
@@ -520,31 +713,56 @@ class RfmService:
         events, reply. Counters and latency are recorded before the reply leaves, so a status
         query sent after a reply counts it."""
         t0 = time.perf_counter()
-        with query:
+        held = False
+        try:
             payload = query.payload
             raw = payload.to_bytes() if payload is not None else b""
+            state = self.state
             if kind in EVENT_KINDS:
-                with self.state.lock:
-                    result = self.state.request(kind, raw, owner)
+                with state.lock:
+                    result = state.request(kind, raw, owner)
                     self._publish_all(result.events)
             else:
-                result = self.state.request(kind, raw, owner)
+                result = state.request(kind, raw, owner)
             self._log(result, kind, None if result.ok else str(query.key_expr))
+            if isinstance(result.error, errors.NotPrimaryError):
+                self.step_down(f"a client knows a higher term: {result.error.message}")
+            if result.ok and isinstance(result.reply, dict):
+                if state.term and (kind in EVENT_KINDS or kind == "status"):  # reads go without it
+                    result.reply["term"] = state.term
+                if kind == "status":
+                    result.reply["replication"] = self.replication_status()
             try:
                 out = codec.encode(result.reply)
             except Exception as exc:  # noqa: BLE001 -- an unencodable reply is an internal failure
                 err = errors.as_frame_error(exc, f"{kind} reply")
-                self.state.stats.error(err.name)
+                state.stats.error(err.name)
                 log("internal_error", logging.ERROR, request=kind, error=err.message)
                 result, out = Result(error=err), codec.encode(codec.error_to_wire(err))
-            self.state.stats.served(kind, (time.perf_counter() - t0) * 1e6)
-            try:
-                if result.ok:
-                    query.reply(query.key_expr, out)
-                else:
-                    query.reply_err(out)
-            except zenoh.ZError as exc:  # the querier or the session is gone
-                log("reply_failed", logging.WARNING, request=kind, error=str(exc))
+            state.stats.served(kind, (time.perf_counter() - t0) * 1e6)
+            ok = result.ok
+
+            def send() -> None:
+                try:
+                    if ok:
+                        query.reply(query.key_expr, out)
+                    else:
+                        query.reply_err(out)
+                except zenoh.ZError as exc:  # the querier or the session is gone
+                    log("reply_failed", logging.WARNING, request=kind, error=str(exc))
+                finally:
+                    query.drop()
+
+            repl = self._repl
+            if kind in EVENT_KINDS and ok and repl is not None:
+                held = True  # acknowledged once a standby in sync holds the change
+                repl.after(send)
+            else:
+                held = True
+                send()
+        finally:
+            if not held:
+                query.drop()
 
     def _on_frames_query(self, query: zenoh.Query) -> None:
         t0 = time.perf_counter()
@@ -555,7 +773,10 @@ class RfmService:
             result = self.state.frames_query(sel[len(base):] if sel.startswith(base) else sel,
                                              lambda name: ke.intersects(zenoh.KeyExpr(base + name)))
             self._log(result, "frames")
+            term = self.state.term
             for name, msg in result.replies:
+                if term:
+                    msg["term"] = term
                 query.reply(zenoh.KeyExpr(base + name), codec.encode(msg))
             self.state.stats.served("frames", (time.perf_counter() - t0) * 1e6)
             if not result.ok:
@@ -689,7 +910,7 @@ class RfmService:
         msg = {"v": 1, "client_id": cid, "server_id": self.server_id, "applied": f[0], "refused": f[1]}
         try:
             pub = self._publisher(self._ack_pubs, cid, f"{self.prefix}/ack/{cid}")
-            pub.put(codec.encode(msg))
+            self._ack_gate(pub, msg)  # sent once the standbys in sync hold what it counts
         except zenoh.ZError as exc:
             log("ack_not_sent", logging.ERROR, client_id=cid, error=str(exc))
 

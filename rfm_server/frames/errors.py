@@ -53,6 +53,7 @@ __all__ = [
     "RequestTimeoutError",
     "InternalError",
     "AccessDeniedError",
+    "NotPrimaryError",
     "from_code",
     "as_frame_error",
     "CODES",
@@ -170,6 +171,13 @@ class AccessDeniedError(FrameError, code=18):
     """A request the sender may not make: the key's owner is not the message's ``client_id``
     (field ``client_id``), the owner's role does not allow the action (``client_id``), another
     live session holds the client id (``session``), or an unscoped write key (``key``)."""
+
+
+class NotPrimaryError(ServerUnavailableError, code=19):
+    """A write sent to a server that is not the primary: the client has seen a higher term
+    (field ``term``) than this server's, so another server has taken over; this one steps down
+    to standby. The write was not applied; send it again (the client library does, to the
+    current primary)."""
 
 
 def from_code(code: int, message: str, field: str | None = None) -> FrameError:

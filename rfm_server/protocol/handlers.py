@@ -476,6 +476,13 @@ class FrameService:
         self.saved_at_s: float | None = None
         #: the number of the last journal record written or replayed (journaling stores only)
         self.journal_seq = 0
+        #: the primary's term (stored with the snapshot; grows by one at each takeover), carried
+        #: by replies and events; a write naming a higher one is refused (``NotPrimaryError``)
+        self.term = 0
+        #: ``replica(record)``, called under :attr:`lock` with every change of the state as it is
+        #: made (a record shaped like a journal record: absolute frame states, sample batches), in
+        #: order; the daemon publishes them to its standbys. None: not replicated
+        self.replica: Callable[[dict[str, Any]], None] | None = None
         self._counts: dict[Any, int] = {}
         self._counts_key: tuple[int, int] | None = None
         self._cap_samples()
@@ -537,6 +544,12 @@ class FrameService:
             if kind in SCOPED_KINDS:
                 if owner is None:
                     raise self._unscoped(kind, msg)
+                known = msg.get("term")
+                if known is not None and known > self.term:
+                    raise errors.NotPrimaryError(
+                        f"this server ({self.server_id}, term {self.term}) is not the primary: the client has seen "
+                        f"term {known}, so another server has taken over; this one steps down to standby. The "
+                        "write was not applied", "term")
                 bound = self._authorize(kind, owner, msg)
             result = fn(msg)
         except Exception as exc:  # noqa: BLE001 -- every failure becomes the one error reply
@@ -620,6 +633,8 @@ class FrameService:
     def encode_event(self, ev: dict[str, Any]) -> bytes:
         """The bytes to publish for frame event ``ev``, their fingerprint recorded for
         :meth:`sync` (the one encode of the event; caller holds the lock, as for publication)."""
+        if self.term:
+            ev["term"] = self.term
         raw = codec.encode(ev)
         self.record_published(ev["seq"], raw)
         return raw
@@ -707,7 +722,7 @@ class FrameService:
         return {"v": 1, "kind": "rfm-snapshot", "server_id": self.server_id, "saved_at": self.clock(),
                 "root": self.tree.root_dict(), "frames": frames,
                 "stale_since": {n: t for n, t in self.stale_since.items() if n in self.tree},
-                "journal_seq": self.journal_seq}
+                "journal_seq": self.journal_seq, "term": self.term}
 
     def persist(self) -> bool:
         """Write the snapshot now (no-op without a store); returns whether one was written.
@@ -730,14 +745,27 @@ class FrameService:
 
     def _touch(self, names: Iterable[str]) -> None:
         """Frames whose whole state must be written next (their pending sample batches with it)."""
+        names = list(names)
         for n in names:
             self.unsaved.add(n)
             self.pending_samples.pop(n, None)
             self._pending_rows.pop(n, None)
+        self._replicate_frames(names)
+
+    def _replicate_frames(self, names: list[str]) -> None:
+        """Hand :attr:`replica` the frames at and below ``names`` as they are now, with their
+        stale times (after a change of them; caller holds the lock)."""
+        if self.replica is None or not names:
+            return
+        frames = self._capture(names)
+        covered = set(names) | {d["name"] for ds in frames.values() for d in ds or ()}
+        self.replica({"frames": frames, "stale_since": {n: self.stale_since.get(n) for n in sorted(covered)}})
 
     def _pending(self, name: str, samples: dict[str, Any]) -> None:
         """Remember a sample batch applied to ``name`` for the next journal record; past the
         frame's cap of rows the whole frame is smaller, so it is written instead."""
+        if self.replica is not None:
+            self.replica({"samples": {name: [samples]}})
         if name in self.unsaved:
             return
         rows = self._pending_rows.get(name, 0) + int(np.shape(samples["t"])[0] if np.ndim(samples["t"]) else 1)
@@ -796,13 +824,13 @@ class FrameService:
     def _durable(self, touched: list[str]) -> None:
         """Make one change of the definitions durable before its reply: a journal record of the
         frames ``touched`` (cost in proportion to the change) with a journaling store, else the
-        whole snapshot. Raises ``OSError``."""
-        if self.store is None:
-            return
-        if getattr(self.store, "append", None) is None:
-            self.persist()
-            return
-        self._append(touched)
+        whole snapshot. Raises ``OSError``. Once durable, the change goes to :attr:`replica`."""
+        if self.store is not None:
+            if getattr(self.store, "append", None) is None:
+                self.persist()
+            else:
+                self._append(touched)
+        self._replicate_frames(touched)
 
     def _capture(self, names: Iterable[str]) -> dict[str, list[dict[str, Any]] | None]:
         """The frames at and below each of ``names`` as they are (None: no such frame)."""
@@ -1447,7 +1475,10 @@ class FrameService:
             if motion is not None:
                 motion.restore_history(before)  # type: ignore[arg-type]
             raise
-        if not reply.get("changed") or self.store is None:
+        if not reply.get("changed"):
+            return reply
+        if self.store is None:
+            self._replicate_frames([name])
             return reply
         try:
             if getattr(self.store, "append", None) is None:
@@ -1465,6 +1496,7 @@ class FrameService:
             raise errors.InternalError(
                 f"could not write the snapshot {self.snapshot_where!r} ({exc}); the jump of {name!r} was undone"
             ) from None
+        self._replicate_frames([name])
         return reply
 
     def kinematics(self, msg: dict[str, Any]) -> Result:
