@@ -83,6 +83,9 @@ _LOG = logging.getLogger("rfm.client")
 REANNOUNCE_MAX_SAMPLES = 10_000
 #: how long re-announcement keeps retrying frames whose parent is not (yet) known to the server.
 REANNOUNCE_PATIENCE_S = 10.0
+#: a request that found no server because the server's token went (a primary gone: a standby
+#: takes over within a second) waits this long at most for the next server, then is sent again once
+FAILOVER_WAIT_S = 3.0
 #: most updates published and not yet acknowledged by the server (``P/ack/<client_id>``):
 #: :meth:`RfmClient.update` waits beyond it (back-pressure instead of zenoh's queue filling)
 UPDATE_WINDOW = 256
@@ -341,6 +344,11 @@ class RfmClient(FrameLookup):
         self._listeners: list[TreeListener] = []
         self._closed = False
         self.server_id: str | None = None
+        #: the highest primary term seen in a reply or acknowledgement (0: none, a server without
+        #: replication terms); sent with every write, and replies and acknowledgements of a lower
+        #: term (a deposed primary) are ignored
+        self.term = 0
+        self._server_change = threading.Condition()
         self._server_seen = threading.Event()
         #: set while a server's liveliness token is seen (cleared when it goes: restart, outage)
         self.server_alive = threading.Event()
@@ -408,6 +416,8 @@ class RfmClient(FrameLookup):
         self._closed = True
         with self._flow:
             self._flow.notify_all()
+        with self._server_change:
+            self._server_change.notify_all()
         for lst in list(self._listeners):
             lst.close()
         for d in list(self._publishers.values()) + self._decls:
@@ -435,8 +445,42 @@ class RfmClient(FrameLookup):
         """Send one query of ``kind``; the validated reply, or the error raised.
 
         Reads go to ``P/<kind>``; writes (``define``, ``intermediate``, ``admin``) to
-        ``P/<kind>/<client_id>`` with ``session`` added, after :meth:`check_allowed`.
+        ``P/<kind>/<client_id>`` with ``session`` (and the highest ``term`` seen) added, after
+        :meth:`check_allowed`.
+
+        Failover: a request that no server answered because the server's liveliness token went
+        (or that a deposed primary refused, ``NotPrimaryError``) waits up to
+        :data:`FAILOVER_WAIT_S` for the next server's token and is sent once more to it. A write
+        sent again may find its change already there (replicated before the old primary went):
+        a define or upsert of the same definition is accepted as it is.
         """
+        before = self.server_id
+        try:
+            return self._request(kind, msg, timeout_s)
+        except errors.ServerUnavailableError as exc:
+            if isinstance(exc, errors.RequestTimeoutError) or self._closed or not self._failed_over(before, exc):
+                raise
+        return self._request(kind, msg, timeout_s)
+
+    def _failed_over(self, before: str | None, exc: errors.FrameError) -> bool:
+        """After a request to server ``before`` found no server (or a deposed one): whether a new
+        server's token came within :data:`FAILOVER_WAIT_S` (True: send it again)."""
+        if before is None:
+            return False
+        if not isinstance(exc, errors.NotPrimaryError):
+            # the server's token and its queryables go together: give the token's end a moment
+            if self.server_alive.is_set() and self.server_id == before:
+                with self._server_change:
+                    self._server_change.wait_for(lambda: not self.server_alive.is_set() or self.server_id != before,
+                                                 0.1)
+            if self.server_alive.is_set() and self.server_id == before:
+                return False  # the same server is up: it did not answer (access control); not a failover
+        with self._server_change:
+            return self._server_change.wait_for(
+                lambda: self._closed or (self.server_alive.is_set() and self.server_id != before), FAILOVER_WAIT_S
+            ) and not self._closed
+
+    def _request(self, kind: str, msg: dict[str, Any], timeout_s: float | None = None) -> dict[str, Any]:
         names = self._request_names.get(kind)
         if names is None:  # the key expression, reply schema and action of each kind, built once
             action = REQUEST_ACTIONS.get(kind, "read")
@@ -450,8 +494,11 @@ class RfmClient(FrameLookup):
             return self._query(key, schema, codec.encode(msg), timeout_s)
         op = msg.get("op")
         self.check_allowed(action, f"{kind} request (op {op!r})" if op else f"{kind} request")
+        out = {**msg, "session": self.session_id}
+        if self.term:
+            out["term"] = self.term
         try:
-            return self._query(key, schema, codec.encode({**msg, "session": self.session_id}), timeout_s)
+            return self._query(key, schema, codec.encode(out), timeout_s)
         except errors.ServerUnavailableError as exc:
             if isinstance(exc, errors.RequestTimeoutError) or not self._reads_answered():
                 raise
@@ -514,15 +561,27 @@ class RfmClient(FrameLookup):
         own timeout) is ``RequestTimeoutError``; a session that cannot send is
         ``ServerUnavailableError`` too. None of them is a statement about the frames.
         """
+        deposed = None
         try:
             replies = self.session.get(key, payload=payload, timeout=self.timeout_s if timeout_s is None else timeout_s)
             for reply in replies:
                 ok = reply.ok
                 if ok is not None:
-                    return codec.decode(ok.payload.to_bytes(), schema)
+                    out = codec.decode(ok.payload.to_bytes(), schema)
+                    term = out.get("term")
+                    if term is not None:
+                        if term < self.term:  # a deposed primary's answer: not the current state
+                            deposed = term
+                            continue
+                        self.term = term
+                    return out
                 raise codec.error_from_wire(reply.err.payload.to_bytes())
         except zenoh.ZError as exc:
             raise errors.ServerUnavailableError(f"cannot query {key}: {zenoh_message(exc)}") from None
+        if deposed is not None:
+            raise errors.NotPrimaryError(
+                f"only a server of term {deposed} answered {key}, but this client has seen term {self.term}: a "
+                "deposed primary (a server of the current term is not reachable)", "term")
         raise errors.ServerUnavailableError(
             f"no RFM server answered {key} (is rfm-server running with prefix {self.prefix!r}?)")
 
@@ -578,6 +637,11 @@ class RfmClient(FrameLookup):
         except errors.FrameError as exc:
             _LOG.warning("bad update acknowledgement: %s", exc)
             return
+        term = ack.get("term")
+        if term is not None:
+            if term < self.term:
+                return  # a deposed primary's count: the current one's acknowledgements count
+            self.term = term
         with self._flow:
             if ack["server_id"] != self._ack_server:
                 self._rebase(ack["server_id"])
@@ -703,6 +767,13 @@ class RfmClient(FrameLookup):
             return self._refused.wait_for(lambda: self.refusal_count >= count, timeout_s)
 
     def _on_server(self, sample: zenoh.Sample) -> None:
+        try:
+            self._on_server_token(sample)
+        finally:
+            with self._server_change:  # requests waiting for a failover look again
+                self._server_change.notify_all()
+
+    def _on_server_token(self, sample: zenoh.Sample) -> None:
         if sample.kind != zenoh.SampleKind.PUT:
             if str(sample.key_expr).rsplit("/", 1)[-1] != self.server_id:
                 return  # an old server's token, gone after its successor's came

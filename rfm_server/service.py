@@ -423,8 +423,10 @@ class RfmService:
         decls.append(live.declare_token(f"{p}/term/{term}/{self.server_id}"))
         decls.append(live.declare_token(f"{p}/server/{self.server_id}"))
         self.role = "primary"
-        if took_over is not None:
-            log("took_over", logging.WARNING, server_id=self.server_id, term=term, frames=len(self.tree), **took_over)
+        if took_over is not None:  # after_ms: from the old primary's token going to this one serving
+            lost_at = took_over.pop("lost_at")
+            log("took_over", logging.WARNING, server_id=self.server_id, term=term, frames=len(self.tree),
+                after_ms=round((time.monotonic() - lost_at) * 1e3, 1), **took_over)
         log("ready", prefix=p, server_id=self.server_id, frames=len(self.tree), loaded_from=self.loaded_from,
             stale_policy=self.cfg.stale_policy, snapshot=self.cfg.snapshot, stale_expiry_s=self.cfg.stale_expiry_s,
             access=self.cfg.access, term=term,
@@ -531,8 +533,7 @@ class RfmService:
                 log("took_over_unsynced", logging.WARNING, primary=primary,
                     message=f"primary {primary} went while it counted this standby out of sync: changes it "
                             "acknowledged after dropping this standby may be missing")
-            self._start_primary(term, {"from_primary": primary, "after_ms": round((time.monotonic() - lost_at) * 1e3, 1),
-                                       "in_sync": in_sync})
+            self._start_primary(term, {"from_primary": primary, "lost_at": lost_at, "in_sync": in_sync})
 
     def replication_status(self) -> dict[str, Any]:
         """The status reply's ``replication`` map."""
