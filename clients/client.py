@@ -838,9 +838,12 @@ class RfmClient(FrameLookup):
                 if not pending:
                     break
                 parents = {self._owned[n]["parent"] for n in pending if n in self._owned} - set(watched)
-                for parent in parents:
-                    watched[parent] = self.session.declare_subscriber(
-                        f"{self.prefix}/frames/{parent}", lambda _sample: arrived.set())
+                try:
+                    for parent in parents:
+                        watched[parent] = self.session.declare_subscriber(
+                            f"{self.prefix}/frames/{parent}", lambda _sample: arrived.set())
+                except zenoh.ZError:  # the session is closing under us
+                    return
                 if parents:  # a parent may have come back before its subscription: try again now
                     continue
                 if time.monotonic() > deadline:
