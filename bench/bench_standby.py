@@ -182,7 +182,7 @@ def main() -> int:
         cost = bench_cost(tmp, args.defines, args.updates, args.rounds)
         take = bench_takeover(tmp, args.takeovers) if args.takeovers else None
     res = {"date": time.strftime("%Y-%m-%d %H:%M UTC", time.gmtime()), "machine": platform.platform(),
-           "cpus": os.cpu_count(), "loadavg_before": load, "loadavg_after": os.getloadavg(), "args": vars(args)}
+           "cpus": os.cpu_count(), "loadavg_before": load, "loadavg_after": os.getloadavg(), "args": {k: str(v) if isinstance(v, Path) else v for k, v in vars(args).items()}}
     res.update(cost=cost, takeover=take)
     d = cost["define"]
     print(f"define latency, {args.rounds} rounds x {args.defines} per deployment (ms):")

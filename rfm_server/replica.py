@@ -23,6 +23,9 @@ in order, batched: one message per request, per batch of owners' updates. A stan
 them in order (:func:`apply_record`); a gap in ``rseq``, or a message of a primary it does not
 follow, makes it ask for the whole state again.
 
+A primary records changes from the first state transfer it serves on (until then it has
+nobody to send them to, and pays nothing for replication).
+
 Acknowledged means replicated. While a standby is in sync, the primary sends the reply to a
 write (define, intermediate, admin) and the update acknowledgements that count an update only
 once the standby has confirmed the ``rseq`` that holds the change (:meth:`Replicator.after`);
@@ -252,13 +255,28 @@ class Replicator:
             if not st["in_sync"] and st["acked"] >= st["readmit"]:
                 st["in_sync"] = True
                 _log("standby_in_sync", standby=sid, rseq=st["acked"])
-            self._cond.notify()
+            ready = self._confirmed()
+            if self._waiters:
+                self._cond.notify()
+        self._run(ready)  # at once, on this thread: no wake-up of the waiting thread in between
+
+    def _confirmed(self) -> list[Callable[[], None]]:
+        """Take the waiters every standby in sync has confirmed (caller holds the condition)."""
+        ready = []
+        while self._waiters:
+            r = self._waiters[0][0]
+            if any(v["in_sync"] and v["acked"] < r for v in self.standbys.values()):
+                break
+            ready.append(self._waiters.popleft()[2])
+        return ready
 
     def _on_state_query(self, query: zenoh.Query) -> None:
         with query:
             try:
                 st = self.svc.state
                 with st.lock:
+                    # from now on every change is recorded (a primary that never had a standby pays nothing)
+                    st.replica = self.record
                     r = self.flush()  # every record up to r is in the snapshot, the next ones after it
                     data = st.snapshot_data()
                     msg = {"v": 1, "primary": self.svc.server_id, "term": st.term, "rseq": r, "seq": st.seq,

@@ -414,8 +414,7 @@ class RfmService:
             decls.append(s.declare_queryable(f"{p}/{kind}", self._server_of(kind, False)))
         decls.append(s.declare_queryable(f"{p}/frames/**", self._on_frames_query))
         self._repl = Replicator(self, self.cfg.replica_timeout_s)
-        self._repl.open()
-        self.state.replica = self._repl.record
+        self._repl.open()  # changes are recorded once a standby asks for the state
         self._update_sub = s.declare_subscriber(f"{p}/update/**", self._on_update)
         if self.store is not None and (self.loaded_from != "snapshot" or took_over is not None):
             self.state.persist()  # the first snapshot, or the new term's
