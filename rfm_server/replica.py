@@ -228,6 +228,7 @@ class Replicator:
     # ---------------------------------------------------------------- zenoh callbacks
     def _on_standby(self, sample: zenoh.Sample) -> None:
         sid = str(sample.key_expr).rsplit("/", 1)[-1]
+        ready: list[Callable[[], None]] = []
         with self._cond:
             if sample.kind == zenoh.SampleKind.PUT:
                 self.standbys.setdefault(sid, {"acked": 0, "in_sync": False, "readmit": 0})
@@ -237,7 +238,9 @@ class Replicator:
                 if st is not None:
                     _log("standby_gone", logging.WARNING, standby=sid, was_in_sync=st["in_sync"],
                          replicated=any(v["in_sync"] for v in self.standbys.values()))
+                ready = self._confirmed()  # nobody else to wait for: released now
             self._cond.notify()
+        self._run(ready)
 
     def _on_ack(self, sample: zenoh.Sample) -> None:
         sid = str(sample.key_expr).rsplit("/", 1)[-1]
@@ -428,7 +431,10 @@ class Follower:
                 if self.following is not None and self.following[0] == sid:
                     self._lost = (sid, term, time.monotonic())
                     _log("primary_gone", logging.WARNING, primary=sid, term=term, rseq=self.applied,
-                         in_sync=self.in_sync)
+                         in_sync=self.in_sync, holds_its_state=self.synced_with == sid,
+                         message="taking over if no other primary is live and this is the live standby of "
+                                 "smallest id" if self.synced_with == sid else
+                                 "this standby never received that primary's state: it does not take over")
             self._choose()
             self._cond.notify()
 
