@@ -333,3 +333,15 @@ def test_a_client_that_knows_a_higher_term_makes_the_primary_step_down(server_fa
     event_line(srv, "standby")
     with pytest.raises(errors.ServerUnavailableError):
         c.status(timeout_s=0.5)  # a standby serves nothing clients use
+
+
+def test_a_replica_timeout_that_is_not_positive_is_one_line_and_exit_2():
+    import subprocess
+    import sys
+
+    r = subprocess.run([sys.executable, "-m", "rfm_server", "--replica-timeout-s", "0"], capture_output=True,
+                       text=True, timeout=60, env=child_env())
+    assert r.returncode == 2
+    lines = [ln for ln in r.stderr.splitlines() if ln.strip()]
+    assert len(lines) == 1 and "--replica-timeout-s" in lines[0] and "positive" in lines[0], r.stderr
+    assert "Traceback" not in r.stderr
