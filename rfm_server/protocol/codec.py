@@ -843,8 +843,8 @@ _FAST_SCHEMA_PARTS = (("transform_request", None), ("transform_reply", None),
                       ("common", "version"), ("common", "frame_name"), ("common", "time"),
                       ("common", "ndarray"),
                       ("frame_update", None), ("frame_definition", None), ("common", "client_id"),
-                      ("common", "series"), ("common", "session"), ("common", "wall_time"))
-_FAST_FINGERPRINT = "8530f11dacd7f79f426c21d12129ccd0e8c3b6ac713e14780c0b4e6ff11636d2"
+                      ("common", "series"), ("common", "session"), ("common", "wall_time"), ("common", "term"))
+_FAST_FINGERPRINT = "a59b806469a96a7dd663a02cc66bc92f7d04ce7f81d8461c6f52b8b43cdd3861"
 
 
 def _strip_annotations(x: Any) -> Any:
@@ -1046,7 +1046,7 @@ _SAMPLE_REQUIRED = frozenset(("t", "position"))
 _UPD_REQUIRED = frozenset(("v", "name", "client_id", "samples"))
 _UPD_ALLOWED = _UPD_REQUIRED | {"seq", "session", "sent"}
 _EV_REQUIRED = frozenset(("v", "event", "name", "seq", "server_id"))
-_EV_ALLOWED = _EV_REQUIRED | {"topology_version", "stale", "samples", "received", "sent"}
+_EV_ALLOWED = _EV_REQUIRED | {"topology_version", "stale", "samples", "received", "sent", "term"}
 _EV_KINDS = frozenset(("snapshot", "defined", "redefined", "updated", "removed", "stale", "fresh"))
 
 
@@ -1109,6 +1109,10 @@ def _valid_frame_event(m: Any) -> bool:
         return False
     if "sent" in m and not _is_wall_time(m["sent"]):
         return False
+    if "term" in m:  # the primary's term (common.json's term: an integer >= 1)
+        tm = m["term"]
+        if not _is_json_int(tm) or tm < 1:
+            return False
     return _is_version(m["v"]) and _is_frame_name(m["name"]) and type(m["server_id"]) is str
 
 
