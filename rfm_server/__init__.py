@@ -21,6 +21,7 @@ from rfm_server.frames.errors import (
     LimitExceededError,
     NotConnectedError,
     NotOwnerError,
+    NotPrimaryError,
     PastExtrapolationError,
     RequestTimeoutError,
     ServerUnavailableError,
@@ -43,6 +44,7 @@ from rfm_server.frames.tree import Frame, FrameTree, validate_frame_name
 
 __all__ = [
     "AccessDeniedError",
+    "NotPrimaryError",
     "ComposedMotion",
     "CycleError",
     "DuplicateFrameError",

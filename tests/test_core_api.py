@@ -118,6 +118,7 @@ def test_error_codes_are_stable_and_round_trip():
         "InternalError": 16,
         "RequestTimeoutError": 17,
         "AccessDeniedError": 18,
+        "NotPrimaryError": 19,
     }
     assert {cls.__name__: code for code, cls in errors.CODES.items()} == expected
     for code, cls in errors.CODES.items():
