@@ -21,7 +21,8 @@ client side as the same exception class by :func:`from_code`.
     ├── LimitExceededError (13)          a request beyond a configured size limit
     ├── StaleFrameError (14)             a frame whose owner is gone (server policy: refuse)
     ├── ServerUnavailableError (15)      no RFM server answered before the deadline
-    │   └── RequestTimeoutError (17)         a reply that did not come in time, or was not a reply
+    │   ├── RequestTimeoutError (17)         a reply that did not come in time, or was not a reply
+    │   └── NotPrimaryError (19)             a write to a deposed primary (the client knows a higher term)
     ├── InternalError (16)               a bug: the server could not answer
     └── AccessDeniedError (18)           a write by an identity or session that may not make it
 
