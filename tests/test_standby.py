@@ -82,13 +82,17 @@ def peers() -> Iterator[Any]:
         c.close()
 
 
-def event_line(p: ServerProcess, event: str, timeout_s: float = 20.0, **fields: Any) -> dict[str, Any]:
-    """The first log event ``event`` of ``p`` (with ``fields``), waiting up to ``timeout_s``."""
+def event_line(p: ServerProcess, event: str, timeout_s: float = 20.0, nth: int = 1, **fields: Any) -> dict[str, Any]:
+    """The ``nth`` log event ``event`` of ``p`` (with ``fields``), waiting up to ``timeout_s``."""
     from clients.processes import parse_log_line
 
-    def match(line: str) -> bool:
+    found = [0]
+
+    def match(line: str) -> bool:  # (wait_line tests each line once, in order)
         rec = parse_log_line(line)
-        return rec is not None and rec.get("event") == event and all(rec.get(k) == v for k, v in fields.items())
+        if rec is not None and rec.get("event") == event and all(rec.get(k) == v for k, v in fields.items()):
+            found[0] += 1
+        return found[0] >= nth
 
     rec = parse_log_line(p.wait_line(match, timeout_s, f"log event {event} {fields}"))
     assert rec is not None
@@ -314,7 +318,7 @@ def test_a_standby_that_does_not_confirm_is_dropped_and_the_primary_says_so(pair
         assert unreplicated < waited  # no more waiting for b
     finally:
         os.kill(b.pid, signal.SIGCONT)
-    event_line(a, "standby_in_sync", standby="b", timeout_s=10)  # b catches up and is waited for again
+    event_line(a, "standby_in_sync", standby="b", nth=2, timeout_s=10)  # b catches up: waited for again
     assert c.status()["replication"]["replicated"] is True
     print(f"\ndefine while b stopped: {waited * 1e3:.0f} ms (the 0.5 s bound), then {unreplicated * 1e3:.1f} ms")
 
