@@ -99,6 +99,8 @@ REFUSAL_SUMMARY_S = 10.0
 SESSION_RETRY_S = 0.1
 #: the reply schema of each write query kind (served on ``P/<kind>/<client_id>``)
 _WRITE_REPLIES = {"define": "define_reply", "intermediate": "intermediate_reply", "admin": "define_reply"}
+#: the replies a client ignores when they carry a lower term than the highest it has seen
+_TERM_CHECKED = frozenset(_WRITE_REPLIES.values())
 _SAMPLE_DEFAULTS = {"velocity": [0.0, 0.0, 0.0], "orientation": [1.0, 0.0, 0.0, 0.0], "angular_velocity": [0.0, 0.0, 0.0]}
 
 
@@ -460,7 +462,18 @@ class RfmClient(FrameLookup):
         except errors.ServerUnavailableError as exc:
             if isinstance(exc, errors.RequestTimeoutError) or self._closed or not self._failed_over(before, exc):
                 raise
-        return self._request(kind, msg, timeout_s)
+        # the new server's token came: sent again. Its queryables may not be routed to yet from
+        # here (zenoh learns them on another link than the old server's end): a few more tries
+        # within FAILOVER_WAIT_S while no server answers at all
+        deadline = time.monotonic() + FAILOVER_WAIT_S
+        while True:
+            try:
+                return self._request(kind, msg, timeout_s, silent_refusal=False)
+            except errors.ServerUnavailableError as exc:
+                if isinstance(exc, errors.RequestTimeoutError) or self._closed or time.monotonic() > deadline:
+                    raise
+            with self._server_change:
+                self._server_change.wait(0.05)
 
     def _failed_over(self, before: str | None, exc: errors.FrameError) -> bool:
         """After a request to server ``before`` found no server (or a deposed one): whether a new
@@ -480,7 +493,8 @@ class RfmClient(FrameLookup):
                 lambda: self._closed or (self.server_alive.is_set() and self.server_id != before), FAILOVER_WAIT_S
             ) and not self._closed
 
-    def _request(self, kind: str, msg: dict[str, Any], timeout_s: float | None = None) -> dict[str, Any]:
+    def _request(self, kind: str, msg: dict[str, Any], timeout_s: float | None = None,
+                 silent_refusal: bool = True) -> dict[str, Any]:
         names = self._request_names.get(kind)
         if names is None:  # the key expression, reply schema and action of each kind, built once
             action = REQUEST_ACTIONS.get(kind, "read")
@@ -500,7 +514,8 @@ class RfmClient(FrameLookup):
         try:
             return self._query(key, schema, codec.encode(out), timeout_s)
         except errors.ServerUnavailableError as exc:
-            if isinstance(exc, errors.RequestTimeoutError) or not self._reads_answered():
+            if (isinstance(exc, (errors.RequestTimeoutError, errors.NotPrimaryError)) or not silent_refusal
+                    or not self._reads_answered()):
                 raise
             raise errors.AccessDeniedError(
                 f"no reply to {key} while the RFM server is up and answers reads: the {kind} request was refused "
@@ -570,9 +585,11 @@ class RfmClient(FrameLookup):
                     out = codec.decode(ok.payload.to_bytes(), schema)
                     term = out.get("term")
                     if term is not None:
-                        if term < self.term:  # a deposed primary's answer: not the current state
-                            deposed = term
-                            continue
+                        if term < self.term:
+                            if schema in _TERM_CHECKED:  # a deposed primary's answer to a write: ignored
+                                deposed = term
+                                continue
+                            return out  # a status: informational, the term not taken
                         self.term = term
                     return out
                 raise codec.error_from_wire(reply.err.payload.to_bytes())

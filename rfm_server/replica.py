@@ -280,6 +280,7 @@ class Replicator:
                 with st.lock:
                     # from now on every change is recorded (a primary that never had a standby pays nothing)
                     st.replica = self.record
+                    st.deposable = True  # a standby holds this state: it may take over from here on
                     r = self.flush()  # every record up to r is in the snapshot, the next ones after it
                     data = st.snapshot_data()
                     msg = {"v": 1, "primary": self.svc.server_id, "term": st.term, "rseq": r, "seq": st.seq,
@@ -513,7 +514,7 @@ class Follower:
                 if self._takeover_due():
                     lost = self._lost
                     self._stop = True
-                    term = max(self.term_seen, lost[1]) + 1  # type: ignore[index]
+                    term = max(self.term_seen, lost[1], self.svc.state.term) + 1  # type: ignore[index]
                     break
                 primary = self.following
                 self._transfer = False
@@ -537,13 +538,14 @@ class Follower:
 
     def _takeover_due(self) -> bool:
         """The followed primary is gone, none is live, and this standby is the one to take over:
-        it holds that primary's state, and its id is the smallest of the live standbys (caller
-        holds the condition)."""
+        it holds that primary's state, and its id is the smallest of the live standbys but that
+        primary (caller holds the condition)."""
         if self._lost is None or self.primaries:
             return False
         if self.synced_with != self._lost[0]:
             return False  # it never held the state of the primary that went: not a candidate
-        return self.svc.server_id <= min(self.standbys | {self.svc.server_id})
+        # (the primary that went may be back as a standby already: it stepped down; not a candidate)
+        return self.svc.server_id <= min((self.standbys - {self._lost[0]}) | {self.svc.server_id})
 
     def _transfer_from(self, primary: tuple[str, int]) -> bool:
         s, p = self.svc.session, self.svc.prefix

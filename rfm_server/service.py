@@ -272,6 +272,8 @@ class RfmService:
         self._repl: Replicator | None = None
         self._follower: Follower | None = None
         self._primary_decls: list[Any] = []
+        self._term_token: Any = None
+        self._token_term: int | None = None
         self.session: zenoh.Session | None = None
         self._stop = threading.Event()
         self._decls: list[Any] = []
@@ -419,7 +421,7 @@ class RfmService:
         if self.store is not None and (self.loaded_from != "snapshot" or took_over is not None):
             self.state.persist()  # the first snapshot, or the new term's
         decls.append(live.declare_subscriber(f"{p}/term/*/*", self._on_term_token, history=True))
-        decls.append(live.declare_token(f"{p}/term/{term}/{self.server_id}"))
+        self._declare_term_token()
         decls.append(live.declare_token(f"{p}/server/{self.server_id}"))
         self.role = "primary"
         if took_over is not None:  # after_ms: from the old primary's token going to this one serving
@@ -430,6 +432,21 @@ class RfmService:
             stale_policy=self.cfg.stale_policy, snapshot=self.cfg.snapshot, stale_expiry_s=self.cfg.stale_expiry_s,
             access=self.cfg.access, term=term,
             listen=self.cfg.listen or (None if self.cfg.zenoh_config else DEFAULT_LISTEN))
+
+    def _declare_term_token(self) -> None:
+        """(Re)declare the token ``P/term/<term>/<server_id>`` for the state's term."""
+        with self._role_lock:
+            term = self.state.term
+            if self.session is None or term == self._token_term:
+                return
+            old = self._term_token
+            self._term_token = self.session.liveliness().declare_token(f"{self.prefix}/term/{term}/{self.server_id}")
+            self._token_term = term
+            if old is not None:
+                try:
+                    old.undeclare()
+                except zenoh.ZError:
+                    pass
 
     def _stop_primary(self, run_pending: bool) -> None:
         """Undeclare what a primary serves (caller holds the role lock). ``run_pending``: send
@@ -458,7 +475,13 @@ class RfmService:
             pubs += list(self._ack_pubs.values())
             self._ack_pubs = {}
             self._flow.clear()
-        for d in pubs + list(reversed(self._primary_decls)):
+        # in the order declared, the tokens last: a client that sees the server token go finds
+        # nothing of this server served any more (its next request goes to the successor)
+        decls = list(self._primary_decls)
+        server_token = decls.pop() if decls else None  # declared last
+        tokens = [t for t in (self._term_token, server_token) if t is not None]
+        self._term_token, self._token_term = None, None
+        for d in pubs + decls + tokens:
             try:
                 d.undeclare()
             except zenoh.ZError as exc:  # already gone with a closing session
@@ -526,6 +549,7 @@ class RfmService:
             new = self._new_state(tree_from_snapshot(data))
             new.stale_since, new.seq, new.journal_seq = dict(data["stale_since"]), self.state.seq, self.state.journal_seq
             self._stale_since = dict(data["stale_since"])
+            new.deposable = True  # its predecessor, or a standby of its own, may come back with a higher term
             self.state = new
             self.loaded_from = "standby"
             if not in_sync:
@@ -714,6 +738,7 @@ class RfmService:
         query sent after a reply counts it."""
         t0 = time.perf_counter()
         held = False
+        deposed = None
         try:
             payload = query.payload
             raw = payload.to_bytes() if payload is not None else b""
@@ -726,7 +751,9 @@ class RfmService:
                 result = state.request(kind, raw, owner)
             self._log(result, kind, None if result.ok else str(query.key_expr))
             if isinstance(result.error, errors.NotPrimaryError):
-                self.step_down(f"a client knows a higher term: {result.error.message}")
+                deposed = result.error.message  # stepped down once the refusal is sent
+            elif state.term != self._token_term and kind in SCOPED_KINDS:
+                self._declare_term_token()  # the client's higher term, taken (term_adopted)
             if result.ok and isinstance(result.reply, dict):
                 if state.term and (kind in EVENT_KINDS or kind == "status"):  # reads go without it
                     result.reply["term"] = state.term
@@ -763,6 +790,8 @@ class RfmService:
         finally:
             if not held:
                 query.drop()
+            if deposed is not None:
+                self.step_down(f"a client knows a higher term: {deposed}")
 
     def _on_frames_query(self, query: zenoh.Query) -> None:
         t0 = time.perf_counter()

@@ -148,6 +148,7 @@ def test_replication_records_rebuild_the_primary_state_exactly():
 def test_a_write_naming_a_higher_term_is_refused_with_the_field():
     st = FrameService(FrameTree("ssb", "km", "s"), "p")
     st.term = 3
+    st.deposable = True  # a standby holds its state
     fd = {"name": "x", "parent": "ssb", "motion": {"kind": "fixed", "position": [0, 0, 0]}}
     r = st.handle("define", {"v": 1, "client_id": "c", "op": "define", "frame": fd, "term": 4}, "c")
     assert isinstance(r.error, errors.NotPrimaryError) and r.error.field == "term" and r.error.code == 19
@@ -323,20 +324,48 @@ def test_a_standby_that_does_not_confirm_is_dropped_and_the_primary_says_so(pair
     print(f"\ndefine while b stopped: {waited * 1e3:.0f} ms (the 0.5 s bound), then {unreplicated * 1e3:.1f} ms")
 
 
-def test_a_client_that_knows_a_higher_term_makes_the_primary_step_down(server_factory, client_factory):
-    srv = server_factory()
-    c = client_factory(srv, client_id="late")
+def test_a_client_that_knows_a_higher_term_makes_the_primary_step_down(pair, peers):
+    """A primary whose state a standby holds, written to by a client that has seen term 2 (as a
+    client of a standby that took over in a partition would have): refused, it steps down; the
+    standby takes over with term 2 and the write, sent again, is accepted there."""
+    a, b = start_pair(pair)
+    c = peers(pair, "late")
     c.define("p", "earth", {"kind": "fixed", "position": [1.0, 0.0, 0.0]})
     assert c.term == 1
-    c.term = 7  # as if it had seen a successor of term 7
-    with pytest.raises(errors.NotPrimaryError) as exc:
-        c.define("q", "earth", {"kind": "fixed", "position": [2.0, 0.0, 0.0]})
-    assert exc.value.field == "term"
-    rec = event_line(srv, "stepped_down")
-    assert rec["term"] == 1
-    event_line(srv, "standby")
-    with pytest.raises(errors.ServerUnavailableError):
-        c.status(timeout_s=0.5)  # a standby serves nothing clients use
+    c.term = 2
+    c.define("q", "earth", {"kind": "fixed", "position": [2.0, 0.0, 0.0]})  # refused by a, sent again to b
+    refusal = event_line(a, "refused", code=19, field="term")
+    assert refusal["error"] == "NotPrimaryError" and refusal["frame_name"] == "q"
+    assert event_line(a, "stepped_down")["term"] == 1
+    event_line(a, "standby_synced", primary="b", term=2)  # a follows b now
+    assert event_line(b, "took_over", from_primary="a")["term"] == 2
+    assert c.status()["server_id"] == "b" and c.term == 2
+    assert {"p", "q"} <= set(c.list_frames())
+
+
+def test_a_server_that_never_had_a_standby_takes_a_clients_higher_term(server_factory, client_factory, tmp_path):
+    """Nobody can have taken over from a server that never handed its state to a standby: a
+    client's higher term (a server restarted with its snapshot lost) is taken, not refused."""
+    srv = server_factory("--snapshot", str(tmp_path / "s.snap"))
+    c = client_factory(srv, client_id="old-client")
+    c.term = 5
+    c.define("p", "earth", {"kind": "fixed", "position": [1.0, 0.0, 0.0]})
+    rec = event_line(srv, "term_adopted")
+    assert rec["term"] == 5 and rec["was"] == 1
+    assert c.status()["term"] == 5 and c.term == 5
+    assert not [e for e in srv.log_events() if e.get("event") == "stepped_down"]
+
+
+def test_pure_term_adoption_and_refusal():
+    st = FrameService(FrameTree("ssb", "km", "s"), "p")
+    st.term = 1
+    fd = {"name": "x", "parent": "ssb", "motion": {"kind": "fixed", "position": [0, 0, 0]}}
+    r = st.handle("define", {"v": 1, "client_id": "c", "op": "define", "frame": fd, "term": 4}, "c")
+    assert r.ok and st.term == 4 and any(e == "term_adopted" for _, e, _ in r.log)
+    st.deposable = True
+    fd2 = {**fd, "name": "y"}
+    r = st.handle("define", {"v": 1, "client_id": "c", "op": "define", "frame": fd2, "term": 5}, "c")
+    assert isinstance(r.error, errors.NotPrimaryError) and "y" not in st.tree and st.term == 4
 
 
 def test_a_replica_timeout_that_is_not_positive_is_one_line_and_exit_2():

@@ -483,6 +483,9 @@ class FrameService:
         #: made (a record shaped like a journal record: absolute frame states, sample batches), in
         #: order; the daemon publishes them to its standbys. None: not replicated
         self.replica: Callable[[dict[str, Any]], None] | None = None
+        #: a standby may hold this state (the daemon handed it over, or took it over): a write
+        #: naming a higher term is then refused (``NotPrimaryError``); otherwise its term is taken
+        self.deposable = False
         self._counts: dict[Any, int] = {}
         self._counts_key: tuple[int, int] | None = None
         self._cap_samples()
@@ -540,16 +543,24 @@ class FrameService:
         if fn is None:
             return self._unknown_kind(kind, msg)
         try:
-            bound = None
+            bound = adopted = None
             if kind in SCOPED_KINDS:
                 if owner is None:
                     raise self._unscoped(kind, msg)
                 known = msg.get("term")
                 if known is not None and known > self.term:
-                    raise errors.NotPrimaryError(
-                        f"this server ({self.server_id}, term {self.term}) is not the primary: the client has seen "
-                        f"term {known}, so another server has taken over; this one steps down to standby. The "
-                        "write was not applied", "term")
+                    if self.deposable:
+                        raise errors.NotPrimaryError(
+                            f"this server ({self.server_id}, term {self.term}) is not the primary: the client has "
+                            f"seen term {known}, so another server has taken over; this one steps down to standby. "
+                            "The write was not applied", "term")
+                    # nobody can have taken over from a server that never handed its state to a
+                    # standby: the client's term is an earlier life's (a snapshot lost): adopted
+                    adopted = (logging.WARNING, "term_adopted", {
+                        "client_id": owner, "term": known, "was": self.term,
+                        "message": "a client knows a higher term and no standby ever held this server's state: "
+                                   "its term is taken"})
+                    self.term = known
                 bound = self._authorize(kind, owner, msg)
             result = fn(msg)
         except Exception as exc:  # noqa: BLE001 -- every failure becomes the one error reply
@@ -557,6 +568,8 @@ class FrameService:
         result.request = msg
         if bound is not None:
             result.log.append(bound)
+        if adopted is not None:
+            result.log.append(adopted)
         return result
 
     # ------------------------------------------------------------------ who may write
