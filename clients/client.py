@@ -83,8 +83,9 @@ _LOG = logging.getLogger("rfm.client")
 REANNOUNCE_MAX_SAMPLES = 10_000
 #: how long re-announcement keeps retrying frames whose parent is not (yet) known to the server.
 REANNOUNCE_PATIENCE_S = 10.0
-#: a request that found no server because the server's token went (a primary gone: a standby
-#: takes over within a second) waits this long at most for the next server, then is sent again once
+#: a request that found no server because the server's token went while a standby server was
+#: live (a primary gone: the standby takes over within a second) waits this long at most for
+#: the next server, then is sent again
 FAILOVER_WAIT_S = 3.0
 #: most updates published and not yet acknowledged by the server (``P/ack/<client_id>``):
 #: :meth:`RfmClient.update` waits beyond it (back-pressure instead of zenoh's queue filling)
@@ -351,6 +352,10 @@ class RfmClient(FrameLookup):
         #: term (a deposed primary) are ignored
         self.term = 0
         self._server_change = threading.Condition()
+        #: live standby servers (``P/standby/*`` tokens) and when the last one went: a request
+        #: that lost its server waits for a successor only where a standby could take over
+        self._standbys: set[str] = set()
+        self._standby_gone_at = float("-inf")
         self._server_seen = threading.Event()
         #: set while a server's liveliness token is seen (cleared when it goes: restart, outage)
         self.server_alive = threading.Event()
@@ -398,6 +403,8 @@ class RfmClient(FrameLookup):
         self._decls.append(session.declare_subscriber(f"{self.prefix}/ack/{self.client_id}", self._on_ack))
         self._decls.append(
             session.liveliness().declare_subscriber(f"{self.prefix}/server/*", self._on_server, history=True))
+        self._decls.append(
+            session.liveliness().declare_subscriber(f"{self.prefix}/standby/*", self._on_standby, history=True))
 
     # ------------------------------------------------------------------ lifecycle
     def close(self) -> None:
@@ -451,7 +458,8 @@ class RfmClient(FrameLookup):
         :meth:`check_allowed`.
 
         Failover: a request that no server answered because the server's liveliness token went
-        (or that a deposed primary refused, ``NotPrimaryError``) waits up to
+        while a standby server was live (or that a deposed primary refused, ``NotPrimaryError``)
+        waits up to
         :data:`FAILOVER_WAIT_S` for the next server's token and is sent once more to it. A write
         sent again may find its change already there (replicated before the old primary went):
         a define or upsert of the same definition is accepted as it is.
@@ -481,6 +489,10 @@ class RfmClient(FrameLookup):
         if before is None:
             return False
         if not isinstance(exc, errors.NotPrimaryError):
+            with self._server_change:
+                standby = bool(self._standbys) or time.monotonic() - self._standby_gone_at < FAILOVER_WAIT_S
+            if not standby:
+                return False  # no standby to take over: the server is simply down (raised at once)
             # the server's token and its queryables go together: give the token's end a moment
             if self.server_alive.is_set() and self.server_id == before:
                 with self._server_change:
@@ -782,6 +794,15 @@ class RfmClient(FrameLookup):
         :attr:`refusals` keeps only the newest); False at the deadline."""
         with self._refused:
             return self._refused.wait_for(lambda: self.refusal_count >= count, timeout_s)
+
+    def _on_standby(self, sample: zenoh.Sample) -> None:
+        sid = str(sample.key_expr).rsplit("/", 1)[-1]
+        with self._server_change:
+            if sample.kind == zenoh.SampleKind.PUT:
+                self._standbys.add(sid)
+            else:
+                self._standbys.discard(sid)
+                self._standby_gone_at = time.monotonic()  # (a standby taking over ends its standby token)
 
     def _on_server(self, sample: zenoh.Sample) -> None:
         try:
