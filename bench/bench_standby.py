@@ -54,15 +54,18 @@ def _event(p: ServerProcess, event: str, timeout_s: float = 30.0) -> dict[str, A
     return rec
 
 
-def start_pair(tmp: Path, tag: str) -> tuple[ServerProcess, ServerProcess, list[str]]:
+def start_pair(tmp: Path, tag: str, procs: list[ServerProcess]) -> tuple[ServerProcess, ServerProcess, list[str]]:
+    """A primary and its standby, in sync; both appended to ``procs`` (for the caller to end)."""
     pa, pb = free_port(), free_port()
     ea, eb = f"tcp/127.0.0.1:{pa}", f"tcp/127.0.0.1:{pb}"
     env = child_env(RFM_LOG_LEVEL="INFO")
     a = ServerProcess(pa, tmp / f"{tag}-a.log", ["--connect", eb, "--snapshot", str(tmp / f"{tag}-a.snap"),
                                                  "--server-id", f"{tag}a"], env=env)
+    procs.append(a)
     a.wait_ready(30)
     b = ServerProcess(pb, tmp / f"{tag}-b.log", ["--connect", ea, "--snapshot", str(tmp / f"{tag}-b.snap"),
                                                  "--server-id", f"{tag}b", "--standby"], env=env)
+    procs.append(b)
     _event(b, "standby_synced")
     _event(a, "standby_in_sync")
     return a, b, [ea, eb]
@@ -94,11 +97,12 @@ def pct(a: list[float]) -> dict[str, float]:
 
 def bench_cost(tmp: Path, defines: int, updates: int, rounds: int) -> dict[str, Any]:
     env = child_env(RFM_LOG_LEVEL="INFO")
-    solo = ServerProcess(free_port(), tmp / "alone.log", ["--snapshot", str(tmp / "alone.snap")], env=env)
-    solo.wait_ready(30)
-    a, b, eps = start_pair(tmp, "cost")
-    procs = [solo, a, b]
+    procs: list[ServerProcess] = []
     try:
+        solo = ServerProcess(free_port(), tmp / "alone.log", ["--snapshot", str(tmp / "alone.snap")], env=env)
+        procs.append(solo)
+        solo.wait_ready(30)
+        a, b, eps = start_pair(tmp, "cost", procs)
         clients = {"alone": connect(solo.endpoint, client_id="bench-alone"),
                    "standby": connect(eps, mode="peer", client_id="bench-standby")}
         try:
@@ -134,9 +138,11 @@ def bench_cost(tmp: Path, defines: int, updates: int, rounds: int) -> dict[str, 
 def bench_takeover(tmp: Path, runs: int) -> dict[str, Any]:
     answered, after = [], []
     for r in range(runs):
-        a, b, eps = start_pair(tmp, f"to{r}")
-        c = connect(eps, mode="peer", client_id=f"bench-to{r}")
+        procs: list[ServerProcess] = []
+        c = None
         try:
+            a, b, eps = start_pair(tmp, f"to{r}", procs)
+            c = connect(eps, mode="peer", client_id=f"bench-to{r}")
             for i in range(20):
                 c.define(f"x{i}", "earth", {"kind": "fixed", "position": [float(i), 0.0, 0.0]})
             t_kill = time.monotonic()
@@ -153,9 +159,10 @@ def bench_takeover(tmp: Path, runs: int) -> dict[str, Any]:
             answered.append(time.monotonic() - t_kill)
             after.append(float(_event(b, "took_over")["after_ms"]))
         finally:
-            c.close()
-            a.stop(signal.SIGTERM, 10.0)
-            b.stop(signal.SIGTERM, 10.0)
+            if c is not None:
+                c.close()
+            for p in procs:
+                p.stop(signal.SIGTERM, 10.0)
     x = np.asarray(answered) * 1e3
     return {"answered_ms": {"median": float(np.median(x)), "min": float(x.min()), "max": float(x.max()),
                             "runs": runs, "each": [round(v, 1) for v in x.tolist()]},
