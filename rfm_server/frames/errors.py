@@ -21,7 +21,8 @@ client side as the same exception class by :func:`from_code`.
     ├── LimitExceededError (13)          a request beyond a configured size limit
     ├── StaleFrameError (14)             a frame whose owner is gone (server policy: refuse)
     ├── ServerUnavailableError (15)      no RFM server answered before the deadline
-    │   └── RequestTimeoutError (17)         a reply that did not come in time, or was not a reply
+    │   ├── RequestTimeoutError (17)         a reply that did not come in time, or was not a reply
+    │   └── NotPrimaryError (19)             a write to a deposed primary (the client knows a higher term)
     ├── InternalError (16)               a bug: the server could not answer
     └── AccessDeniedError (18)           a write by an identity or session that may not make it
 
@@ -53,6 +54,7 @@ __all__ = [
     "RequestTimeoutError",
     "InternalError",
     "AccessDeniedError",
+    "NotPrimaryError",
     "from_code",
     "as_frame_error",
     "CODES",
@@ -170,6 +172,13 @@ class AccessDeniedError(FrameError, code=18):
     """A request the sender may not make: the key's owner is not the message's ``client_id``
     (field ``client_id``), the owner's role does not allow the action (``client_id``), another
     live session holds the client id (``session``), or an unscoped write key (``key``)."""
+
+
+class NotPrimaryError(ServerUnavailableError, code=19):
+    """A write sent to a server that is not the primary: the client has seen a higher term
+    (field ``term``) than this server's, so another server has taken over; this one steps down
+    to standby. The write was not applied; send it again (the client library does, to the
+    current primary)."""
 
 
 def from_code(code: int, message: str, field: str | None = None) -> FrameError:

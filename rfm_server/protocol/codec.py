@@ -953,9 +953,9 @@ _FAST_SCHEMA_PARTS = (("transform_request", None), ("transform_reply", None),
                       ("common", "version"), ("common", "frame_name"), ("common", "time"),
                       ("common", "ndarray"),
                       ("frame_update", None), ("frame_definition", None), ("common", "client_id"),
-                      ("common", "series"), ("common", "session"), ("common", "wall_time"),
+                      ("common", "series"), ("common", "session"), ("common", "wall_time"), ("common", "term"),
                       ("frame_update_batch", None))
-_FAST_FINGERPRINT = "2623c6d875240bf6a1874dd1b27c6864c75ac2ed5572496630dd4c2e3c0b4d7b"
+_FAST_FINGERPRINT = "578c578098b6bacf9fc612d129543096e78bd0ee574d0534866243df59815e84"
 
 
 def _strip_annotations(x: Any) -> Any:
@@ -1157,7 +1157,7 @@ _SAMPLE_REQUIRED = frozenset(("t", "position"))
 _UPD_REQUIRED = frozenset(("v", "name", "client_id", "samples"))
 _UPD_ALLOWED = _UPD_REQUIRED | {"seq", "session", "sent"}
 _EV_REQUIRED = frozenset(("v", "event", "name", "seq", "server_id"))
-_EV_ALLOWED = _EV_REQUIRED | {"topology_version", "stale", "samples", "received", "sent", "prev", "last"}
+_EV_ALLOWED = _EV_REQUIRED | {"topology_version", "stale", "samples", "received", "sent", "prev", "last", "term"}
 _EV_KINDS = frozenset(("snapshot", "defined", "redefined", "updated", "removed", "stale", "fresh"))
 
 
@@ -1221,6 +1221,10 @@ def _valid_frame_event(m: Any) -> bool:
         return False
     if "sent" in m and not _is_wall_time(m["sent"]):
         return False
+    if "term" in m:  # the primary's term (common.json's term: an integer >= 1)
+        tm = m["term"]
+        if not _is_json_int(tm) or tm < 1:
+            return False
     return _is_version(m["v"]) and _is_frame_name(m["name"]) and type(m["server_id"]) is str
 
 
