@@ -164,6 +164,12 @@ class TreeListener(FrameLookup):
         #: and their payload bytes: the mirror's update traffic, counted at the subscriber
         self.received_events = 0
         self.received_bytes = 0
+        #: events of a term below the client's (``RfmClient.term``, learned from the replies and
+        #: acknowledgements of the primary): a deposed primary still publishing, e.g. across a
+        #: partition; ignored and counted here. The term of events themselves is not trusted for
+        #: this (a forged event of a huge term would make the mirror deaf to the real primary)
+        self.lower_term_events = 0
+        self._lower_term_warned: set[str] = set()
         #: called (without the lock, from zenoh's or the resync thread) after each change of the
         #: mirror; must be quick and must not block (e.g. put a wake-up on a queue)
         self.on_change: list[Callable[[], None]] = []
@@ -330,6 +336,18 @@ class TreeListener(FrameLookup):
             return None
         if ev["event"] == "snapshot":
             return None
+        term = ev.get("term")
+        if term is not None:
+            with self._lock:
+                known = getattr(self.client, "term", 0) or 0
+                if term < known:  # a deposed primary's event: not the state this mirror follows
+                    self.lower_term_events += 1
+                    sid = str(ev.get("server_id"))
+                    if sid not in self._lower_term_warned and len(self._lower_term_warned) < 64:
+                        self._lower_term_warned.add(sid)
+                        _LOG.warning("ignoring frame events of server %s: its term %d is below term %d, that of "
+                                     "the primary this mirror follows", sid, term, known)
+                    return None
         return ev, _blake2b(raw, digest_size=8).digest()
 
     def _on_event(self, sample: zenoh.Sample) -> None:

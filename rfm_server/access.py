@@ -133,7 +133,10 @@ def ingress_rules(role: str, identity: str, prefix: str = "rfm") -> list[tuple[t
     rules: list[tuple[tuple[str, ...], tuple[str, ...]]] = [
         (("query",), tuple(f"{p}/{k}" for k in READ_QUERIES) + (f"{p}/frames/**",)),
         (("declare_subscriber",), (f"{p}/frames/**", f"{p}/refused/{identity}", f"{p}/ack/{identity}")),
-        (("declare_liveliness_subscriber", "liveliness_query"), (f"{p}/alive/**", f"{p}/server/**")),
+        # the servers' tokens: the primary's (server, term) and the standbys' (a client that saw
+        # a standby waits for its takeover instead of failing at once)
+        (("declare_liveliness_subscriber", "liveliness_query"),
+         (f"{p}/alive/**", f"{p}/server/**", f"{p}/term/**", f"{p}/standby/**")),
         *_app_read_rules(p),
     ]
     mine = tuple(k for k, a in zip(APP_KEYS, APP_ACTIONS) if a in actions)

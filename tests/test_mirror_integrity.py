@@ -182,3 +182,27 @@ def test_the_periodic_check_finds_a_last_event_that_is_not_the_servers(server_fa
         assert tf.wait_for(lambda t: tf.resyncs == 2 and tf.synced.is_set(), 10.0)
         wait_equal_to_server(tf, c)
         assert tf.verify()
+
+
+def test_events_of_a_term_below_the_clients_are_ignored_and_counted(shared_server, client_factory, session_factory,
+                                                                    monkeypatch):
+    """A deposed primary (term 1 here) still publishing while the client has seen a newer
+    primary's term (set on the client, as a reply of a term-2 primary does): its events are not
+    applied and not taken for another server (no resync); events of the client's term are."""
+    monkeypatch.setattr(TreeListener, "VERIFY_INTERVAL_S", 60.0)  # no P/sync check within the test
+    c = client_factory(shared_server, client_id="integ-term")
+    c.define("term-fixed", "earth", FixedMotion([1.0, 2.0, 3.0]))
+    forger = session_factory(shared_server.port)
+    with c.listener() as tf:
+        assert tf.wait_for(lambda t: "term-fixed" in t, 5.0)
+        resyncs = tf.resyncs
+        c.term = 2  # the client has seen term 2: events of term 1 are a deposed primary's
+        fields = _forged_fields("defined", "term-old")
+        forge(forger, tf, "defined", "term-old", term=1, **fields)
+        seq = forge(forger, tf, "defined", "term-new", term=2, **_forged_fields("defined", "term-new"))
+        assert tf.wait_for(lambda t: "term-new" in t, 5.0), "an event of the client's term was not applied"
+        with tf._lock:
+            assert "term-old" not in tf.tree
+            assert tf.lower_term_events == 1
+            assert tf.resyncs == resyncs
+            assert tf.last_seq == seq
