@@ -263,7 +263,7 @@ def test_vehicle_whose_reannouncement_is_refused_after_a_restart_fails(server_fa
     network = tmp_path / "network.toml"
     network.write_text((REPO / "deploy/frames/solar_system.toml").read_text() + '\n[[frames]]\nname = "op-reann/nav"\n'
                        'parent = "earth"\nmotion = { kind = "fixed", position = [0.0, 0.0, 0.0] }\n')
-    veh = Child("veh", [*CLI, "vehicle", "--name", "op-reann", "--endpoint", srv.endpoint, "--wall-duration", "8",
+    veh = Child("veh", [*CLI, "vehicle", "--name", "op-reann", "--endpoint", srv.endpoint, "--wall-duration", "5",
                         "--rate", "10"], tmp_path / "veh.log")
     try:
         veh.wait_line("[op-reann] ready", 30)
