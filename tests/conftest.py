@@ -48,7 +48,16 @@ def _bytecode_cache() -> None:
     sys.dont_write_bytecode = False
 
 
+def _single_threaded_blas() -> None:
+    """numpy's OpenBLAS starts a thread per core at import, which costs about 0.07 s of CPU per
+    process for nothing here (the tests' matrices are 3x3 to 6x6 and batches of a few
+    thousand rows; the workers already fill the cores): one BLAS thread for this process's
+    workers and every child, unless the environment chose a number."""
+    os.environ.setdefault("OPENBLAS_NUM_THREADS", "1")
+
+
 _bytecode_cache()
+_single_threaded_blas()
 
 
 def _tracked(make: Callable[..., T], end: Callable[[T], Any]) -> Iterator[Callable[..., T]]:
