@@ -2,7 +2,14 @@
 
 The two suites run in turn (base, this, base, this, ...) on the same machine, so a drift of the
 machine's speed falls on both; each pair gives a ratio base/this, and the medians and ranges of
-the wall times and of the ratios are printed as a markdown table.
+the wall times, of the CPU seconds (user + system of the suite and every process it started)
+and of the ratios are printed as a markdown table, with the load average before and after.
+Before the timed pairs each suite is collected once (``--collect-only``), so that whatever
+bytecode a suite may cache is written before, not during, its first timed run.
+
+``--bytecode cached`` runs both suites with bytecode written to a fresh cache folder
+(``PYTHONPYCACHEPREFIX``, ``PYTHONDONTWRITEBYTECODE`` removed), as on a machine that caches
+bytecode by default; the default (``env``) runs them in this process's environment.
 
 The base revision is checked out into a temporary git worktree with a virtual environment of
 its own (``pip install -e '.[test]'``, from pip's cache after the first time); this checkout
@@ -11,7 +18,7 @@ folder, as the README's test command runs it.
 
 Usage::
 
-    .venv/bin/python bench/bench_suite.py --base REV [--runs 3] [--json OUT]
+    .venv/bin/python bench/bench_suite.py --base REV [--runs 3] [--bytecode env|cached] [--json OUT]
 """
 
 from __future__ import annotations
@@ -20,6 +27,7 @@ import argparse
 import json
 import os
 import re
+import resource
 import shutil
 import statistics
 import subprocess
@@ -32,21 +40,40 @@ ROOT = Path(__file__).resolve().parents[1]
 _SUMMARY = re.compile(r"(\d+) passed")
 
 
-def _run_suite(folder: Path, python: Path, timeout_s: float) -> tuple[float, int, str]:
-    """Wall seconds, tests passed and the last line of one default-tier run in ``folder``."""
-    env = dict(os.environ, CI="1")
-    env.pop("PYTHONPATH", None)
+def _cpu_children() -> float:
+    ru = resource.getrusage(resource.RUSAGE_CHILDREN)
+    return ru.ru_utime + ru.ru_stime
+
+
+def _run_suite(folder: Path, python: Path, timeout_s: float, env: dict[str, str],
+               extra: tuple[str, ...] = ()) -> tuple[float, float, int, str]:
+    """Wall seconds, CPU seconds, tests passed and the last line of one default-tier run in ``folder``."""
+    cpu0 = _cpu_children()
     t0 = time.perf_counter()
-    out = subprocess.run([str(python), "-m", "pytest", "-q", "-rf", "-p", "no:cacheprovider"], cwd=folder,
+    out = subprocess.run([str(python), "-m", "pytest", "-q", "-rf", "-p", "no:cacheprovider", *extra], cwd=folder,
                          capture_output=True, text=True, timeout=timeout_s, env=env)
     wall = time.perf_counter() - t0
+    cpu = _cpu_children() - cpu0
     lines = [ln for ln in out.stdout.splitlines() if ln.strip()]
     last = lines[-1] if lines else out.stderr.strip()[-200:]
     if out.returncode != 0:
         failed = "; ".join(ln for ln in lines if ln.startswith("FAILED"))
         raise SystemExit(f"bench_suite: the suite in {folder} failed (exit {out.returncode}): {last} {failed}")
     m = _SUMMARY.search(last)
-    return wall, int(m.group(1)) if m else 0, last
+    return wall, cpu, int(m.group(1)) if m else 0, last
+
+
+def _suite_env(bytecode: str, cache: Path) -> dict[str, str]:
+    env = dict(os.environ, CI="1")
+    env.pop("PYTHONPATH", None)
+    if bytecode == "cached":
+        env.pop("PYTHONDONTWRITEBYTECODE", None)
+        env["PYTHONPYCACHEPREFIX"] = str(cache)
+    return env
+
+
+def _load() -> str:
+    return " ".join(f"{x:.1f}" for x in os.getloadavg())
 
 
 def _base_checkout(rev: str, where: Path) -> Path:
@@ -67,38 +94,55 @@ def main(argv: list[str] | None = None) -> int:
     ap.add_argument("--base", required=True, help="the revision to compare with (a commit, tag or branch)")
     ap.add_argument("--runs", type=int, default=3, help="pairs of runs (default 3)")
     ap.add_argument("--timeout-s", type=float, default=900.0, help="bound on one suite run (default 900)")
+    ap.add_argument("--bytecode", choices=["env", "cached"], default="env",
+                    help="env: the environment as it is (default); cached: both suites cache bytecode in a fresh folder")
+    ap.add_argument("--python", default=None,
+                    help="the interpreter of this checkout's suite (default: .venv/bin/python of the checkout)")
     ap.add_argument("--json", help="also write the figures to this file")
     args = ap.parse_args(argv)
     if args.runs < 1:
         print("bench_suite: --runs must be at least 1", file=sys.stderr)
         return 2
-    this_python = ROOT / ".venv" / "bin" / "python"
+    this_python = Path(args.python) if args.python else ROOT / ".venv" / "bin" / "python"
     if not this_python.exists():
-        print(f"bench_suite: no {this_python.relative_to(ROOT)}; run the README's test command first", file=sys.stderr)
+        print(f"bench_suite: no {this_python}; run the README's install command first, or name one with --python",
+              file=sys.stderr)
         return 2
     tmp = Path(tempfile.mkdtemp(prefix="rfm-bench-suite-"))
     base = tmp / "base"
     try:
         base_python = _base_checkout(args.base, base)
+        env = _suite_env(args.bytecode, tmp / "pycache")
+        for folder, python in ((base, base_python), (ROOT, this_python)):
+            subprocess.run([str(python), "-m", "pytest", "-q", "-p", "no:cacheprovider", "--collect-only", "-n", "0"],
+                           cwd=folder, capture_output=True, timeout=args.timeout_s, env=env)
+        load_before = _load()
         rows: list[dict[str, float]] = []
         for k in range(args.runs):
-            wb, nb, _ = _run_suite(base, base_python, args.timeout_s)
-            wt, nt, _ = _run_suite(ROOT, this_python, args.timeout_s)
-            rows.append({"base_s": wb, "this_s": wt, "ratio": wb / wt, "base_passed": nb, "this_passed": nt})
-            print(f"pair {k + 1}: base {wb:.1f} s ({nb} passed), this {wt:.1f} s ({nt} passed), "
-                  f"ratio {wb / wt:.2f}", file=sys.stderr)
+            wb, cb, nb, _ = _run_suite(base, base_python, args.timeout_s, env)
+            wt, ct, nt, _ = _run_suite(ROOT, this_python, args.timeout_s, env)
+            rows.append({"base_s": wb, "this_s": wt, "ratio": wb / wt, "base_cpu_s": cb, "this_cpu_s": ct,
+                         "cpu_ratio": cb / ct, "base_passed": nb, "this_passed": nt})
+            print(f"pair {k + 1}: base {wb:.1f} s, {cb:.1f} CPU s ({nb} passed), this {wt:.1f} s, {ct:.1f} CPU s "
+                  f"({nt} passed), ratio {wb / wt:.2f} wall, {cb / ct:.2f} CPU; load {_load()}", file=sys.stderr)
+        load_after = _load()
     finally:
         subprocess.run(["git", "-C", str(ROOT), "worktree", "remove", "--force", str(base)], capture_output=True)
         shutil.rmtree(tmp, ignore_errors=True)
-    print(f"| suite | tests passed | wall s, median (min-max) of {args.runs} |")
-    print("|---|---|---|")
-    print(f"| base {args.base} | {rows[0]['base_passed']} | {_stats([r['base_s'] for r in rows])} |")
-    print(f"| this checkout | {rows[0]['this_passed']} | {_stats([r['this_s'] for r in rows])} |")
-    ratios = [r["ratio"] for r in rows]
-    print(f"\nratio base/this, pair by pair: median {statistics.median(ratios):.2f} "
-          f"(range {min(ratios):.2f}-{max(ratios):.2f})")
+    print(f"bytecode: {args.bytecode}; load average (1, 5, 15 min) before {load_before}, after {load_after}\n")
+    print(f"| suite | tests passed | wall s, median (min-max) of {args.runs} | CPU s, median (min-max) |")
+    print("|---|---|---|---|")
+    print(f"| base {args.base} | {rows[0]['base_passed']} | {_stats([r['base_s'] for r in rows])} | "
+          f"{_stats([r['base_cpu_s'] for r in rows])} |")
+    print(f"| this checkout | {rows[0]['this_passed']} | {_stats([r['this_s'] for r in rows])} | "
+          f"{_stats([r['this_cpu_s'] for r in rows])} |")
+    for key, what in (("ratio", "wall"), ("cpu_ratio", "CPU")):
+        xs = [r[key] for r in rows]
+        print(f"\nratio base/this in {what}, pair by pair: median {statistics.median(xs):.2f} "
+              f"(range {min(xs):.2f}-{max(xs):.2f})")
     if args.json:
-        Path(args.json).write_text(json.dumps({"base": args.base, "pairs": rows}, indent=2))
+        Path(args.json).write_text(json.dumps({"base": args.base, "bytecode": args.bytecode, "load_before": load_before,
+                                               "load_after": load_after, "pairs": rows}, indent=2))
     return 0
 
 
