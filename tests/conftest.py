@@ -32,9 +32,9 @@ def _bytecode_cache() -> None:
     (``PYTHONDONTWRITEBYTECODE``), the suite keeps it in a cache folder outside the tree instead
     (``PYTHONPYCACHEPREFIX``, ``$XDG_CACHE_HOME/rfm/pycache``, default ``~/.cache``): this
     process, the xdist workers and every child process (servers, programs, agents; they inherit
-    the environment) then load the repository's modules compiled, about 0.13 s of CPU less per
-    process start and 2.7 s less per worker's collection. Nothing is written into the tree. An
-    explicit ``PYTHONPYCACHEPREFIX`` is kept as it is."""
+    the environment) then load the repository's modules compiled, about 0.1 s of CPU less per
+    process start (bench/bench_startup.py) and 2.7 s less per worker's collection. Nothing is
+    written into the tree. An explicit ``PYTHONPYCACHEPREFIX`` is kept as it is."""
     if not os.environ.get("PYTHONDONTWRITEBYTECODE") or os.environ.get("PYTHONPYCACHEPREFIX"):
         return
     cache = Path(os.environ.get("XDG_CACHE_HOME") or Path.home() / ".cache") / "rfm" / "pycache"
