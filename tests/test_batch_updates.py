@@ -349,3 +349,38 @@ def test_the_fast_batch_decoder_agrees_with_the_general_path():
     raw = msgpack.packb({**_BATCH, "updates": [_BATCH["updates"][0], {"name": "x"}]})
     _, entries = codec.decode_update_batch(raw)
     assert entries[0].error is None and entries[1].error.field == "updates[1]"
+
+
+def test_an_empty_batch_is_refused_by_both_decoders_naming_updates():
+    """``updates: []`` fails the schema (minItems 1): the batch decoder (fast schema set and the
+    general one) and the general message decoder all refuse it, InvalidMessageError field updates."""
+    raw = _raw_batch("c1", SESSION, [])
+    fast, general = codec.schemas(), codec.SchemaSet()
+    general.fast.clear()
+    a, b = _batch_outcome(fast, raw), _batch_outcome(general, raw)
+    assert a == b and a[:3] == ("error", "InvalidMessageError", "updates"), (a, b)
+    with pytest.raises(errors.InvalidMessageError) as info:
+        codec.decode(raw, "frame_update_batch")
+    assert info.value.field == "updates" and "0 items" in str(info.value)
+    svc = _svc()
+    [r] = svc.update_batch("rfm/updates/c1", raw)
+    assert isinstance(r.error, errors.InvalidMessageError) and r.error.field == "updates"
+    assert r.refused_to == "c1" and r.count == 1 and svc.stats.updates_applied == 0
+
+
+def test_the_server_tells_the_sender_of_an_empty_batch(service):
+    """An empty batch on the owner's key reaches the owner as a refusal (P/refused/<id>) naming
+    ``updates``; the owner's next batch is applied."""
+    with connect(_endpoint(service), client_id="batch-empty", wait_s=5.0) as rfm:
+        rfm.define("e", "ssb", SAMPLED)
+        rfm.session.put(f"rfm/updates/{rfm.client_id}", _raw_batch(rfm.client_id, rfm.session_id, []))
+        with rfm._flow:  # a raw put: the library did not count it (one refused in the acknowledgements)
+            rfm._sent += 1
+        assert rfm.wait_refusals(1, 5.0)
+        [r] = list(rfm.refusals)
+        assert isinstance(r, errors.InvalidMessageError) and r.field == "updates", r
+        assert "0 items" in str(r)
+        rfm.update_many([("e", 1.0, [1.0, 2.0, 3.0])])
+        counts = rfm.flush(5.0)
+    assert (counts["applied"], counts["refused"]) == (1, 1), counts
+    assert service.tree.frame("e").motion.window[1] == 1.0

@@ -545,8 +545,10 @@ def decode_update_batch(payload: bytes | bytearray | None, limits: Limits = DEFA
         if out is not None:
             return out, [BatchEntry(i, e) for i, e in enumerate(out["updates"])]
     ups = msg.get("updates") if type(msg) is dict else None
-    if type(ups) is not list or len(ups) > limits.max_batch:
+    if type(ups) is not list or not ups or len(ups) > limits.max_batch:
         ss.check("frame_update_batch", msg)  # names what is wrong
+        if type(ups) is list and not ups:  # (the schema's minItems names it; this whatever the schema)
+            raise _invalid("frame_update_batch: updates: has 0 items; a batch carries at least one update", "updates")
         raise _limit(f"updates has {len(ups)} items; the server's limit is {limits.max_batch} (--max-batch)",
                      "updates")
     entry_check = ss.part("frame_update_batch", "/$defs/entry")
