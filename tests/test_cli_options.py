@@ -304,3 +304,37 @@ def test_server_logs_text_on_a_terminal(tmp_path):
     line = next((ln for ln in buf.decode(errors="replace").splitlines() if " ready " in ln), None)
     assert line is not None, buf
     assert not line.startswith("{") and parse_log_line(line)["listen"] == [f"tcp/127.0.0.1:{port}"], line
+
+
+# ------------------------------------------------------------------------------------ bad values
+
+_BAD_VALUES = [
+    ("demo", ["--port", "x"], "--port"),
+    ("vehicle", ["--a", "x"], "--a"),
+    ("monitor", ["--wait", "x"], "--wait"),
+    ("display", ["--grpc-port", "x"], "--grpc-port"),
+    ("admin", ["--wait", "x"], "--wait"),
+    ("admin", ["remove-stale"], "remove-stale: the following arguments are required"),  # a sub-command's parser
+    ("study", ["--runs", "x"], "--runs"),
+    ("frames", ["--window", "x"], "--window"),
+    ("echo", ["ssb", "earth", "--time", "nan"], "--time"),
+    ("echo", ["ssb", "earth", "--rate", "0"], "--rate"),
+    ("echo", ["ssb", "earth", "--bogus"], "--bogus"),
+    ("stat", ["--window", "x"], "--window"),
+    ("static", ["--position", "x"], "--position"),
+    ("remove", ["--wait", "x"], "--wait"),
+]
+
+
+@pytest.mark.parametrize("name, argv, said", _BAD_VALUES, ids=[f"{n}:{' '.join(a)}" for n, a, _ in _BAD_VALUES])
+def test_a_bad_option_value_is_one_line_and_exit_2_in_every_program(name, argv, said, capsys):
+    """Every client program (and sub-command) refuses a bad value, an unknown option or a
+    missing argument with one line naming it and exit 2: no usage block, no traceback."""
+    module = importlib.import_module(cli._COMMANDS[name][0])
+    with pytest.raises(SystemExit) as exc:
+        module.main(argv)
+    captured = capsys.readouterr()
+    lines = [ln for ln in (captured.out + captured.err).splitlines() if ln.strip()]
+    assert exc.value.code == 2, (exc.value.code, lines)
+    assert len(lines) == 1 and lines[0].startswith(f"rfm {name}") and said in lines[0], lines
+    assert "usage" not in lines[0] and "--help" in lines[0]

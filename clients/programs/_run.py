@@ -30,20 +30,34 @@ __all__ = ["run_program", "add_connection_args", "client_id_of", "endpoint_arg",
            "EXIT_INTERRUPTED", "EXIT_FAILED", "stopped_code", "plain", "program_parser", "HelpFormatter",
            "add_version_arg", "package_version", "connect_kwargs", "DeprecatedAlias", "connect_program",
            "one_line_errors", "number_arg", "safe_name", "check_frame", "undeclare", "refused_each",
-           "add_vehicle_watch_args", "CalendarTime", "time_arg"]
+           "add_vehicle_watch_args", "CalendarTime", "time_arg", "OneLineParser"]
+
+
+class OneLineParser(argparse.ArgumentParser):
+    """An argument parser whose bad argument is one line on stderr (``rfm PROG: <what was
+    wrong> (see rfm PROG --help)``) and exit :data:`EXIT_USAGE`, no usage block. Its
+    sub-command parsers (``add_subparsers``) are of the same class, so they do the same."""
+
+    def error(self, message: str) -> None:  # type: ignore[override]
+        self.exit(EXIT_USAGE, f"{self.prog}: {message} (see {self.prog} --help)\n")
 
 
 def program_parser(prog: str, description: str | None = None, **kw: Any) -> argparse.ArgumentParser:
     """An ``rfm PROG`` argument parser as every program has it: each option's default told in
-    its help (:class:`HelpFormatter`) and ``--version``."""
+    its help (:class:`HelpFormatter`), ``--version``, and a bad argument as one line
+    (:class:`OneLineParser`)."""
     kw.setdefault("formatter_class", HelpFormatter)
-    p = argparse.ArgumentParser(prog=prog, description=description, **kw)
+    p = OneLineParser(prog=prog, description=description, **kw)
     add_version_arg(p)
     return p
 
+
 def one_line_errors(p: argparse.ArgumentParser) -> argparse.ArgumentParser:
-    """``p`` with a bad argument as one line (``rfm PROG: <what was wrong> (see rfm PROG
-    --help)``) and exit :data:`EXIT_USAGE`, no usage block."""
+    """``p`` with a bad argument as one line, as a :class:`OneLineParser` has it (for a parser
+    not made by :func:`program_parser`; one that was is returned as it is)."""
+    if isinstance(p, OneLineParser):
+        return p
+
     def error(message: str) -> None:
         p.exit(EXIT_USAGE, f"{p.prog}: {message} (see {p.prog} --help)\n")
 
