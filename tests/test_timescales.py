@@ -204,3 +204,85 @@ def test_text_rounding_carries_into_the_next_minute_day_or_leap_second():
     assert ts.seconds_to_iso(0.0, "tdb", 0) == "2000-01-01T12:00:00"
     with pytest.raises(errors.InvalidDefinitionError, match="not finite"):
         ts.seconds_to_iso(float("nan"), "tt")
+
+
+@pytest.mark.parametrize("value", [1e300, -1e300, 1e20, float("inf"), float("-inf"), float("nan")])
+@pytest.mark.parametrize("scale", ts.SCALES)
+def test_a_time_outside_the_calendar_is_refused_naming_its_field(value, scale):
+    """Text of a non-finite time, or one outside the years 0001-9999, is a FrameError naming the
+    field (never a bare ValueError from the math library); the client helper says the same."""
+    from clients.times import time_text
+
+    with pytest.raises(errors.InvalidDefinitionError) as info:
+        ts.seconds_to_iso(value, scale, field="epoch")
+    assert info.value.field == "epoch" and isinstance(info.value, errors.FrameError)
+    said = "not finite" if value != value or abs(value) == float("inf") else "outside the years 0001 to 9999"
+    assert said in info.value.message, info.value.message
+    with pytest.raises(errors.InvalidDefinitionError, match=said):
+        time_text(value, scale)
+    if scale in ("tt", "tai") and value == value and abs(value) != float("inf"):  # converted to TDB on reading
+        with pytest.raises(errors.InvalidDefinitionError, match=said) as info:
+            ts.parse_time(f"{scale}:{value!r}", field="epoch")
+        assert info.value.field == "epoch"
+
+
+def test_the_edges_of_the_calendar_range_convert_as_astropy():
+    lo, hi = ts.TIME_RANGE_S
+    assert ts.seconds_to_iso(lo, "tdb") == "0001-01-01T00:00:00.000000"
+    assert ts.seconds_to_iso(hi - 1.0, "tdb", 0) == "9999-12-31T23:59:59"
+    t = Time("9999-12-31T23:59:59", scale="tdb", format="isot")
+    assert abs((t.jd1 - ts.J2000_JD) * 86400.0 + t.jd2 * 86400.0 - (hi - 1.0)) < 1e-3
+
+
+@pytest.mark.parametrize("text", ["2027-06-27T23:59:59Z", "2027-06-27T23:59:59.999Z", "2027-06-27T12:00:00Z",
+                                  "1972-01-01T00:00:00Z"])
+def test_utc_inside_the_leap_second_table_round_trips_up_to_its_end(text):
+    """The last second of the table's last day (TAI already in the next day) converts back to
+    its text: the table is asked about the instant, not the day after it."""
+    t = ts.parse_time(text)
+    assert abs(t - _astropy_tdb_s(text.rstrip("Z"))) < 1 * US
+    digits = len(text.rstrip("Z").partition(".")[2])
+    assert ts.seconds_to_iso(t, "utc", digits) == text
+    assert abs(ts.parse_time(ts.seconds_to_iso(t)) - t) < 1 * US
+
+
+def test_the_instant_past_the_table_is_refused_naming_the_range():
+    t = ts.parse_time("2027-06-27T23:59:59Z")
+    with pytest.raises(errors.InvalidDefinitionError) as info:
+        ts.seconds_to_iso(t + 1.5, field="t")
+    assert "outside the leap-second table" in info.value.message and "2027-06-28" in info.value.message
+    assert info.value.field == "t"
+    with pytest.raises(errors.InvalidDefinitionError, match="outside the leap-second table"):
+        ts.seconds_to_iso(ts.parse_time("1972-01-01T00:00:00Z") - 0.5)
+
+
+def test_lower_case_t_and_z_are_accepted_as_rfc_3339_allows():
+    want = ts.parse_time("2026-12-15T12:00:00Z")
+    for text in ("2026-12-15T12:00:00z", "2026-12-15t12:00:00Z", "2026-12-15t12:00:00.000z", "utc:2026-12-15T12:00:00z"):
+        assert ts.parse_time(text) == want, text
+    with pytest.raises(errors.InvalidDefinitionError, match="zone suffix is UTC's"):
+        ts.parse_time("tt:2026-12-15T12:00:00z")
+
+
+@pytest.mark.parametrize("text, said", [
+    ("2026-01-01T24:00:00Z", "hour 24 is not accepted; the end of a day is written as the next day's 00:00:00"),
+    ("tt:2026-01-01T24:00:00", "hour 24 is not accepted"),
+    ("2026-01-01T23:60:00Z", "UTC time 23:60:00 is out of range"),
+    ("2026-01-01T23:59:61.25Z", "UTC time 23:59:61.25 is out of range"),
+    ("1_000", "without underscores"),
+    ("tdb:1_000.5", "without underscores"),
+    ("tt:1_0", "without underscores"),
+])
+def test_hour_24_and_underscores_are_refused_in_one_clear_message(text, said):
+    with pytest.raises(errors.InvalidDefinitionError) as info:
+        ts.parse_time(text, field="epoch")
+    assert said in info.value.message and info.value.field == "epoch", info.value.message
+
+
+def test_time_option_refuses_underscores_in_one_line(capsys):
+    from clients.programs import echo
+
+    with pytest.raises(SystemExit) as exc:
+        echo.main(["ssb", "earth", "--time", "1_000"])
+    lines = capsys.readouterr().err.splitlines()
+    assert exc.value.code == 2 and len(lines) == 1 and "--time" in lines[0] and "underscores" in lines[0], lines

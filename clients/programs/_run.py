@@ -106,10 +106,10 @@ def time_arg(text: str) -> float:
     from rfm_server.frames import timescales
 
     try:
-        x = float(text)
+        x = float(text) if "_" not in text else None  # (1_000: parse_time names the underscore)
     except ValueError:
-        pass
-    else:
+        x = None
+    if x is not None:
         if not math.isfinite(x):
             raise argparse.ArgumentTypeError(f"must be a finite number (tree time unit) or a calendar time, got {text!r}")
         return x

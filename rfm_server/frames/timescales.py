@@ -27,9 +27,12 @@ microsecond around 2026 (2^-23 s at 8.5e8 s). Day numbers and the seconds within
 combined only at the end, so a date's conversion loses nothing more.
 
 Text forms accepted by :func:`parse_time` (a CLI ``--time``, a TOML epoch, the client's
-``tree_time``): a plain number (tree seconds, as before), an ISO 8601 UTC string (with ``Z``,
-``+00:00`` or no zone), or either prefixed by a scale, ``utc:``, ``tai:``, ``tt:`` or ``tdb:``
-(a number after a prefix is seconds past J2000 of that scale).
+``tree_time``): a plain number (tree seconds), an ISO 8601 UTC string (``T``, ``t`` or a space
+before the time; ``Z``, ``z``, ``+00:00`` or no zone, as RFC 3339 allows), or either prefixed by
+a scale, ``utc:``, ``tai:``, ``tt:`` or ``tdb:`` (a number after a prefix is seconds past J2000
+of that scale). Refused, naming the field: hour 24 (the end of a day is the next day's
+00:00:00), digits with underscores (``1_000``), and a conversion between scales or to text of a
+time that is not finite or lies outside the years 0001 to 9999 (:data:`TIME_RANGE_S`).
 """
 
 from __future__ import annotations
@@ -57,6 +60,8 @@ __all__ = [
     "iso_to_seconds",
     "seconds_to_iso",
     "parse_time",
+    "check_time_range",
+    "TIME_RANGE_S",
     "SCALES",
 ]
 
@@ -237,9 +242,30 @@ _FB_TERMS: tuple[tuple[tuple[float, float, float], ...], ...] = (
 )
 
 
+#: seconds past J2000 (of any scale) of 0001-01-01T00:00:00 and 10000-01-01T00:00:00: the
+#: calendar years 1 to 9999 that ISO 8601 text holds (four digits) and the range in which a
+#: time is converted between scales or to text; a time outside is refused naming its field
+#: (the TDB - TT series itself is fitted to a few millennia around J2000)
+TIME_RANGE_S = (float((_mjd(1, 1, 1) - _MJD_2000) * 86400 - 43200), float((_mjd(10000, 1, 1) - _MJD_2000) * 86400 - 43200))
+
+
+def check_time_range(t_s: float, field: str = "time") -> float:
+    """``t_s`` (seconds past J2000) if it is finite and within :data:`TIME_RANGE_S`, else
+    :class:`~rfm_server.frames.errors.InvalidDefinitionError` naming ``field``."""
+    if not math.isfinite(t_s):
+        raise errors.InvalidDefinitionError(f"time {t_s!r} is not finite", field)
+    if not TIME_RANGE_S[0] <= t_s < TIME_RANGE_S[1]:
+        raise errors.InvalidDefinitionError(
+            f"time {t_s!r} s past J2000 is outside the years 0001 to 9999 (seconds {TIME_RANGE_S[0]:.0f} to "
+            f"{TIME_RANGE_S[1]:.0f}) in which times are converted between scales or to text", field)
+    return t_s
+
+
 def tdb_minus_tt(t_s: float) -> float:
     """TDB - TT in seconds at the geocentre, at ``t_s`` seconds past J2000 (TT or TDB: the
-    difference of the two moves the result by under 1e-13 s)."""
+    difference of the two moves the result by under 1e-13 s); ``t_s`` within
+    :data:`TIME_RANGE_S` (:func:`check_time_range`)."""
+    check_time_range(t_s)
     T = t_s / (_DAY_S * 365250.0)
     total = 0.0
     power = 1.0
@@ -252,14 +278,16 @@ def tdb_minus_tt(t_s: float) -> float:
     return total * 1e-6
 
 
-def tt_to_tdb(tt_s: float) -> float:
-    """TDB seconds past J2000 from TT seconds past J2000."""
-    return tt_s + tdb_minus_tt(tt_s)
+def tt_to_tdb(tt_s: float, field: str = "time") -> float:
+    """TDB seconds past J2000 from TT seconds past J2000 (within :data:`TIME_RANGE_S`, else
+    refused naming ``field``)."""
+    return tt_s + tdb_minus_tt(check_time_range(tt_s, field))
 
 
-def tdb_to_tt(tdb_s: float) -> float:
-    """TT seconds past J2000 from TDB seconds past J2000 (fixed-point inverse of :func:`tt_to_tdb`)."""
-    tt = tdb_s - tdb_minus_tt(tdb_s)
+def tdb_to_tt(tdb_s: float, field: str = "time") -> float:
+    """TT seconds past J2000 from TDB seconds past J2000 (fixed-point inverse of :func:`tt_to_tdb`;
+    within :data:`TIME_RANGE_S`, else refused naming ``field``)."""
+    tt = tdb_s - tdb_minus_tt(check_time_range(tdb_s, field))
     return tdb_s - tdb_minus_tt(tt)
 
 
@@ -269,6 +297,13 @@ def _tai_seconds(mjd: int, sec_of_day: float, field: str) -> float:
     off = _offset_for_day(mjd, field)
     whole = (mjd - _MJD_2000) * 86400 - 43200 + off  # an exact integer
     return float(whole) + sec_of_day
+
+
+def _sec_text(second: float) -> str:
+    """Seconds of a time of day as written (two digits, then the decimals there are)."""
+    if not math.isfinite(second):
+        return repr(second)
+    return f"{second:012.9f}".rstrip("0").rstrip(".")
 
 
 def utc_to_tai(year: int, month: int, day: int, hour: int = 0, minute: int = 0, second: float = 0.0,
@@ -282,7 +317,7 @@ def utc_to_tai(year: int, month: int, day: int, hour: int = 0, minute: int = 0, 
         raise errors.InvalidDefinitionError(f"UTC date {year:04d}-{month:02d}-{day:02d} is not a date: {exc}", field) from None
     if not (0 <= hour <= 23 and 0 <= minute <= 59 and 0.0 <= second < 61.0 and math.isfinite(second)):
         raise errors.InvalidDefinitionError(
-            f"UTC time {hour:02d}:{minute:02d}:{second!r} is out of range (hours 0-23, minutes 0-59, seconds below 60, "
+            f"UTC time {hour:02d}:{minute:02d}:{_sec_text(second)} is out of range (hours 0-23, minutes 0-59, seconds below 60, "
             "or below 61 in the last minute of a day ending in a leap second)",
             field,
         )
@@ -291,7 +326,7 @@ def utc_to_tai(year: int, month: int, day: int, hour: int = 0, minute: int = 0, 
     if second >= 60.0:
         if not (hour == 23 and minute == 59) or _day_length_s(mjd, field) < 86401.0:
             raise errors.InvalidDefinitionError(
-                f"UTC {year:04d}-{month:02d}-{day:02d}T{hour:02d}:{minute:02d}:{second} names a leap second, "
+                f"UTC {year:04d}-{month:02d}-{day:02d}T{hour:02d}:{minute:02d}:{_sec_text(second)} names a leap second, "
                 f"but {year:04d}-{month:02d}-{day:02d} does not end with one",
                 field,
             )
@@ -300,17 +335,24 @@ def utc_to_tai(year: int, month: int, day: int, hour: int = 0, minute: int = 0, 
 
 def tai_to_utc(tai_s: float, field: str = "time") -> tuple[int, int, int, int, int, float]:
     """UTC calendar time ``(y, m, d, h, mi, s)`` of TAI seconds past J2000 (s reaches 60 in a leap second)."""
-    if not math.isfinite(tai_s):
-        raise errors.InvalidDefinitionError(f"time {tai_s!r} is not finite", field)
-    # the UTC day: start from the day the TAI time falls in, step back if TAI - UTC puts it earlier
+    check_time_range(tai_s, field)
+    # the UTC day: start from the day the TAI time falls in, step back if TAI - UTC puts it
+    # earlier. The instant decides whether it is inside the table: the first day tried may be
+    # the day after the table's end while the instant is in the table's last day.
     mjd = _MJD_2000 + math.floor((tai_s + 43200.0) / _DAY_S)
     for cand in (mjd, mjd - 1):
-        start = _tai_seconds(cand, 0.0, field)
+        try:
+            start = _tai_seconds(cand, 0.0, field)
+        except errors.InvalidDefinitionError:
+            if cand == mjd:
+                continue
+            raise
         sod = tai_s - start
         if 0.0 <= sod < _day_length_s(cand, field):
             break
-    else:  # pragma: no cover - a TAI time always falls in one of the two days
-        raise errors.InternalError(f"no UTC day holds TAI {tai_s!r}", field)
+    else:  # past the table's end: refused naming the table's range
+        _offset_for_day(mjd, field)
+        raise errors.InternalError(f"no UTC day holds TAI {tai_s!r}", field)  # pragma: no cover
     y, m, d = _ymd(cand)
     if sod >= 86400.0:  # inside the leap second
         return y, m, d, 23, 59, sod - 86340.0
@@ -322,19 +364,19 @@ def tai_to_utc(tai_s: float, field: str = "time") -> tuple[int, int, int, int, i
 def utc_to_tdb(year: int, month: int, day: int, hour: int = 0, minute: int = 0, second: float = 0.0,
                field: str = "time") -> float:
     """TDB seconds past J2000 (the tree's time) of a UTC calendar time."""
-    return tt_to_tdb(utc_to_tai(year, month, day, hour, minute, second, field) + TT_MINUS_TAI_S)
+    return tt_to_tdb(utc_to_tai(year, month, day, hour, minute, second, field) + TT_MINUS_TAI_S, field)
 
 
 def tdb_to_utc(tdb_s: float, field: str = "time") -> tuple[int, int, int, int, int, float]:
     """UTC calendar time of TDB seconds past J2000."""
-    return tai_to_utc(tdb_to_tt(tdb_s) - TT_MINUS_TAI_S, field)
+    return tai_to_utc(tdb_to_tt(tdb_s, field) - TT_MINUS_TAI_S, field)
 
 
 # ----------------------------------------------------------------------------- text
 _ISO = re.compile(
     r"(?P<y>[0-9]{4})-(?P<mo>[0-9]{2})-(?P<d>[0-9]{2})"
-    r"(?:[T ](?P<h>[0-9]{2}):(?P<mi>[0-9]{2})(?::(?P<s>[0-9]{2}(?:\.[0-9]+)?))?)?"
-    r"(?P<z>Z|[+-][0-9]{2}:?[0-9]{2})?"
+    r"(?:[Tt ](?P<h>[0-9]{2}):(?P<mi>[0-9]{2})(?::(?P<s>[0-9]{2}(?:\.[0-9]+)?))?)?"
+    r"(?P<z>[Zz]|[+-][0-9]{2}:?[0-9]{2})?"
 )
 
 
@@ -345,13 +387,16 @@ def _split_iso(text: str, scale: str, field: str) -> tuple[int, int, int, int, i
             f"time {text!r} is not ISO 8601 (YYYY-MM-DD[THH:MM[:SS[.fff]]][Z]) nor a number of seconds", field
         )
     z = m.group("z")
-    if z is not None and z not in ("Z", "+00:00", "+0000", "-00:00", "-0000"):
+    if z is not None and z not in ("Z", "z", "+00:00", "+0000", "-00:00", "-0000"):
         raise errors.InvalidDefinitionError(
             f"time {text!r}: only UTC is accepted (suffix Z or +00:00), not the offset {z}", field
         )
     if z is not None and scale != "utc":
         raise errors.InvalidDefinitionError(f"time {text!r}: a zone suffix is UTC's, not {scale.upper()}'s", field)
     vals = [int(m.group(k)) if m.group(k) else 0 for k in ("y", "mo", "d", "h", "mi")]
+    if vals[3] == 24:
+        raise errors.InvalidDefinitionError(
+            f"time {text!r}: hour 24 is not accepted; the end of a day is written as the next day's 00:00:00", field)
     return vals[0], vals[1], vals[2], vals[3], vals[4], float(m.group("s") or 0.0)
 
 
@@ -371,16 +416,16 @@ def iso_to_seconds(text: str, scale: str = "utc", field: str = "time") -> float:
             f"time {text!r}: {scale.upper()} has no leap seconds (hours 0-23, minutes 0-59, seconds below 60)", field
         )
     secs = float((_mjd(y, mo, d) - _MJD_2000) * 86400 - 43200 + h * 3600 + mi * 60) + s
-    return _to_tdb(secs, scale)
+    return _to_tdb(secs, scale, field)
 
 
-def _to_tdb(secs: float, scale: str) -> float:
+def _to_tdb(secs: float, scale: str, field: str = "time") -> float:
     if scale == "tdb":
         return secs
     if scale == "tt":
-        return tt_to_tdb(secs)
+        return tt_to_tdb(secs, field)
     if scale == "tai":
-        return tt_to_tdb(secs + TT_MINUS_TAI_S)
+        return tt_to_tdb(secs + TT_MINUS_TAI_S, field)
     raise errors.InvalidDefinitionError(f"unknown time scale {scale!r}; known: {', '.join(SCALES)}", "time")
 
 
@@ -391,6 +436,7 @@ def seconds_to_iso(tdb_s: float, scale: str = "utc", digits: int = 6, field: str
     digits = int(digits)
     if not 0 <= digits <= 9:
         raise errors.InvalidDefinitionError(f"digits must be 0 to 9, got {digits}", "digits")
+    check_time_range(tdb_s, field)
     if scale == "utc":
         y, mo, d, h, mi, s = tdb_to_utc(tdb_s, field)
         mjd = _mjd(y, mo, d)
@@ -400,9 +446,9 @@ def seconds_to_iso(tdb_s: float, scale: str = "utc", digits: int = 6, field: str
         if scale == "tdb":
             secs = tdb_s
         elif scale == "tt":
-            secs = tdb_to_tt(tdb_s)
+            secs = tdb_to_tt(tdb_s, field)
         elif scale == "tai":
-            secs = tdb_to_tt(tdb_s) - TT_MINUS_TAI_S
+            secs = tdb_to_tt(tdb_s, field) - TT_MINUS_TAI_S
         else:
             raise errors.InvalidDefinitionError(f"unknown time scale {scale!r}; known: {', '.join(SCALES)}", field)
         if not math.isfinite(secs):
@@ -453,6 +499,8 @@ def parse_time(text: str | float | int, field: str = "time") -> float:
                 f"time {text!r}: unknown time scale {m.group(1)!r}; known: {', '.join(SCALES)}", field
             )
         s = m.group(2).strip()
+    if "_" in s:  # (Python's float() takes 1_000; a time is written without separators)
+        raise errors.InvalidDefinitionError(f"time {text!r}: digits are written without underscores", field)
     try:
         secs = float(s)
     except ValueError:
@@ -466,4 +514,4 @@ def parse_time(text: str | float | int, field: str = "time") -> float:
             f"time {text!r}: UTC is given as ISO 8601 text (UTC seconds past J2000 are ambiguous across leap seconds)",
             field,
         )
-    return _to_tdb(secs, scale)
+    return _to_tdb(secs, scale, field)
