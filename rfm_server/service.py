@@ -162,6 +162,11 @@ INLINE_IDLE_S = float(os.environ.get("RFM_INLINE_IDLE_S", "0.001"))
 _DEG = math.pi / 180.0
 
 
+#: values of ``?ancestors`` on a ``P/frames`` query that ask for the ancestors, and that do not
+_ANCESTORS_ON = frozenset(("", "1", "true", "yes", "on"))
+_ANCESTORS_OFF = frozenset(("0", "false", "no", "off"))
+
+
 def load_frames_file(path: str | os.PathLike[str]) -> FrameTree:
     """Build a tree from a TOML network description (see ``deploy/frames/solar_system.toml``).
 
@@ -249,11 +254,21 @@ def _read_network(path: str | os.PathLike[str]) -> dict[str, Any]:
         raise errors.InvalidDefinitionError(f"{path}: base must be the name of a frames file in the same folder, "
                                             f"got {base!r}", "base")
     bpath = os.path.join(os.path.dirname(os.fspath(path)), base)
+    if os.path.isdir(bpath):
+        raise errors.InvalidDefinitionError(f"{path}: base {base!r} is a folder, not a frames file", "base")
+    if os.path.exists(bpath) and os.path.samefile(bpath, path):
+        raise errors.InvalidDefinitionError(f"{path}: base {base!r} names this file itself; a base is another "
+                                            "frames file in the same folder", "base")
     try:
         with open(bpath, "rb") as fh:
             bdoc = tomllib.load(fh)
     except FileNotFoundError:
         raise errors.InvalidDefinitionError(f"{path}: base {base!r}: no such file next to it", "base") from None
+    except OSError as exc:
+        raise errors.InvalidDefinitionError(f"{path}: base {base!r} cannot be read: {exc.strerror or exc}",
+                                            "base") from None
+    except tomllib.TOMLDecodeError as exc:
+        raise errors.InvalidDefinitionError(f"{path}: base {base!r} is not valid TOML: {exc}", "base") from None
     if "base" in bdoc:
         raise errors.InvalidDefinitionError(f"{path}: base {base!r} has a base itself (one level only)", "base")
     frames = [dict(f) for f in bdoc.get("frames", [])]
@@ -869,15 +884,33 @@ class RfmService:
                 self.step_down(f"a client knows a higher term: {deposed}")
 
     def _on_frames_query(self, query: zenoh.Query) -> None:
+        """``P/frames/<selector>``: a snapshot of each matching frame, on the frame's own key.
+
+        ``?ancestors`` (no value, or ``1``/``true``/``yes``/``on``): with a plain frame name,
+        the frame's ancestors up to the root too, replied on their own keys, so only to a
+        querier that accepts replies on any key (zenoh's ``_anyke`` parameter).
+        ``?ancestors=0`` (or ``false``/``no``/``off``, any case) is the frame alone, as without
+        the parameter. Any other value is refused with one error reply (InvalidMessageError,
+        field ``ancestors``) and no snapshot.
+        """
         t0 = time.perf_counter()
         with query:
             ke = query.key_expr
             base = f"{self.prefix}/frames/"
             sel = str(ke)
-            # ``?ancestors``: the frame's ancestors too, replied on their own keys, so only to a
-            # querier that accepts replies on any key (zenoh's ``_anyke`` parameter)
-            ancestors = ("ancestors" in query.parameters
-                         and query.accepts_replies() == zenoh.ReplyKeyExpr.ANY)
+            want = query.parameters.get("ancestors")
+            if want is not None:
+                flag = want.strip().lower()
+                if flag not in _ANCESTORS_ON and flag not in _ANCESTORS_OFF:
+                    exc = errors.InvalidMessageError(
+                        f"?ancestors={want!r:.80}: give ?ancestors alone (or =1, true, yes, on) for the frame's "
+                        "ancestors too, or =0 (false, no, off) for the frame alone", "ancestors")
+                    log("refused", logging.WARNING, request="frames", code=exc.code, error=exc.name,
+                        message=exc.message, field=exc.field, key=sel)
+                    query.reply_err(codec.encode(codec.error_to_wire(exc)))
+                    return
+                want = flag if flag in _ANCESTORS_ON else None
+            ancestors = want is not None and query.accepts_replies() == zenoh.ReplyKeyExpr.ANY
             result = self.state.frames_query(sel[len(base):] if sel.startswith(base) else sel,
                                              lambda name: ke.intersects(zenoh.KeyExpr(base + name)), ancestors)
             self._log(result, "frames")

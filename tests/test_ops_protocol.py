@@ -15,8 +15,8 @@ from jsonschema import Draft202012Validator
 from rfm_server.frames import errors
 from tests._decode import outcome
 from rfm_server.protocol import codec
-from rfm_server.protocol.handlers import (STATIC_KINDS, UPDATE_RECORD_MAX, UPDATE_WINDOW_S, FrameService,
-                                          MemoryStore, is_static, tree_from_snapshot)
+from rfm_server.protocol.handlers import (SENT_SKEW_MAX_S, STATIC_KINDS, UPDATE_RECORD_MAX, UPDATE_WINDOW_S,
+                                          FrameService, MemoryStore, is_static, tree_from_snapshot)
 from tests.test_protocol import FakeClock, _policy, _tree_state, call, define, denied, make, refused, upd
 
 SCHEMAS = codec.schemas()
@@ -83,6 +83,32 @@ def test_a_bad_send_time_is_refused_naming_it(bad):
     r = upd(svc, sample_update(1, sent=bad))
     refused(r, errors.InvalidMessageError, "sent")
     assert r.refused_to == "veh" and svc.tree.frame("track").motion.window == (0.0, 0.0)
+    assert "track" not in status_updates(svc)["frame_updates"]
+
+
+@pytest.mark.parametrize("skew, ok", [(-SENT_SKEW_MAX_S + 1.0, True), (SENT_SKEW_MAX_S - 1.0, True),
+                                      (-SENT_SKEW_MAX_S - 1.0, False), (SENT_SKEW_MAX_S + 1.0, False),
+                                      (1e300, False), (-1_700_000_000.0, False)])
+def test_a_send_time_far_from_the_servers_clock_is_refused_naming_sent(skew, ok):
+    """``sent`` within SENT_SKEW_MAX_S of the server's clock is recorded; farther (1e300, the
+    epoch, an hour and a second) refuses the update and the batch, field ``sent``, nothing
+    applied or recorded."""
+    clock = FakeClock(1_700_000_000.0)
+    svc = make(clock=clock)
+    sampled(svc)
+    sent = clock.t_s + skew
+    r = upd(svc, sample_update(1, sent=sent))
+    batch = {"v": 1, "client_id": "veh", "sent": sent, "updates": [
+        {"name": "track", "samples": {"t": np.array([2.0]), "position": np.zeros((1, 3))}}]}
+    [b] = svc.update_batch("rfm/updates/veh", codec.encode(batch))
+    if ok:
+        assert r.ok and b.ok and r.events[0]["sent"] == sent
+        assert status_updates(svc)["frame_updates"]["track"]["delay_s"] == pytest.approx(-skew)
+        return
+    refused(r, errors.InvalidMessageError, "sent")
+    assert "server's clock" in r.error.message and f"{SENT_SKEW_MAX_S:g} s" in r.error.message
+    assert isinstance(b.error, errors.InvalidMessageError) and b.error.field == "sent" and b.count == 1
+    assert svc.tree.frame("track").motion.window == (0.0, 0.0)
     assert "track" not in status_updates(svc)["frame_updates"]
 
 

@@ -333,7 +333,34 @@ def unpack(payload: bytes | bytearray, limits: Limits = DEFAULT_LIMITS) -> Any:
             max_ext_len=0,
         )
     except (ValueError, TypeError, msgpack.ExtraData, msgpack.FormatError, msgpack.StackError) as exc:
+        over = _over_limit(exc, limits)
+        if over is not None:
+            raise over from None
         raise _invalid(f"payload is not a valid msgpack message: {exc}", "<payload>") from None
+
+
+_MSGPACK_LIMIT = re.compile(r"([0-9]+) exceeds max_(array|map|str|bin|ext)_len\(([0-9]+)\)")
+
+
+def _over_limit(exc: BaseException, limits: Limits) -> errors.FrameError | None:
+    """The LimitExceededError for msgpack's refusal of a container or string over a decoding
+    limit (``N exceeds max_array_len(M)``), None for another error."""
+    m = _MSGPACK_LIMIT.fullmatch(str(exc)) if isinstance(exc, ValueError) else None
+    if m is None:
+        return None
+    n, kind = int(m.group(1)), m.group(2)
+    if kind == "ext":
+        return _invalid("payload holds a msgpack extension type; the RFM wire carries none", "<payload>")
+    what, limit, option = {
+        "array": ("a list of {n} items", limits.max_container_len, ""),
+        "map": ("a map of {n} entries", limits.max_container_len, ""),
+        "str": ("a string of {n} bytes", limits.max_string_bytes, ""),
+        "bin": ("binary data of {n} bytes", limits.max_message_bytes, " (--max-message-bytes)"),
+    }[kind]
+    unit = "bytes" if kind in ("str", "bin") else "items"
+    return _limit(f"payload holds {what.format(n=n)}; the server's limit is {limit} {unit} in one "
+                  f"{'list or map' if unit == 'items' else 'string' if kind == 'str' else 'binary'}{option}",
+                  "<payload>")
 
 
 def _arrays_and_finite(obj: Any, path: str, limits: Limits) -> Any:

@@ -124,6 +124,11 @@ UPDATE_WINDOW_S = 10.0
 #: most updates kept per frame for its rate and delays (the newest ones): a status with updates
 #: copies them under the lock (1,000 frames x 256: about 12 ms on 2 cores, 40 ms for the whole reply)
 UPDATE_RECORD_MAX = 256
+#: farthest an update's ``sent`` (the owner's wall clock) may be from the server's wall clock,
+#: seconds, either way: an update whose ``sent`` is farther is refused (InvalidMessageError,
+#: field ``sent``; the client library then sends its updates without ``sent``), so the
+#: owner->server delays of the status reply and of the events stay measurements
+SENT_SKEW_MAX_S = 3600.0
 
 
 def is_static(frame: Any) -> bool:
@@ -1630,11 +1635,25 @@ class FrameService:
             self._check_role(cid, "write", key)
         with self.lock:
             bound = self._check_session(cid, msg.get("session"))
+            if "sent" in msg:  # (not the owner is said first)
+                self._owned(name, cid, "update")
+                self._check_sent(msg["sent"])
             ev = self._apply_entry(msg, cid, msg.get("sent"))
         out = Result(None, [ev], request=msg, dirty=True)
         if bound is not None:
             out.log.append(bound)
         return out
+
+    def _check_sent(self, sent: float | None) -> None:
+        """Refuse an update's ``sent`` more than :data:`SENT_SKEW_MAX_S` from the server's clock."""
+        if sent is None:
+            return
+        skew = float(sent) - self.clock()
+        if abs(skew) > SENT_SKEW_MAX_S:
+            raise errors.InvalidMessageError(
+                f"sent is {sent!r:.40}, {abs(skew):.6g} s {'ahead of' if skew > 0 else 'behind'} the server's clock; "
+                f"a send time is accepted within {SENT_SKEW_MAX_S:g} s of it (check the owner's clock, or publish "
+                "without sent)", "sent")
 
     def _apply_entry(self, entry: dict[str, Any], cid: str, sent: float | None) -> dict[str, Any]:
         """Apply one frame's samples or motion (``entry``: ``name`` and ``samples`` or ``motion``)
@@ -1707,6 +1726,7 @@ class FrameService:
             if self.policy is not None:
                 self._check_role(cid, "write", key)
             sent = msg.get("sent")
+            self._check_sent(sent)
             results: list[Result] = []
             with self.lock:
                 bound = self._check_session(cid, msg.get("session"))
