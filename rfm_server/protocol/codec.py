@@ -351,16 +351,13 @@ def _over_limit(exc: BaseException, limits: Limits) -> errors.FrameError | None:
     n, kind = int(m.group(1)), m.group(2)
     if kind == "ext":
         return _invalid("payload holds a msgpack extension type; the RFM wire carries none", "<payload>")
-    what, limit, option = {
-        "array": ("a list of {n} items", limits.max_container_len, ""),
-        "map": ("a map of {n} entries", limits.max_container_len, ""),
-        "str": ("a string of {n} bytes", limits.max_string_bytes, ""),
-        "bin": ("binary data of {n} bytes", limits.max_message_bytes, " (--max-message-bytes)"),
+    what, limit, per = {
+        "array": (f"a list of {n} items", limits.max_container_len, "items in one list or map"),
+        "map": (f"a map of {n} entries", limits.max_container_len, "items in one list or map"),
+        "str": (f"a string of {n} bytes", limits.max_string_bytes, "bytes in one string"),
+        "bin": (f"binary data of {n} bytes", limits.max_message_bytes, "bytes in a message (--max-message-bytes)"),
     }[kind]
-    unit = "bytes" if kind in ("str", "bin") else "items"
-    return _limit(f"payload holds {what.format(n=n)}; the server's limit is {limit} {unit} in one "
-                  f"{'list or map' if unit == 'items' else 'string' if kind == 'str' else 'binary'}{option}",
-                  "<payload>")
+    return _limit(f"payload holds {what}; the server's limit is {limit} {per}", "<payload>")
 
 
 def _arrays_and_finite(obj: Any, path: str, limits: Limits) -> Any:
