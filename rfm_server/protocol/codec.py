@@ -333,7 +333,31 @@ def unpack(payload: bytes | bytearray, limits: Limits = DEFAULT_LIMITS) -> Any:
             max_ext_len=0,
         )
     except (ValueError, TypeError, msgpack.ExtraData, msgpack.FormatError, msgpack.StackError) as exc:
+        over = _over_limit(exc, limits)
+        if over is not None:
+            raise over from None
         raise _invalid(f"payload is not a valid msgpack message: {exc}", "<payload>") from None
+
+
+_MSGPACK_LIMIT = re.compile(r"([0-9]+) exceeds max_(array|map|str|bin|ext)_len\(([0-9]+)\)")
+
+
+def _over_limit(exc: BaseException, limits: Limits) -> errors.FrameError | None:
+    """The LimitExceededError for msgpack's refusal of a container or string over a decoding
+    limit (``N exceeds max_array_len(M)``), None for another error."""
+    m = _MSGPACK_LIMIT.fullmatch(str(exc)) if isinstance(exc, ValueError) else None
+    if m is None:
+        return None
+    n, kind = int(m.group(1)), m.group(2)
+    if kind == "ext":
+        return _invalid("payload holds a msgpack extension type; the RFM wire carries none", "<payload>")
+    what, limit, per = {
+        "array": (f"a list of {n} items", limits.max_container_len, "items in one list or map"),
+        "map": (f"a map of {n} entries", limits.max_container_len, "items in one list or map"),
+        "str": (f"a string of {n} bytes", limits.max_string_bytes, "bytes in one string"),
+        "bin": (f"binary data of {n} bytes", limits.max_message_bytes, "bytes in a message (--max-message-bytes)"),
+    }[kind]
+    return _limit(f"payload holds {what}; the server's limit is {limit} {per}", "<payload>")
 
 
 def _arrays_and_finite(obj: Any, path: str, limits: Limits) -> Any:
@@ -545,8 +569,10 @@ def decode_update_batch(payload: bytes | bytearray | None, limits: Limits = DEFA
         if out is not None:
             return out, [BatchEntry(i, e) for i, e in enumerate(out["updates"])]
     ups = msg.get("updates") if type(msg) is dict else None
-    if type(ups) is not list or len(ups) > limits.max_batch:
+    if type(ups) is not list or not ups or len(ups) > limits.max_batch:
         ss.check("frame_update_batch", msg)  # names what is wrong
+        if type(ups) is list and not ups:  # (the schema's minItems names it; this whatever the schema)
+            raise _invalid("frame_update_batch: updates: has 0 items; a batch carries at least one update", "updates")
         raise _limit(f"updates has {len(ups)} items; the server's limit is {limits.max_batch} (--max-batch)",
                      "updates")
     entry_check = ss.part("frame_update_batch", "/$defs/entry")
