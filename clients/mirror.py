@@ -102,6 +102,10 @@ _LOG = logging.getLogger("rfm.client")
 #: made before waiting for the next server liveliness token (which asks for a resync again)
 RESYNC_RETRY_S = 0.1
 RESYNC_ATTEMPTS = 100
+#: answers a partial mirror asks for again, in one load, when an ancestor they named is gone
+#: by the time its subscription is confirmed (a tree changing that fast: after them the worker
+#: fetches the frame again)
+CONFIRM_REFETCHES = 8
 #: events whose fingerprints the mirror keeps (the server keeps as many for ``P/sync``)
 FINGERPRINT_RING = 4096
 _blake2b = hashlib.blake2b
@@ -134,6 +138,10 @@ class TreeListener(FrameLookup):
     received_events, received_bytes : int
         Frame events received on the mirror's subscriptions and their payload bytes (its
         update traffic, counted at the subscriber).
+    worker_errors : int
+        Unexpected exceptions (a bug, not a missing server) in the worker or an event
+        callback; each is followed by a resync and the worker goes on (the first since the
+        last good resync is logged as an error with its traceback).
     VERIFY_INTERVAL_S : float
         Seconds between two ``P/sync`` checks while synced (settable per listener).
     """
@@ -174,7 +182,12 @@ class TreeListener(FrameLookup):
         #: mirror; must be quick and must not block (e.g. put a wake-up on a queue)
         self.on_change: list[Callable[[], None]] = []
         self._decls = self._declarations(client.session)
-        self._worker = threading.Thread(target=self._run, name="rfm-listener", daemon=True)
+        #: unexpected exceptions (a bug, not a missing server) in the worker or in an event
+        #: callback: each is followed by a resync; the first after a good resync is logged
+        #: with its traceback, the repeats before the next good resync at debug level
+        self.worker_errors = 0
+        self._error_resyncs = -1
+        self._worker = threading.Thread(target=self._work, name="rfm-listener", daemon=True)
         try:
             self.resync()
         except errors.FrameError:
@@ -250,6 +263,40 @@ class TreeListener(FrameLookup):
                 self.synced.set()
                 self._changed.notify_all()
             self._notify()
+
+    def _work(self) -> None:
+        """The worker thread: :meth:`_run`, started again after an unexpected exception (logged,
+        then a resync), so a bug never leaves a mirror without its worker; the pause before
+        the next attempt doubles while the exceptions repeat (at most 5 s)."""
+        pause = RESYNC_RETRY_S
+        while not self._closed:
+            try:
+                self._run()
+                return
+            except Exception as exc:  # noqa: BLE001 - a bug in the mirror: resync rather than die
+                if self._unexpected("worker", exc):
+                    pause = RESYNC_RETRY_S
+                else:
+                    pause = min(pause * 2, 5.0)
+                self._stop.wait(pause)
+
+    def _unexpected(self, where: str, exc: BaseException) -> bool:
+        """An unexpected exception in the worker or an event callback: counted, the mirror
+        resynchronised; logged with its traceback if it is the first since the last good
+        resync (returns True then), else at debug level."""
+        with self._changed:
+            self.worker_errors += 1
+            first = self._error_resyncs != self.resyncs
+            self._error_resyncs = self.resyncs
+            self._syncing = False
+            self._request_resync()
+            self._changed.notify_all()
+        if first:
+            _LOG.error("mirror %s failed (%s: %s): resynchronising from the server", where,
+                       type(exc).__name__, exc, exc_info=exc)
+        else:
+            _LOG.debug("mirror %s failed again (%s: %s)", where, type(exc).__name__, exc)
+        return first
 
     def _run(self) -> None:
         next_check = time.monotonic() + self.VERIFY_INTERVAL_S
@@ -351,16 +398,20 @@ class TreeListener(FrameLookup):
         return ev, _blake2b(raw, digest_size=8).digest()
 
     def _on_event(self, sample: zenoh.Sample) -> None:
-        got = self._received(sample)
-        if got is None:
-            return
-        ev, fp = got
-        with self._changed:
-            if self._syncing:
-                self._pending.append((ev, fp))
+        try:
+            got = self._received(sample)
+            if got is None:
                 return
-            self._apply(ev, fp)
-            self._changed.notify_all()
+            ev, fp = got
+            with self._changed:
+                if self._syncing:
+                    self._pending.append((ev, fp))
+                    return
+                self._apply(ev, fp)
+                self._changed.notify_all()
+        except Exception as exc:  # noqa: BLE001 - a bug in the mirror: resync rather than drift
+            self._unexpected("event callback", exc)
+            return
         self._notify()
 
     def _notify(self) -> None:
@@ -512,8 +563,11 @@ class PartialMirror(TreeListener):
     Per-frame chains: every event carries ``prev``, the seq of the server's previous event for
     that name. An event is applied only if ``prev`` is the seq of the last event the mirror
     holds for the frame; otherwise (an event lost, or a forged one applied before) the mirror
-    fetches that frame again (its events buffered meanwhile, then replayed), counted in
-    :attr:`refetches`. An event with a seq already held is ignored, or a divergence if its bytes
+    fetches that frame again (its events buffered meanwhile, then replayed in the server's order
+    across the frames fetched, dropping no frame until all are replayed), counted in
+    :attr:`refetches`. An ancestor that the first answer named and that is gone when its
+    subscription is confirmed makes the mirror ask for the whole set again (that answer's cut
+    predates the ancestor's subscription). An event with a seq already held is ignored, or a divergence if its bytes
     differ from those applied (the fingerprints of the full mirror, per seq). The periodic
     ``P/sync`` check of the full mirror runs on the newest event applied (a mirror ahead of the
     server, or another fingerprint: divergence, then the followed set is loaded again).
@@ -574,6 +628,7 @@ class PartialMirror(TreeListener):
         self.refetches = 0
         self.widenings = 0
         self._warned_no_prev = False
+        self._replaying = False  # replaying buffered events in _merge: no prune until its end
         super().__init__(client)
 
     @property
@@ -789,12 +844,15 @@ class PartialMirror(TreeListener):
                         f"following {', '.join(map(repr, fresh or names))} would make this partial mirror hold "
                         f"{len(held)} frames (subscriptions), more than its max_frames={self.max_frames}; unfollow "
                         "frames, raise max_frames or use a full mirror (listener() without frames)", "follow")
+            asked = list(names)
             g = next(iter(snaps.values()))["global_frame"] if snaps else None
             if g is not None and g not in snaps and (resync or self.tree is None or g not in self.tree):
                 self._subscribe([g])
+                asked.append(g)
                 more, _ = self._fetch([g])
                 snaps.update({k: v for k, v in more.items() if k not in snaps})
             later: set[str] = set()
+            again = 0
             while True:
                 new = [n for n in snaps if n not in subscribed]
                 if not new:
@@ -804,7 +862,17 @@ class PartialMirror(TreeListener):
                 if not confirm:
                     later.update(new)
                     break
-                more, _ = self._fetch(new)
+                more, gone = self._fetch(new)
+                if any(k in gone for k in new) and again < CONFIRM_REFETCHES:
+                    # an ancestor of the first answer is gone: that answer's cut is older than
+                    # its events (taken before the ancestor's subscription), so ask for the
+                    # whole set again, everything it named now subscribed
+                    again += 1
+                    snaps, unknown = self._fetch(asked)
+                    continue
+                for k in new:
+                    if k in gone:  # still gone after CONFIRM_REFETCHES answers: the worker asks again
+                        later.add(k)
                 for k, v in more.items():
                     if k not in snaps or v["last"] >= snaps[k]["last"]:
                         snaps[k] = v
@@ -868,6 +936,11 @@ class PartialMirror(TreeListener):
         if resync:
             self.resyncs += 1
             self._syncing = False
+        # The buffers of the frames fetched are taken out first and replayed together in the
+        # server's order (seq): an event of one frame may need another's (a definition under a
+        # parent defined just before), and nothing replayed prunes until every buffer is replayed
+        # (a frame dropped midway would lose the buffered events that bring it back).
+        replay: list[tuple[int, str, dict[str, Any], bytes]] = []
         for n in list(self._loading):
             if n in later or n in self._refetch:
                 continue
@@ -875,8 +948,8 @@ class PartialMirror(TreeListener):
                 if resync:  # not held after the load: the prune below drops it
                     del self._loading[n]
                 continue
-            buf = sorted((x for x in self._loading.pop(n) if x[0]["server_id"] == self.server_id),
-                         key=lambda x: x[0]["seq"])  # a previous server's events: superseded by the load
+            buf = [x for x in self._loading.pop(n) if x[0]["server_id"] == self.server_id]
+            # (a previous server's events: superseded by the load)
             if n in snaps:  # the events up to the snapshot's cut are in it
                 cut = snaps[n]["seq"]
                 buf = [x for x in buf if x[0]["seq"] > cut]
@@ -886,8 +959,18 @@ class PartialMirror(TreeListener):
                 gone = max([ev["seq"] for ev, _ in buf if ev["event"] == "removed"], default=0)
                 self.frame_seq[n] = max(self.frame_seq.get(n, 0), gone)
                 buf = [x for x in buf if x[0]["event"] == "defined" and x[0]["seq"] > gone]
-            for ev, fp in buf:
-                self._chain(n, ev, fp, replay=True)
+            replay.extend((ev["seq"], n, ev, fp) for ev, fp in buf)
+        replay.sort(key=lambda x: x[0])
+        self._replaying = True
+        try:
+            for _, n, ev, fp in replay:
+                again = self._loading.get(n)
+                if again is not None:  # a replayed event of n asked for n again: the rest waits for it
+                    again.append((ev, fp))
+                else:
+                    self._chain(n, ev, fp, replay=True)
+        finally:
+            self._replaying = False
         self._prune()
         if not self._want_resync:
             self.synced.set()
@@ -948,22 +1031,26 @@ class PartialMirror(TreeListener):
 
     # ------------------------------------------------------------------ events
     def _on_frame_event(self, name: str, sample: zenoh.Sample) -> None:
-        got = self._received(sample)
-        if got is None:
-            return
-        ev, fp = got
-        if ev["name"] != name:
-            _LOG.warning("ignored a frame event naming %r on the key of %r", ev["name"], name)
-            return
-        with self._changed:
-            if name not in self._subs:
-                return  # dropped meanwhile
-            buf = self._loading.get(name)
-            if buf is not None:
-                buf.append((ev, fp))
+        try:
+            got = self._received(sample)
+            if got is None:
                 return
-            self._chain(name, ev, fp)
-            self._changed.notify_all()
+            ev, fp = got
+            if ev["name"] != name:
+                _LOG.warning("ignored a frame event naming %r on the key of %r", ev["name"], name)
+                return
+            with self._changed:
+                if name not in self._subs:
+                    return  # dropped meanwhile
+                buf = self._loading.get(name)
+                if buf is not None:
+                    buf.append((ev, fp))
+                    return
+                self._chain(name, ev, fp)
+                self._changed.notify_all()
+        except Exception as exc:  # noqa: BLE001 - a bug in the mirror: resync rather than drift
+            self._unexpected("event callback", exc)
+            return
         if self._undeclare or self._refetch:
             self._wake.set()
         self._notify()
@@ -1036,7 +1123,7 @@ class PartialMirror(TreeListener):
         self._ring_fp[slot] = fp
         if seq > self.last_seq:
             self.last_seq = seq
-        if kind in ("defined", "redefined", "removed"):
+        if kind in ("defined", "redefined", "removed") and not self._replaying:
             self._prune()
 
     # ------------------------------------------------------------------ worker

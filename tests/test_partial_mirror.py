@@ -519,3 +519,119 @@ def test_frames_query_ancestors_in_process():
     r = svc.frames_query("a/*", lambda n: n == "a/b", ancestors=True)
     assert [n for n, _ in r.replies] == ["a/b"]
     assert not svc.frames_query("zz", lambda n: False, ancestors=True).ok
+
+
+# ---------------------------------------------------------------------- structure churn
+def _settled_like_the_server(pm: PartialMirror, c: Any, leaf: str, timeout_s: float = 15.0) -> None:
+    """Wait until ``pm`` holds, for ``leaf`` and each of its ancestors on the server, the frame's
+    last event (the server's ``last``) with nothing buffered or to fetch; then its held frames
+    are exactly that ancestry (and the global frame's), the definitions are the server's and a
+    lookup is the server's bits."""
+    chain = c.path("ssb", leaf)[:-1]  # leaf .. the child of ssb (ssb: the global frame's ancestry)
+    want = {n: _server_last(c, n) for n in chain}
+    ok = pm.wait_for(lambda t: not pm._loading and not pm._refetch
+                     and all(pm.frame_seq.get(n) == s and n in t for n, s in want.items()), timeout_s)
+    with pm._lock:
+        state = (sorted(pm.tree.frames()), dict(pm.frame_seq))
+    assert ok, f"mirror {state}, server {want}"
+    assert _held(pm) == {*chain, "ssb"}
+    for n in chain:
+        mine = pm.definition(n)
+        theirs = c.frame(n)
+        assert mine == {k: theirs[k] for k in mine}, n
+    assert _same_bits(pm.lookup("ssb", leaf, 0.5).transform, c.lookup("ssb", leaf, 0.5).transform)
+    assert pm._worker.is_alive() and pm.worker_errors == 0 and pm.divergences == 0
+
+
+def test_a_followed_frame_removed_and_defined_again_with_its_ancestors_repeatedly(server, client_factory):
+    """Six times: remove the followed frame and its parent, define both again (under the same
+    grandparent). The mirror drops the branch and fetches it again each time, its worker lives
+    (no exception), and it ends holding exactly the server's frames and answers."""
+    c = client_factory(server, client_id="churn")
+    c.define("cp", "ssb", FixedMotion([1.0, 0.0, 0.0]))
+    c.define("cq", "cp", FixedMotion([2.0, 0.0, 0.0]))
+    c.define("cq/c", "cq", FixedMotion([3.0, 0.0, 0.0]))
+    with c.listener(frames=["cq/c"]) as pm:
+        r0 = pm.refetches
+        for i in range(6):
+            c.remove("cq/c")
+            c.remove("cq")
+            c.define("cq", "cp", FixedMotion([float(i), 0.5, 0.0]))
+            c.define("cq/c", "cq", FixedMotion([5.0, 0.0, float(i)]))
+        _settled_like_the_server(pm, c, "cq/c")
+        assert pm.refetches > r0  # the branch came back by fetches, not by luck
+        np.testing.assert_array_equal(pm.lookup("ssb", "cq/c", 0.0).transform.translation, [11.0, 0.5, 5.0])
+
+
+def test_a_short_storm_of_structure_changes_ends_like_the_server(server, client_factory):
+    """120 seeded random structure changes around a followed frame (removals, definitions again
+    under other parents, re-parentings of it and its ancestors, new motions), with lookups
+    between them: the worker lives and the mirror ends equal to the server."""
+    import random
+
+    rnd = random.Random(7)
+    c = client_factory(server, client_id="storm")
+    fx = lambda x: FixedMotion([x, 0.0, 0.0])  # noqa: E731
+    c.define("sp", "ssb", fx(1.0))
+    c.define("sp2", "ssb", fx(100.0))
+    c.define("sq", "sp", fx(2.0))
+    c.define("sq/c", "sq", fx(3.0))
+    with c.listener(frames=["sq/c"]) as pm:
+        for i in range(120):
+            k = rnd.randrange(6)
+            if k == 0:
+                c.remove("sq/c")
+                c.define("sq/c", "sq", fx(rnd.random()))
+            elif k == 1:
+                c.redefine("sq", parent=rnd.choice(["sp", "sp2", "ssb"]))
+            elif k == 2:
+                c.redefine("sp", motion=fx(rnd.random() * 10))
+            elif k == 3:
+                if c.frame("sq/c")["parent"] != "sq":
+                    c.redefine("sq/c", parent="sp")
+                c.remove("sq/c")
+                c.remove("sq")
+                c.define("sq", rnd.choice(["sp", "sp2"]), fx(rnd.random()))
+                c.define("sq/c", "sq", fx(5.0))
+            elif k == 4:
+                c.redefine("sq/c", parent=rnd.choice(["sq", "sp", "sp2"]))
+            else:
+                c.redefine("sp2", motion=fx(rnd.random() * 10))
+            if i % 10 == 0:
+                try:  # a lookup during the storm: the mirror may lag, but answers or refuses cleanly
+                    pm.lookup("ssb", "sq/c", 0.0)
+                except errors.UnknownFrameError:
+                    pass
+        _settled_like_the_server(pm, c, "sq/c")
+
+
+def test_an_unexpected_exception_in_the_worker_is_logged_once_and_resynchronised(server, client_factory, caplog):
+    """A bug in the worker (an exception injected into the merge of a fetch, twice in a row) is
+    logged once with its traceback, the mirror loads everything again, and the worker goes on:
+    later changes reach the mirror."""
+    import logging
+
+    c = client_factory(server, client_id="worker-bug")
+    c.define("wp", "ssb", FixedMotion([1.0, 0.0, 0.0]))
+    c.define("wq", "wp", FixedMotion([2.0, 0.0, 0.0]))
+    with c.listener(frames=["wq"]) as pm:
+        real, fails = pm._merge, [2]
+
+        def broken(*a: Any, **kw: Any) -> None:
+            if fails[0]:
+                fails[0] -= 1
+                raise RuntimeError("injected merge failure")
+            real(*a, **kw)
+
+        pm._merge = broken  # type: ignore[method-assign]
+        r0 = pm.resyncs
+        with caplog.at_level(logging.DEBUG, logger="rfm.client"):
+            c.remove("wq")
+            c.define("wq", "mars", FixedMotion([4.0, 0.0, 0.0]))  # a parent not held: a fetch
+            assert pm.wait_for(lambda t: pm.resyncs > r0 and pm.synced.is_set() and "wq" in t, 15.0)
+        errs = [r for r in caplog.records if r.levelno >= logging.ERROR]
+        assert len(errs) == 1 and "injected merge failure" in errs[0].getMessage() and errs[0].exc_info
+        assert pm.worker_errors == 2 and pm._worker.is_alive()
+        pm.worker_errors = 0
+        c.redefine("wq", parent="wp")
+        _settled_like_the_server(pm, c, "wq")
