@@ -477,6 +477,8 @@ class TreeListener(FrameLookup):
             tree = self._current()
             frames = tree.path_frames(target, source)
             T = tree.transform(target, source, t, order)
+            if not (np.isfinite(T.offset).all() and np.isfinite(T.matrix).all()):
+                codec.check_transform_finite(tree, target, source, float(t), T)  # refused as the server does
             return TransformResult(owned_transform(T), [f.name for f in frames],
                                    [f.name for f in frames if f.stale], tree.topology_version)
 
@@ -486,7 +488,13 @@ class TreeListener(FrameLookup):
         x, order = states_order(states)
         self._hold(("target", target), ("source", source))
         with self._lock:
-            return self._current().transform(target, source, t, order).apply(x, keep_dtype=keep_dtype)
+            tree = self._current()
+            T = tree.transform(target, source, t, order)
+            with np.errstate(over="ignore", invalid="ignore"):  # a non-finite result is refused just below
+                out = T.apply(x, keep_dtype=keep_dtype)
+            if not np.isfinite(out).all():
+                codec.check_transform_finite(tree, target, source, float(t), T, out, keep_dtype)  # as the server
+            return out
 
     def path(self, target: str, source: str) -> list[str]:
         """Frame names from ``source`` to ``target`` through their shared node."""
@@ -514,6 +522,7 @@ class TreeListener(FrameLookup):
         self._hold(("nav", nav), ("inertial", inertial))
         with self._lock:
             reply = handle_kinematics_request(self._current(), {"v": 1, "nav": nav, "inertial": inertial, "t": float(t)})
+        codec.check_finite(reply, "kinematics")  # refused as the server does
         return kinematics_from_reply(reply)
 
     def frames(self) -> list[str]:

@@ -214,7 +214,15 @@ def test_span_outside_the_kernel_is_refused_naming_the_kernel_span():
      "needs 'target'", "m.target"),
     (lambda: ChebyshevMotion(0.0, 1.0, 3, [1.0] * 10), "whole number of records", "chebyshev.coefficients"),
     (lambda: ChebyshevMotion(0.0, 1.0, 1, [1.0, math.nan, 1.0]), "finite", "chebyshev.coefficients"),
-    (lambda: ChebyshevMotion(0.0, -1.0, 1, [1.0] * 3), "interval must be > 0", "chebyshev.interval"),
+    (lambda: ChebyshevMotion(0.0, -1.0, 1, [1.0] * 3), "interval must be at least 1e-150", "chebyshev.interval"),
+    (lambda: ChebyshevMotion(0.0, 1e-320, 1, [1.0] * 3), "interval must be at least 1e-150", "chebyshev.interval"),
+    (lambda: ChebyshevMotion(0.0, 1e-151, 1, [1.0] * 3), "overflow float64", "chebyshev.interval"),
+    (lambda: ChebyshevMotion(0.0, 1e308, 1, [1.0] * 6), "end beyond float64", "chebyshev.interval"),
+    (lambda: ChebyshevMotion(0.0, 100.0, 2, [1e308] * 6), "record 0, component 0: the series' value",
+     "chebyshev.coefficients"),
+    (lambda: ChebyshevMotion(0.0, 1.0, 1, [1.0, 1.0, 1.0, 1.0, 1.0, 9e307]), "record 1, component 2",
+     "chebyshev.coefficients"),
+    (lambda: ChebyshevMotion(0.0, 1e-100, 3, [0.0, 0.0, 1e108] * 3), "second derivative", "chebyshev.coefficients"),
     (lambda: RotationModelMotion("mars"), "no built-in model", "rotation_model.body"),
 ])
 def test_bad_requests_are_refused_naming_what(call, said, field):
@@ -273,3 +281,26 @@ def test_topocentric_zenith_maps_to_the_independent_ecef_position(tree):
                        atol=1e-15)
     with pytest.raises(errors.InvalidDefinitionError, match="latitude_deg"):
         topocentric_definition("x", "earth/itrf93", 91.0, 0.0)
+
+
+def test_chebyshev_series_within_the_definition_bound_evaluate_finite_everywhere():
+    """Coefficients just inside the bound (the value, rate and acceleration bounds of
+    ``_check_bounds``, each at most 2**1023 here; each coefficient a share of it): every record's ends and middle evaluate to
+    finite numbers; a little more is refused. Seeded random signs and degrees."""
+    from rfm_server.frames.ephemeris import MAX_SERIES
+
+    rng = np.random.default_rng(5)
+    for n in (1, 2, 5, 13):
+        for interval in (1e-150, 1e-3, 1.0, 86400.0):
+            k = np.arange(n, dtype=float)
+            k2 = k * k
+            scale = 2.0 / interval
+            f = max(1.0, scale)  # summed in the record's time, then scaled: both bounded
+            w = np.maximum.reduce([np.ones(n), f * k2, f * f * k2 * (k2 - 1.0) / 3.0])
+            c = rng.choice([-1.0, 1.0], size=(2, 3, n)) * (MAX_SERIES * 0.999 / (w * n))
+            m = ChebyshevMotion(0.0, interval, n, c.ravel())
+            for t in (0.0, 0.5 * interval, interval, 1.5 * interval, 2.0 * interval):
+                x, dx, ddx = m.series(t)
+                assert np.isfinite(x).all() and np.isfinite(dx).all() and np.isfinite(ddx).all(), (n, interval, t)
+            with pytest.raises(errors.InvalidDefinitionError):
+                ChebyshevMotion(0.0, interval, n, (c * 1.01 * n).ravel())

@@ -259,10 +259,11 @@ def test_states_that_overflow_in_the_target_units_are_refused_not_inf():
     r = call(svc, "transform", {"v": 1, "target": "earth", "source": "sun", "t": 0.0,
                                 "states": np.full((1, 3), 1e308)})  # AU -> km overflows float64
     err = refused(r, errors.LimitExceededError, "states")
-    assert "overflows" in err["message"]
+    assert "the transformed states overflow float64" in err["message"] and "larger units" in err["message"]
     r = call(svc, "transform", {"v": 1, "target": "earth", "source": "sun", "t": 0.0, "keep_dtype": True,
                                 "states": np.full((2, 3), 3e37, dtype=np.float32)})  # float32 overflow
-    refused(r, errors.LimitExceededError, "states")
+    err = refused(r, errors.LimitExceededError, "states")
+    assert "overflow float32" in err["message"] and "without keep_dtype" in err["message"]
     r = call(svc, "transform", {"v": 1, "target": "earth", "source": "sun", "t": 0.0,
                                 "states": np.full((2, 3), 3e37, dtype=np.float32)})  # float64 out: fine
     assert r.ok and np.isfinite(r.reply["states"]).all()

@@ -44,6 +44,13 @@ _ZERO3.setflags(write=False)
 _EYE3 = np.eye(3)
 _EYE3.setflags(write=False)
 QUANTITIES = ("position", "euler313")
+#: shortest Chebyshev record (parent time unit): ``(2/interval)^2`` scales the accelerations and
+#: overflows float64 below about 1.5e-154; 1e-150 keeps it below 4e300 (and refuses subnormal
+#: intervals). A real record is minutes to days long in any time unit the tree has.
+MIN_INTERVAL = 1e-150
+#: largest bound of a series' value, rate or acceleration over its records (half of float64's
+#: largest number, 2**1023): see :meth:`ChebyshevMotion._check_bounds`
+MAX_SERIES = 2.0 ** 1023
 
 
 def chebyshev_terms(s: float, n: int) -> np.ndarray:
@@ -143,9 +150,11 @@ class ChebyshevMotion(_Motion):
                  quantity: str = "position", reference=(1.0, 0.0, 0.0, 0.0), span: str = "", source: str = ""):
         self.t_start = _finite(t_start, "chebyshev.t_start")
         self.interval = _finite(interval, "chebyshev.interval")
-        if not self.interval > 0.0:
-            raise errors.InvalidDefinitionError(f"chebyshev.interval must be > 0, got {self.interval!r}",
-                                                "chebyshev.interval")
+        if not self.interval >= MIN_INTERVAL:
+            raise errors.InvalidDefinitionError(
+                f"chebyshev.interval must be at least {MIN_INTERVAL!r} (parent time unit), got {self.interval!r}: "
+                "a shorter record makes the derivative factors (2/interval, its square for accelerations) "
+                "overflow float64", "chebyshev.interval")
         self.n_coef = _integer(n_coef, "chebyshev.n_coef", 1)
         if quantity not in QUANTITIES:
             raise errors.InvalidDefinitionError(
@@ -167,6 +176,11 @@ class ChebyshevMotion(_Motion):
         self._c = c.reshape(self.n_records, 3, self.n_coef)
         self._c.setflags(write=False)
         self.t_end = self.t_start + self.n_records * self.interval
+        if not math.isfinite(self.t_end):
+            raise errors.InvalidDefinitionError(
+                f"chebyshev: {self.n_records} records of interval {self.interval!r} from t_start {self.t_start!r} "
+                "end beyond float64", "chebyshev.interval")
+        self._check_bounds()
         self.reference = _as_unit_quaternion(reference, "chebyshev.reference")
         self._Rref = _quat_to_matrix(self.reference)
         self._identity_ref = bool(np.array_equal(self.reference, [1.0, 0.0, 0.0, 0.0]))
@@ -175,6 +189,38 @@ class ChebyshevMotion(_Motion):
         self.span, self.source = span, source
         self._scale = 2.0 / self.interval
         self._mats: dict[tuple[int, float, float, float], tuple[Any, ...]] = {}
+
+    def _check_bounds(self) -> None:
+        """Refuse coefficients whose series can overflow float64 somewhere in their records.
+
+        On [-1, 1], ``|T_k| <= 1``, ``|T_k'| <= k^2`` and ``|T_k''| <= k^2 (k^2 - 1) / 3`` (Markov's
+        inequality, reached at s = +-1), so with ``f = max(1, 2/interval)``, ``sum |c_k|``,
+        ``f sum k^2 |c_k|`` and ``f^2 sum k^2 (k^2 - 1)/3 |c_k|`` bound each component's value,
+        rate and acceleration over a whole record, both as summed in the record's time ``s`` and
+        once scaled to the parent's time. A bound above :data:`MAX_SERIES` (half of float64's
+        largest number: room for rounding in the sums and in the record's local time) is refused.
+        A frame that passes can still be composed into a non-finite transform (its parent's
+        unit conversion, or a sum with other links): lookups refuse that answer
+        (``LimitExceededError``), the mirrors as the server."""
+        k = np.arange(self.n_coef, dtype=np.float64)
+        k2 = k * k
+        scale = 2.0 / self.interval
+        a = np.abs(self._c.reshape(-1, self.n_coef))
+        with np.errstate(over="ignore", invalid="ignore"):
+            # the series is summed in the record's own time s, then scaled: both must be finite
+            w1 = k2 * max(1.0, scale)
+            w2 = (k2 * max(1.0, scale)) * ((k2 - 1.0) / 3.0 * max(1.0, scale))
+            bounds = (a.sum(axis=1), np.where(a > 0.0, a * w1, 0.0).sum(axis=1),
+                      np.where(a > 0.0, a * w2, 0.0).sum(axis=1))  # a zero coefficient adds 0, even at an inf weight
+        for what, b in zip(("value", "first derivative", "second derivative"), bounds):
+            over = np.flatnonzero(~(b <= MAX_SERIES))
+            if over.size:
+                i = int(over[0])
+                raise errors.InvalidDefinitionError(
+                    f"chebyshev.coefficients of record {i // 3}, component {i % 3}: the series' {what} can reach "
+                    f"{float(b[i]):.3g} (bound from the coefficients and the interval {self.interval!r}), beyond "
+                    f"{MAX_SERIES:.3g} (float64 range); use smaller units or fewer extreme coefficients",
+                    "chebyshev.coefficients")
 
     @property
     def window(self) -> tuple[float, float]:

@@ -761,6 +761,26 @@ class FrameTree:
                     self._static_paths[(target, source, order)] = _frozen(T)
         return T
 
+    def nonfinite_links(self, target: str, source: str, t: float) -> list[tuple[str, str, str, float]]:
+        """The links on the path from ``source`` to ``target`` whose motion has no finite state
+        at tree time ``t``, in path order: ``(frame, motion kind, parent, time in the parent's
+        unit)`` of the frame whose definition is the link. Used to say why a transform is not
+        finite (a degenerate definition, rather than an overflow of the units); errors as
+        :meth:`path` and the motions' own (a time outside a window)."""
+        up_a, up_b, _ = self._steps(target, source)
+        out: list[tuple[str, str, str, float]] = []
+        for f in (*up_a, *up_b):
+            e = f._up_edge
+            assert e is not None and e.motion is not None
+            tl = float(t) * e._tfac
+            with np.errstate(all="ignore"):
+                st = e.motion.state(tl)
+                good = all(bool(np.isfinite(np.asarray(x, dtype=np.float64)).all())
+                           for x in (st.R, st.p, st.v, st.a, st.omega, st.alpha))
+            if not good:
+                out.append((e.name, str(getattr(e.motion, "kind", type(e.motion).__name__)), str(e.parent), tl))
+        return out
+
     def _bad_query(self, target: Any, source: Any, t: Any, order: Any) -> Exception:
         """The error of a query whose time is not a number or whose names or order are unhashable."""
         if not (_hashable(target) and target in self._frames):

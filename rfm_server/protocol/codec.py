@@ -421,6 +421,46 @@ def check_finite(value: Any, field: str, what: str = "result") -> None:
             stack.extend((x, f"{f}[{i}]") for i, x in enumerate(v) if isinstance(x, (dict, list, float, np.ndarray)))
 
 
+def check_transform_finite(tree: Any, target: str, source: str, t: float, T: Any, states: Any = None,
+                           keep_dtype: bool = False) -> None:
+    """Refuse a transform ``T`` (from ``tree.transform(target, source, t, ...)``), or the
+    ``states`` it gave, holding NaN or an infinity: a ``LimitExceededError`` (code 13) naming
+    the field (``offset``, ``matrix`` or ``states``) and the cause. The server and the mirrors
+    call this same function, so they refuse the same answers with the same message.
+
+    Causes, in the order they are told apart: a frame on the path whose motion has no finite
+    state at that time (a degenerate definition: the frame is named, to be redefined); a
+    composition of finite links that overflows (the path's unit conversions: ask in larger
+    units); states too large for the target's units, or for float32 with ``keep_dtype``.
+    """
+    if states is not None:
+        checks = [(states, "states", "transformed")]
+    else:
+        checks = [(T.offset, "offset", "transform"), (T.matrix, "matrix", "transform")]
+    for v, f, what in checks:
+        if v.dtype.kind not in "fc" or np.isfinite(v).all():
+            continue
+        bad = np.argwhere(~np.isfinite(v))[0].tolist()
+        is_, overflows = ("are", "overflow") if f == "states" else ("is", "overflows")
+        if not (np.isfinite(T.offset).all() and np.isfinite(T.matrix).all()):
+            links = tree.nonfinite_links(target, source, t)
+            if links:
+                name, kind, parent, tl = links[0]
+                raise _limit(
+                    f"the {what} {f} {is_} not finite (a non-finite value at index {bad}): the motion of frame {name!r} "
+                    f"({kind}) has no finite state at time {tl!r} of its parent {parent!r}, a degenerate definition "
+                    "(values beyond float64 there); redefine that frame", f)
+            raise _limit(
+                f"the {what} {f} {overflows} float64 (a non-finite value at index {bad}): the motions on the path are "
+                "finite at that time but composing them in these frames' units is not; ask in a frame with larger "
+                "units", f)
+        if keep_dtype and v.dtype != np.float64:
+            raise _limit(f"the {what} {f} {overflows} {v.dtype} (a non-finite value at index {bad}); ask without "
+                         "keep_dtype, or in a frame with larger units", f)
+        raise _limit(f"the {what} {f} {overflows} {v.dtype} (a non-finite value at index {bad}): the states are too "
+                     "large for the target frame's units; ask in a frame with larger units", f)
+
+
 #: the client-id rule of ``schemas/common.json`` (``client_id``), as a Python regex
 CLIENT_ID_PATTERN = r"^[A-Za-z0-9_.:-]+(?![\s\S])"
 _CLIENT_ID_RE = re.compile(CLIENT_ID_PATTERN)

@@ -1389,15 +1389,26 @@ class FrameService:
         out: dict[str, Any] = {"v": 1, "target": target, "source": source, "t": t,
                                "path": [f.name for f in frames], "stale": stale, "topology_version": topo}
         if states is not None:
+            keep = bool(msg.get("keep_dtype", False))
             with np.errstate(over="ignore", invalid="ignore"):  # an overflow is refused just below
-                out["states"] = res = T.apply(states, keep_dtype=bool(msg.get("keep_dtype", False)))
-            codec.check_finite(res, "states", "transformed states")
+                out["states"] = res = T.apply(states, keep_dtype=keep)
+            self._check_finite(target, source, t, T, res, keep)
         if states is None or msg.get("want_matrix"):
             out["matrix"] = T.matrix
             out["offset"] = T.offset
-            codec.check_finite(T.offset, "offset", "transform")
-            codec.check_finite(T.matrix, "matrix", "transform")
+            self._check_finite(target, source, t, T)
         return Result(out)
+
+    def _check_finite(self, target: str, source: str, t: float, T: Any, states: Any = None,
+                      keep_dtype: bool = False) -> None:
+        """:func:`codec.check_transform_finite`, the tree read under the lock (only when a value
+        is not finite: the cause is looked for then)."""
+        if states is not None and np.isfinite(states).all():
+            return
+        if states is None and np.isfinite(T.offset).all() and np.isfinite(T.matrix).all():
+            return
+        with self.lock:
+            codec.check_transform_finite(self.tree, target, source, t, T, states, keep_dtype)
 
     def path(self, msg: dict[str, Any]) -> Result:
         """``path_request``: the frames from ``source`` to ``target`` and the stale ones among them."""
