@@ -27,6 +27,7 @@ from __future__ import annotations
 
 import hashlib
 import logging
+import math
 import threading
 import time
 from typing import Any, Callable, Protocol
@@ -492,7 +493,8 @@ class TreeListener(FrameLookup):
             T = tree.transform(target, source, t, order)
             with np.errstate(over="ignore", invalid="ignore"):  # a non-finite result is refused just below
                 out = T.apply(x, keep_dtype=keep_dtype)
-            if not np.isfinite(out).all():
+                finite = math.isfinite(out.sum())  # a sum that overflows is checked exactly below
+            if not finite:
                 codec.check_transform_finite(tree, target, source, float(t), T, out, keep_dtype)  # as the server
             return out
 
