@@ -289,7 +289,8 @@ class TreeListener(FrameLookup):
             self.worker_errors += 1
             first = self._error_resyncs != self.resyncs
             self._error_resyncs = self.resyncs
-            self._syncing = False
+            if where == "worker":  # its load unwound: no resync under way (a callback's may be)
+                self._syncing = False
             self._request_resync()
             self._changed.notify_all()
         if first:
