@@ -39,8 +39,14 @@ primary's term token goes (a SIGKILL ends its session: the token goes within mil
 no other primary is live, the standby with the smallest id among the live standbys takes over,
 if it had synchronised with that primary: term + 1, the snapshot written, then every queryable
 and token of a primary declared (:meth:`rfm_server.service.RfmService.take_over`). A primary
-that sees the term token of a higher ``(term, server_id)``, or receives a write from a client
-that knows a higher term, steps down to standby and follows the other one.
+that sees the term token of a higher ``(term, server_id)`` steps down to standby and follows the
+other one. A write naming a higher term than a primary's (a client of the other side of a
+partition) is refused (``NotPrimaryError``) but deposes nobody: a client's term is a message
+field any writer can set.
+
+A standby learns that the primary counts it in sync from the ``in_sync`` list of each log
+message; the primary publishes a message without records whenever that list changes (a standby
+admitted or dropped), so an idle standby knows it too and takes over as in sync.
 """
 
 from __future__ import annotations
@@ -180,10 +186,11 @@ class Replicator:
         with self._lock:
             self._buf.append(rec)
 
-    def flush(self) -> int:
-        """Publish the records kept, numbered, as one message; the last rseq published."""
+    def flush(self, announce: bool = False) -> int:
+        """Publish the records kept, numbered, as one message; the last rseq published.
+        ``announce``: publish even without a record (the standbys in sync changed)."""
         with self._lock:
-            if not self._buf or self._pub is None:
+            if (not self._buf and not announce) or self._pub is None:
                 return self.rseq
             recs, self._buf = self._buf, []
             for r in recs:
@@ -255,13 +262,16 @@ class Replicator:
         with self._cond:
             st = self.standbys.setdefault(sid, {"acked": 0, "in_sync": False, "readmit": 0})
             st["acked"] = max(st["acked"], r)
+            admitted = False
             if not st["in_sync"] and st["acked"] >= st["readmit"]:
-                st["in_sync"] = True
+                st["in_sync"] = admitted = True
                 _log("standby_in_sync", standby=sid, rseq=st["acked"])
             ready = self._confirmed()
             if self._waiters:
                 self._cond.notify()
         self._run(ready)  # at once, on this thread: no wake-up of the waiting thread in between
+        if admitted:
+            self.flush(announce=True)  # the standby learns it is counted, even with no write to come
 
     def _confirmed(self) -> list[Callable[[], None]]:
         """Take the waiters every standby in sync has confirmed (caller holds the condition)."""
@@ -297,7 +307,7 @@ class Replicator:
             with self._cond:
                 if self._stop:
                     return
-                ready, now = [], time.monotonic()
+                ready, now, dropped = [], time.monotonic(), False
                 sync = [v for v in self.standbys.values() if v["in_sync"]]
                 while self._waiters:
                     r, deadline, fn = self._waiters[0]
@@ -308,6 +318,7 @@ class Replicator:
                             v["in_sync"] = False
                             v["readmit"] = self.rseq
                             self.dropped += 1
+                            dropped = True
                             _log("standby_dropped", logging.WARNING, standby=k, waited_s=self.timeout_s, rseq=r,
                                  acked=v["acked"], message=f"standby {k} did not confirm change {r} within "
                                  f"{self.timeout_s:g} s: the primary acknowledges writes without it until it "
@@ -324,8 +335,8 @@ class Replicator:
                 del sync
             if ready:
                 self._run(ready)
-            if self._buf:
-                self.flush()  # changes no reply waits for (liveliness, expiry): published within 50 ms
+            if self._buf or dropped:
+                self.flush(announce=dropped)  # changes no reply waits for (liveliness, expiry): published within 50 ms
 
     @staticmethod
     def _run(fns: list[Callable[[], None]]) -> None:
@@ -469,7 +480,9 @@ class Follower:
     def _apply(self, msg: dict[str, Any]) -> None:
         """Apply a log message's records in order and confirm (caller holds the condition)."""
         st = self.svc.state
-        self.in_sync = self.svc.server_id in (msg.get("in_sync") or ())
+        was, self.in_sync = self.in_sync, self.svc.server_id in (msg.get("in_sync") or ())
+        if self.in_sync != was:
+            _log("standby_counted", primary=msg.get("primary"), in_sync=self.in_sync)
         with st.lock:
             try:
                 st.term = max(st.term, int(msg.get("term") or 0))

@@ -329,6 +329,10 @@ class RfmService:
         self._stale_since: dict[str, float] = {}
         self._journal_seq = 0
         self._term = 0
+        #: the other primaries' live term tokens (server id -> term), shared with every state
+        self._live_terms: dict[str, int] = {}
+        #: the last snapshot write failed (one ``snapshot_failed`` line per failing spell)
+        self._snap_failing = False
         #: why the last snapshot at :meth:`close` could not be written (None: saved or nothing to save)
         self.unsaved: str | None = None
         self.policy = self._load_policy(cfg.access) if cfg.access else None
@@ -371,6 +375,7 @@ class RfmService:
                              limits=cfg.limits, store=self.store, stale_expiry_s=cfg.stale_expiry_s,
                              policy=self.policy)
         state.update_queue = cfg.update_queue
+        state.live_terms = self._live_terms
         return state
 
     @property
@@ -493,8 +498,20 @@ class RfmService:
         # key): zenoh runs each subscriber's callbacks on its own thread, so two subscribers
         # would not keep the order of one owner's updates across the two keys
         self._update_sub = s.declare_subscriber(f"{p}/update$*/**", self._on_update)
-        if self.store is not None and (self.loaded_from != "snapshot" or took_over is not None):
-            self.state.persist()  # the first snapshot, or the new term's
+        if self.store is not None:  # the first snapshot, or the new term's (a restart, a takeover)
+            try:
+                self.state.persist()
+            except OSError as exc:
+                if took_over is None and self.loaded_from != "snapshot":
+                    raise  # a first start that cannot write its snapshot: the operator's one line, exit
+                # a restart or a takeover serves all the same, as at a failing periodic save: the
+                # housekeeping thread tries again (and says when it succeeds)
+                self._snap_failing = True  # (before dirty: the housekeeping thread logs no second line)
+                self.state.dirty = True
+                log("snapshot_failed", logging.ERROR, path=self.cfg.snapshot, error=str(exc), term=term,
+                    message=f"the snapshot of term {term} could not be written; serving all the same, the "
+                            "snapshot is tried again every interval")
+        self._live_terms.clear()
         decls.append(live.declare_subscriber(f"{p}/term/*/*", self._on_term_token, history=True))
         self._declare_term_token()
         decls.append(live.declare_token(f"{p}/server/{self.server_id}"))
@@ -573,15 +590,21 @@ class RfmService:
             message="serving nothing clients use: following the primary, taking over when it goes")
 
     def _on_term_token(self, sample: zenoh.Sample) -> None:
-        """A primary's term token: one of a higher (term, id) than this primary's makes it step down."""
-        if sample.kind != zenoh.SampleKind.PUT:
-            return
+        """A primary's term token: kept in :attr:`_live_terms`; one of a higher (term, id) than
+        this primary's makes it step down (the only thing that does)."""
         try:
             term, sid = str(sample.key_expr).rsplit("/", 2)[-2:]
             other = (int(term), sid)
         except ValueError:
             return
-        if sid != self.server_id and other > (self.state.term, self.server_id):
+        if sid == self.server_id:
+            return
+        if sample.kind != zenoh.SampleKind.PUT:
+            if self._live_terms.get(sid) == other[0]:
+                del self._live_terms[sid]
+            return
+        self._live_terms[sid] = other[0]
+        if other > (self.state.term, self.server_id):
             self.step_down(f"primary {sid} of term {other[0]} is live (this one: term {self.state.term})")
 
     def step_down(self, reason: str) -> None:
@@ -725,7 +748,6 @@ class RfmService:
     def _snapshot_loop(self) -> None:
         """Every ``snapshot_interval_s``: expire stale frames (events published) and write the
         snapshot if the tree changed."""
-        failing = False
         while not self._stop.wait(self.cfg.snapshot_interval_s):
             if self.cfg.stale_expiry_s is not None and self.role == "primary":
                 with self.state.lock:
@@ -738,13 +760,13 @@ class RfmService:
             try:
                 self.state.persist_if_dirty()
             except OSError as exc:
-                if not failing:  # once per failing spell, not twice a second
+                if not self._snap_failing:  # once per failing spell, not twice a second
                     log("snapshot_failed", logging.ERROR, path=self.cfg.snapshot, error=str(exc))
-                failing = True
+                self._snap_failing = True
             else:
-                if failing:
+                if self._snap_failing:
                     log("snapshot_saved_again", logging.WARNING, path=self.cfg.snapshot)
-                failing = False
+                self._snap_failing = False
 
     # ---------------------------------------------------------------- output
     def _publisher(self, cache: dict[str, Any], name: str, key: str) -> Any:
@@ -813,7 +835,6 @@ class RfmService:
         query sent after a reply counts it."""
         t0 = time.perf_counter()
         held = False
-        deposed = None
         try:
             payload = query.payload
             raw = payload.to_bytes() if payload is not None else b""
@@ -825,10 +846,8 @@ class RfmService:
             else:
                 result = state.request(kind, raw, owner)
             self._log(result, kind, None if result.ok else str(query.key_expr))
-            if isinstance(result.error, errors.NotPrimaryError):
-                deposed = result.error.message  # stepped down once the refusal is sent
-            elif state.term != self._token_term and kind in SCOPED_KINDS:
-                self._declare_term_token()  # the client's higher term, taken (term_adopted)
+            if state.term != self._token_term and kind in SCOPED_KINDS and self.role == "primary":
+                self._adopt_term()  # the client's higher term, taken (term_adopted)
             if result.ok and isinstance(result.reply, dict):
                 if state.term and (kind in EVENT_KINDS or kind == "status"):  # reads go without it
                     result.reply["term"] = state.term
@@ -865,8 +884,19 @@ class RfmService:
         finally:
             if not held:
                 query.drop()
-            if deposed is not None:
-                self.step_down(f"a client knows a higher term: {deposed}")
+
+    def _adopt_term(self) -> None:
+        """A term taken from a client (``term_adopted``): its token declared and the term
+        written (a full snapshot) before the reply, so a restart starts above it."""
+        self._declare_term_token()
+        if self.store is None:
+            return
+        try:
+            self.state.persist()
+        except OSError as exc:
+            self._snap_failing = True
+            self.state.dirty = True
+            log("snapshot_failed", logging.ERROR, path=self.cfg.snapshot, error=str(exc), term=self.state.term)
 
     def _on_frames_query(self, query: zenoh.Query) -> None:
         t0 = time.perf_counter()

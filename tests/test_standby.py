@@ -324,23 +324,134 @@ def test_a_standby_that_does_not_confirm_is_dropped_and_the_primary_says_so(pair
     print(f"\ndefine while b stopped: {waited * 1e3:.0f} ms (the 0.5 s bound), then {unreplicated * 1e3:.1f} ms")
 
 
-def test_a_client_that_knows_a_higher_term_makes_the_primary_step_down(pair, peers):
-    """A primary whose state a standby holds, written to by a client that has seen term 2 (as a
-    client of a standby that took over in a partition would have): refused, it steps down; the
-    standby takes over with term 2 and the write, sent again, is accepted there."""
+def live_tokens(session: Any, key: str) -> list[str]:
+    """The live liveliness tokens matching ``key``."""
+    return sorted(str(r.ok.key_expr) for r in session.liveliness().get(key, timeout=1.0) if r.ok is not None)
+
+
+def test_a_client_claiming_a_higher_term_is_refused_and_the_pair_keeps_its_primary(pair, peers, session_factory):
+    """A client's term is a message field any writer can set: a primary whose state a standby
+    holds refuses a write naming a term no live server has (code 19, field term, nothing
+    applied), and neither steps down nor makes the standby take over; an honest client carries on."""
     a, b = start_pair(pair)
-    c = peers(pair, "late")
+    c = peers(pair, "liar")
     c.define("p", "earth", {"kind": "fixed", "position": [1.0, 0.0, 0.0]})
     assert c.term == 1
-    c.term = 2
-    c.define("q", "earth", {"kind": "fixed", "position": [2.0, 0.0, 0.0]})  # refused by a, sent again to b
+    c.term = 10**6
+    with pytest.raises(errors.NotPrimaryError) as info:
+        c.define("q", "earth", {"kind": "fixed", "position": [2.0, 0.0, 0.0]})
+    assert info.value.code == 19 and info.value.field == "term"
+    assert "no server of term 1000000 is live" in info.value.message, info.value.message
     refusal = event_line(a, "refused", code=19, field="term")
     assert refusal["error"] == "NotPrimaryError" and refusal["frame_name"] == "q"
-    assert event_line(a, "stepped_down")["term"] == 1
-    event_line(a, "standby_synced", primary="b", term=2)  # a follows b now
-    assert event_line(b, "took_over", from_primary="a")["term"] == 2
-    assert c.status()["server_id"] == "b" and c.term == 2
-    assert {"p", "q"} <= set(c.list_frames())
+    tap = session_factory(pair.ports["a"])
+    assert live_tokens(tap, "rfm/term/*/*") == ["rfm/term/1/a"]
+    assert live_tokens(tap, "rfm/standby/*") == ["rfm/standby/b"]
+    honest = peers(pair, "honest")
+    honest.define("h", "earth", {"kind": "fixed", "position": [3.0, 0.0, 0.0]})
+    st = honest.status()
+    assert st["server_id"] == "a" and st["term"] == 1 and honest.term == 1 and st["replication"]["in_sync"] == ["b"]
+    names = set(honest.list_frames())
+    assert {"p", "h"} <= names and "q" not in names
+    assert live_tokens(tap, "rfm/term/*/*") == ["rfm/term/1/a"]
+    for p, gone in ((a, ("stepped_down", "standby")), (b, ("took_over", "took_over_unsynced", "ready"))):
+        assert not [e for e in p.log_events() if e.get("event") in gone], p.log_events()[-5:]
+
+
+def test_pure_a_higher_term_refusal_names_the_live_primary_or_none():
+    st = FrameService(FrameTree("ssb", "km", "s"), "a")
+    st.term, st.deposable = 1, True
+    fd = {"name": "x", "parent": "ssb", "motion": {"kind": "fixed", "position": [0, 0, 0]}}
+    r = st.handle("define", {"v": 1, "client_id": "c", "op": "define", "frame": fd, "term": 7}, "c")
+    assert isinstance(r.error, errors.NotPrimaryError) and "no server of term 7 is live" in r.error.message
+    st.live_terms["b"] = 2
+    r = st.handle("define", {"v": 1, "client_id": "c", "op": "define", "frame": fd, "term": 7}, "c")
+    assert isinstance(r.error, errors.NotPrimaryError) and "server b of term 2 is live" in r.error.message
+    assert "x" not in st.tree and st.term == 1
+
+
+def test_clean_handover_of_an_idle_pair_is_in_sync_after_sigterm_and_sigkill(pair, peers):
+    """A standby counted in sync, with no write since, takes over as in sync: no
+    took_over_unsynced, after a SIGTERM of the primary and after a SIGKILL."""
+    a, b = start_pair(pair)
+    event_line(b, "standby_counted", in_sync=True)  # the primary's word, with no write to carry it
+    a.stop(signal.SIGTERM, 10.0)
+    assert event_line(b, "primary_gone", primary="a")["in_sync"] is True
+    assert event_line(b, "took_over", from_primary="a")["in_sync"] is True
+    a2 = pair.start("a")  # back as b's standby
+    event_line(a2, "standby_synced", primary="b", term=2)
+    event_line(a2, "standby_counted", in_sync=True)
+    b.kill()
+    assert event_line(a2, "primary_gone", primary="b")["in_sync"] is True
+    took = event_line(a2, "took_over", from_primary="b")
+    assert took["in_sync"] is True and took["term"] == 3
+    for p in (b, a2):
+        assert not [e for e in p.log_events() if e.get("event") == "took_over_unsynced"]
+    c = peers(pair, "after")
+    c.wait_for_server(5.0)
+    assert c.status()["server_id"] == "a" and c.term == 3
+
+
+def test_a_takeover_whose_snapshot_cannot_be_written_serves_fully(pair, peers):
+    """The standby's snapshot folder replaced by a file (a real fault: no file can be made
+    under it): at the takeover one snapshot_failed line, then a full primary (took_over and
+    ready lines, tokens), which clients reach and write to."""
+    folder = pair.tmp / "bsnap"
+    folder.mkdir()
+    a = pair.start("a")
+    a.wait_ready(20)
+    b = pair.start("b", "--standby", "--snapshot", str(folder / "b.snap"))  # the later option wins
+    event_line(b, "standby_synced", primary="a")
+    event_line(a, "standby_in_sync", standby="b")
+    c = peers(pair, "owner")  # no write: b has nothing to save before the takeover
+    for f in folder.iterdir():
+        f.unlink()
+    folder.rmdir()
+    folder.write_text("not a folder")
+    a.kill()
+    took = event_line(b, "took_over", from_primary="a")
+    assert took["term"] == 2
+    ready = event_line(b, "ready")
+    assert ready["term"] == 2
+    failed = [e for e in b.log_events() if e.get("event") == "snapshot_failed"]
+    assert len(failed) == 1 and failed[0]["term"] == 2, failed
+    c.wait_for_server(5.0)
+    st = c.status()
+    assert st["server_id"] == "b" and st["term"] == 2 and "earth" in c.list_frames()
+    fresh = peers(pair, "fresh")
+    assert fresh.status()["server_id"] == "b"
+    # a definition is durable before its reply: refused while nothing can be written, undone
+    with pytest.raises(errors.InternalError, match="could not write the snapshot"):
+        c.define("y", "earth", {"kind": "fixed", "position": [2.0, 0.0, 0.0]})
+    assert "y" not in c.list_frames()
+    assert len([e for e in b.log_events() if e.get("event") == "snapshot_failed"]) == 1
+    folder.unlink()  # the fault mended: the next write and the snapshot go through
+    folder.mkdir()
+    c.define("y", "earth", {"kind": "fixed", "position": [2.0, 0.0, 0.0]})
+    event_line(b, "snapshot_saved_again")
+    assert decode_snapshot((folder / "b.snap").read_bytes(), "b.snap")[1]["term"] == 2
+
+
+def test_the_term_survives_restarts_and_an_adopted_term_too(server_factory, client_factory, tmp_path):
+    """Each start as primary writes its term: restarts give terms 1, 2, 3; a term taken from a
+    client (50) is written at once, so the next start is above it."""
+    snap = str(tmp_path / "t.snap")
+    terms = []
+    for _ in range(3):
+        srv = server_factory("--snapshot", snap)
+        terms.append(srv.wait_ready()["term"])
+        srv.stop(signal.SIGTERM, 10.0)
+    assert terms == [1, 2, 3]
+    srv = server_factory("--snapshot", snap)
+    assert srv.wait_ready()["term"] == 4
+    c = client_factory(srv, client_id="old-client")
+    c.term = 50
+    c.define("p", "earth", {"kind": "fixed", "position": [1.0, 0.0, 0.0]})
+    assert event_line(srv, "term_adopted")["term"] == 50
+    assert decode_snapshot(Path(snap).read_bytes(), "t.snap")[1]["term"] == 50  # written before the reply
+    srv.kill()  # no last snapshot at a SIGKILL: the term was written at the adoption
+    srv = server_factory("--snapshot", snap)
+    assert srv.wait_ready()["term"] == 51
 
 
 def test_a_server_that_never_had_a_standby_takes_a_clients_higher_term(server_factory, client_factory, tmp_path):

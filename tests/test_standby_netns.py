@@ -1,4 +1,5 @@
-"""Two primaries in a partition, in network namespaces: the term rule that stops the old one.
+"""Two primaries in a partition, in network namespaces: the term rule that stops the old one
+(a client's higher term is refused; the old primary steps down once it sees the new one's token).
 
 Three namespaces made by the test: ``a`` and ``b`` (a server each), ``c`` (clients), and a veth
 link for each pair (a-b, a-c, b-c). The servers' zenoh lease is 1 s, so a link taken down is
@@ -109,7 +110,7 @@ class ClientProc(Child):
         return json.loads(self.read_line(30.0))
 
 
-def test_partitioned_primaries_the_old_term_steps_down_on_a_client_of_the_new(net, tmp_path):
+def test_partitioned_primaries_the_old_term_refuses_a_client_of_the_new_and_steps_down_when_healed(net, tmp_path):
     procs: list[Child] = []
 
     def server(host: str, *args: str) -> Proc:
@@ -158,26 +159,31 @@ def test_partitioned_primaries_the_old_term_steps_down_on_a_client_of_the_new(ne
         assert "result" in r, r
         assert other.call("term")["result"]["term"] == 1
 
-        # the mover moves to a's side: its write names term 2, a refuses it and steps down
+        # the mover moves to a's side: its write names term 2, a refuses it (no server of term 2
+        # is live on its side) and stays primary: a client's term deposes nobody
         net.link("bc", False)
         deadline = time.monotonic() + 20
         while mover.call("term")["result"]["server_id"] != "a":  # its session back, through a
             assert time.monotonic() < deadline, "the mover did not reach a"
             mover.call("wait_server", server_id="a", timeout_s=1.0)
-        # its first write there (the re-announcement of its frames at the new server id, or m3)
-        # names term 2: a refuses it (code 19, field term) and steps down to standby
-        down = a.wait_event("stepped_down")
-        assert down["term"] == 1
-        refusal = a.events("refused", code=19, field="term", client_id="mover")
-        assert refusal and refusal[0]["error"] == "NotPrimaryError", a.tail()
-        a.wait_event("standby")
+        # its writes there (the re-announcement of its frames at the new server id, m3) name
+        # term 2: a refuses them (code 19, field term), applies nothing and stays primary
         r = mover.call("define", name="m3", parent="earth", position=[4.0, 0.0, 0.0])
-        assert r.get("error", {}).get("code") in (15, 19), r  # no primary on its side: not applied
+        assert r.get("error", {}).get("code") == 19, r  # no server of term 2 on its side: not applied
+        refusal = a.wait_event("refused", code=19, field="term", client_id="mover")
+        assert refusal["error"] == "NotPrimaryError", a.tail()
+        assert "no server of term 2 is live" in refusal["message"], refusal
         assert not a.events("defined", name="m3")
+        assert not a.events("stepped_down")
+        assert other.call("term")["result"] == {"term": 1, "server_id": "a"}  # a still serves its side
 
-        # healed: a follows b, the primary of term 2, and takes its state
+        # healed: a sees b's term-2 token and steps down
+
         net.link("ab", True)
         net.link("bc", True)
+        down = a.wait_event("stepped_down", timeout_s=30)
+        assert down["term"] == 1 and "primary b of term 2 is live" in down["reason"], down
+        # a follows b, the primary of term 2, and takes its state
         a.wait_event("standby_synced", primary="b", term=2, timeout_s=30)
         r = mover.call("define", name="m4", parent="earth", position=[5.0, 0.0, 0.0])
         assert "result" in r, r

@@ -175,10 +175,11 @@ class AccessDeniedError(FrameError, code=18):
 
 
 class NotPrimaryError(ServerUnavailableError, code=19):
-    """A write sent to a server that is not the primary: the client has seen a higher term
-    (field ``term``) than this server's, so another server has taken over; this one steps down
-    to standby. The write was not applied; send it again (the client library does, to the
-    current primary)."""
+    """A write naming a higher term (field ``term``) than the server's, which a standby may have
+    taken over from: the write was not applied. The message names the live server of the higher
+    term (this one steps down to it), or says that no server of that term is live (a partition,
+    or a forged term: this one stays primary). Send it again to the current primary (the client
+    library does)."""
 
 
 def from_code(code: int, message: str, field: str | None = None) -> FrameError:

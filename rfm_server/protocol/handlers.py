@@ -502,6 +502,10 @@ class FrameService:
         #: a standby may hold this state (the daemon handed it over, or took it over): a write
         #: naming a higher term is then refused (``NotPrimaryError``); otherwise its term is taken
         self.deposable = False
+        #: the other live primaries' terms (server id -> term), from their ``P/term/<term>/<id>``
+        #: tokens, kept by the daemon: named in the refusal of a write of a higher term. A
+        #: client's term never makes this server step down (a token of a higher term does)
+        self.live_terms: dict[str, int] = {}
         self._counts: dict[Any, int] = {}
         self._counts_key: tuple[int, int] | None = None
         self._cap_samples()
@@ -566,10 +570,7 @@ class FrameService:
                 known = msg.get("term")
                 if known is not None and known > self.term:
                     if self.deposable:
-                        raise errors.NotPrimaryError(
-                            f"this server ({self.server_id}, term {self.term}) is not the primary: the client has "
-                            f"seen term {known}, so another server has taken over; this one steps down to standby. "
-                            "The write was not applied", "term")
+                        raise self._not_primary(known)
                     # nobody can have taken over from a server that never handed its state to a
                     # standby: the client's term is an earlier life's (a snapshot lost): adopted
                     adopted = (logging.WARNING, "term_adopted", {
@@ -587,6 +588,20 @@ class FrameService:
         if adopted is not None:
             result.log.append(adopted)
         return result
+
+    def _not_primary(self, known: int) -> errors.NotPrimaryError:
+        """The refusal of a write naming ``known``, a term above this server's (a deposable one)."""
+        live = dict(self.live_terms)
+        higher = max(((t, sid) for sid, t in live.items() if (t, sid) > (self.term, self.server_id)), default=None)
+        if higher is not None:
+            return errors.NotPrimaryError(
+                f"this server ({self.server_id}, term {self.term}) is not the primary: server {higher[1]} of term "
+                f"{higher[0]} is live, and this one steps down to standby. The write was not applied", "term")
+        return errors.NotPrimaryError(
+            f"the write names term {known}, but no server of term {known} is live: this server "
+            f"({self.server_id}) is the primary of term {self.term}, the highest live term it sees (a partition "
+            "may hide the server of the higher term; a client's term does not depose a primary). The write was "
+            "not applied", "term")
 
     # ------------------------------------------------------------------ who may write
     def _unscoped(self, kind: str, payload: bytes | dict[str, Any] | None) -> errors.AccessDeniedError:
