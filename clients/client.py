@@ -434,6 +434,11 @@ class RfmClient(FrameLookup):
         self._base = 0  # ... of them before the acknowledging server came (a restart forgives them)
         self._acked = (0, 0)  # (applied, refused) by the acknowledging server
         self._prior = (0, 0)  # (applied, refused) by earlier servers
+        self._base_floor = 0  # what _base cannot go below: the updates earlier servers handled
+        #: servers that acknowledged before the current one -> the term of their last count: a
+        #: late count of theirs (no higher term: not a new life of that server) is ignored
+        self._left: dict[str, int] = {}
+        self._ack_term = 0  # the term of the current server's last count
         self._ack_server: str | None = None
         self._acks_seen = False
         self._decls: list[Any] = []
@@ -724,19 +729,34 @@ class RfmClient(FrameLookup):
                 return  # a deposed primary's count: the current one's acknowledgements count
             self.term = term
         with self._flow:
-            if ack["server_id"] != self._ack_server:
-                self._rebase(ack["server_id"])
+            sid = ack["server_id"]
+            if sid != self._ack_server:
+                if sid in self._left and (term or 0) <= self._left[sid]:
+                    return  # a late count of a server this client has left: its updates were forgiven
+                self._rebase(sid)
+            self._ack_term = term or 0
             self._acks_seen = True
             self._acked = (ack["applied"], ack["refused"])
+            over = self._handled() - self._sent
+            if over > 0:
+                # the new server counts updates sent before the switch, which _rebase forgave:
+                # fewer were forgiven than assumed (never below what earlier servers handled)
+                self._base = max(self._base_floor, self._base - over)
             self._flow.notify_all()
 
     def _rebase(self, server_id: str) -> None:
         """A new acknowledging server (caller holds ``_flow``): updates not acknowledged by the
-        previous one are forgiven (re-announcement sends the samples kept); counts go on."""
+        previous one are forgiven (re-announcement sends the samples kept); counts go on. Those
+        the new server counts all the same are taken back from the forgiven ones (:meth:`_on_ack`),
+        so the unacknowledged count never goes below 0; the servers left never count again."""
         if self._ack_server is not None:
             a, r = self._acked
             self._prior = (self._prior[0] + a, self._prior[1] + r)
+            self._base_floor = self._base + a + r
             self._base = self._sent
+            self._left[self._ack_server] = self._ack_term
+        self._left.pop(server_id, None)
+        self._ack_term = 0
         self._acked = (0, 0)
         self._ack_server = server_id
 

@@ -139,7 +139,7 @@ def test_refused_updates_are_counted_as_handled(service):
     with connect(_endpoint(service), client_id="flow-refused", wait_s=5.0) as rfm:
         rfm.define("ref", "ssb", SAMPLED)
         rfm.update("ref", 1.0, [[0.0, 0.0, 0.0]])
-        rfm.update("ref", 1.0, [[0.0, 0.0, 0.0]])  # not after the last sample: refused
+        rfm.update("ref", 1.0, [[1.0, 0.0, 0.0]])  # not after the last sample (and not it): refused
         counts = rfm.flush(5.0)
         assert (counts["applied"], counts["refused"]) == (1, 1)
         assert rfm.wait_refusals(1, 5.0)

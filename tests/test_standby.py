@@ -489,3 +489,68 @@ def test_a_replica_timeout_that_is_not_positive_is_one_line_and_exit_2():
     lines = [ln for ln in r.stderr.splitlines() if ln.strip()]
     assert len(lines) == 1 and "--replica-timeout-s" in lines[0] and "positive" in lines[0], r.stderr
     assert "Traceback" not in r.stderr
+
+
+def test_pure_samples_already_held_are_applied_without_a_change():
+    """An owner's update whose samples its frame holds already, exactly (a re-announcement after
+    a failover carried them before the queued update came), is applied without a change or an
+    event; the samples after them are appended; a differing sample at a held time is refused."""
+    st = FrameService(FrameTree("ssb", "km", "s"), "p")
+    st.start([])
+    fd = {"name": "s", "parent": "ssb", "motion": {"kind": "sampled", "t": [0.0, 1.0, 2.0],
+                                                   "position": [[0, 0, 0], [1, 0, 0], [2, 0, 0]]}}
+    assert st.handle("define", {"v": 1, "client_id": "c", "op": "define", "frame": fd}, "c").ok
+
+    def upd(ts: list[float], xs: list[float]) -> Any:
+        msg = {"v": 1, "client_id": "c", "name": "s",
+               "samples": {"t": ts, "position": [[x, 0.0, 0.0] for x in xs]}}
+        return st.update("rfm/update/c/s", codec.encode(msg))
+
+    r = upd([1.0, 2.0], [1.0, 2.0])
+    assert r.ok and r.events == [] and st.tree.frame("s").motion._t == [0.0, 1.0, 2.0]
+    r = upd([2.0, 3.0], [2.0, 3.0])
+    assert r.ok and len(r.events) == 1 and st.tree.frame("s").motion._t == [0.0, 1.0, 2.0, 3.0]
+    r = upd([1.0], [9.0])  # not what is held at t=1: refused as before
+    assert isinstance(r.error, errors.InvalidDefinitionError) and "increase strictly" in r.error.message
+    # samples older than a max_samples window are not held: refused (they cannot be checked)
+    fd = {"name": "w", "parent": "ssb", "motion": {"kind": "sampled", "t": [5.0, 6.0], "max_samples": 2,
+                                                   "position": [[5, 0, 0], [6, 0, 0]]}}
+    assert st.handle("define", {"v": 1, "client_id": "c", "op": "define", "frame": fd}, "c").ok
+    msg = {"v": 1, "client_id": "c", "name": "w", "samples": {"t": [3.0, 4.0, 7.0],
+                                                            "position": [[3, 0, 0], [4, 0, 0], [7, 0, 0]]}}
+    r = st.update("rfm/update/c/w", codec.encode(msg))
+    assert isinstance(r.error, errors.InvalidDefinitionError) and st.tree.frame("w").motion._t == [5.0, 6.0]
+
+
+@pytest.mark.slow
+def test_a_failover_during_updates_keeps_the_counts_true(pair, peers):
+    """Updates published without flushing while the primary is SIGKILLed: the client's counts
+    never show a negative unacknowledged number, the re-announcement's samples that overtook
+    the queued updates are not reported refused, and the new primary holds every sample."""
+    a, b = start_pair(pair)
+    c = peers(pair, "pub")
+    names = ["k0", "k1", "k2"]
+    for n in names:
+        c.define(n, "earth", {"kind": "sampled", "t": [0.0], "position": [[0.0, 0.0, 0.0]]})
+    t, lows, killed = 0, [], False
+    deadline = time.monotonic() + 60
+    while True:  # until the new primary has acknowledged a good run of updates
+        assert time.monotonic() < deadline, c.flow()
+        t += 1
+        for n in names:
+            c.update(n, t=[float(t)], position=[[float(t), 0.0, 0.0]])
+        f = c.flow()
+        lows.append(f["unacknowledged"])
+        if not killed and f["applied"] >= 600:
+            a.kill()
+            killed = True
+        if killed and c.server_id == "b" and f["applied"] >= 1200 and t >= 1200:
+            break
+    final = c.flush(timeout_s=10.0)
+    assert min(lows) >= 0 and final["unacknowledged"] == 0, (min(lows), final)
+    assert c.refusal_count == 0, [str(r) for r in c.refusals[:3]]
+    assert t * len(names) < 10_000  # within what a client keeps for the re-announcement
+    for n in names:
+        held = c.frame(n)["motion"]["t"]
+        assert [float(x) for x in held] == [float(k) for k in range(t + 1)], n
+    assert event_line(b, "took_over", from_primary="a")["term"] == 2

@@ -348,6 +348,50 @@ class SampledMotion(Motion):
             self.add_samples(t, position, velocity, orientation, angular_velocity)
 
     # ------------------------------------------------------------------ samples
+    def held_prefix(self, t, position, velocity=None, orientation=None, angular_velocity=None) -> int:
+        """How many leading samples of an append are already held exactly (same time, position,
+        velocity, orientation and angular velocity as a sample in the window): an owner's
+        update that a re-announcement of its frame carried before it. 0 for anything else
+        (malformed input included: :meth:`add_samples` says what is wrong). A sample older than
+        the window is not held: refused by :meth:`add_samples` as before."""
+        try:
+            ts = np.asarray(t, dtype=float).ravel()
+            n = ts.shape[0]
+            if not self._t or n == 0 or not ts[0] <= self._t[-1]:
+                return 0
+            rows = {"p": position, "v": velocity, "q": orientation, "w": angular_velocity}
+            arrs = {}
+            for key, value in rows.items():
+                if value is None:
+                    arrs[key] = None
+                    continue
+                a = np.asarray(value, dtype=float)
+                arrs[key] = (a[None, :] if a.ndim == 1 else a)
+                if arrs[key].shape[0] != n:
+                    return 0
+            k = 0
+            while k < n and ts[k] <= self._t[-1]:
+                i = bisect.bisect_left(self._t, float(ts[k]))
+                if i >= len(self._t) or self._t[i] != ts[k]:
+                    break
+                p = arrs["p"]
+                if p is None or not np.array_equal(p[k], self._p[i]):
+                    break
+                v = arrs["v"]
+                if not np.array_equal(_ZERO3 if v is None else v[k], self._v[i]):
+                    break
+                w = arrs["w"]
+                if not np.array_equal(_ZERO3 if w is None else w[k], self._w[i]):
+                    break
+                q = arrs["q"]
+                qk = np.array([1.0, 0.0, 0.0, 0.0]) if q is None else _as_unit_quaternion(q[k:k + 1], "sampled.orientation")[0]
+                if not np.array_equal(qk, self._q[i]):
+                    break
+                k += 1
+            return k
+        except (errors.FrameError, TypeError, ValueError, IndexError):
+            return 0
+
     def add_samples(self, t, position, velocity=None, orientation=None, angular_velocity=None) -> int:
         """Append samples (all checked before any is kept). Returns the number of samples held."""
         held = self._add_small(t, position, velocity, orientation, angular_velocity)

@@ -382,6 +382,17 @@ class FrameTree:
                 )
             return m.add_samples(t, position, velocity, orientation, angular_velocity)
 
+    def held_prefix(self, name: str, t, position, velocity=None, orientation=None, angular_velocity=None) -> int:
+        """:meth:`SampledMotion.held_prefix` of the sampled frame ``name`` (0 for any other)."""
+        with self._lock:
+            f = self._frames.get(name)
+            m = None if f is None else f.motion
+            if isinstance(m, _ComposedMotion) and isinstance(m.edges[0].motion, _SampledMotion):
+                m = m.edges[0].motion
+            if not isinstance(m, _SampledMotion):
+                return 0
+            return m.held_prefix(t, position, velocity, orientation, angular_velocity)
+
     def redefine(
         self,
         name: str,

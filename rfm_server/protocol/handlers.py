@@ -199,6 +199,19 @@ class SnapshotStore(Protocol):
     def save(self, data: dict[str, Any]) -> None: ...
 
 
+def _after_held(samples: dict[str, Any], k: int) -> dict[str, Any] | None:
+    """``samples`` without its first ``k`` samples (None if nothing is left)."""
+    n = np.asarray(samples["t"]).ravel().shape[0]
+    if k >= n:
+        return None
+    out = dict(samples)
+    for key in ("t", "position", "velocity", "orientation", "angular_velocity"):
+        v = out.get(key)
+        if v is not None and len(v) == n:
+            out[key] = v[k:]
+    return out
+
+
 def apply_journal_record(tree: FrameTree, rec: dict[str, Any]) -> None:
     """Replay one journal record on ``tree``: each named subtree put back as recorded (a
     record holds absolute states, so replaying it again changes nothing).
@@ -1646,18 +1659,29 @@ class FrameService:
         with self.lock:
             bound = self._check_session(cid, msg.get("session"))
             ev = self._apply_entry(msg, cid, msg.get("sent"))
-        out = Result(None, [ev], request=msg, dirty=True)
+        out = Result(None, [ev] if ev is not None else [], request=msg, dirty=ev is not None)
         if bound is not None:
             out.log.append(bound)
         return out
 
-    def _apply_entry(self, entry: dict[str, Any], cid: str, sent: float | None) -> dict[str, Any]:
+    def _apply_entry(self, entry: dict[str, Any], cid: str, sent: float | None) -> dict[str, Any] | None:
         """Apply one frame's samples or motion (``entry``: ``name`` and ``samples`` or ``motion``)
-        for its owner ``cid`` (caller holds the lock, the message's checks done); its event."""
+        for its owner ``cid`` (caller holds the lock, the message's checks done); its event, or
+        None for samples all held already (applied, nothing changed, no event)."""
         name = entry["name"]
         self._owned(name, cid, "update")
         if "samples" in entry:
             s = entry["samples"]
+            held = self.tree.held_prefix(name, s["t"], s["position"], s.get("velocity"), s.get("orientation"),
+                                         s.get("angular_velocity"))
+            if held:
+                # samples the frame holds already, exactly (its owner's re-announcement after a
+                # failover carried them before this update, queued, came): applied without a
+                # change; only the ones after them are appended
+                s = _after_held(s, held)
+                if s is None:
+                    self.stats.updates_applied += 1
+                    return None
             self.tree.add_samples(name, s["t"], s["position"], s.get("velocity"), s.get("orientation"),
                                   s.get("angular_velocity"))
             ev = self._event("updated", name, samples=s, stale=self.tree.frame(name).stale)
@@ -1734,8 +1758,9 @@ class FrameService:
                     except Exception as exc:  # noqa: BLE001 -- one entry refused, the others go on
                         results.append(self._entry_refused(be.index, be.entry, exc, cid))  # type: ignore[arg-type]
                         continue
-                    results.append(Result(None, [ev], request={"client_id": cid, "name": ev["name"],
-                                                               "entry": be.index}, dirty=True))
+                    results.append(Result(None, [ev] if ev is not None else [],
+                                          request={"client_id": cid, "name": be.entry["name"],  # type: ignore[index]
+                                                   "entry": be.index}, dirty=ev is not None))
             if bound is not None and results:
                 results[0].log.append(bound)
             return results
