@@ -204,6 +204,19 @@ class SnapshotStore(Protocol):
     def save(self, data: dict[str, Any]) -> None: ...
 
 
+def _after_held(samples: dict[str, Any], k: int) -> dict[str, Any] | None:
+    """``samples`` without its first ``k`` samples (None if nothing is left)."""
+    n = np.asarray(samples["t"]).ravel().shape[0]
+    if k >= n:
+        return None
+    out = dict(samples)
+    for key in ("t", "position", "velocity", "orientation", "angular_velocity"):
+        v = out.get(key)
+        if v is not None and len(v) == n:
+            out[key] = v[k:]
+    return out
+
+
 def apply_journal_record(tree: FrameTree, rec: dict[str, Any]) -> None:
     """Replay one journal record on ``tree``: each named subtree put back as recorded (a
     record holds absolute states, so replaying it again changes nothing).
@@ -507,6 +520,10 @@ class FrameService:
         #: a standby may hold this state (the daemon handed it over, or took it over): a write
         #: naming a higher term is then refused (``NotPrimaryError``); otherwise its term is taken
         self.deposable = False
+        #: the other live primaries' terms (server id -> term), from their ``P/term/<term>/<id>``
+        #: tokens, kept by the daemon: named in the refusal of a write of a higher term. A
+        #: client's term never makes this server step down (a token of a higher term does)
+        self.live_terms: dict[str, int] = {}
         self._counts: dict[Any, int] = {}
         self._counts_key: tuple[int, int] | None = None
         self._cap_samples()
@@ -571,10 +588,7 @@ class FrameService:
                 known = msg.get("term")
                 if known is not None and known > self.term:
                     if self.deposable:
-                        raise errors.NotPrimaryError(
-                            f"this server ({self.server_id}, term {self.term}) is not the primary: the client has "
-                            f"seen term {known}, so another server has taken over; this one steps down to standby. "
-                            "The write was not applied", "term")
+                        raise self._not_primary(known)
                     # nobody can have taken over from a server that never handed its state to a
                     # standby: the client's term is an earlier life's (a snapshot lost): adopted
                     adopted = (logging.WARNING, "term_adopted", {
@@ -592,6 +606,20 @@ class FrameService:
         if adopted is not None:
             result.log.append(adopted)
         return result
+
+    def _not_primary(self, known: int) -> errors.NotPrimaryError:
+        """The refusal of a write naming ``known``, a term above this server's (a deposable one)."""
+        live = dict(self.live_terms)
+        higher = max(((t, sid) for sid, t in live.items() if (t, sid) > (self.term, self.server_id)), default=None)
+        if higher is not None:
+            return errors.NotPrimaryError(
+                f"this server ({self.server_id}, term {self.term}) is not the primary: server {higher[1]} of term "
+                f"{higher[0]} is live, and this one steps down to standby. The write was not applied", "term")
+        return errors.NotPrimaryError(
+            f"the write names term {known}, but no server of term {known} is live: this server "
+            f"({self.server_id}) is the primary of term {self.term}, the highest live term it sees (a partition "
+            "may hide the server of the higher term; a client's term does not depose a primary). The write was "
+            "not applied", "term")
 
     # ------------------------------------------------------------------ who may write
     def _unscoped(self, kind: str, payload: bytes | dict[str, Any] | None) -> errors.AccessDeniedError:
@@ -1650,7 +1678,7 @@ class FrameService:
                 self._owned(name, cid, "update")
                 self._check_sent(msg["sent"])
             ev = self._apply_entry(msg, cid, msg.get("sent"))
-        out = Result(None, [ev], request=msg, dirty=True)
+        out = Result(None, [ev] if ev is not None else [], request=msg, dirty=ev is not None)
         if bound is not None:
             out.log.append(bound)
         return out
@@ -1666,13 +1694,24 @@ class FrameService:
                 f"a send time is accepted within {SENT_SKEW_MAX_S:g} s of it (check the owner's clock, or publish "
                 "without sent)", "sent")
 
-    def _apply_entry(self, entry: dict[str, Any], cid: str, sent: float | None) -> dict[str, Any]:
+    def _apply_entry(self, entry: dict[str, Any], cid: str, sent: float | None) -> dict[str, Any] | None:
         """Apply one frame's samples or motion (``entry``: ``name`` and ``samples`` or ``motion``)
-        for its owner ``cid`` (caller holds the lock, the message's checks done); its event."""
+        for its owner ``cid`` (caller holds the lock, the message's checks done); its event, or
+        None for samples all held already (applied, nothing changed, no event)."""
         name = entry["name"]
         self._owned(name, cid, "update")
         if "samples" in entry:
             s = entry["samples"]
+            held = self.tree.held_prefix(name, s["t"], s["position"], s.get("velocity"), s.get("orientation"),
+                                         s.get("angular_velocity"))
+            if held:
+                # samples the frame holds already, exactly (its owner's re-announcement after a
+                # failover carried them before this update, queued, came): applied without a
+                # change; only the ones after them are appended
+                s = _after_held(s, held)
+                if s is None:
+                    self.stats.updates_applied += 1
+                    return None
             self.tree.add_samples(name, s["t"], s["position"], s.get("velocity"), s.get("orientation"),
                                   s.get("angular_velocity"))
             ev = self._event("updated", name, samples=s, stale=self.tree.frame(name).stale)
@@ -1750,8 +1789,9 @@ class FrameService:
                     except Exception as exc:  # noqa: BLE001 -- one entry refused, the others go on
                         results.append(self._entry_refused(be.index, be.entry, exc, cid))  # type: ignore[arg-type]
                         continue
-                    results.append(Result(None, [ev], request={"client_id": cid, "name": ev["name"],
-                                                               "entry": be.index}, dirty=True))
+                    results.append(Result(None, [ev] if ev is not None else [],
+                                          request={"client_id": cid, "name": be.entry["name"],  # type: ignore[index]
+                                                   "entry": be.index}, dirty=ev is not None))
             if bound is not None and results:
                 results[0].log.append(bound)
             return results
