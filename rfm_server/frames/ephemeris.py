@@ -37,7 +37,8 @@ from rfm_server.frames.rotations import quat_to_matrix as _quat_to_matrix
 from rfm_server.frames.transforms import StateTransform as _StateTransform
 from rfm_server.frames.transforms import Translation as _Translation
 
-__all__ = ["ChebyshevMotion", "RotationModelMotion", "chebyshev_terms", "euler313", "QUANTITIES", "MODELS"]
+__all__ = ["ChebyshevMotion", "RotationModelMotion", "chebyshev_terms", "euler313", "QUANTITIES", "MODELS", "MIN_INTERVAL",
+           "MAX_SERIES"]
 
 _ZERO3 = np.zeros(3)
 _ZERO3.setflags(write=False)
