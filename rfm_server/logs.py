@@ -26,7 +26,25 @@ import sys
 import time
 from typing import Any, TextIO
 
-__all__ = ["FORMATS", "JsonFormatter", "TextFormatter", "default_format", "setup_logging", "parse_line"]
+__all__ = ["FORMATS", "JsonFormatter", "TextFormatter", "default_format", "setup_logging", "parse_line", "log"]
+
+_SERVER_LOG = logging.getLogger("rfm.server")
+
+
+def log(event: str, level: int = logging.INFO, **fields: Any) -> None:
+    """Log a structured event on the ``rfm.server`` logger (the server's and its replication's lines).
+
+    Parameters
+    ----------
+    event : str
+        What happened (the JSON line's ``event``).
+    level : int
+        A :mod:`logging` level.
+    **fields
+        Structured fields, each a JSON key of the line.
+    """
+    if _SERVER_LOG.isEnabledFor(level):
+        _SERVER_LOG.log(level, event, extra={"fields": fields})
 
 #: the values of ``--log-format``
 FORMATS = ("text", "json")

@@ -55,16 +55,15 @@ import logging
 import threading
 import time
 from collections import deque
-from typing import TYPE_CHECKING, Any, Callable
+from typing import Any, Callable
 
 import zenoh
 
 from rfm_server.frames import errors
+from rfm_server.logs import log as _log
 from rfm_server.protocol import codec
 from rfm_server.protocol.handlers import FrameService, apply_journal_record
 
-if TYPE_CHECKING:
-    from rfm_server.service import RfmService
 
 __all__ = ["Replicator", "Follower", "apply_record", "REPLICA_TIMEOUT_S", "TRANSFER_TIMEOUT_S"]
 
@@ -76,10 +75,6 @@ TRANSFER_TIMEOUT_S = 10.0
 _BIG = codec.Limits(max_message_bytes=1 << 31)
 
 
-def _log(event: str, level: int = logging.INFO, **fields: Any) -> None:
-    from rfm_server.service import log
-
-    log(event, level, **fields)
 
 
 def apply_record(state: FrameService, rec: dict[str, Any]) -> None:
@@ -121,13 +116,13 @@ class Replicator:
 
     Parameters
     ----------
-    service : RfmService
+    service : rfm_server.service.RfmService
         The daemon (its session, prefix, server id and state).
     timeout_s : float
         How long to wait for a standby's confirmation before dropping it from the wait.
     """
 
-    def __init__(self, service: "RfmService", timeout_s: float = REPLICA_TIMEOUT_S) -> None:
+    def __init__(self, service: Any, timeout_s: float = REPLICA_TIMEOUT_S) -> None:
         self.svc = service
         self.timeout_s = timeout_s
         self._lock = threading.Lock()  # the buffer, rseq and the order of publication
@@ -357,12 +352,12 @@ class Follower:
 
     Parameters
     ----------
-    service : RfmService
+    service : rfm_server.service.RfmService
         The daemon; :meth:`RfmService.install_state` and :meth:`RfmService.take_over` are called
         from this object's thread.
     """
 
-    def __init__(self, service: "RfmService") -> None:
+    def __init__(self, service: Any) -> None:
         self.svc = service
         self._cond = threading.Condition()
         self.primaries: dict[str, int] = {}  # live primary id -> its term

@@ -86,31 +86,15 @@ from rfm_server.store import FileStore
 
 __all__ = ["ServiceConfig", "RfmService", "load_frames_file", "JsonFormatter", "TextFormatter", "log", "setup_logging",
            "SERVICE_VERSION"]
-_LOG = logging.getLogger("rfm.server")
 
 
 # --------------------------------------------------------------------------------------------
 # logging
 
 
-# the formatters (JSON lines, or text for a terminal) and their setup: rfm_server.logs, re-exported here
-from rfm_server.logs import JsonFormatter, TextFormatter, setup_logging  # noqa: E402
-
-
-def log(event: str, level: int = logging.INFO, **fields: Any) -> None:
-    """Log a structured event on the ``rfm.server`` logger.
-
-    Parameters
-    ----------
-    event : str
-        What happened (the JSON line's ``event``).
-    level : int
-        A :mod:`logging` level.
-    **fields
-        Structured fields, each a JSON key of the line.
-    """
-    if _LOG.isEnabledFor(level):
-        _LOG.log(level, event, extra={"fields": fields})
+# the formatters (JSON lines, or text for a terminal), their setup and ``log`` (a structured event on
+# the ``rfm.server`` logger): rfm_server.logs, re-exported here
+from rfm_server.logs import JsonFormatter, TextFormatter, log, setup_logging  # noqa: E402
 
 
 # --------------------------------------------------------------------------------------------

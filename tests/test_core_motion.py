@@ -214,3 +214,18 @@ def test_composed_motion_round_trips_through_dict():
     np.testing.assert_allclose(rebuilt.transform_states("w", "b", 2.0, np.zeros(9)), before, rtol=1e-12, atol=1e-12)
     # acceleration (order 3) is carried through the composed chain
     np.testing.assert_allclose(tree.transform_states("w", "b", 2.0, np.zeros(9)), before, rtol=1e-12, atol=1e-12)
+
+
+def test_register_kind_refuses_a_kind_taken_by_another_model():
+    """The kind registry of motion_from_dict: a kind is one model; the ephemeris models are
+    registered by their module (imported by the tree), not imported by motion.py."""
+    from rfm_server.frames import motion as motion_mod
+    from rfm_server.frames.ephemeris import ChebyshevMotion
+
+    for kind, other in (("fixed", motion_mod.UniformMotion), ("composed", motion_mod.FixedMotion),
+                        ("chebyshev", motion_mod.FixedMotion)):
+        with pytest.raises(InvalidDefinitionError) as exc:
+            motion_mod.register_kind(kind, other)
+        assert exc.value.field == "kind" and repr(kind) in exc.value.message
+    motion_mod.register_kind("chebyshev", ChebyshevMotion)  # the same class again: no change
+    assert motion_mod._KINDS["chebyshev"] is ChebyshevMotion

@@ -32,6 +32,7 @@ from rfm_server.frames.checks import finite as _finite
 from rfm_server.frames.checks import integer as _integer
 from rfm_server.frames.motion import FrameState as _FrameState
 from rfm_server.frames.motion import Motion as _Motion
+from rfm_server.frames.motion import register_kind as _register_kind
 from rfm_server.frames.rotations import as_unit_quaternion as _as_unit_quaternion
 from rfm_server.frames.rotations import quat_to_matrix as _quat_to_matrix
 from rfm_server.frames.transforms import StateTransform as _StateTransform
@@ -362,3 +363,7 @@ class RotationModelMotion(_Motion):
 
     def to_dict(self) -> dict[str, Any]:
         return {"kind": "rotation_model", "body": self.body, "seconds_per_unit": self.seconds_per_unit}
+
+
+_register_kind("chebyshev", ChebyshevMotion)
+_register_kind("rotation_model", RotationModelMotion)

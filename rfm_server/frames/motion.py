@@ -56,6 +56,7 @@ __all__ = [
     "IntermediateMotion",
     "DEFAULT_MAX_SEGMENTS",
     "motion_from_dict",
+    "register_kind",
 ]
 
 _ZERO3 = np.zeros(3)
@@ -908,8 +909,24 @@ _KINDS = {
 }
 
 
-#: the ephemeris models (``rfm_server.frames.ephemeris``, which builds on this module), by kind
-_EPHEMERIS_KINDS = {"chebyshev": "ChebyshevMotion", "rotation_model": "RotationModelMotion"}
+
+
+def register_kind(kind: str, cls: type) -> None:
+    """Add the motion model ``cls`` under ``kind`` to :func:`motion_from_dict`'s registry.
+
+    Modules of models that build on this one register theirs when imported
+    (``rfm_server.frames.ephemeris``: ``chebyshev``, ``rotation_model``; the tree imports it), so
+    this module imports none of them.
+
+    Raises
+    ------
+    InvalidDefinitionError
+        ``kind`` is taken by another class (field ``kind``).
+    """
+    if kind == "composed" or _KINDS.get(kind, cls) is not cls:
+        raise errors.InvalidDefinitionError(
+            f"motion kind {kind!r} is taken by {_KINDS.get(kind, ComposedMotion).__name__}", "kind")
+    _KINDS[kind] = cls
 
 
 def motion_from_dict(d: dict[str, Any]) -> Motion:
@@ -929,13 +946,9 @@ def motion_from_dict(d: dict[str, Any]) -> Motion:
                 "motion",
             ) from None
     cls = _KINDS.get(kind) if isinstance(kind, str) else None
-    if cls is None and isinstance(kind, str) and kind in _EPHEMERIS_KINDS:
-        from rfm_server.frames import ephemeris  # imports this module: registered on first use
-
-        cls = getattr(ephemeris, _EPHEMERIS_KINDS[kind])
     if cls is None:
         raise errors.InvalidDefinitionError(
-            f"unknown motion kind {kind!r}; known: {', '.join(list(_KINDS) + list(_EPHEMERIS_KINDS) + ['composed'])}",
+            f"unknown motion kind {kind!r}; known: {', '.join(list(_KINDS) + ['composed'])}",
             "motion.kind",
         )
     params = {k: v for k, v in d.items() if k != "kind"}

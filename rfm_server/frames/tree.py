@@ -33,6 +33,7 @@ from typing import Any, Iterable, Iterator
 
 import numpy as np
 
+from rfm_server.frames import ephemeris as _ephemeris  # noqa: F401 -- registers the chebyshev, rotation_model kinds
 from rfm_server.frames import errors
 from rfm_server.frames.motion import ComposedMotion as _ComposedMotion
 from rfm_server.frames.motion import FixedMotion as _FixedMotion
