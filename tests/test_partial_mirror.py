@@ -297,11 +297,14 @@ def test_a_broken_chain_is_refetched_and_a_forged_event_undone(shared_server, cl
         assert pm.wait_for(lambda t: len(t.frame("fp").motion) == 4, 10.0)  # it looked like the server's
         c.update("fp", [3.0], [[1.3, 0.6, 0.0]])
         c.flush()
-        _caught_up(pm, c, "fp")
-        assert pm.wait_for(lambda t: not pm._refetch and not pm._loading, 5.0)
         # the forged sample is gone: the server's next event broke its chain (or, when the forged
-        # seq was the one the server gave its event, showed two different events of one seq)
-        assert len(pm.tree.frame("fp").motion) == 4 and _last_t(pm, "fp") == 3.0
+        # seq was the one the server gave its event, showed two different events of one seq; the
+        # mirror's frame_seq then equals the server's before that event arrives, so wait on the
+        # samples themselves)
+        assert pm.wait_for(lambda t: len(t.frame("fp").motion) == 4 and _last_t(pm, "fp") == 3.0
+                           and not pm._refetch and not pm._loading, 10.0), \
+            f"the forged sample stayed: last t {_last_t(pm, 'fp')}"
+        _caught_up(pm, c, "fp")
         assert _same_bits(pm.lookup("ssb", "fp", 2.5).transform, c.lookup("ssb", "fp", 2.5).transform)
 
 
