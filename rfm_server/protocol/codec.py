@@ -524,32 +524,27 @@ def peek_client_id(payload: bytes | bytearray | None, limits: Limits = DEFAULT_L
 
     Used to send the refusal of an undecodable or invalid update to its sender.
     """
-    if not payload or len(payload) > limits.max_message_bytes:
-        return None
-    u = msgpack.Unpacker(raw=False, strict_map_key=False, max_buffer_size=len(payload),
-                         max_str_len=limits.max_string_bytes, max_bin_len=limits.max_message_bytes,
-                         max_array_len=limits.max_container_len, max_map_len=limits.max_container_len,
-                         max_ext_len=0)
-    try:
-        u.feed(payload)
-        n = u.read_map_header()
-        for _ in range(min(n, 64)):
-            k = u.unpack()
-            if k == "client_id":
-                v = u.unpack()
-                return v if is_client_id(v) else None
-            u.skip()
-    except (ValueError, TypeError, msgpack.UnpackException, msgpack.StackError):
-        return None  # not a map, or broken before its client_id
-    return None
+    def read(u: msgpack.Unpacker) -> str | None:
+        v = u.unpack()
+        return v if is_client_id(v) else None
+    return _peek_outer_entry(payload, limits, "client_id", read, None)
 
 
 def peek_entry_count(payload: bytes | bytearray | None, limits: Limits = DEFAULT_LIMITS) -> int:
     """How many updates a ``frame_update_batch`` payload stands for in the acknowledgement counts,
     read defensively like :func:`peek_client_id`: the length of its outer map's ``updates`` list
     (1 if there is none, or the payload is damaged before it; at most ``limits.max_container_len``)."""
+    return _peek_outer_entry(payload, limits, "updates", lambda u: max(1, u.read_array_header()), 1)
+
+
+def _peek_outer_entry(payload: bytes | bytearray | None, limits: Limits, key: str,
+                      read: Callable[[msgpack.Unpacker], Any], default: Any) -> Any:
+    """``read`` applied to the unpacker at the value of ``key`` in the outer msgpack map of
+    ``payload``, read defensively: entries are read one by one until ``key`` (what follows it is
+    never read); ``default`` if the payload is empty, too long, not a map, has no ``key`` among
+    its first 64 entries, or is broken before the value is read."""
     if not payload or len(payload) > limits.max_message_bytes:
-        return 1
+        return default
     u = msgpack.Unpacker(raw=False, strict_map_key=False, max_buffer_size=len(payload),
                          max_str_len=limits.max_string_bytes, max_bin_len=limits.max_message_bytes,
                          max_array_len=limits.max_container_len, max_map_len=limits.max_container_len,
@@ -558,12 +553,12 @@ def peek_entry_count(payload: bytes | bytearray | None, limits: Limits = DEFAULT
         u.feed(payload)
         n = u.read_map_header()
         for _ in range(min(n, 64)):
-            if u.unpack() == "updates":
-                return max(1, u.read_array_header())
+            if u.unpack() == key:
+                return read(u)
             u.skip()
     except (ValueError, TypeError, msgpack.UnpackException, msgpack.StackError):
-        return 1
-    return 1
+        return default  # not a map, or broken before the value
+    return default
 
 
 _ENTRY_PLACEHOLDER = {"name": "x", "samples": {"t": [0.0], "position": [[0.0, 0.0, 0.0]]}}
