@@ -1601,6 +1601,20 @@ class FrameService:
         return Result(reply)
 
     # ------------------------------------------------------------------ owners' updates
+    def _refused_unkeyed(self, key: str, payload: bytes | bytearray | None, rule: str, base: str,
+                         suffix: str, chunk: str) -> Result:
+        """The refusal of an update on a key that names no client (or no frame): ``rule`` says
+        where updates go, the key to publish on is ``base`` + the payload's client id (read
+        defensively) + ``suffix``; counted for nobody, told to ``chunk`` only if it is a client id."""
+        cid = codec.peek_client_id(payload, self.limits)
+        exc = errors.AccessDeniedError(
+            f"{key} takes no updates: {rule}; publish on "
+            f"{base}{cid if cid is not None else '<client_id>'}{suffix}", "key")
+        out = self._refused("update", exc, None)
+        out.counted = False
+        out.refused_to = chunk if codec.is_client_id(chunk) else None
+        return out
+
     def update(self, key: str, payload: bytes | None) -> Result:
         """A ``frame_update`` published by an owner on ``key`` (``P/update/<client_id>/<name>``):
         new samples or a new motion for its frame, published again as an ``updated`` event.
@@ -1622,14 +1636,8 @@ class FrameService:
         base = self._update_base
         rest = key[len(base):] if key.startswith(base) else None
         if rest is None or "/" not in rest:  # no frame chunk: refused whatever it holds
-            cid = codec.peek_client_id(payload, self.limits)
-            exc = errors.AccessDeniedError(
-                f"{key} takes no updates: updates go on the key that names their client and frame; publish on "
-                f"{base}{cid if cid is not None else '<client_id>'}/<frame name>", "key")
-            out = self._refused("update", exc, None)
-            out.counted = False
-            out.refused_to = rest if rest and codec.is_client_id(rest) else None
-            return out
+            return self._refused_unkeyed(key, payload, "updates go on the key that names their client and frame",
+                                         base, "/<frame name>", rest or "")
         try:
             msg = codec.decode(payload, "frame_update", self.limits)
             return self._apply_update(key, msg)
@@ -1756,15 +1764,8 @@ class FrameService:
         rest = key[len(base):] if key.startswith(base) else ""
         owner = rest if codec.is_client_id(rest) else None
         if owner is None:
-            cid = codec.peek_client_id(payload, self.limits)
-            exc = errors.AccessDeniedError(
-                f"{key} takes no updates: a batch of updates goes on the key that names its client; publish on "
-                f"{base}{cid if cid is not None else '<client_id>'}", "key")
-            out = self._refused("update", exc, None)
-            out.counted = False
-            first = rest.partition("/")[0]
-            out.refused_to = first if codec.is_client_id(first) else None
-            return [out]
+            return [self._refused_unkeyed(key, payload, "a batch of updates goes on the key that names its client",
+                                          base, "", rest.partition("/")[0])]
         msg: dict[str, Any] | None = None
         try:
             msg, entries = codec.decode_update_batch(payload, self.limits)
