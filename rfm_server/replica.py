@@ -108,6 +108,16 @@ def apply_record(state: FrameService, rec: dict[str, Any]) -> None:
 # --------------------------------------------------------------------------------------------
 # the primary's side
 
+def _undeclare(decls: list[Any]) -> None:
+    """Undeclare each of ``decls`` (None passed over); one already gone with its session is no error."""
+    for d in decls:
+        if d is None:
+            continue
+        try:
+            d.undeclare()
+        except zenoh.ZError:
+            pass
+
 
 class Replicator:
     """The primary's replication: publishes the records of :attr:`FrameService.replica`,
@@ -164,13 +174,7 @@ class Replicator:
         if run_pending:
             self.flush()
             self._run([fn for _, _, fn in pending])
-        for d in [self._pub, *reversed(self._decls)]:
-            if d is None:
-                continue
-            try:
-                d.undeclare()
-            except zenoh.ZError:
-                pass
+        _undeclare([self._pub, *reversed(self._decls)])
         self._decls.clear()
         self._pub = None
 
@@ -396,13 +400,7 @@ class Follower:
         if self._thread is not None and self._thread is not threading.current_thread():
             self._thread.join(timeout=TRANSFER_TIMEOUT_S + 5)
         self._thread = None
-        for d in [self._ack_pub, *reversed(self._decls)]:
-            if d is None:
-                continue
-            try:
-                d.undeclare()
-            except zenoh.ZError:
-                pass
+        _undeclare([self._ack_pub, *reversed(self._decls)])
         self._decls.clear()
         self._ack_pub = None
 
