@@ -539,23 +539,31 @@ class RfmService:
                 except zenoh.ZError:
                     pass
 
-    def _stop_primary(self, run_pending: bool) -> None:
-        """Undeclare what a primary serves (caller holds the role lock). ``run_pending``: send
-        the replies and acknowledgements still waiting for a standby (a stop), else drop them
-        (a step-down: those writes go again to the new primary)."""
+    def _undeclare_update_sub(self) -> None:
+        """Stop taking updates: undeclare the update subscriber, if any."""
         if self._update_sub is not None:
             try:
                 self._update_sub.undeclare()
             except zenoh.ZError as exc:
                 log("undeclare_failed", logging.DEBUG, error=str(exc))
             self._update_sub = None
+
+    def _end_update_thread(self) -> None:
+        """Let the update thread apply (and acknowledge) what is queued, then end it."""
+        with self._uq_cond:
+            self._uq_stop = True
+            self._uq_cond.notify_all()
+        if self._update_thread is not None:
+            self._update_thread.join(timeout=30)
+            self._update_thread = None
+
+    def _stop_primary(self, run_pending: bool) -> None:
+        """Undeclare what a primary serves (caller holds the role lock). ``run_pending``: send
+        the replies and acknowledgements still waiting for a standby (a stop), else drop them
+        (a step-down: those writes go again to the new primary)."""
+        self._undeclare_update_sub()
         if run_pending:  # the updates queued are applied (and acknowledged) before the last snapshot
-            with self._uq_cond:
-                self._uq_stop = True
-                self._uq_cond.notify_all()
-            if self._update_thread is not None:
-                self._update_thread.join(timeout=30)
-                self._update_thread = None
+            self._end_update_thread()
         self.role = "stopping"
         if self._repl is not None:
             self._repl.close(run_pending)
@@ -698,18 +706,8 @@ class RfmService:
                 self._stop_primary(run_pending=True)
             self.role = None
         # no more updates; those queued are applied (and acknowledged) before the last snapshot
-        if self._update_sub is not None:
-            try:
-                self._update_sub.undeclare()
-            except zenoh.ZError as exc:
-                log("undeclare_failed", logging.DEBUG, error=str(exc))
-            self._update_sub = None
-        with self._uq_cond:
-            self._uq_stop = True
-            self._uq_cond.notify_all()
-        if self._update_thread is not None:
-            self._update_thread.join(timeout=30)
-            self._update_thread = None
+        self._undeclare_update_sub()
+        self._end_update_thread()
         if self._snap_thread is not None:
             self._snap_thread.join(timeout=5)
             self._snap_thread = None
