@@ -40,19 +40,9 @@ if str(REPO) not in sys.path:
     sys.path.insert(0, str(REPO))
 
 from clients.processes import Child, child_env, free_port, start_server  # noqa: E402
+from bench._common import zconf  # noqa: E402
 
 NAME = "latprobe"
-
-
-def _zconf(port: int, listen: bool):
-    import zenoh
-
-    c = zenoh.Config()
-    c.insert_json5("mode", '"peer"' if listen else '"client"')
-    c.insert_json5("scouting/multicast/enabled", "false")
-    key = "listen/endpoints" if listen else "connect/endpoints"
-    c.insert_json5(key, json.dumps([f"tcp/127.0.0.1:{port}"]))
-    return c
 
 
 def run_relay(port: int) -> None:
@@ -60,7 +50,7 @@ def run_relay(port: int) -> None:
     on bench/lat/out (reliable, blocking congestion control, as the server's events)."""
     import zenoh
 
-    with zenoh.open(_zconf(port, listen=True)) as s:
+    with zenoh.open(zconf(port, listen=True)) as s:
         pub = s.declare_publisher("bench/lat/out", congestion_control=zenoh.CongestionControl.BLOCK,
                                   reliability=zenoh.Reliability.RELIABLE)
         sub = s.declare_subscriber("bench/lat/in", lambda sample: pub.put(sample.payload.to_bytes()))
@@ -76,7 +66,7 @@ def run_owner(endpoint: str, relay_port: int, samples: int, period_s: float) -> 
     from clients.client import connect
     from rfm_server.protocol import codec
 
-    with connect(endpoint, wait_s=20.0) as rfm, zenoh.open(_zconf(relay_port, listen=False)) as bare:
+    with connect(endpoint, wait_s=20.0) as rfm, zenoh.open(zconf(relay_port, listen=False)) as bare:
         rfm.define(NAME, "ssb", {"kind": "sampled", "t": [0.0], "position": [[0.0, 0.0, 0.0]], "max_samples": 1000})
         pub = bare.declare_publisher("bench/lat/in", congestion_control=zenoh.CongestionControl.BLOCK,
                                      reliability=zenoh.Reliability.RELIABLE)
@@ -139,7 +129,7 @@ def run_monitor(endpoint: str, relay_port: int, samples: int, breakdown: bool) -
                     if 0 < t <= samples:
                         seen_rfm[int(t)] = now
 
-    with connect(endpoint, wait_s=20.0) as rfm, zenoh.open(_zconf(relay_port, listen=False)) as bare:
+    with connect(endpoint, wait_s=20.0) as rfm, zenoh.open(zconf(relay_port, listen=False)) as bare:
         lst = Timed(rfm)
         sub = bare.declare_subscriber("bench/lat/out", on_bare)
         extra = []

@@ -41,16 +41,7 @@ if str(REPO) not in sys.path:
     sys.path.insert(0, str(REPO))
 
 from clients.processes import Child, free_port, start_server  # noqa: E402
-
-
-def _zconf(port: int, listen: bool):
-    import zenoh
-
-    c = zenoh.Config()
-    c.insert_json5("mode", '"peer"' if listen else '"client"')
-    c.insert_json5("scouting/multicast/enabled", "false")
-    c.insert_json5("listen/endpoints" if listen else "connect/endpoints", json.dumps([f"tcp/127.0.0.1:{port}"]))
-    return c
+from bench._common import echo_handler, zconf  # noqa: E402
 
 
 def rss_kib(pid: int) -> int:
@@ -81,17 +72,9 @@ def run_echo(port: int) -> int:
     """A bare zenoh peer answering ``bench/echo?n=N`` with N zero bytes, like the server stands."""
     import zenoh
 
-    cache: dict[int, bytes] = {}
+    on_query = echo_handler()
 
-    def on_query(q):
-        with q:
-            n = int(q.parameters.get("n") or 0)
-            b = cache.get(n)
-            if b is None:
-                b = cache[n] = bytes(n)
-            q.reply(q.key_expr, b)
-
-    with zenoh.open(_zconf(port, listen=True)) as s:
+    with zenoh.open(zconf(port, listen=True)) as s:
         qq = s.declare_queryable("bench/echo", on_query)
         print("ready", flush=True)
         sys.stdin.readline()
@@ -107,7 +90,7 @@ def run_querier(kind: str, port: int, seconds: float, reply_bytes: int) -> int:
 
     req = codec.encode({"v": 1, "target": "b", "source": "a", "t": 1.0, "states": np.zeros((1, 6))})
     key = "rfm/transform" if kind == "rfm" else f"bench/echo?n={reply_bytes}"
-    with zenoh.open(_zconf(port, listen=False)) as s:
+    with zenoh.open(zconf(port, listen=False)) as s:
         for _ in range(20):  # warm-up
             for _r in s.get(key, payload=req, timeout=10):
                 pass

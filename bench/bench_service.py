@@ -33,19 +33,7 @@ if str(REPO) not in sys.path:
 
 
 from clients.processes import Child, free_port, start_server  # noqa: E402 (after the sys.path entry)
-
-
-def zconf(port: int, mode: str = "client", listen: bool = False):
-    import zenoh
-
-    c = zenoh.Config()
-    c.insert_json5("mode", json.dumps(mode))
-    c.insert_json5("scouting/multicast/enabled", "false")
-    if listen:
-        c.insert_json5("listen/endpoints", json.dumps([f"tcp/127.0.0.1:{port}"]))
-    else:
-        c.insert_json5("connect/endpoints", json.dumps([f"tcp/127.0.0.1:{port}"]))
-    return c
+from bench._common import echo_handler, zconf  # noqa: E402
 
 
 # ------------------------------------------------------------------ child roles
@@ -55,15 +43,7 @@ def run_echo(port: int) -> int:
     """A bare zenoh peer: queryable ``bench/echo`` replying ``reply_size`` zero bytes (a parameter)."""
     import zenoh
 
-    cache: dict[int, bytes] = {}
-
-    def on_query(q):
-        with q:
-            n = int(q.parameters.get("n") or 0)
-            b = cache.get(n)
-            if b is None:
-                b = cache[n] = bytes(n)
-            q.reply(q.key_expr, b)
+    on_query = echo_handler()
 
     def on_codec_query(q):
         # the Python floor: the RFM codec's work on a transform request and reply (decode +
@@ -76,7 +56,7 @@ def run_echo(port: int) -> int:
                                               "path": [m["source"], m["target"]], "stale": [],
                                               "topology_version": 1, "states": m["states"]}))
 
-    with zenoh.open(zconf(port, "peer", listen=True)) as s:
+    with zenoh.open(zconf(port, listen=True)) as s:
         qq = s.declare_queryable("bench/echo", on_query)
         qc = s.declare_queryable("bench/codec", on_codec_query)
         print("ready", flush=True)

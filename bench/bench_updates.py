@@ -54,19 +54,9 @@ if str(REPO) not in sys.path:
     sys.path.insert(0, str(REPO))
 
 from clients.processes import Child, child_env, free_port, start_server  # noqa: E402
+from bench._common import zconf  # noqa: E402
 
 MODES = ("rfm-batch", "rfm-single", "bare-batch", "bare-single")
-
-
-def _zconf(port: int, listen: bool):
-    import zenoh
-
-    c = zenoh.Config()
-    c.insert_json5("mode", '"peer"' if listen else '"client"')
-    c.insert_json5("scouting/multicast/enabled", "false")
-    key = "listen/endpoints" if listen else "connect/endpoints"
-    c.insert_json5(key, json.dumps([f"tcp/127.0.0.1:{port}"]))
-    return c
 
 
 def run_relay(port: int) -> None:
@@ -74,7 +64,7 @@ def run_relay(port: int) -> None:
     bench/upd/out/<p> (reliable, blocking congestion control)."""
     import zenoh
 
-    with zenoh.open(_zconf(port, listen=True)) as s:
+    with zenoh.open(zconf(port, listen=True)) as s:
         pubs: dict[str, object] = {}
 
         def relay(sample) -> None:
@@ -140,7 +130,7 @@ def run_publisher(mode: str, endpoint: str, tag: str, updates: int, frames: int,
             sys.stdin.readline()  # "end": the subscriber has everything
         return
     port = int(endpoint.rsplit(":", 1)[1])
-    with zenoh.open(_zconf(port, listen=False)) as s:
+    with zenoh.open(zconf(port, listen=False)) as s:
         pub = s.declare_publisher(f"bench/upd/in/{tag}", congestion_control=zenoh.CongestionControl.BLOCK,
                                   reliability=zenoh.Reliability.RELIABLE)
         session = "0" * 32
@@ -246,7 +236,7 @@ def run_subscriber(mode: str, endpoint: str, tags: list[str], updates: int, fram
                 done.set()
 
     port = int(endpoint.rsplit(":", 1)[1])
-    with zenoh.open(_zconf(port, listen=False)) as s:
+    with zenoh.open(zconf(port, listen=False)) as s:
         if mode.startswith("rfm"):
             sub = s.declare_subscriber("rfm/frames/**", on_event)
         else:
