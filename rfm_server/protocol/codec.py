@@ -1247,15 +1247,21 @@ def _valid_samples(s: Any) -> bool:
     return True
 
 
+def _valid_seq_session(m: dict[str, Any]) -> bool:
+    """The optional ``seq`` (a JSON integer, not negative) and ``session`` of an update's
+    envelope, where present, are valid."""
+    if "seq" in m:
+        q = m["seq"]
+        if not _is_json_int(q) or q < 0:
+            return False
+    return "session" not in m or is_session(m["session"])
+
+
 def _valid_frame_update(m: Any) -> bool:
     if not _has_keys(m, _UPD_REQUIRED, _UPD_ALLOWED):
         return False
     if len(m) > 4:
-        if "seq" in m:
-            q = m["seq"]
-            if not _is_json_int(q) or q < 0:
-                return False
-        if "session" in m and not is_session(m["session"]):
+        if not _valid_seq_session(m):
             return False
         if "sent" in m and not _is_wall_time(m["sent"]):
             return False
@@ -1332,11 +1338,7 @@ def _fast_frame_update_batch(m: Any, limits: Limits) -> Any:
     if type(ups) is not list or not 1 <= len(ups) <= min(_BATCH_MAX_ITEMS, limits.max_batch):
         return None
     if len(m) > 3:
-        if "seq" in m:
-            q = m["seq"]
-            if not _is_json_int(q) or q < 0:
-                return None
-        if "session" in m and not is_session(m["session"]):
+        if not _valid_seq_session(m):
             return None
         if "sent" in m:
             x = m["sent"]
