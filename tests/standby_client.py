@@ -8,47 +8,35 @@ server's token is the client's current one), ``{"op": "exit"}``. A refusal is ``
 
 from __future__ import annotations
 
-import json
 import sys
+from typing import Any
 
+from _agent_loop import serve
 from clients import connect
-from rfm_server.frames import errors
 
 
 def main() -> int:
     conf, client_id = sys.argv[1], sys.argv[2]
-    out = sys.stdout
     with connect(zenoh_config=conf, client_id=client_id, timeout_s=3.0) as rfm:
-        out.write(json.dumps({"ready": True}) + "\n")
-        out.flush()
-        for line in sys.stdin:
-            cmd = json.loads(line)
-            op = cmd.pop("op")
-            try:
-                if op == "exit":
-                    out.write(json.dumps({"result": "bye"}) + "\n")
-                    out.flush()
-                    break
-                if op == "define":
-                    res = rfm.define(cmd["name"], cmd["parent"], {"kind": "fixed", "position": cmd["position"]})
-                elif op == "status":
-                    st = rfm.status()
-                    res = {k: st.get(k) for k in ("server_id", "term", "replication")}
-                elif op == "frames":
-                    res = rfm.list_frames()
-                elif op == "wait_server":
-                    with rfm._server_change:
-                        rfm._server_change.wait_for(lambda: rfm.server_id == cmd["server_id"] and rfm.server_alive.is_set(),
-                                                    cmd["timeout_s"])
-                    res = rfm.server_id
-                elif op == "term":
-                    res = {"term": rfm.term, "server_id": rfm.server_id}
-                else:
-                    raise ValueError(f"unknown op {op!r}")
-                out.write(json.dumps({"result": res}) + "\n")
-            except errors.FrameError as exc:
-                out.write(json.dumps({"error": exc.to_dict()}) + "\n")
-            out.flush()
+
+        def run(op: str, cmd: dict[str, Any]) -> Any:
+            if op == "define":
+                return rfm.define(cmd["name"], cmd["parent"], {"kind": "fixed", "position": cmd["position"]})
+            if op == "status":
+                st = rfm.status()
+                return {k: st.get(k) for k in ("server_id", "term", "replication")}
+            if op == "frames":
+                return rfm.list_frames()
+            if op == "wait_server":
+                with rfm._server_change:
+                    rfm._server_change.wait_for(lambda: rfm.server_id == cmd["server_id"] and rfm.server_alive.is_set(),
+                                                cmd["timeout_s"])
+                return rfm.server_id
+            if op == "term":
+                return {"term": rfm.term, "server_id": rfm.server_id}
+            raise ValueError(f"unknown op {op!r}")
+
+        serve(run)
     return 0
 
 
