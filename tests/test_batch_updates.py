@@ -24,6 +24,7 @@ from rfm_server.frames.tree import FrameTree
 from rfm_server.protocol import codec
 from rfm_server.protocol.handlers import FrameService
 from rfm_server.service import RfmService, ServiceConfig
+from tests._mutate import encoded, mutate
 
 SAMPLED = {"kind": "sampled", "t": [0.0], "position": [[0.0, 0.0, 0.0]], "max_samples": 2000}
 SESSION = "0f" * 16
@@ -334,14 +335,9 @@ def test_the_fast_batch_decoder_agrees_with_the_general_path():
                 holder = msg
             if not isinstance(holder, dict):
                 continue
-            key = rng.choice(sorted(holder) + ["extra", "seq", "session", "motion", "updates", "name"])
-            if rng.random() < 0.25:
-                holder.pop(key, None)
-            else:
-                holder[key] = copy.deepcopy(rng.choice(_VALUES))
-        try:
-            raw = codec.encode(msg)
-        except (TypeError, ValueError):
+            mutate(rng, holder, ["extra", "seq", "session", "motion", "updates", "name"], _VALUES)
+        raw = encoded(msg)
+        if raw is None:
             continue
         a, b = _batch_outcome(fast, raw), _batch_outcome(general, raw)
         assert a == b, (i, msg)

@@ -19,6 +19,7 @@ from clients.client import RfmClient, connect
 from clients.processes import free_port
 from rfm_server.frames import errors
 from tests._decode import outcome
+from tests._mutate import encoded, mutate
 from rfm_server.protocol import codec
 from rfm_server.service import RfmService, ServiceConfig
 
@@ -194,14 +195,9 @@ def test_fast_sample_decoders_agree_with_the_general_path():
         msg = copy.deepcopy(_TEMPLATES[name])
         for _ in range(rng.randint(0, 3)):
             holder = msg["samples"] if rng.random() < 0.4 and isinstance(msg.get("samples"), dict) else msg
-            key = rng.choice(sorted(holder) + ["extra", "seq", "session", "motion", "angular_velocity", "frame"])
-            if rng.random() < 0.25:
-                holder.pop(key, None)
-            else:
-                holder[key] = copy.deepcopy(rng.choice(_VALUES))
-        try:
-            raw = codec.encode(msg)
-        except (TypeError, ValueError):
+            mutate(rng, holder, ["extra", "seq", "session", "motion", "angular_velocity", "frame"], _VALUES)
+        raw = encoded(msg)
+        if raw is None:
             continue
         assert outcome(fast, name, raw) == outcome(general, name, raw), (i, name, msg)
 
