@@ -1295,11 +1295,9 @@ def _valid_frame_event(m: Any) -> bool:
     return _is_version(m["v"]) and _is_frame_name(m["name"]) and type(m["server_id"]) is str
 
 
-def _fast_samples(m: dict[str, Any], limits: Limits) -> Any:
-    """Convert the (valid) sample arrays of ``m``; None where the general path would refuse."""
-    s = m.get("samples")
-    if s is None:
-        return m
+def _fast_arrays(s: dict[str, Any], limits: Limits) -> list[tuple[str, Any]] | None:
+    """The sample arrays of ``s`` converted, as (key, array) pairs (None entries passed over);
+    None where one would be refused by the general path."""
     arrays = []
     for k, a in s.items():
         if a is not None:
@@ -1307,6 +1305,17 @@ def _fast_samples(m: dict[str, Any], limits: Limits) -> Any:
             if arr is None:
                 return None
             arrays.append((k, arr))
+    return arrays
+
+
+def _fast_samples(m: dict[str, Any], limits: Limits) -> Any:
+    """Convert the (valid) sample arrays of ``m``; None where the general path would refuse."""
+    s = m.get("samples")
+    if s is None:
+        return m
+    arrays = _fast_arrays(s, limits)
+    if arrays is None:
+        return None
     for v in m.values():
         if type(v) is float and not math.isfinite(v):
             return None
@@ -1353,13 +1362,9 @@ def _fast_frame_update_batch(m: Any, limits: Limits) -> Any:
         s = e["samples"]
         if not _valid_samples(s):
             return None
-        arrays = []
-        for k, a in s.items():
-            if a is not None:
-                arr = _fast_array(a, limits)
-                if arr is None:
-                    return None
-                arrays.append((k, arr))
+        arrays = _fast_arrays(s, limits)
+        if arrays is None:
+            return None
         converted.append((s, arrays))
     for s, arrays in converted:
         for k, arr in arrays:
