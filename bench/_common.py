@@ -33,3 +33,13 @@ def echo_handler() -> Callable[[Any], None]:
             q.reply(q.key_expr, b)
 
     return on_query
+
+
+def end_children(procs: list[Any]) -> None:
+    """End each child process: up to 20 s to exit on its own (after its ``bye``), then stopped."""
+    for p in procs:
+        try:
+            p.wait(20)
+        except TimeoutError:
+            pass
+        p.stop()

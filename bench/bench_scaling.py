@@ -41,7 +41,7 @@ if str(REPO) not in sys.path:
     sys.path.insert(0, str(REPO))
 
 from clients.processes import Child, free_port, start_server  # noqa: E402
-from bench._common import echo_handler, zconf  # noqa: E402
+from bench._common import echo_handler, end_children, zconf  # noqa: E402
 
 
 def rss_kib(pid: int) -> int:
@@ -151,12 +151,7 @@ def queries_per_s(kind: str, port: int, k: int, seconds: float, reply_bytes: int
         span = max(o["seconds"] for o in outs)
         return {"queriers": k, "queries": total, "errors": sum(o["errors"] for o in outs), "per_s": total / span}
     finally:
-        for p in procs:
-            try:
-                p.wait(20)
-            except TimeoutError:
-                pass
-            p.stop()
+        end_children(procs)
 
 
 def mirror_figures(endpoint: str, lookups: int, log: Path) -> dict:

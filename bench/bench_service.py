@@ -33,7 +33,7 @@ if str(REPO) not in sys.path:
 
 
 from clients.processes import Child, free_port, start_server  # noqa: E402 (after the sys.path entry)
-from bench._common import echo_handler, zconf  # noqa: E402
+from bench._common import echo_handler, end_children, zconf  # noqa: E402
 
 
 # ------------------------------------------------------------------ child roles
@@ -201,12 +201,7 @@ def bench_updates(endpoint: str, rfm, publishers: int, count: int, logs: Path) -
                 "lost": lost, "in_order": in_order, "seconds": elapsed, "rate_per_s": counter[0] / elapsed,
                 "publisher_seconds": [s["seconds"] for s in sent]}
     finally:
-        for p in procs:
-            try:
-                p.wait(20)
-            except TimeoutError:
-                pass
-            p.stop()
+        end_children(procs)
 
 
 def main() -> int:
