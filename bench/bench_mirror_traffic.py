@@ -39,7 +39,7 @@ REPO = Path(__file__).resolve().parent.parent
 if str(REPO) not in sys.path:
     sys.path.insert(0, str(REPO))
 
-from clients.processes import start_server  # noqa: E402
+from clients.processes import start_server, write_grid_network  # noqa: E402
 
 GROUPS = 100
 FOLLOWED = "m0007"
@@ -52,14 +52,7 @@ def network_file(path: Path, frames: int, moving: int) -> int:
     text = (REPO / "deploy/frames/solar_system.toml").read_text()
     base = sum(line.strip() == "[[frames]]" for line in text.splitlines()) + 1  # + the root
     per_group = max(0, math.ceil((frames - base - GROUPS - moving) / GROUPS))
-    rows = [text]
-    for g in range(GROUPS):
-        rows.append(f'[[frames]]\nname = "g{g:03d}"\nparent = "earth"\n'
-                    f'motion = {{ kind = "fixed", position = [{1e-6 * (g + 1)}, 0.0, 0.0] }}\n')
-        for s in range(per_group):
-            rows.append(f'[[frames]]\nname = "g{g:03d}/s{s:03d}"\nparent = "g{g:03d}"\n'
-                        f'motion = {{ kind = "fixed", position = [0.0, {1e-9 * (s + 1)}, 0.0] }}\n')
-    path.write_text("\n".join(rows))
+    write_grid_network(path, GROUPS, per_group, first=1)
     return base + GROUPS * (1 + per_group)
 
 

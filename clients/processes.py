@@ -305,3 +305,17 @@ def port_taken(port: int) -> bool:
         except OSError:
             return True
     return False
+
+
+def write_grid_network(path: Path, groups: int, per_group: int, first: int = 0) -> None:
+    """Write a network file for the tests and benchmarks: the default solar system plus ``groups``
+    fixed frames ``gNNN`` under the Earth (at ``1e-6 * (g + first)`` along x) with ``per_group``
+    fixed frames ``gNNN/sNNN`` each (at ``1e-9 * (s + first)`` along y)."""
+    rows = [(REPO / "deploy/frames/solar_system.toml").read_text()]
+    for g in range(groups):
+        rows.append(f'[[frames]]\nname = "g{g:03d}"\nparent = "earth"\n'
+                    f'motion = {{ kind = "fixed", position = [{1e-6 * (g + first)}, 0.0, 0.0] }}\n')
+        for s in range(per_group):
+            rows.append(f'[[frames]]\nname = "g{g:03d}/s{s:03d}"\nparent = "g{g:03d}"\n'
+                        f'motion = {{ kind = "fixed", position = [0.0, {1e-9 * (s + first)}, 0.0] }}\n')
+    Path(path).write_text("\n".join(rows))

@@ -350,17 +350,9 @@ def test_answers_are_bit_identical_to_the_server_and_a_full_mirror(shared_server
 def _grid_network(path: Any, groups: int, per_group: int) -> None:
     """A network file: the default solar system plus ``groups`` fixed frames under the Earth
     with ``per_group`` fixed frames each (names ``gNNN`` and ``gNNN/sNNN``)."""
-    from clients.processes import REPO
+    from clients.processes import write_grid_network
 
-    text = (REPO / "deploy/frames/solar_system.toml").read_text()
-    rows = [text]
-    for g in range(groups):
-        rows.append(f'[[frames]]\nname = "g{g:03d}"\nparent = "earth"\n'
-                    f'motion = {{ kind = "fixed", position = [{1e-6 * g}, 0.0, 0.0] }}\n')
-        for s in range(per_group):
-            rows.append(f'[[frames]]\nname = "g{g:03d}/s{s:03d}"\nparent = "g{g:03d}"\n'
-                        f'motion = {{ kind = "fixed", position = [0.0, {1e-9 * s}, 0.0] }}\n')
-    path.write_text("\n".join(rows))
+    write_grid_network(path, groups, per_group)
 
 
 def test_a_partial_mirror_receives_under_one_percent_of_a_full_mirrors_traffic(server_factory, client_factory,
