@@ -180,6 +180,16 @@ def run_subscriber(mode: str, endpoint: str, tags: list[str], updates: int, fram
     done = threading.Event()
     lock = threading.Lock()
 
+    def _arrived(now: float, n: int) -> None:
+        """Count ``n`` updates arrived in one message at ``now`` (caller holds ``lock``)."""
+        if count[0] == 0:
+            times[0] = now
+        count[0] += n
+        count[3] += 1
+        times[1] = now
+        if count[0] >= expected:
+            done.set()
+
     def on_event(sample) -> None:
         now = time.monotonic()
         ev = msgpack.unpackb(sample.payload.to_bytes())
@@ -193,13 +203,7 @@ def run_subscriber(mode: str, endpoint: str, tags: list[str], updates: int, fram
             if ts[0] <= prev or np.any(np.diff(ts) <= 0):
                 count[1] += 1
             last[name] = float(ts[-1])
-            if count[0] == 0:
-                times[0] = now
-            count[0] += len(ts)
-            count[3] += 1
-            times[1] = now
-            if count[0] >= expected:
-                done.set()
+            _arrived(now, len(ts))
 
     def on_bare_batch(sample) -> None:
         now = time.monotonic()
@@ -210,13 +214,7 @@ def run_subscriber(mode: str, endpoint: str, tags: list[str], updates: int, fram
             if msg["seq"] != prev + 1:
                 count[1] += 1
             last[tag] = msg["seq"]
-            if count[0] == 0:
-                times[0] = now
-            count[0] += sum(np.frombuffer(u["samples"]["t"]["data"], dtype="<f8").size for u in msg["updates"])
-            count[3] += 1
-            times[1] = now
-            if count[0] >= expected:
-                done.set()
+            _arrived(now, sum(np.frombuffer(u["samples"]["t"]["data"], dtype="<f8").size for u in msg["updates"]))
 
     def on_bare_single(sample) -> None:
         now = time.monotonic()
@@ -227,13 +225,7 @@ def run_subscriber(mode: str, endpoint: str, tags: list[str], updates: int, fram
             if k != prev + 1:
                 count[1] += 1
             last[tag] = k
-            if count[0] == 0:
-                times[0] = now
-            count[0] += per
-            count[3] += 1
-            times[1] = now
-            if count[0] >= expected:
-                done.set()
+            _arrived(now, per)
 
     port = int(endpoint.rsplit(":", 1)[1])
     with zenoh.open(zconf(port, listen=False)) as s:
