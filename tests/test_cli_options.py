@@ -265,7 +265,11 @@ def test_server_text_log_ready_line_read_and_json_by_default_on_a_pipe(tmp_path)
     env = child_env(RFM_LOG_LEVEL="INFO")
     env.pop("RFM_LOG_FORMAT", None)
     text_srv = start_server("--log-format", "text", "--frames", "none", log_path=tmp_path / "text.log", env=env)
-    json_srv = start_server("--network", "none", log_path=tmp_path / "json.log", env=env)
+    try:
+        json_srv = start_server("--network", "none", log_path=tmp_path / "json.log", env=env)
+    except BaseException:
+        text_srv.kill()
+        raise
     try:
         ready = text_srv.wait_ready(5)
         assert ready["event"] == "ready" and ready["listen"] == [text_srv.endpoint] and ready["loaded_from"] == "empty"
@@ -275,7 +279,8 @@ def test_server_text_log_ready_line_read_and_json_by_default_on_a_pipe(tmp_path)
         [line] = [ln for ln in json_srv.lines if log_event(ln) == "ready"]
         assert json.loads(line)["listen"] == [json_srv.endpoint]
     finally:
-        assert text_srv.terminate() == 0 and json_srv.terminate() == 0
+        codes = (text_srv.terminate(), json_srv.terminate())  # both ended, whatever the first says
+        assert codes == (0, 0), codes
     events = [e["event"] for e in text_srv.log_events()]
     assert events[0] == "ready" and events[-1] == "stopped", events
 
@@ -298,7 +303,18 @@ def test_server_logs_text_on_a_terminal(tmp_path):
                 except OSError:
                     break
     finally:
+        # keep reading the terminal while the server stops: a full pty would block its last
+        # log lines, and with them its exit; a server not gone in 15 s is killed
         proc.terminate()
+        stop_by = time.monotonic() + 15
+        while proc.poll() is None and time.monotonic() < stop_by:
+            if select.select([master], [], [], 0.2)[0]:
+                try:
+                    os.read(master, 65536)
+                except OSError:
+                    break
+        if proc.poll() is None:
+            proc.kill()
         proc.wait(15)
         os.close(master)
     line = next((ln for ln in buf.decode(errors="replace").splitlines() if " ready " in ln), None)
