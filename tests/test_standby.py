@@ -533,9 +533,19 @@ def test_a_failover_during_updates_keeps_the_counts_true(pair, peers):
     for n in names:
         c.define(n, "earth", {"kind": "sampled", "t": [0.0], "position": [[0.0, 0.0, 0.0]]})
     t, lows, killed = 0, [], False
+    t_max = 3000  # samples per frame at most: within what the client keeps for its re-announcement
     deadline = time.monotonic() + 60
     while True:  # until the new primary has acknowledged a good run of updates
         assert time.monotonic() < deadline, c.flow()
+        f = c.flow()
+        if killed and c.server_id == "b" and f["applied"] >= 1200 and t >= 1200:
+            break
+        if t >= t_max:  # all published: wait on a reply (with its deadline) while the failover goes on
+            try:
+                c.status(timeout_s=1.0)
+            except errors.FrameError:
+                pass
+            continue
         t += 1
         for n in names:
             c.update(n, t=[float(t)], position=[[float(t), 0.0, 0.0]])
@@ -544,8 +554,6 @@ def test_a_failover_during_updates_keeps_the_counts_true(pair, peers):
         if not killed and f["applied"] >= 600:
             a.kill()
             killed = True
-        if killed and c.server_id == "b" and f["applied"] >= 1200 and t >= 1200:
-            break
     final = c.flush(timeout_s=10.0)
     assert min(lows) >= 0 and final["unacknowledged"] == 0, (min(lows), final)
     assert c.refusal_count == 0, [str(r) for r in c.refusals[:3]]
