@@ -402,9 +402,9 @@ class _Link:
         pass
 
 
-def test_a_server_older_than_partial_mirrors_is_refused_with_a_clear_error(shared_server, session_factory):
-    """A server whose snapshots carry no ``last`` (older than schemas revision 6, played by a
-    queryable answering as it would): the partial mirror refuses to start, naming the field."""
+def test_a_server_whose_snapshots_lack_last_is_refused_with_a_clear_error(shared_server, session_factory):
+    """A server whose snapshots carry no ``last`` (played by a queryable answering so): the
+    partial mirror refuses to start, naming the field."""
     older = session_factory(shared_server.port)
 
     def answer(query: Any) -> None:
