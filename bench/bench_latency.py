@@ -1,6 +1,6 @@
 """Publish-to-monitor latency: RFM beside bare zenoh pub/sub on the same route, in one command.
 
-    python bench/bench_latency.py [--samples 2000] [--runs 3] [--period-ms 2] [--json out.json]
+    python bench/bench_latency.py [--samples 2000] [--runs 3] [--period-ms 3] [--json out.json]
 
 Route and processes (all on 127.0.0.1, free ports, every process ended here):
 
@@ -11,14 +11,24 @@ Route and processes (all on 127.0.0.1, free ports, every process ended here):
     (bare session)              (bare zenoh peer: subscribes,          (bare subscriber
                                  re-publishes the bytes)                callback)
 
-The owner and monitor processes hold both routes (an RfmClient and a bare zenoh session each,
+    owner process  --put------>  relay process       --put--------->  monitor process
+    (codec floor: the update    (decodes it with RFM's codec, encodes  (decodes the event with
+     message as update() builds  the event the server would publish,    the codec, adds its sample
+     it, encoded by the codec)   puts it)                               to a FrameTree)
+
+The owner and monitor processes hold every route (an RfmClient and a bare zenoh session each,
 client mode, connected to the server or to the relay, which are peers listening like the server
-does); samples alternate between the routes at a fixed period, so both see the same load. The
-bare payload has the RFM update's size. Latency is the monitor's arrival time minus the owner's
-send time, both CLOCK_MONOTONIC (one clock for every process on a machine). bare zenoh's is the subscriber callback. RFM's arrival is when the monitor's mirror has applied
-the frame event (a ``TreeListener`` subclass notes the time in ``_apply``; from then on every
-lookup sees the sample), and also reported: when a thread blocked in ``TreeListener.wait_for``
-has woken. The first 10 % of each run are a warm-up, dropped.
+does); samples take the routes in turn at a fixed period (the order rotating), so all see the
+same load. The bare payload has the RFM update's size. The codec floor is the work RFM's wire
+format needs at each Python hop with no protocol around it (no ownership, flow control,
+sequence checks, acknowledgements or persistence): what any design that decodes, checks and
+re-encodes these messages in Python on this route would pay at least. Latency is the monitor's
+arrival time minus the owner's send time, both CLOCK_MONOTONIC (one clock for every process on a
+machine). bare zenoh's is the subscriber callback; the floor's, when its tree holds the sample.
+RFM's arrival is when the monitor's mirror has applied the frame event (a ``TreeListener``
+subclass notes the time in ``_apply``; from then on every lookup sees the sample), and also
+reported: when a thread blocked in ``TreeListener.wait_for`` has woken. The first 10 % of each
+run are a warm-up, dropped.
 """
 
 from __future__ import annotations
@@ -47,17 +57,35 @@ NAME = "latprobe"
 
 def run_relay(port: int) -> None:
     """Bare zenoh peer standing where the server stands: every sample on bench/lat/in is put again
-    on bench/lat/out (reliable, blocking congestion control, as the server's events)."""
+    on bench/lat/out (reliable, blocking congestion control, as the server's events); every update
+    on bench/lat/codec-in is decoded by RFM's codec and the event the server would publish for it
+    encoded and put on bench/lat/codec-out (the codec floor)."""
     import zenoh
 
+    from rfm_server.protocol import codec
+
+    block, reliable = zenoh.CongestionControl.BLOCK, zenoh.Reliability.RELIABLE
+    seq = [0]
+    server_id = os.urandom(16).hex()
+
     with zenoh.open(zconf(port, listen=True)) as s:
-        pub = s.declare_publisher("bench/lat/out", congestion_control=zenoh.CongestionControl.BLOCK,
-                                  reliability=zenoh.Reliability.RELIABLE)
-        sub = s.declare_subscriber("bench/lat/in", lambda sample: pub.put(sample.payload.to_bytes()))
+        pub = s.declare_publisher("bench/lat/out", congestion_control=block, reliability=reliable)
+        cpub = s.declare_publisher("bench/lat/codec-out", congestion_control=block, reliability=reliable)
+
+        def on_codec(sample) -> None:
+            msg = codec.decode(sample.payload.to_bytes(), "frame_update")
+            seq[0] += 1
+            ev = {"v": 1, "event": "updated", "name": msg["name"], "seq": seq[0], "server_id": server_id,
+                  "topology_version": 1, "prev": seq[0] - 1, "samples": msg["samples"], "stale": False,
+                  "received": time.time(), "sent": msg["sent"]}
+            cpub.put(codec.encode(ev))
+
+        subs = [s.declare_subscriber("bench/lat/in", lambda sample: pub.put(sample.payload.to_bytes())),
+                s.declare_subscriber("bench/lat/codec-in", on_codec)]
         print(json.dumps({"ready": "relay"}), flush=True)
         sys.stdin.readline()
-        sub.undeclare()
-        pub.undeclare()
+        for d in subs + [pub, cpub]:
+            d.undeclare()
 
 
 def run_owner(endpoint: str, relay_port: int, samples: int, period_s: float) -> None:
@@ -70,17 +98,20 @@ def run_owner(endpoint: str, relay_port: int, samples: int, period_s: float) -> 
         rfm.define(NAME, "ssb", {"kind": "sampled", "t": [0.0], "position": [[0.0, 0.0, 0.0]], "max_samples": 1000})
         pub = bare.declare_publisher("bench/lat/in", congestion_control=zenoh.CongestionControl.BLOCK,
                                      reliability=zenoh.Reliability.RELIABLE)
+        cpub = bare.declare_publisher("bench/lat/codec-in", congestion_control=zenoh.CongestionControl.BLOCK,
+                                      reliability=zenoh.Reliability.RELIABLE)
         size = len(codec.encode({"v": 1, "name": NAME, "client_id": rfm.client_id, "seq": 1,
                                  "samples": {"t": np.array([1.0]), "position": np.zeros((1, 3))}}))
         print(json.dumps({"ready": "owner", "payload_bytes": size}), flush=True)
         sys.stdin.readline()
         pos = np.zeros((1, 3))
-        sent_rfm, sent_bare, call_rfm, call_bare = [], [], [], []
+        sent_rfm, sent_bare, sent_codec, call_rfm, call_bare, call_codec = [], [], [], [], [], []
         pad = bytes(max(size - 8, 0))
         next_t = time.monotonic()
+        order = ("rfm", "bare", "codec")
         for k in range(1, samples + 1):
-            for route in ("rfm", "bare") if k % 2 else ("bare", "rfm"):  # neither always goes first
-                next_t += period_s / 2
+            for route in order[k % 3:] + order[:k % 3]:  # the order rotates: none always goes first
+                next_t += period_s / 3
                 delay = next_t - time.monotonic()
                 if delay > 0:
                     time.sleep(delay)  # the send rate, not a wait for the network
@@ -89,14 +120,22 @@ def run_owner(endpoint: str, relay_port: int, samples: int, period_s: float) -> 
                     rfm.update(NAME, float(k), pos)
                     sent_rfm.append(t0)
                     call_rfm.append(time.monotonic() - t0)
-                else:
+                elif route == "bare":
                     pub.put(k.to_bytes(8, "little") + pad)
                     sent_bare.append(t0)
                     call_bare.append(time.monotonic() - t0)
+                else:  # the message update() builds, encoded by the codec
+                    cpub.put(codec.encode({"v": 1, "name": NAME, "client_id": rfm.client_id,
+                                           "session": rfm.session_id, "seq": k, "sent": time.time(),
+                                           "samples": {"t": np.atleast_1d(np.asarray(float(k), dtype=np.float64)),
+                                                       "position": np.atleast_2d(np.asarray(pos, dtype=np.float64))}}))
+                    sent_codec.append(t0)
+                    call_codec.append(time.monotonic() - t0)
         rfm.flush(10.0)
         pub.undeclare()
-        print(json.dumps({"rfm": sent_rfm, "bare": sent_bare, "call_rfm": call_rfm, "call_bare": call_bare}),
-              flush=True)
+        cpub.undeclare()
+        print(json.dumps({"rfm": sent_rfm, "bare": sent_bare, "codec": sent_codec, "call_rfm": call_rfm,
+                          "call_bare": call_bare, "call_codec": call_codec}), flush=True)
 
 
 def run_monitor(endpoint: str, relay_port: int, samples: int, breakdown: bool) -> None:
@@ -105,7 +144,15 @@ def run_monitor(endpoint: str, relay_port: int, samples: int, breakdown: bool) -
     from clients.client import connect
     from clients.mirror import TreeListener
 
+    from rfm_server.frames.tree import FrameTree
+    from rfm_server.protocol import codec
+
     seen_bare = [0.0] * (samples + 1)
+    seen_codec = [0.0] * (samples + 1)  # the floor's tree holds the sample
+    floor = FrameTree("ssb")
+    floor.add_from_dict({"name": NAME, "parent": "ssb",
+                         "motion": {"kind": "sampled", "t": [0.0], "position": [[0.0, 0.0, 0.0]], "max_samples": 1000}})
+    floor_lock = threading.Lock()
     seen_rfm = [0.0] * (samples + 1)  # the mirror holds the sample (any lookup sees it from then on)
     woke_rfm = [0.0] * (samples + 1)  # a thread waiting on the mirror (wait_for) has woken
     bare_done = threading.Event()
@@ -117,6 +164,16 @@ def run_monitor(endpoint: str, relay_port: int, samples: int, breakdown: bool) -
             seen_bare[k] = now
             if k == samples:
                 bare_done.set()
+
+    def on_codec(sample):
+        ev = codec.decode(sample.payload.to_bytes(), "frame_definition")
+        s = ev["samples"]
+        with floor_lock:
+            floor.add_samples(ev["name"], s["t"], s["position"])
+        now = time.monotonic()
+        k = int(s["t"][0])
+        if 0 < k <= samples:
+            seen_codec[k] = now
 
     class Timed(TreeListener):
         """The mirror, noting when each sample of the probe frame is applied (instrumentation only)."""
@@ -132,6 +189,7 @@ def run_monitor(endpoint: str, relay_port: int, samples: int, breakdown: bool) -
     with connect(endpoint, wait_s=20.0) as rfm, zenoh.open(zconf(relay_port, listen=False)) as bare:
         lst = Timed(rfm)
         sub = bare.declare_subscriber("bench/lat/out", on_bare)
+        csub = bare.declare_subscriber("bench/lat/codec-out", on_codec)
         extra = []
         event_at: list[float] = []
         raw_at: list[float] = []
@@ -163,10 +221,10 @@ def run_monitor(endpoint: str, relay_port: int, samples: int, breakdown: bool) -
                 k = top + 1
             bare_done.wait(20.0)
         finally:
-            for d in [sub, *extra]:
+            for d in [sub, csub, *extra]:
                 d.undeclare()
             lst.close()
-        out = {"rfm": seen_rfm[1:], "rfm_woken": woke_rfm[1:], "bare": seen_bare[1:]}
+        out = {"rfm": seen_rfm[1:], "bare": seen_bare[1:], "codec": seen_codec[1:], "rfm_woken": woke_rfm[1:]}
         if breakdown:
             out["rfm_event"] = (event_at + [0.0] * samples)[:samples]
             out["rfm_route_raw"] = (raw_at + [0.0] * samples)[:samples]
@@ -213,15 +271,17 @@ def one_run(samples: int, period_s: float, logs: Path, breakdown: bool = False) 
         srv.terminate()
     warm = samples // 10
     out = {"payload_bytes": ready["payload_bytes"]}
-    routes = [r for r in ("rfm", "bare", "rfm_woken", "rfm_event", "rfm_route_raw") if r in seen]
-    for r in routes[2:]:
+    routes = [r for r in ("rfm", "bare", "codec", "rfm_woken", "rfm_event", "rfm_route_raw") if r in seen]
+    for r in routes[3:]:
         sent[r] = sent["rfm"]
     for route in routes:
         lat = [b - a for a, b in zip(sent[route][warm:], seen[route][warm:]) if b > 0]
         out[route] = _pct(lat)
         out[route]["missing"] = sum(1 for b in seen[route] if b == 0)
     out["p50_ratio"] = round(out["rfm"]["p50_us"] / out["bare"]["p50_us"], 2)
-    out["owner_call"] = {"rfm_update": _pct(sent["call_rfm"][warm:]), "bare_put": _pct(sent["call_bare"][warm:])}
+    out["codec_p50_ratio"] = round(out["codec"]["p50_us"] / out["bare"]["p50_us"], 2)
+    out["owner_call"] = {"rfm_update": _pct(sent["call_rfm"][warm:]), "bare_put": _pct(sent["call_bare"][warm:]),
+                         "codec_put": _pct(sent["call_codec"][warm:])}
     return out
 
 
@@ -229,7 +289,7 @@ def main() -> int:
     ap = argparse.ArgumentParser(description="publish-to-monitor latency, RFM vs bare zenoh")
     ap.add_argument("--samples", type=int, default=2000, help="samples per route per run")
     ap.add_argument("--runs", type=int, default=3)
-    ap.add_argument("--period-ms", type=float, default=2.0, help="time between two samples of one route")
+    ap.add_argument("--period-ms", type=float, default=3.0, help="time between two samples of one route")
     ap.add_argument("--json", type=Path, default=None)
     ap.add_argument("--relay", type=int, default=None, help=argparse.SUPPRESS)
     ap.add_argument("--owner", nargs=4, default=None, help=argparse.SUPPRESS)
@@ -260,7 +320,8 @@ def main() -> int:
                         f"itself routed by the server's zenoh p50 {r['rfm_route_raw']['p50_us']} us")
             print(f"run {i + 1}: RFM (mirror holds the sample) p50 {r['rfm']['p50_us']} us p99 {r['rfm']['p99_us']} us"
                   f" | bare zenoh p50 {r['bare']['p50_us']} us p99 {r['bare']['p99_us']} us | p50 ratio "
-                  f"{r['p50_ratio']} | a thread waiting on the mirror woken: p50 {r['rfm_woken']['p50_us']} us p99 "
+                  f"{r['p50_ratio']} | codec floor p50 {r['codec']['p50_us']} us p99 {r['codec']['p99_us']} us, "
+                  f"ratio {r['codec_p50_ratio']} | a thread waiting on the mirror woken: p50 {r['rfm_woken']['p50_us']} us p99 "
                   f"{r['rfm_woken']['p99_us']} us (missing rfm {r['rfm']['missing']}, bare {r['bare']['missing']}"
                   f"{more})", flush=True)
     summary = {
@@ -268,10 +329,12 @@ def main() -> int:
         f"{os.cpu_count()} cores, {platform.platform()}", "python": platform.python_version(),
         "samples": a.samples, "runs": runs, "period_ms": a.period_ms,
         "range": {route: {q: [min(r[route][q] for r in runs), max(r[route][q] for r in runs)]
-                          for q in ("p50_us", "p99_us")} for route in ("rfm", "bare", "rfm_woken")},
+                          for q in ("p50_us", "p99_us")} for route in ("rfm", "bare", "codec", "rfm_woken")},
         "p50_ratio_range": [min(r["p50_ratio"] for r in runs), max(r["p50_ratio"] for r in runs)],
+        "codec_p50_ratio_range": [min(r["codec_p50_ratio"] for r in runs), max(r["codec_p50_ratio"] for r in runs)],
     }
-    print(json.dumps(summary["range"]), "p50 ratio", summary["p50_ratio_range"])
+    print(json.dumps(summary["range"]), "p50 ratio", summary["p50_ratio_range"], "codec floor p50 ratio",
+          summary["codec_p50_ratio_range"])
     if a.json:
         a.json.write_text(json.dumps(summary, indent=1))
     return 0
