@@ -3,10 +3,15 @@ compiled kernel and figures are an extra, and the test tools only come with the 
 
 from __future__ import annotations
 
+import json
+import os
 import subprocess
 import sys
 import tomllib
+import zipfile
 from pathlib import Path
+
+import pytest
 
 ROOT = Path(__file__).resolve().parents[1]
 PYPROJECT = tomllib.loads((ROOT / "pyproject.toml").read_text())
@@ -60,3 +65,47 @@ def test_server_client_and_demo_programs_import_without_the_extras():
     out = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, timeout=120, cwd=ROOT)
     assert out.returncode == 0, out.stderr
     assert out.stdout.strip() == "ok"
+
+
+@pytest.mark.slow
+def test_a_wheel_carries_the_schemas_networks_and_tables_and_finds_them_without_the_source_tree(tmp_path):
+    """``pip wheel .``, unpacked beside no repository: the package finds its schemas, the
+    shipped frame networks (``rfm-server``'s default, the demo's) and the TDB - TT table in
+    itself, each byte for byte the repository's."""
+    out = subprocess.run([sys.executable, "-m", "pip", "wheel", "-q", "--no-deps", "-w", str(tmp_path / "whl"), str(ROOT)],
+                         capture_output=True, text=True, timeout=300, cwd=tmp_path)
+    assert out.returncode == 0, out.stderr[-3000:]
+    (wheel,) = (tmp_path / "whl").glob("rfm-*.whl")
+    site = tmp_path / "site"
+    with zipfile.ZipFile(wheel) as z:
+        names = set(z.namelist())
+        z.extractall(site)
+    shipped = {f"rfm_server/schemas/{p.name}": p for p in (ROOT / "schemas").glob("*.json")}
+    shipped |= {f"rfm_server/data/{p.name}": p for p in (ROOT / "deploy" / "frames").glob("*.toml")}
+    shipped |= {f"rfm_server/frames/{p.name}": p for p in (ROOT / "rfm_server" / "frames").glob("*.txt")}
+    assert len(shipped) >= 25
+    for inside, src in shipped.items():
+        assert inside in names, inside
+        assert (site / inside).read_bytes() == src.read_bytes(), inside
+    code = (
+        "import json, rfm_server\n"
+        "from rfm_server.__main__ import default_frames_file\n"
+        "from rfm_server.protocol.codec import schema_dir, SchemaSet\n"
+        "from clients.programs.demo import demo_network\n"
+        "from rfm_server.frames import timescales\n"
+        "print(json.dumps({'pkg': rfm_server.__file__, 'frames': default_frames_file(), 'schemas': str(schema_dir()),\n"
+        "                  'n_schemas': len(SchemaSet().by_name), 'demo': demo_network()[0],\n"
+        "                  'tdb': timescales.tdb_minus_tt(0.0)}))\n"
+    )
+    env = {k: v for k, v in os.environ.items() if k not in ("PYTHONPATH", "RFM_SCHEMA_DIR")}
+    env["PYTHONPATH"] = str(site)
+    res = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, timeout=120, cwd=tmp_path, env=env)
+    assert res.returncode == 0, res.stderr[-3000:]
+    got = json.loads(res.stdout)
+    pkg = site / "rfm_server"
+    assert Path(got["pkg"]).resolve().parent == pkg.resolve()
+    assert Path(got["frames"]).resolve() == (pkg / "data" / "solar_system.toml").resolve()
+    assert Path(got["demo"]).resolve() == (pkg / "data" / "demo.toml").resolve()
+    assert Path(got["schemas"]).resolve() == (pkg / "schemas").resolve()
+    assert got["n_schemas"] == len(list((ROOT / "schemas").glob("*.json")))
+    assert abs(got["tdb"]) < 2e-3  # TDB - TT in seconds: within its 1.7 ms amplitude
