@@ -32,11 +32,11 @@ from rfm_server.frames.checks import finite as _finite
 from rfm_server.frames.checks import integer as _integer
 from rfm_server.frames.motion import FrameState as _FrameState
 from rfm_server.frames.motion import Motion as _Motion
+from rfm_server.frames.motion import TranslationLink as _TranslationLink
 from rfm_server.frames.motion import register_kind as _register_kind
 from rfm_server.frames.rotations import as_unit_quaternion as _as_unit_quaternion
 from rfm_server.frames.rotations import quat_to_matrix as _quat_to_matrix
 from rfm_server.frames.transforms import StateTransform as _StateTransform
-from rfm_server.frames.transforms import Translation as _Translation
 
 __all__ = ["ChebyshevMotion", "RotationModelMotion", "chebyshev_terms", "euler313", "QUANTITIES", "MODELS", "MIN_INTERVAL",
            "MAX_SERIES"]
@@ -190,7 +190,7 @@ class ChebyshevMotion(_Motion):
             raise errors.InvalidDefinitionError("chebyshev.span and chebyshev.source must be text", "chebyshev.span")
         self.span, self.source = span, source
         self._scale = 2.0 / self.interval
-        self._mats: dict[tuple[int, float, float, float], tuple[Any, ...]] = {}
+        self._link = _TranslationLink()  # the transforms of a position series
 
     def _check_bounds(self) -> None:
         """Refuse coefficients whose series can overflow float64 somewhere in their records.
@@ -248,30 +248,15 @@ class ChebyshevMotion(_Motion):
             R, omega, alpha = self._Rref @ R, self._Rref @ omega, self._Rref @ alpha
         return _FrameState(R, _ZERO3, _ZERO3, _ZERO3, omega, alpha)
 
-    def _translation(self, order: int, sx: float, sv: float, sa: float) -> tuple[np.ndarray, np.ndarray, np.ndarray, type]:
-        """Matrices of a pure translation link, forward and inverse, the inverse's offset factors
-        and the transform class: the values ``from_kinematics`` and ``inverse`` give for R = I."""
-        key = (order, sx, sv, sa)
-        hit = self._mats.get(key)
-        if hit is None:
-            scales = (sx, sv, sa)[:order]
-            inv_diag = [x / ((x * x + x * x + x * x) / 3.0) for x in scales]
-            cls = _Translation if all(x == 1.0 for x in scales) else _StateTransform
-            hit = self._mats[key] = (np.diag(np.repeat(scales, 3)), np.diag(np.repeat(inv_diag, 3)),
-                                     -np.repeat(inv_diag, 3), cls)
-        return hit
-
     def transform(self, t: float, order: int, sx: float, sv: float, sa: float) -> _StateTransform:
         if self.quantity != "position":
             return super().transform(t, order, sx, sv, sa)
-        fwd, _, _, cls = self._translation(order, sx, sv, sa)
-        return cls(fwd.copy(), np.concatenate(self.series(t)[:order]))
+        return self._link.forward(order, sx, sv, sa, np.concatenate(self.series(t)[:order]))
 
     def inverse_transform(self, t: float, order: int, sx: float, sv: float, sa: float) -> _StateTransform:
         if self.quantity != "position":
             return super().inverse_transform(t, order, sx, sv, sa)
-        _, inv, neg, cls = self._translation(order, sx, sv, sa)
-        return cls(inv.copy(), neg * np.concatenate(self.series(t)[:order]))
+        return self._link.inverse(order, sx, sv, sa, np.concatenate(self.series(t)[:order]))
 
     def to_dict(self) -> dict[str, Any]:
         return {

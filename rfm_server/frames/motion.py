@@ -52,6 +52,7 @@ __all__ = [
     "UniformMotion",
     "SampledMotion",
     "KeplerMotion",
+    "TranslationLink",
     "ComposedMotion",
     "IntermediateMotion",
     "DEFAULT_MAX_SEGMENTS",
@@ -548,6 +549,47 @@ class SampledMotion(Motion):
         }
 
 
+class TranslationLink:
+    """The transforms of a link that only translates (axes parallel to the parent's, R = I,
+    omega = alpha = 0), for the motions whose offset is all that changes with time.
+
+    Its matrices are constant: diagonal, by ``(order, sx, sv, sa)``, made once each with the
+    values :meth:`StateTransform.from_kinematics` and :meth:`StateTransform.inverse` give for
+    R = I; each transform gets copies.
+    """
+
+    __slots__ = ("_mats",)
+
+    def __init__(self) -> None:
+        self._mats: dict[tuple[int, float, float, float], tuple[np.ndarray, np.ndarray, np.ndarray, type]] = {}
+
+    def _matrices(self, order: int, sx: float, sv: float, sa: float) -> tuple[np.ndarray, np.ndarray, np.ndarray, type]:
+        """Forward and inverse matrix, the inverse's offset factors and the transform class."""
+        key = (order, sx, sv, sa)
+        hit = self._mats.get(key)
+        if hit is None:
+            scales = (sx, sv, sa)[:order]
+            fwd = np.diag(np.repeat(scales, 3))
+            inv_diag = [s / ((s * s + s * s + s * s) / 3.0) for s in scales]
+            inv = np.diag(np.repeat(inv_diag, 3))
+            # unit factors of 1: both matrices are exactly the identity (1 / (3 / 3) = 1), the
+            # transforms pure translations, composed without a matrix product
+            cls = _Translation if all(s == 1.0 for s in scales) else _StateTransform
+            hit = self._mats[key] = (fwd, inv, -np.repeat(inv_diag, 3), cls)
+        return hit
+
+    def forward(self, order: int, sx: float, sv: float, sa: float, offset: Sequence[float]) -> _StateTransform:
+        """Child->parent transform of the link whose child origin is at ``offset`` (position,
+        + velocity (+ acceleration): ``3 * order`` values in the parent's units)."""
+        fwd, _, _, cls = self._matrices(order, sx, sv, sa)
+        return cls(fwd.copy(), np.asarray(offset, dtype=np.float64))
+
+    def inverse(self, order: int, sx: float, sv: float, sa: float, offset: Sequence[float]) -> _StateTransform:
+        """Parent->child transform of the same link (the inverse of :meth:`forward`)."""
+        _, inv, neg, cls = self._matrices(order, sx, sv, sa)
+        return cls(inv.copy(), neg * np.asarray(offset, dtype=np.float64))
+
+
 class KeplerMotion(Motion):
     """A body on a two-body elliptic orbit around its parent's origin.
 
@@ -557,6 +599,8 @@ class KeplerMotion(Motion):
     """
 
     kind = "kepler"
+    #: the parameters that define the orbit, in the order of ``__init__`` and of :meth:`to_dict`
+    ELEMENTS = ("mu", "a", "e", "i", "raan", "argp", "mean_anomaly", "epoch")
 
     def __init__(self, mu, a, e, i=0.0, raan=0.0, argp=0.0, mean_anomaly=0.0, epoch=0.0):
         self.mu = _finite(mu, "kepler.mu")
@@ -579,9 +623,8 @@ class KeplerMotion(Motion):
         # per-lookup evaluation in math floats (kepler.elements_to_state_scalar: the same
         # arithmetic as the vectorised kepler functions, ~20x cheaper for one state)
         self._rot = kepler.perifocal_rotation_scalar(self.i, self.raan, self.argp)
-        # the transform's matrix is constant (axes parallel to the parent's, no rotation):
-        # diagonal, by (order, sx, sv, sa), with its inverse; copies are handed out
-        self._mats: dict[tuple[int, float, float, float], tuple[np.ndarray, np.ndarray, np.ndarray, type]] = {}
+        # the transform's matrix is constant (axes parallel to the parent's, no rotation)
+        self._link = TranslationLink()
 
     def _rv(self, t: float) -> tuple[float, ...]:
         """Position and velocity at ``t``: ``(x, y, z, vx, vy, vz)``."""
@@ -603,21 +646,6 @@ class KeplerMotion(Motion):
         rv, acc = self._pva(t)
         return FrameState(np.eye(3), np.array(rv[0:3]), np.array(rv[3:6]), np.array(acc), _ZERO3, _ZERO3)
 
-    def _matrices(self, order: int, sx: float, sv: float, sa: float) -> tuple[np.ndarray, np.ndarray, np.ndarray, type]:
-        key = (order, sx, sv, sa)
-        hit = self._mats.get(key)
-        if hit is None:
-            # what from_kinematics and StateTransform.inverse give for R = I, omega = alpha = 0
-            scales = (sx, sv, sa)[:order]
-            fwd = np.diag(np.repeat(scales, 3))
-            inv_diag = [s / ((s * s + s * s + s * s) / 3.0) for s in scales]
-            inv = np.diag(np.repeat(inv_diag, 3))
-            # unit factors of 1: both matrices are exactly the identity (1 / (3 / 3) = 1), the
-            # transforms pure translations, composed without a matrix product
-            cls = _Translation if all(s == 1.0 for s in scales) else _StateTransform
-            hit = self._mats[key] = (fwd, inv, -np.repeat(inv_diag, 3), cls)
-        return hit
-
     def _offset(self, t: float, order: int) -> tuple[float, ...]:
         """The transform's offset: position (+ velocity (+ acceleration)), as in ``_pva``."""
         if order == 3:
@@ -627,25 +655,13 @@ class KeplerMotion(Motion):
         return rv if order == 2 else rv[0:3]
 
     def transform(self, t: float, order: int, sx: float, sv: float, sa: float) -> _StateTransform:
-        fwd, _, _, cls = self._matrices(order, sx, sv, sa)
-        return cls(fwd.copy(), np.array(self._offset(t, order)))
+        return self._link.forward(order, sx, sv, sa, self._offset(t, order))
 
     def inverse_transform(self, t: float, order: int, sx: float, sv: float, sa: float) -> _StateTransform:
-        _, inv, neg, cls = self._matrices(order, sx, sv, sa)
-        return cls(inv.copy(), neg * self._offset(t, order))
+        return self._link.inverse(order, sx, sv, sa, self._offset(t, order))
 
     def to_dict(self) -> dict[str, Any]:
-        return {
-            "kind": "kepler",
-            "mu": self.mu,
-            "a": self.a,
-            "e": self.e,
-            "i": self.i,
-            "raan": self.raan,
-            "argp": self.argp,
-            "mean_anomaly": self.mean_anomaly,
-            "epoch": self.epoch,
-        }
+        return {"kind": "kepler", **{name: getattr(self, name) for name in self.ELEMENTS}}
 
 
 # ---------------------------------------------------------------------- internal models
