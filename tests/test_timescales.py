@@ -8,6 +8,7 @@ J2000 resolve 0.12 us around 2026; the truncated TDB - TT series adds at most 0.
 from __future__ import annotations
 
 import random
+import re
 import signal
 import sys
 from pathlib import Path
@@ -38,6 +39,24 @@ def test_tdb_minus_tt_series_within_a_third_of_a_microsecond_of_the_full_series(
     assert np.max(np.abs(diff)) < 0.35 * US, np.max(np.abs(diff))
     # the series is not trivially small: its annual term is 1.66 ms
     assert np.max(np.abs([ts.tdb_minus_tt(t) for t in tt[:400]])) > 1.6e-3
+
+
+def test_the_series_table_holds_its_72_terms_and_refuses_a_malformed_line(tmp_path):
+    assert [len(terms) for terms in ts._FB_TERMS] == [58, 11, 3]
+    assert ts._FB_TERMS[0][0] == (1656.674564, 6283.075849991, 6.240054195)
+    good = "# header\nT^0\n1.5 2.0 -3.0  # a term\nT^1\n4.0 5.0 6.0\n"
+    f = tmp_path / "terms.txt"
+    f.write_text(good)
+    assert ts._read_fb_terms(f) == (((1.5, 2.0, -3.0),), ((4.0, 5.0, 6.0),))
+    for bad, said in [("T^0\n1.5 2.0\n", ":2: expected 'T^1' or three finite numbers"),
+                      ("T^0\n1.5 2.0 x\n", ":2: expected"),
+                      ("T^0\n1.5 nan 3.0\n", ":2: expected"),
+                      ("1.5 2.0 3.0\n", ":1: expected 'T^0'"),
+                      ("T^0\nT^2\n", ":2: expected 'T^1'"),
+                      ("# nothing\n", "no terms")]:
+        f.write_text(bad)
+        with pytest.raises(errors.InvalidDefinitionError, match=re.escape(said)):
+            ts._read_fb_terms(f)
 
 
 def test_utc_to_tdb_matches_astropy_below_a_microsecond_over_1972_to_2027():

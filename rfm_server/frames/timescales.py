@@ -40,6 +40,7 @@ from __future__ import annotations
 import math
 import re
 from functools import lru_cache
+from pathlib import Path
 from typing import NamedTuple
 
 from rfm_server.frames import errors
@@ -194,52 +195,46 @@ def _day_length_s(mjd: int, field: str) -> float:
 # ----------------------------------------------------------------------------- TDB - TT
 #: Fairhead & Bretagnon (1990) TDB - TT terms used here, (amplitude us, frequency rad per Julian
 #: millennium, phase rad), by power of T (Julian millennia of TDB past J2000): every term of
-#: amplitude 0.03 us or more (T^0: the first 62 but 53, 58, 61 and 62) of the published series (values as in IERS Conventions / ERFA).
-_FB_TERMS: tuple[tuple[tuple[float, float, float], ...], ...] = (
-    (  # T^0
-        (1656.674564, 6283.075849991, 6.240054195), (22.417471, 5753.384884897, 4.296977442),
-        (13.839792, 12566.151699983, 6.196904410), (4.770086, 529.690965095, 0.444401603),
-        (4.676740, 6069.776754553, 4.021195093), (2.256707, 213.299095438, 5.543113262),
-        (1.694205, -3.523118349, 5.025132748), (1.554905, 77713.771467920, 5.198467090),
-        (1.276839, 7860.419392439, 5.988822341), (1.193379, 5223.693919802, 3.649823730),
-        (1.115322, 3930.209696220, 1.422745069), (0.794185, 11506.769769794, 2.322313077),
-        (0.447061, 26.298319800, 3.615796498), (0.435206, -398.149003408, 4.349338347),
-        (0.600309, 1577.343542448, 2.678271909), (0.496817, 6208.294251424, 5.696701824),
-        (0.486306, 5884.926846583, 0.520007179), (0.432392, 74.781598567, 2.435898309),
-        (0.468597, 6244.942814354, 5.866398759), (0.375510, 5507.553238667, 4.103476804),
-        (0.243085, -775.522611324, 3.651837925), (0.173435, 18849.227549974, 6.153743485),
-        (0.230685, 5856.477659115, 4.773852582), (0.203747, 12036.460734888, 4.333987818),
-        (0.143935, -796.298006816, 5.957517795), (0.159080, 10977.078804699, 1.890075226),
-        (0.119979, 38.133035638, 4.551585768), (0.118971, 5486.777843175, 1.914547226),
-        (0.116120, 1059.381930189, 0.873504123), (0.137927, 11790.629088659, 1.135934669),
-        (0.098358, 2544.314419883, 0.092793886), (0.101868, -5573.142801634, 5.984503847),
-        (0.080164, 206.185548437, 2.095377709), (0.079645, 4694.002954708, 2.949233637),
-        (0.062617, 20.775395492, 2.654394814), (0.075019, 2942.463423292, 4.980931759),
-        (0.064397, 5746.271337896, 1.280308748), (0.063814, 5760.498431898, 4.167901731),
-        (0.048042, 2146.165416475, 1.495846011), (0.048373, 155.420399434, 2.251573730),
-        (0.058844, 426.598190876, 4.839650148), (0.046551, -0.980321068, 0.921573539),
-        (0.054139, 17260.154654690, 3.411091093), (0.042411, 6275.962302991, 2.869567043),
-        (0.040184, -7.113547001, 3.565975565), (0.040759, 12352.852604545, 3.981496998),
-        (0.042732, 632.783739313, 5.720622217), (0.042560, 161000.685737473, 1.270837679),
-        (0.040480, 15720.838784878, 2.546610123), (0.036564, 5088.628839767, 3.324679049),
-        (0.036507, 801.820931124, 6.248866009), (0.036955, 3154.687084896, 5.071801441),
-        (0.033477, 6062.663207553, 4.144987272), (0.034867, 522.577418094, 5.210064075),
-        (0.032438, 6076.890301554, 0.749317412), (0.030215, 7084.896781115, 3.389610345),
-        (0.033529, 9437.762934887, 2.404714239), (0.032423, 8827.390269875, 5.541473556),
-    ),
-    (  # T^1
-        (102.156724, 6283.075849991, 4.249032005), (1.706807, 12566.151699983, 4.205904248),
-        (0.269668, 213.299095438, 3.400290479), (0.265919, 529.690965095, 5.836047367),
-        (0.210568, -3.523118349, 6.262738348), (0.077996, 5223.693919802, 4.670344204),
-        (0.054764, 1577.343542448, 4.534800170), (0.059146, 26.298319800, 1.083044735),
-        (0.034420, -398.149003408, 5.980077351), (0.032088, 18849.227549974, 4.162913471),
-        (0.033595, 5507.553238667, 5.980162321),
-    ),
-    (  # T^2
-        (4.322990, 6283.075849991, 2.642893748), (0.406495, 0.0, 4.712388980),
-        (0.122605, 12566.151699983, 2.438140634),
-    ),
-)
+#: amplitude 0.03 us or more of the published series (values as in IERS Conventions / ERFA),
+#: read from the table ``tdb_tt_terms.txt`` beside this module.
+_FB_FILE = Path(__file__).with_name("tdb_tt_terms.txt")
+
+
+def _read_fb_terms(path: Path) -> tuple[tuple[tuple[float, float, float], ...], ...]:
+    """The terms of the table at ``path`` by power of T: a line ``T^k`` (k = 0, 1, ... in turn)
+    starts the terms of T^k, each term a line of three numbers; ``#`` starts a comment. Anything
+    else is refused (:class:`~rfm_server.frames.errors.InvalidDefinitionError` naming the file and
+    line)."""
+    powers: list[list[tuple[float, float, float]]] = []
+    for no, raw in enumerate(path.read_text(encoding="utf-8").splitlines(), 1):
+        line = raw.split("#", 1)[0].strip()
+        if not line:
+            continue
+        if line == f"T^{len(powers)}":
+            powers.append([])
+            continue
+        term = tuple(_finite_number(w) for w in line.split())
+        if not powers or len(term) != 3 or None in term:
+            raise errors.InvalidDefinitionError(
+                f"{path}:{no}: expected 'T^{len(powers)}' or three finite numbers (amplitude, frequency, "
+                f"phase), got {line!r}", "tdb_tt_terms")
+        powers[-1].append(term)  # type: ignore[arg-type]
+    if not powers:
+        raise errors.InvalidDefinitionError(
+            f"{path}: no terms (expected a line 'T^0' and the terms below it)", "tdb_tt_terms")
+    return tuple(tuple(terms) for terms in powers)
+
+
+def _finite_number(word: str) -> float | None:
+    """``word`` as a finite float, else None."""
+    try:
+        x = float(word)
+    except ValueError:
+        return None
+    return x if math.isfinite(x) else None
+
+
+_FB_TERMS = _read_fb_terms(_FB_FILE)
 
 
 #: seconds past J2000 (of any scale) of 0001-01-01T00:00:00 and 10000-01-01T00:00:00: the
