@@ -49,31 +49,30 @@ from rfm_server.precision import roundoff as R
 __all__ = ["SETTINGS", "F32_SETTINGS", "IF_SETTINGS", "StudyConfig", "run_task", "tasks", "level_sweep_tasks",
            "lane_steps", "run_study", "summarise", "select", "headline", "roundoff_budget", "levels_for", "ratio_ci"]
 
+def _and_kahan(name: str, kahan_what: str | None = None, **setting) -> dict[str, dict]:
+    """Setting ``name`` (plain summation of the update) and its twin ``name_kahan``, the same with
+    compensated (Kahan) summation, which goes beyond the paper (``kahan_what`` describes it, by
+    default as ``name`` + Kahan)."""
+    what = kahan_what or f"{name} + Kahan (beyond the paper)"
+    return {name: dict(setting, kahan=False), f"{name}_kahan": dict(setting, kahan=True, what=what)}
+
+
 SETTINGS = {
     # name: dtype, frame (None, "analytic", "offset"), re-anchoring, compensated summation, levels
-    "f32": dict(dtype=np.float32, frame=None, kahan=False,
-                what="float32, plain (the paper's 'without intermediate frames')"),
-    "f32_kahan": dict(dtype=np.float32, frame=None, kahan=True,
-                      what="float32 + compensated (Kahan) summation of the update (beyond the paper)"),
-    "f32_if_paper": dict(dtype=np.float32, frame="analytic", reanchor="paper", kahan=False, levels="paper",
-                         what="the paper's method as written: frame in float32, analytic position, eq. 28's "
-                              "lossy re-anchoring at velocity jumps, levels by the paper's rules (eqs. 24-25)"),
-    "f32_if_paper_kahan": dict(dtype=np.float32, frame="analytic", reanchor="paper", kahan=True, levels="paper",
-                               what="f32_if_paper + Kahan (beyond the paper)"),
-    "f32_if_paper_best": dict(dtype=np.float32, frame="analytic", reanchor="paper", kahan=False, levels="best",
-                              what="the paper's method at the best single-bit level pair of the study's sweep"),
-    "f32_if_paper_best_kahan": dict(dtype=np.float32, frame="analytic", reanchor="paper", kahan=True,
-                                    levels="best", what="f32_if_paper_best + Kahan (beyond the paper)"),
-    "f32_if": dict(dtype=np.float32, frame="offset", kahan=False, levels="paper",
-                   what="intermediate frame, float32 arithmetic only: frame position fixed between exact "
-                        "single-bit jumps, its velocity an offset of dx/dt (this project's reading of the paper)"),
-    "f32_if_kahan": dict(dtype=np.float32, frame="offset", kahan=True, levels="paper",
-                         what="f32_if + Kahan (beyond the paper)"),
-    "f32_if_x64": dict(dtype=np.float32, frame="analytic", reanchor="exact", kahan=False, levels="paper",
-                       what="extension beyond the paper: float32 state and frame, re-anchored exactly with "
-                            "float64 arithmetic at each velocity jump"),
-    "f32_if_x64_kahan": dict(dtype=np.float32, frame="analytic", reanchor="exact", kahan=True, levels="paper",
-                             what="f32_if_x64 + Kahan (beyond the paper)"),
+    **_and_kahan("f32", dtype=np.float32, frame=None,
+                 what="float32, plain (the paper's 'without intermediate frames')",
+                 kahan_what="float32 + compensated (Kahan) summation of the update (beyond the paper)"),
+    **_and_kahan("f32_if_paper", dtype=np.float32, frame="analytic", reanchor="paper", levels="paper",
+                 what="the paper's method as written: frame in float32, analytic position, eq. 28's "
+                      "lossy re-anchoring at velocity jumps, levels by the paper's rules (eqs. 24-25)"),
+    **_and_kahan("f32_if_paper_best", dtype=np.float32, frame="analytic", reanchor="paper", levels="best",
+                 what="the paper's method at the best single-bit level pair of the study's sweep"),
+    **_and_kahan("f32_if", dtype=np.float32, frame="offset", levels="paper",
+                 what="intermediate frame, float32 arithmetic only: frame position fixed between exact "
+                      "single-bit jumps, its velocity an offset of dx/dt (this project's reading of the paper)"),
+    **_and_kahan("f32_if_x64", dtype=np.float32, frame="analytic", reanchor="exact", levels="paper",
+                 what="extension beyond the paper: float32 state and frame, re-anchored exactly with "
+                      "float64 arithmetic at each velocity jump"),
     "f64": dict(dtype=np.float64, frame=None, kahan=False, what="float64, plain (reference)"),
     "floor": dict(dtype=np.float64, frame=None, kahan=False, floor=True,
                   what="floor reference: state and kinematics kept in float64, only gravity and its RK "
