@@ -530,6 +530,15 @@ def _victim(dep, name: str, x: float):
     return geo, name
 
 
+def _victim_and_leo(dep, name: str, x: float, own: str, own_x: float):
+    """:func:`_victim`'s client and frame ``name`` at ``x`` km, and vehicle-leo's client with a
+    sampled frame ``own`` of its own under earth at ``own_x`` km: geo, name, leo, own."""
+    geo, victim = _victim(dep, name, x)
+    leo = dep.client("vehicle-leo")
+    leo.define(own, "earth", _sampled(own_x))
+    return geo, victim, leo, own
+
+
 def test_writer_claiming_another_writers_id_is_refused(deployment):
     """vehicle-leo tries to update, redefine and remove vehicle-earth-plain's frame, naming geo in the
     key (zenoh drops it) or in the message only (the server refuses it, code 18), and to change
@@ -539,10 +548,7 @@ def test_writer_claiming_another_writers_id_is_refused(deployment):
 
     dep = deployment
     a = dep.auth
-    geo, victim = _victim(dep, f"geo-sat-{a}", 7000.0)
-    leo = dep.client("vehicle-leo")
-    probe = f"barrier-leo-{a}"
-    leo.define(probe, "earth", _sampled(1.0))
+    geo, victim, leo, probe = _victim_and_leo(dep, f"geo-sat-{a}", 7000.0, f"barrier-leo-{a}", 1.0)
     reader = dep.client("display")
     listeners = [geo.listener(), reader.listener()]
     for lst in listeners:
@@ -605,10 +611,7 @@ def test_batches_of_updates_go_only_on_the_writers_own_key(deployment):
 
     dep = deployment
     a = dep.auth
-    geo, victim = _victim(dep, f"geo-batch-{a}", 7100.0)
-    leo = dep.client("vehicle-leo")
-    mine = f"leo-batch-{a}"
-    leo.define(mine, "earth", _sampled(2.0))
+    geo, victim, leo, mine = _victim_and_leo(dep, f"geo-batch-{a}", 7100.0, f"leo-batch-{a}", 2.0)
     assert leo.update_many([(mine, 2.0, [[3.0, 0.0, 0.0]]), (mine, 3.0, [[4.0, 0.0, 0.0]])]) == 1
     assert leo.flush(10.0)["applied"] >= 1
     lst = geo.listener()
