@@ -73,6 +73,7 @@ from rfm_server.access import REQUEST_ACTIONS
 from rfm_server.frames import errors
 from rfm_server.frames.motion import Motion
 from rfm_server.frames.transforms import StateTransform
+from rfm_server.liveliness import track as track_tokens
 from rfm_server.netconfig import DEFAULT_ENDPOINT, make_zenoh_config
 from rfm_server.protocol import codec
 
@@ -878,12 +879,8 @@ class RfmClient(FrameLookup):
             return self._refused.wait_for(lambda: self.refusal_count >= count, timeout_s)
 
     def _on_standby(self, sample: zenoh.Sample) -> None:
-        sid = str(sample.key_expr).rsplit("/", 1)[-1]
         with self._server_change:
-            if sample.kind == zenoh.SampleKind.PUT:
-                self._standbys.add(sid)
-            else:
-                self._standbys.discard(sid)
+            if not track_tokens(self._standbys, sample):
                 self._standby_gone_at = time.monotonic()  # (a standby taking over ends its standby token)
 
     def _on_server(self, sample: zenoh.Sample) -> None:

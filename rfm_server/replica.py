@@ -60,6 +60,7 @@ from typing import Any, Callable
 import zenoh
 
 from rfm_server.frames import errors
+from rfm_server.liveliness import track as track_tokens
 from rfm_server.logs import log as _log
 from rfm_server.protocol import codec
 from rfm_server.protocol.handlers import FrameService, apply_journal_record
@@ -412,12 +413,8 @@ class Follower:
 
     # ---------------------------------------------------------------- zenoh callbacks
     def _on_standby(self, sample: zenoh.Sample) -> None:
-        sid = str(sample.key_expr).rsplit("/", 1)[-1]
         with self._cond:
-            if sample.kind == zenoh.SampleKind.PUT:
-                self.standbys.add(sid)
-            else:
-                self.standbys.discard(sid)
+            track_tokens(self.standbys, sample)
             self._cond.notify()
 
     def _on_term(self, sample: zenoh.Sample) -> None:
