@@ -1,10 +1,10 @@
-"""What the benchmark scripts share: the zenoh configuration of their bare peers and clients, and
-the echo queryable that stands where the server stands."""
+"""What the benchmark scripts share: the zenoh configuration of their bare peers and clients, the
+echo queryable that stands where the server stands, and the start of a script's child roles."""
 
 from __future__ import annotations
 
 import json
-from typing import Any, Callable
+from typing import Any, Callable, Sequence
 
 
 def zconf(port: int, listen: bool = False):
@@ -43,3 +43,28 @@ def end_children(procs: list[Any]) -> None:
         except TimeoutError:
             pass
         p.stop()
+
+
+def run_child_role(args: Any, roles: dict[str, tuple[Callable[..., None], Sequence[Callable[[Any], Any]]]]) -> bool:
+    """Run the child role a script was started in, if any. ``roles`` maps the parsed option of
+    each role (its argparse ``dest``; the option's value a word or a list of words) to the
+    role's function and one converter per word (``int``, :func:`word_flag`, ...); the converted
+    words are the function's arguments. True if a role ran, False where none was asked for."""
+    for dest, (fn, converters) in roles.items():
+        value = getattr(args, dest)
+        if value is None:
+            continue
+        words = value if isinstance(value, list) else [value]
+        fn(*(convert(w) for convert, w in zip(converters, words, strict=True)))
+        return True
+    return False
+
+
+def word_flag(word: str) -> bool:
+    """A flag as a child's command line carries it: ``"1"`` true, any other word false."""
+    return word == "1"
+
+
+def word_list(word: str) -> list[str]:
+    """A list as a child's command line carries it: comma-separated words."""
+    return word.split(",")

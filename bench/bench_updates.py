@@ -54,7 +54,7 @@ if str(REPO) not in sys.path:
     sys.path.insert(0, str(REPO))
 
 from clients.processes import Child, child_env, free_port, start_server  # noqa: E402
-from bench._common import zconf  # noqa: E402
+from bench._common import run_child_role, word_flag, word_list, zconf  # noqa: E402
 
 MODES = ("rfm-batch", "rfm-single", "bare-batch", "bare-single")
 
@@ -328,16 +328,9 @@ def main() -> int:
     ap.add_argument("--publisher", nargs=8, default=None, help=argparse.SUPPRESS)
     ap.add_argument("--subscriber", nargs=6, default=None, help=argparse.SUPPRESS)
     a = ap.parse_args()
-    if a.relay is not None:
-        run_relay(a.relay)
-        return 0
-    if a.publisher is not None:
-        m, ep, tag, n, f, b, per, merge = a.publisher
-        run_publisher(m, ep, tag, int(n), int(f), int(b), int(per), merge == "1")
-        return 0
-    if a.subscriber is not None:
-        m, ep, tags, n, f, per = a.subscriber
-        run_subscriber(m, ep, tags.split(","), int(n), int(f), int(per))
+    if run_child_role(a, {"relay": (run_relay, (int,)),
+                          "publisher": (run_publisher, (str, str, str, int, int, int, int, word_flag)),
+                          "subscriber": (run_subscriber, (str, str, word_list, int, int, int))}):
         return 0
     if a.samples < 1 or a.updates % a.samples:
         ap.error(f"--updates ({a.updates}) must be a multiple of --samples ({a.samples})")
