@@ -292,15 +292,52 @@ def nav_state(lanes: Lanes, dt: float):
 # numpy path: steps outer, lanes vectorised
 
 
-def _weighted_sums(W, idx, kx, ku):
-    """``sum_j W[j] k[j]`` over the stages ``idx`` for positions and velocities, in that order
+def _weighted_sums(W, idx, kx, ku, h):
+    """``h sum_j W[j] k[j]`` over the stages ``idx`` for positions and velocities, in that order
     and in the arrays' dtype (the kernels' order: the numpy twins stay bit-identical)."""
     sx = W[idx[0]] * kx[idx[0]]
     su = W[idx[0]] * ku[idx[0]]
     for j in idx[1:]:
         sx = sx + W[j] * kx[j]
         su = su + W[j] * ku[j]
-    return sx, su
+    return h * sx, h * su
+
+
+def _stage_state(A, i, x, u, kx, ku, h):
+    """The state of RK stage ``i``: ``x + h sum_{j<i} A[i, j] kx[j]`` and likewise for ``u``
+    (stage 0: ``x, u`` themselves), summed in stage order in ``kx``'s dtype (``ku`` widened to it
+    where it is narrower, the floor reference's float32 gravity)."""
+    if i == 0:
+        return x, u
+    accx = A[i, 0] * kx[0]
+    accu = A[i, 0] * ku[0].astype(kx.dtype, copy=False)
+    for j in range(1, i):
+        accx = accx + A[i, j] * kx[j]
+        accu = accu + A[i, j] * ku[j].astype(kx.dtype, copy=False)
+    return x + h * accx, u + h * accu
+
+
+def _add(s, comp, inc, kahan):
+    """``s + inc``; with ``kahan`` compensated, the compensation ``comp`` updated in place."""
+    if not kahan:
+        return s + inc
+    y = inc - comp
+    t = s + y
+    comp[...] = (t - s) - y
+    return t
+
+
+def _jump(frame, own, count, d, level):
+    """The frame's single-bit jumps of element ``d``: where ``|own[:, d]| >= level``, ``level``
+    (with ``own``'s sign) moves from ``own`` to ``frame`` (both exact) and ``count`` goes up by 1."""
+    up = own[:, d] >= level
+    dn = (own[:, d] <= -level) & ~up
+    m = up | dn
+    if np.any(m):
+        sg = np.where(up[m], level, -level).astype(own.dtype)
+        frame[m, d] = frame[m, d] + sg
+        own[m, d] = own[m, d] - sg
+        count[m, d] += 1
 
 
 def _gravity_np(r, mu):
@@ -331,16 +368,7 @@ def _integrate_numpy(s: Lanes, dt, n_steps, mu, kahan, use_if, crit_pos, crit_ve
         if use_if:
             base64 = (n - s.n_anchor).astype(np.float64)
         for i in range(6):
-            if i == 0:
-                xs, us = x, u
-            else:
-                accx = A[i, 0] * kx[0]
-                accu = A[i, 0] * ku[0]
-                for j in range(1, i):
-                    accx = accx + A[i, j] * kx[j]
-                    accu = accu + A[i, j] * ku[j]
-                xs = x + dts * accx
-                us = u + dts * accu
+            xs, us = _stage_state(A, i, x, u, kx, ku, dts)
             if use_if:
                 tau = ((base64 + c64[i]) * dt).astype(s.dtype)
                 r = (s.p_if + s.v_if * tau) + xs
@@ -348,27 +376,14 @@ def _integrate_numpy(s: Lanes, dt, n_steps, mu, kahan, use_if, crit_pos, crit_ve
                 r = xs
             kx[i] = us
             ku[i] = _gravity_np(r, mu_s)
-        incx, incu = _weighted_sums(B, bidx, kx, ku)
-        incx = dts * incx
-        incu = dts * incu
+        incx, incu = _weighted_sums(B, bidx, kx, ku, dts)
         if track_trunc:
-            ex, eu = _weighted_sums(E, eidx, kx, ku)
-            ex = (dts * ex).astype(np.float64)
-            eu = (dts * eu).astype(np.float64)
+            ex, eu = _weighted_sums(E, eidx, kx, ku, dts)
+            ex, eu = ex.astype(np.float64), eu.astype(np.float64)
             s.trunc[:, 0] += np.sqrt(np.sum(ex * ex, axis=1))
             s.trunc[:, 1] += np.sqrt(np.sum(eu * eu, axis=1))
-        if kahan:
-            y = incx - s.comp_x
-            t = x + y
-            s.comp_x[...] = (t - x) - y
-            x = t
-            y = incu - s.comp_u
-            t = u + y
-            s.comp_u[...] = (t - u) - y
-            u = t
-        else:
-            x = x + incx
-            u = u + incu
+        x = _add(x, s.comp_x, incx, kahan)
+        u = _add(u, s.comp_u, incu, kahan)
         if use_if:
             # velocity jumps first (re-anchoring the analytic IF position), then position
             for d in range(D):
@@ -396,15 +411,7 @@ def _integrate_numpy(s: Lanes, dt, n_steps, mu, kahan, use_if, crit_pos, crit_ve
                     s.v_if[idx, d] = va + sg
                     u[idx, d] = u[idx, d] - sg
                     s.k_vel[idx, d] += 1
-                xp = x[:, d] >= cp
-                xn = x[:, d] <= -cp
-                m = xp | xn
-                if np.any(m):
-                    idx = np.nonzero(m)[0]
-                    sg = np.where(xp[idx], cp, -cp).astype(s.dtype)
-                    s.p_if[idx, d] = s.p_if[idx, d] + sg
-                    x[idx, d] = x[idx, d] - sg
-                    s.k_pos[idx, d] += 1
+                _jump(s.p_if, x, s.k_pos, d, cp)
     s.x[...] = x
     s.u[...] = u
     s.n += n_steps
@@ -427,26 +434,13 @@ def _integrate_numpy_if32(s: Lanes, n_steps, mu, kahan, crit_pos, crit_vel, trac
     tr = s.trunc.astype(f32)
     for _ in range(n_steps):
         for i in range(6):
-            if i == 0:
-                xs, us = x, u
-            else:
-                accx = A[i, 0] * kx[0]
-                accu = A[i, 0] * ku[0]
-                for j in range(1, i):
-                    accx = accx + A[i, j] * kx[j]
-                    accu = accu + A[i, j] * ku[j]
-                xs = x + dts * accx
-                us = u + dts * accu
+            xs, us = _stage_state(A, i, x, u, kx, ku, dts)
             r = s.p_if + xs
             kx[i] = s.v_if + us
             ku[i] = _gravity_np(r, mu_s)
-        incx, incu = _weighted_sums(B, bidx, kx, ku)
-        incx = dts * incx
-        incu = dts * incu
+        incx, incu = _weighted_sums(B, bidx, kx, ku, dts)
         if track_trunc:
-            ex, eu = _weighted_sums(E, eidx, kx, ku)
-            ex = dts * ex
-            eu = dts * eu
+            ex, eu = _weighted_sums(E, eidx, kx, ku, dts)
             etx = ex[:, 0] * ex[:, 0]
             etu = eu[:, 0] * eu[:, 0]
             for d in range(1, D):
@@ -454,34 +448,12 @@ def _integrate_numpy_if32(s: Lanes, n_steps, mu, kahan, crit_pos, crit_vel, trac
                 etu = etu + eu[:, d] * eu[:, d]
             tr[:, 0] = tr[:, 0] + np.sqrt(etx)
             tr[:, 1] = tr[:, 1] + np.sqrt(etu)
-        if kahan:
-            y = incx - s.comp_x
-            t = x + y
-            s.comp_x[...] = (t - x) - y
-            x = t
-            y = incu - s.comp_u
-            t = u + y
-            s.comp_u[...] = (t - u) - y
-            u = t
-        else:
-            x = x + incx
-            u = u + incu
+        x = _add(x, s.comp_x, incx, kahan)
+        u = _add(u, s.comp_u, incu, kahan)
         for d in range(D):
-            cv, cp = crit_vel[d], crit_pos[d]
-            up = u[:, d] >= cv
-            un = (u[:, d] <= -cv) & ~up
-            sg = np.where(up, cv, np.where(un, -cv, f32(0))).astype(f32)
-            m = up | un
-            s.v_if[m, d] = s.v_if[m, d] + sg[m]
-            u[m, d] = u[m, d] - sg[m]
-            s.k_vel[m, d] += 1
-            xp = x[:, d] >= cp
-            xn = (x[:, d] <= -cp) & ~xp
-            sg = np.where(xp, cp, np.where(xn, -cp, f32(0))).astype(f32)
-            m = xp | xn
-            s.p_if[m, d] = s.p_if[m, d] + sg[m]
-            x[m, d] = x[m, d] - sg[m]
-            s.k_pos[m, d] += 1
+            # velocity jumps first (they move nothing else in this frame), then position
+            _jump(s.v_if, u, s.k_vel, d, crit_vel[d])
+            _jump(s.p_if, x, s.k_pos, d, crit_pos[d])
     s.x[...] = x
     s.u[...] = u
     s.trunc[...] = tr
@@ -504,16 +476,7 @@ def _integrate_numpy_floor(s: Lanes, dt, n_steps, mu):
     x, u = s.x.copy(), s.u.copy()
     for _ in range(n_steps):
         for i in range(6):
-            if i == 0:
-                xs, us = x, u
-            else:
-                accx = A64[i, 0] * kx[0]
-                accu = A64[i, 0] * ku[0].astype(np.float64)
-                for j in range(1, i):
-                    accx = accx + A64[i, j] * kx[j]
-                    accu = accu + A64[i, j] * ku[j].astype(np.float64)
-                xs = x + dt * accx
-                us = u + dt * accu
+            xs, us = _stage_state(A64, i, x, u, kx, ku, dt)
             r = xs.astype(f32)
             kx[i] = us
             ku[i] = _gravity_np(r, mu_s)
