@@ -3,16 +3,22 @@
 Private: imported only when a numba backend is asked for, so that numba is needed by the
 study and not by the server or the vehicle (whose numpy path gives the same bits).
 
-Two kernels with the operations of the numpy path in the same order per lane, hence
+The kernels perform the operations of the numpy path in the same order per lane, hence
 bit-identical to it:
 
 * :func:`kernel_vec`: steps outer, lanes inner in blocks of ``BLOCK`` (structure of arrays),
   so that LLVM vectorises each elementwise lane loop (sqrt and division included: both are
-  correctly rounded IEEE operations in their packed forms too);
+  correctly rounded IEEE operations in their packed forms too); no frame or the analytic one;
+* :func:`kernel_if32` (the float32-only offset frame) and :func:`kernel_floor` (the float64
+  state with float32 gravity): the same blocks;
 * :func:`kernel_scalar`: lanes outer, steps inner, one lane at a time.
 
-The per-element pieces both kernels share (the indices of the non-zero weights, the jumps of
-an intermediate frame, the compensated update) are small functions inlined into them.
+The three block kernels are one inlined body, :func:`_integrate_blocks`, which each calls with
+its frame as constant flags and its dtypes as those of its arrays: numba compiles one
+specialisation per kernel, in which LLVM removes the branches of the other frames (the offset
+frame's code holds no float64 value). The per-element pieces the kernels share (the indices of
+the non-zero weights, the weighted sums of a block, the jumps of an intermediate frame, the
+compensated update) are small functions inlined into them.
 
 No fused multiply-add: every function is compiled with ``fastmath=False``, which emits no LLVM
 fast-math flags (in particular no ``contract``); LLVM's default ``-fp-contract`` for numba's
@@ -81,13 +87,15 @@ def _velocity_jump(pa, va, ul, xl, cv, cp, tau64, exact_reanchor, cast):
 
 
 @_inline
-def _position_jump(pa, xl, cp):
-    """Position jump of one element: returns the new ``(p_if, x, jumps)``, ``jumps`` 0 or 1."""
-    if xl >= cp:
-        return pa + cp, xl - cp, 1
-    if xl <= -cp:
-        return pa - cp, xl + cp, 1
-    return pa, xl, 0
+def _single_bit_jump(frame, own, level):
+    """Single-bit jump of one element where ``|own| >= level``: ``level`` (with ``own``'s sign)
+    moves from ``own`` to ``frame``, both exact. Returns the new ``(frame, own, jumps)``, ``jumps``
+    0 or 1 (a position jump; in the offset frame also a velocity jump)."""
+    if own >= level:
+        return frame + level, own - level, 1
+    if own <= -level:
+        return frame - level, own + level, 1
+    return frame, own, 0
 
 
 @numba.njit(cache=True, **KERNEL_OPTIONS)
@@ -176,48 +184,91 @@ def kernel_scalar(x, u, p_if, v_if, n_anchor, k_pos, k_vel, comp_x, comp_u, trun
                             p_if[lane, d], v_if[lane, d], ul[d], xl[d], cv, cp, tau64, exact_reanchor, cast)
                         n_anchor[lane, d] = n + 1
                         k_vel[lane, d] += 1
-                    p_if[lane, d], xl[d], jumped = _position_jump(p_if[lane, d], xl[d], cp)
+                    p_if[lane, d], xl[d], jumped = _single_bit_jump(p_if[lane, d], xl[d], cp)
                     k_pos[lane, d] += jumped
         for d in range(D):
             x[lane, d] = xl[d]
             u[lane, d] = ul[d]
 
 
-@numba.njit(cache=True, **KERNEL_OPTIONS)
-def kernel_vec(x, u, p_if, v_if, n_anchor, k_pos, k_vel, comp_x, comp_u, trunc,
-               n0, n_steps, dt, dts_a, mu_a, A, B, C, E, crit_pos, crit_vel,
-               kahan, use_if, track_trunc, exact_reanchor):
-    """Advance lanes ``(L, D)`` by ``n_steps`` from step ``n0`` in place, blocks of ``BLOCK``
-    lanes: the arguments are those :func:`~rfm_server.precision.integrators.integrate` passes
-    (state arrays, step ``dt`` in float64 and in the state dtype, ``mu``, the tableau, the
-    critical levels and the flags)."""
+@_inline
+def _weighted_sums(wx, wu, idx, n, kx, ku, d, nl, sx, su):
+    """``sx = sum_j wx[j] kx[j, d]`` and ``su = sum_j wu[j] ku[j, d]`` over the stages ``idx[:n]``
+    (the non-zero weights), in stage order, for the ``nl`` lanes of a block (products and sums in
+    the operands' dtype, stored in that of ``sx`` and ``su``)."""
+    j = idx[0]
+    bx = wx[j]
+    bu = wu[j]
+    for l in range(nl):
+        sx[l] = bx * kx[j, d, l]
+        su[l] = bu * ku[j, d, l]
+    for jj in range(1, n):
+        j = idx[jj]
+        bx = wx[j]
+        bu = wu[j]
+        for l in range(nl):
+            sx[l] = sx[l] + bx * kx[j, d, l]
+            su[l] = su[l] + bu * ku[j, d, l]
+
+
+@_inline
+def _integrate_blocks(x, u, p_if, v_if, n_anchor, k_pos, k_vel, comp_x, comp_u, trunc, n0, n_steps,
+                      dt, h, hu, mu, A, Bx, Bu, C, E, crit_pos, crit_vel,
+                      kahan, use_if, offset, track_trunc, exact_reanchor):
+    """Advance lanes ``(L, D)`` by ``n_steps`` from step ``n0`` in place, in blocks of ``BLOCK``
+    lanes (structure of arrays): the body of :func:`kernel_vec`, :func:`kernel_if32` and
+    :func:`kernel_floor`, each of which fixes what it does not use (``offset`` and the dtypes at
+    least) so that its compiled form holds only its own arithmetic.
+
+    Dtypes: the state's ``fs`` (``x``; the stage sums, the position increment and the
+    truncation sums), gravity's ``fg`` (``Bu``; the stage position it sees, ``ku`` and the
+    velocity increment ``hu sum Bu[j] ku[j]``), the truncation accumulator's ``fe``
+    (``trunc``). ``h`` is the step in ``fs``, ``hu`` in ``fg``; ``A``, ``Bx``, ``E`` are in ``fs``.
+    Frame: none, the analytic one (``use_if``; its position at the stage time ``(n + C[i]) dt``
+    in float64 since the anchor) or the offset one (``offset``: ``dx/dt = v_if + u``, velocity
+    jumps that move ``Cr_V`` between ``u`` and ``v_if``).
+    """
     L, D = x.shape
-    dts = dts_a[0]
-    mu = mu_a[0]
-    ft = x.dtype
-    bidx, nb = _nonzero(B)
+    fs = x.dtype
+    fg = Bu.dtype
+    fe = trunc.dtype
+    bidx, nb = _nonzero(Bu)
     eidx, ne = _nonzero(E)
     Bk = BLOCK
-    xb = np.empty((D, Bk), dtype=ft)
-    ub = np.empty((D, Bk), dtype=ft)
-    cxb = np.empty((D, Bk), dtype=ft)
-    cub = np.empty((D, Bk), dtype=ft)
-    pb = np.empty((D, Bk), dtype=ft)
-    vb = np.empty((D, Bk), dtype=ft)
+    # per block: the state in fs (and the lanes' frame anchors), stage derivatives, gravity in fg
+    xb = np.empty((D, Bk), dtype=fs)
+    ub = np.empty((D, Bk), dtype=fs)
+    cxb = np.empty((D, Bk), dtype=fs)
+    cub = np.empty((D, Bk), dtype=fs)
+    pb = np.empty((D, Bk), dtype=fs)
+    vb = np.empty((D, Bk), dtype=fs)
     nab = np.empty((D, Bk), dtype=np.int64)
-    kx = np.empty((6, D, Bk), dtype=ft)
-    ku = np.empty((6, D, Bk), dtype=ft)
-    rr = np.empty((D, Bk), dtype=ft)
-    tau = np.empty(Bk, dtype=ft)
-    r2 = np.empty(Bk, dtype=ft)
-    g = np.empty(Bk, dtype=ft)
-    incx = np.empty(Bk, dtype=ft)
-    incu = np.empty(Bk, dtype=ft)
-    etx = np.empty(Bk, dtype=np.float64)
-    etu = np.empty(Bk, dtype=np.float64)
-    cast = np.empty(1, dtype=ft)
+    kx = np.empty((6, D, Bk), dtype=fs)
+    ku = np.empty((6, D, Bk), dtype=fg)
+    rr = np.empty((D, Bk), dtype=fg)
+    r2 = np.empty(Bk, dtype=fg)
+    g = np.empty(Bk, dtype=fg)
+    # per lane of a block: stage sums and the analytic frame's stage time (fs), increments,
+    # truncation sums (fs), their scaled values and the accumulators (fe)
+    ax = np.empty(Bk, dtype=fs)
+    au = np.empty(Bk, dtype=fs)
+    tau = np.empty(Bk, dtype=fs)
+    incx = np.empty(Bk, dtype=fs)
+    incu = np.empty(Bk, dtype=fg)
+    ex = np.empty(Bk, dtype=fs)
+    eu = np.empty(Bk, dtype=fs)
+    wx = np.empty(Bk, dtype=fe)
+    wu = np.empty(Bk, dtype=fe)
+    etx = np.empty(Bk, dtype=fe)
+    etu = np.empty(Bk, dtype=fe)
+    tx = np.empty(Bk, dtype=fe)
+    tu = np.empty(Bk, dtype=fe)
+    cast = np.empty(1, dtype=fs)  # scratch for rounding float64 -> state dtype
     for l0 in range(0, L, Bk):
         nl = min(Bk, L - l0)
+        for l in range(nl):
+            tx[l] = trunc[l0 + l, 0]
+            tu[l] = trunc[l0 + l, 1]
         for d in range(D):
             for l in range(nl):
                 xb[d, l] = x[l0 + l, d]
@@ -237,17 +288,21 @@ def kernel_vec(x, u, p_if, v_if, n_anchor, k_pos, k_vel, comp_x, comp_u, trunc,
                     else:
                         a0 = A[i, 0]
                         for l in range(nl):
-                            incx[l] = a0 * kx[0, d, l]
-                            incu[l] = a0 * ku[0, d, l]
+                            ax[l] = a0 * kx[0, d, l]
+                            au[l] = a0 * ku[0, d, l]
                         for j in range(1, i):
                             aj = A[i, j]
                             for l in range(nl):
-                                incx[l] = incx[l] + aj * kx[j, d, l]
-                                incu[l] = incu[l] + aj * ku[j, d, l]
+                                ax[l] = ax[l] + aj * kx[j, d, l]
+                                au[l] = au[l] + aj * ku[j, d, l]
                         for l in range(nl):
-                            rr[d, l] = xb[d, l] + dts * incx[l]
-                            kx[i, d, l] = ub[d, l] + dts * incu[l]
-                    if use_if:
+                            rr[d, l] = xb[d, l] + h * ax[l]
+                            kx[i, d, l] = ub[d, l] + h * au[l]
+                    if offset:
+                        for l in range(nl):
+                            rr[d, l] = pb[d, l] + rr[d, l]
+                            kx[i, d, l] = vb[d, l] + kx[i, d, l]
+                    elif use_if:
                         ci = np.float64(C[i])
                         for l in range(nl):
                             tau[l] = (np.float64(n - nab[d, l]) + ci) * dt
@@ -265,40 +320,20 @@ def kernel_vec(x, u, p_if, v_if, n_anchor, k_pos, k_vel, comp_x, comp_u, trunc,
                         ku[i, d, l] = g[l] * rr[d, l]
             if track_trunc:
                 for l in range(nl):
-                    etx[l] = 0.0
-                    etu[l] = 0.0
+                    etx[l] = 0
+                    etu[l] = 0
             for d in range(D):
-                j = bidx[0]
-                bj = B[j]
+                _weighted_sums(Bx, Bu, bidx, nb, kx, ku, d, nl, incx, incu)
                 for l in range(nl):
-                    incx[l] = bj * kx[j, d, l]
-                    incu[l] = bj * ku[j, d, l]
-                for jj in range(1, nb):
-                    j = bidx[jj]
-                    bj = B[j]
-                    for l in range(nl):
-                        incx[l] = incx[l] + bj * kx[j, d, l]
-                        incu[l] = incu[l] + bj * ku[j, d, l]
-                for l in range(nl):
-                    incx[l] = dts * incx[l]
-                    incu[l] = dts * incu[l]
+                    incx[l] = h * incx[l]
+                    incu[l] = hu * incu[l]
                 if track_trunc:
-                    j = eidx[0]
-                    ej = E[j]
+                    _weighted_sums(E, E, eidx, ne, kx, ku, d, nl, ex, eu)
                     for l in range(nl):
-                        rr[d, l] = ej * kx[j, d, l]
-                        tau[l] = ej * ku[j, d, l]
-                    for jj in range(1, ne):
-                        j = eidx[jj]
-                        ej = E[j]
-                        for l in range(nl):
-                            rr[d, l] = rr[d, l] + ej * kx[j, d, l]
-                            tau[l] = tau[l] + ej * ku[j, d, l]
-                    for l in range(nl):
-                        ex64 = np.float64(dts * rr[d, l])
-                        eu64 = np.float64(dts * tau[l])
-                        etx[l] += ex64 * ex64
-                        etu[l] += eu64 * eu64
+                        wx[l] = h * ex[l]  # rounded in fs, then widened to fe
+                        wu[l] = h * eu[l]
+                        etx[l] = etx[l] + wx[l] * wx[l]
+                        etu[l] = etu[l] + wu[l] * wu[l]
                 if kahan:
                     for l in range(nl):
                         xb[d, l], cxb[d, l] = _kahan(xb[d, l], cxb[d, l], incx[l])
@@ -309,21 +344,28 @@ def kernel_vec(x, u, p_if, v_if, n_anchor, k_pos, k_vel, comp_x, comp_u, trunc,
                         ub[d, l] = ub[d, l] + incu[l]
             if track_trunc:
                 for l in range(nl):
-                    trunc[l0 + l, 0] += np.sqrt(etx[l])
-                    trunc[l0 + l, 1] += np.sqrt(etu[l])
+                    tx[l] = tx[l] + np.sqrt(etx[l])
+                    tu[l] = tu[l] + np.sqrt(etu[l])
             if use_if:
+                # velocity jumps first (the analytic frame re-anchors its position), then position
                 for d in range(D):
                     cv = crit_vel[d]
                     cp = crit_pos[d]
                     for l in range(nl):
                         if ub[d, l] >= cv or ub[d, l] <= -cv:
-                            tau64 = np.float64(n + 1 - nab[d, l]) * dt
-                            pb[d, l], vb[d, l], ub[d, l], xb[d, l] = _velocity_jump(
-                                pb[d, l], vb[d, l], ub[d, l], xb[d, l], cv, cp, tau64, exact_reanchor, cast)
-                            nab[d, l] = n + 1
+                            if offset:
+                                vb[d, l], ub[d, l], _ = _single_bit_jump(vb[d, l], ub[d, l], cv)
+                            else:
+                                tau64 = np.float64(n + 1 - nab[d, l]) * dt
+                                pb[d, l], vb[d, l], ub[d, l], xb[d, l] = _velocity_jump(
+                                    pb[d, l], vb[d, l], ub[d, l], xb[d, l], cv, cp, tau64, exact_reanchor, cast)
+                                nab[d, l] = n + 1
                             k_vel[l0 + l, d] += 1
-                        pb[d, l], xb[d, l], jumped = _position_jump(pb[d, l], xb[d, l], cp)
+                        pb[d, l], xb[d, l], jumped = _single_bit_jump(pb[d, l], xb[d, l], cp)
                         k_pos[l0 + l, d] += jumped
+        for l in range(nl):
+            trunc[l0 + l, 0] = tx[l]
+            trunc[l0 + l, 1] = tu[l]
         for d in range(D):
             for l in range(nl):
                 x[l0 + l, d] = xb[d, l]
@@ -333,6 +375,21 @@ def kernel_vec(x, u, p_if, v_if, n_anchor, k_pos, k_vel, comp_x, comp_u, trunc,
                 p_if[l0 + l, d] = pb[d, l]
                 v_if[l0 + l, d] = vb[d, l]
                 n_anchor[l0 + l, d] = nab[d, l]
+
+
+@numba.njit(cache=True, **KERNEL_OPTIONS)
+def kernel_vec(x, u, p_if, v_if, n_anchor, k_pos, k_vel, comp_x, comp_u, trunc,
+               n0, n_steps, dt, dts_a, mu_a, A, B, C, E, crit_pos, crit_vel,
+               kahan, use_if, track_trunc, exact_reanchor):
+    """Advance lanes ``(L, D)`` by ``n_steps`` from step ``n0`` in place, blocks of ``BLOCK``
+    lanes: the arguments are those :func:`~rfm_server.precision.integrators.integrate` passes
+    (state arrays, step ``dt`` in float64 and in the state dtype, ``mu``, the tableau, the
+    critical levels and the flags). No frame or the analytic one; all in the state dtype but the
+    frame's stage times and re-anchoring (float64) and the truncation estimate (float64)."""
+    dts = dts_a[0]
+    _integrate_blocks(x, u, p_if, v_if, n_anchor, k_pos, k_vel, comp_x, comp_u, trunc, n0, n_steps,
+                      dt, dts, dts, mu_a[0], A, B, B, C, E, crit_pos, crit_vel,
+                      kahan, use_if, False, track_trunc, exact_reanchor)
 
 
 @numba.njit(cache=True, **KERNEL_OPTIONS)
@@ -350,149 +407,12 @@ def kernel_if32(x, u, p_if, v_if, k_pos, k_vel, comp_x, comp_u, trunc32, n_steps
     """
     L, D = x.shape
     dts = dts_a[0]
-    mu = mu_a[0]
-    ft = x.dtype
-    bidx, nb = _nonzero(B)
-    eidx, ne = _nonzero(E)
-    Bk = BLOCK
-    xb = np.empty((D, Bk), dtype=ft)
-    ub = np.empty((D, Bk), dtype=ft)
-    cxb = np.empty((D, Bk), dtype=ft)
-    cub = np.empty((D, Bk), dtype=ft)
-    pb = np.empty((D, Bk), dtype=ft)
-    vb = np.empty((D, Bk), dtype=ft)
-    kx = np.empty((6, D, Bk), dtype=ft)
-    ku = np.empty((6, D, Bk), dtype=ft)
-    rr = np.empty((D, Bk), dtype=ft)
-    r2 = np.empty(Bk, dtype=ft)
-    g = np.empty(Bk, dtype=ft)
-    incx = np.empty(Bk, dtype=ft)
-    incu = np.empty(Bk, dtype=ft)
-    ex = np.empty(Bk, dtype=ft)
-    eu = np.empty(Bk, dtype=ft)
-    etx = np.empty(Bk, dtype=ft)
-    etu = np.empty(Bk, dtype=ft)
-    tx = np.empty(Bk, dtype=ft)
-    tu = np.empty(Bk, dtype=ft)
-    for l0 in range(0, L, Bk):
-        nl = min(Bk, L - l0)
-        for l in range(nl):
-            tx[l] = trunc32[l0 + l, 0]
-            tu[l] = trunc32[l0 + l, 1]
-        for d in range(D):
-            for l in range(nl):
-                xb[d, l] = x[l0 + l, d]
-                ub[d, l] = u[l0 + l, d]
-                cxb[d, l] = comp_x[l0 + l, d]
-                cub[d, l] = comp_u[l0 + l, d]
-                pb[d, l] = p_if[l0 + l, d]
-                vb[d, l] = v_if[l0 + l, d]
-        for n in range(n_steps):
-            for i in range(6):
-                for d in range(D):
-                    if i == 0:
-                        for l in range(nl):
-                            rr[d, l] = xb[d, l]
-                            kx[0, d, l] = ub[d, l]
-                    else:
-                        a0 = A[i, 0]
-                        for l in range(nl):
-                            incx[l] = a0 * kx[0, d, l]
-                            incu[l] = a0 * ku[0, d, l]
-                        for j in range(1, i):
-                            aj = A[i, j]
-                            for l in range(nl):
-                                incx[l] = incx[l] + aj * kx[j, d, l]
-                                incu[l] = incu[l] + aj * ku[j, d, l]
-                        for l in range(nl):
-                            rr[d, l] = xb[d, l] + dts * incx[l]
-                            kx[i, d, l] = ub[d, l] + dts * incu[l]
-                    for l in range(nl):
-                        rr[d, l] = pb[d, l] + rr[d, l]
-                        kx[i, d, l] = vb[d, l] + kx[i, d, l]
-                for l in range(nl):
-                    r2[l] = rr[0, l] * rr[0, l]
-                for d in range(1, D):
-                    for l in range(nl):
-                        r2[l] = r2[l] + rr[d, l] * rr[d, l]
-                for l in range(nl):
-                    g[l] = -((mu / r2[l]) / np.sqrt(r2[l]))
-                for d in range(D):
-                    for l in range(nl):
-                        ku[i, d, l] = g[l] * rr[d, l]
-            if track_trunc:
-                for l in range(nl):
-                    etx[l] = 0
-                    etu[l] = 0
-            for d in range(D):
-                j = bidx[0]
-                bj = B[j]
-                for l in range(nl):
-                    incx[l] = bj * kx[j, d, l]
-                    incu[l] = bj * ku[j, d, l]
-                for jj in range(1, nb):
-                    j = bidx[jj]
-                    bj = B[j]
-                    for l in range(nl):
-                        incx[l] = incx[l] + bj * kx[j, d, l]
-                        incu[l] = incu[l] + bj * ku[j, d, l]
-                for l in range(nl):
-                    incx[l] = dts * incx[l]
-                    incu[l] = dts * incu[l]
-                if track_trunc:
-                    j = eidx[0]
-                    ej = E[j]
-                    for l in range(nl):
-                        ex[l] = ej * kx[j, d, l]
-                        eu[l] = ej * ku[j, d, l]
-                    for jj in range(1, ne):
-                        j = eidx[jj]
-                        ej = E[j]
-                        for l in range(nl):
-                            ex[l] = ex[l] + ej * kx[j, d, l]
-                            eu[l] = eu[l] + ej * ku[j, d, l]
-                    for l in range(nl):
-                        ex[l] = dts * ex[l]
-                        eu[l] = dts * eu[l]
-                        etx[l] = etx[l] + ex[l] * ex[l]
-                        etu[l] = etu[l] + eu[l] * eu[l]
-                if kahan:
-                    for l in range(nl):
-                        xb[d, l], cxb[d, l] = _kahan(xb[d, l], cxb[d, l], incx[l])
-                        ub[d, l], cub[d, l] = _kahan(ub[d, l], cub[d, l], incu[l])
-                else:
-                    for l in range(nl):
-                        xb[d, l] = xb[d, l] + incx[l]
-                        ub[d, l] = ub[d, l] + incu[l]
-            if track_trunc:
-                for l in range(nl):
-                    tx[l] = tx[l] + np.sqrt(etx[l])
-                    tu[l] = tu[l] + np.sqrt(etu[l])
-            for d in range(D):
-                cv = crit_vel[d]
-                cp = crit_pos[d]
-                for l in range(nl):
-                    if ub[d, l] >= cv:
-                        vb[d, l] = vb[d, l] + cv
-                        ub[d, l] = ub[d, l] - cv
-                        k_vel[l0 + l, d] += 1
-                    elif ub[d, l] <= -cv:
-                        vb[d, l] = vb[d, l] - cv
-                        ub[d, l] = ub[d, l] + cv
-                        k_vel[l0 + l, d] += 1
-                    pb[d, l], xb[d, l], jumped = _position_jump(pb[d, l], xb[d, l], cp)
-                    k_pos[l0 + l, d] += jumped
-        for l in range(nl):
-            trunc32[l0 + l, 0] = tx[l]
-            trunc32[l0 + l, 1] = tu[l]
-        for d in range(D):
-            for l in range(nl):
-                x[l0 + l, d] = xb[d, l]
-                u[l0 + l, d] = ub[d, l]
-                comp_x[l0 + l, d] = cxb[d, l]
-                comp_u[l0 + l, d] = cub[d, l]
-                p_if[l0 + l, d] = pb[d, l]
-                v_if[l0 + l, d] = vb[d, l]
+    no_anchor = np.zeros((L, D), dtype=np.int64)  # nothing is re-anchored
+    # the step in float32 stands for the float64 time step and B for the stage times: neither is
+    # read by an offset frame
+    _integrate_blocks(x, u, p_if, v_if, no_anchor, k_pos, k_vel, comp_x, comp_u, trunc32, 0, n_steps,
+                      dts, dts, dts, mu_a[0], A, B, B, B, E, crit_pos, crit_vel,
+                      kahan, True, True, track_trunc, False)
 
 
 @numba.njit(cache=True, **KERNEL_OPTIONS)
@@ -505,100 +425,9 @@ def kernel_floor(x, u, trunc, n_steps, dt, dts_a, mu_a, A, B, E):
     increment in float64, added to the float64 state. Blocks of ``BLOCK`` lanes like
     :func:`kernel_vec`; ``trunc`` (float64) gets the embedded estimate of the stage derivatives."""
     L, D = x.shape
-    dts = dts_a[0]
-    mu = mu_a[0]
-    bidx, nb = _nonzero(B)
-    eidx, ne = _nonzero(E)
-    Bk = BLOCK
-    f4 = np.float32
     f8 = np.float64
-    xb = np.empty((D, Bk), dtype=f8)
-    ub = np.empty((D, Bk), dtype=f8)
-    kx = np.empty((6, D, Bk), dtype=f8)
-    ku = np.empty((6, D, Bk), dtype=f4)
-    rr = np.empty((D, Bk), dtype=f4)
-    r2 = np.empty(Bk, dtype=f4)
-    g = np.empty(Bk, dtype=f4)
-    accx = np.empty(Bk, dtype=f8)
-    accu = np.empty(Bk, dtype=f8)
-    incu = np.empty(Bk, dtype=f4)
-    eu = np.empty(Bk, dtype=f8)
-    etx = np.empty(Bk, dtype=f8)
-    etu = np.empty(Bk, dtype=f8)
-    for l0 in range(0, L, Bk):
-        nl = min(Bk, L - l0)
-        for d in range(D):
-            for l in range(nl):
-                xb[d, l] = x[l0 + l, d]
-                ub[d, l] = u[l0 + l, d]
-        for n in range(n_steps):
-            for i in range(6):
-                for d in range(D):
-                    if i == 0:
-                        for l in range(nl):
-                            rr[d, l] = f4(xb[d, l])
-                            kx[0, d, l] = ub[d, l]
-                    else:
-                        a0 = f8(A[i, 0])
-                        for l in range(nl):
-                            accx[l] = a0 * kx[0, d, l]
-                            accu[l] = a0 * f8(ku[0, d, l])
-                        for j in range(1, i):
-                            aj = f8(A[i, j])
-                            for l in range(nl):
-                                accx[l] = accx[l] + aj * kx[j, d, l]
-                                accu[l] = accu[l] + aj * f8(ku[j, d, l])
-                        for l in range(nl):
-                            rr[d, l] = f4(xb[d, l] + dt * accx[l])
-                            kx[i, d, l] = ub[d, l] + dt * accu[l]
-                for l in range(nl):
-                    r2[l] = rr[0, l] * rr[0, l]
-                for d in range(1, D):
-                    for l in range(nl):
-                        r2[l] = r2[l] + rr[d, l] * rr[d, l]
-                for l in range(nl):
-                    g[l] = -((mu / r2[l]) / np.sqrt(r2[l]))
-                for d in range(D):
-                    for l in range(nl):
-                        ku[i, d, l] = g[l] * rr[d, l]
-            for l in range(nl):
-                etx[l] = 0.0
-                etu[l] = 0.0
-            for d in range(D):
-                j = bidx[0]
-                bj8 = f8(B[j])
-                bj = B[j]
-                for l in range(nl):
-                    accx[l] = bj8 * kx[j, d, l]
-                    incu[l] = bj * ku[j, d, l]
-                for jj in range(1, nb):
-                    j = bidx[jj]
-                    bj8 = f8(B[j])
-                    bj = B[j]
-                    for l in range(nl):
-                        accx[l] = accx[l] + bj8 * kx[j, d, l]
-                        incu[l] = incu[l] + bj * ku[j, d, l]
-                for l in range(nl):
-                    accx[l] = dt * accx[l]
-                    incu[l] = dts * incu[l]
-                for l in range(nl):
-                    accu[l] = 0.0
-                    eu[l] = 0.0
-                for jj in range(ne):
-                    j = eidx[jj]
-                    ej = f8(E[j])
-                    for l in range(nl):
-                        accu[l] += ej * kx[j, d, l]
-                        eu[l] += ej * f8(ku[j, d, l])
-                for l in range(nl):
-                    etx[l] += (dt * accu[l]) * (dt * accu[l])
-                    etu[l] += (dt * eu[l]) * (dt * eu[l])
-                    xb[d, l] = xb[d, l] + accx[l]
-                    ub[d, l] = ub[d, l] + f8(incu[l])
-            for l in range(nl):
-                trunc[l0 + l, 0] += np.sqrt(etx[l])
-                trunc[l0 + l, 1] += np.sqrt(etu[l])
-        for d in range(D):
-            for l in range(nl):
-                x[l0 + l, d] = xb[d, l]
-                u[l0 + l, d] = ub[d, l]
+    zero = np.zeros((L, D), dtype=f8)  # no frame, no compensation: read and written back unchanged
+    count = np.zeros((L, D), dtype=np.int64)
+    _integrate_blocks(x, u, zero, zero, count, count, count, zero, zero, trunc, 0, n_steps,
+                      dt, dt, dts_a[0], mu_a[0], A.astype(f8), B.astype(f8), B, B, E.astype(f8), zero[0], zero[0],
+                      False, False, False, True, False)

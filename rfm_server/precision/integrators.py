@@ -331,13 +331,13 @@ def _jump(frame, own, count, d, level):
     """The frame's single-bit jumps of element ``d``: where ``|own[:, d]| >= level``, ``level``
     (with ``own``'s sign) moves from ``own`` to ``frame`` (both exact) and ``count`` goes up by 1."""
     up = own[:, d] >= level
-    dn = (own[:, d] <= -level) & ~up
-    m = up | dn
+    m = up | (own[:, d] <= -level)
     if np.any(m):
-        sg = np.where(up[m], level, -level).astype(own.dtype)
-        frame[m, d] = frame[m, d] + sg
-        own[m, d] = own[m, d] - sg
-        count[m, d] += 1
+        idx = np.nonzero(m)[0]
+        sg = np.where(up[idx], level, -level).astype(own.dtype)
+        frame[idx, d] = frame[idx, d] + sg
+        own[idx, d] = own[idx, d] - sg
+        count[idx, d] += 1
 
 
 def _gravity_np(r, mu):
