@@ -10,7 +10,7 @@ import sys
 import threading
 import tomllib
 from pathlib import Path
-from typing import NoReturn
+from typing import Any, NoReturn
 
 from rfm_server.access import ROLES
 from rfm_server.protocol import codec
@@ -49,9 +49,20 @@ class HelpFormatter(argparse.HelpFormatter):
         return f"{text} (default: %(default)s)" if text else "(default: %(default)s)"
 
 
+class _VersionAction(argparse._VersionAction):
+    """argparse's ``version`` action with the version looked up when ``--version`` is given, not
+    when the parser is built (:mod:`importlib.metadata` costs about 40 ms of CPU to import, at
+    every start of every program otherwise)."""
+
+    def __call__(self, parser: argparse.ArgumentParser, namespace: argparse.Namespace, values: Any,
+                 option_string: str | None = None) -> None:
+        self.version = f"{parser.prog} {package_version()}"
+        super().__call__(parser, namespace, values, option_string)
+
+
 def add_version_arg(p: argparse.ArgumentParser) -> None:
     """``--version``: print ``PROG VERSION`` (:func:`package_version`) and exit 0."""
-    p.add_argument("--version", action="version", version=f"{p.prog} {package_version()}",
+    p.add_argument("--version", action=_VersionAction,
                    help="print the program's version and exit")
 
 
