@@ -78,8 +78,8 @@ def test_numba_bit_identical_to_numpy(mode):
     pytest.importorskip("numba")
     r, v = _orbit(70)  # more than one SIMD block of 64 lanes
     P = kepler.period(40.0, MU)
-    N = 3000
-    dt = float(np.float32(P / N))
+    dt = float(np.float32(P / 3000))
+    N = 1500  # half an orbit: the lanes start at uniform mean anomalies, so every phase is crossed
     kw = {}
     if "if" in mode:
         cp, cv = IM.select_levels_for_orbit(40.0, 0.2583, MU, dt)
@@ -134,8 +134,8 @@ def test_offset_frame_numba_bit_identical_to_numpy(kahan):
     pytest.importorskip("numba")
     r, v = _orbit(70)
     P = kepler.period(40.0, MU)
-    N = 3000
-    dt = float(np.float32(P / N))
+    dt = float(np.float32(P / 3000))
+    N = 1500  # half an orbit, as above
     cp, cv = IM.select_levels_for_orbit(40.0, 0.2583, MU, dt, frame="offset")
     v_p = np.sqrt(MU / 40.0 * 1.2583 / 0.7417)
     assert cp[0] > v_p * dt  # above the whole velocity's increment (eq. 25 for this frame)
