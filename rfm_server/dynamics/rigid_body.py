@@ -323,11 +323,14 @@ class RigidBody6DOF:
     # ------------------------------------------------------------------ equations of motion
     def derivative(self, t: float, y: np.ndarray) -> np.ndarray:
         """``dy/dt`` (per tree time unit) of ``y = [r, v, q_body2nav, omega_bn]``, shape (13,)."""
+        return self._derivative(t, y, self.kinematics(t))
+
+    def _derivative(self, t: float, y: np.ndarray, kin: NavKinematics) -> np.ndarray:
+        """:meth:`derivative` with the navigation frame's kinematics at ``t`` given."""
         self.stages += 1
         r, v, q, w = y[0:3], y[3:6], y[6:10], y[10:13]
         qn = q / math.sqrt(float(np.dot(q, q)))
         R_b2n = quat_to_matrix(qn)
-        kin = self.kinematics(t)
         app = apparent_acceleration(kin, r, v)  # eq. 15
         F, M = self.forces(ForceContext(t, self, r, v, R_b2n, w, kin))
         F = _force_output(F, "forces.force", t)
@@ -369,12 +372,13 @@ class RigidBody6DOF:
         """One RK4 step of size ``h`` from tree time ``t``; the last stage is at ``t_next``
         (``t + h`` as the caller's time line has it). Sets the state, not the time."""
         y = self._y
-        f = self.derivative
+        f = self._derivative
         t_mid = t + 0.5 * h
-        k1 = f(t, y)
-        k2 = f(t_mid, y + (0.5 * h) * k1)
-        k3 = f(t_mid, y + (0.5 * h) * k2)
-        k4 = f(t_next, y + h * k3)
+        k1 = f(t, y, self.kinematics(t))
+        kin_mid = self.kinematics(t_mid)  # the two middle stages are at the same time
+        k2 = f(t_mid, y + (0.5 * h) * k1, kin_mid)
+        k3 = f(t_mid, y + (0.5 * h) * k2, kin_mid)
+        k4 = f(t_next, y + h * k3, self.kinematics(t_next))
         y_new = y + (h / 6.0) * (k1 + 2.0 * k2 + 2.0 * k3 + k4)
         q = y_new[6:10]
         y_new[6:10] = q / math.sqrt(float(np.dot(q, q)))
