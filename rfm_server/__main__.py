@@ -51,8 +51,9 @@ class HelpFormatter(argparse.HelpFormatter):
 
 class _VersionAction(argparse._VersionAction):
     """argparse's ``version`` action with the version looked up when ``--version`` is given, not
-    when the parser is built (:mod:`importlib.metadata` costs about 40 ms of CPU to import, at
-    every start of every program otherwise)."""
+    when the parser is built: otherwise every start of every program imports
+    :mod:`importlib.metadata` (``rfm-server --help``: median 0.159 s of CPU with the lookup at
+    build, 0.137 s without, 15 starts each in turn, bytecode cached)."""
 
     def __call__(self, parser: argparse.ArgumentParser, namespace: argparse.Namespace, values: Any,
                  option_string: str | None = None) -> None:
