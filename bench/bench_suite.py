@@ -16,9 +16,16 @@ its own (``pip install -e '.[test]'``, from pip's cache after the first time); t
 runs in ``.venv``. Each run is ``python -m pytest -q -p no:cacheprovider`` in the checkout's
 folder, as the README's test command runs it.
 
+``--same-files`` adds a third suite to each pair: this checkout's tier restricted to the test
+files the base's tier has (as they are in this checkout, with the tests added to them since) and
+the files named by ``--also`` (those that took over tests the base had elsewhere, e.g. its
+server-process protocol tests moved to in-process handlers): the base's behaviours, at least,
+measured on both revisions; the ratio base/that suite is printed beside the whole tier's.
+
 Usage::
 
     .venv/bin/python bench/bench_suite.py --base REV [--runs 3] [--bytecode env|cached] [--json OUT]
+        [--same-files [--also tests/test_x.py ...]]
 """
 
 from __future__ import annotations
@@ -99,6 +106,10 @@ def main(argv: list[str] | None = None) -> int:
     ap.add_argument("--python", default=None,
                     help="the interpreter of this checkout's suite (default: .venv/bin/python of the checkout)")
     ap.add_argument("--json", help="also write the figures to this file")
+    ap.add_argument("--same-files", action="store_true",
+                    help="also run this checkout's tests in the base's test files (plus --also) in each pair")
+    ap.add_argument("--also", nargs="*", default=[], metavar="FILE",
+                    help="with --same-files: more test files of this checkout that took over tests of the base")
     args = ap.parse_args(argv)
     if args.runs < 1:
         print("bench_suite: --runs must be at least 1", file=sys.stderr)
@@ -112,6 +123,15 @@ def main(argv: list[str] | None = None) -> int:
     base = tmp / "base"
     try:
         base_python = _base_checkout(args.base, base)
+        same: tuple[str, ...] = ()
+        if args.same_files:
+            kept = sorted(str(f.relative_to(base)) for f in (base / "tests").glob("test_*.py"))
+            missing = [f for f in kept + list(args.also) if not (ROOT / f).is_file()]
+            if missing:
+                print(f"bench_suite: not in this checkout: {' '.join(missing)} (name their successors with --also)",
+                      file=sys.stderr)
+                return 2
+            same = tuple(dict.fromkeys(kept + list(args.also)))
         env = _suite_env(args.bytecode, tmp / "pycache")
         for folder, python in ((base, base_python), (ROOT, this_python)):
             subprocess.run([str(python), "-m", "pytest", "-q", "-p", "no:cacheprovider", "--collect-only", "-n", "0"],
@@ -121,10 +141,17 @@ def main(argv: list[str] | None = None) -> int:
         for k in range(args.runs):
             wb, cb, nb, _ = _run_suite(base, base_python, args.timeout_s, env)
             wt, ct, nt, _ = _run_suite(ROOT, this_python, args.timeout_s, env)
-            rows.append({"base_s": wb, "this_s": wt, "ratio": wb / wt, "base_cpu_s": cb, "this_cpu_s": ct,
-                         "cpu_ratio": cb / ct, "base_passed": nb, "this_passed": nt})
+            row = {"base_s": wb, "this_s": wt, "ratio": wb / wt, "base_cpu_s": cb, "this_cpu_s": ct,
+                   "cpu_ratio": cb / ct, "base_passed": nb, "this_passed": nt}
+            more = ""
+            if same:
+                ws, cs, ns, _ = _run_suite(ROOT, this_python, args.timeout_s, env, same)
+                row.update({"same_s": ws, "same_cpu_s": cs, "same_passed": ns, "same_ratio": wb / ws,
+                            "same_cpu_ratio": cb / cs})
+                more = f"; the base's files here {ws:.1f} s, {cs:.1f} CPU s ({ns} passed), ratio {wb / ws:.2f} wall"
+            rows.append(row)
             print(f"pair {k + 1}: base {wb:.1f} s, {cb:.1f} CPU s ({nb} passed), this {wt:.1f} s, {ct:.1f} CPU s "
-                  f"({nt} passed), ratio {wb / wt:.2f} wall, {cb / ct:.2f} CPU; load {_load()}", file=sys.stderr)
+                  f"({nt} passed), ratio {wb / wt:.2f} wall, {cb / ct:.2f} CPU{more}; load {_load()}", file=sys.stderr)
         load_after = _load()
     finally:
         subprocess.run(["git", "-C", str(ROOT), "worktree", "remove", "--force", str(base)], capture_output=True)
@@ -136,12 +163,20 @@ def main(argv: list[str] | None = None) -> int:
           f"{_stats([r['base_cpu_s'] for r in rows])} |")
     print(f"| this checkout | {rows[0]['this_passed']} | {_stats([r['this_s'] for r in rows])} | "
           f"{_stats([r['this_cpu_s'] for r in rows])} |")
-    for key, what in (("ratio", "wall"), ("cpu_ratio", "CPU")):
+    if same:
+        print(f"| this checkout, the base's {len(same) - len(args.also)} test files + {' '.join(args.also) or 'none'} "
+              f"| {rows[0]['same_passed']} | {_stats([r['same_s'] for r in rows])} | "
+              f"{_stats([r['same_cpu_s'] for r in rows])} |")
+    pairs = [("ratio", "wall", "this"), ("cpu_ratio", "CPU", "this")]
+    if same:
+        pairs += [("same_ratio", "wall", "the base's files here"), ("same_cpu_ratio", "CPU", "the base's files here")]
+    for key, what, who in pairs:
         xs = [r[key] for r in rows]
-        print(f"\nratio base/this in {what}, pair by pair: median {statistics.median(xs):.2f} "
+        print(f"\nratio base/{who} in {what}, pair by pair: median {statistics.median(xs):.2f} "
               f"(range {min(xs):.2f}-{max(xs):.2f})")
     if args.json:
-        Path(args.json).write_text(json.dumps({"base": args.base, "bytecode": args.bytecode, "load_before": load_before,
+        Path(args.json).write_text(json.dumps({"base": args.base, "bytecode": args.bytecode, "same_files": list(same),
+                                               "load_before": load_before,
                                                "load_after": load_after, "pairs": rows}, indent=2))
     return 0
 
