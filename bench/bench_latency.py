@@ -16,10 +16,23 @@ Route and processes (all on 127.0.0.1, free ports, every process ended here):
      message as update() builds  the event the server would publish,    the codec, adds its sample
      it, encoded by the codec)   puts it)                               to a FrameTree)
 
+    owner process  --put------>  relay process       ------------->  monitor process
+    (bare direct: raw bytes)    (zenoh routing only: no subscriber)   (bare subscriber callback)
+
+    owner process  --put------>  relay process       ------------->  monitor process
+    (codec direct: the update   (zenoh routing only)                  (decodes the update with the
+     message, encoded)                                                  codec, adds its sample to a
+                                                                        FrameTree)
+
+The two direct routes are the floor of the other design an update path could take, owners
+publishing straight to the mirrors with the server as one more subscriber: no Python between
+owner and mirror, the update itself decoded and applied by the mirror.
+
 The owner and monitor processes hold every route (an RfmClient and a bare zenoh session each,
 client mode, connected to the server or to the relay, which are peers listening like the server
 does); samples take the routes in turn at a fixed period (the order rotating), so all see the
-same load. The bare payload has the RFM update's size. The codec floor is the work RFM's wire
+same load (``--period-ms`` is the time between two samples of one route). The bare payloads have
+the RFM update's size. The codec floor is the work RFM's wire
 format needs at each Python hop with no protocol around it (no ownership, flow control,
 sequence checks, acknowledgements or persistence): what any design that decodes, checks and
 re-encodes these messages in Python on this route would pay at least. Latency is the monitor's
@@ -53,6 +66,8 @@ from clients.processes import Child, child_env, free_port, start_server  # noqa:
 from bench._common import zconf  # noqa: E402
 
 NAME = "latprobe"
+#: the routes, in the order the owner sends them (rotated by one each round)
+ROUTES = ("rfm", "bare", "codec", "bare_direct", "codec_direct")
 
 
 def run_relay(port: int) -> None:
@@ -96,49 +111,51 @@ def run_owner(endpoint: str, relay_port: int, samples: int, period_s: float) -> 
 
     with connect(endpoint, wait_s=20.0) as rfm, zenoh.open(zconf(relay_port, listen=False)) as bare:
         rfm.define(NAME, "ssb", {"kind": "sampled", "t": [0.0], "position": [[0.0, 0.0, 0.0]], "max_samples": 1000})
-        pub = bare.declare_publisher("bench/lat/in", congestion_control=zenoh.CongestionControl.BLOCK,
-                                     reliability=zenoh.Reliability.RELIABLE)
-        cpub = bare.declare_publisher("bench/lat/codec-in", congestion_control=zenoh.CongestionControl.BLOCK,
-                                      reliability=zenoh.Reliability.RELIABLE)
+        block, reliable = zenoh.CongestionControl.BLOCK, zenoh.Reliability.RELIABLE
+        pub = bare.declare_publisher("bench/lat/in", congestion_control=block, reliability=reliable)
+        cpub = bare.declare_publisher("bench/lat/codec-in", congestion_control=block, reliability=reliable)
+        dpub = bare.declare_publisher("bench/lat/direct", congestion_control=block, reliability=reliable)
+        cdpub = bare.declare_publisher("bench/lat/codec-direct", congestion_control=block, reliability=reliable)
         size = len(codec.encode({"v": 1, "name": NAME, "client_id": rfm.client_id, "seq": 1,
                                  "samples": {"t": np.array([1.0]), "position": np.zeros((1, 3))}}))
         print(json.dumps({"ready": "owner", "payload_bytes": size}), flush=True)
         sys.stdin.readline()
         pos = np.zeros((1, 3))
-        sent_rfm, sent_bare, sent_codec, call_rfm, call_bare, call_codec = [], [], [], [], [], []
+        order = ROUTES
+        sent: dict[str, list[float]] = {r: [] for r in order}
+        call: dict[str, list[float]] = {r: [] for r in order}
         pad = bytes(max(size - 8, 0))
+
+        def update_bytes(k: int) -> bytes:  # the message update() builds, encoded by the codec
+            return codec.encode({"v": 1, "name": NAME, "client_id": rfm.client_id, "session": rfm.session_id,
+                                 "seq": k, "sent": time.time(),
+                                 "samples": {"t": np.atleast_1d(np.asarray(float(k), dtype=np.float64)),
+                                             "position": np.atleast_2d(np.asarray(pos, dtype=np.float64))}})
+
+        send = {"rfm": lambda k: rfm.update(NAME, float(k), pos),
+                "bare": lambda k: pub.put(k.to_bytes(8, "little") + pad),
+                "codec": lambda k: cpub.put(update_bytes(k)),
+                "bare_direct": lambda k: dpub.put(k.to_bytes(8, "little") + pad),
+                "codec_direct": lambda k: cdpub.put(update_bytes(k))}
         next_t = time.monotonic()
-        order = ("rfm", "bare", "codec")
+        n = len(order)
         for k in range(1, samples + 1):
-            for route in order[k % 3:] + order[:k % 3]:  # the order rotates: none always goes first
-                next_t += period_s / 3
+            for route in order[k % n:] + order[:k % n]:  # the order rotates: none always goes first
+                next_t += period_s / n
                 delay = next_t - time.monotonic()
                 if delay > 0:
                     time.sleep(delay)  # the send rate, not a wait for the network
                 t0 = time.monotonic()
-                if route == "rfm":
-                    rfm.update(NAME, float(k), pos)
-                    sent_rfm.append(t0)
-                    call_rfm.append(time.monotonic() - t0)
-                elif route == "bare":
-                    pub.put(k.to_bytes(8, "little") + pad)
-                    sent_bare.append(t0)
-                    call_bare.append(time.monotonic() - t0)
-                else:  # the message update() builds, encoded by the codec
-                    cpub.put(codec.encode({"v": 1, "name": NAME, "client_id": rfm.client_id,
-                                           "session": rfm.session_id, "seq": k, "sent": time.time(),
-                                           "samples": {"t": np.atleast_1d(np.asarray(float(k), dtype=np.float64)),
-                                                       "position": np.atleast_2d(np.asarray(pos, dtype=np.float64))}}))
-                    sent_codec.append(t0)
-                    call_codec.append(time.monotonic() - t0)
+                send[route](k)
+                call[route].append(time.monotonic() - t0)
+                sent[route].append(t0)
         rfm.flush(10.0)
-        pub.undeclare()
-        cpub.undeclare()
-        print(json.dumps({"rfm": sent_rfm, "bare": sent_bare, "codec": sent_codec, "call_rfm": call_rfm,
-                          "call_bare": call_bare, "call_codec": call_codec}), flush=True)
+        for d in (pub, cpub, dpub, cdpub):
+            d.undeclare()
+        print(json.dumps({"sent": sent, "call": call}), flush=True)
 
 
-def run_monitor(endpoint: str, relay_port: int, samples: int, breakdown: bool) -> None:
+def run_monitor(endpoint: str, relay_port: int, samples: int, breakdown: bool, direct: bool) -> None:
     import zenoh
 
     from clients.client import connect
@@ -149,9 +166,15 @@ def run_monitor(endpoint: str, relay_port: int, samples: int, breakdown: bool) -
 
     seen_bare = [0.0] * (samples + 1)
     seen_codec = [0.0] * (samples + 1)  # the floor's tree holds the sample
+    seen_direct = [0.0] * (samples + 1)
+    seen_codec_direct = [0.0] * (samples + 1)  # the direct floor's tree holds the sample
+    floor_direct = FrameTree("ssb")
     floor = FrameTree("ssb")
     floor.add_from_dict({"name": NAME, "parent": "ssb",
                          "motion": {"kind": "sampled", "t": [0.0], "position": [[0.0, 0.0, 0.0]], "max_samples": 1000}})
+    floor_direct.add_from_dict({"name": NAME, "parent": "ssb",
+                                "motion": {"kind": "sampled", "t": [0.0], "position": [[0.0, 0.0, 0.0]],
+                                           "max_samples": 1000}})
     floor_lock = threading.Lock()
     seen_rfm = [0.0] * (samples + 1)  # the mirror holds the sample (any lookup sees it from then on)
     woke_rfm = [0.0] * (samples + 1)  # a thread waiting on the mirror (wait_for) has woken
@@ -175,21 +198,48 @@ def run_monitor(endpoint: str, relay_port: int, samples: int, breakdown: bool) -
         if 0 < k <= samples:
             seen_codec[k] = now
 
+    def on_direct(sample):
+        now = time.monotonic()
+        k = int.from_bytes(sample.payload.to_bytes()[:8], "little")
+        if 0 < k <= samples:
+            seen_direct[k] = now
+
+    def on_codec_direct(sample):
+        msg = codec.decode(sample.payload.to_bytes(), "frame_update")
+        s = msg["samples"]
+        with floor_lock:
+            floor_direct.add_samples(msg["name"], s["t"], s["position"])
+        now = time.monotonic()
+        k = int(s["t"][0])
+        if 0 < k <= samples:
+            seen_codec_direct[k] = now
+
     class Timed(TreeListener):
-        """The mirror, noting when each sample of the probe frame is applied (instrumentation only)."""
+        """The mirror, noting when each sample of the probe frame is first held: applied from the
+        server's event, or (a direct mirror) from the owner's update on arrival (instrumentation
+        only)."""
+
+        def _seen(self, ts) -> None:
+            now = time.monotonic()
+            for t in np.atleast_1d(ts).tolist():
+                if 0 < t <= samples and not seen_rfm[int(t)]:
+                    seen_rfm[int(t)] = now
 
         def _apply(self, ev, *rest):  # rest: what the mirror passes beside the event (its fingerprint)
             super()._apply(ev, *rest)
             if ev.get("name") == NAME and "samples" in ev:
-                now = time.monotonic()
-                for t in np.atleast_1d(ev["samples"]["t"]).tolist():
-                    if 0 < t <= samples:
-                        seen_rfm[int(t)] = now
+                self._seen(ev["samples"]["t"])
+
+        def _direct_applied(self, name, s):
+            if name == NAME:
+                self._seen(s["t"])
 
     with connect(endpoint, wait_s=20.0) as rfm, zenoh.open(zconf(relay_port, listen=False)) as bare:
-        lst = Timed(rfm)
+        lst = Timed(rfm, direct=direct)
         sub = bare.declare_subscriber("bench/lat/out", on_bare)
         csub = bare.declare_subscriber("bench/lat/codec-out", on_codec)
+        dsubs = [bare.declare_subscriber("bench/lat/direct", on_direct),
+                 bare.declare_subscriber("bench/lat/codec-direct", on_codec_direct)]
         extra = []
         event_at: list[float] = []
         raw_at: list[float] = []
@@ -221,10 +271,11 @@ def run_monitor(endpoint: str, relay_port: int, samples: int, breakdown: bool) -
                 k = top + 1
             bare_done.wait(20.0)
         finally:
-            for d in [sub, csub, *extra]:
+            for d in [sub, csub, *dsubs, *extra]:
                 d.undeclare()
             lst.close()
-        out = {"rfm": seen_rfm[1:], "bare": seen_bare[1:], "codec": seen_codec[1:], "rfm_woken": woke_rfm[1:]}
+        out = {"rfm": seen_rfm[1:], "bare": seen_bare[1:], "codec": seen_codec[1:], "bare_direct": seen_direct[1:],
+               "codec_direct": seen_codec_direct[1:], "rfm_woken": woke_rfm[1:]}
         if breakdown:
             out["rfm_event"] = (event_at + [0.0] * samples)[:samples]
             out["rfm_route_raw"] = (raw_at + [0.0] * samples)[:samples]
@@ -237,9 +288,10 @@ def _pct(xs: list[float]) -> dict[str, float]:
             "max_us": round(float(a.max()), 1), "n": int(a.size)}
 
 
-def one_run(samples: int, period_s: float, logs: Path, breakdown: bool = False) -> dict:
+def one_run(samples: int, period_s: float, logs: Path, breakdown: bool = False, direct: bool = True,
+            coalesce_ms: float = 0.0) -> dict:
     env = child_env()
-    srv = start_server(log_path=logs / "server.log")
+    srv = start_server("--update-coalesce-ms", f"{coalesce_ms:g}", log_path=logs / "server.log")
     relay_port = free_port()
     me = [sys.executable, str(Path(__file__).resolve())]
     kids: list[Child] = []
@@ -253,14 +305,16 @@ def one_run(samples: int, period_s: float, logs: Path, breakdown: bool = False) 
         kids.append(owner)
         ready = json.loads(owner.wait_line('"ready"', 30.0))
         owner.read_line(5.0)
-        monitor = Child("monitor", me + ["--monitor", srv.endpoint, str(relay_port), str(samples), str(int(breakdown))],
+        monitor = Child("monitor", me + ["--monitor", srv.endpoint, str(relay_port), str(samples), str(int(breakdown)),
+                                         str(int(direct))],
                         logs / "monitor.log", env=env, stdin=True, split_stderr=True)
         kids.append(monitor)
         monitor.wait_line('"ready"', 30.0)
         monitor.read_line(5.0)
         owner.send("go")
         timeout = samples * period_s + 60.0
-        sent = json.loads(owner.read_line(timeout))
+        owner_out = json.loads(owner.read_line(timeout))
+        sent, call = owner_out["sent"], owner_out["call"]
         seen = json.loads(monitor.read_line(60.0))
         relay.send("end")
         for k in kids:
@@ -271,8 +325,8 @@ def one_run(samples: int, period_s: float, logs: Path, breakdown: bool = False) 
         srv.terminate()
     warm = samples // 10
     out = {"payload_bytes": ready["payload_bytes"]}
-    routes = [r for r in ("rfm", "bare", "codec", "rfm_woken", "rfm_event", "rfm_route_raw") if r in seen]
-    for r in routes[3:]:
+    routes = [r for r in (*ROUTES, "rfm_woken", "rfm_event", "rfm_route_raw") if r in seen]
+    for r in routes[len(ROUTES):]:
         sent[r] = sent["rfm"]
     for route in routes:
         lat = [b - a for a, b in zip(sent[route][warm:], seen[route][warm:]) if b > 0]
@@ -280,8 +334,9 @@ def one_run(samples: int, period_s: float, logs: Path, breakdown: bool = False) 
         out[route]["missing"] = sum(1 for b in seen[route] if b == 0)
     out["p50_ratio"] = round(out["rfm"]["p50_us"] / out["bare"]["p50_us"], 2)
     out["codec_p50_ratio"] = round(out["codec"]["p50_us"] / out["bare"]["p50_us"], 2)
-    out["owner_call"] = {"rfm_update": _pct(sent["call_rfm"][warm:]), "bare_put": _pct(sent["call_bare"][warm:]),
-                         "codec_put": _pct(sent["call_codec"][warm:])}
+    out["codec_direct_p50_ratio"] = round(out["codec_direct"]["p50_us"] / out["bare_direct"]["p50_us"], 2)
+    out["owner_call"] = {"rfm_update": _pct(call["rfm"][warm:]), "bare_put": _pct(call["bare"][warm:]),
+                         "codec_put": _pct(call["codec"][warm:])}
     return out
 
 
@@ -289,13 +344,18 @@ def main() -> int:
     ap = argparse.ArgumentParser(description="publish-to-monitor latency, RFM vs bare zenoh")
     ap.add_argument("--samples", type=int, default=2000, help="samples per route per run")
     ap.add_argument("--runs", type=int, default=3)
-    ap.add_argument("--period-ms", type=float, default=3.0, help="time between two samples of one route")
+    ap.add_argument("--period-ms", type=float, default=5.0, help="time between two samples of one route")
     ap.add_argument("--json", type=Path, default=None)
     ap.add_argument("--relay", type=int, default=None, help=argparse.SUPPRESS)
     ap.add_argument("--owner", nargs=4, default=None, help=argparse.SUPPRESS)
     ap.add_argument("--breakdown", action="store_true",
                     help="also time the event's and the raw update's arrival at the monitor (2 more subscribers)")
-    ap.add_argument("--monitor", nargs=4, default=None, help=argparse.SUPPRESS)
+    ap.add_argument("--monitor", nargs=5, default=None, help=argparse.SUPPRESS)
+    ap.add_argument("--coalesce-ms", type=float, default=0.0,
+                    help="the server's --update-coalesce-ms (default 0: updates applied as they come)")
+    ap.add_argument("--mirror", choices=["direct", "events"], default="direct",
+                    help="the monitor's mirror: direct samples (client.listener(direct=True), as the monitor program) "
+                         "or the server's events alone")
     a = ap.parse_args()
     if a.relay is not None:
         run_relay(a.relay)
@@ -304,14 +364,14 @@ def main() -> int:
         run_owner(a.owner[0], int(a.owner[1]), int(a.owner[2]), float(a.owner[3]))
         return 0
     if a.monitor is not None:
-        run_monitor(a.monitor[0], int(a.monitor[1]), int(a.monitor[2]), a.monitor[3] == "1")
+        run_monitor(a.monitor[0], int(a.monitor[1]), int(a.monitor[2]), a.monitor[3] == "1", a.monitor[4] == "1")
         return 0
     runs = []
     with tempfile.TemporaryDirectory(prefix="rfm-latency-") as tmp:
         for i in range(a.runs):
             logs = Path(tmp) / f"run{i}"
             logs.mkdir()
-            r = one_run(a.samples, a.period_ms / 1e3, logs, a.breakdown)
+            r = one_run(a.samples, a.period_ms / 1e3, logs, a.breakdown, a.mirror == "direct", a.coalesce_ms)
             runs.append(r)
             more = (f"; owner's call p50: update() {r['owner_call']['rfm_update']['p50_us']} us, bare put "
                     f"{r['owner_call']['bare_put']['p50_us']} us")
@@ -321,20 +381,24 @@ def main() -> int:
             print(f"run {i + 1}: RFM (mirror holds the sample) p50 {r['rfm']['p50_us']} us p99 {r['rfm']['p99_us']} us"
                   f" | bare zenoh p50 {r['bare']['p50_us']} us p99 {r['bare']['p99_us']} us | p50 ratio "
                   f"{r['p50_ratio']} | codec floor p50 {r['codec']['p50_us']} us p99 {r['codec']['p99_us']} us, "
-                  f"ratio {r['codec_p50_ratio']} | a thread waiting on the mirror woken: p50 {r['rfm_woken']['p50_us']} us p99 "
+                  f"ratio {r['codec_p50_ratio']} | bare direct p50 {r['bare_direct']['p50_us']} us, codec direct p50 "
+                  f"{r['codec_direct']['p50_us']} us, ratio {r['codec_direct_p50_ratio']} | a thread waiting on the mirror woken: p50 {r['rfm_woken']['p50_us']} us p99 "
                   f"{r['rfm_woken']['p99_us']} us (missing rfm {r['rfm']['missing']}, bare {r['bare']['missing']}"
                   f"{more})", flush=True)
     summary = {
         "date": time.strftime("%Y-%m-%d %H:%M UTC", time.gmtime()), "machine": f"{platform.machine()}, "
         f"{os.cpu_count()} cores, {platform.platform()}", "python": platform.python_version(),
-        "samples": a.samples, "runs": runs, "period_ms": a.period_ms,
+        "samples": a.samples, "runs": runs, "period_ms": a.period_ms, "mirror": a.mirror, "coalesce_ms": a.coalesce_ms,
         "range": {route: {q: [min(r[route][q] for r in runs), max(r[route][q] for r in runs)]
-                          for q in ("p50_us", "p99_us")} for route in ("rfm", "bare", "codec", "rfm_woken")},
+                          for q in ("p50_us", "p99_us")} for route in (*ROUTES, "rfm_woken")},
         "p50_ratio_range": [min(r["p50_ratio"] for r in runs), max(r["p50_ratio"] for r in runs)],
         "codec_p50_ratio_range": [min(r["codec_p50_ratio"] for r in runs), max(r["codec_p50_ratio"] for r in runs)],
+        "codec_direct_p50_ratio_range": [min(r["codec_direct_p50_ratio"] for r in runs),
+                                         max(r["codec_direct_p50_ratio"] for r in runs)],
     }
     print(json.dumps(summary["range"]), "p50 ratio", summary["p50_ratio_range"], "codec floor p50 ratio",
-          summary["codec_p50_ratio_range"])
+          summary["codec_p50_ratio_range"], "codec direct / bare direct p50 ratio",
+          summary["codec_direct_p50_ratio_range"])
     if a.json:
         a.json.write_text(json.dumps(summary, indent=1))
     return 0

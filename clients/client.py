@@ -1316,19 +1316,23 @@ class RfmClient(FrameLookup):
         full = {"v": 1, "client_id": self.client_id, **msg}
         return self.request("intermediate", full)
 
-    def listener(self, frames: Any = None, **kw: Any) -> TreeListener:
+    def listener(self, frames: Any = None, *, direct: bool = False, **kw: Any) -> TreeListener:
         """A local mirror of the tree kept current by subscription, closed with this client:
-        the whole tree (:class:`~clients.mirror.TreeListener`), or with ``frames`` (names) only
-        those frames and their ancestors (:class:`~clients.mirror.PartialMirror`, which widens
-        itself to a frame a lookup names; ``kw``: its ``max_frames``)."""
+        the whole tree (:class:`~clients.mirror.TreeListener`; ``direct``: it also applies the
+        owners' updates as they arrive, ahead of the server's events, see :mod:`clients.mirror`),
+        or with ``frames`` (names) only those frames and their ancestors
+        (:class:`~clients.mirror.PartialMirror`, which widens itself to a frame a lookup names;
+        ``kw``: its ``max_frames``)."""
         if frames is not None:
             from clients.mirror import PartialMirror
 
+            if direct:
+                raise TypeError("listener(frames=...) follows the server's events only: direct is for the full mirror")
             lst: TreeListener = PartialMirror(self, frames, **kw)
         elif kw:
             raise TypeError(f"listener() without frames takes no {', '.join(kw)}")
         else:
-            lst = TreeListener(self)
+            lst = TreeListener(self, direct=direct)
         self._listeners.append(lst)
         return lst
 

@@ -21,6 +21,27 @@ server is behind the mirror or has another fingerprint for the mirror's last eve
 *divergence*: counted in :attr:`TreeListener.divergences`, logged as one warning line, and
 followed by a resync from the server's ``list``. So a forged event (from a session that is not
 the server, where the deployment does not stop it) is undone within a verification interval.
+
+Direct samples (a full mirror made with ``direct=True``): the mirror also subscribes to the
+owners' updates, ``P/update/*/**``, and applies the samples of an update the moment it arrives,
+before the server's event of it, when it holds the frame, the key, the message's ``client_id``
+and the frame's owner agree, the update is samples (not a motion) that the frame takes, and the
+message's ``session`` is the owner's session that the server's events confirmed. The mirror
+learns that session from the server: an update of a session not yet confirmed is not applied
+but remembered (:data:`DIRECT_CANDIDATES` per frame), and the server's event carrying exactly
+its sample times makes its session the frame's confirmed one; a frame defined or removed again
+forgets it. Every sample applied so is *provisional* until the server's event of it arrives:
+that event then finds the samples held (the same bits) and changes nothing. A provisional
+sample that the server's events pass over (the server refused or never received it), an event
+whose samples differ from the provisional ones, another event of a frame holding provisional
+samples (a redefinition, a removal, a motion), or a provisional sample older than
+:data:`DIRECT_CONFIRM_S` while the mirror follows a live server, is a *rollback*: counted in
+:attr:`TreeListener.direct_rollbacks`, logged as one warning line, and followed by a resync. So
+the mirror never keeps a sample the server did not take, and what it shows ahead of the
+server's event is the owner's own update, checked by the same tree rules the server applies.
+Batches (``P/updates/<client_id>``) take the server's route only. In a deployment with access
+control, a role that may not subscribe to ``P/update/**`` receives nothing there and follows
+the server's events alone.
 """
 
 from __future__ import annotations
@@ -30,6 +51,7 @@ import logging
 import math
 import threading
 import time
+from collections import deque
 from typing import Any, Callable, Protocol
 
 import numpy as np
@@ -58,6 +80,25 @@ def closest_frames(name: str, known: list[str], most: int = 5) -> list[str]:
 
     return list(dict.fromkeys(difflib.get_close_matches(name, known, n=3, cutoff=0.6)
                               + [k for k in known if k.startswith(name + "/")]))[:most]
+
+
+def _after_held(samples: dict[str, Any], held: int) -> dict[str, Any] | None:
+    """The samples after the first ``held`` (None when every one is held)."""
+    if held <= 0:
+        return samples
+    if held >= len(samples["t"]):
+        return None
+    return {k: (v[held:] if v is not None else None) for k, v in samples.items()}
+
+
+def _max_samples(tree: FrameTree, name: str) -> int | None:
+    """The ``max_samples`` of the sampled motion frame ``name`` holds its samples in (None: no
+    cap, or not a sampled frame)."""
+    m = tree.frame(name).motion
+    edges = getattr(m, "edges", None)
+    if edges:
+        m = edges[0].motion
+    return getattr(m, "max_samples", None)
 
 
 def apply_event(tree: FrameTree, ev: dict[str, Any]) -> None:
@@ -109,6 +150,12 @@ RESYNC_ATTEMPTS = 100
 CONFIRM_REFETCHES = 8
 #: events whose fingerprints the mirror keeps (the server keeps as many for ``P/sync``)
 FINGERPRINT_RING = 4096
+#: seconds a direct sample may stay provisional (no server event of it) while the mirror
+#: follows a live server; past it the mirror resynchronises (a rollback)
+DIRECT_CONFIRM_S = 2.0
+#: direct updates of a session not yet confirmed by the server, remembered per frame (their
+#: session and sample times), from which the server's events confirm the owner's session
+DIRECT_CANDIDATES = 8
 _blake2b = hashlib.blake2b
 
 
@@ -129,9 +176,15 @@ class TreeListener(FrameLookup):
     client : RfmClient
         The connection whose session and queries the mirror uses (usually made by
         :meth:`RfmClient.listener`).
+    direct : bool
+        Also apply owners' updates as they arrive, ahead of the server's events (see the module
+        docstring, "Direct samples"). Default False: the server's events alone.
 
     Attributes
     ----------
+    direct_applied, direct_rollbacks : int
+        Updates applied on arrival (direct), and rollbacks of direct samples (each followed by
+        a resync).
     resyncs : int
         Whole-tree loads so far (the first included).
     divergences : int
@@ -149,8 +202,20 @@ class TreeListener(FrameLookup):
 
     VERIFY_INTERVAL_S = 1.0
 
-    def __init__(self, client: _ServerLink) -> None:
+    def __init__(self, client: _ServerLink, direct: bool = False) -> None:
         self.client = client
+        self.direct = bool(direct)
+        self.direct_applied = 0
+        self.direct_rollbacks = 0
+        #: per frame: the owner's session the server confirmed; the provisional samples' times
+        #: and arrival (monotonic); candidates (session, sample times) not yet confirmed
+        self._trusted: dict[str, str] = {}
+        self._provisional: dict[str, deque[tuple[float, float]]] = {}
+        self._candidates: dict[str, deque[tuple[Any, tuple[float, ...]]]] = {}
+        self._rollback_pending = False  # a rollback's resync not done yet: events wait for it
+        #: per frame: the newest time of an update not applied on arrival; later direct updates
+        #: of the frame wait (take the server's route) until its events reach that time
+        self._behind: dict[str, float] = {}
         self.prefix = client.prefix
         self.tree: FrameTree | None = None
         self.server_id: str | None = None
@@ -197,11 +262,15 @@ class TreeListener(FrameLookup):
         self._worker.start()
 
     def _declarations(self, s: zenoh.Session) -> list[Any]:
-        """The subscriptions of a full mirror: every frame's events and the server's token."""
-        return [
+        """The subscriptions of a full mirror: every frame's events and the server's token (and,
+        ``direct``, the owners' single-frame updates)."""
+        decls = [
             s.declare_subscriber(f"{self.prefix}/frames/**", self._on_event),
             s.liveliness().declare_subscriber(f"{self.prefix}/server/*", self._on_server, history=False),
         ]
+        if self.direct:
+            decls.append(s.declare_subscriber(f"{self.prefix}/update/*/**", self._on_direct))
+        return decls
 
     # ------------------------------------------------------------------ lifecycle
     def close(self) -> None:
@@ -259,6 +328,10 @@ class TreeListener(FrameLookup):
                 pending, self._pending, self._syncing = self._pending, [], False
                 self.resyncs += 1
                 self._ring_seq = [0] * FINGERPRINT_RING  # what the listing holds has no fingerprint
+                self._provisional.clear()  # the listing holds what the server took, nothing else
+                self._candidates.clear()
+                self._behind.clear()
+                self._rollback_pending = False
                 for ev, fp in pending:
                     self._apply(ev, fp)
                 self.synced.set()
@@ -305,6 +378,8 @@ class TreeListener(FrameLookup):
         while not self._closed:
             if not self._wake.wait(max(next_check - time.monotonic(), 0.0)):
                 next_check = time.monotonic() + self.VERIFY_INTERVAL_S
+                if self.direct:
+                    self._check_provisional()
                 try:
                     self.verify()
                 except errors.FrameError as exc:  # no answer: the server's token tells if it went
@@ -441,9 +516,151 @@ class TreeListener(FrameLookup):
         tree = self.tree
         assert tree is not None
         try:
+            if self.direct and self._direct_event(tree, ev):
+                return
             apply_event(tree, ev)
         except errors.FrameError as exc:
             self._diverged(f"event {seq} ({ev['event']} {ev['name']!r}) does not fit the mirror: {exc}")
+
+    # ------------------------------------------------------------------ direct samples
+    def _on_direct(self, sample: zenoh.Sample) -> None:
+        """An owner's update on ``P/update/<client_id>/<name>`` (``direct``): its samples applied
+        now when the mirror may (module docstring), else left to the server's event."""
+        try:
+            if self._direct_update(str(sample.key_expr), sample.payload.to_bytes()):
+                self._notify()
+        except Exception as exc:  # noqa: BLE001 - a bug in the mirror: resync rather than drift
+            self._unexpected("direct update callback", exc)
+
+    def _direct_update(self, key: str, raw: bytes) -> bool:
+        """Apply one owner's update if the mirror may; True if it changed the mirror."""
+        cid, sep, name = key[len(self.prefix) + len("/update/"):].partition("/")
+        if not sep:
+            return False
+        try:
+            msg = codec.decode(raw, "frame_update")
+        except errors.FrameError:
+            return False  # the server refuses it and tells its sender
+        s = msg.get("samples")
+        if s is None or msg["client_id"] != cid or msg["name"] != name:
+            return False
+        ts = s["t"].tolist()
+        with self._changed:
+            tree = self.tree
+            if tree is None or self._syncing or not self.synced.is_set() or name not in tree:
+                return False
+            if tree.frame(name).owner != cid or self._rollback_pending:
+                return False
+            rest = _after_held(s, tree.held_prefix(name, s["t"], s["position"], s.get("velocity"),
+                                                   s.get("orientation"), s.get("angular_velocity")))
+            if rest is None:
+                return False  # held already (the server's event came first)
+            if not self._may_apply(tree, name, msg.get("session"), rest):
+                # left to the server's event; this frame's later updates wait for it
+                self._behind[name] = max(self._behind.get(name, -math.inf), ts[-1])
+                session = msg.get("session")
+                if self._trusted.get(name) != session:
+                    self._candidates.setdefault(name, deque(maxlen=DIRECT_CANDIDATES)).append((session, tuple(ts)))
+                return False
+            prov = self._provisional.get(name)
+            now = time.monotonic()
+            if prov is None:
+                prov = self._provisional[name] = deque()
+            prov.extend((t, now) for t in rest["t"].tolist())
+            self.direct_applied += 1
+            self._direct_applied(name, rest)
+            self._changed.notify_all()
+        return True
+
+    def _may_apply(self, tree: FrameTree, name: str, session: Any, rest: dict[str, Any]) -> bool:
+        """Whether a direct update's samples ``rest`` (not held) may be applied now (lock held):
+        its session is the one the server confirmed, no earlier update of the frame waits for
+        the server's event, and the provisional samples stay within half the frame's window
+        (so the window never drops one before its event comes)."""
+        if session is None or self._trusted.get(name) != session:
+            return False
+        behind = self._behind.get(name)
+        if behind is not None:
+            return False
+        prov = self._provisional.get(name)
+        cap = _max_samples(tree, name)
+        return cap is None or (len(prov) if prov else 0) + len(rest["t"]) <= cap // 2
+
+    def _direct_applied(self, name: str, samples: dict[str, Any]) -> None:
+        """Called (lock held) after a direct update's samples were applied: a hook for
+        instrumentation; must be quick."""
+
+    def _direct_event(self, tree: FrameTree, ev: dict[str, Any]) -> bool:
+        """The server's event ``ev`` seen against the direct samples (lock held): True if it was
+        dealt with here (its samples held already, the rest appended; or a rollback), False to
+        apply it as usual. Confirms an owner's session from the candidates."""
+        if self._rollback_pending:
+            return True  # the resync on its way reloads the tree
+        name, kind = ev["name"], ev["event"]
+        prov = self._provisional.get(name)
+        samples = ev.get("samples") if kind == "updated" else None
+        if samples is None:
+            if kind in ("defined", "removed"):
+                self._trusted.pop(name, None)
+                self._behind.pop(name, None)
+            self._candidates.pop(name, None)
+            if prov and kind not in ("stale", "fresh"):
+                self._rollback(f"{kind} event of {name!r} while it holds direct samples")
+                return True
+            return False
+        ts = samples["t"].tolist()
+        cands = self._candidates.get(name)
+        if cands:
+            times = tuple(ts)
+            for session, ctimes in cands:
+                if ctimes == times:
+                    self._trusted[name] = session
+                    cands.clear()
+                    break
+        if prov:
+            last, given = ts[-1], set(ts)
+            while prov and prov[0][0] <= last:
+                t, _ = prov.popleft()
+                if t not in given:
+                    self._rollback(f"direct sample of {name!r} at {t!r} not taken by the server")
+                    return True
+        rest = _after_held(samples, tree.held_prefix(name, samples["t"], samples["position"], samples.get("velocity"),
+                                                     samples.get("orientation"), samples.get("angular_velocity")))
+        if rest is not None:
+            try:
+                tree.add_samples(name, rest["t"], rest["position"], rest.get("velocity"), rest.get("orientation"),
+                                 rest.get("angular_velocity"))
+            except errors.FrameError as exc:
+                if prov is not None:  # the direct samples held differ from the server's
+                    self._rollback(f"event of {name!r} does not fit its direct samples ({exc})")
+                    return True
+                raise
+        behind = self._behind.get(name)
+        if behind is not None and ts[-1] >= behind:
+            del self._behind[name]
+        return True
+
+    def _rollback(self, why: str) -> None:
+        """Direct samples the server did not take (lock held): count, say, resync."""
+        self.direct_rollbacks += 1
+        _LOG.warning("mirror rolls back direct samples (%s): resynchronising", why)
+        self._provisional.clear()
+        self._rollback_pending = True
+        self._request_resync()
+        self._changed.notify_all()
+
+    def _check_provisional(self) -> None:
+        """Roll back if a direct sample waited more than :data:`DIRECT_CONFIRM_S` for the
+        server's event while the mirror follows a live server."""
+        with self._changed:
+            if self._syncing or not self.synced.is_set():
+                return
+            now = time.monotonic()
+            for name, prov in self._provisional.items():
+                if prov and now - prov[0][1] > DIRECT_CONFIRM_S:
+                    self._rollback(f"direct sample of {name!r} at {prov[0][0]!r} not confirmed by the server "
+                                   f"within {DIRECT_CONFIRM_S:g} s")
+                    return
 
     def wait_synced(self, timeout_s: float = 10.0) -> bool:
         """Wait until the mirror follows a live server; False at the deadline."""
@@ -1153,6 +1370,8 @@ class PartialMirror(TreeListener):
         while not self._closed:
             if not self._wake.wait(max(next_check - time.monotonic(), 0.0)):
                 next_check = time.monotonic() + self.VERIFY_INTERVAL_S
+                if self.direct:
+                    self._check_provisional()
                 try:
                     self.verify()
                 except errors.FrameError as exc:

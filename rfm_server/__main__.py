@@ -167,6 +167,12 @@ def build_parser() -> argparse.ArgumentParser:
                    help="how long a primary waits for a standby's confirmation of a change before acknowledging "
                         "writes without it (logged: standby_dropped; status replication.replicated false) "
                         "(default: 0.5)")
+    p.add_argument("--update-coalesce-ms", type=_non_negative_float, default=0.0, metavar="MS",
+                   help="let owners' updates gather this long after the first arrives before applying them (a full "
+                        "batch goes at once): on a machine short of cores, direct mirrors (client.listener("
+                        "direct=True)) then apply an update before the server's work on it competes with them; "
+                        "the server's events and acknowledgements come that much later (default: 0, applied as "
+                        "they come)")
     p.add_argument("--log-level", type=_log_level, default=None, metavar="LEVEL",
                    help=f"least severe log level written: {', '.join(_LEVELS)} (default: $RFM_LOG_LEVEL, else INFO)")
     p.add_argument("--log-format", choices=FORMATS, default=None,
@@ -202,6 +208,16 @@ def _positive_float(text: str) -> float:
         raise argparse.ArgumentTypeError(f"{text!r} is not a number of seconds") from None
     if not (x > 0 and x < float("inf")):
         raise argparse.ArgumentTypeError(f"{text!r} must be a positive number of seconds")
+    return x
+
+
+def _non_negative_float(text: str) -> float:
+    try:
+        x = float(text)
+    except ValueError:
+        raise argparse.ArgumentTypeError(f"{text!r} is not a number of milliseconds") from None
+    if not (x >= 0 and x <= 1000):
+        raise argparse.ArgumentTypeError(f"{text!r} must be from 0 to 1000 milliseconds")
     return x
 
 
@@ -248,7 +264,7 @@ def main(argv: list[str] | None = None) -> int:
                             max_samples=args.max_samples, max_frames_per_client=args.max_frames_per_client,
                             max_metadata_depth=args.max_metadata_depth, max_metadata_bytes=args.max_metadata_bytes),
         stale_expiry_s=args.stale_expiry_s, server_id=args.server_id, root=args.root, length_unit=args.length_unit, time_unit=args.time_unit,
-        standby=args.standby,
+        standby=args.standby, update_coalesce_s=args.update_coalesce_ms / 1e3,
     )
     if args.replica_timeout_s is not None:
         cfg.replica_timeout_s = args.replica_timeout_s

@@ -123,6 +123,12 @@ class ServiceConfig:
     update_queue_bytes: int = 64 << 20
     #: most updates applied per acquisition of the state lock
     update_batch: int = 256
+    #: seconds owners' updates gather in zenoh's channel after the first one arrives before the
+    #: server takes them (no Python runs on their arrival meanwhile); 0: each one taken as it
+    #: comes, and at a quiet moment applied at once on zenoh's thread. Lets direct mirrors (``listener(direct=True)``) apply
+    #: an update before the server's work on it competes with them for the CPU; the server's
+    #: events and acknowledgements come that much later
+    update_coalesce_s: float = 0.0
     root: str = "ssb"
     length_unit: str = "AU"
     time_unit: str = "s"
@@ -141,6 +147,9 @@ DEFAULT_LISTEN = [DEFAULT_ENDPOINT]
 #: once on zenoh's thread (low latency at low rates); otherwise it is queued for the worker.
 #: ``RFM_INLINE_IDLE_S`` overrides it (a measurement knob: 1e9 turns the inline path off)
 INLINE_IDLE_S = float(os.environ.get("RFM_INLINE_IDLE_S", "0.001"))
+#: updates the subscriber's channel holds while they gather (``update_coalesce_s``); beyond,
+#: zenoh holds the next ones back (its congestion control) until the receiver takes them
+GATHER_CHANNEL = 65_536
 
 
 _DEG = math.pi / 180.0
@@ -367,6 +376,7 @@ class RfmService:
         self._ack_pubs: dict[str, Any] = {}
         self._update_sub: Any = None
         self._update_thread: threading.Thread | None = None
+        self._gather_thread: threading.Thread | None = None  # with update_coalesce_s
 
     def _new_state(self, tree: FrameTree) -> FrameService:
         cfg = self.cfg
@@ -496,7 +506,15 @@ class RfmService:
         # one subscriber for P/update/** and P/updates/** (and, refused, any other P/update*
         # key): zenoh runs each subscriber's callbacks on its own thread, so two subscribers
         # would not keep the order of one owner's updates across the two keys
-        self._update_sub = s.declare_subscriber(f"{p}/update$*/**", self._on_update)
+        if self.cfg.update_coalesce_s > 0:
+            # gathered on zenoh's side (a channel: no Python runs when an update arrives), then
+            # taken together after the coalescing time
+            self._update_sub = s.declare_subscriber(f"{p}/update$*/**", zenoh.handlers.FifoChannel(GATHER_CHANNEL))
+            self._gather_thread = threading.Thread(target=self._gather_updates, args=(self._update_sub,),
+                                                   name="rfm-updates-in", daemon=True)
+            self._gather_thread.start()
+        else:
+            self._update_sub = s.declare_subscriber(f"{p}/update$*/**", self._on_update)
         if self.store is not None:  # the first snapshot, or the new term's (a restart, a takeover)
             try:
                 self.state.persist()
@@ -540,13 +558,17 @@ class RfmService:
                     pass
 
     def _undeclare_update_sub(self) -> None:
-        """Stop taking updates: undeclare the update subscriber, if any."""
+        """Stop taking updates: undeclare the update subscriber, if any (and, gathering, let the
+        receiver queue what it holds)."""
         if self._update_sub is not None:
             try:
                 self._update_sub.undeclare()
             except zenoh.ZError as exc:
                 log("undeclare_failed", logging.DEBUG, error=str(exc))
             self._update_sub = None
+        if self._gather_thread is not None:
+            self._gather_thread.join(timeout=5 + self.cfg.update_coalesce_s)
+            self._gather_thread = None
 
     def _end_update_thread(self) -> None:
         """Let the update thread apply (and acknowledge) what is queued, then end it."""
@@ -947,6 +969,7 @@ class RfmService:
             # a quiet moment (nothing queued or being applied, the tree free): applied at once,
             # without the worker's wake-up; zenoh's thread never waits for the state lock
             inline = (not self._uq and not self._busy and not self._overflow and not self._uq_stop
+                      and self.cfg.update_coalesce_s <= 0
                       and time.monotonic() - self._idle_since >= INLINE_IDLE_S
                       and self.state.lock.acquire(blocking=False))
             if inline:
@@ -982,6 +1005,31 @@ class RfmService:
                 self._uq_cond.notify()
             else:
                 self._overflow[""] = self._overflow.get("", 0) + n
+
+    def _gather_updates(self, sub: Any) -> None:
+        """With ``update_coalesce_s``: wait for an update on the subscriber's channel, let more
+        gather for the coalescing time, then queue them all (as :meth:`_on_update` does, its
+        limits and refusals included); ends when the subscriber is undeclared."""
+        pause = self.cfg.update_coalesce_s
+        while True:
+            try:
+                got = [sub.recv()]
+            except Exception:  # noqa: BLE001 -- the channel is closed: the subscriber was undeclared
+                return
+            time.sleep(pause)  # the coalescing time itself, not a wait for the network
+            while True:
+                try:
+                    more = sub.try_recv()
+                except Exception:  # noqa: BLE001 -- closed meanwhile: queue what was taken
+                    more = None
+                if more is None:
+                    break
+                got.append(more)
+            for sample in got:
+                try:
+                    self._on_update(sample)
+                except Exception as exc:  # noqa: BLE001 -- the receiver must survive anything
+                    log("internal_error", logging.ERROR, request="update", error=repr(exc))
 
     def _update_loop(self) -> None:
         """Apply queued updates in batches of about ``update_batch`` updates (a message's entries

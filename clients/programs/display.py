@@ -496,7 +496,7 @@ def run(args: argparse.Namespace, stop: threading.Event) -> int:
         with connect(args.endpoint, prefix=args.prefix, client_id=client_id_of(args, f"display-{os.getpid()}"),
                      zenoh_config=args.zenoh_config, mode=args.mode,
                      wait_s=args.wait, stop=stop, announce=lambda text: say(f"[display] {text}")) as client, \
-                client.listener() as mirror:
+                client.listener(direct=True) as mirror:
             feed = StateFeed(client.session, args.prefix, errors_too=True)
             try:
                 view_wait = args.view_wait

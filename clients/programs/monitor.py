@@ -474,7 +474,7 @@ def run(args: argparse.Namespace, stop: threading.Event) -> int:
     with connect(args.endpoint, prefix=args.prefix, client_id=client_id_of(args, f"monitor-{os.getpid()}"),
                  zenoh_config=args.zenoh_config, mode=args.mode,
                  wait_s=args.wait, stop=stop, announce=lambda text: print(f"[monitor] {text}", flush=True)) as client, \
-            client.listener() as mirror:
+            client.listener(direct=True) as mirror:
         feed = StateFeed(client.session, args.prefix)
         mon = Monitor(client, feed, args.stale_after, frames=StateFrames(mirror, client))
         mirror.on_change.append(lambda: len(mon.held or ()) and feed.wake())  # held states: retried at once

@@ -1,0 +1,227 @@
+"""A full mirror with direct samples (``client.listener(direct=True)``) on a real server over
+zenoh on 127.0.0.1: owners' updates applied on arrival, never a sample the server did not take,
+and the same answers as the server's events alone."""
+
+from __future__ import annotations
+
+import threading
+import time
+
+import numpy as np
+import pytest
+import zenoh
+
+from clients.mirror import TreeListener
+from rfm_server.frames import errors
+from rfm_server.protocol import codec
+
+SAMPLED = {"kind": "sampled", "t": [0.0], "position": [[0.0, 0.0, 0.0]], "max_samples": 200}
+
+
+@pytest.fixture(scope="module")
+def gathering_server(tmp_path_factory):
+    """One server for the module whose updates gather 20 ms before it takes them: its events
+    always come after the owners' updates reach the mirrors, so the direct path is exercised
+    whatever the machine's load (on a default server either may come first)."""
+    from clients.processes import start_server
+
+    srv = start_server("--update-coalesce-ms", "20", log_path=tmp_path_factory.mktemp("gathering") / "server.log")
+    try:
+        yield srv
+    finally:
+        srv.kill()
+
+
+class Recording(TreeListener):
+    """A direct mirror that notes the times of every sample it applied on arrival."""
+
+    def __init__(self, client, **kw):
+        self.direct_times: list[float] = []
+        self.applied_direct = threading.Event()
+        super().__init__(client, **kw)
+
+    def _direct_applied(self, name, samples):
+        self.direct_times.extend(samples["t"].tolist())
+        self.applied_direct.set()
+
+
+def _times(lst: TreeListener, name: str) -> list[float]:
+    with lst._lock:
+        m = lst.tree.frame(name).motion
+        return list(getattr(m, "edges", [None])[0].motion._t if hasattr(m, "edges") else m._t)
+
+
+def _paced_updates(owner, name: str, ks, wait_each) -> None:
+    """One update per k, each after the previous one's server event reached ``wait_each``."""
+    for k in ks:
+        owner.update(name, float(k), np.array([[float(k), 2.0 * k, 0.5]]))
+        assert wait_each(k), f"sample {k} never reached the mirrors"
+
+
+@pytest.mark.parametrize("where", ["gathering", "default"])
+def test_direct_samples_end_equal_to_the_servers(where, gathering_server, shared_server, client_factory):
+    """Paced updates: a direct mirror and an events-only mirror end holding the same samples,
+    answering the same bits as the server; on the gathering server most samples were applied on
+    arrival (on a default server the server's event may come first: then the sample is held)."""
+    srv = gathering_server if where == "gathering" else shared_server
+    owner = client_factory(srv)
+    watcher = client_factory(srv)
+    owner.define("dm-a", "earth", SAMPLED)
+    direct = Recording(watcher, direct=True)
+    plain = watcher.listener()
+    try:
+        for m in (direct, plain):
+            assert m.wait_for(lambda t: "dm-a" in t, 10)
+
+        def both(k):
+            return all(m.wait_for(lambda t: t.frame("dm-a").motion.window[1] >= k, 10) for m in (direct, plain))
+
+        _paced_updates(owner, "dm-a", range(1, 61), both)
+        owner.flush(10)
+        if where == "gathering":  # the session is learnt from the server's first event; then direct
+            assert direct.direct_applied >= 50, (direct.direct_applied, direct.direct_times[:5])
+        assert direct.direct_rollbacks == 0 and direct.divergences == 0
+        assert _times(direct, "dm-a") == _times(plain, "dm-a") == [float(k) for k in range(0, 61)]
+        for t in (0.5, 17.25, 59.0, 60.0):
+            a = direct.lookup("earth", "dm-a", t).transform
+            b = plain.lookup("earth", "dm-a", t).transform
+            c = owner.lookup("earth", "dm-a", t).transform
+            assert np.array_equal(a.matrix, b.matrix) and np.array_equal(a.offset, b.offset)
+            assert np.array_equal(a.offset, c.offset)
+        assert direct.verify()
+        with direct._lock:
+            assert not any(direct._provisional.values())
+    finally:
+        direct.close()
+
+
+def test_a_sample_the_server_refuses_is_rolled_back(gathering_server, client_factory):
+    """The owner's own session publishes a sample the server refuses (its ``sent`` hours off the
+    server's clock) and the direct mirror takes it on arrival; the next event of the frame shows
+    the server passed it over: rolled back (resync), the mirror ends holding the server's
+    samples only."""
+    owner = client_factory(gathering_server)
+    watcher = client_factory(gathering_server)
+    owner.define("dm-b", "earth", SAMPLED)
+    direct = Recording(watcher, direct=True)
+    try:
+        assert direct.wait_for(lambda t: "dm-b" in t, 10)
+        _paced_updates(owner, "dm-b", range(1, 6),
+                       lambda k: direct.wait_for(lambda t: t.frame("dm-b").motion.window[1] >= k, 10))
+        assert direct.wait_for(lambda t: direct.direct_applied > 0, 5), "the owner's session was never confirmed"
+        bad = {"v": 1, "name": "dm-b", "client_id": owner.client_id, "session": owner.session_id, "seq": 10_000,
+               "sent": 1.0, "samples": {"t": np.array([5.5]), "position": np.array([[9.0, 9.0, 9.0]])}}
+        owner.session.put(f"{owner.prefix}/update/{owner.client_id}/dm-b", codec.encode(bad))
+        assert owner.wait_refusals(1, 10), "the server did not refuse the off-clock sample"
+        assert owner.refusals[-1].field == "sent"
+        # the mirror takes it on arrival (its session is the owner's, confirmed)
+        assert direct.wait_for(lambda t: 5.5 in direct.direct_times, 10), direct.direct_times
+        _paced_updates(owner, "dm-b", [6], lambda k: direct.wait_for(
+            lambda t: direct.direct_rollbacks >= 1 and direct.synced.is_set() and t.frame("dm-b").motion.window[1] >= 6,
+            10))
+        assert direct.direct_rollbacks == 1 and direct.divergences == 0
+        assert _times(direct, "dm-b") == [0.0, 1.0, 2.0, 3.0, 4.0, 5.0, 6.0]
+        assert np.array_equal(direct.lookup("earth", "dm-b", 6.0).transform.offset,
+                              owner.lookup("earth", "dm-b", 6.0).transform.offset)
+    finally:
+        direct.close()
+
+
+def test_an_impostor_session_on_the_owners_key_is_never_applied(gathering_server, client_factory):
+    """A second session publishing on the owner's key with the owner's client id but its own
+    session id: the server refuses it, and the direct mirror never applies it, not even for a
+    moment (its samples are remembered only as candidates the server never confirms)."""
+    owner = client_factory(gathering_server)
+    watcher = client_factory(gathering_server)
+    owner.define("dm-c", "earth", SAMPLED)
+    direct = Recording(watcher, direct=True)
+    conf = zenoh.Config()
+    conf.insert_json5("mode", '"client"')
+    conf.insert_json5("scouting/multicast/enabled", "false")
+    conf.insert_json5("connect/endpoints", f'["{gathering_server.endpoint}"]')
+    impostor = zenoh.open(conf)
+    try:
+        assert direct.wait_for(lambda t: "dm-c" in t, 10)
+        _paced_updates(owner, "dm-c", range(1, 4),
+                       lambda k: direct.wait_for(lambda t: t.frame("dm-c").motion.window[1] >= k, 10))
+        forged = {"v": 1, "name": "dm-c", "client_id": owner.client_id, "session": "f" * 32, "seq": 1,
+                  "samples": {"t": np.array([3.5]), "position": np.array([[7.0, 7.0, 7.0]])}}
+        impostor.put(f"{owner.prefix}/update/{owner.client_id}/dm-c", codec.encode(forged))
+        assert owner.wait_refusals(1, 10), "the server did not refuse the impostor"
+        _paced_updates(owner, "dm-c", [4], lambda k: direct.wait_for(
+            lambda t: t.frame("dm-c").motion.window[1] >= 4, 10))
+        assert 3.5 not in direct.direct_times and 3.5 not in _times(direct, "dm-c")
+        assert direct.direct_rollbacks == 0 and direct.divergences == 0
+    finally:
+        impostor.close()
+        direct.close()
+
+
+def test_a_burst_far_ahead_of_the_servers_events_never_outruns_the_window(gathering_server, client_factory):
+    """300 updates as fast as the owner can send them into a frame keeping 100 samples: the
+    direct mirror takes at most half a window ahead of the server's events, then waits for them;
+    no rollback, no divergence, the server's 100 samples at the end."""
+    owner = client_factory(gathering_server)
+    watcher = client_factory(gathering_server)
+    owner.define("dm-d", "earth", {**SAMPLED, "max_samples": 100})
+    direct = Recording(watcher, direct=True)
+    try:
+        assert direct.wait_for(lambda t: "dm-d" in t, 10)
+        _paced_updates(owner, "dm-d", [1], lambda k: direct.wait_for(lambda t: t.frame("dm-d").motion.window[1] >= 1, 10))
+        for k in range(2, 302):
+            owner.update("dm-d", float(k), np.array([[float(k), 0.0, 0.0]]))
+        owner.flush(10)
+        assert direct.wait_for(lambda t: t.frame("dm-d").motion.window[1] >= 301, 10)
+        assert direct.direct_rollbacks == 0 and direct.divergences == 0
+        assert _times(direct, "dm-d") == [float(k) for k in range(202, 302)]
+    finally:
+        direct.close()
+
+
+def test_direct_is_for_the_full_mirror(shared_server, client_factory):
+    c = client_factory(shared_server)
+    with pytest.raises(TypeError, match="direct"):
+        c.listener(frames=["earth"], direct=True)
+    with pytest.raises(errors.UnknownFrameError):
+        with c.listener(direct=True) as m:
+            m.lookup("earth", "no-such-frame", 0.0)
+
+
+def test_a_server_gathering_updates_applies_them_all_in_order_after_the_direct_mirror(server_factory, client_factory):
+    """``rfm-server --update-coalesce-ms 5``: updates gather for 5 ms before the server takes
+    them; every one is applied in order and acknowledged, its event comes no sooner than the
+    coalescing time after the update, and the direct mirror holds the sample before that event."""
+    srv = server_factory("--update-coalesce-ms", "5")
+    owner = client_factory(srv)
+    watcher = client_factory(srv)
+    owner.define("dm-e", "earth", SAMPLED)
+    direct = Recording(watcher, direct=True)
+    plain = watcher.listener()
+    events: list[float] = []
+    seen = threading.Event()
+
+    def on_event(sample):
+        ev = codec.decode(sample.payload.to_bytes(), "frame_definition")
+        if ev["event"] == "updated" and ev["samples"]["t"][-1] == 1.0:
+            events.append(time.monotonic())
+            seen.set()
+
+    sub = watcher.session.declare_subscriber(f"{srv.prefix}/frames/dm-e", on_event)
+    try:
+        for m in (direct, plain):
+            assert m.wait_for(lambda t: "dm-e" in t, 10)
+        t0 = time.monotonic()
+        owner.update("dm-e", 1.0, np.array([[1.0, 0.0, 0.0]]))
+        assert seen.wait(10)
+        assert events[0] - t0 >= 0.005
+        for k in range(2, 52):
+            owner.update("dm-e", float(k), np.array([[float(k), 0.0, 0.0]]))
+        flow = owner.flush(10)
+        assert flow["unacknowledged"] == 0 and flow["refused"] == 0, flow
+        for m in (direct, plain):
+            assert m.wait_for(lambda t: t.frame("dm-e").motion.window[1] >= 51, 10)
+        assert _times(direct, "dm-e") == _times(plain, "dm-e") == [float(k) for k in range(0, 52)]
+        assert direct.direct_applied > 0 and direct.direct_rollbacks == 0 and direct.divergences == 0
+    finally:
+        sub.undeclare()
+        direct.close()
