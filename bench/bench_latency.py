@@ -180,39 +180,30 @@ def run_monitor(endpoint: str, relay_port: int, samples: int, breakdown: bool, d
     woke_rfm = [0.0] * (samples + 1)  # a thread waiting on the mirror (wait_for) has woken
     bare_done = threading.Event()
 
-    def on_bare(sample):
-        now = time.monotonic()
-        k = int.from_bytes(sample.payload.to_bytes()[:8], "little")
-        if 0 < k <= samples:
-            seen_bare[k] = now
-            if k == samples:
-                bare_done.set()
+    def raw_handler(seen: list[float], done: threading.Event | None = None):
+        """A bare route's callback: the sample's number (its first 8 bytes) seen now."""
+        def on_sample(sample):
+            now = time.monotonic()
+            k = int.from_bytes(sample.payload.to_bytes()[:8], "little")
+            if 0 < k <= samples:
+                seen[k] = now
+                if done is not None and k == samples:
+                    done.set()
+        return on_sample
 
-    def on_codec(sample):
-        ev = codec.decode(sample.payload.to_bytes(), "frame_definition")
-        s = ev["samples"]
-        with floor_lock:
-            floor.add_samples(ev["name"], s["t"], s["position"])
-        now = time.monotonic()
-        k = int(s["t"][0])
-        if 0 < k <= samples:
-            seen_codec[k] = now
-
-    def on_direct(sample):
-        now = time.monotonic()
-        k = int.from_bytes(sample.payload.to_bytes()[:8], "little")
-        if 0 < k <= samples:
-            seen_direct[k] = now
-
-    def on_codec_direct(sample):
-        msg = codec.decode(sample.payload.to_bytes(), "frame_update")
-        s = msg["samples"]
-        with floor_lock:
-            floor_direct.add_samples(msg["name"], s["t"], s["position"])
-        now = time.monotonic()
-        k = int(s["t"][0])
-        if 0 < k <= samples:
-            seen_codec_direct[k] = now
+    def floor_handler(schema: str, tree: FrameTree, seen: list[float]):
+        """A codec floor's callback: the message decoded (``schema``), its sample added to
+        ``tree``, then seen."""
+        def on_sample(sample):
+            msg = codec.decode(sample.payload.to_bytes(), schema)
+            s = msg["samples"]
+            with floor_lock:
+                tree.add_samples(msg["name"], s["t"], s["position"])
+            now = time.monotonic()
+            k = int(s["t"][0])
+            if 0 < k <= samples:
+                seen[k] = now
+        return on_sample
 
     class Timed(TreeListener):
         """The mirror, noting when each sample of the probe frame is first held: applied from the
@@ -236,10 +227,11 @@ def run_monitor(endpoint: str, relay_port: int, samples: int, breakdown: bool, d
 
     with connect(endpoint, wait_s=20.0) as rfm, zenoh.open(zconf(relay_port, listen=False)) as bare:
         lst = Timed(rfm, direct=direct)
-        sub = bare.declare_subscriber("bench/lat/out", on_bare)
-        csub = bare.declare_subscriber("bench/lat/codec-out", on_codec)
-        dsubs = [bare.declare_subscriber("bench/lat/direct", on_direct),
-                 bare.declare_subscriber("bench/lat/codec-direct", on_codec_direct)]
+        sub = bare.declare_subscriber("bench/lat/out", raw_handler(seen_bare, bare_done))
+        csub = bare.declare_subscriber("bench/lat/codec-out", floor_handler("frame_definition", floor, seen_codec))
+        dsubs = [bare.declare_subscriber("bench/lat/direct", raw_handler(seen_direct)),
+                 bare.declare_subscriber("bench/lat/codec-direct",
+                                         floor_handler("frame_update", floor_direct, seen_codec_direct))]
         extra = []
         event_at: list[float] = []
         raw_at: list[float] = []

@@ -1370,8 +1370,6 @@ class PartialMirror(TreeListener):
         while not self._closed:
             if not self._wake.wait(max(next_check - time.monotonic(), 0.0)):
                 next_check = time.monotonic() + self.VERIFY_INTERVAL_S
-                if self.direct:
-                    self._check_provisional()
                 try:
                     self.verify()
                 except errors.FrameError as exc:

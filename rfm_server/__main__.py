@@ -201,21 +201,22 @@ def _positive_int(text: str) -> int:
     return n
 
 
-def _positive_float(text: str) -> float:
+def _number(text: str, unit: str) -> float:
     try:
-        x = float(text)
+        return float(text)
     except ValueError:
-        raise argparse.ArgumentTypeError(f"{text!r} is not a number of seconds") from None
+        raise argparse.ArgumentTypeError(f"{text!r} is not a number of {unit}") from None
+
+
+def _positive_float(text: str) -> float:
+    x = _number(text, "seconds")
     if not (x > 0 and x < float("inf")):
         raise argparse.ArgumentTypeError(f"{text!r} must be a positive number of seconds")
     return x
 
 
 def _non_negative_float(text: str) -> float:
-    try:
-        x = float(text)
-    except ValueError:
-        raise argparse.ArgumentTypeError(f"{text!r} is not a number of milliseconds") from None
+    x = _number(text, "milliseconds")
     if not (x >= 0 and x <= 1000):
         raise argparse.ArgumentTypeError(f"{text!r} must be from 0 to 1000 milliseconds")
     return x

@@ -354,3 +354,16 @@ def test_a_bad_option_value_is_one_line_and_exit_2_in_every_program(name, argv, 
     assert exc.value.code == 2, (exc.value.code, lines)
     assert len(lines) == 1 and lines[0].startswith(f"rfm {name}") and said in lines[0], lines
     assert "usage" not in lines[0] and "--help" in lines[0]
+
+
+@pytest.mark.parametrize("value, said", [("x", "is not a number of milliseconds"), ("-1", "from 0 to 1000"),
+                                         ("1e9", "from 0 to 1000"), ("nan", "from 0 to 1000")])
+def test_a_bad_update_coalescing_time_is_one_line_and_exit_2(value, said, capsys):
+    from rfm_server import __main__ as server
+
+    with pytest.raises(SystemExit) as exc:
+        server.build_parser().parse_args(["--update-coalesce-ms", value])
+    lines = [ln for ln in capsys.readouterr().err.splitlines() if ln.strip()]
+    assert exc.value.code == 2 and len(lines) == 1, lines
+    assert lines[0].startswith("rfm-server: error: argument --update-coalesce-ms") and said in lines[0], lines
+    assert server.build_parser().parse_args(["--update-coalesce-ms", "2.5"]).update_coalesce_ms == 2.5
