@@ -562,6 +562,12 @@ class TreeListener(FrameLookup):
                 if self._trusted.get(name) != session:
                     self._candidates.setdefault(name, deque(maxlen=DIRECT_CANDIDATES)).append((session, tuple(ts)))
                 return False
+            try:
+                tree.add_samples(name, rest["t"], rest["position"], rest.get("velocity"), rest.get("orientation"),
+                                 rest.get("angular_velocity"))
+            except errors.FrameError:  # not for this frame as the mirror holds it: the server decides
+                self._behind[name] = max(self._behind.get(name, -math.inf), ts[-1])
+                return False
             prov = self._provisional.get(name)
             now = time.monotonic()
             if prov is None:

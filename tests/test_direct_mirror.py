@@ -37,12 +37,12 @@ class Recording(TreeListener):
 
     def __init__(self, client, **kw):
         self.direct_times: list[float] = []
-        self.applied_direct = threading.Event()
+        self.held_then: list[float] = []  # the newest sample the mirror's tree held at that moment
         super().__init__(client, **kw)
 
     def _direct_applied(self, name, samples):
         self.direct_times.extend(samples["t"].tolist())
-        self.applied_direct.set()
+        self.held_then.append(self.tree.frame(name).motion.window[1])
 
 
 def _times(lst: TreeListener, name: str) -> list[float]:
@@ -80,6 +80,8 @@ def test_direct_samples_end_equal_to_the_servers(where, gathering_server, shared
         owner.flush(10)
         if where == "gathering":  # the session is learnt from the server's first event; then direct
             assert direct.direct_applied >= 50, (direct.direct_applied, direct.direct_times[:5])
+        # each sample applied on arrival was in the mirror's tree from that moment
+        assert direct.held_then == direct.direct_times
         assert direct.direct_rollbacks == 0 and direct.divergences == 0
         assert _times(direct, "dm-a") == _times(plain, "dm-a") == [float(k) for k in range(0, 61)]
         for t in (0.5, 17.25, 59.0, 60.0):
