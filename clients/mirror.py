@@ -27,10 +27,11 @@ owners' updates, ``P/update/*/**``, and applies the samples of an update the mom
 before the server's event of it, when it holds the frame, the key, the message's ``client_id``
 and the frame's owner agree, the update is samples (not a motion) that the frame takes, and the
 message's ``session`` is the owner's session that the server's events confirmed. The mirror
-learns that session from the server: an update of a session not yet confirmed is not applied
-but remembered (:data:`DIRECT_CANDIDATES` per frame), and the server's event carrying exactly
-its sample times makes its session the frame's confirmed one; a frame defined or removed again
-forgets it. Every sample applied so is *provisional* until the server's event of it arrives:
+learns that session from the server: every update is remembered (its session and its samples'
+exact bytes, :data:`DIRECT_CANDIDATES` per frame; one of a session not yet confirmed is not
+applied), and the server's event carrying exactly those samples confirms the one session that
+sent them (the confirmed session's own update keeps it; a replay by two sessions confirms
+neither); a frame defined or removed again forgets it. Every sample applied so is *provisional* until the server's event of it arrives:
 that event then finds the samples held (the same bits) and changes nothing. A provisional
 sample that the server's events pass over (the server refused or never received it), an event
 whose samples differ from the provisional ones, another event of a frame holding provisional
@@ -39,7 +40,10 @@ samples (a redefinition, a removal, a motion), or a provisional sample older tha
 :attr:`TreeListener.direct_rollbacks`, logged as one warning line, and followed by a resync. So
 the mirror never keeps a sample the server did not take, and what it shows ahead of the
 server's event is the owner's own update, checked by the same tree rules the server applies.
-Batches (``P/updates/<client_id>``) take the server's route only. In a deployment with access
+After an update of the confirmed session that it did not take (a batch on
+``P/updates/<client_id>``, a motion, samples it could not take), a frame takes no direct sample
+until the server's events reach that update, or for :data:`DIRECT_CONFIRM_S` at most; batches
+are applied from the server's events only. In a deployment with access
 control, a role that may not subscribe to ``P/update/**`` receives nothing there and follows
 the server's events alone.
 """
@@ -89,6 +93,13 @@ def _after_held(samples: dict[str, Any], held: int) -> dict[str, Any] | None:
     if held >= len(samples["t"]):
         return None
     return {k: (v[held:] if v is not None else None) for k, v in samples.items()}
+
+
+def _samples_key(samples: dict[str, Any]) -> bytes:
+    """The exact bytes of a samples map's arrays (absent ones marked), to compare two sets of
+    samples bit for bit."""
+    return b"|".join(b"-" if samples.get(k) is None else np.ascontiguousarray(samples[k], dtype=np.float64).tobytes()
+                     for k in ("t", "position", "velocity", "orientation", "angular_velocity"))
 
 
 def _max_samples(tree: FrameTree, name: str) -> int | None:
@@ -211,11 +222,13 @@ class TreeListener(FrameLookup):
         #: and arrival (monotonic); candidates (session, sample times) not yet confirmed
         self._trusted: dict[str, str] = {}
         self._provisional: dict[str, deque[tuple[float, float]]] = {}
-        self._candidates: dict[str, deque[tuple[Any, tuple[float, ...]]]] = {}
+        self._candidates: dict[str, deque[tuple[Any, bytes, float]]] = {}
         self._rollback_pending = False  # a rollback's resync not done yet: events wait for it
-        #: per frame: the newest time of an update not applied on arrival; later direct updates
-        #: of the frame wait (take the server's route) until its events reach that time
-        self._behind: dict[str, float] = {}
+        #: per frame: the newest time of an update of the confirmed session not applied on
+        #: arrival (inf: a motion), and when it was noted; later direct updates of the frame
+        #: wait (take the server's route) until its events reach that time, or for at most
+        #: DIRECT_CONFIRM_S
+        self._behind: dict[str, tuple[float, float]] = {}
         self.prefix = client.prefix
         self.tree: FrameTree | None = None
         self.server_id: str | None = None
@@ -268,8 +281,8 @@ class TreeListener(FrameLookup):
             s.declare_subscriber(f"{self.prefix}/frames/**", self._on_event),
             s.liveliness().declare_subscriber(f"{self.prefix}/server/*", self._on_server, history=False),
         ]
-        if self.direct:
-            decls.append(s.declare_subscriber(f"{self.prefix}/update/*/**", self._on_direct))
+        if self.direct:  # one subscriber for both keys: its callbacks keep an owner's order across them
+            decls.append(s.declare_subscriber(f"{self.prefix}/update$*/**", self._on_direct))
         return decls
 
     # ------------------------------------------------------------------ lifecycle
@@ -525,48 +538,62 @@ class TreeListener(FrameLookup):
     # ------------------------------------------------------------------ direct samples
     def _on_direct(self, sample: zenoh.Sample) -> None:
         """An owner's update on ``P/update/<client_id>/<name>`` (``direct``): its samples applied
-        now when the mirror may (module docstring), else left to the server's event."""
+        now when the mirror may (module docstring), else left to the server's event; a batch on
+        ``P/updates/<client_id>``: see :meth:`_direct_batch`."""
         try:
-            if self._direct_update(str(sample.key_expr), sample.payload.to_bytes()):
+            key = str(sample.key_expr)
+            if key.startswith(f"{self.prefix}/updates/"):
+                self._direct_batch(key, sample.payload.to_bytes())
+            elif self._direct_update(key, sample.payload.to_bytes()):
                 self._notify()
         except Exception as exc:  # noqa: BLE001 - a bug in the mirror: resync rather than drift
             self._unexpected("direct update callback", exc)
 
     def _direct_update(self, key: str, raw: bytes) -> bool:
         """Apply one owner's update if the mirror may; True if it changed the mirror."""
-        cid, sep, name = key[len(self.prefix) + len("/update/"):].partition("/")
+        base = f"{self.prefix}/update/"
+        if not key.startswith(base):
+            return False  # another P/update* key: the server refuses what it carries
+        cid, sep, name = key[len(base):].partition("/")
         if not sep:
             return False
         try:
             msg = codec.decode(raw, "frame_update")
         except errors.FrameError:
             return False  # the server refuses it and tells its sender
-        s = msg.get("samples")
-        if s is None or msg["client_id"] != cid or msg["name"] != name:
+        if msg["client_id"] != cid or msg["name"] != name:
             return False
-        ts = s["t"].tolist()
+        session = msg.get("session")
+        s = msg.get("samples")
         with self._changed:
             tree = self.tree
             if tree is None or self._syncing or not self.synced.is_set() or name not in tree:
                 return False
             if tree.frame(name).owner != cid or self._rollback_pending:
                 return False
+            trusted = session is not None and self._trusted.get(name) == session
+            if s is None:  # a motion: the frame's samples wait for its event
+                if trusted:
+                    self._behind[name] = (math.inf, time.monotonic())
+                return False
+            ts = s["t"].tolist()
+            # remembered (the confirmed session's too): the server's event may confirm a session
+            self._candidates.setdefault(name, deque(maxlen=DIRECT_CANDIDATES)).append(
+                (session, _samples_key(s), ts[-1]))
+            if not trusted:
+                return False
             rest = _after_held(s, tree.held_prefix(name, s["t"], s["position"], s.get("velocity"),
                                                    s.get("orientation"), s.get("angular_velocity")))
             if rest is None:
                 return False  # held already (the server's event came first)
-            if not self._may_apply(tree, name, msg.get("session"), rest):
-                # left to the server's event; this frame's later updates wait for it
-                self._behind[name] = max(self._behind.get(name, -math.inf), ts[-1])
-                session = msg.get("session")
-                if self._trusted.get(name) != session:
-                    self._candidates.setdefault(name, deque(maxlen=DIRECT_CANDIDATES)).append((session, tuple(ts)))
+            if not self._may_apply(tree, name, rest):
+                self._wait_for_event(name, ts[-1])  # this frame's later updates wait for its event
                 return False
             try:
                 tree.add_samples(name, rest["t"], rest["position"], rest.get("velocity"), rest.get("orientation"),
                                  rest.get("angular_velocity"))
             except errors.FrameError:  # not for this frame as the mirror holds it: the server decides
-                self._behind[name] = max(self._behind.get(name, -math.inf), ts[-1])
+                self._wait_for_event(name, ts[-1])
                 return False
             prov = self._provisional.get(name)
             now = time.monotonic()
@@ -578,15 +605,36 @@ class TreeListener(FrameLookup):
             self._changed.notify_all()
         return True
 
-    def _may_apply(self, tree: FrameTree, name: str, session: Any, rest: dict[str, Any]) -> bool:
-        """Whether a direct update's samples ``rest`` (not held) may be applied now (lock held):
-        its session is the one the server confirmed, no earlier update of the frame waits for
-        the server's event, and the provisional samples stay within half the frame's window
-        (so the window never drops one before its event comes)."""
-        if session is None or self._trusted.get(name) != session:
-            return False
-        behind = self._behind.get(name)
-        if behind is not None:
+    def _direct_batch(self, key: str, raw: bytes) -> None:
+        """A batch of an owner's updates: not applied on arrival, but the frames it names take
+        no direct sample until the server's events of it arrive (so a later single update never
+        goes ahead of it)."""
+        cid = key[len(self.prefix) + len("/updates/"):]
+        try:
+            msg, entries = codec.decode_update_batch(raw)
+        except errors.FrameError:
+            return
+        if msg["client_id"] != cid:
+            return
+        session = msg.get("session")
+        with self._changed:
+            for be in entries:
+                e = be.entry
+                if be.error is not None or e is None or session is None or self._trusted.get(e["name"]) != session:
+                    continue
+                self._wait_for_event(e["name"], float(e["samples"]["t"][-1]) if "samples" in e else math.inf)
+
+    def _wait_for_event(self, name: str, t: float) -> None:
+        """Direct samples of ``name`` wait until the server's events reach time ``t`` (lock held)."""
+        old = self._behind.get(name)
+        self._behind[name] = (max(t, old[0]) if old else t, time.monotonic())
+
+    def _may_apply(self, tree: FrameTree, name: str, rest: dict[str, Any]) -> bool:
+        """Whether a direct update's samples ``rest`` (not held, of the confirmed session) may
+        be applied now (lock held): no earlier update of the frame waits for the server's event,
+        and the provisional samples stay within half the frame's window (so the window never
+        drops one before its event comes)."""
+        if name in self._behind:
             return False
         prov = self._provisional.get(name)
         cap = _max_samples(tree, name)
@@ -609,6 +657,8 @@ class TreeListener(FrameLookup):
             if kind in ("defined", "removed"):
                 self._trusted.pop(name, None)
                 self._behind.pop(name, None)
+            elif kind == "updated":  # the motion its owner published: samples may go direct again
+                self._behind.pop(name, None)
             self._candidates.pop(name, None)
             if prov and kind not in ("stale", "fresh"):
                 self._rollback(f"{kind} event of {name!r} while it holds direct samples")
@@ -617,12 +667,7 @@ class TreeListener(FrameLookup):
         ts = samples["t"].tolist()
         cands = self._candidates.get(name)
         if cands:
-            times = tuple(ts)
-            for session, ctimes in cands:
-                if ctimes == times:
-                    self._trusted[name] = session
-                    cands.clear()
-                    break
+            self._confirm_session(name, samples, ts, cands)
         if prov:
             last, given = ts[-1], set(ts)
             while prov and prov[0][0] <= last:
@@ -642,9 +687,28 @@ class TreeListener(FrameLookup):
                     return True
                 raise
         behind = self._behind.get(name)
-        if behind is not None and ts[-1] >= behind:
+        if behind is not None and ts[-1] >= behind[0]:
             del self._behind[name]
         return True
+
+    def _confirm_session(self, name: str, samples: dict[str, Any], ts: list[float],
+                         cands: deque[tuple[Any, bytes, float]]) -> None:
+        """The server's event of ``name`` carries ``samples``: the one session whose remembered
+        update held exactly those samples (every array, bit for bit) is the frame's confirmed
+        session; two sessions that sent them (a replay by another session) confirm neither.
+        An event matching the confirmed session's own update keeps it, whoever else sent the
+        same samples. The newly confirmed session's remembered updates after the event wait for
+        their own events."""
+        key = _samples_key(samples)
+        sessions = {sess for sess, k, _ in cands if k == key}
+        if self._trusted.get(name) in sessions or len(sessions) != 1:
+            return  # the confirmed session's own update (whoever replayed it), or ambiguous
+        (session,) = sessions
+        self._trusted[name] = session
+        later = [t for sess, _, t in cands if sess == session and t > ts[-1]]
+        cands.clear()
+        if later:
+            self._wait_for_event(name, max(later))
 
     def _rollback(self, why: str) -> None:
         """Direct samples the server did not take (lock held): count, say, resync."""
@@ -662,6 +726,8 @@ class TreeListener(FrameLookup):
             if self._syncing or not self.synced.is_set():
                 return
             now = time.monotonic()
+            for name in [n for n, (_, since) in self._behind.items() if now - since > DIRECT_CONFIRM_S]:
+                del self._behind[name]  # an update the server never published (refused): wait no more
             for name, prov in self._provisional.items():
                 if prov and now - prov[0][1] > DIRECT_CONFIRM_S:
                     self._rollback(f"direct sample of {name!r} at {prov[0][0]!r} not confirmed by the server "

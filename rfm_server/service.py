@@ -377,6 +377,7 @@ class RfmService:
         self._update_sub: Any = None
         self._update_thread: threading.Thread | None = None
         self._gather_thread: threading.Thread | None = None  # with update_coalesce_s
+        self._gather_stop = False
 
     def _new_state(self, tree: FrameTree) -> FrameService:
         cfg = self.cfg
@@ -510,6 +511,7 @@ class RfmService:
             # gathered on zenoh's side (a channel: no Python runs when an update arrives), then
             # taken together after the coalescing time
             self._update_sub = s.declare_subscriber(f"{p}/update$*/**", zenoh.handlers.FifoChannel(GATHER_CHANNEL))
+            self._gather_stop = False
             self._gather_thread = threading.Thread(target=self._gather_updates, args=(self._update_sub,),
                                                    name="rfm-updates-in", daemon=True)
             self._gather_thread.start()
@@ -558,17 +560,27 @@ class RfmService:
                     pass
 
     def _undeclare_update_sub(self) -> None:
-        """Stop taking updates: undeclare the update subscriber, if any (and, gathering, let the
-        receiver queue what it holds)."""
+        """Stop taking updates: undeclare the update subscriber, if any. Gathering, the receiver
+        is woken first (it queues what the channel holds and ends), then the subscriber goes
+        (zenoh refuses to undeclare a channel a thread is waiting on)."""
+        thread = self._gather_thread
+        if thread is not None and self.session is not None:
+            self._gather_stop = True
+            try:
+                self.session.put(f"{self.prefix}/update", b"", allowed_destination=zenoh.Locality.SESSION_LOCAL)
+            except zenoh.ZError as exc:
+                log("undeclare_failed", logging.WARNING, error=f"waking the update receiver: {exc}")
+            thread.join(timeout=5 + self.cfg.update_coalesce_s)
+            if thread.is_alive():
+                log("update_receiver_stuck", logging.ERROR,
+                    message="the update receiver did not end within 5 s; updates it holds are not applied")
+            self._gather_thread = None
         if self._update_sub is not None:
             try:
                 self._update_sub.undeclare()
-            except zenoh.ZError as exc:
-                log("undeclare_failed", logging.DEBUG, error=str(exc))
+            except (zenoh.ZError, RuntimeError) as exc:
+                log("undeclare_failed", logging.WARNING, error=str(exc))
             self._update_sub = None
-        if self._gather_thread is not None:
-            self._gather_thread.join(timeout=5 + self.cfg.update_coalesce_s)
-            self._gather_thread = None
 
     def _end_update_thread(self) -> None:
         """Let the update thread apply (and acknowledge) what is queued, then end it."""
@@ -1009,27 +1021,29 @@ class RfmService:
     def _gather_updates(self, sub: Any) -> None:
         """With ``update_coalesce_s``: wait for an update on the subscriber's channel, let more
         gather for the coalescing time, then queue them all (as :meth:`_on_update` does, its
-        limits and refusals included); ends when the subscriber is undeclared."""
+        limits and refusals included). Ends when :meth:`_undeclare_update_sub` wakes it (a
+        sample on the server's own ``P/update`` key, local to its session): it first queues what
+        the channel holds, so nothing received is dropped."""
         pause = self.cfg.update_coalesce_s
+        wake = f"{self.prefix}/update"
         while True:
-            try:
-                got = [sub.recv()]
-            except Exception:  # noqa: BLE001 -- the channel is closed: the subscriber was undeclared
-                return
-            time.sleep(pause)  # the coalescing time itself, not a wait for the network
+            got = [sub.recv()]
+            if not self._gather_stop:
+                time.sleep(pause)  # the coalescing time itself, not a wait for the network
             while True:
-                try:
-                    more = sub.try_recv()
-                except Exception:  # noqa: BLE001 -- closed meanwhile: queue what was taken
-                    more = None
+                more = sub.try_recv()
                 if more is None:
                     break
                 got.append(more)
             for sample in got:
+                if str(sample.key_expr) == wake and self._gather_stop:
+                    continue  # the wake-up of the shutdown, not an update
                 try:
                     self._on_update(sample)
                 except Exception as exc:  # noqa: BLE001 -- the receiver must survive anything
                     log("internal_error", logging.ERROR, request="update", error=repr(exc))
+            if self._gather_stop:
+                return
 
     def _update_loop(self) -> None:
         """Apply queued updates in batches of about ``update_batch`` updates (a message's entries

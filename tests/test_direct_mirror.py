@@ -227,3 +227,130 @@ def test_a_server_gathering_updates_applies_them_all_in_order_after_the_direct_m
     finally:
         sub.undeclare()
         direct.close()
+
+
+def _impostor_session(srv):
+    conf = zenoh.Config()
+    conf.insert_json5("mode", '"client"')
+    conf.insert_json5("scouting/multicast/enabled", "false")
+    conf.insert_json5("connect/endpoints", f'["{srv.endpoint}"]')
+    return zenoh.open(conf)
+
+
+def _with_confirmed_owner(srv, client_factory, name):
+    """An owner, a direct mirror (and an events-only one) that confirmed its session."""
+    owner = client_factory(srv)
+    watcher = client_factory(srv)
+    owner.define(name, "earth", SAMPLED)
+    direct = Recording(watcher, direct=True)
+    plain = watcher.listener()
+    assert direct.wait_for(lambda t: name in t, 10) and plain.wait_for(lambda t: name in t, 10)
+    _paced_updates(owner, name, range(1, 4), lambda k: all(
+        m.wait_for(lambda t: t.frame(name).motion.window[1] >= k, 10) for m in (direct, plain)))
+    assert direct.direct_applied > 0
+    return owner, direct, plain
+
+
+@pytest.mark.parametrize("copy", ["times", "exact samples"])
+def test_an_impostor_replaying_the_owners_update_never_gets_the_frames_trust(copy, gathering_server, client_factory):
+    """An impostor session replays the owner's update (its times, or its samples bit for bit)
+    with its own session id before the server's event: the server refuses it; the event matches
+    the owner's update alone (or, exact copies, two sessions: neither is confirmed), so the
+    impostor's next sample is never applied."""
+    owner, direct, plain = _with_confirmed_owner(gathering_server, client_factory, f"dm-f-{copy[0]}")
+    name = f"dm-f-{copy[0]}"
+    imp = _impostor_session(gathering_server)
+    key = f"{owner.prefix}/update/{owner.client_id}/{name}"
+
+    def forged(t, pos, seq):
+        return codec.encode({"v": 1, "name": name, "client_id": owner.client_id, "session": "f" * 32, "seq": seq,
+                             "samples": {"t": np.array([t]), "position": np.array([pos])}})
+    try:
+        owner.update(name, 4.0, np.array([[4.0, 8.0, 0.5]]))
+        imp.put(key, forged(4.0, [0.0, 0.0, 0.0] if copy == "times" else [4.0, 8.0, 0.5], 1))
+        assert plain.wait_for(lambda t: t.frame(name).motion.window[1] >= 4, 10)
+        assert direct.wait_for(lambda t: t.frame(name).motion.window[1] >= 4, 10)
+        imp.put(key, forged(4.5, [1e6, 1e6, 1e6], 2))
+        _paced_updates(owner, name, [5], lambda k: direct.wait_for(lambda t: t.frame(name).motion.window[1] >= 5, 10))
+        assert 4.5 not in direct.direct_times and 4.5 not in _times(direct, name)
+        assert direct._trusted.get(name) != "f" * 32
+        assert direct.direct_rollbacks == 0 and direct.divergences == 0
+    finally:
+        imp.close()
+        direct.close()
+
+
+def test_an_impostors_far_future_sample_does_not_stop_the_direct_path(gathering_server, client_factory):
+    owner, direct, plain = _with_confirmed_owner(gathering_server, client_factory, "dm-g")
+    imp = _impostor_session(gathering_server)
+    try:
+        imp.put(f"{owner.prefix}/update/{owner.client_id}/dm-g", codec.encode(
+            {"v": 1, "name": "dm-g", "client_id": owner.client_id, "session": "e" * 32, "seq": 1,
+             "samples": {"t": np.array([1e9]), "position": np.array([[0.0, 0.0, 0.0]])}}))
+        assert owner.wait_refusals(1, 10)
+        n0 = direct.direct_applied
+        _paced_updates(owner, "dm-g", range(4, 14), lambda k: direct.wait_for(
+            lambda t: t.frame("dm-g").motion.window[1] >= k, 10))
+        assert direct.direct_applied == n0 + 10
+    finally:
+        imp.close()
+        direct.close()
+
+
+def test_a_batch_or_a_motion_before_samples_makes_them_wait_for_its_event(gathering_server, client_factory):
+    """``update_many`` then ``update`` of one frame, and ``update_motion`` then ``update``: the
+    direct mirror does not take the later samples ahead of the batch or the motion (no rollback,
+    no answer from the old motion); it ends holding the server's samples."""
+    owner, direct, plain = _with_confirmed_owner(gathering_server, client_factory, "dm-h")
+    try:
+        owner.update_many([("dm-h", 4.0, np.array([[4.0, 8.0, 0.5]]))])
+        owner.update("dm-h", 5.0, np.array([[5.0, 10.0, 0.5]]))
+        owner.flush(10)
+        for m in (direct, plain):
+            assert m.wait_for(lambda t: t.frame("dm-h").motion.window[1] >= 5, 10)
+        owner.update_motion("dm-h", {"kind": "sampled", "t": [10.0], "position": [[100.0, 0.0, 0.0]], "max_samples": 200})
+        owner.update("dm-h", 11.0, np.array([[110.0, 0.0, 0.0]]))
+        owner.flush(10)
+        for m in (direct, plain):
+            assert m.wait_for(lambda t: t.frame("dm-h").motion.window[1] >= 11, 10)
+        assert 11.0 not in direct.direct_times
+        assert direct.direct_rollbacks == 0 and direct.divergences == 0
+        assert _times(direct, "dm-h") == _times(plain, "dm-h") == [10.0, 11.0]
+        assert np.array_equal(direct.lookup("earth", "dm-h", 10.5).transform.offset,
+                              owner.lookup("earth", "dm-h", 10.5).transform.offset)
+    finally:
+        direct.close()
+
+
+@pytest.mark.parametrize("gathering_ms, pause", [("20", False), ("1000", True)])
+def test_a_gathering_server_stopped_keeps_every_update_it_received(gathering_ms, pause, server_factory, tmp_path):
+    """SIGTERM to a gathering server, idle (an acknowledged update) or while 10 updates gather
+    in its channel: exit 0, and the restarted server holds every one of them."""
+    from clients import connect
+    from clients.processes import start_server
+
+    snap = tmp_path / "snap.msgpack"
+    srv = server_factory("--update-coalesce-ms", gathering_ms, "--snapshot", str(snap))
+    with connect(srv.endpoint, client_id="gath-owner") as c:
+        c.define("gath", "earth", {"kind": "sampled", "t": [0.0], "position": [[0.0, 0.0, 0.0]]})
+        n = 10 if pause else 1
+        for k in range(1, n + 1):
+            c.update("gath", float(k), np.array([[float(k), 0.0, 0.0]]))
+        if pause:  # while they gather (1 s), not waiting for the network: the server's channel holds them
+            assert not c.wait_refusals(1, 0.3)
+        else:
+            assert c.flush(10)["applied"] == 1
+        done = threading.Event()
+        rc = []
+        threading.Thread(target=lambda: (rc.append(srv.terminate()), done.set()), daemon=True).start()
+        flow = c.flush(10)
+        assert done.wait(20)
+    assert rc == [0], srv.log_text()[-2000:]
+    assert flow["applied"] == n and flow["unacknowledged"] == 0, flow
+    assert "Traceback" not in srv.log_text()
+    srv2 = start_server("--snapshot", str(snap), log_path=tmp_path / "again.log")
+    try:
+        with connect(srv2.endpoint, client_id="gath-reader") as r:
+            assert r.frame("gath")["motion"]["t"] == [float(k) for k in range(0, n + 1)]
+    finally:
+        srv2.kill()
