@@ -180,18 +180,18 @@ def run_monitor(endpoint: str, relay_port: int, samples: int, breakdown: bool, d
     woke_rfm = [0.0] * (samples + 1)  # a thread waiting on the mirror (wait_for) has woken
     bare_done = threading.Event()
 
-    def raw_handler(seen: list[float], done: threading.Event | None = None):
+    def raw_handler(seen: list[float], done: threading.Event):
         """A bare route's callback: the sample's number (its first 8 bytes) seen now."""
         def on_sample(sample):
             now = time.monotonic()
             k = int.from_bytes(sample.payload.to_bytes()[:8], "little")
             if 0 < k <= samples:
                 seen[k] = now
-                if done is not None and k == samples:
+                if k == samples:
                     done.set()
         return on_sample
 
-    def floor_handler(schema: str, tree: FrameTree, seen: list[float]):
+    def floor_handler(schema: str, tree: FrameTree, seen: list[float], done: threading.Event):
         """A codec floor's callback: the message decoded (``schema``), its sample added to
         ``tree``, then seen."""
         def on_sample(sample):
@@ -203,6 +203,8 @@ def run_monitor(endpoint: str, relay_port: int, samples: int, breakdown: bool, d
             k = int(s["t"][0])
             if 0 < k <= samples:
                 seen[k] = now
+                if k == samples:
+                    done.set()
         return on_sample
 
     class Timed(TreeListener):
@@ -227,11 +229,13 @@ def run_monitor(endpoint: str, relay_port: int, samples: int, breakdown: bool, d
 
     with connect(endpoint, wait_s=20.0) as rfm, zenoh.open(zconf(relay_port, listen=False)) as bare:
         lst = Timed(rfm, direct=direct)
+        arrived = [threading.Event() for _ in range(3)]  # the last sample of the other routes came
         sub = bare.declare_subscriber("bench/lat/out", raw_handler(seen_bare, bare_done))
-        csub = bare.declare_subscriber("bench/lat/codec-out", floor_handler("frame_definition", floor, seen_codec))
-        dsubs = [bare.declare_subscriber("bench/lat/direct", raw_handler(seen_direct)),
+        csub = bare.declare_subscriber("bench/lat/codec-out",
+                                       floor_handler("frame_definition", floor, seen_codec, arrived[0]))
+        dsubs = [bare.declare_subscriber("bench/lat/direct", raw_handler(seen_direct, arrived[1])),
                  bare.declare_subscriber("bench/lat/codec-direct",
-                                         floor_handler("frame_update", floor_direct, seen_codec_direct))]
+                                         floor_handler("frame_update", floor_direct, seen_codec_direct, arrived[2]))]
         extra = []
         event_at: list[float] = []
         raw_at: list[float] = []
@@ -261,7 +265,8 @@ def run_monitor(endpoint: str, relay_port: int, samples: int, breakdown: bool, d
                 for j in range(k, min(top, samples) + 1):
                     woke_rfm[j] = now
                 k = top + 1
-            bare_done.wait(20.0)
+            for done in (bare_done, *arrived):
+                done.wait(20.0)
         finally:
             for d in [sub, csub, *dsubs, *extra]:
                 d.undeclare()
@@ -375,7 +380,7 @@ def main() -> int:
                   f"{r['p50_ratio']} | codec floor p50 {r['codec']['p50_us']} us p99 {r['codec']['p99_us']} us, "
                   f"ratio {r['codec_p50_ratio']} | bare direct p50 {r['bare_direct']['p50_us']} us, codec direct p50 "
                   f"{r['codec_direct']['p50_us']} us, ratio {r['codec_direct_p50_ratio']} | a thread waiting on the mirror woken: p50 {r['rfm_woken']['p50_us']} us p99 "
-                  f"{r['rfm_woken']['p99_us']} us (missing rfm {r['rfm']['missing']}, bare {r['bare']['missing']}"
+                  f"{r['rfm_woken']['p99_us']} us (missing: " + ", ".join(f"{q} {r[q]['missing']}" for q in ROUTES) + ""
                   f"{more})", flush=True)
     summary = {
         "date": time.strftime("%Y-%m-%d %H:%M UTC", time.gmtime()), "machine": f"{platform.machine()}, "
