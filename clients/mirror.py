@@ -86,13 +86,9 @@ def closest_frames(name: str, known: list[str], most: int = 5) -> list[str]:
                               + [k for k in known if k.startswith(name + "/")]))[:most]
 
 
-def _after_held(samples: dict[str, Any], held: int) -> dict[str, Any] | None:
-    """The samples after the first ``held`` (None when every one is held)."""
-    if held <= 0:
-        return samples
-    if held >= len(samples["t"]):
-        return None
-    return {k: (v[held:] if v is not None else None) for k, v in samples.items()}
+def _add_samples(tree: FrameTree, name: str, s: dict[str, Any]) -> None:
+    """:meth:`FrameTree.add_samples` of a samples map as the wire carries it."""
+    tree.add_samples(name, s["t"], s["position"], s.get("velocity"), s.get("orientation"), s.get("angular_velocity"))
 
 
 def _samples_key(samples: dict[str, Any]) -> bytes:
@@ -128,9 +124,7 @@ def apply_event(tree: FrameTree, ev: dict[str, Any]) -> None:
         tree.set_stale(name, bool(fd.get("stale", False)))
     elif kind == "updated":
         if "samples" in ev:
-            s = ev["samples"]
-            tree.add_samples(name, s["t"], s["position"], s.get("velocity"), s.get("orientation"),
-                             s.get("angular_velocity"))
+            _add_samples(tree, name, ev["samples"])
         else:
             tree.update_motion(name, motion_from_dict(ev["motion"]))
     elif kind == "removed":
@@ -582,16 +576,14 @@ class TreeListener(FrameLookup):
                 (session, _samples_key(s), ts[-1]))
             if not trusted:
                 return False
-            rest = _after_held(s, tree.held_prefix(name, s["t"], s["position"], s.get("velocity"),
-                                                   s.get("orientation"), s.get("angular_velocity")))
+            rest = tree.unheld(name, s)
             if rest is None:
                 return False  # held already (the server's event came first)
             if not self._may_apply(tree, name, rest):
                 self._wait_for_event(name, ts[-1])  # this frame's later updates wait for its event
                 return False
             try:
-                tree.add_samples(name, rest["t"], rest["position"], rest.get("velocity"), rest.get("orientation"),
-                                 rest.get("angular_velocity"))
+                _add_samples(tree, name, rest)
             except errors.FrameError:  # not for this frame as the mirror holds it: the server decides
                 self._wait_for_event(name, ts[-1])
                 return False
@@ -675,12 +667,10 @@ class TreeListener(FrameLookup):
                 if t not in given:
                     self._rollback(f"direct sample of {name!r} at {t!r} not taken by the server")
                     return True
-        rest = _after_held(samples, tree.held_prefix(name, samples["t"], samples["position"], samples.get("velocity"),
-                                                     samples.get("orientation"), samples.get("angular_velocity")))
+        rest = tree.unheld(name, samples)
         if rest is not None:
             try:
-                tree.add_samples(name, rest["t"], rest["position"], rest.get("velocity"), rest.get("orientation"),
-                                 rest.get("angular_velocity"))
+                _add_samples(tree, name, rest)
             except errors.FrameError as exc:
                 if prov is not None:  # the direct samples held differ from the server's
                     self._rollback(f"event of {name!r} does not fit its direct samples ({exc})")

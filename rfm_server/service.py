@@ -125,9 +125,9 @@ class ServiceConfig:
     update_batch: int = 256
     #: seconds owners' updates gather in zenoh's channel after the first one arrives before the
     #: server takes them (no Python runs on their arrival meanwhile); 0: each one taken as it
-    #: comes, and at a quiet moment applied at once on zenoh's thread. Lets direct mirrors (``listener(direct=True)``) apply
-    #: an update before the server's work on it competes with them for the CPU; the server's
-    #: events and acknowledgements come that much later
+    #: comes, and at a quiet moment applied at once on zenoh's thread. Lets direct mirrors
+    #: (``listener(direct=True)``) apply an update before the server's work on it competes with
+    #: them for the CPU; the server's events and acknowledgements come that much later
     update_coalesce_s: float = 0.0
     root: str = "ssb"
     length_unit: str = "AU"

@@ -389,8 +389,8 @@ def test_a_partial_mirror_receives_under_one_percent_of_a_full_mirrors_traffic(s
 
 
 class _Link:
-    """What a mirror needs of its connection, over a plain session (for a server that is not
-    an RFM server of this revision, which RfmClient would not connect to)."""
+    """What a mirror needs of its connection, over a plain session: for a peer that plays a
+    server whose snapshots lack ``last`` (RfmClient would not connect to it)."""
 
     def __init__(self, session: Any, prefix: str) -> None:
         self.session, self.prefix, self.timeout_s = session, prefix, 5.0

@@ -383,6 +383,24 @@ class FrameTree:
                 )
             return m.add_samples(t, position, velocity, orientation, angular_velocity)
 
+    def unheld(self, name: str, samples: dict[str, Any]) -> dict[str, Any] | None:
+        """``samples`` (a map of ``t``, ``position`` and the optional sample fields, as a
+        ``frame_update`` carries them) without the leading ones the sampled frame ``name``
+        holds already, exactly (:meth:`held_prefix`); None when it holds every one."""
+        k = self.held_prefix(name, samples["t"], samples["position"], samples.get("velocity"),
+                             samples.get("orientation"), samples.get("angular_velocity"))
+        if not k:
+            return samples
+        n = np.asarray(samples["t"]).ravel().shape[0]
+        if k >= n:
+            return None
+        out = dict(samples)
+        for key in ("t", "position", "velocity", "orientation", "angular_velocity"):
+            v = out.get(key)
+            if v is not None and len(v) == n:
+                out[key] = v[k:]
+        return out
+
     def held_prefix(self, name: str, t, position, velocity=None, orientation=None, angular_velocity=None) -> int:
         """:meth:`SampledMotion.held_prefix` of the sampled frame ``name`` (0 for any other)."""
         with self._lock:

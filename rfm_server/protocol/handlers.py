@@ -204,19 +204,6 @@ class SnapshotStore(Protocol):
     def save(self, data: dict[str, Any]) -> None: ...
 
 
-def _after_held(samples: dict[str, Any], k: int) -> dict[str, Any] | None:
-    """``samples`` without its first ``k`` samples (None if nothing is left)."""
-    n = np.asarray(samples["t"]).ravel().shape[0]
-    if k >= n:
-        return None
-    out = dict(samples)
-    for key in ("t", "position", "velocity", "orientation", "angular_velocity"):
-        v = out.get(key)
-        if v is not None and len(v) == n:
-            out[key] = v[k:]
-    return out
-
-
 def apply_journal_record(tree: FrameTree, rec: dict[str, Any]) -> None:
     """Replay one journal record on ``tree``: each named subtree put back as recorded (a
     record holds absolute states, so replaying it again changes nothing).
@@ -1709,17 +1696,13 @@ class FrameService:
         name = entry["name"]
         self._owned(name, cid, "update")
         if "samples" in entry:
-            s = entry["samples"]
-            held = self.tree.held_prefix(name, s["t"], s["position"], s.get("velocity"), s.get("orientation"),
-                                         s.get("angular_velocity"))
-            if held:
-                # samples the frame holds already, exactly (its owner's re-announcement after a
-                # failover carried them before this update, queued, came): applied without a
-                # change; only the ones after them are appended
-                s = _after_held(s, held)
-                if s is None:
-                    self.stats.updates_applied += 1
-                    return None
+            # samples the frame holds already, exactly (its owner's re-announcement after a
+            # failover carried them before this update, queued, came): applied without a
+            # change; only the ones after them are appended
+            s = self.tree.unheld(name, entry["samples"])
+            if s is None:
+                self.stats.updates_applied += 1
+                return None
             self.tree.add_samples(name, s["t"], s["position"], s.get("velocity"), s.get("orientation"),
                                   s.get("angular_velocity"))
             ev = self._event("updated", name, samples=s, stale=self.tree.frame(name).stale)
