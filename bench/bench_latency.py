@@ -24,6 +24,11 @@ Route and processes (all on 127.0.0.1, free ports, every process ended here):
      message, encoded)                                                  codec, adds its sample to a
                                                                         FrameTree)
 
+    owner process  --put------>  rfm-server process  ------------->  monitor process
+    (bare server: raw bytes     (zenoh routing only, by the server's  (bare subscriber callback)
+     of update()'s size)         own zenoh: the route of the direct
+                                 mirror's samples)
+
 The two direct routes are the floor of the other design an update path could take, owners
 publishing straight to the mirrors with the server as one more subscriber: no Python between
 owner and mirror, the update itself decoded and applied by the mirror.
@@ -67,7 +72,12 @@ from bench._common import zconf  # noqa: E402
 
 NAME = "latprobe"
 #: the routes, in the order the owner sends them (rotated by one each round)
-ROUTES = ("rfm", "bare", "codec", "bare_direct", "codec_direct")
+ROUTES = ("rfm", "bare", "codec", "bare_direct", "codec_direct", "bare_server")
+
+
+def _port(endpoint: str) -> int:
+    """The port of a ``tcp/127.0.0.1:PORT`` endpoint."""
+    return int(endpoint.rsplit(":", 1)[1])
 
 
 def run_relay(port: int) -> None:
@@ -109,15 +119,18 @@ def run_owner(endpoint: str, relay_port: int, samples: int, period_s: float) -> 
     from clients.client import connect
     from rfm_server.protocol import codec
 
-    with connect(endpoint, wait_s=20.0) as rfm, zenoh.open(zconf(relay_port, listen=False)) as bare:
+    with connect(endpoint, wait_s=20.0) as rfm, zenoh.open(zconf(relay_port, listen=False)) as bare, \
+            zenoh.open(zconf(_port(endpoint), listen=False)) as at_server:
         rfm.define(NAME, "ssb", {"kind": "sampled", "t": [0.0], "position": [[0.0, 0.0, 0.0]], "max_samples": 1000})
         block, reliable = zenoh.CongestionControl.BLOCK, zenoh.Reliability.RELIABLE
+        spub = at_server.declare_publisher("bench/lat/server", congestion_control=block, reliability=reliable)
         pub = bare.declare_publisher("bench/lat/in", congestion_control=block, reliability=reliable)
         cpub = bare.declare_publisher("bench/lat/codec-in", congestion_control=block, reliability=reliable)
         dpub = bare.declare_publisher("bench/lat/direct", congestion_control=block, reliability=reliable)
         cdpub = bare.declare_publisher("bench/lat/codec-direct", congestion_control=block, reliability=reliable)
-        size = len(codec.encode({"v": 1, "name": NAME, "client_id": rfm.client_id, "seq": 1,
-                                 "samples": {"t": np.array([1.0]), "position": np.zeros((1, 3))}}))
+        size = len(codec.encode({"v": 1, "name": NAME, "client_id": rfm.client_id, "session": rfm.session_id,
+                                 "seq": samples, "samples": {"t": np.array([1.0]), "position": np.zeros((1, 3))},
+                                 "sent": time.time()}))  # the size of update()'s message, byte for byte
         print(json.dumps({"ready": "owner", "payload_bytes": size}), flush=True)
         sys.stdin.readline()
         pos = np.zeros((1, 3))
@@ -136,7 +149,8 @@ def run_owner(endpoint: str, relay_port: int, samples: int, period_s: float) -> 
                 "bare": lambda k: pub.put(k.to_bytes(8, "little") + pad),
                 "codec": lambda k: cpub.put(update_bytes(k)),
                 "bare_direct": lambda k: dpub.put(k.to_bytes(8, "little") + pad),
-                "codec_direct": lambda k: cdpub.put(update_bytes(k))}
+                "codec_direct": lambda k: cdpub.put(update_bytes(k)),
+                "bare_server": lambda k: spub.put(k.to_bytes(8, "little") + pad)}
         next_t = time.monotonic()
         n = len(order)
         for k in range(1, samples + 1):
@@ -150,7 +164,7 @@ def run_owner(endpoint: str, relay_port: int, samples: int, period_s: float) -> 
                 call[route].append(time.monotonic() - t0)
                 sent[route].append(t0)
         rfm.flush(10.0)
-        for d in (pub, cpub, dpub, cdpub):
+        for d in (pub, cpub, dpub, cdpub, spub):
             d.undeclare()
         print(json.dumps({"sent": sent, "call": call}), flush=True)
 
@@ -223,13 +237,16 @@ def run_monitor(endpoint: str, relay_port: int, samples: int, breakdown: bool, d
             if ev.get("name") == NAME and "samples" in ev:
                 self._seen(ev["samples"]["t"])
 
-        def _direct_applied(self, name, s):
+        def _direct_applied(self, name, ts):
             if name == NAME:
-                self._seen(s["t"])
+                self._seen(ts)
 
-    with connect(endpoint, wait_s=20.0) as rfm, zenoh.open(zconf(relay_port, listen=False)) as bare:
+    seen_server = [0.0] * (samples + 1)
+    with connect(endpoint, wait_s=20.0) as rfm, zenoh.open(zconf(relay_port, listen=False)) as bare, \
+            zenoh.open(zconf(_port(endpoint), listen=False)) as at_server:
         lst = Timed(rfm, direct=direct)
-        arrived = [threading.Event() for _ in range(3)]  # the last sample of the other routes came
+        arrived = [threading.Event() for _ in range(4)]  # the last sample of the other routes came
+        ssub = at_server.declare_subscriber("bench/lat/server", raw_handler(seen_server, arrived[3]))
         sub = bare.declare_subscriber("bench/lat/out", raw_handler(seen_bare, bare_done))
         csub = bare.declare_subscriber("bench/lat/codec-out",
                                        floor_handler("frame_definition", floor, seen_codec, arrived[0]))
@@ -268,15 +285,25 @@ def run_monitor(endpoint: str, relay_port: int, samples: int, breakdown: bool, d
             for done in (bare_done, *arrived):
                 done.wait(20.0)
         finally:
-            for d in [sub, csub, *dsubs, *extra]:
+            for d in [sub, csub, ssub, *dsubs, *extra]:
                 d.undeclare()
             lst.close()
         out = {"rfm": seen_rfm[1:], "bare": seen_bare[1:], "codec": seen_codec[1:], "bare_direct": seen_direct[1:],
-               "codec_direct": seen_codec_direct[1:], "rfm_woken": woke_rfm[1:]}
+               "codec_direct": seen_codec_direct[1:], "bare_server": seen_server[1:], "rfm_woken": woke_rfm[1:]}
         if breakdown:
             out["rfm_event"] = (event_at + [0.0] * samples)[:samples]
             out["rfm_route_raw"] = (raw_at + [0.0] * samples)[:samples]
         print(json.dumps(out), flush=True)
+
+
+#: the p50 ratios reported: (route, the bare route it is divided by)
+RATIOS = {
+    "rfm/bare": ("rfm", "bare"),                       # the events mirror's route: a Python process between
+    "rfm/bare_direct": ("rfm", "bare_direct"),         # zenoh routing only, in the relay process
+    "rfm/bare_server": ("rfm", "bare_server"),         # zenoh routing only, in the server's process
+    "codec/bare": ("codec", "bare"),
+    "codec_direct/bare_direct": ("codec_direct", "bare_direct"),
+}
 
 
 def _pct(xs: list[float]) -> dict[str, float]:
@@ -329,9 +356,8 @@ def one_run(samples: int, period_s: float, logs: Path, breakdown: bool = False, 
         lat = [b - a for a, b in zip(sent[route][warm:], seen[route][warm:]) if b > 0]
         out[route] = _pct(lat)
         out[route]["missing"] = sum(1 for b in seen[route] if b == 0)
-    out["p50_ratio"] = round(out["rfm"]["p50_us"] / out["bare"]["p50_us"], 2)
-    out["codec_p50_ratio"] = round(out["codec"]["p50_us"] / out["bare"]["p50_us"], 2)
-    out["codec_direct_p50_ratio"] = round(out["codec_direct"]["p50_us"] / out["bare_direct"]["p50_us"], 2)
+    for name, (num, den) in RATIOS.items():
+        out[name] = round(out[num]["p50_us"] / out[den]["p50_us"], 2)
     out["owner_call"] = {"rfm_update": _pct(call["rfm"][warm:]), "bare_put": _pct(call["bare"][warm:]),
                          "codec_put": _pct(call["codec"][warm:])}
     return out
@@ -375,27 +401,19 @@ def main() -> int:
             if a.breakdown:
                 more += (f"; RFM event at the monitor's zenoh callback p50 {r['rfm_event']['p50_us']} us, the update "
                         f"itself routed by the server's zenoh p50 {r['rfm_route_raw']['p50_us']} us")
-            print(f"run {i + 1}: RFM (mirror holds the sample) p50 {r['rfm']['p50_us']} us p99 {r['rfm']['p99_us']} us"
-                  f" | bare zenoh p50 {r['bare']['p50_us']} us p99 {r['bare']['p99_us']} us | p50 ratio "
-                  f"{r['p50_ratio']} | codec floor p50 {r['codec']['p50_us']} us p99 {r['codec']['p99_us']} us, "
-                  f"ratio {r['codec_p50_ratio']} | bare direct p50 {r['bare_direct']['p50_us']} us, codec direct p50 "
-                  f"{r['codec_direct']['p50_us']} us, ratio {r['codec_direct_p50_ratio']} | a thread waiting on the mirror woken: p50 {r['rfm_woken']['p50_us']} us p99 "
-                  f"{r['rfm_woken']['p99_us']} us (missing: " + ", ".join(f"{q} {r[q]['missing']}" for q in ROUTES) + ""
-                  f"{more})", flush=True)
+            lat = ", ".join(f"{q} {r[q]['p50_us']:.0f} ({r[q]['p99_us']:.0f})" for q in (*ROUTES, "rfm_woken"))
+            print(f"run {i + 1}: p50 (p99) us: {lat} | p50 ratios: "
+                  + ", ".join(f"{q} {r[q]}" for q in RATIOS)
+                  + " | missing: " + ", ".join(f"{q} {r[q]['missing']}" for q in ROUTES) + more, flush=True)
     summary = {
         "date": time.strftime("%Y-%m-%d %H:%M UTC", time.gmtime()), "machine": f"{platform.machine()}, "
         f"{os.cpu_count()} cores, {platform.platform()}", "python": platform.python_version(),
         "samples": a.samples, "runs": runs, "period_ms": a.period_ms, "mirror": a.mirror, "coalesce_ms": a.coalesce_ms,
         "range": {route: {q: [min(r[route][q] for r in runs), max(r[route][q] for r in runs)]
                           for q in ("p50_us", "p99_us")} for route in (*ROUTES, "rfm_woken")},
-        "p50_ratio_range": [min(r["p50_ratio"] for r in runs), max(r["p50_ratio"] for r in runs)],
-        "codec_p50_ratio_range": [min(r["codec_p50_ratio"] for r in runs), max(r["codec_p50_ratio"] for r in runs)],
-        "codec_direct_p50_ratio_range": [min(r["codec_direct_p50_ratio"] for r in runs),
-                                         max(r["codec_direct_p50_ratio"] for r in runs)],
+        "p50_ratio_range": {q: [min(r[q] for r in runs), max(r[q] for r in runs)] for q in RATIOS},
     }
-    print(json.dumps(summary["range"]), "p50 ratio", summary["p50_ratio_range"], "codec floor p50 ratio",
-          summary["codec_p50_ratio_range"], "codec direct / bare direct p50 ratio",
-          summary["codec_direct_p50_ratio_range"])
+    print("p50 ratio ranges over the runs:", json.dumps(summary["p50_ratio_range"]))
     if a.json:
         a.json.write_text(json.dumps(summary, indent=1))
     return 0

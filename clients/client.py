@@ -58,6 +58,7 @@ import logging
 import os
 import re
 import socket
+import struct
 import threading
 import time
 import uuid
@@ -105,6 +106,8 @@ SESSION_RETRY_S = 0.1
 _WRITE_REPLIES = {"define": "define_reply", "intermediate": "intermediate_reply", "admin": "define_reply"}
 #: the replies a client ignores when they carry a lower term than the highest it has seen
 _TERM_CHECKED = frozenset(_WRITE_REPLIES.values())
+_UNPACK_1 = struct.Struct("<d").unpack
+_UNPACK_3 = struct.Struct("<3d").unpack
 _SAMPLE_DEFAULTS = {"velocity": [0.0, 0.0, 0.0], "orientation": [1.0, 0.0, 0.0, 0.0], "angular_velocity": [0.0, 0.0, 0.0]}
 
 
@@ -387,6 +390,8 @@ class RfmClient(FrameLookup):
         self._owned: dict[str, dict[str, Any]] = {}  # last acknowledged definitions, in definition order
         self._kept: dict[str, dict[str, deque[Any]]] = {}  # samples published since, per sampled frame
         self._publishers: dict[str, Any] = {}
+        #: per owned frame: the layout of its one-sample updates (``update()`` of one sample)
+        self._one_forms: dict[str, codec.OneSampleUpdate] = {}
         self._batch_pub: Any = None  # the publisher of P/updates/<client_id>, declared on first use
         #: most entries in one batch message of :meth:`update_many` (larger calls are split)
         self.batch_max = UPDATE_BATCH_MAX
@@ -861,7 +866,10 @@ class RfmClient(FrameLookup):
     def _put_update(self, name: str | None, msg: dict[str, Any], n: int = 1) -> None:
         """Publish one update message counting for ``n`` updates (caller holds ``_lock``, after
         :meth:`_admit`): on the frame's key, or (``name`` None) a batch on ``P/updates/<id>``."""
-        raw = codec.encode(msg)
+        self._put_raw(name, codec.encode(msg), n)
+
+    def _put_raw(self, name: str | None, raw: bytes, n: int = 1) -> None:
+        """:meth:`_put_update` of a message already encoded."""
         pub = self._publisher(name) if name is not None else self._batch_publisher()
         with self._flow:
             self._sent += n
@@ -1025,6 +1033,7 @@ class RfmClient(FrameLookup):
             self._owned.pop(name, None)
             self._kept.pop(name, None)
             pub = self._publishers.pop(name, None)
+            self._one_forms.pop(name, None)
         if pub is not None:
             pub.undeclare()
 
@@ -1123,12 +1132,17 @@ class RfmClient(FrameLookup):
         AccessDeniedError
             The client's role does not allow writes (nothing was sent).
         """
+        if velocity is None and orientation is None and angular_velocity is None:
+            one = codec.one_sample_bytes(t, position)
+            if one is not None:  # one sample of numbers: the same message, joined from its bytes
+                self._publish_one(name, *one)
+                return
         t_arr = np.atleast_1d(np.asarray(t, dtype=np.float64))
         samples: dict[str, Any] = {"t": t_arr, "position": np.atleast_2d(np.asarray(position, dtype=np.float64))}
         for key, val in (("velocity", velocity), ("orientation", orientation), ("angular_velocity", angular_velocity)):
             if val is not None:
                 samples[key] = np.atleast_2d(np.asarray(val, dtype=np.float64))
-        self._publish_update(f"update of {name!r}", name, "samples", samples, self._keep_samples)
+        self._publish_update(name, "samples", samples, self._keep_samples)
 
     def update_many(self, updates: Iterable[tuple[Any, ...]], merge: bool = True) -> int:
         """Publish samples of many owned sampled frames in few messages (``frame_update_batch``
@@ -1178,13 +1192,14 @@ class RfmClient(FrameLookup):
                     self._keep_samples(e["name"], e["samples"])
         return len(entries)
 
-    def _publish_update(self, what: str, name: str, key: str, value: Any,
-                        then: Callable[[str, Any], None]) -> None:
+    def _publish_update(self, name: str, key: str, value: Any, then: Callable[[str, Any], None],
+                        what: str = "update") -> None:
         """One update message of ``name`` carrying ``key: value`` (``samples`` or ``motion``), with
         the next ``seq`` and ``sent``: checked against the role, admitted by the window, then
         published and ``then(name, value)`` called under the client lock (what re-announcement
-        keeps of it)."""
-        self.check_allowed("write", what)
+        keeps of it). ``what`` names the operation in a refusal."""
+        if self.access is not None or self._access_for != self.server_id:  # else check_allowed passes
+            self.check_allowed("write", f"{what} of {name!r}")
         self._admit()
         with self._lock:
             self._seq += 1
@@ -1195,11 +1210,46 @@ class RfmClient(FrameLookup):
             self._put_update(name, msg)
             then(name, value)
 
+    def _publish_one(self, name: str, t_data: bytes, p_data: bytes) -> None:
+        """:meth:`_publish_update` of one sample given as its float64 bytes: the message joined
+        by the frame's :class:`~rfm_server.protocol.codec.OneSampleUpdate` (the bytes
+        ``codec.encode`` would write for it)."""
+        if self.access is not None or self._access_for != self.server_id:  # else check_allowed passes
+            self.check_allowed("write", f"update of {name!r}")
+        if self.window is not None:  # (else _admit lets it go at once)
+            self._admit()
+        with self._lock:
+            self._seq += 1
+            form = self._one_forms.get(name)
+            if form is None or form.session != self.session_id or form.sent != self.send_time:
+                form = self._one_forms[name] = codec.OneSampleUpdate(name, self.client_id, self.session_id,
+                                                                     self.send_time)
+            raw = form.encode(self._seq, t_data, p_data, time.time() if form.sent else None)
+            self._put_raw(name, raw)
+            kept = self._kept_samples(name)
+            if kept is not None:
+                kept["t"].append(_UNPACK_1(t_data)[0])
+                kept["position"].append(list(_UNPACK_3(p_data)))
+                for key, d in _SAMPLE_DEFAULTS.items():
+                    kept[key].append(d)
+
     def _keep_samples(self, name: str, samples: dict[str, Any]) -> None:
         """Append published samples to the owned definition kept for re-announcement (bounded)."""
+        kept = self._kept_samples(name)
+        if kept is None:
+            return
+        n = len(samples["t"])
+        kept["t"].extend(samples["t"].tolist())
+        kept["position"].extend(samples["position"].tolist())
+        for key, d in _SAMPLE_DEFAULTS.items():
+            kept[key].extend(samples[key].tolist() if key in samples else [d] * n)
+
+    def _kept_samples(self, name: str) -> dict[str, deque] | None:
+        """The samples kept for re-announcing the owned sampled frame ``name`` (made on first
+        use from its definition); None for a frame not owned or not sampled."""
         fd = self._owned.get(name)
         if fd is None or fd.get("motion", {}).get("kind") != "sampled":
-            return
+            return None
         kept = self._kept.get(name)
         if kept is None:
             m = fd["motion"]
@@ -1210,11 +1260,7 @@ class RfmClient(FrameLookup):
             for key, d in _SAMPLE_DEFAULTS.items():
                 kept[key] = deque(m.get(key) or [d] * n0, maxlen=cap)
             self._kept[name] = kept
-        n = len(samples["t"])
-        kept["t"].extend(samples["t"].tolist())
-        kept["position"].extend(samples["position"].tolist())
-        for key, d in _SAMPLE_DEFAULTS.items():
-            kept[key].extend(samples[key].tolist() if key in samples else [d] * n)
+        return kept
 
     def _announcement(self, name: str) -> dict[str, Any]:
         fd = dict(self._owned[name])
@@ -1229,7 +1275,7 @@ class RfmClient(FrameLookup):
     def update_motion(self, name: str, motion: Motion | dict[str, Any]) -> None:
         """Publish new motion parameters of an owned frame (same parent); with ``sent`` like
         :meth:`update`."""
-        self._publish_update(f"motion update of {name!r}", name, "motion", _motion_dict(motion), self._keep_motion)
+        self._publish_update(name, "motion", _motion_dict(motion), self._keep_motion, "motion update")
 
     def _keep_motion(self, name: str, motion: dict[str, Any]) -> None:
         """The owned definition kept for re-announcement takes the new motion parameters."""

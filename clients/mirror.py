@@ -98,6 +98,10 @@ def _samples_key(samples: dict[str, Any]) -> bytes:
                      for k in ("t", "position", "velocity", "orientation", "angular_velocity"))
 
 
+#: :func:`_samples_key` of one sample of a time and a position given as their float64 bytes
+_ONE_SAMPLE_KEY = b"%s|%s|-|-|-"
+
+
 def _max_samples(tree: FrameTree, name: str) -> int | None:
     """The ``max_samples`` of the sampled motion frame ``name`` holds its samples in (None: no
     cap, or not a sampled frame)."""
@@ -215,6 +219,9 @@ class TreeListener(FrameLookup):
         #: per frame: the owner's session the server confirmed; the provisional samples' times
         #: and arrival (monotonic); candidates (session, sample times) not yet confirmed
         self._trusted: dict[str, str] = {}
+        #: per frame: the layout of its confirmed session's one-sample updates (decoded by
+        #: matching their bytes, codec.OneSampleUpdate)
+        self._one_forms: dict[str, codec.OneSampleUpdate] = {}
         self._provisional: dict[str, deque[tuple[float, float]]] = {}
         self._candidates: dict[str, deque[tuple[Any, bytes, float]]] = {}
         self._rollback_pending = False  # a rollback's resync not done yet: events wait for it
@@ -224,6 +231,7 @@ class TreeListener(FrameLookup):
         #: DIRECT_CONFIRM_S
         self._behind: dict[str, tuple[float, float]] = {}
         self.prefix = client.prefix
+        self._update_base, self._batch_base = f"{self.prefix}/update/", f"{self.prefix}/updates/"
         self.tree: FrameTree | None = None
         self.server_id: str | None = None
         self.last_seq = 0
@@ -536,7 +544,7 @@ class TreeListener(FrameLookup):
         ``P/updates/<client_id>``: see :meth:`_direct_batch`."""
         try:
             key = str(sample.key_expr)
-            if key.startswith(f"{self.prefix}/updates/"):
+            if key.startswith(self._batch_base):
                 self._direct_batch(key, sample.payload.to_bytes())
             elif self._direct_update(key, sample.payload.to_bytes()):
                 self._notify()
@@ -544,64 +552,110 @@ class TreeListener(FrameLookup):
             self._unexpected("direct update callback", exc)
 
     def _direct_update(self, key: str, raw: bytes) -> bool:
-        """Apply one owner's update if the mirror may; True if it changed the mirror."""
-        base = f"{self.prefix}/update/"
+        """Apply one owner's update if the mirror may; True if it changed the mirror. One sample
+        of a time and a position (what ``update()`` sends for one sample) takes a path without
+        numpy calls; anything else, or that sample where it does not simply follow the frame's
+        last one, the general path."""
+        base = self._update_base
         if not key.startswith(base):
             return False  # another P/update* key: the server refuses what it carries
         cid, sep, name = key[len(base):].partition("/")
         if not sep:
             return False
-        try:
-            msg = codec.decode(raw, "frame_update")
-        except errors.FrameError:
-            return False  # the server refuses it and tells its sender
-        if msg["client_id"] != cid or msg["name"] != name:
-            return False
-        session = msg.get("session")
-        s = msg.get("samples")
+        # one sample of a time and a position: read from the bytes of the confirmed session's
+        # layout, else decoded without numpy; anything else decoded in full
+        form = self._one_forms.get(name)
+        got = form.match(raw) if form is not None and form.client_id == cid else None
+        s: dict[str, Any] | None = None
+        if got is not None:
+            one, session, (_, t, t_data, p_data) = True, form.session, got
+        else:
+            decoded = codec.decode_one_sample_update(raw)
+            one = decoded is not None
+            if decoded is not None:
+                msg, t, t_data, p_data = decoded
+            else:
+                try:
+                    msg = codec.decode(raw, "frame_update")
+                except errors.FrameError:
+                    return False  # the server refuses it and tells its sender
+                s = msg.get("samples")
+            if msg["client_id"] != cid or msg["name"] != name:
+                return False
+            session = msg.get("session")
         with self._changed:
             tree = self.tree
-            if tree is None or self._syncing or not self.synced.is_set() or name not in tree:
+            if tree is None or self._syncing or self._rollback_pending or not self.synced.is_set():
                 return False
-            if tree.frame(name).owner != cid or self._rollback_pending:
+            target = tree.sampled_frame(name)
+            if target is None:  # unknown, or takes no samples as the mirror holds it
+                if name not in tree or tree.frame(name).owner != cid:
+                    return False
+            elif target[0].owner != cid:
                 return False
             trusted = session is not None and self._trusted.get(name) == session
-            if s is None:  # a motion: the frame's samples wait for its event
+            if not one and s is None:  # a motion: the frame's samples wait for its event
                 if trusted:
                     self._behind[name] = (math.inf, time.monotonic())
                 return False
-            ts = s["t"].tolist()
+            if one:
+                last, held_key = t, _ONE_SAMPLE_KEY % (t_data, p_data)
+            else:
+                last, held_key = s["t"].tolist()[-1], _samples_key(s)
             # remembered (the confirmed session's too): the server's event may confirm a session
-            self._candidates.setdefault(name, deque(maxlen=DIRECT_CANDIDATES)).append(
-                (session, _samples_key(s), ts[-1]))
+            cands = self._candidates.get(name)
+            if cands is None:
+                cands = self._candidates[name] = deque(maxlen=DIRECT_CANDIDATES)
+            cands.append((session, held_key, last))
             if not trusted:
                 return False
+            if one:
+                if got is None and (form is None or form.session != session or form.client_id != cid
+                                    or form.sent != ("sent" in msg)):  # the layout of its next ones
+                    self._one_forms[name] = codec.OneSampleUpdate(name, cid, session, "sent" in msg)
+                row = np.frombuffer(p_data)
+                if target is not None and self._may_apply(target[1].max_samples, name, 1) and \
+                        tree.add_one_sample_to(target[1], t, row) is not None:
+                    self._provisional_of(name).append((t, time.monotonic()))
+                    self._applied_direct(name, (t,))
+                    return True
+                s = {"t": np.frombuffer(t_data), "position": row.reshape(1, 3)}
             rest = tree.unheld(name, s)
             if rest is None:
                 return False  # held already (the server's event came first)
-            if not self._may_apply(tree, name, rest):
-                self._wait_for_event(name, ts[-1])  # this frame's later updates wait for its event
+            if not self._may_apply(_max_samples(tree, name), name, len(rest["t"])):
+                self._wait_for_event(name, last)  # this frame's later updates wait for its event
                 return False
             try:
                 _add_samples(tree, name, rest)
             except errors.FrameError:  # not for this frame as the mirror holds it: the server decides
-                self._wait_for_event(name, ts[-1])
+                self._wait_for_event(name, last)
                 return False
-            prov = self._provisional.get(name)
+            ts = rest["t"].tolist()
             now = time.monotonic()
-            if prov is None:
-                prov = self._provisional[name] = deque()
-            prov.extend((t, now) for t in rest["t"].tolist())
-            self.direct_applied += 1
-            self._direct_applied(name, rest)
-            self._changed.notify_all()
+            self._provisional_of(name).extend((t, now) for t in ts)
+            self._applied_direct(name, ts)
         return True
+
+    def _provisional_of(self, name: str) -> deque[tuple[float, float]]:
+        """The provisional samples of ``name`` (times and arrival), made on first use (lock held)."""
+        prov = self._provisional.get(name)
+        if prov is None:
+            prov = self._provisional[name] = deque()
+        return prov
+
+    def _applied_direct(self, name: str, ts: Any) -> None:
+        """Direct samples at times ``ts`` were applied to ``name`` and noted provisional (lock
+        held): counted, the hook called, waiters woken."""
+        self.direct_applied += 1
+        self._direct_applied(name, ts)
+        self._changed.notify_all()
 
     def _direct_batch(self, key: str, raw: bytes) -> None:
         """A batch of an owner's updates: not applied on arrival, but the frames it names take
         no direct sample until the server's events of it arrive (so a later single update never
         goes ahead of it)."""
-        cid = key[len(self.prefix) + len("/updates/"):]
+        cid = key[len(self._batch_base):]
         try:
             msg, entries = codec.decode_update_batch(raw)
         except errors.FrameError:
@@ -621,20 +675,19 @@ class TreeListener(FrameLookup):
         old = self._behind.get(name)
         self._behind[name] = (max(t, old[0]) if old else t, time.monotonic())
 
-    def _may_apply(self, tree: FrameTree, name: str, rest: dict[str, Any]) -> bool:
-        """Whether a direct update's samples ``rest`` (not held, of the confirmed session) may
-        be applied now (lock held): no earlier update of the frame waits for the server's event,
-        and the provisional samples stay within half the frame's window (so the window never
-        drops one before its event comes)."""
+    def _may_apply(self, cap: int | None, name: str, n: int) -> bool:
+        """Whether ``n`` direct samples of ``name`` (not held, of the confirmed session; ``cap``
+        the ``max_samples`` of its sampled motion) may be applied now (lock held): no earlier
+        update of the frame waits for the server's event, and the provisional samples stay
+        within half the frame's window (so the window never drops one before its event comes)."""
         if name in self._behind:
             return False
         prov = self._provisional.get(name)
-        cap = _max_samples(tree, name)
-        return cap is None or (len(prov) if prov else 0) + len(rest["t"]) <= cap // 2
+        return cap is None or (len(prov) if prov else 0) + n <= cap // 2
 
-    def _direct_applied(self, name: str, samples: dict[str, Any]) -> None:
-        """Called (lock held) after a direct update's samples were applied: a hook for
-        instrumentation; must be quick."""
+    def _direct_applied(self, name: str, ts: Any) -> None:
+        """Called (lock held) after direct samples of ``name`` at times ``ts`` (a sequence of
+        floats) were applied: a hook for instrumentation; must be quick."""
 
     def _direct_event(self, tree: FrameTree, ev: dict[str, Any]) -> bool:
         """The server's event ``ev`` seen against the direct samples (lock held): True if it was
@@ -648,6 +701,7 @@ class TreeListener(FrameLookup):
         if samples is None:
             if kind in ("defined", "removed"):
                 self._trusted.pop(name, None)
+                self._one_forms.pop(name, None)
                 self._behind.pop(name, None)
             elif kind == "updated":  # the motion its owner published: samples may go direct again
                 self._behind.pop(name, None)

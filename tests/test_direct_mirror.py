@@ -40,8 +40,8 @@ class Recording(TreeListener):
         self.held_then: list[float] = []  # the newest sample the mirror's tree held at that moment
         super().__init__(client, **kw)
 
-    def _direct_applied(self, name, samples):
-        self.direct_times.extend(samples["t"].tolist())
+    def _direct_applied(self, name, ts):
+        self.direct_times.extend(ts)
         self.held_then.append(self.tree.frame(name).motion.window[1])
 
 

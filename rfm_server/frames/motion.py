@@ -444,11 +444,7 @@ class SampledMotion(Motion):
         self._v.extend(v)
         self._q.extend(q)
         self._w.extend(w)
-        if self.max_samples is not None and len(self._t) > self.max_samples:
-            cut = len(self._t) - self.max_samples
-            for buf in (self._t, self._p, self._v, self._q, self._w):
-                del buf[:cut]
-        return len(self._t)
+        return self._cap()
 
     def _add_small(self, t, position, velocity, orientation, angular_velocity) -> int | None:
         """:meth:`add_samples` of a few samples given as float64 arrays of the right shapes (as
@@ -478,6 +474,23 @@ class SampledMotion(Motion):
         self._v.extend(velocity if velocity is not None else [_ZERO3] * n)
         self._q.extend([_QUAT_ID] * n)
         self._w.extend(angular_velocity if angular_velocity is not None else [_ZERO3] * n)
+        return self._cap()
+
+    def add_one(self, t: float, position: np.ndarray) -> int | None:
+        """:meth:`add_samples` of one sample, ``t`` finite and ``position`` a finite float64 row
+        of 3 (both checked by the caller, as the wire decoder does), zero velocities, identity
+        orientation. None, keeping nothing, where ``t`` is not after the last sample held."""
+        if self._t and not t > self._t[-1]:
+            return None
+        self._t.append(t)
+        self._p.append(position)
+        self._v.append(_ZERO3)
+        self._q.append(_QUAT_ID)
+        self._w.append(_ZERO3)
+        return self._cap()
+
+    def _cap(self) -> int:
+        """Drop the oldest samples beyond ``max_samples``; the number held."""
         if self.max_samples is not None and len(self._t) > self.max_samples:
             cut = len(self._t) - self.max_samples
             for buf in (self._t, self._p, self._v, self._q, self._w):

@@ -373,15 +373,48 @@ class FrameTree:
             :meth:`SampledMotion.add_samples` (none of them is kept).
         """
         with self._lock:
-            f = self._definable(name)
+            return self._sampled(name).add_samples(t, position, velocity, orientation, angular_velocity)
+
+    def add_one_sample(self, name: str, t: float, position: np.ndarray) -> int | None:
+        """:meth:`add_samples` of one sample after the last one held: ``t`` a finite time,
+        ``position`` a finite float64 array of shape (3,), zero velocities, identity orientation
+        (as a one-sample update decoded from the wire carries it). Returns the number of samples
+        held after the append; None, keeping nothing, where ``t`` is not after the last sample
+        (:meth:`add_samples` then says what is wrong, or :meth:`held_prefix` that it is held).
+        Raises as :meth:`add_samples` for a frame that takes no samples."""
+        with self._lock:
+            return self._sampled(name).add_one(t, position)
+
+    def sampled_frame(self, name: str) -> tuple[Frame, _SampledMotion] | None:
+        """The frame ``name`` and the sampled motion that takes its samples (:meth:`add_samples`),
+        or None for an unknown frame or one that takes no samples."""
+        with self._lock:
+            f = self._frames.get(name)
+            if f is None or f.parent is None:
+                return None
             m = f.motion
             if isinstance(m, _ComposedMotion) and isinstance(m.edges[0].motion, _SampledMotion):
                 m = m.edges[0].motion
-            if not isinstance(m, _SampledMotion):
-                raise errors.InvalidDefinitionError(
-                    f"frame {name!r} has a {f.motion.kind!r} motion; samples need a 'sampled' one"  # type: ignore[union-attr]
-                )
-            return m.add_samples(t, position, velocity, orientation, angular_velocity)
+            return (f, m) if isinstance(m, _SampledMotion) else None
+
+    def add_one_sample_to(self, motion: _SampledMotion, t: float, position: np.ndarray) -> int | None:
+        """:meth:`add_one_sample` to the sampled motion of a frame as :meth:`sampled_frame` gave
+        it (the caller keeps the tree from changing in between)."""
+        with self._lock:
+            return motion.add_one(t, position)
+
+    def _sampled(self, name: str) -> _SampledMotion:
+        """The sampled motion that takes the samples of ``name`` (lock held): its own, or the
+        first link of a re-parented one; refused for any other frame."""
+        f = self._definable(name)
+        m = f.motion
+        if isinstance(m, _ComposedMotion) and isinstance(m.edges[0].motion, _SampledMotion):
+            m = m.edges[0].motion
+        if not isinstance(m, _SampledMotion):
+            raise errors.InvalidDefinitionError(
+                f"frame {name!r} has a {f.motion.kind!r} motion; samples need a 'sampled' one"  # type: ignore[union-attr]
+            )
+        return m
 
     def unheld(self, name: str, samples: dict[str, Any]) -> dict[str, Any] | None:
         """``samples`` (a map of ``t``, ``position`` and the optional sample fields, as a

@@ -28,6 +28,7 @@ import json
 import math
 import os
 import re
+import struct
 import threading
 from dataclasses import dataclass
 from pathlib import Path
@@ -265,6 +266,120 @@ def array_from_wire(
         bad = np.argwhere(~np.isfinite(arr))[0].tolist()
         raise _invalid(f"{field} holds a non-finite value at index {bad}", field)
     return arr
+
+
+_PACK_1 = struct.Struct("<d").pack
+_PACK_3 = struct.Struct("<3d").pack
+_UNPACK_1 = struct.Struct("<d").unpack
+_UNPACK_3 = struct.Struct("<3d").unpack
+_PACK_1B = struct.Struct(">d").pack  # msgpack's float64: big-endian
+_UNPACK_1B = struct.Struct(">d").unpack
+_NUMBER_TYPES = (float, int, np.float64)  # (not bool: the general path decides what True means)
+
+
+def one_sample_bytes(t: Any, position: Any) -> tuple[bytes, bytes] | None:
+    """The float64 bytes of one sample, ``t`` one number and ``position`` three (a list or
+    tuple of numbers, or a float64 array of shape (3,) or (1, 3)): what :func:`encode` writes as
+    the data of ``t`` and ``position`` converted to float64 arrays of shapes (1,) and (1, 3),
+    made without numpy calls. None for anything else (the general path then converts, or
+    refuses, it)."""
+    if type(t) not in _NUMBER_TYPES:
+        return None
+    tp = type(position)
+    try:
+        if tp is list or tp is tuple:
+            if len(position) != 3:
+                return None
+            data = _PACK_3(*position)
+        elif tp is np.ndarray and position.dtype is _F8 and position.size == 3 and (
+                position.ndim == 1 or position.shape == (1, 3)):
+            data = position.tobytes()
+        else:
+            return None
+        return _PACK_1(t), data
+    except (struct.error, OverflowError, TypeError, ValueError):
+        return None
+
+
+_UINT_FORMS = {0xCC: struct.Struct(">B"), 0xCD: struct.Struct(">H"), 0xCE: struct.Struct(">I"), 0xCF: struct.Struct(">Q")}
+
+
+class OneSampleUpdate:
+    """The bytes of the ``frame_update`` messages of one frame, owner and session that carry one
+    sample of a time and a position: ``{"v": 1, "name", "client_id", "session", "seq",
+    "samples": {"t", "position"}, "sent"}`` (``sent`` only with ``sent=True``), in that order,
+    as :func:`encode` writes them (the constant parts made by the same msgpack packer).
+
+    :meth:`encode` joins the constant parts with a message's variable ones (no dict, no
+    packer walk); :meth:`match` takes them out of a payload of that exact layout, checked as
+    :func:`decode` would check the message, or gives None for any other payload (which
+    :func:`decode` then decodes or refuses as usual): what a direct mirror receives from the
+    owner it follows, read without building the message."""
+
+    def __init__(self, name: str, client_id: str, session: str, sent: bool = True) -> None:
+        for ok, field, value in ((_is_frame_name(name), "name", name), (is_client_id(client_id), "client_id", client_id),
+                                 (is_session(session), "session", session)):
+            if not ok:
+                raise _invalid(f"frame_update: {field}: {value!r} is not allowed", field)
+        self.name, self.client_id, self.session, self.sent = name, client_id, session, bool(sent)
+        pk = msgpack.Packer(use_bin_type=True)
+        head = pk.pack_map_header(7 if sent else 6)
+        for k, v in (("v", 1), ("name", name), ("client_id", client_id), ("session", session)):
+            head += pk.pack(k) + pk.pack(v)
+        self._head = head + pk.pack("seq")
+
+        def array_head(key: str, shape: list[int]) -> bytes:  # up to the bin's bytes themselves
+            n = 8 * shape[-1]
+            return (pk.pack(key) + pk.pack_map_header(3) + pk.pack("dtype") + pk.pack("<f8") + pk.pack("shape")
+                    + pk.pack(shape) + pk.pack("data") + pk.pack(bytes(n))[:-n])
+
+        self._mid_t = pk.pack("samples") + pk.pack_map_header(2) + array_head("t", [1])
+        self._mid_p = array_head("position", [1, 3])
+        self._tail = pk.pack("sent") + pk.pack(0.0)[:1] if sent else b""
+        self._pack = pk.pack
+        # offsets from the end of seq: t's data, position's data, the tail; the length after seq
+        self._at_t = len(self._mid_t)
+        self._at_p = self._at_t + 8 + len(self._mid_p)
+        self._at_tail = self._at_p + 24
+        self._rest = self._at_tail + len(self._tail) + (8 if sent else 0)
+
+    def encode(self, seq: int, t_data: bytes, p_data: bytes, sent: float | None = None) -> bytes:
+        """The message of sequence number ``seq`` (an int >= 0), one sample's float64 bytes
+        (:func:`one_sample_bytes`) and, for a layout with ``sent``, the wall time ``sent``."""
+        out = b"".join((self._head, self._pack(seq), self._mid_t, t_data, self._mid_p, p_data, self._tail))
+        return out + _PACK_1B(sent) if self.sent else out
+
+    def match(self, payload: bytes) -> tuple[int, float, bytes, bytes] | None:
+        """``(seq, t, t_data, p_data)`` of a payload of this layout whose values :func:`decode`
+        accepts (finite time and position, ``sent`` a finite number >= 0); None otherwise."""
+        head = self._head
+        if not payload.startswith(head):
+            return None
+        h = len(head)
+        b = payload[h] if len(payload) > h else -1
+        if 0 <= b < 0x80:
+            seq, i = b, h + 1
+        else:
+            form = _UINT_FORMS.get(b)
+            if form is None:
+                return None
+            i = h + 1 + form.size
+            if len(payload) != i + self._rest:
+                return None
+            seq = form.unpack(payload[h + 1:i])[0]
+        j, k, e = i + self._at_t, i + self._at_p, i + self._at_tail
+        if len(payload) != i + self._rest or payload[i:j] != self._mid_t or payload[j + 8:k] != self._mid_p \
+                or payload[e:e + len(self._tail)] != self._tail:
+            return None
+        t_data, p_data = payload[j:j + 8], payload[k:e]
+        t = _UNPACK_1(t_data)[0]
+        if not (math.isfinite(t) and all(map(math.isfinite, _UNPACK_3(p_data)))):
+            return None
+        if self.sent:
+            sent = _UNPACK_1B(payload[-8:])[0]
+            if not (sent >= 0 and math.isfinite(sent)):
+                return None
+        return seq, t, t_data, p_data
 
 
 _NOT_NUMPY = object()
@@ -1326,6 +1441,60 @@ def _fast_samples(m: dict[str, Any], limits: Limits) -> Any:
 
 def _fast_frame_update(m: Any, limits: Limits) -> Any:
     return _fast_samples(m, limits) if _valid_frame_update(m) else None
+
+
+_ONE_SAMPLE_KEYS = frozenset(("t", "position"))
+
+
+def _one_row(a: Any, shape: list[int], nbytes: int) -> bytes | None:
+    """The data bytes of the wire array ``a`` if it is float64 of exactly ``shape``, else None."""
+    if type(a) is not dict or len(a) != 3 or a.get("dtype") != "<f8":
+        return None
+    sh, data = a.get("shape"), a.get("data")
+    if type(sh) is not list or len(sh) != len(shape) or type(data) is not bytes or len(data) != nbytes:
+        return None
+    for n, want in zip(sh, shape):
+        if type(n) is not int or n != want:
+            return None
+    return data
+
+
+def decode_one_sample_update(payload: bytes, limits: Limits = DEFAULT_LIMITS) -> tuple[dict[str, Any], float, bytes, bytes] | None:
+    """A ``frame_update`` carrying one sample of ``t`` and ``position`` alone (what
+    ``RfmClient.update`` sends for one sample), decoded and checked as :func:`decode` would
+    accept it, without numpy: ``(msg, t, t_data, position_data)``, the message with its
+    ``samples`` left in wire form and the samples' float64 bytes. None for anything else,
+    valid or not (:func:`decode` then converts or refuses it)."""
+    if len(payload) > limits.max_message_bytes:
+        return None
+    try:
+        m = msgpack.unpackb(payload, raw=False, strict_map_key=True, max_ext_len=0,
+                            max_str_len=limits.max_string_bytes, max_array_len=limits.max_container_len,
+                            max_map_len=limits.max_container_len, max_bin_len=limits.max_message_bytes)
+    except Exception:  # noqa: BLE001 - malformed in any way: decode() names what is wrong
+        return None
+    if not _has_keys(m, _UPD_REQUIRED, _UPD_ALLOWED):
+        return None
+    s = m["samples"]
+    if type(s) is not dict or s.keys() != _ONE_SAMPLE_KEYS:
+        return None
+    td = _one_row(s["t"], [1], 8)
+    pd = _one_row(s["position"], [1, 3], 24)
+    if td is None or pd is None:
+        return None
+    t = _UNPACK_1(td)[0]
+    if not (math.isfinite(t) and all(map(math.isfinite, _UNPACK_3(pd)))):
+        return None
+    if len(m) > 4:
+        if not _valid_seq_session(m):
+            return None
+        if "sent" in m:
+            sent = m["sent"]
+            if not _is_wall_time(sent) or (type(sent) is float and not math.isfinite(sent)):
+                return None
+    if not (_is_version(m["v"]) and _is_frame_name(m["name"]) and is_client_id(m["client_id"])):
+        return None
+    return m, t, td, pd
 
 
 def _fast_frame_event(m: Any, limits: Limits) -> Any:
