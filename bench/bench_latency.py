@@ -20,31 +20,36 @@ Route and processes (all on 127.0.0.1, free ports, every process ended here):
     (bare direct: raw bytes)    (zenoh routing only: no subscriber)   (bare subscriber callback)
 
     owner process  --put------>  relay process       ------------->  monitor process
-    (codec direct: the update   (zenoh routing only)                  (decodes the update with the
-     message, encoded)                                                  codec, adds its sample to a
-                                                                        FrameTree)
+    (codec direct: the update   (zenoh routing only)                  (reads the update by its byte
+     message, joined by its                                             layout, as a direct mirror
+     byte layout as update()                                            does, appends its sample to a
+     joins it)                                                          FrameTree)
 
     owner process  --put------>  rfm-server process  ------------->  monitor process
     (bare server: raw bytes     (zenoh routing only, by the server's  (bare subscriber callback)
      of update()'s size)         own zenoh: the route of the direct
                                  mirror's samples)
 
-The two direct routes are the floor of the other design an update path could take, owners
-publishing straight to the mirrors with the server as one more subscriber: no Python between
-owner and mirror, the update itself decoded and applied by the mirror.
+The direct mirror (``--mirror direct``, the default, as the monitor and display programs run)
+takes the owner's update from the server's zenoh routing, with the server as one more
+subscriber that checks, persists and publishes it: its route is the bare server route's, the
+baseline to divide it by. The relay's direct route is the same shape through a process that
+does nothing else; the events mirror's route (``--mirror events``) has a Python process between
+owner and monitor, like the bare route.
 
-The owner and monitor processes hold every route (an RfmClient and a bare zenoh session each,
-client mode, connected to the server or to the relay, which are peers listening like the server
+The owner and monitor processes hold every route (an RfmClient and bare zenoh sessions, client
+mode, connected to the server or to the relay, which are peers listening like the server
 does); samples take the routes in turn at a fixed period (the order rotating), so all see the
 same load (``--period-ms`` is the time between two samples of one route). The bare payloads have
-the RFM update's size. The codec floor is the work RFM's wire
+the size of update()'s message. The codec floor is the work RFM's wire
 format needs at each Python hop with no protocol around it (no ownership, flow control,
 sequence checks, acknowledgements or persistence): what any design that decodes, checks and
 re-encodes these messages in Python on this route would pay at least. Latency is the monitor's
 arrival time minus the owner's send time, both CLOCK_MONOTONIC (one clock for every process on a
 machine). bare zenoh's is the subscriber callback; the floor's, when its tree holds the sample.
-RFM's arrival is when the monitor's mirror has applied the frame event (a ``TreeListener``
-subclass notes the time in ``_apply``; from then on every lookup sees the sample), and also
+RFM's arrival is when the monitor's mirror holds the sample (a ``TreeListener`` subclass notes
+the time when it applies the server's event, or a direct update, under the mirror's lock; every
+lookup from then on sees the sample), and also
 reported: when a thread blocked in ``TreeListener.wait_for`` has woken. The first 10 % of each
 run are a warm-up, dropped.
 """
@@ -60,6 +65,7 @@ import tempfile
 import threading
 import time
 from pathlib import Path
+from typing import Any
 
 import numpy as np
 
@@ -145,11 +151,17 @@ def run_owner(endpoint: str, relay_port: int, samples: int, period_s: float) -> 
                                  "samples": {"t": np.atleast_1d(np.asarray(float(k), dtype=np.float64)),
                                              "position": np.atleast_2d(np.asarray(pos, dtype=np.float64))}})
 
+        form = codec.OneSampleUpdate(NAME, rfm.client_id, rfm.session_id, True)
+
+        def one_sample_bytes(k: int) -> bytes:  # the same message joined by its byte layout, as update() does
+            t_data, p_data = codec.one_sample_bytes(float(k), pos)
+            return form.encode(k, t_data, p_data, time.time())
+
         send = {"rfm": lambda k: rfm.update(NAME, float(k), pos),
                 "bare": lambda k: pub.put(k.to_bytes(8, "little") + pad),
                 "codec": lambda k: cpub.put(update_bytes(k)),
                 "bare_direct": lambda k: dpub.put(k.to_bytes(8, "little") + pad),
-                "codec_direct": lambda k: cdpub.put(update_bytes(k)),
+                "codec_direct": lambda k: cdpub.put(one_sample_bytes(k)),
                 "bare_server": lambda k: spub.put(k.to_bytes(8, "little") + pad)}
         next_t = time.monotonic()
         n = len(order)
@@ -221,6 +233,30 @@ def run_monitor(endpoint: str, relay_port: int, samples: int, breakdown: bool, d
                     done.set()
         return on_sample
 
+    forms: list[Any] = []  # the direct floor's byte layout, learnt from its first message
+
+    def direct_floor_handler(tree: FrameTree, seen: list[float], done: threading.Event):
+        """The direct codec floor's callback: the update read by its byte layout (as a direct
+        mirror reads its owner's; the first one decoded without numpy, giving the layout), its
+        sample appended to ``tree``, then seen."""
+        def on_sample(sample):
+            raw = sample.payload.to_bytes()
+            got = forms[0].match(raw) if forms else None
+            if got is None:
+                msg, t, _, p_data = codec.decode_one_sample_update(raw)
+                forms.append(codec.OneSampleUpdate(msg["name"], msg["client_id"], msg["session"], "sent" in msg))
+            else:
+                _, t, _, p_data = got
+            with floor_lock:
+                tree.add_one_sample(NAME, t, np.frombuffer(p_data))
+            now = time.monotonic()
+            k = int(t)
+            if 0 < k <= samples:
+                seen[k] = now
+                if k == samples:
+                    done.set()
+        return on_sample
+
     class Timed(TreeListener):
         """The mirror, noting when each sample of the probe frame is first held: applied from the
         server's event, or (a direct mirror) from the owner's update on arrival (instrumentation
@@ -252,7 +288,7 @@ def run_monitor(endpoint: str, relay_port: int, samples: int, breakdown: bool, d
                                        floor_handler("frame_definition", floor, seen_codec, arrived[0]))
         dsubs = [bare.declare_subscriber("bench/lat/direct", raw_handler(seen_direct, arrived[1])),
                  bare.declare_subscriber("bench/lat/codec-direct",
-                                         floor_handler("frame_update", floor_direct, seen_codec_direct, arrived[2]))]
+                                         direct_floor_handler(floor_direct, seen_codec_direct, arrived[2]))]
         extra = []
         event_at: list[float] = []
         raw_at: list[float] = []
@@ -313,9 +349,10 @@ def _pct(xs: list[float]) -> dict[str, float]:
 
 
 def one_run(samples: int, period_s: float, logs: Path, breakdown: bool = False, direct: bool = True,
-            coalesce_ms: float = 0.0) -> dict:
+            coalesce_ms: float | None = None) -> dict:
     env = child_env()
-    srv = start_server("--update-coalesce-ms", f"{coalesce_ms:g}", log_path=logs / "server.log")
+    extra = () if coalesce_ms is None else ("--update-coalesce-ms", f"{coalesce_ms:g}")
+    srv = start_server(*extra, log_path=logs / "server.log")
     relay_port = free_port()
     me = [sys.executable, str(Path(__file__).resolve())]
     kids: list[Child] = []
@@ -374,8 +411,9 @@ def main() -> int:
     ap.add_argument("--breakdown", action="store_true",
                     help="also time the event's and the raw update's arrival at the monitor (2 more subscribers)")
     ap.add_argument("--monitor", nargs=5, default=None, help=argparse.SUPPRESS)
-    ap.add_argument("--coalesce-ms", type=float, default=0.0,
-                    help="the server's --update-coalesce-ms (default 0: updates applied as they come)")
+    ap.add_argument("--coalesce-ms", type=float, default=None,
+                    help="the server's --update-coalesce-ms (default: the server's own default, 2 ms; 0: updates "
+                         "applied as they come)")
     ap.add_argument("--mirror", choices=["direct", "events"], default="direct",
                     help="the monitor's mirror: direct samples (client.listener(direct=True), as the monitor program) "
                          "or the server's events alone")

@@ -257,7 +257,8 @@ def one_round(mode: str, rnd: int, a: argparse.Namespace, logs: Path) -> dict:
     srv = None
     try:
         if mode.startswith("rfm"):
-            srv = start_server(log_path=logs / f"server-{mode}-{rnd}.log")
+            extra = () if a.coalesce_ms is None else ("--update-coalesce-ms", f"{a.coalesce_ms:g}")
+            srv = start_server(*extra, log_path=logs / f"server-{mode}-{rnd}.log")
             endpoint = srv.endpoint
         else:
             port = free_port()
@@ -321,6 +322,8 @@ def main() -> int:
                     help="batch modes: one entry per item (update_many(..., merge=False)); by default the items "
                          "of one frame in a call are one entry")
     ap.add_argument("--rounds", type=int, default=3)
+    ap.add_argument("--coalesce-ms", type=float, default=None,
+                    help="the server's --update-coalesce-ms (default: the server's own default)")
     ap.add_argument("--modes", default=",".join(MODES))
     ap.add_argument("--timeout", type=float, default=60.0, help="most seconds a round's subscriber waits")
     ap.add_argument("--json", type=Path, default=None)
@@ -355,7 +358,7 @@ def main() -> int:
         "date": time.strftime("%Y-%m-%d %H:%M UTC", time.gmtime()), "machine": f"{platform.machine()}, "
         f"{os.cpu_count()} cores, {platform.platform()}", "python": platform.python_version(),
         "publishers": a.publishers, "updates": a.updates, "frames": a.frames, "batch": a.batch,
-        "samples_per_entry": a.samples, "merge": a.merge,
+        "samples_per_entry": a.samples, "merge": a.merge, "coalesce_ms": a.coalesce_ms,
         "load_1min": [round(x, 2) for x in load], "rounds": rows,
     }
     for m in modes:

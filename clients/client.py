@@ -870,7 +870,7 @@ class RfmClient(FrameLookup):
 
     def _put_raw(self, name: str | None, raw: bytes, n: int = 1) -> None:
         """:meth:`_put_update` of a message already encoded."""
-        pub = self._publisher(name) if name is not None else self._batch_publisher()
+        pub = (self._publishers.get(name) or self._publisher(name)) if name is not None else self._batch_publisher()
         with self._flow:
             self._sent += n
         try:

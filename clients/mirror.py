@@ -583,7 +583,7 @@ class TreeListener(FrameLookup):
             if msg["client_id"] != cid or msg["name"] != name:
                 return False
             session = msg.get("session")
-        with self._changed:
+        with self._lock:  # (the lock of self._changed, entered without the Condition's Python frames)
             tree = self.tree
             if tree is None or self._syncing or self._rollback_pending or not self.synced.is_set():
                 return False

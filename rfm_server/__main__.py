@@ -167,12 +167,12 @@ def build_parser() -> argparse.ArgumentParser:
                    help="how long a primary waits for a standby's confirmation of a change before acknowledging "
                         "writes without it (logged: standby_dropped; status replication.replicated false) "
                         "(default: 0.5)")
-    p.add_argument("--update-coalesce-ms", type=_non_negative_float, default=0.0, metavar="MS",
-                   help="let owners' updates gather this long after the first arrives before applying them (a full "
-                        "batch goes at once): on a machine short of cores, direct mirrors (client.listener("
-                        "direct=True)) then apply an update before the server's work on it competes with them; "
-                        "the server's events and acknowledgements come that much later (default: 0, applied as "
-                        "they come)")
+    p.add_argument("--update-coalesce-ms", type=_non_negative_float, default=2.0, metavar="MS",
+                   help="let owners' updates gather this long after the first arrives before applying them: "
+                        "direct mirrors (client.listener(direct=True), as the monitor and display) then apply an "
+                        "update before the server's work on it competes with them for the CPU; the server's "
+                        "events and acknowledgements come that much later (default: 2; 0: each applied as it "
+                        "comes)")
     p.add_argument("--log-level", type=_log_level, default=None, metavar="LEVEL",
                    help=f"least severe log level written: {', '.join(_LEVELS)} (default: $RFM_LOG_LEVEL, else INFO)")
     p.add_argument("--log-format", choices=FORMATS, default=None,

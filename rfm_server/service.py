@@ -127,8 +127,9 @@ class ServiceConfig:
     #: server takes them (no Python runs on their arrival meanwhile); 0: each one taken as it
     #: comes, and at a quiet moment applied at once on zenoh's thread. Lets direct mirrors
     #: (``listener(direct=True)``) apply an update before the server's work on it competes with
-    #: them for the CPU; the server's events and acknowledgements come that much later
-    update_coalesce_s: float = 0.0
+    #: them for the CPU; the server's events and acknowledgements come that much later. The
+    #: default, 2 ms, is the setting the latency benchmark measures (docs/BENCHMARKS.md)
+    update_coalesce_s: float = 0.002
     root: str = "ssb"
     length_unit: str = "AU"
     time_unit: str = "s"

@@ -58,12 +58,15 @@ def _paced_updates(owner, name: str, ks, wait_each) -> None:
         assert wait_each(k), f"sample {k} never reached the mirrors"
 
 
-@pytest.mark.parametrize("where", ["gathering", "default"])
-def test_direct_samples_end_equal_to_the_servers(where, gathering_server, shared_server, client_factory):
+@pytest.mark.parametrize("where", ["gathering", "default", "as they come"])
+def test_direct_samples_end_equal_to_the_servers(where, gathering_server, shared_server, server_factory,
+                                                 client_factory):
     """Paced updates: a direct mirror and an events-only mirror end holding the same samples,
     answering the same bits as the server; on the gathering server most samples were applied on
-    arrival (on a default server the server's event may come first: then the sample is held)."""
-    srv = gathering_server if where == "gathering" else shared_server
+    arrival (on the default server, 2 ms, or one taking each update as it comes,
+    ``--update-coalesce-ms 0``, the server's event may come first: then the sample is held)."""
+    srv = {"gathering": gathering_server, "default": shared_server}.get(where) or server_factory(
+        "--update-coalesce-ms", "0")
     owner = client_factory(srv)
     watcher = client_factory(srv)
     owner.define("dm-a", "earth", SAMPLED)
