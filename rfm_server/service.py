@@ -124,11 +124,13 @@ class ServiceConfig:
     #: most updates applied per acquisition of the state lock
     update_batch: int = 256
     #: seconds owners' updates gather in zenoh's channel after the first one arrives before the
-    #: server takes them (no Python runs on their arrival meanwhile); 0: each one taken as it
-    #: comes, and at a quiet moment applied at once on zenoh's thread. Lets direct mirrors
-    #: (``listener(direct=True)``) apply an update before the server's work on it competes with
-    #: them for the CPU; the server's events and acknowledgements come that much later. The
-    #: default, 2 ms, is the setting the latency benchmark measures (docs/BENCHMARKS.md)
+    #: server takes them (no Python runs on their arrival meanwhile), while another session
+    #: subscribes to owners' updates (a direct mirror, ``listener(direct=True)``): the mirror
+    #: applies an update before the server's work on it competes with it for the CPU, and the
+    #: server's events and acknowledgements come that much later. Without such a session each
+    #: update is taken from the channel as it comes. 0: no channel; each one taken as it comes,
+    #: at a quiet moment applied at once on zenoh's thread. The default, 2 ms, is what the
+    #: latency benchmark measures (docs/BENCHMARKS.md)
     update_coalesce_s: float = 0.002
     root: str = "ssb"
     length_unit: str = "AU"
@@ -379,6 +381,9 @@ class RfmService:
         self._update_thread: threading.Thread | None = None
         self._gather_thread: threading.Thread | None = None  # with update_coalesce_s
         self._gather_stop = False
+        #: gathering: a publisher on an update key of the server's own (it never sends) whose
+        #: matching status tells whether another session takes owners' updates directly
+        self._direct_probe: Any = None
 
     def _new_state(self, tree: FrameTree) -> FrameService:
         cfg = self.cfg
@@ -510,8 +515,12 @@ class RfmService:
         # would not keep the order of one owner's updates across the two keys
         if self.cfg.update_coalesce_s > 0:
             # gathered on zenoh's side (a channel: no Python runs when an update arrives), then
-            # taken together after the coalescing time
+            # taken together after the coalescing time while another session takes owners'
+            # updates directly (a direct mirror): zenoh's matching status of a publisher on an
+            # update key of the server's own, which never sends, tells
             self._update_sub = s.declare_subscriber(f"{p}/update$*/**", zenoh.handlers.FifoChannel(GATHER_CHANNEL))
+            self._direct_probe = s.declare_publisher(f"{p}/update/{self.server_id}/probe",
+                                                     allowed_destination=zenoh.Locality.REMOTE)
             self._gather_stop = False
             self._gather_thread = threading.Thread(target=self._gather_updates, args=(self._update_sub,),
                                                    name="rfm-updates-in", daemon=True)
@@ -576,6 +585,12 @@ class RfmService:
                 log("update_receiver_stuck", logging.ERROR,
                     message="the update receiver did not end within 5 s; updates it holds are not applied")
             self._gather_thread = None
+        if self._direct_probe is not None:
+            try:
+                self._direct_probe.undeclare()
+            except (zenoh.ZError, RuntimeError) as exc:
+                log("undeclare_failed", logging.WARNING, error=str(exc))
+            self._direct_probe = None
         if self._update_sub is not None:
             try:
                 self._update_sub.undeclare()
@@ -1019,6 +1034,15 @@ class RfmService:
             else:
                 self._overflow[""] = self._overflow.get("", 0) + n
 
+    def _direct_followers(self) -> bool:
+        """Whether another session subscribes to owners' updates (a direct mirror), as zenoh's
+        routing knows it now (the probe's matching status; False once it is undeclared)."""
+        probe = self._direct_probe
+        try:
+            return probe is not None and bool(probe.matching_status.matching)
+        except zenoh.ZError:  # undeclared under the receiver at a stop
+            return False
+
     def _gather_updates(self, sub: Any) -> None:
         """With ``update_coalesce_s``: wait for an update on the subscriber's channel, let more
         gather for the coalescing time, then queue them all (as :meth:`_on_update` does, its
@@ -1029,7 +1053,7 @@ class RfmService:
         wake = f"{self.prefix}/update"
         while True:
             got = [sub.recv()]
-            if not self._gather_stop:
+            if not self._gather_stop and self._direct_followers():
                 time.sleep(pause)  # the coalescing time itself, not a wait for the network
             while True:
                 more = sub.try_recv()

@@ -335,6 +335,9 @@ def test_a_gathering_server_stopped_keeps_every_update_it_received(gathering_ms,
     snap = tmp_path / "snap.msgpack"
     srv = server_factory("--update-coalesce-ms", gathering_ms, "--snapshot", str(snap))
     with connect(srv.endpoint, client_id="gath-owner") as c:
+        # another session's subscriber of owners' updates: the server gathers them (declared on
+        # the owner's session, so the server knows it before the updates that follow)
+        follower = c.session.declare_subscriber(f"{srv.prefix}/update/**", lambda sample: None)
         c.define("gath", "earth", {"kind": "sampled", "t": [0.0], "position": [[0.0, 0.0, 0.0]]})
         n = 10 if pause else 1
         for k in range(1, n + 1):
@@ -348,6 +351,7 @@ def test_a_gathering_server_stopped_keeps_every_update_it_received(gathering_ms,
         threading.Thread(target=lambda: (rc.append(srv.terminate()), done.set()), daemon=True).start()
         flow = c.flush(10)
         assert done.wait(20)
+        follower.undeclare()
     assert rc == [0], srv.log_text()[-2000:]
     assert flow["applied"] == n and flow["unacknowledged"] == 0, flow
     assert "Traceback" not in srv.log_text()
@@ -357,3 +361,35 @@ def test_a_gathering_server_stopped_keeps_every_update_it_received(gathering_ms,
             assert r.frame("gath")["motion"]["t"] == [float(k) for k in range(0, n + 1)]
     finally:
         srv2.kill()
+
+
+def test_a_gathering_server_gathers_only_while_someone_takes_updates_directly(server_factory, client_factory):
+    """``--update-coalesce-ms 1000``: with no direct mirror the server takes each update as it
+    comes (its event well within the gathering time); while a direct mirror follows (here on the
+    owner's own session, so the server knows it before the next update) the event comes no
+    sooner than the gathering time after the update, the mirror holding the sample first (from
+    the second update on: the first one's event confirms the owner's session to it); once
+    the mirror is closed, updates come through at once again."""
+    srv = server_factory("--update-coalesce-ms", "1000")
+    owner = client_factory(srv)
+    owner.define("dm-g", "earth", SAMPLED)
+    plain = client_factory(srv).listener()
+    assert plain.wait_for(lambda t: "dm-g" in t, 10)
+
+    def event_after(k: float) -> float:
+        t0 = time.monotonic()
+        owner.update("dm-g", k, np.array([[k, 0.0, 0.0]]))
+        assert plain.wait_for(lambda t: t.frame("dm-g").motion.window[1] >= k, 10), f"no event for sample {k}"
+        return time.monotonic() - t0
+
+    assert event_after(1.0) < 0.5
+    direct = Recording(owner, direct=True)
+    try:
+        assert direct.wait_for(lambda t: t.frame("dm-g").motion.window[1] >= 1.0, 10)
+        assert event_after(2.0) >= 0.999  # (its event confirms the owner's session to the mirror)
+        assert event_after(3.0) >= 0.999
+        assert direct.direct_times == [3.0]
+    finally:
+        direct.close()
+    assert event_after(4.0) < 0.5
+    assert owner.flush(10)["refused"] == 0
