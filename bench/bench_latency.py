@@ -81,6 +81,27 @@ NAME = "latprobe"
 ROUTES = ("rfm", "bare", "codec", "bare_direct", "codec_direct", "bare_server")
 
 
+def _until_matched(pubs: list[Any], timeout_s: float) -> None:
+    """Wait until zenoh knows a subscriber for each publisher (its matching status): a client
+    session drops a put for which it knows none yet, and the monitor's subscribers are
+    declared just before the run starts. SystemExit naming the keys still unmatched at the
+    deadline."""
+    changed = threading.Event()
+    listeners = [p.declare_matching_listener(lambda status: changed.set()) for p in pubs]
+    try:
+        deadline = time.monotonic() + timeout_s
+        while True:
+            changed.clear()
+            waiting = [str(p.key_expr) for p in pubs if not p.matching_status.matching]
+            if not waiting:
+                return
+            if not changed.wait(max(deadline - time.monotonic(), 0.0)):
+                raise SystemExit(f"no subscriber known for {', '.join(waiting)} after {timeout_s:g} s")
+    finally:
+        for m in listeners:
+            m.undeclare()
+
+
 def _port(endpoint: str) -> int:
     """The port of a ``tcp/127.0.0.1:PORT`` endpoint."""
     return int(endpoint.rsplit(":", 1)[1])
@@ -163,6 +184,7 @@ def run_owner(endpoint: str, relay_port: int, samples: int, period_s: float) -> 
                 "bare_direct": lambda k: dpub.put(k.to_bytes(8, "little") + pad),
                 "codec_direct": lambda k: cdpub.put(one_sample_bytes(k)),
                 "bare_server": lambda k: spub.put(k.to_bytes(8, "little") + pad)}
+        _until_matched([pub, cpub, dpub, cdpub, spub], 20.0)
         next_t = time.monotonic()
         n = len(order)
         for k in range(1, samples + 1):
