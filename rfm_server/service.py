@@ -585,18 +585,14 @@ class RfmService:
                 log("update_receiver_stuck", logging.ERROR,
                     message="the update receiver did not end within 5 s; updates it holds are not applied")
             self._gather_thread = None
-        if self._direct_probe is not None:
-            try:
-                self._direct_probe.undeclare()
-            except (zenoh.ZError, RuntimeError) as exc:
-                log("undeclare_failed", logging.WARNING, error=str(exc))
-            self._direct_probe = None
-        if self._update_sub is not None:
-            try:
-                self._update_sub.undeclare()
-            except (zenoh.ZError, RuntimeError) as exc:
-                log("undeclare_failed", logging.WARNING, error=str(exc))
-            self._update_sub = None
+        for attr in ("_direct_probe", "_update_sub"):
+            decl = getattr(self, attr)
+            if decl is not None:
+                try:
+                    decl.undeclare()
+                except (zenoh.ZError, RuntimeError) as exc:
+                    log("undeclare_failed", logging.WARNING, error=str(exc))
+                setattr(self, attr, None)
 
     def _end_update_thread(self) -> None:
         """Let the update thread apply (and acknowledge) what is queued, then end it."""

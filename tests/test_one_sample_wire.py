@@ -19,6 +19,14 @@ SESSION = "0123456789abcdef0123456789abcdef"
 SEQS = [0, 1, 127, 128, 255, 256, 65535, 65536, 2**32 - 1, 2**32, 2**63]
 
 
+def _damaged(rng: random.Random, raw: bytes) -> bytes:
+    """``raw`` with one to three of its bytes set to random values."""
+    out = bytearray(raw)
+    for _ in range(rng.randint(1, 3)):
+        out[rng.randrange(len(out))] = rng.randrange(256)
+    return bytes(out)
+
+
 def _message(name, cid, session, seq, t, p, sent):
     msg = {"v": 1, "name": name, "client_id": cid, "session": session, "seq": seq,
            "samples": {"t": np.atleast_1d(np.asarray(t, dtype=np.float64)),
@@ -57,14 +65,12 @@ def test_whatever_the_layout_matches_the_codec_decodes_to_the_same_message():
     matched = 0
     for k in range(20_000):
         tb, pb = codec.one_sample_bytes(rng.uniform(0, 1e6), [rng.uniform(-1, 1) for _ in range(3)])
-        raw = bytearray(form.encode(SEQS[k % len(SEQS)], tb, pb, 1.7e9))
-        for _ in range(rng.randint(1, 3)):
-            raw[rng.randrange(len(raw))] = rng.randrange(256)
-        got = form.match(bytes(raw))
+        raw = _damaged(rng, form.encode(SEQS[k % len(SEQS)], tb, pb, 1.7e9))
+        got = form.match(raw)
         if got is None:
             continue
         matched += 1
-        msg = codec.decode(bytes(raw), "frame_update")
+        msg = codec.decode(raw, "frame_update")
         s = msg["samples"]
         assert (msg["seq"], float(s["t"][0]), s["t"].tobytes(), s["position"].tobytes()) == got
         assert (msg["name"], msg["client_id"], msg["session"]) == ("latprobe", "owner-1", SESSION)
@@ -104,14 +110,12 @@ def test_the_numpy_free_decoder_agrees_with_the_codec():
     assert got is not None and got[1] == 2.5 and got[0]["session"] == SESSION
     accepted = 0
     for _ in range(20_000):
-        raw = bytearray(raw0)
-        for _ in range(rng.randint(1, 3)):
-            raw[rng.randrange(len(raw))] = rng.randrange(256)
-        one = codec.decode_one_sample_update(bytes(raw))
+        raw = _damaged(rng, raw0)
+        one = codec.decode_one_sample_update(raw)
         if one is None:
             continue
         accepted += 1
-        msg = codec.decode(bytes(raw), "frame_update")
+        msg = codec.decode(raw, "frame_update")
         assert msg["samples"]["t"].tobytes() == one[2] and msg["samples"]["position"].tobytes() == one[3]
         assert {k: v for k, v in msg.items() if k != "samples"} == {k: v for k, v in one[0].items() if k != "samples"}
     assert accepted > 1000

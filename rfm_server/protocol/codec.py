@@ -1465,13 +1465,9 @@ def decode_one_sample_update(payload: bytes, limits: Limits = DEFAULT_LIMITS) ->
     accept it, without numpy: ``(msg, t, t_data, position_data)``, the message with its
     ``samples`` left in wire form and the samples' float64 bytes. None for anything else,
     valid or not (:func:`decode` then converts or refuses it)."""
-    if len(payload) > limits.max_message_bytes:
-        return None
     try:
-        m = msgpack.unpackb(payload, raw=False, strict_map_key=True, max_ext_len=0,
-                            max_str_len=limits.max_string_bytes, max_array_len=limits.max_container_len,
-                            max_map_len=limits.max_container_len, max_bin_len=limits.max_message_bytes)
-    except Exception:  # noqa: BLE001 - malformed in any way: decode() names what is wrong
+        m = unpack(payload, limits)
+    except errors.FrameError:  # malformed or over a limit: decode() names what is wrong
         return None
     if not _has_keys(m, _UPD_REQUIRED, _UPD_ALLOWED):
         return None
@@ -1485,16 +1481,22 @@ def decode_one_sample_update(payload: bytes, limits: Limits = DEFAULT_LIMITS) ->
     t = _UNPACK_1(td)[0]
     if not (math.isfinite(t) and all(map(math.isfinite, _UNPACK_3(pd)))):
         return None
-    if len(m) > 4:
-        if not _valid_seq_session(m):
-            return None
-        if "sent" in m:
-            sent = m["sent"]
-            if not _is_wall_time(sent) or (type(sent) is float and not math.isfinite(sent)):
-                return None
+    if len(m) > 4 and not _valid_envelope_extras(m):
+        return None
     if not (_is_version(m["v"]) and _is_frame_name(m["name"]) and is_client_id(m["client_id"])):
         return None
     return m, t, td, pd
+
+
+def _valid_envelope_extras(m: dict[str, Any]) -> bool:
+    """The optional ``seq``, ``session`` and ``sent`` of an update's envelope, where present,
+    are valid, ``sent`` finite (as the general path's finiteness check wants it)."""
+    if not _valid_seq_session(m):
+        return False
+    if "sent" in m:
+        x = m["sent"]
+        return _is_wall_time(x) and not (type(x) is float and not math.isfinite(x))
+    return True
 
 
 def _fast_frame_event(m: Any, limits: Limits) -> Any:
@@ -1515,13 +1517,8 @@ def _fast_frame_update_batch(m: Any, limits: Limits) -> Any:
     ups = m["updates"]
     if type(ups) is not list or not 1 <= len(ups) <= min(_BATCH_MAX_ITEMS, limits.max_batch):
         return None
-    if len(m) > 3:
-        if not _valid_seq_session(m):
-            return None
-        if "sent" in m:
-            x = m["sent"]
-            if not _is_wall_time(x) or (type(x) is float and not math.isfinite(x)):
-                return None
+    if len(m) > 3 and not _valid_envelope_extras(m):
+        return None
     if not (_is_version(m["v"]) and is_client_id(m["client_id"])):
         return None
     converted = []
