@@ -108,6 +108,9 @@ _WRITE_REPLIES = {"define": "define_reply", "intermediate": "intermediate_reply"
 _TERM_CHECKED = frozenset(_WRITE_REPLIES.values())
 _UNPACK_1 = struct.Struct("<d").unpack
 _UNPACK_3 = struct.Struct("<3d").unpack
+#: seconds :meth:`RfmClient.flush` still waits for acknowledgements on their way after the
+#: server's token went (a stopping server acknowledges first; the token may be seen first)
+ACK_GRACE_S = 0.5
 _SAMPLE_DEFAULTS = {"velocity": [0.0, 0.0, 0.0], "orientation": [1.0, 0.0, 0.0, 0.0], "angular_velocity": [0.0, 0.0, 0.0]}
 
 
@@ -792,7 +795,13 @@ class RfmClient(FrameLookup):
         t = self.timeout_s if timeout_s is None else timeout_s
         with self._flow:
             target = self._sent
+            end = time.monotonic() + t
             done = self._flow.wait_for(lambda: self._handled() >= target or not self.server_alive.is_set(), t)
+            if self._handled() < target and not self.server_alive.is_set():
+                # a stopping server acknowledges what it applied before its token goes, but zenoh
+                # runs the two subscribers' callbacks apart: the token may be seen first
+                self._flow.wait_for(lambda: self._handled() >= target,
+                                    min(ACK_GRACE_S, max(end - time.monotonic(), 0.0)))
             if self._handled() < target and not self.server_alive.is_set():
                 raise errors.ServerUnavailableError(
                     f"{target - self._handled()} of the {target} updates published are not acknowledged and no server "
@@ -1134,8 +1143,7 @@ class RfmClient(FrameLookup):
         """
         if velocity is None and orientation is None and angular_velocity is None:
             one = codec.one_sample_bytes(t, position)
-            if one is not None:  # one sample of numbers: the same message, joined from its bytes
-                self._publish_one(name, *one)
+            if one is not None and self._publish_one(name, *one):  # the same message, joined from its bytes
                 return
         t_arr = np.atleast_1d(np.asarray(t, dtype=np.float64))
         samples: dict[str, Any] = {"t": t_arr, "position": np.atleast_2d(np.asarray(position, dtype=np.float64))}
@@ -1210,20 +1218,27 @@ class RfmClient(FrameLookup):
             self._put_update(name, msg)
             then(name, value)
 
-    def _publish_one(self, name: str, t_data: bytes, p_data: bytes) -> None:
+    def _publish_one(self, name: str, t_data: bytes, p_data: bytes) -> bool:
         """:meth:`_publish_update` of one sample given as its float64 bytes: the message joined
         by the frame's :class:`~rfm_server.protocol.codec.OneSampleUpdate` (the bytes
-        ``codec.encode`` would write for it)."""
+        ``codec.encode`` would write for it). False, nothing sent, for a name the layout cannot
+        hold (not a frame name), or for a frame this client did not define (no layout kept for
+        it): the general path sends it."""
         if self.access is not None or self._access_for != self.server_id:  # else check_allowed passes
             self.check_allowed("write", f"update of {name!r}")
         if self.window is not None:  # (else _admit lets it go at once)
             self._admit()
         with self._lock:
-            self._seq += 1
             form = self._one_forms.get(name)
             if form is None or form.session != self.session_id or form.sent != self.send_time:
-                form = self._one_forms[name] = codec.OneSampleUpdate(name, self.client_id, self.session_id,
-                                                                     self.send_time)
+                if name not in self._owned:  # (a layout kept per owned frame only: bounded)
+                    return False
+                try:
+                    form = codec.OneSampleUpdate(name, self.client_id, self.session_id, self.send_time)
+                except errors.InvalidMessageError:
+                    return False
+                self._one_forms[name] = form
+            self._seq += 1
             raw = form.encode(self._seq, t_data, p_data, time.time() if form.sent else None)
             self._put_raw(name, raw)
             kept = self._kept_samples(name)
@@ -1232,6 +1247,7 @@ class RfmClient(FrameLookup):
                 kept["position"].append(list(_UNPACK_3(p_data)))
                 for key, d in _SAMPLE_DEFAULTS.items():
                     kept[key].append(d)
+        return True
 
     def _keep_samples(self, name: str, samples: dict[str, Any]) -> None:
         """Append published samples to the owned definition kept for re-announcement (bounded)."""

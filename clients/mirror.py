@@ -699,9 +699,13 @@ class TreeListener(FrameLookup):
         prov = self._provisional.get(name)
         samples = ev.get("samples") if kind == "updated" else None
         if samples is None:
-            if kind in ("defined", "removed"):
+            if kind != "updated":
+                # defined, removed or redefined, or its owner gone or back (stale, fresh: perhaps
+                # in a new session): the owner's session is learnt again from an event of its own
+                # update, so an old session's id, which anyone may have read, is trusted no more
                 self._trusted.pop(name, None)
                 self._one_forms.pop(name, None)
+            if kind in ("defined", "removed"):
                 self._behind.pop(name, None)
             elif kind == "updated":  # the motion its owner published: samples may go direct again
                 self._behind.pop(name, None)

@@ -4,6 +4,7 @@ and the same answers as the server's events alone."""
 
 from __future__ import annotations
 
+import itertools
 import threading
 import time
 
@@ -207,25 +208,34 @@ def test_a_server_gathering_updates_applies_them_all_in_order_after_the_direct_m
 
     def on_event(sample):
         ev = codec.decode(sample.payload.to_bytes(), "frame_definition")
-        if ev["event"] == "updated" and ev["samples"]["t"][-1] == 1.0:
+        if ev["event"] == "updated" and len(events) < 20 and ev["samples"]["t"][-1] == len(events) + 1:
             events.append(time.monotonic())
             seen.set()
 
     sub = watcher.session.declare_subscriber(f"{srv.prefix}/frames/dm-e", on_event)
     try:
         for m in (direct, plain):
-            assert m.wait_for(lambda t: "dm-e" in t, 10)
-        t0 = time.monotonic()
-        owner.update("dm-e", 1.0, np.array([[1.0, 0.0, 0.0]]))
-        assert seen.wait(10)
-        assert events[0] - t0 >= 0.005
-        for k in range(2, 52):
+            assert m.wait_for(lambda t: "dm-e" in t, 10) and m.wait_synced(10)
+        # a first update whose event shows the server gathering (it knows of the direct mirror:
+        # its matching status may follow the mirror's subscription a moment later, so wait)
+        for k in itertools.count(1):
+            t0 = time.monotonic()
+            owner.update("dm-e", float(k), np.array([[float(k), 0.0, 0.0]]))
+            assert seen.wait(10)
+            if events[-1] - t0 >= 0.005:
+                break
+            assert k < 20, "the server never gathered while a direct mirror followed"
+            seen.clear()
+        first = k + 1
+        # the direct mirror has the first event too: it confirmed the owner's session
+        assert direct.wait_for(lambda t: t.frame("dm-e").motion.window[1] >= first - 1, 10)
+        for k in range(first, first + 50):
             owner.update("dm-e", float(k), np.array([[float(k), 0.0, 0.0]]))
         flow = owner.flush(10)
         assert flow["unacknowledged"] == 0 and flow["refused"] == 0, flow
         for m in (direct, plain):
-            assert m.wait_for(lambda t: t.frame("dm-e").motion.window[1] >= 51, 10)
-        assert _times(direct, "dm-e") == _times(plain, "dm-e") == [float(k) for k in range(0, 52)]
+            assert m.wait_for(lambda t: t.frame("dm-e").motion.window[1] >= first + 49, 10)
+        assert _times(direct, "dm-e") == _times(plain, "dm-e") == [float(k) for k in range(0, first + 50)]
         assert direct.direct_applied > 0 and direct.direct_rollbacks == 0 and direct.divergences == 0
     finally:
         sub.undeclare()
@@ -385,11 +395,63 @@ def test_a_gathering_server_gathers_only_while_someone_takes_updates_directly(se
     assert event_after(1.0) < 0.5
     direct = Recording(owner, direct=True)
     try:
-        assert direct.wait_for(lambda t: t.frame("dm-g").motion.window[1] >= 1.0, 10)
+        assert direct.wait_for(lambda t: t.frame("dm-g").motion.window[1] >= 1.0, 10) and direct.wait_synced(10)
         assert event_after(2.0) >= 0.999  # (its event confirms the owner's session to the mirror)
+        assert direct.wait_for(lambda t: t.frame("dm-g").motion.window[1] >= 2.0, 10)
         assert event_after(3.0) >= 0.999
         assert direct.direct_times == [3.0]
     finally:
         direct.close()
     assert event_after(4.0) < 0.5
     assert owner.flush(10)["refused"] == 0
+
+
+def test_an_owners_old_session_is_trusted_no_more_once_it_is_gone(server_factory, client_factory):
+    """An owner confirmed at a direct mirror closes (the server flags its frame stale) and its
+    client id connects again in a new session, redefining the frame: an impostor publishing on
+    the owner's key under the old session's id (readable by any subscriber) is not applied on
+    arrival, not even provisionally; the new session's samples go direct again once an event
+    of its own confirms it."""
+    srv = server_factory("--update-coalesce-ms", "20")
+    owner = client_factory(srv, client_id="dm-old-owner")
+    watcher = client_factory(srv)
+    owner.define("dm-o", "earth", SAMPLED)
+    forged: list[bytes] = []
+    seen_forged = threading.Event()
+
+    class Watching(Recording):
+        def _direct_update(self, key, raw):
+            out = super()._direct_update(key, raw)
+            if forged and raw == forged[0]:
+                seen_forged.set()
+            return out
+
+    direct = Watching(watcher, direct=True)
+    imp = _impostor_session(srv)
+    try:
+        assert direct.wait_for(lambda t: "dm-o" in t, 10)
+        _paced_updates(owner, "dm-o", range(1, 4), lambda k: direct.wait_for(
+            lambda t: t.frame("dm-o").motion.window[1] >= k, 10))
+        assert direct.direct_times, "the first owner's samples never went direct"
+        old_session = owner.session_id
+        owner.close()
+        assert direct.wait_for(lambda t: t.frame("dm-o").stale, 10)
+        owner2 = client_factory(srv, client_id="dm-old-owner")
+        owner2.redefine("dm-o", {**SAMPLED, "t": [10.0]})
+        assert direct.wait_for(lambda t: t.frame("dm-o").motion.window[0] == 10.0, 10)
+        before = list(direct.direct_times)
+        forged.append(codec.encode({
+            "v": 1, "name": "dm-o", "client_id": "dm-old-owner", "session": old_session, "seq": 99,
+            "samples": {"t": np.array([11.5]), "position": np.array([[1e6, 1e6, 1e6]])}, "sent": time.time()}))
+        imp.put(f"{srv.prefix}/update/dm-old-owner/dm-o", forged[0])
+        assert seen_forged.wait(10)
+        assert direct.direct_times == before and direct.direct_rollbacks == 0
+        assert owner2.wait_refusals(1, 10) and owner2.refusals[-1].field == "session"
+        _paced_updates(owner2, "dm-o", [12.0, 13.0, 14.0], lambda k: direct.wait_for(
+            lambda t: t.frame("dm-o").motion.window[1] >= k, 10))
+        assert 11.5 not in direct.direct_times and direct.direct_rollbacks == 0
+        assert direct.direct_times[len(before):], "the new session's samples never went direct"
+        assert _times(direct, "dm-o") == [10.0, 12.0, 13.0, 14.0]
+    finally:
+        imp.close()
+        direct.close()

@@ -167,3 +167,37 @@ def test_the_one_sample_append_keeps_nothing_for_a_time_not_after_the_last():
     assert tree.sampled_frame("f") is None and tree.sampled_frame("nope") is None and tree.sampled_frame("root") is None
     f, m = tree.sampled_frame("s")
     assert f.name == "s" and tree.add_one_sample_to(m, 3.0, np.zeros(3)) == 3
+
+
+@pytest.mark.parametrize("t, p", [(math.nan, np.zeros(3)), (math.inf, np.zeros(3)), (1.0, np.array([math.nan, 0.0, 0.0])),
+                                  (1.0, np.zeros(2)), (1.0, [1.0, math.inf, 0.0]), ("x", np.zeros(3))])
+def test_the_one_sample_append_refuses_what_add_samples_refuses_and_keeps_nothing(t, p):
+    a, b = _sampled_tree(), _sampled_tree()
+    with pytest.raises(errors.InvalidDefinitionError) as general:
+        b.add_samples("s", [t], [p])
+    with pytest.raises(errors.InvalidDefinitionError) as one:
+        a.add_one_sample("s", t, p)
+    assert one.value.field == general.value.field
+    assert a.frame_to_dict("s") == b.frame_to_dict("s") == _sampled_tree().frame_to_dict("s")
+
+
+@pytest.mark.parametrize("p", [[1.0, 2.0, 3.0], np.array([[1.0, 2.0, 3.0]]), np.array([1, 2, 3]), np.array([1.0, 2.0, 3.0], ">f8")])
+def test_the_one_sample_append_takes_other_forms_as_add_samples_takes_them(p):
+    a, b = _sampled_tree(), _sampled_tree()
+    assert a.add_one_sample("s", 1.0, p) == b.add_samples("s", [1.0], np.atleast_2d(p)) == 2
+    assert a.frame_to_dict("s") == b.frame_to_dict("s")
+    state = np.array([0.5, 1.0, -2.0, 0.1, 0.0, 0.3])
+    np.testing.assert_array_equal(a.transform_states("root", "s", 0.5, state), b.transform_states("root", "s", 0.5, state))
+
+
+def test_an_update_of_a_name_that_is_no_frame_name_is_sent_and_refused_whatever_the_form_of_t(shared_server, client_factory):
+    """One sample of a name the contract refuses: whether ``t`` is a number (the one-sample path)
+    or a list (the general path), the update is published and the server refuses it naming
+    ``name``; every sequence number is used (no gap: all are acknowledged)."""
+    c = client_factory(shared_server)
+    for t in (1.0, [1.0]):
+        c.update("bad name", t, [1.0, 2.0, 3.0])
+    flow = c.flush(10)
+    assert flow["refused"] == 2 and flow["unacknowledged"] == 0, flow
+    assert c.wait_refusals(2, 10)
+    assert [r.field for r in c.refusals][-2:] == ["name", "name"]

@@ -477,9 +477,15 @@ class SampledMotion(Motion):
         return self._cap()
 
     def add_one(self, t: float, position: np.ndarray) -> int | None:
-        """:meth:`add_samples` of one sample, ``t`` finite and ``position`` a finite float64 row
-        of 3 (both checked by the caller, as the wire decoder does), zero velocities, identity
-        orientation. None, keeping nothing, where ``t`` is not after the last sample held."""
+        """:meth:`add_samples` of one sample, ``t`` a finite number and ``position`` a finite
+        float64 array of shape (3,), zero velocities, identity orientation: appended without
+        numpy calls, or None, keeping nothing, where ``t`` is not after the last sample held.
+        Input of any other form goes to :meth:`add_samples`, which converts it or refuses it
+        (``InvalidDefinitionError`` naming the field, nothing kept)."""
+        if not (type(position) is np.ndarray and position.dtype is _F8 and position.shape == (3,)
+                and isinstance(t, (float, int)) and not isinstance(t, bool) and math.isfinite(t)
+                and all(map(math.isfinite, position.tolist()))):
+            return self.add_samples([t], position)
         if self._t and not t > self._t[-1]:
             return None
         self._t.append(t)

@@ -381,7 +381,8 @@ class FrameTree:
         (as a one-sample update decoded from the wire carries it). Returns the number of samples
         held after the append; None, keeping nothing, where ``t`` is not after the last sample
         (:meth:`add_samples` then says what is wrong, or :meth:`held_prefix` that it is held).
-        Raises as :meth:`add_samples` for a frame that takes no samples."""
+        Input of another form, and a frame that takes no samples, as :meth:`add_samples`
+        (:meth:`SampledMotion.add_one`)."""
         with self._lock:
             return self._sampled(name).add_one(t, position)
 
