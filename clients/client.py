@@ -1206,9 +1206,7 @@ class RfmClient(FrameLookup):
         the next ``seq`` and ``sent``: checked against the role, admitted by the window, then
         published and ``then(name, value)`` called under the client lock (what re-announcement
         keeps of it). ``what`` names the operation in a refusal."""
-        if self.access is not None or self._access_for != self.server_id:  # else check_allowed passes
-            self.check_allowed("write", f"{what} of {name!r}")
-        self._admit()
+        self._admit_write(name, what)
         with self._lock:
             self._seq += 1
             msg = {"v": 1, "name": name, "client_id": self.client_id, "session": self.session_id, "seq": self._seq,
@@ -1218,16 +1216,21 @@ class RfmClient(FrameLookup):
             self._put_update(name, msg)
             then(name, value)
 
+    def _admit_write(self, name: str, what: str) -> None:
+        """Before an update message of ``name``: checked against the role (``what`` names the
+        operation in a refusal), then admitted by the window (:meth:`_admit`)."""
+        if self.access is not None or self._access_for != self.server_id:  # else check_allowed passes
+            self.check_allowed("write", f"{what} of {name!r}")
+        if self.window is not None:  # (else _admit lets it go at once)
+            self._admit()
+
     def _publish_one(self, name: str, t_data: bytes, p_data: bytes) -> bool:
         """:meth:`_publish_update` of one sample given as its float64 bytes: the message joined
         by the frame's :class:`~rfm_server.protocol.codec.OneSampleUpdate` (the bytes
         ``codec.encode`` would write for it). False, nothing sent, for a name the layout cannot
         hold (not a frame name), or for a frame this client did not define (no layout kept for
         it): the general path sends it."""
-        if self.access is not None or self._access_for != self.server_id:  # else check_allowed passes
-            self.check_allowed("write", f"update of {name!r}")
-        if self.window is not None:  # (else _admit lets it go at once)
-            self._admit()
+        self._admit_write(name, "update")
         with self._lock:
             form = self._one_forms.get(name)
             if form is None or form.session != self.session_id or form.sent != self.send_time:

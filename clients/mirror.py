@@ -102,16 +102,6 @@ def _samples_key(samples: dict[str, Any]) -> bytes:
 _ONE_SAMPLE_KEY = b"%s|%s|-|-|-"
 
 
-def _max_samples(tree: FrameTree, name: str) -> int | None:
-    """The ``max_samples`` of the sampled motion frame ``name`` holds its samples in (None: no
-    cap, or not a sampled frame)."""
-    m = tree.frame(name).motion
-    edges = getattr(m, "edges", None)
-    if edges:
-        m = edges[0].motion
-    return getattr(m, "max_samples", None)
-
-
 def apply_event(tree: FrameTree, ev: dict[str, Any]) -> None:
     """Apply one frame event (``defined``, ``redefined``, ``updated``, ``removed``, ``stale``,
     ``fresh``) to ``tree``; the tree's ``FrameError`` if it does not fit (its sequence is the
@@ -623,7 +613,8 @@ class TreeListener(FrameLookup):
             rest = tree.unheld(name, s)
             if rest is None:
                 return False  # held already (the server's event came first)
-            if not self._may_apply(_max_samples(tree, name), name, len(rest["t"])):
+            cap = target[1].max_samples if target is not None else None
+            if not self._may_apply(cap, name, len(rest["t"])):
                 self._wait_for_event(name, last)  # this frame's later updates wait for its event
                 return False
             try:

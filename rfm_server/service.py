@@ -1041,7 +1041,8 @@ class RfmService:
 
     def _gather_updates(self, sub: Any) -> None:
         """With ``update_coalesce_s``: wait for an update on the subscriber's channel, let more
-        gather for the coalescing time, then queue them all (as :meth:`_on_update` does, its
+        gather for the coalescing time while a direct mirror follows (:meth:`_direct_followers`),
+        then queue them all (as :meth:`_on_update` does, its
         limits and refusals included). Ends when :meth:`_undeclare_update_sub` wakes it (a
         sample on the server's own ``P/update`` key, local to its session): it first queues what
         the channel holds, so nothing received is dropped."""

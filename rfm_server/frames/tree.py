@@ -407,15 +407,13 @@ class FrameTree:
     def _sampled(self, name: str) -> _SampledMotion:
         """The sampled motion that takes the samples of ``name`` (lock held): its own, or the
         first link of a re-parented one; refused for any other frame."""
-        f = self._definable(name)
-        m = f.motion
-        if isinstance(m, _ComposedMotion) and isinstance(m.edges[0].motion, _SampledMotion):
-            m = m.edges[0].motion
-        if not isinstance(m, _SampledMotion):
+        got = self.sampled_frame(name)
+        if got is None:
+            f = self._definable(name)  # unknown, or the root: refused there
             raise errors.InvalidDefinitionError(
                 f"frame {name!r} has a {f.motion.kind!r} motion; samples need a 'sampled' one"  # type: ignore[union-attr]
             )
-        return m
+        return got[1]
 
     def unheld(self, name: str, samples: dict[str, Any]) -> dict[str, Any] | None:
         """``samples`` (a map of ``t``, ``position`` and the optional sample fields, as a

@@ -357,19 +357,15 @@ class OneSampleUpdate:
             return None
         h = len(head)
         b = payload[h] if len(payload) > h else -1
-        if 0 <= b < 0x80:
-            seq, i = b, h + 1
-        else:
-            form = _UINT_FORMS.get(b)
-            if form is None:
-                return None
-            i = h + 1 + form.size
-            if len(payload) != i + self._rest:
-                return None
-            seq = form.unpack(payload[h + 1:i])[0]
+        form = None if 0 <= b < 0x80 else _UINT_FORMS.get(b)
+        if form is None and not 0 <= b < 0x80:
+            return None
+        i = h + 1 + (form.size if form is not None else 0)  # where seq ends
+        if len(payload) != i + self._rest:
+            return None
+        seq = b if form is None else form.unpack(payload[h + 1:i])[0]
         j, k, e = i + self._at_t, i + self._at_p, i + self._at_tail
-        if len(payload) != i + self._rest or payload[i:j] != self._mid_t or payload[j + 8:k] != self._mid_p \
-                or payload[e:e + len(self._tail)] != self._tail:
+        if payload[i:j] != self._mid_t or payload[j + 8:k] != self._mid_p or payload[e:e + len(self._tail)] != self._tail:
             return None
         t_data, p_data = payload[j:j + 8], payload[k:e]
         t = _UNPACK_1(t_data)[0]
