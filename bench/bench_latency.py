@@ -60,6 +60,7 @@ import argparse
 import json
 import os
 import platform
+import random
 import sys
 import tempfile
 import threading
@@ -77,8 +78,9 @@ from clients.processes import Child, child_env, free_port, start_server  # noqa:
 from bench._common import zconf  # noqa: E402
 
 NAME = "latprobe"
-#: the routes, in the order the owner sends them (rotated by one each round)
-ROUTES = ("rfm", "bare", "codec", "bare_direct", "codec_direct", "bare_server")
+#: the routes (the owner sends one sample of each per round, in an order drawn for the round
+#: from a seeded generator, or this order rotated by one each round: ``--order``)
+ROUTES = ("rfm", "bare", "codec", "bare_direct", "codec_direct", "bare_server", "bare_session")
 
 
 def _until_matched(pubs: list[Any], timeout_s: float) -> None:
@@ -140,7 +142,8 @@ def run_relay(port: int) -> None:
             d.undeclare()
 
 
-def run_owner(endpoint: str, relay_port: int, samples: int, period_s: float) -> None:
+def run_owner(endpoint: str, relay_port: int, samples: int, period_s: float, breakdown: bool = False,
+              seed: int | None = 0) -> None:
     import zenoh
 
     from clients.client import connect
@@ -151,6 +154,7 @@ def run_owner(endpoint: str, relay_port: int, samples: int, period_s: float) -> 
         rfm.define(NAME, "ssb", {"kind": "sampled", "t": [0.0], "position": [[0.0, 0.0, 0.0]], "max_samples": 1000})
         block, reliable = zenoh.CongestionControl.BLOCK, zenoh.Reliability.RELIABLE
         spub = at_server.declare_publisher("bench/lat/server", congestion_control=block, reliability=reliable)
+        sesspub = rfm.session.declare_publisher("bench/lat/session", congestion_control=block, reliability=reliable)
         pub = bare.declare_publisher("bench/lat/in", congestion_control=block, reliability=reliable)
         cpub = bare.declare_publisher("bench/lat/codec-in", congestion_control=block, reliability=reliable)
         dpub = bare.declare_publisher("bench/lat/direct", congestion_control=block, reliability=reliable)
@@ -161,9 +165,9 @@ def run_owner(endpoint: str, relay_port: int, samples: int, period_s: float) -> 
         print(json.dumps({"ready": "owner", "payload_bytes": size}), flush=True)
         sys.stdin.readline()
         pos = np.zeros((1, 3))
-        order = ROUTES
-        sent: dict[str, list[float]] = {r: [] for r in order}
-        call: dict[str, list[float]] = {r: [] for r in order}
+        sent: dict[str, list[float]] = {r: [] for r in ROUTES}
+        call: dict[str, list[float]] = {r: [] for r in ROUTES}
+        rng = random.Random(seed)
         pad = bytes(max(size - 8, 0))
 
         def update_bytes(k: int) -> bytes:  # the message update() builds, encoded by the codec
@@ -173,6 +177,15 @@ def run_owner(endpoint: str, relay_port: int, samples: int, period_s: float) -> 
                                              "position": np.atleast_2d(np.asarray(pos, dtype=np.float64))}})
 
         form = codec.OneSampleUpdate(NAME, rfm.client_id, rfm.session_id, True)
+        put_at: list[float] = []  # (breakdown) when update() hands its message to zenoh
+        if breakdown:
+            put_raw = rfm._put_raw
+
+            def timed_put_raw(*args, **kwargs):
+                put_at.append(time.monotonic())
+                return put_raw(*args, **kwargs)
+
+            rfm._put_raw = timed_put_raw
 
         def one_sample_bytes(k: int) -> bytes:  # the same message joined by its byte layout, as update() does
             t_data, p_data = codec.one_sample_bytes(float(k), pos)
@@ -183,12 +196,15 @@ def run_owner(endpoint: str, relay_port: int, samples: int, period_s: float) -> 
                 "codec": lambda k: cpub.put(update_bytes(k)),
                 "bare_direct": lambda k: dpub.put(k.to_bytes(8, "little") + pad),
                 "codec_direct": lambda k: cdpub.put(one_sample_bytes(k)),
-                "bare_server": lambda k: spub.put(k.to_bytes(8, "little") + pad)}
-        _until_matched([pub, cpub, dpub, cdpub, spub], 20.0)
+                "bare_server": lambda k: spub.put(k.to_bytes(8, "little") + pad),
+                "bare_session": lambda k: sesspub.put(k.to_bytes(8, "little") + pad)}
+        _until_matched([pub, cpub, dpub, cdpub, spub, sesspub], 20.0)
         next_t = time.monotonic()
-        n = len(order)
+        n = len(ROUTES)
         for k in range(1, samples + 1):
-            for route in order[k % n:] + order[:k % n]:  # the order rotates: none always goes first
+            # the round's order: drawn (no route always follows the same one, whose work at the
+            # receivers it would meet), or rotated (each route always follows the same one)
+            for route in rng.sample(ROUTES, n) if seed is not None else ROUTES[k % n:] + ROUTES[:k % n]:
                 next_t += period_s / n
                 delay = next_t - time.monotonic()
                 if delay > 0:
@@ -198,9 +214,9 @@ def run_owner(endpoint: str, relay_port: int, samples: int, period_s: float) -> 
                 call[route].append(time.monotonic() - t0)
                 sent[route].append(t0)
         rfm.flush(10.0)
-        for d in (pub, cpub, dpub, cdpub, spub):
+        for d in (pub, cpub, dpub, cdpub, spub, sesspub):
             d.undeclare()
-        print(json.dumps({"sent": sent, "call": call}), flush=True)
+        print(json.dumps({"sent": sent, "call": call, "put_at": put_at}), flush=True)
 
 
 def run_monitor(endpoint: str, relay_port: int, samples: int, breakdown: bool, direct: bool) -> None:
@@ -299,11 +315,19 @@ def run_monitor(endpoint: str, relay_port: int, samples: int, breakdown: bool, d
             if name == NAME:
                 self._seen(ts)
 
+        if breakdown:
+            def _on_direct(self, sample):  # (breakdown) when the owner's update reaches the mirror
+                direct_at.append(time.monotonic())
+                super()._on_direct(sample)
+
     seen_server = [0.0] * (samples + 1)
+    seen_session = [0.0] * (samples + 1)  # raw bytes routed as update()'s are, by the RFM clients' sessions
+    direct_at: list[float] = []
     with connect(endpoint, wait_s=20.0) as rfm, zenoh.open(zconf(relay_port, listen=False)) as bare, \
             zenoh.open(zconf(_port(endpoint), listen=False)) as at_server:
         lst = Timed(rfm, direct=direct)
-        arrived = [threading.Event() for _ in range(4)]  # the last sample of the other routes came
+        arrived = [threading.Event() for _ in range(5)]  # the last sample of the other routes came
+        sesssub = rfm.session.declare_subscriber("bench/lat/session", raw_handler(seen_session, arrived[4]))
         ssub = at_server.declare_subscriber("bench/lat/server", raw_handler(seen_server, arrived[3]))
         sub = bare.declare_subscriber("bench/lat/out", raw_handler(seen_bare, bare_done))
         csub = bare.declare_subscriber("bench/lat/codec-out",
@@ -313,14 +337,10 @@ def run_monitor(endpoint: str, relay_port: int, samples: int, breakdown: bool, d
                                          direct_floor_handler(floor_direct, seen_codec_direct, arrived[2]))]
         extra = []
         event_at: list[float] = []
-        raw_at: list[float] = []
         if breakdown:
-            # when the server's event reaches this process (before the mirror's work), and when the
-            # owner's update itself does, routed by the server's zenoh (zenoh alone on the RFM route)
+            # when the server's event reaches this process (before the mirror's work)
             extra = [rfm.session.declare_subscriber(f"{rfm.prefix}/frames/{NAME}",
-                                                    lambda s: event_at.append(time.monotonic())),
-                     rfm.session.declare_subscriber(f"{rfm.prefix}/update/*/{NAME}",
-                                                    lambda s: raw_at.append(time.monotonic()))]
+                                                    lambda s: event_at.append(time.monotonic()))]
         try:
             if not lst.wait_for(lambda tree: NAME in tree, 20.0):
                 raise SystemExit("the probe frame never reached the mirror")
@@ -343,14 +363,14 @@ def run_monitor(endpoint: str, relay_port: int, samples: int, breakdown: bool, d
             for done in (bare_done, *arrived):
                 done.wait(20.0)
         finally:
-            for d in [sub, csub, ssub, *dsubs, *extra]:
+            for d in [sub, csub, ssub, sesssub, *dsubs, *extra]:
                 d.undeclare()
             lst.close()
         out = {"rfm": seen_rfm[1:], "bare": seen_bare[1:], "codec": seen_codec[1:], "bare_direct": seen_direct[1:],
-               "codec_direct": seen_codec_direct[1:], "bare_server": seen_server[1:], "rfm_woken": woke_rfm[1:]}
+               "codec_direct": seen_codec_direct[1:], "bare_server": seen_server[1:], "bare_session": seen_session[1:], "rfm_woken": woke_rfm[1:]}
         if breakdown:
             out["rfm_event"] = (event_at + [0.0] * samples)[:samples]
-            out["rfm_route_raw"] = (raw_at + [0.0] * samples)[:samples]
+            out["rfm_direct_at"] = direct_at
         print(json.dumps(out), flush=True)
 
 
@@ -359,9 +379,16 @@ RATIOS = {
     "rfm/bare": ("rfm", "bare"),                       # the events mirror's route: a Python process between
     "rfm/bare_direct": ("rfm", "bare_direct"),         # zenoh routing only, in the relay process
     "rfm/bare_server": ("rfm", "bare_server"),         # zenoh routing only, in the server's process
+    "rfm/bare_session": ("rfm", "bare_session"),       # the same, by the RFM clients' own sessions
     "codec/bare": ("codec", "bare"),
     "codec_direct/bare_direct": ("codec_direct", "bare_direct"),
 }
+
+
+#: (breakdown) the stages of the RFM route: update() before its put; the put to the mirror's
+#: zenoh callback (zenoh routing, by the server's zenoh, as the bare server route); the mirror's
+#: work from its callback to holding the sample
+STAGES = ("owner_before_put", "route_put_to_mirror", "mirror_work")
 
 
 def _pct(xs: list[float]) -> dict[str, float]:
@@ -371,7 +398,9 @@ def _pct(xs: list[float]) -> dict[str, float]:
 
 
 def one_run(samples: int, period_s: float, logs: Path, breakdown: bool = False, direct: bool = True,
-            coalesce_ms: float | None = None) -> dict:
+            coalesce_ms: float | None = None, seed: int | None = 0) -> dict:
+    """One run: a server, a relay, an owner and a monitor started, ``samples`` rounds sent (the
+    order of each drawn from ``random.Random(seed)``; None: rotated), every process ended."""
     env = child_env()
     extra = () if coalesce_ms is None else ("--update-coalesce-ms", f"{coalesce_ms:g}")
     srv = start_server(*extra, log_path=logs / "server.log")
@@ -383,7 +412,8 @@ def one_run(samples: int, period_s: float, logs: Path, breakdown: bool = False, 
                       split_stderr=True)
         kids.append(relay)
         relay.wait_line('"ready"', 20.0)
-        owner = Child("owner", me + ["--owner", srv.endpoint, str(relay_port), str(samples), str(period_s)],
+        owner = Child("owner", me + ["--owner", srv.endpoint, str(relay_port), str(samples), str(period_s),
+                                     str(int(breakdown)), "rotate" if seed is None else str(seed)],
                       logs / "owner.log", env=env, stdin=True, split_stderr=True)
         kids.append(owner)
         ready = json.loads(owner.wait_line('"ready"', 30.0))
@@ -408,7 +438,7 @@ def one_run(samples: int, period_s: float, logs: Path, breakdown: bool = False, 
         srv.terminate()
     warm = samples // 10
     out = {"payload_bytes": ready["payload_bytes"]}
-    routes = [r for r in (*ROUTES, "rfm_woken", "rfm_event", "rfm_route_raw") if r in seen]
+    routes = [r for r in (*ROUTES, "rfm_woken", "rfm_event") if r in seen]
     for r in routes[len(ROUTES):]:
         sent[r] = sent["rfm"]
     for route in routes:
@@ -417,6 +447,12 @@ def one_run(samples: int, period_s: float, logs: Path, breakdown: bool = False, 
         out[route]["missing"] = sum(1 for b in seen[route] if b == 0)
     for name, (num, den) in RATIOS.items():
         out[name] = round(out[num]["p50_us"] / out[den]["p50_us"], 2)
+    put_at, direct_at = owner_out.get("put_at") or [], seen.get("rfm_direct_at") or []
+    if len(put_at) == len(direct_at) == samples:  # (breakdown) the RFM route's stages, sample by sample
+        stages = {"owner_before_put": (sent["rfm"], put_at), "route_put_to_mirror": (put_at, direct_at),
+                  "mirror_work": (direct_at, seen["rfm"])}
+        for q, (a, b) in stages.items():
+            out[q] = _pct([y - x for x, y in zip(a[warm:], b[warm:]) if y > 0])
     out["owner_call"] = {"rfm_update": _pct(call["rfm"][warm:]), "bare_put": _pct(call["bare"][warm:]),
                          "codec_put": _pct(call["codec"][warm:])}
     return out
@@ -429,13 +465,17 @@ def main() -> int:
     ap.add_argument("--period-ms", type=float, default=5.0, help="time between two samples of one route")
     ap.add_argument("--json", type=Path, default=None)
     ap.add_argument("--relay", type=int, default=None, help=argparse.SUPPRESS)
-    ap.add_argument("--owner", nargs=4, default=None, help=argparse.SUPPRESS)
+    ap.add_argument("--owner", nargs=6, default=None, help=argparse.SUPPRESS)
     ap.add_argument("--breakdown", action="store_true",
                     help="also time the event's and the raw update's arrival at the monitor (2 more subscribers)")
     ap.add_argument("--monitor", nargs=5, default=None, help=argparse.SUPPRESS)
     ap.add_argument("--coalesce-ms", type=float, default=None,
                     help="the server's --update-coalesce-ms (default: the server's own default, 2 ms; 0: updates "
                          "applied as they come)")
+    ap.add_argument("--order", choices=["shuffled", "rotating"], default="shuffled",
+                    help="the routes' order in a round: drawn for each round (seeded), or the same order rotated "
+                         "by one each round (each route always follows the same one)")
+    ap.add_argument("--seed", type=int, default=0, help="the shuffled order's seed of the first run (run i: seed + i)")
     ap.add_argument("--mirror", choices=["direct", "events"], default="direct",
                     help="the monitor's mirror: direct samples (client.listener(direct=True), as the monitor program) "
                          "or the server's events alone")
@@ -444,7 +484,8 @@ def main() -> int:
         run_relay(a.relay)
         return 0
     if a.owner is not None:
-        run_owner(a.owner[0], int(a.owner[1]), int(a.owner[2]), float(a.owner[3]))
+        run_owner(a.owner[0], int(a.owner[1]), int(a.owner[2]), float(a.owner[3]), a.owner[4] == "1",
+                  None if a.owner[5] == "rotate" else int(a.owner[5]))
         return 0
     if a.monitor is not None:
         run_monitor(a.monitor[0], int(a.monitor[1]), int(a.monitor[2]), a.monitor[3] == "1", a.monitor[4] == "1")
@@ -454,13 +495,14 @@ def main() -> int:
         for i in range(a.runs):
             logs = Path(tmp) / f"run{i}"
             logs.mkdir()
-            r = one_run(a.samples, a.period_ms / 1e3, logs, a.breakdown, a.mirror == "direct", a.coalesce_ms)
+            r = one_run(a.samples, a.period_ms / 1e3, logs, a.breakdown, a.mirror == "direct", a.coalesce_ms,
+                        None if a.order == "rotating" else a.seed + i)
             runs.append(r)
             more = (f"; owner's call p50: update() {r['owner_call']['rfm_update']['p50_us']} us, bare put "
                     f"{r['owner_call']['bare_put']['p50_us']} us")
             if a.breakdown:
-                more += (f"; RFM event at the monitor's zenoh callback p50 {r['rfm_event']['p50_us']} us, the update "
-                        f"itself routed by the server's zenoh p50 {r['rfm_route_raw']['p50_us']} us")
+                more += (f"; RFM event at the monitor's zenoh callback p50 {r['rfm_event']['p50_us']} us"
+                         + "".join(f", {q} p50 {r[q]['p50_us']} us" for q in STAGES if q in r))
             lat = ", ".join(f"{q} {r[q]['p50_us']:.0f} ({r[q]['p99_us']:.0f})" for q in (*ROUTES, "rfm_woken"))
             print(f"run {i + 1}: p50 (p99) us: {lat} | p50 ratios: "
                   + ", ".join(f"{q} {r[q]}" for q in RATIOS)
@@ -469,6 +511,7 @@ def main() -> int:
         "date": time.strftime("%Y-%m-%d %H:%M UTC", time.gmtime()), "machine": f"{platform.machine()}, "
         f"{os.cpu_count()} cores, {platform.platform()}", "python": platform.python_version(),
         "samples": a.samples, "runs": runs, "period_ms": a.period_ms, "mirror": a.mirror, "coalesce_ms": a.coalesce_ms,
+        "order": a.order, "seed": a.seed if a.order == "shuffled" else None,
         "range": {route: {q: [min(r[route][q] for r in runs), max(r[route][q] for r in runs)]
                           for q in ("p50_us", "p99_us")} for route in (*ROUTES, "rfm_woken")},
         "p50_ratio_range": {q: [min(r[q] for r in runs), max(r[q] for r in runs)] for q in RATIOS},

@@ -150,6 +150,9 @@ DEFAULT_LISTEN = [DEFAULT_ENDPOINT]
 #: once on zenoh's thread (low latency at low rates); otherwise it is queued for the worker.
 #: ``RFM_INLINE_IDLE_S`` overrides it (a measurement knob: 1e9 turns the inline path off)
 INLINE_IDLE_S = float(os.environ.get("RFM_INLINE_IDLE_S", "0.001"))
+#: while a direct mirror follows, the update receiver takes what its channel holds every
+#: ``update_coalesce_s`` (a tick) until no update came for this long, then waits on the channel
+GATHER_TICKING_S = 0.25
 #: updates the subscriber's channel holds while they gather (``update_coalesce_s``); beyond,
 #: zenoh holds the next ones back (its congestion control) until the receiver takes them
 GATHER_CHANNEL = 65_536
@@ -1040,23 +1043,42 @@ class RfmService:
             return False
 
     def _gather_updates(self, sub: Any) -> None:
-        """With ``update_coalesce_s``: wait for an update on the subscriber's channel, let more
-        gather for the coalescing time while a direct mirror follows (:meth:`_direct_followers`),
-        then queue them all (as :meth:`_on_update` does, its
-        limits and refusals included). Ends when :meth:`_undeclare_update_sub` wakes it (a
-        sample on the server's own ``P/update`` key, local to its session): it first queues what
-        the channel holds, so nothing received is dropped."""
+        """With ``update_coalesce_s``: take owners' updates from the subscriber's channel and
+        queue them (as :meth:`_on_update` does, its limits and refusals included).
+
+        While a direct mirror follows (:meth:`_direct_followers`) the receiver ticks: every
+        coalescing time it takes what the channel holds, without waiting on the channel, so an
+        update's arrival wakes no thread of the server (each update is taken at the first tick
+        after it came); the first update after a quiet time wakes it, and gathers the
+        coalescing time before it is taken. Ticks go on while updates come, and stop once none
+        came for :data:`GATHER_TICKING_S`. With no direct mirror, each update is taken as it
+        comes. Ends when :meth:`_undeclare_update_sub` wakes it (a sample on the server's own
+        ``P/update`` key, local to its session): it first queues what the channel holds, so
+        nothing received is dropped."""
         pause = self.cfg.update_coalesce_s
         wake = f"{self.prefix}/update"
+        quiet_ticks = max(1, math.ceil(GATHER_TICKING_S / pause))
+        quiet = quiet_ticks  # ticks in a row that found nothing; from quiet_ticks on, wait on the channel
+        gathering = False  # as last logged
         while True:
-            got = [sub.recv()]
-            if not self._gather_stop and self._direct_followers():
-                time.sleep(pause)  # the coalescing time itself, not a wait for the network
-            while True:
-                more = sub.try_recv()
-                if more is None:
-                    break
+            following = not self._gather_stop and self._direct_followers()
+            if following and quiet < quiet_ticks:
+                time.sleep(pause)  # a tick: the coalescing time, not a wait for the network
+                got = []
+            else:
+                got = [sub.recv()]  # woken by an update's arrival
+                following = not self._gather_stop and self._direct_followers()
+                if following:
+                    time.sleep(pause)  # the coalescing time itself, not a wait for the network
+            if following != gathering and not self._gather_stop:
+                gathering = following
+                log("update_gathering", gathering=gathering, every_ms=pause * 1e3,
+                    message="a session takes owners' updates directly (a direct mirror): they are taken every "
+                            f"{pause * 1e3:g} ms, events and acknowledgements come up to that much later"
+                    if gathering else "no session takes owners' updates directly: each is taken as it comes")
+            while (more := sub.try_recv()) is not None:
                 got.append(more)
+            quiet = 0 if got else quiet + 1
             for sample in got:
                 if str(sample.key_expr) == wake and self._gather_stop:
                     continue  # the wake-up of the shutdown, not an update

@@ -194,38 +194,26 @@ def test_direct_is_for_the_full_mirror(shared_server, client_factory):
 
 
 def test_a_server_gathering_updates_applies_them_all_in_order_after_the_direct_mirror(server_factory, client_factory):
-    """``rfm-server --update-coalesce-ms 5``: updates gather for 5 ms before the server takes
-    them; every one is applied in order and acknowledged, its event comes no sooner than the
-    coalescing time after the update, and the direct mirror holds the sample before that event."""
+    """``rfm-server --update-coalesce-ms 5``: while a direct mirror follows, the server takes
+    updates every 5 ms (it logs that it gathers); every one is applied in order and
+    acknowledged, and the direct mirror holds samples before their events."""
     srv = server_factory("--update-coalesce-ms", "5")
     owner = client_factory(srv)
     watcher = client_factory(srv)
     owner.define("dm-e", "earth", SAMPLED)
     direct = Recording(watcher, direct=True)
     plain = watcher.listener()
-    events: list[float] = []
-    seen = threading.Event()
-
-    def on_event(sample):
-        ev = codec.decode(sample.payload.to_bytes(), "frame_definition")
-        if ev["event"] == "updated" and len(events) < 20 and ev["samples"]["t"][-1] == len(events) + 1:
-            events.append(time.monotonic())
-            seen.set()
-
-    sub = watcher.session.declare_subscriber(f"{srv.prefix}/frames/dm-e", on_event)
     try:
         for m in (direct, plain):
             assert m.wait_for(lambda t: "dm-e" in t, 10) and m.wait_synced(10)
-        # a first update whose event shows the server gathering (it knows of the direct mirror:
-        # its matching status may follow the mirror's subscription a moment later, so wait)
+        # updates until the server logs that it gathers (it knows of the direct mirror: its
+        # matching status may follow the mirror's subscription a moment later)
         for k in itertools.count(1):
-            t0 = time.monotonic()
             owner.update("dm-e", float(k), np.array([[float(k), 0.0, 0.0]]))
-            assert seen.wait(10)
-            if events[-1] - t0 >= 0.005:
+            assert plain.wait_for(lambda t: t.frame("dm-e").motion.window[1] >= k, 10)
+            if _gathering_logged(srv):
                 break
-            assert k < 20, "the server never gathered while a direct mirror followed"
-            seen.clear()
+            assert k < 200, "the server never gathered while a direct mirror followed"
         first = k + 1
         # the direct mirror has the first event too: it confirmed the owner's session
         assert direct.wait_for(lambda t: t.frame("dm-e").motion.window[1] >= first - 1, 10)
@@ -238,8 +226,13 @@ def test_a_server_gathering_updates_applies_them_all_in_order_after_the_direct_m
         assert _times(direct, "dm-e") == _times(plain, "dm-e") == [float(k) for k in range(0, first + 50)]
         assert direct.direct_applied > 0 and direct.direct_rollbacks == 0 and direct.divergences == 0
     finally:
-        sub.undeclare()
         direct.close()
+
+
+def _gathering_logged(srv, gathering: bool = True) -> bool:
+    """Whether the server's last ``update_gathering`` line says it gathers (``gathering``)."""
+    lines = [e for e in srv.log_events() if e.get("event") == "update_gathering"]
+    return bool(lines) and lines[-1].get("gathering") is gathering
 
 
 def _impostor_session(srv):
@@ -375,34 +368,45 @@ def test_a_gathering_server_stopped_keeps_every_update_it_received(gathering_ms,
 
 def test_a_gathering_server_gathers_only_while_someone_takes_updates_directly(server_factory, client_factory):
     """``--update-coalesce-ms 1000``: with no direct mirror the server takes each update as it
-    comes (its event well within the gathering time); while a direct mirror follows (here on the
-    owner's own session, so the server knows it before the next update) the event comes no
-    sooner than the gathering time after the update, the mirror holding the sample first (from
-    the second update on: the first one's event confirms the owner's session to it); once
-    the mirror is closed, updates come through at once again."""
+    comes (its event well within the gathering time). While a direct mirror follows (here on
+    the owner's own session, so the server knows it before the next update) the server logs
+    that it gathers and takes updates once a second: the first one of a stream gathers that
+    long after it came, the next one (sent as soon as the first one's event is seen) is taken
+    at the next tick, a second after the first was taken, the mirror holding its sample first
+    (from the second update on: the first one's event confirms the owner's session to it).
+    Once the mirror is closed, the tick under way ends and updates come through at once again,
+    the server logging it."""
     srv = server_factory("--update-coalesce-ms", "1000")
     owner = client_factory(srv)
     owner.define("dm-g", "earth", SAMPLED)
     plain = client_factory(srv).listener()
     assert plain.wait_for(lambda t: "dm-g" in t, 10)
+    seen_at: dict[float, float] = {}
 
     def event_after(k: float) -> float:
         t0 = time.monotonic()
         owner.update("dm-g", k, np.array([[k, 0.0, 0.0]]))
         assert plain.wait_for(lambda t: t.frame("dm-g").motion.window[1] >= k, 10), f"no event for sample {k}"
-        return time.monotonic() - t0
+        seen_at[k] = time.monotonic()
+        return seen_at[k] - t0
 
     assert event_after(1.0) < 0.5
+    assert not _gathering_logged(srv)
     direct = Recording(owner, direct=True)
     try:
         assert direct.wait_for(lambda t: t.frame("dm-g").motion.window[1] >= 1.0, 10) and direct.wait_synced(10)
         assert event_after(2.0) >= 0.999  # (its event confirms the owner's session to the mirror)
+        assert _gathering_logged(srv)
         assert direct.wait_for(lambda t: t.frame("dm-g").motion.window[1] >= 2.0, 10)
-        assert event_after(3.0) >= 0.999
+        event_after(3.0)
+        # taken at the tick after the one that took sample 2 (its event published after that one began)
+        assert seen_at[3.0] - seen_at[2.0] >= 0.9, seen_at
         assert direct.direct_times == [3.0]
     finally:
         direct.close()
-    assert event_after(4.0) < 0.5
+    event_after(4.0)  # taken when the tick under way ends (at most a second)
+    assert event_after(5.0) < 0.5
+    assert _gathering_logged(srv, False)
     assert owner.flush(10)["refused"] == 0
 
 
