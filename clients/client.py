@@ -111,6 +111,7 @@ _UNPACK_3 = struct.Struct("<3d").unpack
 #: seconds :meth:`RfmClient.flush` still waits for acknowledgements on their way after the
 #: server's token went (a stopping server acknowledges first; the token may be seen first)
 ACK_GRACE_S = 0.5
+_NOT_CHECKED = object()  # (no access answer found to allow writes yet)
 _SAMPLE_DEFAULTS = {"velocity": [0.0, 0.0, 0.0], "orientation": [1.0, 0.0, 0.0, 0.0], "angular_velocity": [0.0, 0.0, 0.0]}
 
 
@@ -387,6 +388,8 @@ class RfmClient(FrameLookup):
         self.session_id = uuid.uuid4().hex
         self.access: dict[str, Any] | None = None
         self._access_for: str | None = None  # the server id whose P/access answer (or silence) is kept
+        #: the access answer (:attr:`access`) check_allowed found to allow writes, for that server
+        self._writes_allowed_by: Any = _NOT_CHECKED
         self.timeout_s = timeout_s
         self._owns = owns_session
         self._lock = threading.RLock()
@@ -438,7 +441,8 @@ class RfmClient(FrameLookup):
         self.window: int | None = UPDATE_WINDOW
         #: why the flush at close failed (None: everything published was handled, or nothing was)
         self.unflushed: str | None = None
-        self._flow = threading.Condition()
+        self._flow_lock = threading.RLock()  # (self._flow's lock: entered without the Condition's Python frames)
+        self._flow = threading.Condition(self._flow_lock)
         self._sent = 0  # updates published by this client
         self._base = 0  # ... of them before the acknowledging server came (a restart forgives them)
         self._acked = (0, 0)  # (applied, refused) by the acknowledging server
@@ -835,9 +839,11 @@ class RfmClient(FrameLookup):
         which forgives what the old one did not acknowledge."""
         if self.window is None or not self.server_alive.is_set():
             return
-        with self._flow:
-            if self._room(n):
+        with self._flow_lock:
+            pending = self._sent - (self._base + self._acked[0] + self._acked[1])  # (_room, inline)
+            if pending + n <= self.window or pending <= 0:
                 return
+        with self._flow:
             if self._flow.wait_for(lambda: self._closed or not self.server_alive.is_set() or self._room(n),
                                    self.timeout_s):
                 if self._closed:
@@ -880,12 +886,12 @@ class RfmClient(FrameLookup):
     def _put_raw(self, name: str | None, raw: bytes, n: int = 1) -> None:
         """:meth:`_put_update` of a message already encoded."""
         pub = (self._publishers.get(name) or self._publisher(name)) if name is not None else self._batch_publisher()
-        with self._flow:
+        with self._flow_lock:
             self._sent += n
         try:
             pub.put(raw)
         except BaseException:
-            with self._flow:
+            with self._flow_lock:
                 self._sent -= n
             raise
 
@@ -1219,8 +1225,11 @@ class RfmClient(FrameLookup):
     def _admit_write(self, name: str, what: str) -> None:
         """Before an update message of ``name``: checked against the role (``what`` names the
         operation in a refusal), then admitted by the window (:meth:`_admit`)."""
-        if self.access is not None or self._access_for != self.server_id:  # else check_allowed passes
-            self.check_allowed("write", f"{what} of {name!r}")
+        if self.access is not self._writes_allowed_by or self._access_for != self.server_id:
+            if self.access is not None or self._access_for != self.server_id:  # else check_allowed passes
+                self.check_allowed("write", f"{what} of {name!r}")  # (raises if refused)
+                if self._access_for == self.server_id:  # (the answer it used: the one kept)
+                    self._writes_allowed_by = self.access
         if self.window is not None:  # (else _admit lets it go at once)
             self._admit()
 

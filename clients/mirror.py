@@ -603,12 +603,14 @@ class TreeListener(FrameLookup):
                 if got is None and (form is None or form.session != session or form.client_id != cid
                                     or form.sent != ("sent" in msg)):  # the layout of its next ones
                     self._one_forms[name] = codec.OneSampleUpdate(name, cid, session, "sent" in msg)
-                row = np.frombuffer(p_data)
-                if target is not None and self._may_apply(target[1].max_samples, name, 1) and \
-                        tree.add_one_sample_to(target[1], t, row) is not None:
-                    self._provisional_of(name).append((t, time.monotonic()))
-                    self._applied_direct(name, (t,))
-                    return True
+                row = np.frombuffer(p_data)  # (t and row finite: checked by the layout or the decoder)
+                if target is not None and name not in self._behind:  # (_may_apply, inline)
+                    motion, prov = target[1], self._provisional_of(name)
+                    if (motion.max_samples is None or len(prov) < motion.max_samples // 2) and \
+                            tree.append_checked_sample_to(motion, t, row) is not None:
+                        prov.append((t, time.monotonic()))
+                        self._applied_direct(name, (t,))
+                        return True
                 s = {"t": np.frombuffer(t_data), "position": row.reshape(1, 3)}
             rest = tree.unheld(name, s)
             if rest is None:

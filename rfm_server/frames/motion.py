@@ -486,6 +486,12 @@ class SampledMotion(Motion):
                 and isinstance(t, (float, int)) and not isinstance(t, bool) and math.isfinite(t)
                 and all(map(math.isfinite, position.tolist()))):
             return self.add_samples([t], position)
+        return self.append_checked(t, position)
+
+    def append_checked(self, t: float, position: np.ndarray) -> int | None:
+        """:meth:`add_one` of a sample its caller has checked: ``t`` a finite float, ``position``
+        a finite float64 array of shape (3,) (nothing here checks them again). None, keeping
+        nothing, where ``t`` is not after the last sample held."""
         if self._t and not t > self._t[-1]:
             return None
         self._t.append(t)

@@ -404,6 +404,13 @@ class FrameTree:
         with self._lock:
             return motion.add_one(t, position)
 
+    def append_checked_sample_to(self, motion: _SampledMotion, t: float, position: np.ndarray) -> int | None:
+        """:meth:`add_one_sample_to` of a sample its caller has checked
+        (:meth:`SampledMotion.append_checked`: a finite float time, a finite float64 position
+        of shape (3,))."""
+        with self._lock:
+            return motion.append_checked(t, position)
+
     def _sampled(self, name: str) -> _SampledMotion:
         """The sampled motion that takes the samples of ``name`` (lock held): its own, or the
         first link of a re-parented one; refused for any other frame."""

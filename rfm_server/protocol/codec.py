@@ -31,6 +31,7 @@ import re
 import struct
 import threading
 from dataclasses import dataclass
+from operator import itemgetter
 from pathlib import Path
 from typing import Any, Callable
 from urllib.parse import urljoin
@@ -301,9 +302,6 @@ def one_sample_bytes(t: Any, position: Any) -> tuple[bytes, bytes] | None:
         return None
 
 
-_UINT_FORMS = {0xCC: struct.Struct(">B"), 0xCD: struct.Struct(">H"), 0xCE: struct.Struct(">I"), 0xCF: struct.Struct(">Q")}
-
-
 class OneSampleUpdate:
     """The bytes of the ``frame_update`` messages of one frame, owner and session that carry one
     sample of a time and a position: ``{"v": 1, "name", "client_id", "session", "seq",
@@ -337,11 +335,18 @@ class OneSampleUpdate:
         self._mid_p = array_head("position", [1, 3])
         self._tail = pk.pack("sent") + pk.pack(0.0)[:1] if sent else b""
         self._pack = pk.pack
-        # offsets from the end of seq: t's data, position's data, the tail; the length after seq
-        self._at_t = len(self._mid_t)
-        self._at_p = self._at_t + 8 + len(self._mid_p)
-        self._at_tail = self._at_p + 24
-        self._rest = self._at_tail + len(self._tail) + (8 if sent else 0)
+        # match: for each width of seq (a fixint, or a uint marker and 1, 2, 4 or 8 bytes), so
+        # for each payload length, a struct taking the payload apart, the places and values of
+        # its constant parts, and the places of seq, the data of t and position, and sent
+        rest = f"{len(self._mid_t)}s8s{len(self._mid_p)}s24s{len(self._tail)}s" + ("d" if sent else "")
+        self._layouts: dict[int, tuple[Callable, Callable, tuple, Callable, bool]] = {}
+        for marker, code in ((None, "B"), (0xCC, "B"), (0xCD, "H"), (0xCE, "I"), (0xCF, "Q")):
+            st = struct.Struct(f">{len(self._head)}s" + ("B" if marker is not None else "") + code + rest)
+            m = 0 if marker is None else 1  # fields before seq beyond the head
+            consts = (self._head,) + (() if marker is None else (marker,)) + (self._mid_t, self._mid_p, self._tail)
+            values = (1 + m, 3 + m, 5 + m) + ((7 + m,) if sent else ())
+            self._layouts[st.size] = (st.unpack, itemgetter(0, *range(1, 1 + m), 2 + m, 4 + m, 6 + m), consts,
+                                      itemgetter(*values), marker is None)
 
     def encode(self, seq: int, t_data: bytes, p_data: bytes, sent: float | None = None) -> bytes:
         """The message of sequence number ``seq`` (an int >= 0), one sample's float64 bytes
@@ -352,29 +357,25 @@ class OneSampleUpdate:
     def match(self, payload: bytes) -> tuple[int, float, bytes, bytes] | None:
         """``(seq, t, t_data, p_data)`` of a payload of this layout whose values :func:`decode`
         accepts (finite time and position, ``sent`` a finite number >= 0); None otherwise."""
-        head = self._head
-        if not payload.startswith(head):
+        layout = self._layouts.get(len(payload))
+        if layout is None:
             return None
-        h = len(head)
-        b = payload[h] if len(payload) > h else -1
-        form = None if 0 <= b < 0x80 else _UINT_FORMS.get(b)
-        if form is None and not 0 <= b < 0x80:
-            return None
-        i = h + 1 + (form.size if form is not None else 0)  # where seq ends
-        if len(payload) != i + self._rest:
-            return None
-        seq = b if form is None else form.unpack(payload[h + 1:i])[0]
-        j, k, e = i + self._at_t, i + self._at_p, i + self._at_tail
-        if payload[i:j] != self._mid_t or payload[j + 8:k] != self._mid_p or payload[e:e + len(self._tail)] != self._tail:
-            return None
-        t_data, p_data = payload[j:j + 8], payload[k:e]
-        t = _UNPACK_1(t_data)[0]
-        if not (math.isfinite(t) and all(map(math.isfinite, _UNPACK_3(p_data)))):
+        unpack, consts_of, consts, values_of, fixint = layout
+        v = unpack(payload)
+        if consts_of(v) != consts:
             return None
         if self.sent:
-            sent = _UNPACK_1B(payload[-8:])[0]
-            if not (sent >= 0 and math.isfinite(sent)):
+            seq, t_data, p_data, sent = values_of(v)
+            if not (sent >= 0.0 and sent - sent == 0.0):  # (not NaN, not infinite)
                 return None
+        else:
+            seq, t_data, p_data = values_of(v)
+        if fixint and seq >= 0x80:  # (a byte of 0x80 or more there is no positive fixint)
+            return None
+        t = _UNPACK_1(t_data)[0]
+        x, y, z = _UNPACK_3(p_data)
+        if (t - t) + (x - x) + (y - y) + (z - z) != 0.0:  # (each is 0.0 but for a NaN or an infinity)
+            return None
         return seq, t, t_data, p_data
 
 
