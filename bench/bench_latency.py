@@ -8,7 +8,7 @@ Route and processes (all on 127.0.0.1, free ports, every process ended here):
     (RfmClient.update)          (applies, re-publishes)                (TreeListener sees it)
 
     owner process  --put------>  relay process       --put--------->  monitor process
-    (bare session)              (bare zenoh peer: subscribes,          (bare subscriber
+    (bare: a zenoh session)     (bare zenoh peer: subscribes,          (bare subscriber
                                  re-publishes the bytes)                callback)
 
     owner process  --put------>  relay process       --put--------->  monitor process
@@ -30,6 +30,11 @@ Route and processes (all on 127.0.0.1, free ports, every process ended here):
      of update()'s size)         own zenoh: the route of the direct
                                  mirror's samples)
 
+    bare session: as bare server, by the RFM clients' own sessions (the owner's RfmClient.session
+    publishes, the monitor's RfmClient.session subscribes: the very sessions of the RFM route);
+    bare wildcard: the same, the monitor's subscriber a wildcard of the direct mirror's shape
+    (``bench/lat/wild$*/**`` as ``P/update$*/**``), so the two give what such a subscriber costs
+
 The direct mirror (``--mirror direct``, the default, as the monitor and display programs run)
 takes the owner's update from the server's zenoh routing, with the server as one more
 subscriber that checks, persists and publishes it: its route is the bare server route's, the
@@ -39,8 +44,11 @@ owner and monitor, like the bare route.
 
 The owner and monitor processes hold every route (an RfmClient and bare zenoh sessions, client
 mode, connected to the server or to the relay, which are peers listening like the server
-does); samples take the routes in turn at a fixed period (the order rotating), so all see the
-same load (``--period-ms`` is the time between two samples of one route). The bare payloads have
+does); samples take the routes in turn at a fixed period (``--period-ms`` is the time between
+two samples of one route), one sample of each per round, in an order drawn for each round from
+``random.Random(seed + run)`` (``--seed``), so that no route always follows the same one (whose
+work at the receivers it would meet) and all see the same load; ``--order rotating`` keeps one
+order, rotated by one each round. The bare payloads have
 the size of update()'s message. The codec floor is the work RFM's wire
 format needs at each Python hop with no protocol around it (no ownership, flow control,
 sequence checks, acknowledgements or persistence): what any design that decodes, checks and
@@ -51,7 +59,10 @@ RFM's arrival is when the monitor's mirror holds the sample (a ``TreeListener`` 
 the time when it applies the server's event, or a direct update, under the mirror's lock; every
 lookup from then on sees the sample), and also
 reported: when a thread blocked in ``TreeListener.wait_for`` has woken. The first 10 % of each
-run are a warm-up, dropped.
+run are a warm-up, dropped. ``--breakdown`` also times the RFM route's stages, sample by sample:
+the owner's ``update()`` until it calls its publisher's put, the put until the mirror's zenoh
+callback is entered (zenoh alone, as on the bare server route), and the mirror's work from
+there until it holds the sample.
 """
 
 from __future__ import annotations
@@ -80,7 +91,7 @@ from bench._common import zconf  # noqa: E402
 NAME = "latprobe"
 #: the routes (the owner sends one sample of each per round, in an order drawn for the round
 #: from a seeded generator, or this order rotated by one each round: ``--order``)
-ROUTES = ("rfm", "bare", "codec", "bare_direct", "codec_direct", "bare_server", "bare_session")
+ROUTES = ("rfm", "bare", "codec", "bare_direct", "codec_direct", "bare_server", "bare_session", "bare_wildcard")
 
 
 def _until_matched(pubs: list[Any], timeout_s: float) -> None:
@@ -155,6 +166,8 @@ def run_owner(endpoint: str, relay_port: int, samples: int, period_s: float, bre
         block, reliable = zenoh.CongestionControl.BLOCK, zenoh.Reliability.RELIABLE
         spub = at_server.declare_publisher("bench/lat/server", congestion_control=block, reliability=reliable)
         sesspub = rfm.session.declare_publisher("bench/lat/session", congestion_control=block, reliability=reliable)
+        wildpub = rfm.session.declare_publisher(f"bench/lat/wild/{rfm.client_id}/{NAME}", congestion_control=block,
+                                                reliability=reliable)
         pub = bare.declare_publisher("bench/lat/in", congestion_control=block, reliability=reliable)
         cpub = bare.declare_publisher("bench/lat/codec-in", congestion_control=block, reliability=reliable)
         dpub = bare.declare_publisher("bench/lat/direct", congestion_control=block, reliability=reliable)
@@ -177,15 +190,20 @@ def run_owner(endpoint: str, relay_port: int, samples: int, period_s: float, bre
                                              "position": np.atleast_2d(np.asarray(pos, dtype=np.float64))}})
 
         form = codec.OneSampleUpdate(NAME, rfm.client_id, rfm.session_id, True)
-        put_at: list[float] = []  # (breakdown) when update() hands its message to zenoh
+        put_at: list[float] = []  # (breakdown) when update() calls its publisher's put
         if breakdown:
-            put_raw = rfm._put_raw
+            class TimedPublisher:  # the frame's publisher, noting the time of each put
+                def __init__(self, pub):
+                    self.pub = pub
 
-            def timed_put_raw(*args, **kwargs):
-                put_at.append(time.monotonic())
-                return put_raw(*args, **kwargs)
+                def put(self, raw):
+                    put_at.append(time.monotonic())
+                    self.pub.put(raw)
 
-            rfm._put_raw = timed_put_raw
+                def undeclare(self):
+                    self.pub.undeclare()
+
+            rfm._publishers[NAME] = TimedPublisher(rfm._publisher(NAME))
 
         def one_sample_bytes(k: int) -> bytes:  # the same message joined by its byte layout, as update() does
             t_data, p_data = codec.one_sample_bytes(float(k), pos)
@@ -197,8 +215,9 @@ def run_owner(endpoint: str, relay_port: int, samples: int, period_s: float, bre
                 "bare_direct": lambda k: dpub.put(k.to_bytes(8, "little") + pad),
                 "codec_direct": lambda k: cdpub.put(one_sample_bytes(k)),
                 "bare_server": lambda k: spub.put(k.to_bytes(8, "little") + pad),
-                "bare_session": lambda k: sesspub.put(k.to_bytes(8, "little") + pad)}
-        _until_matched([pub, cpub, dpub, cdpub, spub, sesspub], 20.0)
+                "bare_session": lambda k: sesspub.put(k.to_bytes(8, "little") + pad),
+                "bare_wildcard": lambda k: wildpub.put(k.to_bytes(8, "little") + pad)}
+        _until_matched([pub, cpub, dpub, cdpub, spub, sesspub, wildpub], 20.0)
         next_t = time.monotonic()
         n = len(ROUTES)
         for k in range(1, samples + 1):
@@ -214,7 +233,7 @@ def run_owner(endpoint: str, relay_port: int, samples: int, period_s: float, bre
                 call[route].append(time.monotonic() - t0)
                 sent[route].append(t0)
         rfm.flush(10.0)
-        for d in (pub, cpub, dpub, cdpub, spub, sesspub):
+        for d in (pub, cpub, dpub, cdpub, spub, sesspub, wildpub):
             d.undeclare()
         print(json.dumps({"sent": sent, "call": call, "put_at": put_at}), flush=True)
 
@@ -322,12 +341,15 @@ def run_monitor(endpoint: str, relay_port: int, samples: int, breakdown: bool, d
 
     seen_server = [0.0] * (samples + 1)
     seen_session = [0.0] * (samples + 1)  # raw bytes routed as update()'s are, by the RFM clients' sessions
+    seen_wild = [0.0] * (samples + 1)  # ... to a wildcard subscriber
     direct_at: list[float] = []
     with connect(endpoint, wait_s=20.0) as rfm, zenoh.open(zconf(relay_port, listen=False)) as bare, \
             zenoh.open(zconf(_port(endpoint), listen=False)) as at_server:
         lst = Timed(rfm, direct=direct)
-        arrived = [threading.Event() for _ in range(5)]  # the last sample of the other routes came
+        arrived = [threading.Event() for _ in range(6)]  # the last sample of the other routes came
         sesssub = rfm.session.declare_subscriber("bench/lat/session", raw_handler(seen_session, arrived[4]))
+        # the same, to a subscriber of the direct mirror's shape (update$*/**: a wildcard)
+        wildsub = rfm.session.declare_subscriber("bench/lat/wild$*/**", raw_handler(seen_wild, arrived[5]))
         ssub = at_server.declare_subscriber("bench/lat/server", raw_handler(seen_server, arrived[3]))
         sub = bare.declare_subscriber("bench/lat/out", raw_handler(seen_bare, bare_done))
         csub = bare.declare_subscriber("bench/lat/codec-out",
@@ -363,11 +385,11 @@ def run_monitor(endpoint: str, relay_port: int, samples: int, breakdown: bool, d
             for done in (bare_done, *arrived):
                 done.wait(20.0)
         finally:
-            for d in [sub, csub, ssub, sesssub, *dsubs, *extra]:
+            for d in [sub, csub, ssub, sesssub, wildsub, *dsubs, *extra]:
                 d.undeclare()
             lst.close()
         out = {"rfm": seen_rfm[1:], "bare": seen_bare[1:], "codec": seen_codec[1:], "bare_direct": seen_direct[1:],
-               "codec_direct": seen_codec_direct[1:], "bare_server": seen_server[1:], "bare_session": seen_session[1:], "rfm_woken": woke_rfm[1:]}
+               "codec_direct": seen_codec_direct[1:], "bare_server": seen_server[1:], "bare_session": seen_session[1:], "bare_wildcard": seen_wild[1:], "rfm_woken": woke_rfm[1:]}
         if breakdown:
             out["rfm_event"] = (event_at + [0.0] * samples)[:samples]
             out["rfm_direct_at"] = direct_at
@@ -380,14 +402,15 @@ RATIOS = {
     "rfm/bare_direct": ("rfm", "bare_direct"),         # zenoh routing only, in the relay process
     "rfm/bare_server": ("rfm", "bare_server"),         # zenoh routing only, in the server's process
     "rfm/bare_session": ("rfm", "bare_session"),       # the same, by the RFM clients' own sessions
+    "bare_wildcard/bare_session": ("bare_wildcard", "bare_session"),  # what a wildcard subscriber costs
     "codec/bare": ("codec", "bare"),
     "codec_direct/bare_direct": ("codec_direct", "bare_direct"),
 }
 
 
-#: (breakdown) the stages of the RFM route: update() before its put; the put to the mirror's
-#: zenoh callback (zenoh routing, by the server's zenoh, as the bare server route); the mirror's
-#: work from its callback to holding the sample
+#: (breakdown) the stages of the RFM route: update() before its publisher's put; the put to the
+#: mirror's zenoh callback (zenoh routing, by the server's zenoh, as the bare server route); the
+#: mirror's work from its callback to holding the sample
 STAGES = ("owner_before_put", "route_put_to_mirror", "mirror_work")
 
 

@@ -23,7 +23,11 @@ followed by a resync from the server's ``list``. So a forged event (from a sessi
 the server, where the deployment does not stop it) is undone within a verification interval.
 
 Direct samples (a full mirror made with ``direct=True``): the mirror also subscribes to the
-owners' updates, ``P/update/*/**``, and applies the samples of an update the moment it arrives,
+owners' updates, by exact keys: ``P/update/<owner>/<name>`` for each owned frame it holds and
+``P/updates/<owner>`` for each owner, kept to the tree by a thread of their own (zenoh
+delivers to a wildcard subscriber later), plus ``P/direct``, on which nothing is published,
+whose matching status tells the server a direct mirror follows. It applies the samples of an
+update the moment it arrives,
 before the server's event of it, when it holds the frame, the key, the message's ``client_id``
 and the frame's owner agree, the update is samples (not a motion) that the frame takes, and the
 message's ``session`` is the owner's session that the server's events confirmed. The mirror
@@ -41,9 +45,12 @@ samples (a redefinition, a removal, a motion), or a provisional sample older tha
 the mirror never keeps a sample the server did not take, and what it shows ahead of the
 server's event is the owner's own update, checked by the same tree rules the server applies.
 After an update of the confirmed session that it did not take (a batch on
-``P/updates/<client_id>``, a motion, samples it could not take), a frame takes no direct sample
-until the server's events reach that update, or for :data:`DIRECT_CONFIRM_S` at most; batches
-are applied from the server's events only. In a deployment with access
+``P/updates/<client_id>``, a motion, samples it could not take, or an update that came before
+an earlier message of its session: the session's ``seq`` has a gap, which may be a batch still
+on its way, as zenoh does not keep the order across two subscriptions; see
+:data:`DIRECT_GAP_S`), a frame takes no direct sample until the server's events reach that
+update, or for :data:`DIRECT_CONFIRM_S` at most; batches are applied from the server's events
+only. In a deployment with access
 control, a role that may not subscribe to ``P/update/**`` receives nothing there and follows
 the server's events alone.
 """
@@ -155,6 +162,15 @@ DIRECT_CONFIRM_S = 2.0
 #: direct updates of a session not yet confirmed by the server, remembered per frame (their
 #: session and sample times), from which the server's events confirm the owner's session
 DIRECT_CANDIDATES = 8
+#: a direct mirror takes an owner session's single update on arrival only when every earlier
+#: message of the session has come (its ``seq``: one counter for the session's updates and
+#: batches, which arrive on separate subscriptions and may be delivered out of order); a gap
+#: this old, or of this many messages, counts as filled (a message on a key the mirror does not
+#: subscribe, e.g. of a frame it does not hold yet)
+DIRECT_GAP_S = 0.5
+DIRECT_GAP_MAX = 1024
+#: owner sessions whose message order a direct mirror follows (the oldest forgotten beyond)
+DIRECT_SESSIONS_MAX = 4096
 _blake2b = hashlib.blake2b
 
 
@@ -222,6 +238,18 @@ class TreeListener(FrameLookup):
         self._behind: dict[str, tuple[float, float]] = {}
         self.prefix = client.prefix
         self._update_base, self._batch_base = f"{self.prefix}/update/", f"{self.prefix}/updates/"
+        #: per owner session: [the seq after its last message in order, the later seqs come
+        #: ahead of a gap, when the gap opened (monotonic; 0: none)] (see DIRECT_GAP_S)
+        self._seqs: dict[str, list[Any]] = {}
+        #: the direct subscriptions (one per owned frame: P/update/<owner>/<name>, and one per
+        #: owner: P/updates/<owner>), kept to the tree by a thread of their own; the frames to
+        #: look at again (None: all of them)
+        self._direct_subs: dict[str, tuple[str, str, Any]] = {}  # name -> (key, owner, subscriber)
+        self._direct_owners: dict[str, list[Any]] = {}  # owner -> [frames subscribed, its batch subscriber]
+        self._keys_dirty: set[str] | None = None
+        self._keys_busy = False
+        self._keys_wake = threading.Event()
+        self._keys_thread: threading.Thread | None = None
         self.tree: FrameTree | None = None
         self.server_id: str | None = None
         self.last_seq = 0
@@ -259,6 +287,9 @@ class TreeListener(FrameLookup):
         self.worker_errors = 0
         self._error_resyncs = -1
         self._worker = threading.Thread(target=self._work, name="rfm-listener", daemon=True)
+        if self.direct:
+            self._keys_thread = threading.Thread(target=self._keys_loop, name="rfm-direct-keys", daemon=True)
+            self._keys_thread.start()
         try:
             self.resync()
         except errors.FrameError:
@@ -268,13 +299,15 @@ class TreeListener(FrameLookup):
 
     def _declarations(self, s: zenoh.Session) -> list[Any]:
         """The subscriptions of a full mirror: every frame's events and the server's token (and,
-        ``direct``, the owners' single-frame updates)."""
+        ``direct``, ``P/direct``, on which nothing is published: the server's matching status of
+        it tells the server a direct mirror follows; the owners' updates are subscribed frame by
+        frame, :meth:`_keys_loop`)."""
         decls = [
             s.declare_subscriber(f"{self.prefix}/frames/**", self._on_event),
             s.liveliness().declare_subscriber(f"{self.prefix}/server/*", self._on_server, history=False),
         ]
-        if self.direct:  # one subscriber for both keys: its callbacks keep an owner's order across them
-            decls.append(s.declare_subscriber(f"{self.prefix}/update$*/**", self._on_direct))
+        if self.direct:
+            decls.append(s.declare_subscriber(f"{self.prefix}/direct", lambda sample: None))
         return decls
 
     # ------------------------------------------------------------------ lifecycle
@@ -290,6 +323,18 @@ class TreeListener(FrameLookup):
                 d.undeclare()
             except zenoh.ZError:
                 pass
+        if self._keys_thread is not None:
+            self._keys_wake.set()
+            if self._keys_thread.is_alive():
+                self._keys_thread.join(timeout=5)
+            with self._lock:
+                subs = [sub for _, _, sub in self._direct_subs.values()] + [o[1] for o in self._direct_owners.values()]
+                self._direct_subs, self._direct_owners = {}, {}
+            for d in subs:
+                try:
+                    d.undeclare()
+                except zenoh.ZError:
+                    pass
         if self._worker.is_alive():
             self._worker.join(timeout=5)
         with self._changed:
@@ -337,6 +382,9 @@ class TreeListener(FrameLookup):
                 self._candidates.clear()
                 self._behind.clear()
                 self._rollback_pending = False
+                if self.direct:  # another tree: its owned frames' subscriptions looked at again
+                    self._keys_dirty = None
+                    self._keys_wake.set()
                 for ev, fp in pending:
                     self._apply(ev, fp)
                 self.synced.set()
@@ -520,12 +568,151 @@ class TreeListener(FrameLookup):
         self._ring_fp[slot] = fp
         tree = self.tree
         assert tree is not None
+        if self.direct and ev["event"] in ("defined", "redefined", "removed"):
+            self._frame_keys_changed(ev["name"], ev["event"] == "removed")
         try:
             if self.direct and self._direct_event(tree, ev):
                 return
             apply_event(tree, ev)
         except errors.FrameError as exc:
             self._diverged(f"event {seq} ({ev['event']} {ev['name']!r}) does not fit the mirror: {exc}")
+
+    # ------------------------------------------------------------------ direct subscriptions
+    def _frame_keys_changed(self, name: str, removed: bool) -> None:
+        """The frame ``name`` was defined, redefined or removed (lock held): its direct
+        subscription is looked at again (a removal may take frames below it: all of them)."""
+        if removed:
+            self._keys_dirty = None
+        elif self._keys_dirty is not None:
+            self._keys_dirty.add(name)
+        self._keys_wake.set()
+
+    def _keys_loop(self) -> None:
+        """The direct mirror's subscriptions thread: one exact key per owned frame the tree
+        holds (``P/update/<owner>/<name>``) and one per owner (``P/updates/<owner>``, its
+        batches), declared and undeclared as the tree changes, never on zenoh's callbacks nor
+        under the mirror's lock. Exact keys, not one ``P/update$*/**``: zenoh delivers a sample
+        to a wildcard subscriber tens of microseconds later (``bench/bench_latency.py``, route
+        bare wildcard against bare session)."""
+        while True:
+            self._keys_wake.wait()
+            self._keys_wake.clear()
+            if self._closed:
+                return
+            try:
+                self._reconcile_keys()
+            except zenoh.ZError as exc:
+                if self._closed:
+                    return
+                _LOG.warning("direct subscriptions not updated (%s): trying again at the next change", exc)
+                with self._changed:
+                    self._keys_dirty, self._keys_busy = None, False
+                    self._changed.notify_all()
+            except Exception as exc:  # noqa: BLE001 - a bug in the mirror: resync rather than die
+                with self._changed:
+                    self._keys_busy = False
+                self._unexpected("direct subscriptions", exc)
+
+    def _reconcile_keys(self) -> None:
+        s = self.client.session
+        with self._lock:
+            tree, dirty = self.tree, self._keys_dirty
+            self._keys_dirty, self._keys_busy = set(), True
+            names = (set(tree.frames()) | set(self._direct_subs)) if tree is not None and dirty is None \
+                else (dirty or set())
+            wanted = {}
+            for n in names:
+                owner = tree.frame(n).owner if tree is not None and n in tree else None
+                wanted[n] = (f"{self._update_base}{owner}/{n}", owner) if owner else None
+        for n, want in wanted.items():
+            cur = self._direct_subs.get(n)
+            if want is not None and cur is not None and cur[0] == want[0]:
+                continue
+            if cur is not None:
+                with self._lock:
+                    del self._direct_subs[n]
+                self._undeclare_quietly(cur[2])
+                self._owner_key(cur[1], -1)
+            if want is not None:
+                sub = s.declare_subscriber(want[0], self._on_direct)
+                with self._lock:
+                    self._direct_subs[n] = (want[0], want[1], sub)
+                self._owner_key(want[1], +1)
+        with self._changed:
+            self._keys_busy = False
+            self._changed.notify_all()
+
+    def _owner_key(self, owner: str, change: int) -> None:
+        """One frame of ``owner`` more (+1) or fewer (-1) subscribed: its batch key
+        subscribed with its first frame, undeclared with its last."""
+        got = self._direct_owners.get(owner)
+        if got is None:
+            if change > 0:
+                sub = self.client.session.declare_subscriber(f"{self._batch_base}{owner}", self._on_direct)
+                with self._lock:
+                    self._direct_owners[owner] = [change, sub]
+            return
+        got[0] += change
+        if got[0] <= 0:
+            with self._lock:
+                del self._direct_owners[owner]
+            self._undeclare_quietly(got[1])
+
+    @staticmethod
+    def _undeclare_quietly(decl: Any) -> None:
+        try:
+            decl.undeclare()
+        except zenoh.ZError:
+            pass
+
+    @property
+    def direct_keys(self) -> list[str]:
+        """The owners' update keys a direct mirror subscribes now, sorted."""
+        with self._lock:
+            return sorted([k for k, _, _ in self._direct_subs.values()]
+                          + [f"{self._batch_base}{o}" for o in self._direct_owners])
+
+    def wait_direct_keys(self, timeout_s: float = 5.0) -> bool:
+        """Wait until a direct mirror's subscriptions follow its tree as it is now (every
+        owned frame's key declared, those of frames gone undeclared); False at the deadline."""
+        with self._changed:
+            return self._changed.wait_for(
+                lambda: self._closed or (self._keys_dirty == set() and not self._keys_busy), timeout_s)
+
+    def _in_order(self, session: Any, seq: Any) -> bool:
+        """Note message ``seq`` of an owner ``session`` (lock held); whether every earlier one
+        of the session has come (each session's first message counts as in order; a gap older
+        than :data:`DIRECT_GAP_S`, or of more than :data:`DIRECT_GAP_MAX` messages, as
+        filled). A message of no session, or of a ``seq`` that is not an integer, is never
+        taken on arrival (it is not trusted either)."""
+        if not isinstance(session, str) or type(seq) is not int:
+            return False
+        st = self._seqs.get(session)
+        if st is None:
+            if len(self._seqs) >= DIRECT_SESSIONS_MAX:
+                del self._seqs[next(iter(self._seqs))]
+            self._seqs[session] = [seq + 1, set(), 0.0]
+            return True
+        nxt, ahead = st[0], st[1]
+        if seq == nxt:
+            nxt += 1
+            while nxt in ahead:
+                ahead.discard(nxt)
+                nxt += 1
+            st[0] = nxt
+            if not ahead:
+                st[2] = 0.0
+            return True
+        if seq < nxt:
+            return True  # (its earlier ones came before the ones it follows)
+        ahead.add(seq)
+        now = time.monotonic()
+        if not st[2]:
+            st[2] = now
+        if now - st[2] >= DIRECT_GAP_S or len(ahead) > DIRECT_GAP_MAX:
+            st[0], st[1], st[2] = max(ahead) + 1, set(), 0.0
+            return True
+        return False
 
     # ------------------------------------------------------------------ direct samples
     def _on_direct(self, sample: zenoh.Sample) -> None:
@@ -558,7 +745,7 @@ class TreeListener(FrameLookup):
         got = form.match(raw) if form is not None and form.client_id == cid else None
         s: dict[str, Any] | None = None
         if got is not None:
-            one, session, (_, t, t_data, p_data) = True, form.session, got
+            one, session, (seq, t, t_data, p_data) = True, form.session, got
         else:
             decoded = codec.decode_one_sample_update(raw)
             one = decoded is not None
@@ -572,8 +759,9 @@ class TreeListener(FrameLookup):
                 s = msg.get("samples")
             if msg["client_id"] != cid or msg["name"] != name:
                 return False
-            session = msg.get("session")
+            session, seq = msg.get("session"), msg.get("seq")
         with self._lock:  # (the lock of self._changed, entered without the Condition's Python frames)
+            in_order = self._in_order(session, seq)
             tree = self.tree
             if tree is None or self._syncing or self._rollback_pending or not self.synced.is_set():
                 return False
@@ -598,6 +786,9 @@ class TreeListener(FrameLookup):
                 cands = self._candidates[name] = deque(maxlen=DIRECT_CANDIDATES)
             cands.append((session, held_key, last))
             if not trusted:
+                return False
+            if not in_order:  # an earlier message of the session (a batch?) has not come yet: events first
+                self._wait_for_event(name, last)
                 return False
             if one:
                 if got is None and (form is None or form.session != session or form.client_id != cid
@@ -657,6 +848,7 @@ class TreeListener(FrameLookup):
             return
         session = msg.get("session")
         with self._changed:
+            self._in_order(session, msg.get("seq"))
             for be in entries:
                 e = be.entry
                 if be.error is not None or e is None or session is None or self._trusted.get(e["name"]) != session:

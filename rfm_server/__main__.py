@@ -168,11 +168,11 @@ def build_parser() -> argparse.ArgumentParser:
                         "writes without it (logged: standby_dropped; status replication.replicated false) "
                         "(default: 0.5)")
     p.add_argument("--update-coalesce-ms", type=_non_negative_float, default=2.0, metavar="MS",
-                   help="while another session subscribes to every owner's updates (a direct mirror: client.listener("
-                        "direct=True), as the monitor and display), let updates gather this long after the first "
-                        "arrives before applying them: the mirror applies an update before the server's work on it "
-                        "competes with it for the CPU, and the server's events and acknowledgements come that much "
-                        "later; with no such session, each is taken as it comes (default: 2; 0: never gather)")
+                   help="while another session takes owners' updates directly (a direct mirror: client.listener("
+                        "direct=True), as the monitor and display), take updates every MS (the first after a quiet "
+                        "time gathers MS): the mirror applies an update before the server's work on it competes with "
+                        "it for the CPU, and the server's events and acknowledgements come up to MS later; with no "
+                        "such session, each is taken as it comes (default: 2; 0: never gather)")
     p.add_argument("--log-level", type=_log_level, default=None, metavar="LEVEL",
                    help=f"least severe log level written: {', '.join(_LEVELS)} (default: $RFM_LOG_LEVEL, else INFO)")
     p.add_argument("--log-format", choices=FORMATS, default=None,

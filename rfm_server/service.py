@@ -123,14 +123,14 @@ class ServiceConfig:
     update_queue_bytes: int = 64 << 20
     #: most updates applied per acquisition of the state lock
     update_batch: int = 256
-    #: seconds owners' updates gather in zenoh's channel after the first one arrives before the
-    #: server takes them (no Python runs on their arrival meanwhile), while another session
-    #: subscribes to owners' updates (a direct mirror, ``listener(direct=True)``): the mirror
-    #: applies an update before the server's work on it competes with it for the CPU, and the
-    #: server's events and acknowledgements come that much later. Without such a session each
-    #: update is taken from the channel as it comes. 0: no channel; each one taken as it comes,
-    #: at a quiet moment applied at once on zenoh's thread. The default, 2 ms, is what the
-    #: latency benchmark measures (docs/BENCHMARKS.md)
+    #: while another session takes owners' updates directly (a direct mirror,
+    #: ``listener(direct=True)``), the server takes them from zenoh's channel every this many
+    #: seconds (no Python runs at their arrival; the first after a quiet time gathers this long):
+    #: the mirror applies an update before the server's work on it competes with it for the CPU,
+    #: and the server's events and acknowledgements come up to that much later. Without such a
+    #: session each update is taken from the channel as it comes. 0: no channel; each one taken
+    #: as it comes, at a quiet moment applied at once on zenoh's thread. The default, 2 ms, is
+    #: what the latency benchmark measures (docs/BENCHMARKS.md)
     update_coalesce_s: float = 0.002
     root: str = "ssb"
     length_unit: str = "AU"
@@ -384,9 +384,12 @@ class RfmService:
         self._update_thread: threading.Thread | None = None
         self._gather_thread: threading.Thread | None = None  # with update_coalesce_s
         self._gather_stop = False
-        #: gathering: a publisher on an update key of the server's own (it never sends) whose
-        #: matching status tells whether another session takes owners' updates directly
+        #: gathering: publishers that never send, whose matching status tells whether another
+        #: session takes owners' updates directly: one on an update key of the server's own
+        #: (a subscriber of every owner's updates, P/update$*/** or wider), one on P/direct (a
+        #: direct mirror's marker: it subscribes owners' updates frame by frame)
         self._direct_probe: Any = None
+        self._direct_marker: Any = None
 
     def _new_state(self, tree: FrameTree) -> FrameService:
         cfg = self.cfg
@@ -524,6 +527,7 @@ class RfmService:
             self._update_sub = s.declare_subscriber(f"{p}/update$*/**", zenoh.handlers.FifoChannel(GATHER_CHANNEL))
             self._direct_probe = s.declare_publisher(f"{p}/update/{self.server_id}/probe",
                                                      allowed_destination=zenoh.Locality.REMOTE)
+            self._direct_marker = s.declare_publisher(f"{p}/direct", allowed_destination=zenoh.Locality.REMOTE)
             self._gather_stop = False
             self._gather_thread = threading.Thread(target=self._gather_updates, args=(self._update_sub,),
                                                    name="rfm-updates-in", daemon=True)
@@ -588,7 +592,7 @@ class RfmService:
                 log("update_receiver_stuck", logging.ERROR,
                     message="the update receiver did not end within 5 s; updates it holds are not applied")
             self._gather_thread = None
-        for attr in ("_direct_probe", "_update_sub"):
+        for attr in ("_direct_marker", "_direct_probe", "_update_sub"):
             decl = getattr(self, attr)
             if decl is not None:
                 try:
@@ -1034,11 +1038,12 @@ class RfmService:
                 self._overflow[""] = self._overflow.get("", 0) + n
 
     def _direct_followers(self) -> bool:
-        """Whether another session subscribes to owners' updates (a direct mirror), as zenoh's
-        routing knows it now (the probe's matching status; False once it is undeclared)."""
-        probe = self._direct_probe
+        """Whether another session takes owners' updates directly (a direct mirror's marker
+        ``P/direct``, or a subscriber of every owner's updates), as zenoh's routing knows it now
+        (the probes' matching status; False once they are undeclared)."""
         try:
-            return probe is not None and bool(probe.matching_status.matching)
+            return any(probe is not None and probe.matching_status.matching
+                       for probe in (self._direct_marker, self._direct_probe))
         except zenoh.ZError:  # undeclared under the receiver at a stop
             return False
 

@@ -115,7 +115,10 @@ def test_a_sample_the_server_refuses_is_rolled_back(gathering_server, client_fac
         _paced_updates(owner, "dm-b", range(1, 6),
                        lambda k: direct.wait_for(lambda t: t.frame("dm-b").motion.window[1] >= k, 10))
         assert direct.wait_for(lambda t: direct.direct_applied > 0, 5), "the owner's session was never confirmed"
-        bad = {"v": 1, "name": "dm-b", "client_id": owner.client_id, "session": owner.session_id, "seq": 10_000,
+        with owner._lock:  # the session's next seq (taken: the owner's next update has the one after it)
+            owner._seq += 1
+            seq = owner._seq
+        bad = {"v": 1, "name": "dm-b", "client_id": owner.client_id, "session": owner.session_id, "seq": seq,
                "sent": 1.0, "samples": {"t": np.array([5.5]), "position": np.array([[9.0, 9.0, 9.0]])}}
         owner.session.put(f"{owner.prefix}/update/{owner.client_id}/dm-b", codec.encode(bad))
         assert owner.wait_refusals(1, 10), "the server did not refuse the off-clock sample"
@@ -251,6 +254,7 @@ def _with_confirmed_owner(srv, client_factory, name):
     direct = Recording(watcher, direct=True)
     plain = watcher.listener()
     assert direct.wait_for(lambda t: name in t, 10) and plain.wait_for(lambda t: name in t, 10)
+    assert direct.wait_direct_keys(10)
     _paced_updates(owner, name, range(1, 4), lambda k: all(
         m.wait_for(lambda t: t.frame(name).motion.window[1] >= k, 10) for m in (direct, plain)))
     assert direct.direct_applied > 0
@@ -372,7 +376,7 @@ def test_a_gathering_server_gathers_only_while_someone_takes_updates_directly(se
     the owner's own session, so the server knows it before the next update) the server logs
     that it gathers and takes updates once a second: the first one of a stream gathers that
     long after it came, the next one (sent as soon as the first one's event is seen) is taken
-    at the next tick, a second after the first was taken, the mirror holding its sample first
+    at the next tick, about a second after the first was taken, the mirror holding its sample first
     (from the second update on: the first one's event confirms the owner's session to it).
     Once the mirror is closed, the tick under way ends and updates come through at once again,
     the server logging it."""
@@ -395,12 +399,14 @@ def test_a_gathering_server_gathers_only_while_someone_takes_updates_directly(se
     direct = Recording(owner, direct=True)
     try:
         assert direct.wait_for(lambda t: t.frame("dm-g").motion.window[1] >= 1.0, 10) and direct.wait_synced(10)
+        assert direct.wait_direct_keys(10)  # (declared on the owner's session: ahead of its next update)
         assert event_after(2.0) >= 0.999  # (its event confirms the owner's session to the mirror)
         assert _gathering_logged(srv)
         assert direct.wait_for(lambda t: t.frame("dm-g").motion.window[1] >= 2.0, 10)
         event_after(3.0)
-        # taken at the tick after the one that took sample 2 (its event published after that one began)
-        assert seen_at[3.0] - seen_at[2.0] >= 0.9, seen_at
+        # taken at the tick after the one that took sample 2 (that tick began before its event was
+        # published: a second after, less the event's own delay; taken as it came, a moment after)
+        assert seen_at[3.0] - seen_at[2.0] >= 0.5, seen_at
         assert direct.direct_times == [3.0]
     finally:
         direct.close()
@@ -458,4 +464,61 @@ def test_an_owners_old_session_is_trusted_no_more_once_it_is_gone(server_factory
         assert _times(direct, "dm-o") == [10.0, 12.0, 13.0, 14.0]
     finally:
         imp.close()
+        direct.close()
+
+
+def test_a_direct_mirror_subscribes_each_owned_frame_and_each_owner_by_its_exact_key(gathering_server, client_factory):
+    """A direct mirror subscribes ``P/update/<owner>/<name>`` for each owned frame it holds and
+    ``P/updates/<owner>`` for each owner (exact keys, no wildcard), following definitions and
+    removals; its samples come on those keys."""
+    a, b, watcher = (client_factory(gathering_server) for _ in range(3))
+    p = gathering_server.prefix
+    a.define("dk-a1", "earth", SAMPLED)
+    b.define("dk-b1", "earth", SAMPLED)
+    direct = Recording(watcher, direct=True)
+
+    def keys() -> set[str]:
+        return {k for k in direct.direct_keys if a.client_id in k or b.client_id in k}
+
+    try:
+        assert direct.wait_for(lambda t: "dk-b1" in t, 10) and direct.wait_direct_keys(10)
+        assert keys() == {f"{p}/update/{a.client_id}/dk-a1", f"{p}/updates/{a.client_id}",
+                          f"{p}/update/{b.client_id}/dk-b1", f"{p}/updates/{b.client_id}"}
+        assert not any(c in k for k in direct.direct_keys for c in "*$")
+        a.define("dk-a2", "earth", SAMPLED)
+        b.remove("dk-b1")
+        assert direct.wait_for(lambda t: "dk-a2" in t and "dk-b1" not in t, 10) and direct.wait_direct_keys(10)
+        assert keys() == {f"{p}/update/{a.client_id}/dk-a1", f"{p}/update/{a.client_id}/dk-a2",
+                          f"{p}/updates/{a.client_id}"}
+        _paced_updates(a, "dk-a2", range(1, 5), lambda k: direct.wait_for(
+            lambda t: t.frame("dk-a2").motion.window[1] >= k, 10))
+        assert 4.0 in direct.direct_times and direct.direct_rollbacks == 0
+    finally:
+        direct.close()
+    assert direct.direct_keys == []
+
+
+def test_an_owners_single_update_ahead_of_an_earlier_message_waits_for_its_event(gathering_server, client_factory,
+                                                                                 monkeypatch):
+    """The order of an owner session's messages (their ``seq``) gates direct samples: a
+    session's first message is in order; one past a gap is not (the gap may be a batch still on
+    its way: a single update and a batch arrive on separate subscriptions); late ones fill the
+    gap; a gap counts as filled once it is ``DIRECT_GAP_S`` old or holds ``DIRECT_GAP_MAX``
+    messages; a message of no session or of no integer seq is never in order."""
+    from clients import mirror
+
+    direct = Recording(client_factory(gathering_server), direct=True)
+    try:
+        with direct._lock:
+            order = direct._in_order
+            assert [order("s1", 10), order("s1", 11), order("s1", 13), order("s1", 14)] == [True, True, False, False]
+            assert [order("s1", 12), order("s1", 15), order("s1", 12)] == [True, True, True]
+            assert [order(None, 1), order("s1", "16"), order("s1", 16.0)] == [False, False, False]
+            monkeypatch.setattr(mirror, "DIRECT_GAP_S", 0.0)
+            assert order("s2", 1) and order("s2", 3)  # (a gap of no age: filled at once)
+            monkeypatch.setattr(mirror, "DIRECT_GAP_S", 3600.0)
+            monkeypatch.setattr(mirror, "DIRECT_GAP_MAX", 2)
+            assert [order("s3", 1), order("s3", 3), order("s3", 4), order("s3", 5), order("s3", 6)] == \
+                [True, False, False, True, True]
+    finally:
         direct.close()
