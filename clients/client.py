@@ -634,16 +634,17 @@ class RfmClient(FrameLookup):
         or not known)."""
         return None if self.access is None else self.access.get("role")
 
-    def check_allowed(self, action: str, operation: str) -> None:
+    def check_allowed(self, action: str, operation: str) -> dict[str, Any] | None:
         """Raise :class:`~rfm_server.frames.errors.AccessDeniedError` (field ``client_id``) if the
         server's policy does not let :attr:`client_id` take ``action`` (``write``, ``admin``;
         see :mod:`rfm_server.access`); ``operation`` names what was asked, for the message.
-        Nothing is sent for a refused call. A policy not known allows everything."""
+        Nothing is sent for a refused call. A policy not known allows everything. Returns the
+        access answer that allowed it (:attr:`access` as it was read; None: no policy known)."""
         if self._access_for != self.server_id and self.server_alive.is_set():
             self.fetch_access()  # a server not asked yet (connect without waiting, a restart)
         a = self.access
         if a is None or not a.get("enforced") or action in a.get("actions", ()):
-            return
+            return a
         role = a.get("role")
         has = (f"has role {role!r}, which may {', '.join(a.get('actions') or ['nothing'])} only"
                if role is not None else "has no role in the server's access policy (it may do nothing)")
@@ -1227,9 +1228,9 @@ class RfmClient(FrameLookup):
         operation in a refusal), then admitted by the window (:meth:`_admit`)."""
         if self.access is not self._writes_allowed_by or self._access_for != self.server_id:
             if self.access is not None or self._access_for != self.server_id:  # else check_allowed passes
-                self.check_allowed("write", f"{what} of {name!r}")  # (raises if refused)
-                if self._access_for == self.server_id:  # (the answer it used: the one kept)
-                    self._writes_allowed_by = self.access
+                used = self.check_allowed("write", f"{what} of {name!r}")  # (raises if refused)
+                if self._access_for == self.server_id:  # (the answer it found to allow writes)
+                    self._writes_allowed_by = used
         if self.window is not None:  # (else _admit lets it go at once)
             self._admit()
 

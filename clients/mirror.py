@@ -107,6 +107,9 @@ def _samples_key(samples: dict[str, Any]) -> bytes:
 
 #: :func:`_samples_key` of one sample of a time and a position given as their float64 bytes
 _ONE_SAMPLE_KEY = b"%s|%s|-|-|-"
+#: a batch's entry among a frame's remembered updates: no event's samples have these bytes, so
+#: it never confirms a session (it makes the frame wait when its session is confirmed)
+_BATCH_KEY = b""
 
 
 def apply_event(tree: FrameTree, ev: dict[str, Any]) -> None:
@@ -168,9 +171,10 @@ DIRECT_CANDIDATES = 8
 #: this old, or of this many messages, counts as filled (a message on a key the mirror does not
 #: subscribe, e.g. of a frame it does not hold yet)
 DIRECT_GAP_S = 0.5
-DIRECT_GAP_MAX = 1024
-#: owner sessions whose message order a direct mirror follows (the oldest forgotten beyond)
-DIRECT_SESSIONS_MAX = 4096
+DIRECT_GAP_MAX = 256
+#: owner sessions whose message order a direct mirror follows (the oldest forgotten beyond;
+#: with DIRECT_GAP_MAX, at most 262,144 seqs held ahead of gaps in all)
+DIRECT_SESSIONS_MAX = 1024
 _blake2b = hashlib.blake2b
 
 
@@ -325,7 +329,7 @@ class TreeListener(FrameLookup):
                 pass
         if self._keys_thread is not None:
             self._keys_wake.set()
-            if self._keys_thread.is_alive():
+            if self._keys_thread.is_alive():  # (it stops at its next frame; what it declares after, it ends)
                 self._keys_thread.join(timeout=5)
             with self._lock:
                 subs = [sub for _, _, sub in self._direct_subs.values()] + [o[1] for o in self._direct_owners.values()]
@@ -625,18 +629,25 @@ class TreeListener(FrameLookup):
                 owner = tree.frame(n).owner if tree is not None and n in tree else None
                 wanted[n] = (f"{self._update_base}{owner}/{n}", owner) if owner else None
         for n, want in wanted.items():
+            if self._closed:
+                return  # (close() undeclares what is declared; nothing more is)
             cur = self._direct_subs.get(n)
             if want is not None and cur is not None and cur[0] == want[0]:
                 continue
             if cur is not None:
                 with self._lock:
-                    del self._direct_subs[n]
+                    self._direct_subs.pop(n, None)
                 self._undeclare_quietly(cur[2])
                 self._owner_key(cur[1], -1)
             if want is not None:
                 sub = s.declare_subscriber(want[0], self._on_direct)
                 with self._lock:
-                    self._direct_subs[n] = (want[0], want[1], sub)
+                    closed = self._closed
+                    if not closed:
+                        self._direct_subs[n] = (want[0], want[1], sub)
+                if closed:  # close() collected the subscriptions meanwhile: this one is the thread's to end
+                    self._undeclare_quietly(sub)
+                    return
                 self._owner_key(want[1], +1)
         with self._changed:
             self._keys_busy = False
@@ -650,12 +661,16 @@ class TreeListener(FrameLookup):
             if change > 0:
                 sub = self.client.session.declare_subscriber(f"{self._batch_base}{owner}", self._on_direct)
                 with self._lock:
-                    self._direct_owners[owner] = [change, sub]
+                    closed = self._closed
+                    if not closed:
+                        self._direct_owners[owner] = [change, sub]
+                if closed:
+                    self._undeclare_quietly(sub)
             return
         got[0] += change
         if got[0] <= 0:
             with self._lock:
-                del self._direct_owners[owner]
+                self._direct_owners.pop(owner, None)
             self._undeclare_quietly(got[1])
 
     @staticmethod
@@ -851,9 +866,16 @@ class TreeListener(FrameLookup):
             self._in_order(session, msg.get("seq"))
             for be in entries:
                 e = be.entry
-                if be.error is not None or e is None or session is None or self._trusted.get(e["name"]) != session:
+                if be.error is not None or e is None or session is None:
                     continue
-                self._wait_for_event(e["name"], float(e["samples"]["t"][-1]) if "samples" in e else math.inf)
+                name, last = e["name"], float(e["samples"]["t"][-1]) if "samples" in e else math.inf
+                if self._trusted.get(name) == session:
+                    self._wait_for_event(name, last)
+                else:  # remembered: if its session is confirmed before its event, the frame waits for it
+                    cands = self._candidates.get(name)
+                    if cands is None:
+                        cands = self._candidates[name] = deque(maxlen=DIRECT_CANDIDATES)
+                    cands.append((session, _BATCH_KEY, last))
 
     def _wait_for_event(self, name: str, t: float) -> None:
         """Direct samples of ``name`` wait until the server's events reach time ``t`` (lock held)."""

@@ -1058,8 +1058,8 @@ class RfmService:
         coalescing time before it is taken. Ticks go on while updates come, and stop once none
         came for :data:`GATHER_TICKING_S`. With no direct mirror, each update is taken as it
         comes. Ends when :meth:`_undeclare_update_sub` wakes it (a sample on the server's own
-        ``P/update`` key, local to its session): it first queues what the channel holds, so
-        nothing received is dropped."""
+        ``P/update`` key, local to its session): it takes from the channel until that sample
+        itself, queuing every update that came before it, so nothing received is dropped."""
         pause = self.cfg.update_coalesce_s
         wake = f"{self.prefix}/update"
         quiet_ticks = max(1, math.ceil(GATHER_TICKING_S / pause))
@@ -1084,14 +1084,16 @@ class RfmService:
             while (more := sub.try_recv()) is not None:
                 got.append(more)
             quiet = 0 if got else quiet + 1
+            woken = False
             for sample in got:
                 if str(sample.key_expr) == wake and self._gather_stop:
-                    continue  # the wake-up of the shutdown, not an update
+                    woken = True  # the wake-up of the shutdown, not an update: what came before it is taken
+                    continue
                 try:
                     self._on_update(sample)
                 except Exception as exc:  # noqa: BLE001 -- the receiver must survive anything
                     log("internal_error", logging.ERROR, request="update", error=repr(exc))
-            if self._gather_stop:
+            if woken:
                 return
 
     def _update_loop(self) -> None:

@@ -758,3 +758,26 @@ def test_the_login_identity_of_a_zenoh_config(tmp_path):
     assert login_identity(conf) is None  # a certificate without mutual TLS authenticates nobody
     conf.insert_json5("transport/link/tls/enable_mtls", "true")
     assert login_identity(conf) == "display"
+
+
+def test_the_write_check_keeps_the_access_answer_it_used_not_one_that_came_after(shared_server, client_factory):
+    """``update()`` remembers the access answer that allowed writes; one that replaces it
+    meanwhile (another thread's ``fetch_access``, here right after the check) is not taken for
+    allowed: the next write is checked against it and refused before sending."""
+    c = client_factory(shared_server)
+    c.define("ac-w", "earth", {"kind": "sampled", "t": [0.0], "position": [[0.0, 0.0, 0.0]]})
+    refusing = {"v": 1, "enforced": True, "identity": c.client_id, "role": "reader", "actions": ["read"]}
+    check = c.check_allowed
+
+    def check_then_replaced(action, operation):
+        used = check(action, operation)
+        c.access = refusing
+        return used
+
+    c._writes_allowed_by = object()  # (nothing remembered: the next write is checked)
+    c.check_allowed = check_then_replaced
+    c.update("ac-w", 1.0, [1.0, 0.0, 0.0])  # allowed by the answer it was checked with
+    del c.check_allowed
+    with pytest.raises(errors.AccessDeniedError):
+        c.update("ac-w", 2.0, [2.0, 0.0, 0.0])
+    assert c.flow()["sent"] == 1

@@ -7,6 +7,7 @@ from __future__ import annotations
 import itertools
 import threading
 import time
+from collections import deque
 
 import numpy as np
 import pytest
@@ -522,3 +523,135 @@ def test_an_owners_single_update_ahead_of_an_earlier_message_waits_for_its_event
                 [True, False, False, True, True]
     finally:
         direct.close()
+
+
+def test_a_batch_sent_before_the_session_is_confirmed_holds_back_the_samples_after_it(gathering_server,
+                                                                                       client_factory):
+    """A single update, a batch of the same frame (it reaches the mirror before the first
+    one's event, so while the session is not confirmed yet), then, once that event confirmed
+    the session, another single update: it waits for the batch's event (no rollback); the
+    mirror ends holding the server's samples."""
+    owner, watcher = client_factory(gathering_server), client_factory(gathering_server)
+    direct = Recording(watcher, direct=True)
+    try:
+        owner.define("dm-bt", "earth", SAMPLED)
+        assert direct.wait_for(lambda t: "dm-bt" in t, 10) and direct.wait_direct_keys(10)
+        owner.update("dm-bt", 1.0, np.array([[1.0, 0.0, 0.0]]))
+        owner.update_many([("dm-bt", 2.0, np.array([[2.0, 0.0, 0.0]]))])  # (its event 20 ms later at least)
+        assert direct.wait_for(lambda t: direct._trusted.get("dm-bt") == owner.session_id, 10)
+        owner.update("dm-bt", 3.0, np.array([[3.0, 0.0, 0.0]]))
+        assert owner.flush(10)["refused"] == 0
+        assert direct.wait_for(lambda t: t.frame("dm-bt").motion.window[1] >= 3.0, 10)
+        assert direct.direct_rollbacks == 0 and direct.divergences == 0
+        assert _times(direct, "dm-bt") == [0.0, 1.0, 2.0, 3.0]
+        # the moment itself, set up: a batch's entry remembered while the session was not
+        # confirmed makes the frame wait for its event when the session is confirmed
+        from clients import mirror
+        from clients.client import batch_entries
+
+        u = {"t": np.array([4.0]), "position": np.array([[4.0, 0.0, 0.0]])}
+        batch = {"v": 1, "client_id": owner.client_id, "session": "a" * 32, "seq": 7,
+                 "updates": batch_entries([("dm-bt", 5.0, np.array([[5.0, 0.0, 0.0]]))], True)}
+        with direct._changed:
+            cands = direct._candidates["dm-bt"] = deque([("a" * 32, mirror._samples_key(u), 4.0)])
+            direct._direct_batch(f"{gathering_server.prefix}/updates/{owner.client_id}", codec.encode(batch))
+            assert ("a" * 32, mirror._BATCH_KEY, 5.0) in cands
+            direct._confirm_session("dm-bt", u, [4.0], cands)
+            assert direct._trusted["dm-bt"] == "a" * 32 and direct._behind["dm-bt"][0] == 5.0
+    finally:
+        direct.close()
+
+
+class _Counting(Recording):
+    """A direct mirror counting its owners' updates received after it was closed."""
+
+    after_close = 0
+
+    def _on_direct(self, sample):
+        if self._closed:
+            type(self).after_close += 1
+        super()._on_direct(sample)
+
+
+def test_a_direct_mirror_closed_while_it_subscribes_a_large_tree_ends_at_once_and_leaves_nothing(
+        gathering_server, client_factory):
+    """``close()`` while the mirror's thread is still declaring the subscriptions of 600 owned
+    frames: it returns within 2 s, the thread has ended, no subscription is left, and the
+    owners' updates published afterwards reach the session (a control subscriber) but never
+    the closed mirror."""
+    owner, watcher = client_factory(gathering_server), client_factory(gathering_server)
+    names = [f"dm-big-{i}" for i in range(600)]
+    for n in names:
+        owner.define(n, "earth", SAMPLED)
+    got = threading.Event()
+    control = watcher.session.declare_subscriber(f"{gathering_server.prefix}/update/{owner.client_id}/{names[-1]}",
+                                                 lambda sample: got.set())
+    try:
+        direct = _Counting(watcher, direct=True)
+        t0 = time.monotonic()
+        direct.close()
+        assert time.monotonic() - t0 < 2.0
+        assert not direct._keys_thread.is_alive() and direct.direct_keys == [] and not direct._direct_owners
+        for n in names[::50] + names[-1:]:
+            owner.update(n, 1.0, np.array([[1.0, 0.0, 0.0]]))
+        assert owner.flush(10)["refused"] == 0 and got.wait(10)
+        assert _Counting.after_close == 0
+    finally:
+        control.undeclare()
+
+
+def test_a_server_stopped_while_it_takes_updates_queues_every_one_before_its_wake_up(monkeypatch):
+    """The stop comes while the gathering receiver is handling what it took (each update made
+    slow to handle, 3 ms), updates streaming in: the receiver takes from its channel until the
+    stop's own wake-up, so no update received before it is left behind."""
+    from clients import connect
+    from clients.processes import free_port
+    from rfm_server.service import RfmService, ServiceConfig
+
+    handle, gather = RfmService._on_update, RfmService._gather_updates
+    left: list[int] = []
+
+    def slow(self, sample):
+        time.sleep(0.003)  # (a slow handler: the stop comes while it works, not a wait for the network)
+        handle(self, sample)
+
+    def gather_then_count(self, sub):
+        gather(self, sub)
+        rest = []
+        while (s := sub.try_recv()) is not None:
+            rest.append(str(s.key_expr))
+        wake = f"{self.prefix}/update"  # updates ahead of a wake-up still there: received, never queued
+        left.append(rest.index(wake) if wake in rest else 0)
+
+    monkeypatch.setattr(RfmService, "_on_update", slow)
+    monkeypatch.setattr(RfmService, "_gather_updates", gather_then_count)
+    srv = RfmService(ServiceConfig(listen=[f"tcp/127.0.0.1:{free_port()}"], update_coalesce_s=0.01)).open()
+    sending, stop = threading.Event(), threading.Event()
+    try:
+        with connect(srv.cfg.listen[0], client_id="stop-race", wait_s=10.0) as c:
+            c.window = None  # (no flow control: the updates keep coming during the stop)
+            follower = c.session.declare_subscriber(f"{srv.prefix}/direct", lambda sample: None)
+            c.define("sr", "ssb", {"kind": "sampled", "t": [0.0], "position": [[0.0, 0.0, 0.0]], "max_samples": 5000})
+
+            def send():
+                for k in range(1, 3000):
+                    if stop.is_set():
+                        return
+                    try:
+                        c.update("sr", float(k), np.array([[float(k), 0.0, 0.0]]))
+                    except errors.FrameError:
+                        return
+                    if k == 100:
+                        sending.set()
+                    time.sleep(0.004)  # (the stream's pace, which the slow handler follows)
+
+            th = threading.Thread(target=send, daemon=True)
+            th.start()
+            assert sending.wait(20)
+            srv.close()
+            stop.set()
+            th.join(10)
+            follower.undeclare()
+    finally:
+        srv.close()
+    assert left == [0]
