@@ -33,7 +33,9 @@ Route and processes (all on 127.0.0.1, free ports, every process ended here):
     bare session: as bare server, by the RFM clients' own sessions (the owner's RfmClient.session
     publishes, the monitor's RfmClient.session subscribes: the very sessions of the RFM route);
     bare wildcard: the same, the monitor's subscriber a wildcard of the direct mirror's shape
-    (``bench/lat/wild$*/**`` as ``P/update$*/**``), so the two give what such a subscriber costs
+    (``bench/lat/wild$*/**`` as ``P/update$*/**``), so the two give what such a subscriber costs;
+    bare relay wildcard: bare direct, the relay holding (never reading) a wildcard channel subscriber
+    of the key, as the server holds ``P/update$*/**``: what that costs the route passing through
 
 The direct mirror (``--mirror direct``, the default, as the monitor and display programs run)
 takes the owner's update from the server's zenoh routing, with the server as one more
@@ -91,7 +93,8 @@ from bench._common import zconf  # noqa: E402
 NAME = "latprobe"
 #: the routes (the owner sends one sample of each per round, in an order drawn for the round
 #: from a seeded generator, or this order rotated by one each round: ``--order``)
-ROUTES = ("rfm", "bare", "codec", "bare_direct", "codec_direct", "bare_server", "bare_session", "bare_wildcard")
+ROUTES = ("rfm", "bare", "codec", "bare_direct", "codec_direct", "bare_server", "bare_session", "bare_wildcard",
+          "bare_relay_wild")
 
 
 def _until_matched(pubs: list[Any], timeout_s: float) -> None:
@@ -146,7 +149,9 @@ def run_relay(port: int) -> None:
             cpub.put(codec.encode(ev))
 
         subs = [s.declare_subscriber("bench/lat/in", lambda sample: pub.put(sample.payload.to_bytes())),
-                s.declare_subscriber("bench/lat/codec-in", on_codec)]
+                s.declare_subscriber("bench/lat/codec-in", on_codec),
+                # the server's own update subscriber's shape: a wildcard channel (a ring: never full), never read here
+                s.declare_subscriber("bench/lat/relaywild$*/**", zenoh.handlers.RingChannel(1024))]
         print(json.dumps({"ready": "relay"}), flush=True)
         sys.stdin.readline()
         for d in subs + [pub, cpub]:
@@ -172,6 +177,7 @@ def run_owner(endpoint: str, relay_port: int, samples: int, period_s: float, bre
         cpub = bare.declare_publisher("bench/lat/codec-in", congestion_control=block, reliability=reliable)
         dpub = bare.declare_publisher("bench/lat/direct", congestion_control=block, reliability=reliable)
         cdpub = bare.declare_publisher("bench/lat/codec-direct", congestion_control=block, reliability=reliable)
+        rwpub = bare.declare_publisher("bench/lat/relaywild/x", congestion_control=block, reliability=reliable)
         size = len(codec.encode({"v": 1, "name": NAME, "client_id": rfm.client_id, "session": rfm.session_id,
                                  "seq": samples, "samples": {"t": np.array([1.0]), "position": np.zeros((1, 3))},
                                  "sent": time.time()}))  # the size of update()'s message, byte for byte
@@ -216,8 +222,9 @@ def run_owner(endpoint: str, relay_port: int, samples: int, period_s: float, bre
                 "codec_direct": lambda k: cdpub.put(one_sample_bytes(k)),
                 "bare_server": lambda k: spub.put(k.to_bytes(8, "little") + pad),
                 "bare_session": lambda k: sesspub.put(k.to_bytes(8, "little") + pad),
-                "bare_wildcard": lambda k: wildpub.put(k.to_bytes(8, "little") + pad)}
-        _until_matched([pub, cpub, dpub, cdpub, spub, sesspub, wildpub], 20.0)
+                "bare_wildcard": lambda k: wildpub.put(k.to_bytes(8, "little") + pad),
+                "bare_relay_wild": lambda k: rwpub.put(k.to_bytes(8, "little") + pad)}
+        _until_matched([pub, cpub, dpub, cdpub, spub, sesspub, wildpub, rwpub], 20.0)
         next_t = time.monotonic()
         n = len(ROUTES)
         for k in range(1, samples + 1):
@@ -233,7 +240,7 @@ def run_owner(endpoint: str, relay_port: int, samples: int, period_s: float, bre
                 call[route].append(time.monotonic() - t0)
                 sent[route].append(t0)
         rfm.flush(10.0)
-        for d in (pub, cpub, dpub, cdpub, spub, sesspub, wildpub):
+        for d in (pub, cpub, dpub, cdpub, spub, sesspub, wildpub, rwpub):
             d.undeclare()
         print(json.dumps({"sent": sent, "call": call, "put_at": put_at}), flush=True)
 
@@ -342,11 +349,12 @@ def run_monitor(endpoint: str, relay_port: int, samples: int, breakdown: bool, d
     seen_server = [0.0] * (samples + 1)
     seen_session = [0.0] * (samples + 1)  # raw bytes routed as update()'s are, by the RFM clients' sessions
     seen_wild = [0.0] * (samples + 1)  # ... to a wildcard subscriber
+    seen_relay_wild = [0.0] * (samples + 1)  # bare direct, the relay holding a wildcard subscriber of the key
     direct_at: list[float] = []
     with connect(endpoint, wait_s=20.0) as rfm, zenoh.open(zconf(relay_port, listen=False)) as bare, \
             zenoh.open(zconf(_port(endpoint), listen=False)) as at_server:
         lst = Timed(rfm, direct=direct)
-        arrived = [threading.Event() for _ in range(6)]  # the last sample of the other routes came
+        arrived = [threading.Event() for _ in range(7)]  # the last sample of the other routes came
         sesssub = rfm.session.declare_subscriber("bench/lat/session", raw_handler(seen_session, arrived[4]))
         # the same, to a subscriber of the direct mirror's shape (update$*/**: a wildcard)
         wildsub = rfm.session.declare_subscriber("bench/lat/wild$*/**", raw_handler(seen_wild, arrived[5]))
@@ -355,6 +363,7 @@ def run_monitor(endpoint: str, relay_port: int, samples: int, breakdown: bool, d
         csub = bare.declare_subscriber("bench/lat/codec-out",
                                        floor_handler("frame_definition", floor, seen_codec, arrived[0]))
         dsubs = [bare.declare_subscriber("bench/lat/direct", raw_handler(seen_direct, arrived[1])),
+                 bare.declare_subscriber("bench/lat/relaywild/x", raw_handler(seen_relay_wild, arrived[6])),
                  bare.declare_subscriber("bench/lat/codec-direct",
                                          direct_floor_handler(floor_direct, seen_codec_direct, arrived[2]))]
         extra = []
@@ -389,7 +398,7 @@ def run_monitor(endpoint: str, relay_port: int, samples: int, breakdown: bool, d
                 d.undeclare()
             lst.close()
         out = {"rfm": seen_rfm[1:], "bare": seen_bare[1:], "codec": seen_codec[1:], "bare_direct": seen_direct[1:],
-               "codec_direct": seen_codec_direct[1:], "bare_server": seen_server[1:], "bare_session": seen_session[1:], "bare_wildcard": seen_wild[1:], "rfm_woken": woke_rfm[1:]}
+               "codec_direct": seen_codec_direct[1:], "bare_server": seen_server[1:], "bare_session": seen_session[1:], "bare_wildcard": seen_wild[1:], "bare_relay_wild": seen_relay_wild[1:], "rfm_woken": woke_rfm[1:]}
         if breakdown:
             out["rfm_event"] = (event_at + [0.0] * samples)[:samples]
             out["rfm_direct_at"] = direct_at
@@ -403,6 +412,7 @@ RATIOS = {
     "rfm/bare_server": ("rfm", "bare_server"),         # zenoh routing only, in the server's process
     "rfm/bare_session": ("rfm", "bare_session"),       # the same, by the RFM clients' own sessions
     "bare_wildcard/bare_session": ("bare_wildcard", "bare_session"),  # what a wildcard subscriber costs
+    "bare_relay_wild/bare_direct": ("bare_relay_wild", "bare_direct"),  # ... held by the routing process
     "codec/bare": ("codec", "bare"),
     "codec_direct/bare_direct": ("codec_direct", "bare_direct"),
 }
