@@ -234,9 +234,21 @@ def test_a_server_gathering_updates_applies_them_all_in_order_after_the_direct_m
 
 
 def _gathering_logged(srv, gathering: bool = True) -> bool:
-    """Whether the server's last ``update_gathering`` line says it gathers (``gathering``)."""
+    """Whether the server's last ``update_gathering`` line read so far says it gathers
+    (``gathering``; a thread of this process reads the server's log: a line may come later)."""
     lines = [e for e in srv.log_events() if e.get("event") == "update_gathering"]
     return bool(lines) and lines[-1].get("gathering") is gathering
+
+
+def _wait_gathering_logged(srv, gathering: bool, timeout_s: float = 10.0) -> None:
+    """Wait for the server's first ``update_gathering`` line saying ``gathering``."""
+    from clients.processes import parse_log_line
+
+    def says(line: str) -> bool:
+        rec = parse_log_line(line)
+        return rec is not None and rec.get("event") == "update_gathering" and rec.get("gathering") is gathering
+
+    srv.wait_line(says, timeout_s, f"update_gathering {gathering}")
 
 
 def _impostor_session(srv):
@@ -402,7 +414,7 @@ def test_a_gathering_server_gathers_only_while_someone_takes_updates_directly(se
         assert direct.wait_for(lambda t: t.frame("dm-g").motion.window[1] >= 1.0, 10) and direct.wait_synced(10)
         assert direct.wait_direct_keys(10)  # (declared on the owner's session: ahead of its next update)
         assert event_after(2.0) >= 0.999  # (its event confirms the owner's session to the mirror)
-        assert _gathering_logged(srv)
+        _wait_gathering_logged(srv, True)
         assert direct.wait_for(lambda t: t.frame("dm-g").motion.window[1] >= 2.0, 10)
         event_after(3.0)
         # taken at the tick after the one that took sample 2 (that tick began before its event was
@@ -413,6 +425,7 @@ def test_a_gathering_server_gathers_only_while_someone_takes_updates_directly(se
         direct.close()
     event_after(4.0)  # taken when the tick under way ends (at most a second)
     assert event_after(5.0) < 0.5
+    _wait_gathering_logged(srv, False)  # (the first such line: it follows the one saying true)
     assert _gathering_logged(srv, False)
     assert owner.flush(10)["refused"] == 0
 
