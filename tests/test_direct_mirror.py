@@ -614,18 +614,22 @@ def test_a_direct_mirror_closed_while_it_subscribes_a_large_tree_ends_at_once_an
 
 
 def test_a_server_stopped_while_it_takes_updates_queues_every_one_before_its_wake_up(monkeypatch):
-    """The stop comes while the gathering receiver is handling what it took (each update made
-    slow to handle, 3 ms), updates streaming in: the receiver takes from its channel until the
-    stop's own wake-up, so no update received before it is left behind."""
+    """The stop comes while the gathering receiver is handling what it took (held in its
+    handler of the first update while five more updates, then the stop's wake-up, reach its
+    channel): the receiver takes from its channel until the stop's own wake-up, so no update
+    received before it is left behind."""
     from clients import connect
     from clients.processes import free_port
     from rfm_server.service import RfmService, ServiceConfig
 
     handle, gather = RfmService._on_update, RfmService._gather_updates
     left: list[int] = []
+    holding, release = threading.Event(), threading.Event()
 
-    def slow(self, sample):
-        time.sleep(0.003)  # (a slow handler: the stop comes while it works, not a wait for the network)
+    def held(self, sample):
+        if not holding.is_set():  # the first update: the receiver stays in its handler until released
+            holding.set()
+            release.wait(20)
         handle(self, sample)
 
     def gather_then_count(self, sub):
@@ -636,35 +640,42 @@ def test_a_server_stopped_while_it_takes_updates_queues_every_one_before_its_wak
         wake = f"{self.prefix}/update"  # updates ahead of a wake-up still there: received, never queued
         left.append(rest.index(wake) if wake in rest else 0)
 
-    monkeypatch.setattr(RfmService, "_on_update", slow)
+    monkeypatch.setattr(RfmService, "_on_update", held)
     monkeypatch.setattr(RfmService, "_gather_updates", gather_then_count)
     srv = RfmService(ServiceConfig(listen=[f"tcp/127.0.0.1:{free_port()}"], update_coalesce_s=0.01)).open()
-    sending, stop = threading.Event(), threading.Event()
+    arrived, woken = [0], threading.Event()
+    all_in = threading.Event()
+
+    def observe(sample):  # what reaches the server's session, next to its update channel
+        if str(sample.key_expr) == f"{srv.prefix}/update":
+            woken.set()
+        else:
+            arrived[0] += 1
+            if arrived[0] == 6:
+                all_in.set()
+
+    observer = srv.session.declare_subscriber(f"{srv.prefix}/update$*/**", observe)
     try:
         with connect(srv.cfg.listen[0], client_id="stop-race", wait_s=10.0) as c:
-            c.window = None  # (no flow control: the updates keep coming during the stop)
             follower = c.session.declare_subscriber(f"{srv.prefix}/direct", lambda sample: None)
             c.define("sr", "ssb", {"kind": "sampled", "t": [0.0], "position": [[0.0, 0.0, 0.0]], "max_samples": 5000})
-
-            def send():
-                for k in range(1, 3000):
-                    if stop.is_set():
-                        return
-                    try:
-                        c.update("sr", float(k), np.array([[float(k), 0.0, 0.0]]))
-                    except errors.FrameError:
-                        return
-                    if k == 100:
-                        sending.set()
-                    time.sleep(0.004)  # (the stream's pace, which the slow handler follows)
-
-            th = threading.Thread(target=send, daemon=True)
-            th.start()
-            assert sending.wait(20)
-            srv.close()
-            stop.set()
-            th.join(10)
+            c.update("sr", 1.0, np.array([[1.0, 0.0, 0.0]]))
+            assert holding.wait(20)
+            for k in range(2, 7):
+                c.update("sr", float(k), np.array([[float(k), 0.0, 0.0]]))
+            assert all_in.wait(20)
+            closing = threading.Thread(target=srv.close, daemon=True)
+            closing.start()
+            assert woken.wait(20)  # the stop's wake-up is in the channel, behind the five
+            release.set()
+            closing.join(20)
+            assert not closing.is_alive()
             follower.undeclare()
     finally:
+        release.set()
+        try:
+            observer.undeclare()
+        except zenoh.ZError:
+            pass  # (its session closed with the server)
         srv.close()
     assert left == [0]
