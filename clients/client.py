@@ -841,8 +841,7 @@ class RfmClient(FrameLookup):
         if self.window is None or not self.server_alive.is_set():
             return
         with self._flow_lock:
-            pending = self._sent - (self._base + self._acked[0] + self._acked[1])  # (_room, inline)
-            if pending + n <= self.window or pending <= 0:
+            if self._room(n):
                 return
         with self._flow:
             if self._flow.wait_for(lambda: self._closed or not self.server_alive.is_set() or self._room(n),
@@ -1227,10 +1226,9 @@ class RfmClient(FrameLookup):
         """Before an update message of ``name``: checked against the role (``what`` names the
         operation in a refusal), then admitted by the window (:meth:`_admit`)."""
         if self.access is not self._writes_allowed_by or self._access_for != self.server_id:
-            if self.access is not None or self._access_for != self.server_id:  # else check_allowed passes
-                used = self.check_allowed("write", f"{what} of {name!r}")  # (raises if refused)
-                if self._access_for == self.server_id:  # (the answer it found to allow writes)
-                    self._writes_allowed_by = used
+            used = self.check_allowed("write", f"{what} of {name!r}")  # (raises if refused)
+            if self._access_for == self.server_id:  # (the answer it found to allow writes)
+                self._writes_allowed_by = used
         if self.window is not None:  # (else _admit lets it go at once)
             self._admit()
 

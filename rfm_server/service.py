@@ -522,8 +522,8 @@ class RfmService:
         if self.cfg.update_coalesce_s > 0:
             # gathered on zenoh's side (a channel: no Python runs when an update arrives), then
             # taken together after the coalescing time while another session takes owners'
-            # updates directly (a direct mirror): zenoh's matching status of a publisher on an
-            # update key of the server's own, which never sends, tells
+            # updates directly (a direct mirror): zenoh's matching status of two publishers that
+            # never send tells (see _direct_followers)
             self._update_sub = s.declare_subscriber(f"{p}/update$*/**", zenoh.handlers.FifoChannel(GATHER_CHANNEL))
             self._direct_probe = s.declare_publisher(f"{p}/update/{self.server_id}/probe",
                                                      allowed_destination=zenoh.Locality.REMOTE)

@@ -166,7 +166,7 @@ def test_the_one_sample_append_keeps_nothing_for_a_time_not_after_the_last():
         tree.add_one_sample("f", 3.0, np.zeros(3))
     assert tree.sampled_frame("f") is None and tree.sampled_frame("nope") is None and tree.sampled_frame("root") is None
     f, m = tree.sampled_frame("s")
-    assert f.name == "s" and tree.add_one_sample_to(m, 3.0, np.zeros(3)) == 3
+    assert f.name == "s" and tree.append_checked_sample_to(m, 3.0, np.zeros(3)) == 3
 
 
 @pytest.mark.parametrize("t, p", [(math.nan, np.zeros(3)), (math.inf, np.zeros(3)), (1.0, np.array([math.nan, 0.0, 0.0])),

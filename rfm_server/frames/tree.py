@@ -398,16 +398,11 @@ class FrameTree:
                 m = m.edges[0].motion
             return (f, m) if isinstance(m, _SampledMotion) else None
 
-    def add_one_sample_to(self, motion: _SampledMotion, t: float, position: np.ndarray) -> int | None:
-        """:meth:`add_one_sample` to the sampled motion of a frame as :meth:`sampled_frame` gave
-        it (the caller keeps the tree from changing in between)."""
-        with self._lock:
-            return motion.add_one(t, position)
-
     def append_checked_sample_to(self, motion: _SampledMotion, t: float, position: np.ndarray) -> int | None:
-        """:meth:`add_one_sample_to` of a sample its caller has checked
-        (:meth:`SampledMotion.append_checked`: a finite float time, a finite float64 position
-        of shape (3,))."""
+        """:meth:`add_one_sample` to the sampled motion of a frame as :meth:`sampled_frame` gave
+        it (the caller keeps the tree from changing in between), of a sample its caller has
+        checked (:meth:`SampledMotion.append_checked`: a finite float time, a finite float64
+        position of shape (3,))."""
         with self._lock:
             return motion.append_checked(t, position)
 
