@@ -342,9 +342,9 @@ def run_monitor(endpoint: str, relay_port: int, samples: int, breakdown: bool, d
                 self._seen(ts)
 
         if breakdown:
-            def _on_direct(self, sample):  # (breakdown) when the owner's update reaches the mirror
+            def _on_direct(self, cid, name, sample):  # (breakdown) when the owner's update reaches the mirror
                 direct_at.append(time.monotonic())
-                super()._on_direct(sample)
+                super()._on_direct(cid, name, sample)
 
     seen_server = [0.0] * (samples + 1)
     seen_session = [0.0] * (samples + 1)  # raw bytes routed as update()'s are, by the RFM clients' sessions

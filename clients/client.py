@@ -1237,27 +1237,49 @@ class RfmClient(FrameLookup):
         by the frame's :class:`~rfm_server.protocol.codec.OneSampleUpdate` (the bytes
         ``codec.encode`` would write for it). False, nothing sent, for a name the layout cannot
         hold (not a frame name), or for a frame this client did not define (no layout kept for
-        it): the general path sends it."""
-        self._admit_write(name, "update")
-        with self._lock:
-            form = self._one_forms.get(name)
-            if form is None or form.session != self.session_id or form.sent != self.send_time:
-                if name not in self._owned:  # (a layout kept per owned frame only: bounded)
-                    return False
-                try:
-                    form = codec.OneSampleUpdate(name, self.client_id, self.session_id, self.send_time)
-                except errors.InvalidMessageError:
-                    return False
-                self._one_forms[name] = form
-            self._seq += 1
-            raw = form.encode(self._seq, t_data, p_data, time.time() if form.sent else None)
-            self._put_raw(name, raw)
-            kept = self._kept_samples(name)
-            if kept is not None:
-                kept["t"].append(_UNPACK_1(t_data)[0])
-                kept["position"].append(list(_UNPACK_3(p_data)))
-                for key, d in _SAMPLE_DEFAULTS.items():
-                    kept[key].append(d)
+        it): the general path sends it.
+
+        The common case takes one step under the flow lock: writes allowed by the access
+        answer last found (:meth:`_admit_write`) and room in the window, the update counted
+        sent at once; anything else goes through :meth:`_admit_write`, which checks, waits or
+        raises."""
+        with self._flow_lock:
+            a, r = self._acked
+            window = self.window
+            ready = self.access is self._writes_allowed_by and self._access_for == self.server_id and (
+                window is None or self._sent - self._base - a - r < window)
+            if ready:
+                self._sent += 1
+        if not ready:
+            self._admit_write(name, "update")
+            with self._flow_lock:
+                self._sent += 1
+        sent = False
+        try:
+            with self._lock:
+                form = self._one_forms.get(name)
+                if form is None or form.session != self.session_id or form.sent != self.send_time:
+                    if name not in self._owned:  # (a layout kept per owned frame only: bounded)
+                        return False
+                    try:
+                        form = codec.OneSampleUpdate(name, self.client_id, self.session_id, self.send_time)
+                    except errors.InvalidMessageError:
+                        return False
+                    self._one_forms[name] = form
+                self._seq += 1
+                raw = form.encode(self._seq, t_data, p_data, time.time() if form.sent else None)
+                (self._publishers.get(name) or self._publisher(name)).put(raw)
+                sent = True
+                kept = self._kept_samples(name)
+                if kept is not None:
+                    kept["t"].append(_UNPACK_1(t_data)[0])
+                    kept["position"].append(list(_UNPACK_3(p_data)))
+                    for key, d in _SAMPLE_DEFAULTS.items():
+                        kept[key].append(d)
+        finally:
+            if not sent:  # (counted sent above: not sent after all)
+                with self._flow_lock:
+                    self._sent -= 1
         return True
 
     def _keep_samples(self, name: str, samples: dict[str, Any]) -> None:

@@ -63,6 +63,7 @@ import math
 import threading
 import time
 from collections import deque
+from functools import partial
 from typing import Any, Callable, Protocol
 
 import numpy as np
@@ -640,7 +641,7 @@ class TreeListener(FrameLookup):
                 self._undeclare_quietly(cur[2])
                 self._owner_key(cur[1], -1)
             if want is not None:
-                sub = s.declare_subscriber(want[0], self._on_direct)
+                sub = s.declare_subscriber(want[0], partial(self._on_direct, want[1], n))
                 with self._lock:
                     closed = self._closed
                     if not closed:
@@ -659,7 +660,8 @@ class TreeListener(FrameLookup):
         got = self._direct_owners.get(owner)
         if got is None:
             if change > 0:
-                sub = self.client.session.declare_subscriber(f"{self._batch_base}{owner}", self._on_direct)
+                sub = self.client.session.declare_subscriber(f"{self._batch_base}{owner}",
+                                                             partial(self._on_direct_batch, owner))
                 with self._lock:
                     closed = self._closed
                     if not closed:
@@ -730,30 +732,29 @@ class TreeListener(FrameLookup):
         return False
 
     # ------------------------------------------------------------------ direct samples
-    def _on_direct(self, sample: zenoh.Sample) -> None:
-        """An owner's update on ``P/update/<client_id>/<name>`` (``direct``): its samples applied
-        now when the mirror may (module docstring), else left to the server's event; a batch on
-        ``P/updates/<client_id>``: see :meth:`_direct_batch`."""
+    def _on_direct(self, cid: str, name: str, sample: zenoh.Sample) -> None:
+        """An update of owner ``cid``'s frame ``name``, on ``P/update/<cid>/<name>``, the
+        frame's own subscription (``direct``; the subscription gives both, so nothing here
+        reads the key): its samples applied now when the mirror may (module docstring), else
+        left to the server's event."""
         try:
-            key = str(sample.key_expr)
-            if key.startswith(self._batch_base):
-                self._direct_batch(key, sample.payload.to_bytes())
-            elif self._direct_update(key, sample.payload.to_bytes()):
+            if self._direct_update(cid, name, sample.payload.to_bytes()):
                 self._notify()
         except Exception as exc:  # noqa: BLE001 - a bug in the mirror: resync rather than drift
             self._unexpected("direct update callback", exc)
 
-    def _direct_update(self, key: str, raw: bytes) -> bool:
-        """Apply one owner's update if the mirror may; True if it changed the mirror. One sample
-        of a time and a position (what ``update()`` sends for one sample) takes a path without
-        numpy calls; anything else, or that sample where it does not simply follow the frame's
-        last one, the general path."""
-        base = self._update_base
-        if not key.startswith(base):
-            return False  # another P/update* key: the server refuses what it carries
-        cid, sep, name = key[len(base):].partition("/")
-        if not sep:
-            return False
+    def _on_direct_batch(self, cid: str, sample: zenoh.Sample) -> None:
+        """A batch of owner ``cid``'s updates, on ``P/updates/<cid>``: see :meth:`_direct_batch`."""
+        try:
+            self._direct_batch(cid, sample.payload.to_bytes())
+        except Exception as exc:  # noqa: BLE001 - a bug in the mirror: resync rather than drift
+            self._unexpected("direct batch callback", exc)
+
+    def _direct_update(self, cid: str, name: str, raw: bytes) -> bool:
+        """Apply one update of owner ``cid``'s frame ``name`` if the mirror may; True if it
+        changed the mirror. One sample of a time and a position (what ``update()`` sends for one
+        sample) takes a path without numpy calls; anything else, or that sample where it does
+        not simply follow the frame's last one, the general path."""
         # one sample of a time and a position: read from the bytes of the confirmed session's
         # layout, else decoded without numpy; anything else decoded in full
         form = self._one_forms.get(name)
@@ -850,11 +851,10 @@ class TreeListener(FrameLookup):
         self._direct_applied(name, ts)
         self._changed.notify_all()
 
-    def _direct_batch(self, key: str, raw: bytes) -> None:
-        """A batch of an owner's updates: not applied on arrival, but the frames it names take
-        no direct sample until the server's events of it arrive (so a later single update never
-        goes ahead of it)."""
-        cid = key[len(self._batch_base):]
+    def _direct_batch(self, cid: str, raw: bytes) -> None:
+        """A batch of owner ``cid``'s updates: not applied on arrival, but the frames it names
+        take no direct sample until the server's events of it arrive (so a later single update
+        never goes ahead of it)."""
         try:
             msg, entries = codec.decode_update_batch(raw)
         except errors.FrameError:

@@ -444,8 +444,8 @@ def test_an_owners_old_session_is_trusted_no_more_once_it_is_gone(server_factory
     seen_forged = threading.Event()
 
     class Watching(Recording):
-        def _direct_update(self, key, raw):
-            out = super()._direct_update(key, raw)
+        def _direct_update(self, cid, name, raw):
+            out = super()._direct_update(cid, name, raw)
             if forged and raw == forged[0]:
                 seen_forged.set()
             return out
@@ -567,7 +567,7 @@ def test_a_batch_sent_before_the_session_is_confirmed_holds_back_the_samples_aft
                  "updates": batch_entries([("dm-bt", 5.0, np.array([[5.0, 0.0, 0.0]]))], True)}
         with direct._changed:
             cands = direct._candidates["dm-bt"] = deque([("a" * 32, mirror._samples_key(u), 4.0)])
-            direct._direct_batch(f"{gathering_server.prefix}/updates/{owner.client_id}", codec.encode(batch))
+            direct._direct_batch(owner.client_id, codec.encode(batch))
             assert ("a" * 32, mirror._BATCH_KEY, 5.0) in cands
             direct._confirm_session("dm-bt", u, [4.0], cands)
             assert direct._trusted["dm-bt"] == "a" * 32 and direct._behind["dm-bt"][0] == 5.0
@@ -580,10 +580,10 @@ class _Counting(Recording):
 
     after_close = 0
 
-    def _on_direct(self, sample):
+    def _on_direct(self, cid, name, sample):
         if self._closed:
             type(self).after_close += 1
-        super()._on_direct(sample)
+        super()._on_direct(cid, name, sample)
 
 
 def test_a_direct_mirror_closed_while_it_subscribes_a_large_tree_ends_at_once_and_leaves_nothing(

@@ -136,6 +136,33 @@ def test_update_waits_for_the_window_then_raises_if_no_acknowledgement(service):
         assert rfm.flush(5.0)["applied"] == 6
 
 
+def test_an_update_whose_put_fails_is_not_counted_sent_and_the_next_one_goes(service):
+    """The one-sample path counts an update sent before its put: a put that raises takes the
+    count back (nothing waits for an acknowledgement that cannot come), the error reaches the
+    caller, and the next update goes through the window as usual."""
+    with connect(_endpoint(service), client_id="flow-putfail", wait_s=5.0) as rfm:
+        rfm.define("pf", "ssb", SAMPLED)
+        rfm.update("pf", 1.0, [0.0, 0.0, 0.0])
+        assert rfm.flush(5.0)["sent"] == 1
+        real = rfm._publisher("pf")
+
+        class Failing:
+            def put(self, raw):
+                raise zenoh.ZError("the session is gone (test)")
+
+            def undeclare(self):
+                real.undeclare()
+
+        rfm._publishers["pf"] = Failing()
+        for position in ([1.0, 0.0, 0.0], np.array([[1.0, 0.0, 0.0]])):
+            with pytest.raises(zenoh.ZError, match="test"):
+                rfm.update("pf", 2.0, position)
+        assert rfm.flow()["sent"] == 1 and rfm.flow()["unacknowledged"] == 0
+        rfm._publishers["pf"] = real
+        rfm.update("pf", 2.0, np.array([[2.0, 0.0, 0.0]]))
+        assert rfm.flush(5.0) == {"sent": 2, "applied": 2, "refused": 0, "unacknowledged": 0, "window": rfm.window}
+
+
 def test_refused_updates_are_counted_as_handled(service):
     with connect(_endpoint(service), client_id="flow-refused", wait_s=5.0) as rfm:
         rfm.define("ref", "ssb", SAMPLED)

@@ -278,6 +278,9 @@ _UNPACK_1B = struct.Struct(">d").unpack
 _NUMBER_TYPES = (float, int, np.float64)  # (not bool: the general path decides what True means)
 
 
+_ONE_ROW_SHAPES = ((3,), (1, 3))  # (the shapes of one position one_sample_bytes takes)
+
+
 def one_sample_bytes(t: Any, position: Any) -> tuple[bytes, bytes] | None:
     """The float64 bytes of one sample, ``t`` one number and ``position`` three (a list or
     tuple of numbers, or a float64 array of shape (3,) or (1, 3)): what :func:`encode` writes as
@@ -292,8 +295,7 @@ def one_sample_bytes(t: Any, position: Any) -> tuple[bytes, bytes] | None:
             if len(position) != 3:
                 return None
             data = _PACK_3(*position)
-        elif tp is np.ndarray and position.dtype is _F8 and position.size == 3 and (
-                position.ndim == 1 or position.shape == (1, 3)):
+        elif tp is np.ndarray and position.dtype is _F8 and position.shape in _ONE_ROW_SHAPES:
             data = position.tobytes()
         else:
             return None
