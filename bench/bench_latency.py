@@ -326,20 +326,21 @@ def run_monitor(endpoint: str, relay_port: int, samples: int, breakdown: bool, d
         server's event, or (a direct mirror) from the owner's update on arrival (instrumentation
         only)."""
 
-        def _seen(self, ts) -> None:
-            now = time.monotonic()
+        def _seen(self, ts, now: float) -> None:
             for t in np.atleast_1d(ts).tolist():
                 if 0 < t <= samples and not seen_rfm[int(t)]:
                     seen_rfm[int(t)] = now
 
         def _apply(self, ev, *rest):  # rest: what the mirror passes beside the event (its fingerprint)
             super()._apply(ev, *rest)
+            now = time.monotonic()
             if ev.get("name") == NAME and "samples" in ev:
-                self._seen(ev["samples"]["t"])
+                self._seen(ev["samples"]["t"], now)
 
         def _direct_applied(self, name, ts):
+            now = time.monotonic()  # (first: the time the sample is held, not this method's work)
             if name == NAME:
-                self._seen(ts)
+                self._seen(ts, now)
 
         if breakdown:
             def _on_direct(self, cid, name, sample):  # (breakdown) when the owner's update reaches the mirror

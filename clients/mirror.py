@@ -777,7 +777,12 @@ class TreeListener(FrameLookup):
                 return False
             session, seq = msg.get("session"), msg.get("seq")
         with self._lock:  # (the lock of self._changed, entered without the Condition's Python frames)
-            in_order = self._in_order(session, seq)
+            st = self._seqs.get(session) if got is not None else None
+            if st is not None and seq == st[0] and not st[1]:  # (_in_order's common case, inline: the
+                st[0] = seq + 1                                # next message, none ahead of a gap)
+                in_order = True
+            else:
+                in_order = self._in_order(session, seq)
             tree = self.tree
             if tree is None or self._syncing or self._rollback_pending or not self.synced.is_set():
                 return False
@@ -812,11 +817,15 @@ class TreeListener(FrameLookup):
                     self._one_forms[name] = codec.OneSampleUpdate(name, cid, session, "sent" in msg)
                 row = np.frombuffer(p_data)  # (t and row finite: checked by the layout or the decoder)
                 if target is not None and name not in self._behind:  # (_may_apply, inline)
-                    motion, prov = target[1], self._provisional_of(name)
+                    motion, prov = target[1], self._provisional.get(name)
+                    if prov is None:
+                        prov = self._provisional_of(name)
                     if (motion.max_samples is None or len(prov) < motion.max_samples // 2) and \
                             tree.append_checked_sample_to(motion, t, row) is not None:
                         prov.append((t, time.monotonic()))
-                        self._applied_direct(name, (t,))
+                        self.direct_applied += 1  # (_applied_direct, inline)
+                        self._direct_applied(name, (t,))
+                        self._changed.notify_all()
                         return True
                 s = {"t": np.frombuffer(t_data), "position": row.reshape(1, 3)}
             rest = tree.unheld(name, s)

@@ -499,7 +499,8 @@ class SampledMotion(Motion):
         self._v.append(_ZERO3)
         self._q.append(_QUAT_ID)
         self._w.append(_ZERO3)
-        return self._cap()
+        n, cap = len(self._t), self.max_samples
+        return self._cap() if cap is not None and n > cap else n  # (the window's check, inline)
 
     def _cap(self) -> int:
         """Drop the oldest samples beyond ``max_samples``; the number held."""
