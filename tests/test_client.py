@@ -331,6 +331,34 @@ def test_listener_stays_equal_to_server_under_random_changes(shared_server, clie
         assert tf.resyncs == 1  # followed by events alone, no gap
 
 
+def test_a_frame_re_parented_off_a_sampled_frame_answers_alike_on_the_server_and_its_mirrors(shared_server,
+                                                                                          client_factory):
+    """A frame fixed on a sampled frame, re-parented to the Earth, then the sampled frame's next
+    sample: the link the frame left was captured with the samples it held then, on the server
+    as in a mirror that saw the re-parenting and one loaded after it. All three give the same
+    bits inside that window and refuse a time beyond it."""
+    owner, reader = client_factory(shared_server), client_factory(shared_server)
+    owner.define("rp-s", "earth", {"kind": "sampled", "t": [0.0, 1.0],
+                                   "position": [[0.0, 0.0, 0.0], [1.0, 0.0, 0.0]], "max_samples": 100})
+    owner.define("rp-f", "rp-s", {"kind": "fixed", "position": [0.0, 1.0, 0.0]})
+    x = [[0.1, 0.2, 0.3, 0.0, 0.0, 0.0]]
+    with reader.listener() as saw:
+        assert saw.wait_for(lambda tree: "rp-f" in tree, 10)
+        owner.redefine("rp-f", parent="earth")
+        owner.update("rp-s", 2.0, [5.0, 0.0, 0.0])
+        assert owner.flush(10)["applied"] >= 1
+        moved = lambda tree: tree.frame("rp-f").parent == "earth" and tree.frame("rp-s").motion.window[1] == 2.0
+        assert saw.wait_for(moved, 10)
+        with reader.listener() as loaded:
+            assert loaded.wait_for(lambda tree: "rp-f" in tree and moved(tree), 10)
+            remote = reader.transform("earth", "rp-f", 0.5, x)
+            for mirror in (saw, loaded):
+                np.testing.assert_array_equal(mirror.transform("earth", "rp-f", 0.5, x), remote)
+            for answer in (reader, saw, loaded):
+                with pytest.raises(errors.FutureExtrapolationError):
+                    answer.transform("earth", "rp-f", 2.0, x)
+
+
 def test_mirror_first_asks_the_server_only_for_what_the_mirror_lacks():
     class Stub(FrameLookup):
         def __init__(self, exc=None):

@@ -641,6 +641,39 @@ def test_reparented_sampled_frame_keeps_taking_samples():
         tree.transform_states("w", "s", 2.5, [0.0, 0.0, 0.0])
 
 
+@pytest.mark.parametrize("leaves", ["sampled", "re-parented sampled"])
+def test_a_link_a_reparenting_captures_keeps_the_samples_it_held_then_as_its_wire_form_does(leaves):
+    """A frame fixed on a sampled frame ``s`` (or on a sampled frame that was itself re-parented),
+    re-parented to the root: the link it leaves is captured as it is then. Later samples of
+    ``s`` move it neither in the tree nor in a tree built from the frames' wire forms (what a
+    mirror and a restarted server hold): both give the same bits inside the captured window and
+    the same refusal beyond it; ``s`` itself takes the new samples."""
+
+    def build(tree):
+        tree.add("b", "w", FixedMotion([0.0, 5.0, 0.0]))
+        tree.add("s", "w", SampledMotion([0.0, 1.0], [[0.0, 0.0, 0.0], [1.0, 0.0, 0.0]]))
+        if leaves == "re-parented sampled":
+            tree.reparent("s", "b")
+
+    tree = FrameTree("w")
+    build(tree)
+    tree.add("f", "s", FixedMotion([0.0, 1.0, 0.0]))
+    tree.reparent("f", "w")
+    copy = FrameTree("w")
+    for name in ("b", "s", "f"):
+        copy.add_from_dict(tree.frame_to_dict(name))
+    for tr in (tree, copy):
+        tr.add_samples("s", [2.0], [[5.0, 0.0, 0.0]])
+    x = np.array([0.1, 0.2, 0.3, 0.0, 0.0, 0.0])
+    a, b = tree.transform_states("w", "f", 0.5, x), copy.transform_states("w", "f", 0.5, x)
+    np.testing.assert_array_equal(a, b)
+    np.testing.assert_allclose(a[:3], [0.6, 1.2, 0.3], atol=1e-12)
+    for tr in (tree, copy):
+        with pytest.raises(FutureExtrapolationError, match="after the latest sample at 1.0"):
+            tr.transform_states("w", "f", 2.0, x)
+        np.testing.assert_allclose(tr.transform_states("w", "s", 2.0, x)[:3], [5.1, 0.2, 0.3], atol=1e-12)
+
+
 @pytest.mark.parametrize("pair", [("w", "a"), ("a", "w"), ("d", "c"), ("c", "c")], ids=["link", "inverted-link", "path", "same"])
 @pytest.mark.parametrize("order", [1, 2, 3])
 def test_cached_static_transforms_cannot_be_edited_through_what_transform_returns(pair, order):

@@ -543,8 +543,8 @@ class FrameTree:
             # a frame re-parented before contributes its captured edges, not itself: the chain
             # stays flat, so its first edge is still the motion its owner defined
             chain = list(f.motion.edges) if isinstance(f.motion, _ComposedMotion) else [f.captured_edge()]
-            chain += [fr.captured_step(False) for fr in src_steps]
-            chain += [fr.captured_step(True) for fr in reversed(tgt_steps)]
+            chain += [_as_now(fr.captured_step(False)) for fr in src_steps]
+            chain += [_as_now(fr.captured_step(True)) for fr in reversed(tgt_steps)]
             chain = _cancel_inverse_pairs(chain)
             self._frames[f.parent].children.discard(name)  # type: ignore[index]
             self._frames[new_parent].children.add(name)
@@ -953,6 +953,25 @@ class FrameTree:
         if g and g != tree.global_frame:
             tree.set_global(g)
         return tree
+
+
+def _holds_samples(motion: _Motion) -> bool:
+    """Whether ``motion`` changes in place as samples come (a sampled motion, or a chain holding
+    one)."""
+    if isinstance(motion, _SampledMotion):
+        return True
+    return isinstance(motion, _ComposedMotion) and any(_holds_samples(e.motion) for e in motion.edges)
+
+
+def _as_now(edge: _Edge) -> _Edge:
+    """A link captured by :meth:`FrameTree.reparent`, as it is now: ``edge`` itself, or, where
+    its motion holds samples, the link with a copy of that motion made from its wire form, so
+    that it takes none of the link's later samples. Every mirror and a restarted server build
+    the chain from the frame's wire form; a live link here would follow samples that theirs
+    never see, and the server's answers would part from theirs."""
+    if not _holds_samples(edge.motion):
+        return edge
+    return _Edge(_motion_from_dict(edge.motion.to_dict()), edge.tfac, edge.sx, edge.sv, edge.sa, edge.inverted)
 
 
 def _cancel_inverse_pairs(chain: list[_Edge]) -> list[_Edge]:
