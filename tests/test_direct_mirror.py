@@ -538,13 +538,16 @@ def test_an_owners_single_update_ahead_of_an_earlier_message_waits_for_its_event
         direct.close()
 
 
-def test_a_batch_sent_before_the_session_is_confirmed_holds_back_the_samples_after_it(gathering_server,
+def test_a_batch_sent_before_the_session_is_confirmed_holds_back_the_samples_after_it(server_factory,
                                                                                        client_factory):
     """A single update, a batch of the same frame (it reaches the mirror before the first
     one's event, so while the session is not confirmed yet), then, once that event confirmed
     the session, another single update: it waits for the batch's event (no rollback); the
-    mirror ends holding the server's samples."""
-    owner, watcher = client_factory(gathering_server), client_factory(gathering_server)
+    mirror ends holding the server's samples. The server gathers 200 ms: the first update's
+    event must come after its direct copy (which the session's confirmation needs), and under
+    a full suite's load 20 ms was once not enough."""
+    srv = server_factory("--update-coalesce-ms", "200")
+    owner, watcher = client_factory(srv), client_factory(srv)
     direct = Recording(watcher, direct=True)
     try:
         owner.define("dm-bt", "earth", SAMPLED)
