@@ -132,7 +132,10 @@ def ingress_rules(role: str, identity: str, prefix: str = "rfm") -> list[tuple[t
         return [(ZENOH_MESSAGES, (f"{p}/**",)), *_app_read_rules(p), *_publish_rules(p, identity, APP_KEYS)]
     rules: list[tuple[tuple[str, ...], tuple[str, ...]]] = [
         (("query",), tuple(f"{p}/{k}" for k in READ_QUERIES) + (f"{p}/frames/**",)),
-        (("declare_subscriber",), (f"{p}/frames/**", f"{p}/refused/{identity}", f"{p}/ack/{identity}")),
+        (("declare_subscriber",), (f"{p}/frames/**", f"{p}/refused/{identity}", f"{p}/ack/{identity}",
+                                   # a direct mirror's: the owners' updates, frame by frame and their
+                                   # batches, and the marker telling the server one follows
+                                   f"{p}/update/*/*/**", f"{p}/updates/*", f"{p}/direct")),
         # the servers' tokens: the primary's (server, term) and the standbys' (a client that saw
         # a standby waits for its takeover instead of failing at once)
         (("declare_liveliness_subscriber", "liveliness_query"),

@@ -674,6 +674,28 @@ def test_a_link_a_reparenting_captures_keeps_the_samples_it_held_then_as_its_wir
         np.testing.assert_allclose(tr.transform_states("w", "s", 2.0, x)[:3], [5.1, 0.2, 0.3], atol=1e-12)
 
 
+@pytest.mark.parametrize("own", ["fixed", "sampled"])
+def test_a_frame_re_parented_back_across_a_sampled_frame_gets_its_own_motion_back(own):
+    """Re-parented off a sampled frame ``s`` and back onto it: the captured copy of ``s``'s link
+    and the link itself cancel, the frame's own motion object is restored, and it follows
+    ``s``'s later samples again (a tree built from the frames' wire forms alike)."""
+    tree = FrameTree("w")
+    tree.add("s", "w", SampledMotion([0.0, 1.0], [[0.0, 0.0, 0.0], [1.0, 0.0, 0.0]]))
+    motion = FixedMotion([0.0, 1.0, 0.0]) if own == "fixed" else SampledMotion([0.0, 2.0], [[0.0, 1.0, 0.0]] * 2)
+    tree.add("f", "s", motion)
+    tree.reparent("f", "w")
+    tree.reparent("f", "s")
+    assert tree.frame("f").motion is motion
+    copy = FrameTree("w")
+    for name in ("s", "f"):
+        copy.add_from_dict(tree.frame_to_dict(name))
+    x = np.zeros(6)
+    for tr in (tree, copy):
+        tr.add_samples("s", [2.0], [[5.0, 0.0, 0.0]])
+    np.testing.assert_array_equal(tree.transform_states("w", "f", 2.0, x), copy.transform_states("w", "f", 2.0, x))
+    np.testing.assert_allclose(tree.transform_states("w", "f", 2.0, x)[:3], [5.0, 1.0, 0.0], atol=1e-12)
+
+
 @pytest.mark.parametrize("pair", [("w", "a"), ("a", "w"), ("d", "c"), ("c", "c")], ids=["link", "inverted-link", "path", "same"])
 @pytest.mark.parametrize("order", [1, 2, 3])
 def test_cached_static_transforms_cannot_be_edited_through_what_transform_returns(pair, order):

@@ -550,9 +550,10 @@ def test_writer_claiming_another_writers_id_is_refused(deployment):
     a = dep.auth
     geo, victim, leo, probe = _victim_and_leo(dep, f"geo-sat-{a}", 7000.0, f"barrier-leo-{a}", 1.0)
     reader = dep.client("display")
-    listeners = [geo.listener(), reader.listener()]
+    listeners = [geo.listener(), reader.listener(), reader.listener(direct=True)]
     for lst in listeners:
         synced(lst, geo)
+    assert listeners[2].wait_direct_keys(10.0)
     before = {k: v for k, v in server_tree(geo).items() if k != probe}
     s = leo.session  # the attacker's own login, the session its client writes on
     sid = leo.session_id
@@ -576,7 +577,10 @@ def test_writer_claiming_another_writers_id_is_refused(deployment):
             (f"rfm/update/vehicle-leo/{victim}", "vehicle-leo"), (f"rfm/update/{victim}", "vehicle-earth-plain"),
             # leo's own key without a frame chunk (P/update/<id>/** would match it): dropped by zenoh
             # (P/update/<id>/*/**), and the server would count it for nobody and tell only leo
-            ("rfm/update/vehicle-leo", "vehicle-earth-plain")]
+            ("rfm/update/vehicle-leo", "vehicle-earth-plain"),
+            # wildcard keys covering geo's frame key, which a direct mirror's exact subscription
+            # of it would receive: dropped by zenoh (a put's key must lie within leo's own keys)
+            (f"rfm/update/*/{victim}", "vehicle-earth-plain"), ("rfm/update/**", "vehicle-earth-plain")]
     geo_flow = geo.flow()
     for key, cid in puts:
         s.put(key, codec.encode({**upd, "client_id": cid, "session": sid}))
@@ -595,6 +599,18 @@ def test_writer_claiming_another_writers_id_is_refused(deployment):
     assert leo.wait_refusals(2, 10.0), leo.refusals
     assert sorted(e.code for e in leo.refusals) == [errors.NotOwnerError.code, errors.AccessDeniedError.code]
     assert geo.refusals == [] and geo.flow()["refused"] == geo_flow["refused"]  # nothing injected into geo's counts
+    # the direct mirror follows the owners' updates under the access control: leo's own next
+    # samples are applied on arrival (each one's direct copy may lose the race to its event,
+    # so up to 20, one at a time), and it rolled nothing back (no forged sample was applied)
+    direct = listeners[2]
+    for k in range(20):
+        t = 3.0 + k
+        leo.update(probe, [t], [[t, 0.0, 0.0]])
+        assert direct.wait_for(lambda tree: tree.frame(probe).motion.window[1] >= t, 10.0)
+        if direct.direct_applied:
+            break
+    assert direct.direct_applied >= 1, f"{a}: the direct mirror applied none of leo's updates on arrival"
+    assert direct.direct_rollbacks == 0 and direct.divergences == 0
     # the library refuses to start a client for an id a live session holds
     with pytest.raises(errors.FrameError):
         _client_as(dep, "vehicle-leo", "vehicle-earth-plain")

@@ -692,12 +692,22 @@ class KeplerMotion(Motion):
 
 # ---------------------------------------------------------------------- internal models
 class _Edge:
-    """One captured link of a chain: a motion with the unit factors of its child/parent pair."""
+    """One captured link of a chain: a motion with the unit factors of its child/parent pair.
+    ``origin``: for a link captured as a copy of a frame's motion, that motion (the link it
+    stands for: :meth:`same_link`); None where ``motion`` is the frame's motion itself, or is
+    not known to be a copy (a chain read from its wire form)."""
 
-    __slots__ = ("motion", "tfac", "sx", "sv", "sa", "inverted")
+    __slots__ = ("motion", "tfac", "sx", "sv", "sa", "inverted", "origin")
 
-    def __init__(self, motion: Motion, tfac: float, sx: float, sv: float, sa: float, inverted: bool):
+    def __init__(self, motion: Motion, tfac: float, sx: float, sv: float, sa: float, inverted: bool,
+                 origin: Motion | None = None):
         self.motion, self.tfac, self.sx, self.sv, self.sa, self.inverted = motion, tfac, sx, sv, sa, inverted
+        self.origin = origin
+
+    @property
+    def link(self) -> Motion:
+        """The frame's motion this link stands for: ``origin`` if it is a copy, else ``motion``."""
+        return self.motion if self.origin is None else self.origin
 
     def transform(self, t_tree: float, order: int) -> _StateTransform:
         if self.inverted:
@@ -705,10 +715,10 @@ class _Edge:
         return self.motion.transform(t_tree * self.tfac, order, self.sx, self.sv, self.sa)
 
     def same_link(self, other: "_Edge", ignore_direction: bool = False) -> bool:
-        """True if ``other`` is this very motion object with the same unit factors (and the
-        same direction unless ``ignore_direction``)."""
+        """True if ``other`` stands for this very link (:attr:`link`, the same motion object)
+        with the same unit factors (and the same direction unless ``ignore_direction``)."""
         return (
-            self.motion is other.motion
+            self.link is other.link
             and (self.tfac, self.sx, self.sv, self.sa) == (other.tfac, other.sx, other.sv, other.sa)
             and (ignore_direction or self.inverted is other.inverted)
         )

@@ -971,12 +971,15 @@ def _as_now(edge: _Edge) -> _Edge:
     never see, and the server's answers would part from theirs."""
     if not _holds_samples(edge.motion):
         return edge
-    return _Edge(_motion_from_dict(edge.motion.to_dict()), edge.tfac, edge.sx, edge.sv, edge.sa, edge.inverted)
+    return _Edge(_motion_from_dict(edge.motion.to_dict()), edge.tfac, edge.sx, edge.sv, edge.sa, edge.inverted,
+                 origin=edge.link)  # (the link it stands for: a return across it cancels, _cancel_inverse_pairs)
 
 
 def _cancel_inverse_pairs(chain: list[_Edge]) -> list[_Edge]:
     """``chain`` without the neighbouring pairs of one link and its inverse (a re-parenting
-    back and forth), which compose to the identity."""
+    back and forth), which compose to the identity. A link captured as a copy pairs with the
+    link it stands for (:attr:`_Edge.link`): re-parented back across a sampled frame, a frame is
+    defined on that frame again and follows its samples."""
     out: list[_Edge] = []
     for e in chain:
         if out and out[-1].inverted is not e.inverted and out[-1].same_link(e, ignore_direction=True):
