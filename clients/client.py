@@ -833,33 +833,44 @@ class RfmClient(FrameLookup):
         return self.window is None or pending + n <= self.window or pending <= 0
 
     def _admit(self, n: int = 1) -> None:
-        """Wait while the window cannot take ``n`` more updates (back-pressure from the server).
+        """Wait while the window cannot take ``n`` more updates (back-pressure from the server),
+        then count them sent: the room seen and the count taken in one step under the flow
+        lock, so that threads publishing at once never take the window beyond its size. The
+        caller publishes them next, or takes the count back (:meth:`_unsent`) if it does not.
 
         While no server is up (its token gone) nothing waits: the samples are kept for the
         re-announcement to the next server (bounded, :data:`REANNOUNCE_MAX_SAMPLES` per frame),
         which forgives what the old one did not acknowledge."""
-        if self.window is None or not self.server_alive.is_set():
-            return
         with self._flow_lock:
-            if self._room(n):
+            if self.window is None or not self.server_alive.is_set() or self._room(n):
+                self._sent += n
                 return
         with self._flow:
             if self._flow.wait_for(lambda: self._closed or not self.server_alive.is_set() or self._room(n),
                                    self.timeout_s):
                 if self._closed:
                     raise errors.ServerUnavailableError("the client is closed")
+                self._sent += n
                 return
         if not self._acks_seen and self._server_acks() is False:
             # a server older than this library: it never acknowledges, so no window
             _LOG.warning("the server does not acknowledge updates: flow control is off for this client")
-            self.window = None
+            with self._flow_lock:
+                self.window = None
+                self._sent += n
             return
         with self._flow:
             if self._room(n):
+                self._sent += n
                 return
             raise errors.RequestTimeoutError(
                 f"{self._sent - self._handled()} updates published are not acknowledged by the server after "
                 f"{self.timeout_s:g} s; this update was not sent (server gone or overloaded){self._silence_hint()}")
+
+    def _unsent(self, n: int = 1) -> None:
+        """Take back the count of ``n`` updates :meth:`_admit` counted sent that were not."""
+        with self._flow_lock:
+            self._sent -= n
 
     def _silence_hint(self) -> str:
         """What to add to a missing acknowledgement's message when none ever came (caller holds
@@ -879,20 +890,15 @@ class RfmClient(FrameLookup):
             return None
 
     def _put_update(self, name: str | None, msg: dict[str, Any], n: int = 1) -> None:
-        """Publish one update message counting for ``n`` updates (caller holds ``_lock``, after
-        :meth:`_admit`): on the frame's key, or (``name`` None) a batch on ``P/updates/<id>``."""
-        self._put_raw(name, codec.encode(msg), n)
-
-    def _put_raw(self, name: str | None, raw: bytes, n: int = 1) -> None:
-        """:meth:`_put_update` of a message already encoded."""
-        pub = (self._publishers.get(name) or self._publisher(name)) if name is not None else self._batch_publisher()
-        with self._flow_lock:
-            self._sent += n
+        """Publish one update message counting for ``n`` updates (caller holds ``_lock``; the
+        ``n`` counted sent by :meth:`_admit`, taken back if it is not published): on the
+        frame's key, or (``name`` None) a batch on ``P/updates/<id>``."""
         try:
-            pub.put(raw)
+            pub = (self._publishers.get(name) or self._publisher(name)) if name is not None \
+                else self._batch_publisher()
+            pub.put(codec.encode(msg))
         except BaseException:
-            with self._flow_lock:
-                self._sent -= n
+            self._unsent(n)
             raise
 
     def wait_refusals(self, count: int = 1, timeout_s: float = 5.0) -> bool:
@@ -1229,8 +1235,7 @@ class RfmClient(FrameLookup):
             used = self.check_allowed("write", f"{what} of {name!r}")  # (raises if refused)
             if self._access_for == self.server_id:  # (the answer it found to allow writes)
                 self._writes_allowed_by = used
-        if self.window is not None:  # (else _admit lets it go at once)
-            self._admit()
+        self._admit()  # (counts it sent; lets it go at once without a window)
 
     def _publish_one(self, name: str, t_data: bytes, p_data: bytes) -> bool:
         """:meth:`_publish_update` of one sample given as its float64 bytes: the message joined
@@ -1251,9 +1256,7 @@ class RfmClient(FrameLookup):
             if ready:
                 self._sent += 1
         if not ready:
-            self._admit_write(name, "update")
-            with self._flow_lock:
-                self._sent += 1
+            self._admit_write(name, "update")  # (counts it sent)
         sent = False
         try:
             with self._lock:
@@ -1278,8 +1281,7 @@ class RfmClient(FrameLookup):
                         kept[key].append(d)
         finally:
             if not sent:  # (counted sent above: not sent after all)
-                with self._flow_lock:
-                    self._sent -= 1
+                self._unsent()
         return True
 
     def _keep_samples(self, name: str, samples: dict[str, Any]) -> None:

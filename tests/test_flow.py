@@ -163,6 +163,52 @@ def test_an_update_whose_put_fails_is_not_counted_sent_and_the_next_one_goes(ser
         assert rfm.flush(5.0) == {"sent": 2, "applied": 2, "refused": 0, "unacknowledged": 0, "window": rfm.window}
 
 
+@pytest.mark.parametrize("window", [1, 3])
+def test_threads_publishing_at_once_never_take_the_window_beyond_its_size(service, window):
+    """Twelve threads of one client publish 40 updates each at once, the interpreter switching
+    threads every microsecond, the acknowledgements freeing the window one by one: the room is
+    seen and taken in one step (the fast path and the waiting one alike), so a watcher never
+    sees more than ``window`` updates unacknowledged, and every update is applied."""
+    import sys
+
+    with connect(_endpoint(service), client_id=f"flow-threads-{window}", wait_s=5.0, timeout_s=10.0) as rfm:
+        names = [f"thr{window}-{i}" for i in range(12)]
+        for n in names:
+            rfm.define(n, "ssb", SAMPLED)
+        rfm.window = window
+        most, done, go = [0], threading.Event(), threading.Barrier(len(names) + 1)
+
+        def watch() -> None:
+            go.wait(5.0)
+            while not done.is_set():
+                with rfm._flow_lock:
+                    most[0] = max(most[0], rfm._sent - rfm._handled())
+
+        def publish(name: str) -> None:
+            go.wait(5.0)
+            for k in range(1, 41):
+                rfm.update(name, float(k), [float(k), 0.0, 0.0] if k % 2 else np.array([[float(k), 0.0, 0.0]]))
+
+        switch = sys.getswitchinterval()
+        sys.setswitchinterval(1e-6)
+        try:
+            watcher = threading.Thread(target=watch)
+            threads = [threading.Thread(target=publish, args=(n,)) for n in names[1:]]
+            for th in [watcher, *threads]:
+                th.start()
+            publish(names[0])
+            for th in threads:
+                th.join(30.0)
+        finally:
+            done.set()
+            sys.setswitchinterval(switch)
+        watcher.join(5.0)
+        assert not any(th.is_alive() for th in [watcher, *threads])
+        flow = rfm.flush(10.0)
+        assert flow["applied"] == 12 * 40 and flow["refused"] == 0 and flow["unacknowledged"] == 0, flow
+        assert 1 <= most[0] <= window, most[0]
+
+
 def test_refused_updates_are_counted_as_handled(service):
     with connect(_endpoint(service), client_id="flow-refused", wait_s=5.0) as rfm:
         rfm.define("ref", "ssb", SAMPLED)
