@@ -367,3 +367,28 @@ def test_a_bad_update_coalescing_time_is_one_line_and_exit_2(value, said, capsys
     assert exc.value.code == 2 and len(lines) == 1, lines
     assert lines[0].startswith("rfm-server: error: argument --update-coalesce-ms") and said in lines[0], lines
     assert server.build_parser().parse_args(["--update-coalesce-ms", "2.5"]).update_coalesce_ms == 2.5
+
+
+@pytest.mark.parametrize("argv, code, says", [
+    (["echo", "--help"], 0, "usage"),
+    (["echo", "--no-such-option"], 2, "the following arguments are required: TARGET, SOURCE"),
+    (["no-such-command"], 2, "unknown command"),
+])
+def test_the_rfm_entry_ends_its_process_with_the_programs_code_and_output(argv, code, says):
+    """``python -m clients.programs.cli`` (the ``rfm`` console command's entry too): the exit code
+    and output of the command; a network program's process ends without the interpreter's
+    finalization (``HARD_EXIT``): a thread still running, which finalization would wait for (or
+    a zenoh thread it would unwind), does not hold it."""
+    script = ("import sys, threading, time\n"
+              "threading.Thread(target=time.sleep, args=(60,)).start()  # finalization would wait 60 s\n"
+              f"sys.argv = ['rfm', *{argv!r}]\n"
+              "from clients.programs.cli import entry\n"
+              "entry()\n")
+    if argv[0] not in cli.HARD_EXIT:  # (ended as usual: no thread left to wait for)
+        script = script.replace("threading.Thread(target=time.sleep, args=(60,)).start()", "pass")
+    t0 = time.monotonic()
+    out = subprocess.run([sys.executable, "-c", script], capture_output=True, text=True, cwd=REPO, env=child_env(),
+                         timeout=30)
+    assert out.returncode == code, (out.stdout, out.stderr)
+    assert says in out.stdout + out.stderr
+    assert time.monotonic() - t0 < 20.0

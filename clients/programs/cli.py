@@ -17,6 +17,8 @@
 from __future__ import annotations
 
 import importlib
+import logging
+import os
 import sys
 
 _COMMANDS = {
@@ -61,5 +63,44 @@ def main(argv: list[str] | None = None) -> int:
     return int(rc or 0)
 
 
+#: the commands whose process ends without the interpreter's finalization once :func:`main` has
+#: returned (their sessions closed, their files written and flushed): zenoh's own threads (Rust)
+#: may still enter Python while it finalizes, and Python 3.11 ends such a thread with a forced
+#: unwind, which the Rust runtime answers with an abort ("FATAL: exception not rethrown", exit
+#: -6) after the program has done its work. The server (its own shutdown) and the study (a
+#: process pool) end as usual.
+HARD_EXIT = frozenset(_COMMANDS) - {"server", "study"}
+
+
+def _code(value: object) -> int:
+    """The exit code of ``SystemExit(value)``, as Python gives it (a message is printed, 1)."""
+    if value is None:
+        return 0
+    if isinstance(value, int):
+        return value
+    print(value, file=sys.stderr)
+    return 1
+
+
+def entry() -> None:
+    """The ``rfm`` console command and ``python -m clients.programs.cli``: :func:`main`, then the
+    process ends with its exit code; for :data:`HARD_EXIT` commands by ``os._exit`` after
+    flushing the standard streams and the logging handlers."""
+    argv = sys.argv[1:]
+    try:
+        rc = int(main(argv) or 0)
+    except SystemExit as exc:  # (argparse's usage errors, and sys.exit inside a program)
+        rc = _code(exc.code)
+    if argv and argv[0] in HARD_EXIT:
+        for stream in (sys.stdout, sys.stderr):
+            try:
+                stream.flush()
+            except (OSError, ValueError):
+                pass
+        logging.shutdown()
+        os._exit(rc)
+    sys.exit(rc)
+
+
 if __name__ == "__main__":
-    sys.exit(main())
+    entry()
