@@ -27,10 +27,10 @@ owners' updates, by exact keys: ``P/update/<owner>/<name>`` for each owned frame
 ``P/updates/<owner>`` for each owner, kept to the tree by a thread of their own (zenoh
 delivers to a wildcard subscriber later), plus ``P/direct``, on which nothing is published,
 whose matching status tells the server a direct mirror follows. It applies the samples of an
-update the moment it arrives,
-before the server's event of it, when it holds the frame, the key, the message's ``client_id``
-and the frame's owner agree, the update is samples (not a motion) that the frame takes, and the
-message's ``session`` is the owner's session that the server's events confirmed. The mirror
+update the moment it arrives, before the server's event of it, when it holds the frame, the
+subscription's owner and frame, the message's ``client_id`` and name and the frame's owner
+agree, the update is samples (not a motion) that the frame takes, and the message's
+``session`` is the owner's session that the server's events confirmed. The mirror
 learns that session from the server: every update is remembered (its session and its samples'
 exact bytes, :data:`DIRECT_CANDIDATES` per frame; one of a session not yet confirmed is not
 applied), and the server's event carrying exactly those samples confirms the one session that
@@ -50,9 +50,9 @@ an earlier message of its session: the session's ``seq`` has a gap, which may be
 on its way, as zenoh does not keep the order across two subscriptions; see
 :data:`DIRECT_GAP_S`), a frame takes no direct sample until the server's events reach that
 update, or for :data:`DIRECT_CONFIRM_S` at most; batches are applied from the server's events
-only. In a deployment with access
-control, a role that may not subscribe to ``P/update/**`` receives nothing there and follows
-the server's events alone.
+only. The generated access control (``rfm_server.access``) lets every identity subscribe to
+the owners' exact update keys and ``P/direct``; under rules that do not, a direct mirror
+receives nothing there and follows the server's events alone.
 """
 
 from __future__ import annotations
